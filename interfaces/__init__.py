@@ -1,0 +1,1 @@
+"""interfaces: the contract between processes (messages, keys, sessions, scenarios, MAVLink, MCAP)."""

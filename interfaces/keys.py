@@ -1,0 +1,195 @@
+"""Zenoh key-expression layout, all under one prefix (default ``lbcs/default``, i.e. ``lbcs/<swarm>``).
+
+======================================  ==================  ==========================================
+key                                     message             meaning
+======================================  ==================  ==========================================
+``{p}/plant/{vid}/pose``                Pose                raw pose from the plant or MAVLink bridge
+``{p}/vehicle/{vid}/pose``              Pose                pose as the controller sees it (impaired)
+``{p}/vehicle/{vid}/cmd``               Command             velocity command to one vehicle
+``{p}/vehicle/{vid}/link``              LinkHealth          MAVLink link state of one vehicle
+``{p}/controller/status``               ControllerStatus    per-tick controller summary
+``{p}/mission``                         Mission             the mission (also a queryable)
+``{p}/mission/impairment``              Impairment          impairment levels in force
+``{p}/mission/impairment/set``          Impairment          request to change the levels
+``{p}/mission/status``                  MissionStatus       mission progress and outcome
+``{p}/clock``                           Clock               simulated clock
+``{p}/health/{service}``                Health              service health
+``{p}/alive/{service}/{instance}``      (liveliness token)  presence of a service instance
+======================================  ==================  ==========================================
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from interfaces.messages import (
+    ID_CHARS, ID_MAX_LEN, Clock, Command, ControllerStatus, Health, Impairment, LinkHealth,
+    Mission, MissionStatus, Pose,
+)
+
+DEFAULT_PREFIX = "lbcs/default"
+_FORBIDDEN = "*$#?"
+
+# Key suffixes after the prefix; "*" stands for one identifier chunk.
+_PATTERNS: tuple[tuple[tuple[str, ...], type], ...] = (
+    (("plant", "*", "pose"), Pose),
+    (("vehicle", "*", "pose"), Pose),
+    (("vehicle", "*", "cmd"), Command),
+    (("vehicle", "*", "link"), LinkHealth),
+    (("controller", "status"), ControllerStatus),
+    (("mission",), Mission),
+    (("mission", "impairment"), Impairment),
+    (("mission", "impairment", "set"), Impairment),
+    (("mission", "status"), MissionStatus),
+    (("clock",), Clock),
+    (("health", "*"), Health),
+)
+
+
+def validate_id(value: str, what: str = "id") -> str:
+    """Check one key chunk (vehicle id, service, instance, prefix chunk); returns it unchanged."""
+    if not isinstance(value, str) or not value:
+        raise ValueError(f"{what} {value!r}: must be a non-empty string")
+    bad = sorted(set(value) - ID_CHARS)
+    if bad:
+        hint = " (wildcards *, $, #, ? are not allowed)" if any(c in _FORBIDDEN for c in bad) else ""
+        raise ValueError(f"{what} {value!r}: contains {''.join(bad)!r}; use letters, digits, '_', '.', '-'{hint}")
+    if len(value) > ID_MAX_LEN:
+        raise ValueError(f"{what} {value!r}: longer than {ID_MAX_LEN} characters")
+    return value
+
+
+def validate_prefix(prefix: str) -> str:
+    """Check a key prefix such as ``lbcs/default``: '/'-separated non-empty identifier chunks."""
+    if not isinstance(prefix, str) or not prefix:
+        raise ValueError(f"key prefix {prefix!r}: must be a non-empty string like 'lbcs/default'")
+    for chunk in prefix.split("/"):
+        if not chunk:
+            raise ValueError(f"key prefix {prefix!r}: empty chunk (no leading, trailing or double '/')")
+        validate_id(chunk, f"key prefix {prefix!r} chunk")
+    return prefix
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Every key expression of one swarm, under ``prefix``."""
+
+    prefix: str = DEFAULT_PREFIX
+
+    def __post_init__(self) -> None:
+        validate_prefix(self.prefix)
+
+    @classmethod
+    def for_swarm(cls, swarm: str) -> "Keys":
+        return cls(f"lbcs/{validate_id(swarm, 'swarm name')}")
+
+    def _vehicle(self, root: str, vid: str, leaf: str) -> str:
+        return f"{self.prefix}/{root}/{validate_id(vid, 'vehicle id')}/{leaf}"
+
+    def plant_pose(self, vid: str) -> str:
+        return self._vehicle("plant", vid, "pose")
+
+    @property
+    def plant_pose_all(self) -> str:
+        return f"{self.prefix}/plant/*/pose"
+
+    def pose(self, vid: str) -> str:
+        return self._vehicle("vehicle", vid, "pose")
+
+    @property
+    def pose_all(self) -> str:
+        return f"{self.prefix}/vehicle/*/pose"
+
+    def command(self, vid: str) -> str:
+        return self._vehicle("vehicle", vid, "cmd")
+
+    @property
+    def command_all(self) -> str:
+        return f"{self.prefix}/vehicle/*/cmd"
+
+    def link(self, vid: str) -> str:
+        return self._vehicle("vehicle", vid, "link")
+
+    @property
+    def link_all(self) -> str:
+        return f"{self.prefix}/vehicle/*/link"
+
+    @property
+    def controller_status(self) -> str:
+        return f"{self.prefix}/controller/status"
+
+    @property
+    def mission(self) -> str:
+        return f"{self.prefix}/mission"
+
+    @property
+    def impairment(self) -> str:
+        return f"{self.prefix}/mission/impairment"
+
+    @property
+    def impairment_set(self) -> str:
+        return f"{self.prefix}/mission/impairment/set"
+
+    @property
+    def mission_status(self) -> str:
+        return f"{self.prefix}/mission/status"
+
+    @property
+    def clock(self) -> str:
+        return f"{self.prefix}/clock"
+
+    def health(self, service: str) -> str:
+        return f"{self.prefix}/health/{validate_id(service, 'service')}"
+
+    @property
+    def health_all(self) -> str:
+        return f"{self.prefix}/health/*"
+
+    def alive(self, service: str, instance: str) -> str:
+        return f"{self.prefix}/alive/{validate_id(service, 'service')}/{validate_id(instance, 'instance')}"
+
+    @property
+    def alive_all(self) -> str:
+        return f"{self.prefix}/alive/**"
+
+    @property
+    def everything(self) -> str:
+        """``{prefix}/**``: every key of this swarm (for a recorder)."""
+        return f"{self.prefix}/**"
+
+    def _suffix(self, key: str) -> tuple[str, ...] | None:
+        head = self.prefix + "/"
+        if not isinstance(key, str) or not key.startswith(head):
+            return None
+        return tuple(key[len(head):].split("/"))
+
+    def vehicle_id_from_key(self, key: str) -> str:
+        """The vehicle id in a ``plant/{vid}/pose`` or ``vehicle/{vid}/{pose,cmd,link}`` key."""
+        parts = self._suffix(key)
+        if parts is not None and len(parts) == 3 and (
+            (parts[0] == "plant" and parts[2] == "pose")
+            or (parts[0] == "vehicle" and parts[2] in ("pose", "cmd", "link"))
+        ):
+            return validate_id(parts[1], f"vehicle id in key {key!r}")
+        raise ValueError(f"key {key!r} is not a per-vehicle key under {self.prefix!r}")
+
+    def message_type_for_key(self, key: str) -> type | None:
+        """The message class carried on ``key``, or None (unknown key, or a liveliness token)."""
+        parts = self._suffix(key)
+        if parts is None:
+            return None
+        for pattern, cls in _PATTERNS:
+            if len(pattern) == len(parts) and all(
+                p == c or (p == "*" and bool(c) and ID_CHARS.issuperset(c)) for p, c in zip(pattern, parts)
+            ):
+                return cls
+        return None
+
+    def patterns(self) -> tuple[tuple[str, type], ...]:
+        """(key expression, message class) for every typed key, wildcards for the per-id ones."""
+        return tuple((f"{self.prefix}/{'/'.join(p)}", cls) for p, cls in _PATTERNS)
+
+
+def message_type_for_key(key: str, prefix: str = DEFAULT_PREFIX) -> type | None:
+    """Module-level shortcut of :meth:`Keys.message_type_for_key`."""
+    return Keys(prefix).message_type_for_key(key)

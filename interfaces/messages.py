@@ -1,0 +1,262 @@
+"""Typed, versioned messages exchanged between lbcs-swarm processes.
+
+Every message is a frozen, slotted dataclass. Field names carry their unit (``_m``, ``_rad``,
+``_m_s``, ``_ns`` ...). Every message has ``seq`` (uint64, incremented by each publisher) and
+``stamp_ns`` (nanoseconds in the system clock domain: the simulated clock when a
+:class:`Clock` is published, else wall ``time.time_ns()``).
+
+Field constraints (ranges, string lengths, identifier patterns) live in the dataclass field
+metadata; :mod:`interfaces.codec` enforces them at decode and :mod:`interfaces.schemas` turns
+them into JSON Schemas. Frames: ENU world frame, x east, y north, theta counter-clockwise from +x.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+from interfaces.scenario import ScenarioError, scenario_from_dict
+
+UINT64_MAX = 2**64 - 1
+INT64_MIN = -(2**63)
+INT64_MAX = 2**63 - 1
+MAX_STR_LEN = 256
+MAX_ITEMS = 4096
+DEFAULT_MAX_PAYLOAD = 64 * 1024
+ID_PATTERN = r"^[A-Za-z0-9_.\-]+$"
+ID_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_.-")
+ID_MAX_LEN = 128
+
+MISSION_STATES = ("running", "succeeded", "failed", "aborted")
+HEALTH_STATES = ("starting", "running", "stopping")
+
+
+def spec(doc: str, *, lo: float | None = None, hi: float | None = None, lo_open: bool = False,
+         max_len: int = MAX_STR_LEN, ident: bool = False, choices: tuple[str, ...] | None = None,
+         max_items: int = MAX_ITEMS) -> Any:
+    """A dataclass field (no default) carrying validation metadata.
+
+    ``lo``/``hi`` bound numbers (and the items of number tuples); ``lo_open`` makes ``lo``
+    exclusive. ``ident`` restricts a string to identifier characters (letters, digits, ``_.-``).
+    """
+    meta = {"doc": doc, "lo": lo, "hi": hi, "lo_open": lo_open, "max_len": ID_MAX_LEN if ident else max_len,
+            "ident": ident, "choices": choices, "max_items": max_items}
+    return field(metadata=meta)
+
+
+def _seq() -> Any:
+    return spec("Sequence number, incremented by 1 per message by each publisher (uint64).",
+                lo=0, hi=UINT64_MAX)
+
+
+def _stamp() -> Any:
+    return spec("Time of the data, ns, in the system clock domain (simulated clock if a Clock is "
+                "published, else wall time since the Unix epoch).", lo=0, hi=INT64_MAX)
+
+
+def _vid() -> Any:
+    return spec("Vehicle identifier (letters, digits, '_', '.', '-').", ident=True)
+
+
+@dataclass(frozen=True, slots=True)
+class Pose:
+    """Pose of one vehicle (ENU world frame) and the command the plant is applying."""
+
+    TYPE_NAME: ClassVar[str] = "Pose"
+    SCHEMA_VERSION: ClassVar[int] = 1
+    MAX_PAYLOAD_BYTES: ClassVar[int] = DEFAULT_MAX_PAYLOAD
+
+    vehicle_id: str = _vid()
+    seq: int = _seq()
+    stamp_ns: int = _stamp()
+    x_m: float = spec("Position east of the world origin, m.")
+    y_m: float = spec("Position north of the world origin, m.")
+    theta_rad: float = spec("Heading, rad, counter-clockwise from +x (east); any real, wrap on use.")
+    v_m_s: float = spec("Forward speed command being applied by the plant, m/s.")
+    w_rad_s: float = spec("Turn-rate command being applied by the plant, rad/s (CCW positive).")
+
+
+@dataclass(frozen=True, slots=True)
+class Command:
+    """Velocity command for one vehicle, computed by the controller."""
+
+    TYPE_NAME: ClassVar[str] = "Command"
+    SCHEMA_VERSION: ClassVar[int] = 1
+    MAX_PAYLOAD_BYTES: ClassVar[int] = DEFAULT_MAX_PAYLOAD
+
+    vehicle_id: str = _vid()
+    seq: int = _seq()
+    stamp_ns: int = _stamp()
+    v_m_s: float = spec("Forward speed command, m/s (body frame, along the heading).")
+    w_rad_s: float = spec("Turn-rate command, rad/s (CCW positive).")
+    vx_m_s: float = spec("World-frame velocity of the vehicle centre, east component, m/s.")
+    vy_m_s: float = spec("World-frame velocity of the vehicle centre, north component, m/s.")
+    pose_seq: int = spec("seq of the Pose this command was computed from, -1 if none.", lo=-1, hi=UINT64_MAX)
+    pose_stamp_ns: int = spec("stamp_ns of that Pose, ns, -1 if none.", lo=-1, hi=INT64_MAX)
+    tick: int = spec("Controller tick number (0-based).", lo=0, hi=UINT64_MAX)
+    hold: bool = spec("True: zero command because the pose is stale/missing or the controller is stopping.")
+
+
+@dataclass(frozen=True, slots=True)
+class ControllerStatus:
+    """Per-tick summary published by the controller."""
+
+    TYPE_NAME: ClassVar[str] = "ControllerStatus"
+    SCHEMA_VERSION: ClassVar[int] = 1
+    MAX_PAYLOAD_BYTES: ClassVar[int] = DEFAULT_MAX_PAYLOAD
+
+    seq: int = _seq()
+    stamp_ns: int = _stamp()
+    tick: int = spec("Controller tick number (0-based).", lo=0, hi=UINT64_MAX)
+    subsystem: int = spec("Active subsystem p (1-based, 1..n_subsystems).", lo=1, hi=INT64_MAX)
+    n_subsystems: int = spec("Number of subsystems (landmarks + target).", lo=1, hi=INT64_MAX)
+    lyapunov: tuple[float, ...] = spec("Every L_p at this tick, p = 1..n_subsystems.")
+    centroid_x_m: float = spec("Swarm centroid, east, m.")
+    centroid_y_m: float = spec("Swarm centroid, north, m.")
+    distance_to_target_m: float = spec("Distance from the centroid to the target centre, m.", lo=0.0)
+    lateness_ns: int = spec("Tick start minus its scheduled time, ns.", lo=INT64_MIN, hi=INT64_MAX)
+    compute_ns: int = spec("Time spent computing this tick, ns.", lo=0, hi=INT64_MAX)
+    missed_ticks: int = spec("Total ticks skipped so far.", lo=0, hi=UINT64_MAX)
+    pose_age_ns: tuple[int, ...] = spec("Age of the latest pose per vehicle in mission order, ns, -1 = never seen.",
+                                        lo=-1, hi=INT64_MAX)
+    stale: tuple[str, ...] = spec("Ids of vehicles whose pose is stale or missing.", ident=True)
+    switch_times_s: tuple[float, ...] = spec("Mission times of the subsystem switches so far, s.", lo=0.0)
+    stalled: bool = spec("True when the swarm has made no progress for controller.stall_time_s.")
+    converged: bool = spec("True when the swarm is at rest in the target.")
+    rejected: int = spec("Total payloads rejected by the controller's decoders.", lo=0, hi=UINT64_MAX)
+    mission_id: str = spec("Mission this status belongs to.")
+
+    def check(self) -> str | None:
+        if self.subsystem > self.n_subsystems:
+            return f"field 'subsystem': {self.subsystem} exceeds n_subsystems {self.n_subsystems}"
+        if len(self.lyapunov) not in (0, self.n_subsystems):
+            return f"field 'lyapunov': {len(self.lyapunov)} values, expected n_subsystems = {self.n_subsystems}"
+        return None
+
+
+@dataclass(frozen=True, slots=True)
+class Mission:
+    """The mission being run: its id and the full scenario (late joiners query it)."""
+
+    TYPE_NAME: ClassVar[str] = "Mission"
+    SCHEMA_VERSION: ClassVar[int] = 1
+    MAX_PAYLOAD_BYTES: ClassVar[int] = 1024 * 1024
+
+    seq: int = _seq()
+    stamp_ns: int = _stamp()
+    mission_id: str = spec("Mission identifier.")
+    scenario: dict[str, Any] = spec("interfaces.scenario.scenario_to_dict output; validated by scenario_from_dict.")
+
+    def check(self) -> str | None:
+        try:
+            scenario_from_dict(self.scenario)
+        except ScenarioError as exc:
+            return f"field 'scenario': {exc}"
+        return None
+
+
+@dataclass(frozen=True, slots=True)
+class Impairment:
+    """Impairment levels of the live pose path and the paper's measurement noise."""
+
+    TYPE_NAME: ClassVar[str] = "Impairment"
+    SCHEMA_VERSION: ClassVar[int] = 1
+    MAX_PAYLOAD_BYTES: ClassVar[int] = DEFAULT_MAX_PAYLOAD
+
+    seq: int = _seq()
+    stamp_ns: int = _stamp()
+    xi: float = spec("Paper noise level xi, dimensionless, in [0, 1].", lo=0.0, hi=1.0)
+    xi_seed: int = spec("Seed of the xi noise generator.", lo=0, hi=UINT64_MAX)
+    pos_sigma_m: float = spec("Std-dev of Gaussian position noise added to each pose, m.", lo=0.0)
+    heading_sigma_rad: float = spec("Std-dev of Gaussian heading noise, rad.", lo=0.0)
+    delay_ms: float = spec("Fixed delay added to each pose, ms.", lo=0.0)
+    jitter_ms: float = spec("Std-dev of random extra delay, ms.", lo=0.0)
+    drop_prob: float = spec("Probability of dropping each pose, in [0, 1].", lo=0.0, hi=1.0)
+    seed: int = spec("Seed of the impairment random generator.", lo=0, hi=UINT64_MAX)
+
+
+@dataclass(frozen=True, slots=True)
+class MissionStatus:
+    """Progress and outcome of the mission."""
+
+    TYPE_NAME: ClassVar[str] = "MissionStatus"
+    SCHEMA_VERSION: ClassVar[int] = 1
+    MAX_PAYLOAD_BYTES: ClassVar[int] = DEFAULT_MAX_PAYLOAD
+
+    seq: int = _seq()
+    stamp_ns: int = _stamp()
+    mission_id: str = spec("Mission identifier.")
+    state: str = spec("Mission state.", choices=MISSION_STATES)
+    reason: str = spec("Why the mission is in this state (free text, may be empty).")
+    landmark_index: int = spec("Active subsystem k (1-based, 1..n_landmarks + 1; n_landmarks + 1 = target).",
+                               lo=1, hi=INT64_MAX)
+    n_landmarks: int = spec("Number of landmarks m, excluding the target.", lo=0, hi=INT64_MAX)
+    distance_to_target_m: float = spec("Distance from the centroid to the target centre, m.", lo=0.0)
+    min_separation_m: float = spec("Smallest centre-to-centre distance between vehicles so far, m; "
+                                   "-1 with fewer than two vehicles.", lo=-1.0)
+    collisions: int = spec("Number of collisions so far.", lo=0, hi=UINT64_MAX)
+    stalled: bool = spec("True when the swarm has stalled.")
+    elapsed_s: float = spec("Mission time elapsed, s (system clock domain).", lo=0.0)
+
+    def check(self) -> str | None:
+        if self.landmark_index > self.n_landmarks + 1:
+            return f"field 'landmark_index': {self.landmark_index} exceeds n_landmarks + 1 = {self.n_landmarks + 1}"
+        return None
+
+
+@dataclass(frozen=True, slots=True)
+class Clock:
+    """Simulated clock, published by a simulating plant; stamp_ns is the simulated time."""
+
+    TYPE_NAME: ClassVar[str] = "Clock"
+    SCHEMA_VERSION: ClassVar[int] = 1
+    MAX_PAYLOAD_BYTES: ClassVar[int] = DEFAULT_MAX_PAYLOAD
+
+    seq: int = _seq()
+    stamp_ns: int = _stamp()
+    speedup: float = spec("Simulated seconds per wall second (> 0).", lo=0.0, lo_open=True)
+    paused: bool = spec("True while simulated time is frozen.")
+
+
+@dataclass(frozen=True, slots=True)
+class Health:
+    """Periodic health report of one service instance."""
+
+    TYPE_NAME: ClassVar[str] = "Health"
+    SCHEMA_VERSION: ClassVar[int] = 1
+    MAX_PAYLOAD_BYTES: ClassVar[int] = DEFAULT_MAX_PAYLOAD
+
+    seq: int = _seq()
+    stamp_ns: int = _stamp()
+    service: str = spec("Service name (letters, digits, '_', '.', '-').", ident=True)
+    instance: str = spec("Instance name (letters, digits, '_', '.', '-').", ident=True)
+    state: str = spec("Service state.", choices=HEALTH_STATES)
+    received: int = spec("Payloads received so far.", lo=0, hi=UINT64_MAX)
+    rejected: int = spec("Payloads rejected so far.", lo=0, hi=UINT64_MAX)
+    rejected_by_reason: dict[str, int] = spec("Rejections per reason key.", lo=0, hi=UINT64_MAX, max_items=256)
+    rate_hz: float = spec("Main loop or message rate, Hz.", lo=0.0)
+    detail: str = spec("Free text.")
+
+
+@dataclass(frozen=True, slots=True)
+class LinkHealth:
+    """State of the MAVLink link to one vehicle (published by the MAVLink bridge)."""
+
+    TYPE_NAME: ClassVar[str] = "LinkHealth"
+    SCHEMA_VERSION: ClassVar[int] = 1
+    MAX_PAYLOAD_BYTES: ClassVar[int] = DEFAULT_MAX_PAYLOAD
+
+    seq: int = _seq()
+    stamp_ns: int = _stamp()
+    vehicle_id: str = _vid()
+    connected: bool = spec("True while heartbeats arrive within the timeout.")
+    heartbeat_age_s: float = spec("Seconds since the last heartbeat, -1 if never.", lo=-1.0)
+    mode: str = spec("Flight mode name reported by the autopilot (e.g. GUIDED).")
+    armed: bool = spec("True when the vehicle is armed.")
+    system_id: int = spec("MAVLink system id of the vehicle.", lo=0, hi=255)
+
+
+MESSAGE_TYPES: tuple[type, ...] = (
+    Pose, Command, ControllerStatus, Mission, Impairment, MissionStatus, Clock, Health, LinkHealth,
+)
+MESSAGE_TYPES_BY_NAME: dict[str, type] = {cls.TYPE_NAME: cls for cls in MESSAGE_TYPES}

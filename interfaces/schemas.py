@@ -1,0 +1,139 @@
+"""JSON Schemas (draft 2020-12) of the wire messages, generated from the dataclasses.
+
+``python -m interfaces.schemas`` rewrites ``interfaces/schemas/<TypeName>.json``;
+``python -m interfaces.schemas --check`` exits 1 if any file is missing or out of date.
+The schema describes the decoded msgpack map (the same structure as JSON), including ``_t``
+and ``_v``. NaN and infinities, which JSON cannot express, are rejected by the codec.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import typing
+from pathlib import Path
+from typing import Any, Sequence
+
+from interfaces.codec import message_spec
+from interfaces.messages import ID_PATTERN, MAX_STR_LEN, MESSAGE_TYPES
+
+SCHEMA_DIR = Path(__file__).resolve().parent / "schemas"
+DRAFT = "https://json-schema.org/draft/2020-12/schema"
+
+
+def _number_schema(base: str, meta: Any) -> dict[str, Any]:
+    out: dict[str, Any] = {"type": base}
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if lo is not None:
+        key = "exclusiveMinimum" if meta.get("lo_open") else "minimum"
+        out[key] = int(lo) if base == "integer" else float(lo)
+    if hi is not None:
+        out["maximum"] = int(hi) if base == "integer" else float(hi)
+    return out
+
+
+def _string_schema(meta: Any) -> dict[str, Any]:
+    out: dict[str, Any] = {"type": "string", "maxLength": int(meta.get("max_len", MAX_STR_LEN))}
+    if meta.get("ident"):
+        out["minLength"] = 1
+        out["pattern"] = ID_PATTERN
+    if meta.get("choices"):
+        out["enum"] = list(meta["choices"])
+    return out
+
+
+def _scalar_schema(hint: Any, meta: Any) -> dict[str, Any]:
+    if hint is bool:
+        return {"type": "boolean"}
+    if hint is int:
+        return _number_schema("integer", meta)
+    if hint is float:
+        return _number_schema("number", meta)
+    if hint is str:
+        return _string_schema(meta)
+    raise TypeError(f"unsupported type {hint!r}")
+
+
+def field_schema(hint: Any, meta: Any) -> dict[str, Any]:
+    """The schema of one field from its type hint and metadata."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is tuple:
+        out: dict[str, Any] = {"type": "array", "items": _scalar_schema(args[0], meta),
+                               "maxItems": int(meta["max_items"])}
+    elif origin is dict and args == (str, int):
+        out = {"type": "object", "additionalProperties": _number_schema("integer", meta),
+               "propertyNames": {"maxLength": MAX_STR_LEN}, "maxProperties": int(meta["max_items"])}
+    elif origin is dict:
+        out = {"type": "object"}
+    else:
+        out = _scalar_schema(hint, meta)
+    return {"description": meta["doc"], **out}
+
+
+def json_schema(cls: type) -> dict[str, Any]:
+    """The JSON Schema (draft 2020-12) of message class ``cls`` on the wire."""
+    spec = message_spec(cls)
+    props: dict[str, Any] = {
+        "_t": {"description": "Message type name.", "const": spec.name},
+        "_v": {"description": "Schema version.", "const": spec.version},
+    }
+    for name in spec.names:
+        props[name] = field_schema(spec.hints[name], spec.meta[name])
+    return {
+        "$schema": DRAFT,
+        "$id": f"urn:lbcs-swarm:interfaces:{spec.name}:v{spec.version}",
+        "title": spec.name,
+        "description": (cls.__doc__ or "").strip(),
+        "type": "object",
+        "properties": props,
+        "required": ["_t", "_v", *spec.names],
+        "additionalProperties": False,
+    }
+
+
+def schema_text(cls: type) -> str:
+    """The file contents of ``cls``'s schema (stable formatting, trailing newline)."""
+    return json.dumps(json_schema(cls), indent=2) + "\n"
+
+
+def write_schemas(directory: Path = SCHEMA_DIR) -> list[Path]:
+    """Write every message's schema into ``directory``; returns the paths written."""
+    directory.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for cls in MESSAGE_TYPES:
+        path = directory / f"{cls.TYPE_NAME}.json"
+        path.write_text(schema_text(cls), encoding="utf-8")
+        paths.append(path)
+    return paths
+
+
+def stale_schemas(directory: Path = SCHEMA_DIR) -> list[str]:
+    """Names of the message types whose schema file is missing or differs from the generator."""
+    stale = []
+    for cls in MESSAGE_TYPES:
+        path = directory / f"{cls.TYPE_NAME}.json"
+        if not path.is_file() or path.read_text(encoding="utf-8") != schema_text(cls):
+            stale.append(cls.TYPE_NAME)
+    return stale
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m interfaces.schemas", description=__doc__.splitlines()[0])
+    parser.add_argument("--check", action="store_true", help="exit 1 if any schema file is out of date")
+    parser.add_argument("--dir", type=Path, default=SCHEMA_DIR, help="output directory")
+    ns = parser.parse_args(argv)
+    if ns.check:
+        stale = stale_schemas(ns.dir)
+        if stale:
+            print(f"out of date: {', '.join(stale)}; run python -m interfaces.schemas", file=sys.stderr)
+            return 1
+        print("schemas up to date")
+        return 0
+    for path in write_schemas(ns.dir):
+        print(path)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,282 @@
+"""Zenoh session setup, typed publisher and typed subscriber helpers.
+
+Configuration precedence: command line > Zenoh json5 config file > our defaults. Our defaults:
+peer mode, listen on loopback only (``tcp/127.0.0.1:0`` for peers, ``tcp/127.0.0.1:7447`` for a
+router, nothing for clients), multicast scouting off, gossip scouting on (peers need it to learn
+about each other through a common peer or router).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import re
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Generic, Mapping, Sequence, TypeVar
+
+import json5
+import zenoh
+
+from interfaces.codec import RejectCounter, encode, message_spec, try_decode
+from interfaces.keys import DEFAULT_PREFIX, Keys
+
+M = TypeVar("M")
+Handler = Callable[[Any, str, int], None]
+
+_LOG = logging.getLogger(__name__)
+MODES = ("peer", "client", "router")
+MSGPACK_ENCODING = "application/msgpack"
+_ENDPOINT = re.compile(
+    r"^(?:(?:tcp|udp|tls|quic|ws)/(?:\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.\-]+):(\d{1,5})"
+    r"|unixsock-stream/[^#?\s]+)(?:[#?]\S*)?$"
+)
+_DEFAULT_LISTEN = {"peer": ["tcp/127.0.0.1:0"], "router": ["tcp/127.0.0.1:7447"], "client": []}
+
+
+def validate_endpoint(endpoint: str) -> str:
+    """Check a Zenoh locator such as ``tcp/127.0.0.1:7447``; returns it unchanged."""
+    match = _ENDPOINT.match(endpoint) if isinstance(endpoint, str) else None
+    if match is None or (match.group(1) is not None and int(match.group(1)) > 65535):
+        raise ValueError(
+            f"invalid Zenoh endpoint {endpoint!r}: expected <proto>/<host>:<port> with proto one of "
+            "tcp, udp, tls, quic, ws (e.g. tcp/127.0.0.1:7447, tcp/[::1]:7447), or unixsock-stream/<path>"
+        )
+    return endpoint
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    """How to open a Zenoh session. ``None`` means: take it from the config file, else our default."""
+
+    mode: str | None = None
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    config_file: str | None = None
+    multicast_scouting: bool | None = None
+    gossip_scouting: bool | None = None
+
+    def __post_init__(self) -> None:
+        if self.mode is not None and self.mode not in MODES:
+            raise ValueError(f"Zenoh mode {self.mode!r}: must be one of {', '.join(MODES)}")
+        for ep in (*self.connect, *self.listen):
+            validate_endpoint(ep)
+        if self.config_file is not None and not Path(self.config_file).is_file():
+            raise ValueError(f"Zenoh config file {self.config_file!r}: not found")
+
+
+def _file_has(data: Mapping[str, Any], path: str) -> bool:
+    node: Any = data
+    for part in path.split("/"):
+        if not isinstance(node, Mapping) or part not in node:
+            return False
+        node = node[part]
+    return True
+
+
+def _read_file(path: str) -> tuple[zenoh.Config, dict[str, Any]]:
+    try:
+        data = json5.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"Zenoh config file {path!r}: cannot read ({exc})") from exc
+    if not isinstance(data, dict):
+        raise ValueError(f"Zenoh config file {path!r}: top level must be an object")
+    try:
+        return zenoh.Config.from_file(path), data
+    except Exception as exc:  # zenoh raises its own ZError
+        raise ValueError(f"Zenoh config file {path!r}: rejected by Zenoh ({exc})") from exc
+
+
+def _insert(config: zenoh.Config, key: str, value: Any) -> None:
+    try:
+        config.insert_json5(key, json.dumps(value))
+    except Exception as exc:  # zenoh raises its own ZError
+        raise ValueError(f"Zenoh config {key} = {value!r}: rejected by Zenoh ({exc})") from exc
+
+
+def build_zenoh_config(cfg: SessionConfig) -> zenoh.Config:
+    """The ``zenoh.Config`` for ``cfg``: file (if any), then our defaults where the file is silent,
+    then the explicit values of ``cfg``."""
+    config, data = _read_file(cfg.config_file) if cfg.config_file else (zenoh.Config(), {})
+    mode = cfg.mode or (data.get("mode") if isinstance(data.get("mode"), str) else None) or "peer"
+    defaults = {
+        "mode": mode,
+        "listen/endpoints": _DEFAULT_LISTEN.get(mode, []),
+        "scouting/multicast/enabled": False,
+        "scouting/gossip/enabled": True,
+    }
+    for key, value in defaults.items():
+        if not _file_has(data, key) and (key != "listen/endpoints" or value):
+            _insert(config, key, value)
+    overrides: dict[str, Any] = {}
+    if cfg.mode is not None:
+        overrides["mode"] = cfg.mode
+    if cfg.connect:
+        overrides["connect/endpoints"] = list(cfg.connect)
+    if cfg.listen:
+        overrides["listen/endpoints"] = list(cfg.listen)
+    if cfg.multicast_scouting is not None:
+        overrides["scouting/multicast/enabled"] = cfg.multicast_scouting
+    if cfg.gossip_scouting is not None:
+        overrides["scouting/gossip/enabled"] = cfg.gossip_scouting
+    for key, value in overrides.items():
+        _insert(config, key, value)
+    return config
+
+
+def open_session(cfg: SessionConfig | None = None) -> zenoh.Session:
+    """Open a Zenoh session; close it (``with`` or ``close()``), or the process may hang at exit."""
+    return zenoh.open(build_zenoh_config(cfg or SessionConfig()))
+
+
+# ----------------------------------------------------------------------------------------------
+# Command line
+
+
+def _endpoint_arg(value: str) -> str:
+    try:
+        return validate_endpoint(value)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _prefix_arg(value: str) -> str:
+    try:
+        return Keys(value).prefix
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_session_args(parser: argparse.ArgumentParser) -> None:
+    """Add --zenoh-config, --connect, --listen, --mode, --multicast-scouting and --prefix."""
+    group = parser.add_argument_group("Zenoh")
+    group.add_argument("--zenoh-config", metavar="FILE", default=None,
+                       help="Zenoh json5 config file (command-line options override it)")
+    group.add_argument("--connect", metavar="EP", action="append", type=_endpoint_arg, default=[],
+                       help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    group.add_argument("--listen", metavar="EP", action="append", type=_endpoint_arg, default=[],
+                       help="endpoint to listen on (repeatable; default loopback only)")
+    group.add_argument("--mode", choices=MODES, default=None, help="Zenoh mode (default peer)")
+    group.add_argument("--multicast-scouting", action="store_const", const=True, default=None,
+                       help="enable multicast scouting (off by default)")
+    group.add_argument("--prefix", type=_prefix_arg, default=DEFAULT_PREFIX,
+                       help=f"key prefix, lbcs/<swarm> (default {DEFAULT_PREFIX})")
+
+
+def session_config_from_args(ns: argparse.Namespace) -> SessionConfig:
+    return SessionConfig(
+        mode=ns.mode, connect=tuple(ns.connect or ()), listen=tuple(ns.listen or ()),
+        config_file=ns.zenoh_config, multicast_scouting=getattr(ns, "multicast_scouting", None),
+    )
+
+
+def keys_from_args(ns: argparse.Namespace) -> Keys:
+    return Keys(getattr(ns, "prefix", DEFAULT_PREFIX))
+
+
+# ----------------------------------------------------------------------------------------------
+# Typed publish / subscribe
+
+
+class Publisher(Generic[M]):
+    """Encodes messages of one class and puts them on one key (msgpack encoding, express)."""
+
+    def __init__(self, session: zenoh.Session, key: str, cls: type[M], *, express: bool = True,
+                 priority: zenoh.Priority | None = None,
+                 congestion_control: zenoh.CongestionControl | None = None) -> None:
+        message_spec(cls)
+        self.key, self.cls = key, cls
+        self._seq = 0
+        self._lock = threading.Lock()
+        self._pub = session.declare_publisher(
+            key, encoding=zenoh.Encoding(MSGPACK_ENCODING), express=express,
+            priority=priority, congestion_control=congestion_control,
+        )
+
+    def next_seq(self) -> int:
+        """0, 1, 2, ... : the per-publisher sequence numbers for ``seq`` fields."""
+        with self._lock:
+            seq, self._seq = self._seq, self._seq + 1
+        return seq
+
+    def put(self, msg: M) -> None:
+        if type(msg) is not self.cls:
+            raise TypeError(f"publisher on {self.key!r} carries {self.cls.__name__}, got {type(msg).__name__}")
+        self._pub.put(encode(msg))
+
+    def close(self) -> None:
+        self._pub.undeclare()
+
+    def __enter__(self) -> "Publisher[M]":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class _ErrorLog:
+    """Logs handler exceptions with their traceback at most once per interval."""
+
+    def __init__(self, logger: logging.Logger, interval_s: float = 1.0) -> None:
+        self._logger, self._interval_s = logger, interval_s
+        self._last = -float("inf")
+        self._suppressed = 0
+        self._lock = threading.Lock()
+
+    def log(self, key: str) -> None:
+        now = time.monotonic()
+        with self._lock:
+            if now - self._last < self._interval_s:
+                self._suppressed += 1
+                return
+            suppressed, self._suppressed, self._last = self._suppressed, 0, now
+        self._logger.exception("handler for %s raised (%d similar errors suppressed)", key, suppressed)
+
+
+def subscribe_typed(session: zenoh.Session, key: str, cls: type[M], handler: Callable[[M, str, int], None],
+                    counter: RejectCounter, *, logger: logging.Logger | None = None,
+                    clock: Callable[[], int] = time.time_ns) -> zenoh.Subscriber:
+    """Subscribe to ``key``; decode each sample as ``cls`` and call ``handler(msg, key, rx_ns)``.
+
+    ``rx_ns`` is ``clock()`` at receipt (wall ``time.time_ns()`` by default). Rejected payloads are
+    counted in ``counter`` (and logged at most once per second); exceptions raised by ``handler``
+    are logged with their traceback (throttled) and counted as ``handler_error: <Type>``. Nothing
+    escapes into Zenoh's callback thread. Keep the returned subscriber referenced.
+    """
+    log = logger or _LOG
+    errors = _ErrorLog(log)
+    message_spec(cls)
+
+    def callback(sample: zenoh.Sample) -> None:
+        rx_ns = clock()
+        sample_key = "?"
+        try:
+            sample_key = str(sample.key_expr)
+            if sample.kind != zenoh.SampleKind.PUT:
+                return
+            result = try_decode(cls, sample.payload.to_bytes())
+            if result.msg is None:
+                counter.add(result.key or "rejected", f"{sample_key}: {result.reason}")
+                counter.maybe_log(log)
+                return
+            handler(result.msg, sample_key, rx_ns)
+        except Exception as exc:
+            counter.add(f"handler_error: {type(exc).__name__}", f"{sample_key}: {exc!r}")
+            errors.log(sample_key)
+
+    return session.declare_subscriber(key, callback)
+
+
+def config_value(config: zenoh.Config, key: str) -> Any:
+    """The value of ``key`` in a built config, parsed from Zenoh's JSON (for inspection and tests)."""
+    return json.loads(config.get_json(key))
+
+
+__all__: Sequence[str] = (
+    "SessionConfig", "validate_endpoint", "build_zenoh_config", "open_session", "add_session_args",
+    "session_config_from_args", "keys_from_args", "Publisher", "subscribe_typed", "config_value",
+    "MSGPACK_ENCODING", "MODES",
+)

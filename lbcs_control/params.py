@@ -1,0 +1,128 @@
+"""Parameters of the switched controller, as dense arrays ready for the kernels.
+
+Shape convention (the one used across ``lbcs_control``): n vehicles, m landmarks, q obstacles.
+Positions are (n, 2) in metres (x east, y north), headings (n,) in radians counter-clockwise
+from the x axis. Subsystem p is 1-based as in the paper: p = 1..m steers to landmark p and
+p = m + 1 to the target, so ``waypoints`` has m + 1 rows and the last one is the target.
+
+Per-vehicle and per-pair parameters accept a scalar or an array; scalars are broadcast to
+read-only zero-stride views, so a scalar beta costs no n x n memory.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+FORMS = ("paper", "exact")
+
+
+def _broadcast(value: float | np.ndarray, shape: tuple[int, ...], name: str) -> np.ndarray:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim == 0:
+        return np.broadcast_to(arr, shape)
+    if arr.shape != shape:
+        raise ValueError(f"{name} must be a scalar or have shape {shape}, got {arr.shape}")
+    return np.ascontiguousarray(arr)
+
+
+@dataclass(frozen=True)
+class ControlParams:
+    """Everything the control law needs besides the state. Build with :meth:`create`."""
+
+    alpha: float
+    delta: np.ndarray  # (m + 1,) landmark convergence delta_p
+    gamma: np.ndarray  # (n,) cohesion gamma_i
+    beta: np.ndarray  # (n, n) coupling beta_ij (symmetric)
+    lam: np.ndarray  # (n, q) obstacle avoidance lambda_ik
+    zeta: float
+    waypoints: np.ndarray  # (m + 1, 2): landmark centres, then the target centre
+    obstacles: np.ndarray  # (q, 3): x, y, r
+    r_v: float  # protective radius of every vehicle
+    eta: float  # axle distance
+    v_max: float
+    chi: float
+    phi_max: float = math.atan(2.0)
+    form: str = "exact"
+
+    @property
+    def n(self) -> int:
+        return int(self.gamma.shape[0])
+
+    @property
+    def n_subsystems(self) -> int:
+        return int(self.waypoints.shape[0])
+
+    @property
+    def target(self) -> np.ndarray:
+        return self.waypoints[-1]
+
+    @classmethod
+    def create(
+        cls,
+        *,
+        n: int,
+        waypoints: np.ndarray,
+        obstacles: np.ndarray | None = None,
+        alpha: float = 1e-6,
+        delta: float | np.ndarray = 0.2,
+        gamma: float | np.ndarray = 0.1,
+        beta: float | np.ndarray = 10.0,
+        lam: float | np.ndarray = 10.0,
+        zeta: float = 1.0,
+        r_v: float = 1.2530,
+        eta: float = 2.0,
+        v_max: float = 1.0,
+        chi: float = 1.0,
+        phi_max: float = math.atan(2.0),
+        form: str = "exact",
+    ) -> "ControlParams":
+        if form not in FORMS:
+            raise ValueError(f"form must be one of {FORMS}, got {form!r}")
+        wp = np.ascontiguousarray(np.asarray(waypoints, dtype=np.float64)[:, :2])
+        obs = np.zeros((0, 3)) if obstacles is None else np.asarray(obstacles, dtype=np.float64)
+        obs = np.ascontiguousarray(obs.reshape(-1, 3))
+        m1, q = wp.shape[0], obs.shape[0]
+        if m1 < 1:
+            raise ValueError("waypoints needs at least the target")
+        return cls(
+            alpha=float(alpha),
+            delta=_broadcast(delta, (m1,), "delta"),
+            gamma=_broadcast(gamma, (n,), "gamma"),
+            beta=_broadcast(beta, (n, n), "beta"),
+            lam=_broadcast(lam, (n, q), "lambda"),
+            zeta=float(zeta),
+            waypoints=wp,
+            obstacles=obs,
+            r_v=float(r_v),
+            eta=float(eta),
+            v_max=float(v_max),
+            chi=float(chi),
+            phi_max=float(phi_max),
+            form=form,
+        )
+
+
+@dataclass(frozen=True)
+class Noise:
+    """The paper's noise (31): Q_ij -> Q_ij + xi varpi_ij, W_ik -> W_ik + xi rho_ik.
+
+    ``varpi`` (n, n) is symmetric, ``rho`` (n, q); both in [-1, 1], redrawn by the caller at
+    each control step (they are time-varying). ``NOISE_FREE`` leaves the law as (17)-(21).
+    """
+
+    xi: float
+    varpi: np.ndarray
+    rho: np.ndarray
+
+    @staticmethod
+    def draw(rng: np.random.Generator, xi: float, n: int, q: int) -> "Noise":
+        upper = np.triu(rng.uniform(-1.0, 1.0, size=(n, n)), 1)
+        return Noise(float(xi), upper + upper.T, rng.uniform(-1.0, 1.0, size=(n, q)))
+
+    @staticmethod
+    def none(n: int, q: int) -> "Noise":
+        zero = np.zeros(1)
+        return Noise(0.0, np.broadcast_to(zero[0], (n, n)), np.broadcast_to(zero[0], (n, q)))

@@ -1,0 +1,1 @@
+"""services: thin processes over Zenoh around the pure logic of the other packages."""

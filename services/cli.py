@@ -1,0 +1,73 @@
+"""The ``lbcs`` console script: one subcommand per service or tool.
+
+Each subcommand lives in its own module exposing ``add_arguments(parser)`` and
+``run(args) -> int``; the module is imported only when its subcommand runs, so ``lbcs sim``
+does not pay for Zenoh and ``lbcs plant`` does not pay for matplotlib.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "up": ("services.launcher", "start the whole live system and run a mission to its end"),
+    "sim": ("services.sim_cmd", "offline closed-loop simulation of a scenario (no network)"),
+    "controller": ("services.controller", "the switched controller service (fixed-rate tick)"),
+    "plant": ("services.plant", "simulated vehicles service (real time or sped up, lockstep)"),
+    "mission": ("services.mission", "mission service: scenario, impairments, progress, outcome"),
+    "impair": ("services.impair_cmd", "change noise and impairment levels of a running mission"),
+    "bridge": ("services.bridge", "MAVLink rover bridge (same Zenoh interface as the plant)"),
+    "mavsim": ("sim_plant.mavsim", "ArduPilot-Rover-like MAVLink simulator of N rovers"),
+    "record": ("services.recorder", "record the bus into an MCAP file"),
+    "replay": ("services.replayer", "replay an MCAP recording onto the bus"),
+    "rerun": ("services.rerun_cmd", "re-run the controller against a recording and compare"),
+    "plot": ("services.analysis_cmd", "the paper's figures from a recording"),
+    "report": ("services.analysis_cmd", "the JSON summary from a recording"),
+    "check": ("services.sim_cmd", "validate a scenario file and print what it defines"),
+}
+
+
+def _usage() -> str:
+    width = max(map(len, COMMANDS))
+    lines = ["usage: lbcs COMMAND [options]   (lbcs COMMAND --help for its options)", "", "commands:"]
+    lines += [f"  {name:<{width}}  {text}" for name, (_, text) in COMMANDS.items()]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0 if argv else 2
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"lbcs: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    module_name, text = COMMANDS[name]
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        print(f"lbcs {name}: not available in this build ({exc.name} missing)", file=sys.stderr)
+        return 2
+    parser = argparse.ArgumentParser(prog=f"lbcs {name}", description=text)
+    parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    module.add_arguments(parser, name) if _takes_name(module) else module.add_arguments(parser)
+    args = parser.parse_args(rest)
+    args.command = name
+    logging.basicConfig(level=args.log_level, stream=sys.stderr,
+                        format=f"%(asctime)s {name} %(levelname)s %(message)s")
+    try:
+        return int(module.run(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+
+
+def _takes_name(module) -> bool:
+    return getattr(module, "ADD_ARGUMENTS_TAKES_NAME", False)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

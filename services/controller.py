@@ -1,0 +1,203 @@
+"""``lbcs controller``: the switched controller as a service.
+
+Keeps the latest pose per vehicle; on its own fixed-rate timer (never on message arrival)
+computes the commands for all vehicles with :class:`lbcs_control.loop.SwitchedController` and
+publishes them with a status message. A vehicle whose pose is older than the timeout gets a
+zero (hold) command and is flagged; overrun ticks are skipped and counted, never burst.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import threading
+import time
+
+import numpy as np
+
+from interfaces.messages import Command, ControllerStatus, Impairment, Mission, MissionStatus, Pose
+from interfaces.scenario import Scenario
+from lbcs_control.loop import SwitchedController, TickResult
+from sim_plant.sampled import make_controller
+
+from .mission_client import fetch_mission
+from .runtime import EXIT_FAILED, EXIT_OK, Service, TickTimer, add_common_args
+
+
+class PoseTable:
+    """Latest pose per vehicle, written by the subscriber thread, read by the tick."""
+
+    def __init__(self, ids: tuple[str, ...]) -> None:
+        self.index = {vid: i for i, vid in enumerate(ids)}
+        n = len(ids)
+        self.xy = np.full((n, 2), math.nan)
+        self.theta = np.full(n, math.nan)
+        self.stamp_ns = np.full(n, -1, dtype=np.int64)
+        self.seq = np.full(n, -1, dtype=np.int64)
+        self._lock = threading.Lock()
+        self.changed = threading.Condition(self._lock)
+
+    def update(self, pose: Pose) -> bool:
+        i = self.index.get(pose.vehicle_id)
+        if i is None:
+            return False
+        with self._lock:
+            if pose.stamp_ns >= self.stamp_ns[i]:
+                self.xy[i] = (pose.x_m, pose.y_m)
+                self.theta[i] = pose.theta_rad
+                self.stamp_ns[i], self.seq[i] = pose.stamp_ns, pose.seq
+                self.changed.notify_all()
+        return True
+
+    def snapshot(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        with self._lock:
+            return self.xy.copy(), self.theta.copy(), self.stamp_ns.copy(), self.seq.copy()
+
+    def wait_all_since(self, t_ns: int, timeout_s: float) -> bool:
+        """Lockstep: wait until every vehicle has a pose stamped at or after t_ns."""
+        deadline = time.monotonic() + timeout_s
+        with self._lock:
+            while np.any(self.stamp_ns < t_ns):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self.changed.wait(min(left, 0.05))
+        return True
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_common_args(parser)
+    parser.add_argument("--rate-hz", type=float, default=None,
+                        help="tick rate (default: the mission's live.controller_rate_hz)")
+    parser.add_argument("--pose-timeout", type=float, default=None, metavar="S",
+                        help="pose age beyond which a vehicle is held (default: the mission's)")
+    parser.add_argument("--form", choices=["paper", "exact"], default=None)
+    parser.add_argument("--lockstep", action="store_true",
+                        help="wait (bounded) for every pose due at each tick: reproducible runs")
+    parser.add_argument("--mission-timeout", type=float, default=60.0, metavar="S")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.rate_hz is not None and not 0.1 <= args.rate_hz <= 1000.0:
+        print(f"error: --rate-hz = {args.rate_hz}: must be within 0.1..1000")
+        return 2
+    with Service("controller", args) as svc:
+        got = fetch_mission(svc.session, svc.keys, svc.stop, args.mission_timeout)
+        if got is None:
+            if svc.stop.is_set():
+                return EXIT_OK
+            svc.log.error("no mission answered on %s within %.0f s", svc.keys.mission, args.mission_timeout)
+            return EXIT_FAILED
+        node = ControllerNode(svc, *got, args)
+        return node.run()
+    return EXIT_FAILED
+
+
+class ControllerNode:
+    def __init__(self, svc: Service, mission: Mission, scenario: Scenario, args: argparse.Namespace) -> None:
+        self.svc, self.mission, self.scenario = svc, mission, scenario
+        live = scenario.live
+        self.rate_hz = args.rate_hz or live.controller_rate_hz
+        self.pose_timeout_ns = round(1e9 * (args.pose_timeout or live.pose_timeout_s))
+        self.pose_ns = round(1e9 / live.plant_rate_hz)
+        self.lockstep = args.lockstep
+        self.ids = scenario.vehicle_ids
+        self.ctrl: SwitchedController = make_controller(scenario, form=args.form)
+        self.poses = PoseTable(self.ids)
+        self._lock = threading.Lock()
+        self._cmd_pubs = [svc.publisher(svc.keys.command(v), Command) for v in self.ids]
+        self._status_pub = svc.publisher(svc.keys.controller_status, ControllerStatus)
+        svc.subscribe(svc.keys.pose_all, Pose, self._on_pose)
+        svc.subscribe(svc.keys.impairment, Impairment, self._on_impairment)
+        svc.subscribe(svc.keys.mission_status, MissionStatus, self._on_mission_status)
+        svc.on_stop(self._hold_all)
+        self._tick = 0
+        self._t0_ns = mission.stamp_ns
+        self._xi_seed: tuple[float, int] | None = None
+
+    # -- inputs (subscriber threads) -----------------------------------------------------------
+    def _on_pose(self, pose: Pose, key: str, rx_ns: int) -> None:
+        if not self.poses.update(pose):
+            self.svc.rejects.add("unknown vehicle", f"{key}: vehicle_id {pose.vehicle_id!r} not in the mission")
+
+    def _on_impairment(self, msg: Impairment, key: str, rx_ns: int) -> None:
+        if self._xi_seed != (msg.xi, msg.xi_seed):
+            with self._lock:
+                self.ctrl.set_noise(msg.xi, msg.xi_seed)
+            self._xi_seed = (msg.xi, msg.xi_seed)
+            self.svc.log.info("noise level xi = %.3f (seed %d)", msg.xi, msg.xi_seed)
+
+    def _on_mission_status(self, msg: MissionStatus, key: str, rx_ns: int) -> None:
+        # A restarted controller resumes the subsystem the mission saw last (p is latched).
+        if msg.mission_id == self.mission.mission_id and msg.landmark_index > self.ctrl.switching.p:
+            with self._lock:
+                if msg.landmark_index <= self.ctrl.switching.n_subsystems:
+                    self.svc.log.info("resuming at subsystem %d", msg.landmark_index)
+                    self.ctrl.switching.p = msg.landmark_index
+
+    # -- the tick ------------------------------------------------------------------------------
+    def run(self) -> int:
+        svc = self.svc
+        if not svc.wait_clock():
+            return EXIT_OK if svc.stop.is_set() else EXIT_FAILED
+        timer = TickTimer(svc.clock, round(1e9 / self.rate_hz))
+        svc.running()
+        svc.log.info("mission %s: %d vehicles at %.1f Hz%s", self.mission.mission_id, len(self.ids),
+                     self.rate_hz, " (lockstep)" if self.lockstep else "")
+        last_rate_t, last_rate_k = time.monotonic(), 0
+        while True:
+            tick = timer.wait(svc.stop)
+            if tick is None:
+                break
+            if self.lockstep:
+                due = (tick.scheduled_ns // self.pose_ns) * self.pose_ns
+                self.poses.wait_all_since(due, 0.5)
+            self._do_tick(tick, timer.missed)
+            now = time.monotonic()
+            if now - last_rate_t >= 1.0:
+                svc.rate_hz = (self._tick - last_rate_k) / (now - last_rate_t)
+                last_rate_t, last_rate_k = now, self._tick
+        return EXIT_OK
+
+    def _do_tick(self, tick, missed: int) -> None:
+        t_start = time.perf_counter_ns()
+        now_ns = tick.scheduled_ns
+        xy, theta, stamp, seq = self.poses.snapshot()
+        # A pose stamped after the tick (the plant ran ahead) counts as age 0.
+        age = np.where(stamp >= 0, np.maximum(now_ns - stamp, 0), -1)
+        fresh = (stamp >= 0) & (age <= self.pose_timeout_ns)
+        t_s = max(now_ns - self._t0_ns, 0) * 1e-9
+        with self._lock:
+            res = self.ctrl.tick(t_s, xy, theta, fresh)
+        compute_ns = time.perf_counter_ns() - t_start
+        self._publish(tick, res, stamp, seq, age, compute_ns, missed)
+        self._tick += 1
+
+    def _publish(self, tick, res: TickResult, stamp, seq, age, compute_ns: int, missed: int) -> None:
+        ids, now_ns = self.ids, tick.scheduled_ns
+        for i, pub in enumerate(self._cmd_pubs):
+            pub.put(Command(
+                vehicle_id=ids[i], seq=pub.next_seq(), stamp_ns=now_ns, v_m_s=float(res.v[i]),
+                w_rad_s=float(res.w[i]), vx_m_s=float(res.velocity[i, 0]),
+                vy_m_s=float(res.velocity[i, 1]), pose_seq=int(seq[i]), pose_stamp_ns=int(stamp[i]),
+                tick=tick.index, hold=bool(res.hold[i])))
+        lyap = tuple(float(x) for x in res.lyapunov) if np.all(np.isfinite(res.lyapunov)) else ()
+        c = res.centroid if np.all(np.isfinite(res.centroid)) else np.zeros(2)
+        dist = res.distance_to_target_m if math.isfinite(res.distance_to_target_m) else 0.0
+        self._status_pub.put(ControllerStatus(
+            seq=self._status_pub.next_seq(), stamp_ns=now_ns, tick=tick.index, subsystem=res.p,
+            n_subsystems=self.ctrl.params.n_subsystems, lyapunov=lyap, centroid_x_m=float(c[0]),
+            centroid_y_m=float(c[1]), distance_to_target_m=dist, lateness_ns=int(tick.lateness_ns),
+            compute_ns=int(compute_ns), missed_ticks=int(missed),
+            pose_age_ns=tuple(int(a) for a in age),
+            stale=tuple(ids[i] for i in np.nonzero(res.hold)[0]),
+            switch_times_s=tuple(self.ctrl.switching.switch_times), stalled=res.stalled,
+            converged=res.converged, rejected=self.svc.rejects.total, mission_id=self.mission.mission_id))
+
+    def _hold_all(self) -> None:
+        """On stop: every vehicle gets a zero command before the session closes."""
+        now_ns = self.svc.clock.now_ns()
+        for i, pub in enumerate(self._cmd_pubs):
+            pub.put(Command(vehicle_id=self.ids[i], seq=pub.next_seq(), stamp_ns=now_ns, v_m_s=0.0,
+                            w_rad_s=0.0, vx_m_s=0.0, vy_m_s=0.0, pose_seq=-1, pose_stamp_ns=-1,
+                            tick=max(self._tick, 0), hold=True))

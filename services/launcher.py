@@ -1,0 +1,252 @@
+"""``lbcs up [SCENARIO]``: the whole live system, each service its own OS process.
+
+The launcher opens one Zenoh peer on loopback that every service connects to (gossip scouting
+then links the services to each other directly; no router to install), starts the services in
+dependency order, waits for each one's liveliness token, shows progress, waits for the
+mission's outcome and stops everything in order: controller first (it sends zero commands),
+then the plant or bridge, the mission, and the recorder last (it finalises the file).
+Exit code 0 only when the mission succeeded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+from interfaces.messages import MissionStatus
+from interfaces.scenario import ScenarioError, load_scenario
+from interfaces.session import SessionConfig, open_session, subscribe_typed
+from interfaces.codec import RejectCounter
+from interfaces.keys import DEFAULT_PREFIX, Keys
+
+from .runtime import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
+
+STOP_ORDER = ("controller", "bridge", "plant", "mavsim", "mission", "recorder")
+
+
+def default_scenario() -> Path:
+    return Path(str(resources.files("services") / "default_scenario.toml"))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("scenario", nargs="?", default=None,
+                        help="scenario TOML (default: the embedded short mission)")
+    parser.add_argument("--speedup", type=float, default=1.0,
+                        help="simulated seconds per wall second (simulated plant)")
+    parser.add_argument("--lockstep", action="store_true", help="plant and controller in lockstep")
+    parser.add_argument("--record", metavar="FILE", default=None, help="record the session to MCAP")
+    parser.add_argument("--plant", choices=["sim", "mavlink"], default="sim")
+    parser.add_argument("--form", choices=["paper", "exact"], default=None)
+    parser.add_argument("--xi", type=float, default=None)
+    parser.add_argument("--pos-sigma", type=float, default=None, metavar="M")
+    parser.add_argument("--delay-ms", type=float, default=None)
+    parser.add_argument("--jitter-ms", type=float, default=None)
+    parser.add_argument("--drop", type=float, default=None, metavar="P")
+    parser.add_argument("--prefix", default=DEFAULT_PREFIX)
+    parser.add_argument("--log-dir", default=None, help="service logs (default out/logs/<time>)")
+    parser.add_argument("--timeout", type=float, default=None, metavar="S",
+                        help="wall seconds before giving up (default: from the mission's time limit)")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen
+    log_path: Path
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Launcher:
+    def __init__(self, args: argparse.Namespace, scenario_path: Path) -> None:
+        self.args = args
+        self.scenario_path = scenario_path
+        self.keys = Keys(args.prefix)
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.children: list[Child] = []
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        self.log_dir = Path(args.log_dir or Path("out") / "logs" / stamp)
+        self.stop = threading.Event()
+        self.status: MissionStatus | None = None
+        self.alive: set[str] = set()
+        self._alive_cond = threading.Condition()
+
+    # -- processes -----------------------------------------------------------------------------
+    def common(self) -> list[str]:
+        return ["--connect", self.endpoint, "--prefix", self.args.prefix,
+                "--log-level", "INFO", "--sim-time"]
+
+    def start(self, name: str, argv: list[str]) -> Child:
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        log_path = self.log_dir / f"{name}.log"
+        cmd = [sys.executable, "-m", "services.cli", *argv]
+        log = open(log_path, "wb")
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        log.close()
+        child = Child(name, proc, log_path)
+        self.children.append(child)
+        return child
+
+    def wait_alive(self, name: str, timeout_s: float = 60.0) -> bool:
+        deadline = time.monotonic() + timeout_s
+        with self._alive_cond:
+            while name not in self.alive:
+                left = deadline - time.monotonic()
+                if left <= 0 or self.stop.is_set() or self._dead_child() is not None:
+                    return False
+                self._alive_cond.wait(min(left, 0.1))
+        return True
+
+    def _dead_child(self) -> Child | None:
+        return next((c for c in self.children if c.proc.poll() is not None), None)
+
+    def stop_all(self) -> None:
+        for name in STOP_ORDER:
+            for child in [c for c in self.children if c.name == name]:
+                self._stop_child(child)
+
+    def _stop_child(self, child: Child, timeout_s: float = 10.0) -> None:
+        if child.proc.poll() is None:
+            child.proc.send_signal(signal.SIGTERM)
+            try:
+                child.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                print(f"lbcs up: {child.name} did not stop in {timeout_s:.0f} s; killing it", file=sys.stderr)
+                child.proc.kill()
+                child.proc.wait()
+
+    # -- bus -----------------------------------------------------------------------------------
+    def _on_liveliness(self, sample) -> None:
+        import zenoh
+
+        parts = str(sample.key_expr).split("/")
+        name = parts[-2] if len(parts) >= 2 else ""
+        with self._alive_cond:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive.add(name)
+            self._alive_cond.notify_all()
+
+    def _on_status(self, msg: MissionStatus, key: str, rx_ns: int) -> None:
+        self.status = msg
+
+    # -- main ----------------------------------------------------------------------------------
+    def run(self) -> int:
+        cfg = SessionConfig(mode="peer", listen=(self.endpoint,))
+        with open_session(cfg) as session:
+            live = session.liveliness().declare_subscriber(self.keys.alive_all, self._on_liveliness,
+                                                           history=True)
+            sub = subscribe_typed(session, self.keys.mission_status, MissionStatus, self._on_status,
+                                  RejectCounter())
+            try:
+                return self._run_services()
+            finally:
+                self.stop_all()
+                sub.undeclare()
+                live.undeclare()
+
+    def _run_services(self) -> int:
+        a, scn = self.args, str(self.scenario_path)
+        common = self.common()
+        if a.record:
+            self.start("recorder", ["record", "--out", a.record, *common])
+            if not self.wait_alive("recorder"):
+                return self._failed_start("recorder")
+        mission = ["mission", scn, *common]
+        for flag, value in (("--xi", a.xi), ("--pos-sigma", a.pos_sigma), ("--delay-ms", a.delay_ms),
+                            ("--jitter-ms", a.jitter_ms), ("--drop", a.drop)):
+            if value is not None:
+                mission += [flag, str(value)]
+        self.start("mission", mission)
+        if not self.wait_alive("mission"):
+            return self._failed_start("mission")
+        plant = ["plant", *common, "--speedup", str(a.speedup), "--start-paused"]
+        plant += ["--lockstep"] if a.lockstep else []
+        self.start("plant", plant)
+        if not self.wait_alive("plant"):
+            return self._failed_start("plant")
+        ctrl = ["controller", *common] + (["--lockstep"] if a.lockstep else [])
+        ctrl += ["--form", a.form] if a.form else []
+        self.start("controller", ctrl)
+        if not self.wait_alive("controller"):
+            return self._failed_start("controller")
+        if not a.quiet:
+            print(f"lbcs up: all services running (logs in {self.log_dir})", flush=True)
+        return self._follow()
+
+    def _failed_start(self, name: str) -> int:
+        if self.stop.is_set():
+            return EXIT_INTERRUPTED
+        dead = self._dead_child()
+        what = f"{dead.name} exited with code {dead.proc.returncode}" if dead else f"{name} did not come up"
+        print(f"lbcs up: {what}; see {self.log_dir}", file=sys.stderr)
+        return EXIT_FAILED
+
+    def _follow(self) -> int:
+        scn = load_scenario(self.scenario_path)
+        limit = self.args.timeout or (60.0 + 1.5 * (scn.live.t_limit_s or scn.simulation.t_end)
+                                      / max(self.args.speedup, 1.0))
+        deadline = time.monotonic() + limit
+        last_print = 0.0
+        while not self.stop.wait(0.1):
+            st = self.status
+            now = time.monotonic()
+            if st is not None and not self.args.quiet and now - last_print >= 1.0:
+                last_print = now
+                sep = f"{st.min_separation_m:.2f}" if st.min_separation_m >= 0 else "-"
+                print(f"t={st.elapsed_s:7.1f}s  landmark {min(st.landmark_index, st.n_landmarks + 1)}"
+                      f"/{st.n_landmarks + 1}  distance {st.distance_to_target_m:8.2f} m  "
+                      f"min sep {sep} m  collisions {st.collisions}"
+                      + (f"  [{st.reason}]" if st.reason else ""), flush=True)
+            if st is not None and st.state != "running":
+                print(f"lbcs up: mission {st.state}: {st.reason} (t = {st.elapsed_s:.1f} s)", flush=True)
+                return EXIT_OK if st.state == "succeeded" else EXIT_FAILED
+            dead = self._dead_child()
+            if dead is not None:
+                print(f"lbcs up: {dead.name} exited unexpectedly (code {dead.proc.returncode}); "
+                      f"see {dead.log_path}", file=sys.stderr)
+                return EXIT_FAILED
+            if now > deadline:
+                print(f"lbcs up: no outcome within {limit:.0f} s", file=sys.stderr)
+                return EXIT_FAILED
+        return EXIT_INTERRUPTED
+
+
+def run(args: argparse.Namespace) -> int:
+    path = Path(args.scenario) if args.scenario else default_scenario()
+    try:
+        load_scenario(path)
+    except ScenarioError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.speedup < 0 or not math.isfinite(args.speedup):
+        print(f"error: --speedup = {args.speedup}: must be a finite number >= 0", file=sys.stderr)
+        return EXIT_USAGE
+    if args.plant == "mavlink":
+        from .launcher_mavlink import run_mavlink  # issue 4: bridge + MAVLink simulator
+
+        return run_mavlink(args, path)
+    launcher = Launcher(args, path)
+
+    def on_signal(signum, frame):
+        launcher.stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_signal)
+    return launcher.run()

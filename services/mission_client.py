@@ -1,0 +1,36 @@
+"""Getting the mission from the mission service's queryable (late joiners, restarts)."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import zenoh
+
+from interfaces.codec import try_decode
+from interfaces.keys import Keys
+from interfaces.messages import Mission
+from interfaces.scenario import Scenario, ScenarioError, scenario_from_dict
+
+LOG = logging.getLogger("lbcs.mission_client")
+
+
+def fetch_mission(session: zenoh.Session, keys: Keys, stop: threading.Event,
+                  timeout_s: float = 30.0) -> tuple[Mission, Scenario] | None:
+    """Ask ``keys.mission`` until a valid mission answers; None on timeout or stop."""
+    deadline = time.monotonic() + timeout_s
+    while not stop.is_set() and time.monotonic() < deadline:
+        for reply in session.get(keys.mission, timeout=1.0):
+            if reply.ok is None:
+                continue
+            result = try_decode(Mission, reply.ok.payload.to_bytes())
+            if result.msg is None:
+                LOG.warning("mission reply rejected: %s", result.reason)
+                continue
+            try:
+                return result.msg, scenario_from_dict(result.msg.scenario)
+            except ScenarioError as exc:  # decode validated it; a newer schema could still differ
+                LOG.warning("mission %s rejected: %s", result.msg.mission_id, exc)
+        stop.wait(0.2)
+    return None

@@ -1,0 +1,183 @@
+"""``lbcs plant``: the simulated vehicles as a service, in real time or sped up, or in lockstep.
+
+Physics at ``live.physics_rate_hz`` with the latest command held (zero-order hold), poses
+published at ``live.plant_rate_hz`` on ``plant/<id>/pose``. A vehicle whose command is older
+than the command timeout is stopped. With ``--sim-time`` the plant is the clock: it publishes
+``Clock`` every physics step, stamps everything in simulated ns from 0, and runs ``--speedup``
+times faster than the wall (like ArduPilot SITL's ``--speedup``). ``--lockstep`` (implies
+sim time) advances past each controller tick only once that tick's commands have arrived,
+as PX4's SITL lockstep does: runs become reproducible and as fast as the loop allows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import threading
+import time
+
+from interfaces.messages import Clock, Command, Pose
+from interfaces.scenario import ScenarioError, load_scenario
+from sim_plant.sampled import make_plant
+
+from .mission_client import fetch_mission
+from .runtime import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, add_common_args
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_common_args(parser)
+    parser.add_argument("--scenario", default=None, metavar="FILE",
+                        help="initial poses from this scenario (default: ask the mission service)")
+    parser.add_argument("--speedup", type=float, default=1.0,
+                        help="simulated seconds per wall second (with --sim-time; 0 = as fast as possible)")
+    parser.add_argument("--lockstep", action="store_true",
+                        help="advance past a controller tick only once its commands arrived")
+    parser.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
+                        help="wall seconds to wait for a tick's commands before advancing anyway")
+    parser.add_argument("--command-timeout", type=float, default=None, metavar="S")
+    parser.add_argument("--start-paused", action="store_true",
+                        help="hold simulated time at 0 until every vehicle has a command "
+                             "(default with --lockstep): the run starts when the controller does")
+    parser.add_argument("--steering-limit", action="store_true",
+                        help="front-steered car limits: |w| <= |v| tan(phi_max) / eta")
+    parser.add_argument("--mission-timeout", type=float, default=60.0, metavar="S")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.speedup < 0:
+        print(f"error: --speedup = {args.speedup}: must be >= 0")
+        return EXIT_USAGE
+    if args.lockstep:
+        args.sim_time = True
+    scenario = None
+    if args.scenario:
+        try:
+            scenario = load_scenario(args.scenario)
+        except ScenarioError as exc:
+            print(f"error: {exc}")
+            return EXIT_USAGE
+    # The plant is the clock source: it must not follow a clock itself.
+    follow, args.sim_time = args.sim_time, False
+    with Service("plant", args) as svc:
+        if scenario is None:
+            got = fetch_mission(svc.session, svc.keys, svc.stop, args.mission_timeout)
+            if got is None:
+                return EXIT_OK if svc.stop.is_set() else EXIT_FAILED
+            scenario = got[1]
+        node = PlantNode(svc, scenario, args, sim_time=follow)
+        return node.run()
+    return EXIT_FAILED
+
+
+class PlantNode:
+    def __init__(self, svc: Service, scenario, args: argparse.Namespace, sim_time: bool) -> None:
+        self.svc, self.scenario = svc, scenario
+        live = scenario.live
+        self.sim_time = sim_time
+        self.speedup = args.speedup if sim_time else 1.0
+        self.lockstep = args.lockstep
+        self.start_paused = sim_time and (args.start_paused or args.lockstep)
+        self.lockstep_timeout_s = args.lockstep_timeout
+        self.plant = make_plant(scenario, steering_limit=args.steering_limit)
+        if args.command_timeout is not None:
+            self.plant.command_timeout_s = args.command_timeout
+        self.ids = scenario.vehicle_ids
+        self.index = {v: i for i, v in enumerate(self.ids)}
+        self.dt_ns = round(1e9 / live.physics_rate_hz)
+        self.pose_ns = round(1e9 / live.plant_rate_hz)
+        self.tick_ns = round(1e9 / live.controller_rate_hz)
+        self._cmd_stamp = [-1] * len(self.ids)
+        self._cond = threading.Condition()
+        self._pose_pubs = [svc.publisher(svc.keys.plant_pose(v), Pose) for v in self.ids]
+        self._clock_pub = svc.publisher(svc.keys.clock, Clock) if sim_time else None
+        self._t0_wall = time.time_ns()
+        self.lockstep_timeouts = 0
+        svc.subscribe(svc.keys.command_all, Command, self._on_command)
+
+    def now_ns(self, sim_ns: int) -> int:
+        return sim_ns if self.sim_time else self._t0_wall + sim_ns
+
+    def _on_command(self, cmd: Command, key: str, rx_ns: int) -> None:
+        i = self.index.get(cmd.vehicle_id)
+        if i is None:
+            self.svc.rejects.add("unknown vehicle", f"{key}: {cmd.vehicle_id!r}")
+            return
+        with self._cond:
+            stamp_s = (cmd.stamp_ns if self.sim_time else cmd.stamp_ns - self._t0_wall) * 1e-9
+            self.plant.set_command(i, cmd.v_m_s, cmd.w_rad_s, stamp_s)
+            self._cmd_stamp[i] = max(self._cmd_stamp[i], cmd.stamp_ns)
+            self._cond.notify_all()
+
+    def _wait_commands(self, tick_ns: int) -> None:
+        """Lockstep: every vehicle's command for the tick at ``tick_ns`` (bounded wait)."""
+        deadline = time.monotonic() + self.lockstep_timeout_s
+        with self._cond:
+            while min(self._cmd_stamp) < tick_ns and not self.svc.stop.is_set():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    self.lockstep_timeouts += 1
+                    self.svc.log.warning("lockstep: no commands for the tick at %.3f s within %.1f s; "
+                                         "advancing (%d so far)", tick_ns * 1e-9,
+                                         self.lockstep_timeout_s, self.lockstep_timeouts)
+                    return
+                self._cond.wait(min(left, 0.05))
+
+    def run(self) -> int:
+        svc = self.svc
+        svc.running()
+        svc.log.info("%d vehicles, physics %.0f Hz, poses %.0f Hz, %s", len(self.ids),
+                     1e9 / self.dt_ns, 1e9 / self.pose_ns,
+                     "lockstep" if self.lockstep else (f"sim time x{self.speedup:g}" if self.sim_time else "wall time"))
+        if self.start_paused and not self._wait_first_commands():
+            return EXIT_OK
+        wall0 = time.monotonic_ns()
+        sim_ns, steps = 0, 0
+        last_rate = (time.monotonic(), 0)
+        while not svc.stop.is_set():
+            stamp = self.now_ns(sim_ns)
+            if sim_ns % self.pose_ns == 0:
+                self._publish_poses(stamp)
+            if self._clock_pub is not None:
+                self._clock_pub.put(Clock(seq=self._clock_pub.next_seq(), stamp_ns=sim_ns,
+                                          speedup=max(self.speedup, 1e-9), paused=False))
+            if self.lockstep and sim_ns % self.tick_ns < self.dt_ns:
+                self._wait_commands(stamp - stamp % self.tick_ns)
+            with self._cond:
+                self.plant.step(sim_ns * 1e-9, self.dt_ns * 1e-9)
+            sim_ns += self.dt_ns
+            steps += 1
+            self._pace(wall0, sim_ns)
+            now = time.monotonic()
+            if now - last_rate[0] >= 1.0:
+                svc.rate_hz = (steps - last_rate[1]) / (now - last_rate[0])
+                svc.detail = f"sim_t={sim_ns * 1e-9:.2f}s lockstep_timeouts={self.lockstep_timeouts}"
+                last_rate = (now, steps)
+        return EXIT_OK
+
+    def _wait_first_commands(self) -> bool:
+        """Publish the initial poses and a paused clock at t = 0 until the controller answers."""
+        self.svc.detail = "paused: waiting for the first command of every vehicle"
+        while not self.svc.stop.is_set():
+            self._publish_poses(0)
+            self._clock_pub.put(Clock(seq=self._clock_pub.next_seq(), stamp_ns=0,
+                                      speedup=max(self.speedup, 1e-9), paused=True))
+            with self._cond:
+                if min(self._cmd_stamp) >= 0 or self._cond.wait(0.1) and min(self._cmd_stamp) >= 0:
+                    return True
+        return False
+
+    def _pace(self, wall0: int, sim_ns: int) -> None:
+        if self.speedup <= 0:  # as fast as possible
+            return
+        due = wall0 + sim_ns / self.speedup
+        wait_s = (due - time.monotonic_ns()) * 1e-9
+        if wait_s > 0:
+            self.svc.stop.wait(wait_s) if wait_s > 0.002 else time.sleep(wait_s)
+
+    def _publish_poses(self, stamp_ns: int) -> None:
+        with self._cond:
+            state = self.plant.state.copy()
+            v, w = self.plant.applied_v.copy(), self.plant.applied_w.copy()
+        for i, pub in enumerate(self._pose_pubs):
+            pub.put(Pose(vehicle_id=self.ids[i], seq=pub.next_seq(), stamp_ns=stamp_ns,
+                         x_m=float(state[i, 0]), y_m=float(state[i, 1]), theta_rad=float(state[i, 2]),
+                         v_m_s=float(v[i]), w_rad_s=float(w[i])))

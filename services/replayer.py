@@ -1,0 +1,141 @@
+"""``lbcs replay FILE``: republish a recording's raw payloads on their original keys.
+
+    lbcs replay FILE [--rate X] [--keys EXPR] [--start S] [--end S] [--loop] [Zenoh options]
+
+Timing follows the recording's log times (receive times): message i goes out at
+``wall0 + (log_i - log_0) / rate`` on a wall-clock schedule computed from the start, so errors
+never accumulate (a late message does not delay the ones after it). ``--start``/``--end`` are
+seconds from the first message of the recording. The last replayed Mission is also answered on
+the mission queryable, so a controller started against the replay finds its mission.
+Only the bus channels (msgpack) are replayed, never the derived Foxglove ones.
+
+Exit codes: 0 done (or interrupted), 2 bad file or option (one clear line, no traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+import time
+import warnings
+
+EXIT_OK, EXIT_USAGE = 0, 2
+LOG = logging.getLogger("lbcs.replay")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from .runtime import add_common_args
+
+    parser.add_argument("file", metavar="FILE", help="MCAP recording (lbcs record)")
+    parser.add_argument("--rate", type=float, default=1.0, help="speed factor (2 = twice as fast; default 1)")
+    parser.add_argument("--keys", action="append", default=None, metavar="EXPR",
+                        help="key expression(s) to replay, e.g. 'lbcs/default/plant/**' (repeatable; default all)")
+    parser.add_argument("--start", type=float, default=None, metavar="S",
+                        help="start at S seconds from the first recorded message")
+    parser.add_argument("--end", type=float, default=None, metavar="S",
+                        help="stop at S seconds from the first recorded message")
+    parser.add_argument("--loop", action="store_true", help="start over at the end until interrupted")
+    parser.add_argument("--spin-us", type=float, default=500.0,
+                        help="busy-wait this long before each send for accuracy (default 500 us)")
+    add_common_args(parser)
+
+
+def _error(msg: str) -> int:
+    print(f"lbcs replay: error: {msg}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+def run(args: argparse.Namespace) -> int:
+    from interfaces.mcap_io import RecordingError, read_messages
+
+    if not args.rate > 0 or args.rate != args.rate or args.rate == float("inf"):
+        return _error(f"--rate = {args.rate}: must be a finite number > 0")
+    if args.start is not None and args.end is not None and args.end <= args.start:
+        return _error(f"--end = {args.end} must be after --start = {args.start}")
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            first = next(iter(read_messages(args.file)), None)
+            if first is None:
+                return _error(f"{args.file}: the recording holds no bus messages")
+            t_first = first.log_time_ns
+            start_ns = None if args.start is None else t_first + round(args.start * 1e9)
+            end_ns = None if args.end is None else t_first + round(args.end * 1e9)
+            messages = list(read_messages(args.file, args.keys, start_ns, end_ns))
+        for w in caught[:1]:
+            LOG.warning("%s", w.message)
+    except RecordingError as exc:
+        return _error(str(exc))
+    except OSError as exc:
+        return _error(f"{args.file}: {exc.strerror or exc}")
+    if not messages:
+        return _error("no messages match the selected keys and time range")
+    return _replay(args, messages)
+
+
+def _replay(args: argparse.Namespace, messages) -> int:
+    import zenoh
+
+    from interfaces.session import MSGPACK_ENCODING
+
+    from .runtime import Service
+
+    with Service("replay", args) as svc:
+        pubs: dict[str, zenoh.Publisher] = {}
+        enc = zenoh.Encoding(MSGPACK_ENCODING)
+        for m in messages:
+            if m.key not in pubs:
+                pubs[m.key] = svc.session.declare_publisher(m.key, encoding=enc, express=True)
+        svc._cleanup.append(lambda: [p.undeclare() for p in pubs.values()])
+        last_mission: list[bytes] = []
+        lock = threading.Lock()
+
+        def answer(query: zenoh.Query) -> None:
+            with lock:
+                payload = last_mission[-1] if last_mission else None
+            if payload is not None:
+                query.reply(svc.keys.mission, payload, encoding=enc)
+
+        if any(m.key == svc.keys.mission for m in messages):
+            q = svc.session.declare_queryable(svc.keys.mission, answer)
+            svc._cleanup.append(q.undeclare)
+        svc.running()
+        spin_ns = round(args.spin_us * 1e3)
+        t0 = messages[0].log_time_ns
+        span_s = (messages[-1].log_time_ns - t0) * 1e-9
+        svc.log.info("replaying %d messages on %d keys, %.2f s of recording at rate %g",
+                     len(messages), len(pubs), span_s, args.rate)
+        sent, rounds = 0, 0
+        scale = 1.0 / args.rate
+        while not svc.stop.is_set():
+            wall0 = time.perf_counter_ns()
+            for m in messages:
+                due = wall0 + round((m.log_time_ns - t0) * scale)
+                if not _wait_until(due, svc.stop, spin_ns):
+                    break
+                pubs[m.key].put(m.payload)
+                if m.key == svc.keys.mission:
+                    with lock:
+                        last_mission[:] = [m.payload]
+                sent += 1
+            rounds += 1
+            svc.rate_hz = sent / max((time.perf_counter_ns() - wall0) * 1e-9, 1e-9)
+            if not args.loop:
+                break
+        svc.log.info("replay done: %d messages sent in %d round(s)", sent, rounds)
+        print(f"replayed {sent} messages", file=sys.stderr)
+    return EXIT_OK
+
+
+def _wait_until(due_ns: int, stop: threading.Event, spin_ns: int) -> bool:
+    """Sleep until perf_counter_ns() >= due_ns (coarse wait, then a short spin); False if stopped."""
+    while True:
+        left = due_ns - time.perf_counter_ns()
+        if left <= 0:
+            return not stop.is_set()
+        if left > spin_ns:
+            if stop.wait(min((left - spin_ns) * 1e-9, 0.1)):
+                return False
+        # else spin

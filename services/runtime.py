@@ -1,0 +1,255 @@
+"""What every service shares: lifecycle, clocks, the fixed-rate tick timer, liveliness, health.
+
+A service is a thin adapter: it builds its pure core, then runs inside :class:`Service`, which
+opens the Zenoh session, declares the liveliness token, publishes health once a second, turns
+SIGINT/SIGTERM into an orderly stop (the service's own stop hooks first, e.g. zero velocity,
+then the session closed) and yields the exit code.
+
+Clock domain: with ``--sim-time`` a service follows the plant's ``Clock`` messages (like ROS's
+``use_sim_time``): rates and timeouts are in simulated time and stamps are simulated ns.
+Otherwise stamps are wall ``time.time_ns()``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import socket
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable, Protocol
+
+import zenoh
+
+from interfaces.codec import RejectCounter
+from interfaces.keys import Keys
+from interfaces.messages import Clock, Health
+from interfaces.session import (
+    Publisher, add_session_args, keys_from_args, open_session, session_config_from_args,
+    subscribe_typed,
+)
+
+LOG = logging.getLogger("lbcs")
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+
+class ClockSource(Protocol):
+    def now_ns(self) -> int: ...
+
+    def wait_until(self, t_ns: int, stop: threading.Event) -> bool:
+        """Block until now_ns() >= t_ns; False if ``stop`` was set first."""
+        ...
+
+
+class WallClock:
+    def now_ns(self) -> int:
+        return time.time_ns()
+
+    def wait_until(self, t_ns: int, stop: threading.Event) -> bool:
+        while not stop.is_set():
+            remaining = (t_ns - time.time_ns()) * 1e-9
+            if remaining <= 0.0:
+                return True
+            stop.wait(min(remaining, 0.1)) if remaining > 0.002 else time.sleep(remaining)
+        return False
+
+
+class SimClock:
+    """Simulated time from the plant's Clock messages; it stands still when they stop."""
+
+    def __init__(self) -> None:
+        self._t_ns = -1
+        self._speedup = 1.0
+        self._cond = threading.Condition()
+
+    @property
+    def started(self) -> bool:
+        return self._t_ns >= 0
+
+    @property
+    def speedup(self) -> float:
+        return self._speedup
+
+    def now_ns(self) -> int:
+        return max(self._t_ns, 0)
+
+    def on_clock(self, msg: Clock, key: str = "", rx_ns: int = 0) -> None:
+        with self._cond:
+            if msg.stamp_ns < self._t_ns:
+                LOG.warning("simulated clock went back from %d to %d ns (plant restarted?)",
+                            self._t_ns, msg.stamp_ns)
+            self._t_ns, self._speedup = msg.stamp_ns, msg.speedup
+            self._cond.notify_all()
+
+    def wait_until(self, t_ns: int, stop: threading.Event) -> bool:
+        with self._cond:
+            while self._t_ns < t_ns:
+                if stop.is_set():
+                    return False
+                self._cond.wait(0.05)
+        return not stop.is_set()
+
+    def wait_started(self, stop: threading.Event, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self._t_ns < 0 and not stop.is_set() and time.monotonic() < deadline:
+                self._cond.wait(0.05)
+        return self._t_ns >= 0
+
+
+@dataclass
+class Tick:
+    index: int
+    scheduled_ns: int
+    lateness_ns: int
+    skipped: int  # ticks skipped just before this one
+
+
+class TickTimer:
+    """Fixed-rate ticks on a clock. On overrun the missed ticks are skipped, never burst."""
+
+    def __init__(self, clock: ClockSource, period_ns: int, start_ns: int | None = None) -> None:
+        self.clock = clock
+        self.period_ns = int(period_ns)
+        now = clock.now_ns()
+        # Align to the period grid so that every controller ticks at the same instants.
+        self._next_index = -(-now // self.period_ns) if start_ns is None else start_ns // self.period_ns
+        self.missed = 0
+
+    def wait(self, stop: threading.Event) -> Tick | None:
+        index = self._next_index
+        if not self.clock.wait_until(index * self.period_ns, stop):
+            return None
+        now = self.clock.now_ns()
+        behind = (now - index * self.period_ns) // self.period_ns
+        skipped = 0
+        if behind >= 1:  # a whole period late: drop the ticks we cannot make up
+            skipped = int(behind)
+            index += skipped
+            self.missed += skipped
+        self._next_index = index + 1
+        return Tick(index, index * self.period_ns, now - index * self.period_ns, skipped)
+
+
+def add_common_args(parser: argparse.ArgumentParser) -> None:
+    add_session_args(parser)
+    parser.add_argument("--sim-time", action="store_true",
+                        help="follow the plant's simulated clock (rates and timeouts in sim time)")
+    parser.add_argument("--instance", default=None, help="instance name (default host-pid)")
+
+
+class Service:
+    """Scoped lifecycle of one service process. Use as ``with Service(...) as svc: ...``."""
+
+    def __init__(self, name: str, args: argparse.Namespace) -> None:
+        self.name = name
+        self.args = args
+        self.instance = args.instance or f"{socket.gethostname()}-{os.getpid()}"
+        self.keys: Keys = keys_from_args(args)
+        self.stop = threading.Event()
+        self.rejects = RejectCounter(logging.getLogger(f"lbcs.{name}"))
+        self.received = 0
+        self.rate_hz = 0.0
+        self.detail = ""
+        self.state = "starting"
+        self.log = logging.getLogger(f"lbcs.{name}")
+        self._stop_hooks: list[Callable[[], None]] = []
+        self._cleanup: list[Callable[[], None]] = []
+        self.session: zenoh.Session | None = None
+        self.clock: ClockSource = WallClock()
+        self._signal = 0
+
+    # -- lifecycle -----------------------------------------------------------------------------
+    def __enter__(self) -> "Service":
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._on_signal)
+        self.session = open_session(session_config_from_args(self.args))
+        self._cleanup.append(self.session.close)
+        token = self.session.liveliness().declare_token(self.keys.alive(self.name, self.instance))
+        self._cleanup.append(token.undeclare)
+        if self.args.sim_time:
+            sim = SimClock()
+            self.subscribe(self.keys.clock, Clock, sim.on_clock)
+            self.clock = sim
+        self._health_pub = Publisher(self.session, self.keys.health(self.name), Health)
+        threading.Thread(target=self._health_loop, name=f"{self.name}-health", daemon=True).start()
+        self.log.info("%s %s started (prefix %s)", self.name, self.instance, self.keys.prefix)
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        self.state = "stopping"
+        self.stop.set()
+        if exc is not None and not isinstance(exc, KeyboardInterrupt):
+            self.log.error("%s failed: %s", self.name, exc, exc_info=(exc_type, exc, tb))
+        for hook in self._stop_hooks:  # e.g. zero velocity, flush recordings
+            self._run_quietly(hook)
+        self._publish_health()
+        for fn in reversed(self._cleanup):
+            self._run_quietly(fn)
+        self.log.info("%s %s stopped", self.name, self.instance)
+        return isinstance(exc, KeyboardInterrupt)
+
+    def _run_quietly(self, fn: Callable[[], None]) -> None:
+        try:
+            fn()
+        except Exception:
+            self.log.exception("during shutdown of %s", self.name)
+
+    def _on_signal(self, signum: int, frame) -> None:
+        self._signal = signum
+        self.stop.set()
+
+    @property
+    def interrupted(self) -> bool:
+        return self._signal != 0
+
+    def on_stop(self, hook: Callable[[], None]) -> None:
+        """Run ``hook`` first thing when stopping (before the session closes)."""
+        self._stop_hooks.append(hook)
+
+    def running(self) -> None:
+        self.state = "running"
+
+    # -- messaging -----------------------------------------------------------------------------
+    def publisher(self, key: str, cls: type) -> Publisher:
+        pub = Publisher(self.session, key, cls)
+        self._cleanup.append(pub.close)
+        return pub
+
+    def subscribe(self, key: str, cls: type, handler) -> zenoh.Subscriber:
+        def counted(msg, k, rx_ns):
+            self.received += 1
+            handler(msg, k, rx_ns)
+
+        sub = subscribe_typed(self.session, key, cls, counted, self.rejects, logger=self.log)
+        self._cleanup.append(sub.undeclare)
+        return sub
+
+    def wait_clock(self, timeout_s: float = 30.0) -> bool:
+        """With --sim-time, wait for the first Clock message; True at once on wall time."""
+        if isinstance(self.clock, SimClock):
+            ok = self.clock.wait_started(self.stop, timeout_s)
+            if not ok and not self.stop.is_set():
+                self.log.error("no simulated clock on %s within %.0f s", self.keys.clock, timeout_s)
+            return ok
+        return True
+
+    # -- health --------------------------------------------------------------------------------
+    def _health_loop(self) -> None:
+        while not self.stop.wait(1.0):
+            self._publish_health()
+
+    def _publish_health(self) -> None:
+        try:
+            snap = self.rejects.snapshot()
+            self._health_pub.put(Health(
+                seq=self._health_pub.next_seq(), stamp_ns=self.clock.now_ns(), service=self.name,
+                instance=self.instance, state=self.state, received=self.received,
+                rejected=self.rejects.total, rejected_by_reason={k[:256]: v for k, v in snap.items()},
+                rate_hz=float(self.rate_hz), detail=self.detail[:256]))
+        except Exception:
+            self.log.exception("cannot publish health")

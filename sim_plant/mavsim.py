@@ -1,0 +1,872 @@
+"""``lbcs mavsim``: N simulated ArduPilot Rovers speaking MAVLink 2, one process, one loop.
+
+This stands in for ArduPilot SITL (not available here). Each rover has its own system id
+(``sysid_base + i``) and its own link on ``base_port + port_step * i`` (SITL's layout), served
+as ``udpin`` (the rover binds the port and answers whoever sent to it) or ``tcpin`` (any number
+of clients). ``--base-port 0`` lets the OS pick free ports; the chosen URLs are printed.
+
+What is simulated (matching Rover/GCS_MAVLink_Rover.cpp and Rover/mode_guided.cpp)
+------------------------------------------------------------------------------------
+* HEARTBEAT at 1 Hz: type GROUND_ROVER (10), autopilot ARDUPILOTMEGA (3), base_mode and
+  system_status as Rover builds them (:func:`interfaces.mavlink.rover_base_mode`), custom_mode =
+  Rover mode number. The rover boots disarmed in INITIAL_MODE (MANUAL).
+* Modes via COMMAND_LONG/COMMAND_INT MAV_CMD_DO_SET_MODE and the SET_MODE message (acked with
+  COMMAND_ACK, command 11 for SET_MODE as ArduPilot does). MANUAL, ACRO, STEERING, HOLD, LOITER
+  and GUIDED are accepted; with no RC input every mode but GUIDED holds the vehicle still.
+  AUTO/RTL/SMART_RTL are refused (FAILED) because they are not simulated.
+* MAV_CMD_COMPONENT_ARM_DISARM, acked; "Throttle armed"/"Throttle disarmed" STATUSTEXT.
+* SET_POSITION_TARGET_LOCAL_NED only in GUIDED and armed, frames LOCAL_NED, LOCAL_OFFSET_NED,
+  BODY_NED, BODY_OFFSET_NED, decoded with Rover's type_mask rules (Rover reads only the x/y bits
+  of each group). Accelerations must be masked out (otherwise the STATUSTEXT Rover sends and
+  the target is dropped); position targets are not simulated (dropped, with a STATUSTEXT once).
+
+  - velocity only (e.g. 0x0DE7): heading-and-speed. Target yaw = atan2(vy, vx) (+ vehicle yaw
+    in body frames), speed = min(|(vx, vy)|, WP_SPEED), always forward. The heading is tracked
+    with w_ned = clamp(ATC_STR_ANG_P * yaw_error, +-ATC_STR_RAT_MAX).
+  - velocity + yaw rate (e.g. 0x05E7): turn-rate-and-speed. ``--lateral ardupilot`` (default,
+    what Rover does): v = sign(vx) * min(|(vx, vy)|, WP_SPEED), w = -yaw_rate.
+    ``--lateral centre`` (the car-like centre model (3), where the centre's body-left velocity
+    is (eta/2) w): the velocity is taken into the body frame (forward vx_b, right vy_b),
+    v = clamp(vx_b, +-WP_SPEED), w = -yaw_rate + 2 * (-vy_b) / eta.
+    Both agree when vy = 0, which is what ``services.bridge`` sends.
+  - velocity + yaw: heading-and-speed with the given yaw, speed signed by vx; yaw only /
+    yaw rate only: heading / turn rate with zero speed.
+
+  A velocity/heading/turn-rate target not renewed for more than GUID_TIMEOUT seconds stops the
+  vehicle with the STATUSTEXT "target not received last %.1f secs, stopping".
+* LOCAL_POSITION_NED, ATTITUDE, GLOBAL_POSITION_INT at ``--telemetry-hz`` (default 10 Hz), set
+  per message by MAV_CMD_SET_MESSAGE_INTERVAL (and read by MAV_CMD_GET_MESSAGE_INTERVAL), per
+  stream by REQUEST_DATA_STREAM (POSITION: LOCAL_POSITION_NED + GLOBAL_POSITION_INT, EXTRA1:
+  ATTITUDE, ALL: both); MAV_CMD_REQUEST_MESSAGE sends one now.
+* PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET over a small table (:data:`PARAM_TABLE`).
+* Other commands: COMMAND_ACK MAV_RESULT_UNSUPPORTED. Other messages (GCS heartbeats...) are
+  ignored. Messages addressed to another system id are ignored.
+* MAVLink 2 signing with ``--signing-key``: outgoing packets are signed; incoming packets that
+  are unsigned (except RADIO_STATUS, as ArduPilot) or carry a wrong signature are dropped.
+
+Vehicle model: the car-like model (3) of :mod:`sim_plant.kinematics`, one ``rk4_hold`` step of
+all rovers at once every 1/physics_hz simulated seconds, (v, w) held over the step and applied
+as commanded (no actuator lag). ``--steering-limit`` passes (v, w) through ``limit_steering``
+(eta, phi_max = atan 2, v_turn_min) so the car cannot turn in place. Reported velocities are the
+centre-point velocity of (3). Simulated time runs ``--speedup`` times wall time; every period
+(heartbeat, telemetry, GUID_TIMEOUT) is in simulated time, as with SITL's speedup.
+
+The simulator core (:class:`MavSwarm`) has no sockets and no clock: the caller passes the
+simulated time; :class:`MavSimServer` is the socket layer.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import selectors
+import signal
+import socket
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, NamedTuple, Sequence
+
+import numpy as np
+
+from interfaces import mavlink as mv
+from interfaces.mavlink import mavlink
+from sim_plant.kinematics import car_derivative, limit_steering, rk4_hold
+
+# ---------------------------------------------------------------------------------------------
+# Core
+# ---------------------------------------------------------------------------------------------
+MSG_HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
+MSG_LOCAL_POSITION_NED = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+MSG_ATTITUDE = mavlink.MAVLINK_MSG_ID_ATTITUDE
+MSG_GLOBAL_POSITION_INT = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
+STREAMED = (MSG_HEARTBEAT, MSG_LOCAL_POSITION_NED, MSG_ATTITUDE, MSG_GLOBAL_POSITION_INT)
+_COL = {mid: k for k, mid in enumerate(STREAMED)}
+DATA_STREAMS = {
+    mavlink.MAV_DATA_STREAM_ALL: (MSG_LOCAL_POSITION_NED, MSG_GLOBAL_POSITION_INT, MSG_ATTITUDE),
+    mavlink.MAV_DATA_STREAM_POSITION: (MSG_LOCAL_POSITION_NED, MSG_GLOBAL_POSITION_INT),
+    mavlink.MAV_DATA_STREAM_EXTRA1: (MSG_ATTITUDE,),
+}
+
+R32 = mavlink.MAV_PARAM_TYPE_REAL32
+I8 = mavlink.MAV_PARAM_TYPE_INT8
+I16 = mavlink.MAV_PARAM_TYPE_INT16
+
+# name, MAV_PARAM_TYPE, default (SYSID_THISMAV's default is replaced by the rover's id)
+PARAM_TABLE: tuple[tuple[str, int, float], ...] = (
+    ("SYSID_THISMAV", I16, 1.0),
+    ("SYSID_MYGCS", I16, 255.0),
+    ("INITIAL_MODE", I8, float(mv.MANUAL)),
+    ("WP_SPEED", R32, 2.0),
+    ("CRUISE_SPEED", R32, 2.0),
+    ("GUID_TIMEOUT", R32, 3.0),
+    ("ATC_STR_ANG_P", R32, 2.0),
+    ("ATC_STR_RAT_MAX", R32, 120.0),
+)
+PARAM_NAMES = tuple(p[0] for p in PARAM_TABLE)
+
+ACCEPTED_MODES = frozenset({mv.MANUAL, mv.ACRO, mv.STEERING, mv.HOLD, mv.LOITER, mv.GUIDED})
+
+# target kinds
+T_NONE, T_TURN_RATE, T_HEADING = 0, 1, 2
+
+ACC_TEXT = "Ignoring SET_POSITION_TARGET_LOCAL_NED; set ACC_IGNORE in mask"
+
+# Mission Planner / SITL default location (CMAC, Canberra)
+DEFAULT_ORIGIN = (-35.363261, 149.165230, 584.0)
+
+
+class Outgoing(NamedTuple):
+    index: int          # rover index
+    msg: Any            # pymavlink message object
+    reply_only: bool    # True: only to the peer the request came from
+
+
+@dataclass
+class _Rover:
+    sysid: int
+    mode: int
+    armed: bool
+    params: dict[str, float]
+    pos_text_sent: bool = False
+
+
+def _ack(cmd: int, result: int, msg: Any) -> Any:
+    return mavlink.MAVLink_command_ack_message(cmd, result, 0, 0, msg.get_srcSystem(),
+                                              msg.get_srcComponent())
+
+
+def _text(severity: int, text: str) -> Any:
+    return mavlink.MAVLink_statustext_message(severity, text.encode()[:50])
+
+
+class MavSwarm:
+    """N simulated Rovers: MAVLink message handling and physics, without sockets or clock.
+
+    Drive it with :meth:`advance` (to a simulated time, s) and :meth:`handle` (one decoded
+    message for rover i, at the current simulated time); collect what the rovers send with
+    :meth:`drain`. :meth:`next_event_time` is when the next periodic message or timeout is due.
+    """
+
+    def __init__(self, n: int, *, sysid_base: int = 1, poses: np.ndarray | None = None,
+                 eta: float = 2.0, steering_limit: bool = False, phi_max: float = math.atan(2.0),
+                 v_turn_min: float = 0.05, physics_hz: float = 100.0, telemetry_hz: float = 10.0,
+                 origin: tuple[float, float, float] = DEFAULT_ORIGIN, lateral: str = "ardupilot",
+                 params: dict[str, float] | None = None) -> None:
+        if n < 1:
+            raise ValueError("need at least one vehicle")
+        if lateral not in ("ardupilot", "centre"):
+            raise ValueError("lateral must be 'ardupilot' or 'centre'")
+        self.n = n
+        self.eta = float(eta)
+        self.steering_limit = bool(steering_limit)
+        self.phi_max = float(phi_max)
+        self.v_turn_min = float(v_turn_min)
+        self.dt = 1.0 / physics_hz
+        self.origin = origin
+        self.lateral = lateral
+        self.k = 0  # physics steps done; simulated time = k * dt
+        if poses is None:
+            poses = np.column_stack([3.0 * np.arange(n), np.zeros(n), np.zeros(n)])
+        poses = np.asarray(poses, dtype=float).reshape(-1, 3)
+        if poses.shape[0] != n:
+            raise ValueError(f"{poses.shape[0]} poses for {n} vehicles")
+        self.state = poses.copy()
+        self.v = np.zeros(n)       # applied forward speed, m/s
+        self.w = np.zeros(n)       # applied turn rate, rad/s CCW
+        # GUIDED targets (ENU): speed, turn rate, heading
+        self.kind = np.zeros(n, dtype=np.int8)
+        self.t_speed = np.zeros(n)
+        self.t_w = np.zeros(n)
+        self.t_theta = np.zeros(n)
+        self.t_time = np.zeros(n)
+        self.timeout = np.zeros(n)
+        self.hdg_p = np.zeros(n)
+        self.rate_max = np.zeros(n)
+        table_defaults = {name: val for name, _, val in PARAM_TABLE}
+        for key in (params or {}):
+            if key not in table_defaults:
+                raise ValueError(f"unknown parameter {key}")
+        self.rovers: list[_Rover] = []
+        for i in range(n):
+            p = dict(table_defaults)
+            p["SYSID_THISMAV"] = float(sysid_base + i)
+            p.update({k: float(v) for k, v in (params or {}).items()})
+            mode = int(p["INITIAL_MODE"])
+            self.rovers.append(_Rover(sysid=sysid_base + i, mode=mode if mode in ACCEPTED_MODES else mv.MANUAL,
+                                      armed=False, params=p))
+            self._param_changed(i)
+        self.interval = np.full((n, len(STREAMED)), 1.0 / telemetry_hz if telemetry_hz > 0 else np.inf)
+        self.interval[:, _COL[MSG_HEARTBEAT]] = 1.0
+        self.default_interval = self.interval[0].copy()
+        self.due = np.zeros((n, len(STREAMED)))
+        self.outbox: list[Outgoing] = []
+
+    # ---- time --------------------------------------------------------------------------------
+    @property
+    def t(self) -> float:
+        return self.k * self.dt
+
+    def time_boot_ms(self) -> int:
+        return int(self.t * 1000.0) & 0xFFFFFFFF
+
+    def next_event_time(self) -> float:
+        """Earliest simulated time at which something is sent (telemetry or a timeout text)."""
+        t = float(self.due.min())
+        active = self.kind != T_NONE
+        if active.any():
+            t = min(t, float((self.t_time[active] + self.timeout[active]).min()) + self.dt)
+        return t
+
+    def advance(self, t_end: float) -> None:
+        """Run physics in fixed steps up to t_end (simulated s), emitting what falls due."""
+        k_end = int(math.floor(t_end / self.dt + 1e-9))
+        while self.k < k_end:
+            if not (self.kind != T_NONE).any() and not self.v.any() and not self.w.any():
+                # nothing moves: jump to the next emission (or the end) in whole steps
+                t_due = float(self.due.min())
+                k_due = int(math.ceil(t_due / self.dt - 1e-9)) if math.isfinite(t_due) else k_end
+                self.k = max(self.k + 1, min(k_end, k_due))
+            else:
+                self._physics_step()
+                self.k += 1
+            self._check_timeouts()
+            self._emit_due()
+
+    def _physics_step(self) -> None:
+        v, w = self._commanded()
+        if self.steering_limit:
+            v, w = limit_steering(v, w, self.eta, self.phi_max, self.v_turn_min)
+        self.v, self.w = np.asarray(v, dtype=float), np.asarray(w, dtype=float)
+        self.state = rk4_hold(self.state, self.v, self.w, self.eta, self.dt)
+        self.state[:, 2] = mv.wrap_pi(self.state[:, 2])
+
+    def _commanded(self) -> tuple[np.ndarray, np.ndarray]:
+        kind = self.kind
+        v = np.where(kind != T_NONE, self.t_speed, 0.0)
+        err = mv.wrap_pi(self.t_theta - self.state[:, 2])
+        w_hdg = np.clip(self.hdg_p * err, -self.rate_max, self.rate_max)
+        w = np.where(kind == T_TURN_RATE, self.t_w, np.where(kind == T_HEADING, w_hdg, 0.0))
+        return v, w
+
+    def _check_timeouts(self) -> None:
+        active = self.kind != T_NONE
+        if not active.any():
+            return
+        expired = active & (self.t - self.t_time > self.timeout + 1e-9)
+        for i in np.flatnonzero(expired):
+            self._stop(i)
+            self.outbox.append(Outgoing(int(i), _text(mavlink.MAV_SEVERITY_WARNING,
+                                                      mv.guided_timeout_text(self.timeout[i])), False))
+
+    def _stop(self, i: int) -> None:
+        self.kind[i] = T_NONE
+        self.v[i] = 0.0
+        self.w[i] = 0.0
+
+    def _emit_due(self) -> None:
+        t = self.t + 1e-9
+        if self.due.min() > t:
+            return
+        for i, col in zip(*np.nonzero(self.due <= t)):
+            self.outbox.append(Outgoing(int(i), self._make(int(i), STREAMED[col]), False))
+            nxt = self.due[i, col] + self.interval[i, col]
+            self.due[i, col] = nxt if nxt > self.t else self.t + self.interval[i, col]
+
+    # ---- messages the rover sends ------------------------------------------------------------
+    def _make(self, i: int, msg_id: int) -> Any:
+        r = self.rovers[i]
+        if msg_id == MSG_HEARTBEAT:
+            return mavlink.MAVLink_heartbeat_message(
+                mv.MAV_TYPE_GROUND_ROVER, mv.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                mv.rover_base_mode(r.mode, r.armed), r.mode, mv.rover_system_status(r.mode), 3)
+        x_e, y_n, theta = (float(c) for c in self.state[i])
+        d = car_derivative(self.state[i:i + 1], self.v[i:i + 1], self.w[i:i + 1], self.eta)[0]
+        vn, ve = float(d[1]), float(d[0])
+        yaw = float(mv.theta_to_yaw(theta))
+        if msg_id == MSG_LOCAL_POSITION_NED:
+            return mavlink.MAVLink_local_position_ned_message(self.time_boot_ms(), y_n, x_e, 0.0, vn, ve, 0.0)
+        if msg_id == MSG_ATTITUDE:
+            return mavlink.MAVLink_attitude_message(self.time_boot_ms(), 0.0, 0.0, yaw, 0.0, 0.0,
+                                                    float(mv.w_to_yaw_rate(self.w[i])))
+        if msg_id == MSG_GLOBAL_POSITION_INT:
+            lat0, lon0, alt0 = self.origin
+            lat, lon = mv.ned_to_latlon(y_n, x_e, lat0, lon0)
+            hdg = int(round(math.degrees(yaw) * 100.0)) % 36000
+            return mavlink.MAVLink_global_position_int_message(
+                self.time_boot_ms(), int(round(lat * 1e7)), int(round(lon * 1e7)),
+                int(round(alt0 * 1000.0)), 0, int(round(vn * 100)), int(round(ve * 100)), 0, hdg)
+        raise ValueError(f"cannot make message {msg_id}")
+
+    def _param_value(self, i: int, name: str) -> Any:
+        idx = PARAM_NAMES.index(name)
+        return mavlink.MAVLink_param_value_message(name.encode(), float(self.rovers[i].params[name]),
+                                                   PARAM_TABLE[idx][1], len(PARAM_TABLE), idx)
+
+    def _param_changed(self, i: int) -> None:
+        p = self.rovers[i].params
+        self.timeout[i] = max(p["GUID_TIMEOUT"], 0.1)
+        self.hdg_p[i] = p["ATC_STR_ANG_P"]
+        self.rate_max[i] = math.radians(p["ATC_STR_RAT_MAX"]) if p["ATC_STR_RAT_MAX"] > 0 else np.inf
+
+    def speed_max(self, i: int) -> float:
+        p = self.rovers[i].params
+        return p["WP_SPEED"] if p["WP_SPEED"] > 0 else p["CRUISE_SPEED"]
+
+    # ---- messages the rover receives ---------------------------------------------------------
+    def handle(self, i: int, msg: Any) -> None:
+        """Process one decoded message received on rover i's link at the current time."""
+        r = self.rovers[i]
+        target = getattr(msg, "target_system", None)
+        if target is not None and target not in (0, r.sysid):
+            return
+        mtype = msg.get_type()
+        if mtype == "COMMAND_LONG":
+            self._command(i, msg, msg.command, (msg.param1, msg.param2, msg.param3, msg.param4,
+                                                msg.param5, msg.param6, msg.param7))
+        elif mtype == "COMMAND_INT":
+            self._command(i, msg, msg.command, (msg.param1, msg.param2, msg.param3, msg.param4,
+                                                float(msg.x), float(msg.y), msg.z))
+        elif mtype == "SET_MODE":
+            self.outbox.append(Outgoing(i, _ack(mavlink.MAVLINK_MSG_ID_SET_MODE,
+                                                self._set_mode(i, msg.base_mode, msg.custom_mode), msg), True))
+        elif mtype == "SET_POSITION_TARGET_LOCAL_NED":
+            self._position_target(i, msg)
+        elif mtype == "PARAM_REQUEST_LIST":
+            for name in PARAM_NAMES:
+                self.outbox.append(Outgoing(i, self._param_value(i, name), True))
+        elif mtype == "PARAM_REQUEST_READ":
+            name = msg.param_id if msg.param_index < 0 else (
+                PARAM_NAMES[msg.param_index] if msg.param_index < len(PARAM_NAMES) else None)
+            if name in r.params:
+                self.outbox.append(Outgoing(i, self._param_value(i, name), True))
+        elif mtype == "PARAM_SET":
+            name = msg.param_id
+            if name in r.params and math.isfinite(msg.param_value):
+                ptype = PARAM_TABLE[PARAM_NAMES.index(name)][1]
+                value = float(msg.param_value) if ptype == R32 else float(round(msg.param_value))
+                if name == "SYSID_THISMAV":
+                    value = min(max(value, 1.0), 255.0)
+                r.params[name] = value
+                self._param_changed(i)
+                self.outbox.append(Outgoing(i, self._param_value(i, name), False))
+        elif mtype == "REQUEST_DATA_STREAM":
+            ids = DATA_STREAMS.get(msg.req_stream_id, ())
+            rate = msg.req_message_rate if msg.start_stop == 1 else 0
+            for mid in ids:
+                self._set_interval(i, mid, 1.0 / rate if rate > 0 else np.inf)
+        # anything else (HEARTBEAT from a GCS, SYSTEM_TIME, RADIO_STATUS...) is ignored
+
+    def _command(self, i: int, msg: Any, cmd: int, p: Sequence[float]) -> None:
+        result = mavlink.MAV_RESULT_UNSUPPORTED
+        r = self.rovers[i]
+        if cmd == mavlink.MAV_CMD_DO_SET_MODE:
+            result = self._set_mode(i, int(p[0]), int(p[1]))
+        elif cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            if p[0] == 1.0:
+                if r.armed:
+                    result = mavlink.MAV_RESULT_ACCEPTED
+                elif r.mode == mv.INITIALISING:
+                    result = mavlink.MAV_RESULT_FAILED
+                else:
+                    r.armed = True
+                    result = mavlink.MAV_RESULT_ACCEPTED
+                    self.outbox.append(Outgoing(i, _text(mavlink.MAV_SEVERITY_INFO, "Throttle armed"), False))
+            elif p[0] == 0.0:
+                if r.armed:
+                    r.armed = False
+                    self._stop(i)
+                    self.outbox.append(Outgoing(i, _text(mavlink.MAV_SEVERITY_INFO, "Throttle disarmed"), False))
+                result = mavlink.MAV_RESULT_ACCEPTED
+            else:
+                result = mavlink.MAV_RESULT_DENIED
+        elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            mid, us = int(p[0]), p[1]
+            if mid not in _COL:
+                result = mavlink.MAV_RESULT_FAILED
+            else:
+                if us < 0:
+                    interval = np.inf
+                elif us == 0:
+                    interval = self.default_interval[_COL[mid]]
+                else:
+                    interval = us * 1e-6
+                self._set_interval(i, mid, interval)
+                result = mavlink.MAV_RESULT_ACCEPTED
+        elif cmd == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:
+            mid = int(p[0])
+            if mid in _COL:
+                iv = self.interval[i, _COL[mid]]
+                us = -1 if not np.isfinite(iv) else int(round(iv * 1e6))
+                self.outbox.append(Outgoing(i, mavlink.MAVLink_message_interval_message(mid, us), True))
+                result = mavlink.MAV_RESULT_ACCEPTED
+            else:
+                result = mavlink.MAV_RESULT_FAILED
+        elif cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            mid = int(p[0])
+            if mid in _COL:
+                self.outbox.append(Outgoing(i, self._make(i, mid), True))
+                result = mavlink.MAV_RESULT_ACCEPTED
+            else:
+                result = mavlink.MAV_RESULT_FAILED
+        self.outbox.append(Outgoing(i, _ack(cmd, result, msg), True))
+
+    def _set_interval(self, i: int, msg_id: int, interval: float) -> None:
+        col = _COL[msg_id]
+        self.interval[i, col] = interval
+        self.due[i, col] = self.t if np.isfinite(interval) else np.inf  # first one at once
+
+    def _set_mode(self, i: int, base_mode: int, custom_mode: int) -> int:
+        if not base_mode & mv.MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return mavlink.MAV_RESULT_DENIED
+        if custom_mode not in ACCEPTED_MODES:
+            if custom_mode in mv.ROVER_MODES:
+                self.outbox.append(Outgoing(i, _text(mavlink.MAV_SEVERITY_WARNING,
+                                                     f"mavsim: mode {mv.mode_name(custom_mode)} not simulated"), False))
+            return mavlink.MAV_RESULT_FAILED
+        r = self.rovers[i]
+        if custom_mode != r.mode or custom_mode == mv.GUIDED:
+            self._stop(i)  # entering any mode (GUIDED too) starts stopped
+        r.mode = custom_mode
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _position_target(self, i: int, msg: Any) -> None:
+        r = self.rovers[i]
+        if r.mode != mv.GUIDED or not r.armed:
+            return
+        frame = msg.coordinate_frame
+        if frame not in mv.SUPPORTED_TARGET_FRAMES:
+            return
+        mask = msg.type_mask
+        pos_ignore = bool(mask & mv.ROVER_POS_IGNORE)
+        vel_ignore = bool(mask & mv.ROVER_VEL_IGNORE)
+        acc_ignore = bool(mask & mv.ROVER_ACC_IGNORE)
+        yaw_ignore = bool(mask & mv.TM_YAW_IGNORE)
+        rate_ignore = bool(mask & mv.TM_YAW_RATE_IGNORE)
+        if not acc_ignore:
+            self.outbox.append(Outgoing(i, _text(mavlink.MAV_SEVERITY_INFO, ACC_TEXT), False))
+            return
+        if not pos_ignore:
+            if not r.pos_text_sent:
+                r.pos_text_sent = True
+                self.outbox.append(Outgoing(i, _text(mavlink.MAV_SEVERITY_WARNING,
+                                                     "mavsim: position targets not simulated"), False))
+            return
+        body = frame in mv.BODY_FRAMES
+        theta = float(self.state[i, 2])
+        yaw_now = float(mv.theta_to_yaw(theta))
+        vmax = self.speed_max(i)
+        speed = min(math.hypot(msg.vx, msg.vy), vmax)
+        yaw_t = math.atan2(msg.vy, msg.vx) + (yaw_now if body else 0.0)
+        if not yaw_ignore:
+            yaw_t = msg.yaw + (yaw_now if body else 0.0)
+        direction = -1.0 if (not vel_ignore and (not yaw_ignore or not rate_ignore) and msg.vx < 0) else 1.0
+        w_rate = float(mv.yaw_rate_to_w(msg.yaw_rate))
+        if not vel_ignore and yaw_ignore and not rate_ignore and self.lateral == "centre":
+            fwd, right = (msg.vx, msg.vy) if body else mv.local_ned_to_body_ned(msg.vx, msg.vy, yaw_now)
+            self._set_target(i, T_TURN_RATE, min(max(float(fwd), -vmax), vmax),
+                             w_rate + float(mv.lateral_to_w(-float(right), self.eta)), 0.0)
+        elif not vel_ignore and yaw_ignore and rate_ignore:
+            self._set_target(i, T_HEADING, speed, 0.0, yaw_t)
+        elif not vel_ignore and yaw_ignore and not rate_ignore:
+            self._set_target(i, T_TURN_RATE, direction * speed, w_rate, 0.0)
+        elif not vel_ignore and not yaw_ignore and rate_ignore:
+            self._set_target(i, T_HEADING, direction * speed, 0.0, yaw_t)
+        elif vel_ignore and not yaw_ignore and rate_ignore:
+            self._set_target(i, T_HEADING, 0.0, 0.0, yaw_t)
+        elif vel_ignore and yaw_ignore and not rate_ignore:
+            self._set_target(i, T_TURN_RATE, 0.0, w_rate, 0.0)
+
+    def _set_target(self, i: int, kind: int, speed: float, w: float, yaw: float) -> None:
+        self.kind[i] = kind
+        self.t_speed[i] = speed
+        self.t_w[i] = w
+        self.t_theta[i] = float(mv.yaw_to_theta(yaw))
+        self.t_time[i] = self.t
+
+    def drain(self) -> list[Outgoing]:
+        out, self.outbox = self.outbox, []
+        return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Socket layer
+# ---------------------------------------------------------------------------------------------
+class ScaledClock:
+    """Simulated seconds since start = speedup x monotonic wall seconds."""
+
+    def __init__(self, speedup: float = 1.0, wall: Callable[[], float] = time.monotonic) -> None:
+        if speedup <= 0:
+            raise ValueError("speedup must be > 0")
+        self.speedup = speedup
+        self.wall = wall
+        self.t0 = wall()
+
+    def __call__(self) -> float:
+        return (self.wall() - self.t0) * self.speedup
+
+    def wall_until(self, t_sim: float) -> float:
+        """Wall seconds from now until simulated time t_sim."""
+        return (t_sim - self()) / self.speedup
+
+
+def _new_parser(sysid: int, key: bytes | None) -> Any:
+    p = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
+    p.robust_parsing = True
+    if key is not None:
+        p.signing.secret_key = key
+        p.signing.sign_outgoing = False
+        p.signing.allow_unsigned_callback = mv.unsigned_allowed_default
+        p.signing.timestamp = mv.signing_timestamp_now()
+    return p
+
+
+class _Link:
+    """One rover's socket: UDP server (peers = whoever sent to it) or TCP server (clients)."""
+
+    PEER_TIMEOUT_S = 30.0
+
+    def __init__(self, index: int, sysid: int, transport: str, host: str, port: int,
+                 key: bytes | None, selector: selectors.BaseSelector) -> None:
+        self.index = index
+        self.selector = selector
+        self.sysid = sysid
+        self.transport = transport
+        self.key = key
+        self.enc = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
+        if key is not None:
+            self.enc.signing.secret_key = key
+            self.enc.signing.sign_outgoing = True
+            self.enc.signing.link_id = 0
+            self.enc.signing.timestamp = mv.signing_timestamp_now()
+        kind = socket.SOCK_DGRAM if transport == "udp" else socket.SOCK_STREAM
+        self.sock = socket.socket(socket.AF_INET, kind)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.sock.bind((host, port))
+        if transport == "tcp":
+            self.sock.listen(8)
+        self.sock.setblocking(False)
+        self.host, self.port = self.sock.getsockname()[:2]
+        self.peers: dict[Any, list] = {}  # udp: addr -> [parser, last_seen]; tcp: socket -> [parser, addr]
+        self.rejected = 0
+        self.received = 0
+
+    @property
+    def url(self) -> str:
+        return f"{self.transport}in:{self.host}:{self.port}"
+
+    def client_url(self) -> str:
+        return f"udpout:{self.host}:{self.port}" if self.transport == "udp" else f"tcp:{self.host}:{self.port}"
+
+    def encode(self, msg: Any) -> bytes:
+        if self.key is not None:
+            mv.refresh_signing_timestamp(self.enc)
+        buf = msg.pack(self.enc)
+        self.enc.seq = (self.enc.seq + 1) % 256
+        return buf
+
+    def parse(self, parser: Any, data: bytes) -> list[Any]:
+        msgs = parser.parse_buffer(data) or []
+        good = []
+        for m in msgs:
+            if m.get_type() == "BAD_DATA":
+                if "signature" in str(getattr(m, "reason", "")).lower():
+                    self.rejected += 1
+                continue
+            good.append(m)
+        self.received += len(good)
+        return good
+
+    def send(self, buf: bytes, only: Any = None) -> None:
+        if self.transport == "udp":
+            now = time.monotonic()
+            targets = [only] if only is not None else list(self.peers)
+            latest = max(self.peers, key=lambda a: self.peers[a][1], default=None)
+            for addr in targets:
+                if addr not in self.peers:
+                    continue
+                if only is None and addr != latest and now - self.peers[addr][1] > self.PEER_TIMEOUT_S:
+                    del self.peers[addr]
+                    continue
+                try:
+                    self.sock.sendto(buf, addr)
+                except OSError:
+                    pass
+        else:
+            targets = [only] if only is not None else list(self.peers)
+            for s in targets:
+                if s not in self.peers:
+                    continue
+                try:
+                    s.sendall(buf)
+                except (BlockingIOError, InterruptedError):
+                    pass  # a client that does not read loses packets, like a full serial buffer
+                except OSError:
+                    self.drop(s)
+
+    def drop(self, s: socket.socket) -> None:
+        self.peers.pop(s, None)
+        self.selector.unregister(s)
+        s.close()
+
+    def close(self) -> None:
+        if self.transport == "tcp":
+            for s in list(self.peers):
+                self.drop(s)
+        self.sock.close()
+
+
+class MavSimServer:
+    """The socket layer around :class:`MavSwarm`: one selector loop for every rover."""
+
+    def __init__(self, swarm: MavSwarm, *, transport: str = "udp", host: str = "127.0.0.1",
+                 base_port: int = 14550, port_step: int = 10, signing_key: bytes | None = None,
+                 speedup: float = 1.0, clock: ScaledClock | None = None) -> None:
+        self.swarm = swarm
+        self.clock = clock or ScaledClock(speedup)
+        self.selector = selectors.DefaultSelector()
+        self.links: list[_Link] = []
+        try:
+            for i, r in enumerate(swarm.rovers):
+                port = 0 if base_port == 0 else base_port + port_step * i
+                link = _Link(i, r.sysid, transport, host, port, signing_key, self.selector)
+                self.links.append(link)
+                self.selector.register(link.sock, selectors.EVENT_READ, ("listen", link))
+        except OSError:
+            self.close()
+            raise
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        self.selector.register(self._wake_r, selectors.EVENT_READ, ("wake", None))
+        self.running = False
+        self.loops = 0
+
+    def stop(self) -> None:
+        self.running = False
+        try:
+            self._wake_w.send(b"\0")
+        except OSError:
+            pass
+
+    def _flush(self, reply_to: dict[int, Any] | None = None) -> None:
+        for out in self.swarm.drain():
+            link = self.links[out.index]
+            only = reply_to.get(out.index) if (out.reply_only and reply_to) else None
+            link.send(link.encode(out.msg), only)
+
+    def _on_readable(self, key: selectors.SelectorKey) -> None:
+        kind, link = key.data
+        if kind == "wake":
+            try:
+                while self._wake_r.recv(64):
+                    pass
+            except (BlockingIOError, InterruptedError):
+                pass
+            return
+        if kind == "listen" and link.transport == "tcp":
+            try:
+                conn, addr = link.sock.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            conn.setblocking(False)
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            link.peers[conn] = [_new_parser(link.sysid, link.key), addr]
+            self.selector.register(conn, selectors.EVENT_READ, ("client", link))
+            return
+        if kind == "listen":  # udp datagrams
+            for _ in range(64):
+                try:
+                    data, addr = link.sock.recvfrom(65535)
+                except (BlockingIOError, InterruptedError):
+                    return
+                except OSError:
+                    return
+                peer = link.peers.get(addr)
+                if peer is None:
+                    peer = link.peers[addr] = [_new_parser(link.sysid, link.key), 0.0]
+                peer[1] = time.monotonic()
+                self._deliver(link, link.parse(peer[0], data), addr)
+            return
+        sock = key.fileobj  # tcp client
+        try:
+            data = sock.recv(65536)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            data = b""
+        if not data:
+            link.drop(sock)
+            return
+        self._deliver(link, link.parse(link.peers[sock][0], data), sock)
+
+    def _deliver(self, link: _Link, msgs: list[Any], peer: Any) -> None:
+        if not msgs:
+            return
+        self.swarm.advance(self.clock())
+        self._flush()
+        for m in msgs:
+            self.swarm.handle(link.index, m)
+        self._flush({link.index: peer})
+
+    def run(self, ready: Callable[[], None] | None = None) -> None:
+        self.running = True
+        if ready is not None:
+            ready()
+        while self.running:
+            self.loops += 1
+            self.swarm.advance(self.clock())
+            self._flush()
+            wait = self.clock.wall_until(self.swarm.next_event_time())
+            wait = min(max(wait, 0.0), 0.5)
+            for key, _ in self.selector.select(wait):
+                self._on_readable(key)
+
+    def close(self) -> None:
+        for link in self.links:
+            try:
+                self.selector.unregister(link.sock)
+            except (KeyError, ValueError):
+                pass
+            link.close()
+        self.links = []
+        for s in (getattr(self, "_wake_r", None), getattr(self, "_wake_w", None)):
+            if s is not None:
+                s.close()
+        self.selector.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# CLI
+# ---------------------------------------------------------------------------------------------
+def parse_poses(spec: str | None, n: int) -> np.ndarray | None:
+    """Poses from a file (JSON [[x, y, theta], ...] or one 'x,y,theta' per line) or an inline
+    list 'x,y,theta;x,y,theta' (ENU, m and rad). Fewer poses than vehicles is an error."""
+    if not spec:
+        return None
+    path = Path(spec)
+    text = path.read_text() if path.is_file() else spec
+    text = text.strip()
+    if text.startswith("["):
+        rows = json.loads(text)
+    else:
+        rows = [[float(v) for v in chunk.replace(",", " ").split()]
+                for chunk in text.replace(";", "\n").splitlines() if chunk.strip() and not chunk.strip().startswith("#")]
+    arr = np.asarray(rows, dtype=float)
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError("poses must be x,y,theta triples")
+    if arr.shape[0] < n:
+        raise ValueError(f"{arr.shape[0]} poses for {n} vehicles")
+    return arr[:n]
+
+
+def _origin(text: str) -> tuple[float, float, float]:
+    parts = [float(p) for p in text.split(",")]
+    if len(parts) not in (2, 3):
+        raise argparse.ArgumentTypeError("origin is LAT,LON[,ALT]")
+    lat, lon = parts[0], parts[1]
+    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+        raise argparse.ArgumentTypeError("origin out of range")
+    return lat, lon, parts[2] if len(parts) == 3 else 0.0
+
+
+def _param(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    if not sep or name.upper() not in PARAM_NAMES:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE with NAME in {', '.join(PARAM_NAMES)}")
+    return name.upper(), float(value)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--vehicles", "-n", type=int, default=1, help="number of rovers (default 1)")
+    parser.add_argument("--base-port", type=int, default=14550,
+                        help="port of rover 0; rover i uses base + port-step*i (0: OS picks free ports)")
+    parser.add_argument("--port-step", type=int, default=10, help="port spacing (default 10, as SITL)")
+    parser.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    parser.add_argument("--transport", choices=("udp", "tcp"), default="udp",
+                        help="udp: the rover serves udpin:HOST:PORT; tcp: tcpin:HOST:PORT")
+    parser.add_argument("--sysid-base", type=int, default=1, help="system id of rover 0 (default 1)")
+    parser.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per wall second")
+    parser.add_argument("--steering-limit", action="store_true",
+                        help="front-steered limits (limit_steering): no turning in place")
+    parser.add_argument("--eta", type=float, default=2.0, help="car-like model eta, m (default 2)")
+    parser.add_argument("--phi-max", type=float, default=math.atan(2.0),
+                        help="max steering angle, rad (default atan 2)")
+    parser.add_argument("--v-turn-min", type=float, default=0.05,
+                        help="creep speed when asked to turn with no speed, m/s (steering limit)")
+    parser.add_argument("--physics-hz", type=float, default=100.0, help="physics step rate, simulated Hz")
+    parser.add_argument("--telemetry-hz", type=float, default=10.0,
+                        help="default LOCAL_POSITION_NED/ATTITUDE/GLOBAL_POSITION_INT rate (default 10)")
+    parser.add_argument("--lateral", choices=("ardupilot", "centre"), default="ardupilot",
+                        help="how vy is read with a velocity+yaw-rate target (see module doc)")
+    parser.add_argument("--signing-key", default=None,
+                        help="MAVLink 2 signing key: 64 hex digits (other text is SHA-256 hashed)")
+    parser.add_argument("--origin", type=_origin, default=DEFAULT_ORIGIN,
+                        help="LAT,LON[,ALT] of the world origin (default SITL's CMAC)")
+    parser.add_argument("--poses", default=None,
+                        help="initial ENU poses: FILE or 'x,y,theta;x,y,theta' (default 3 m apart along x)")
+    parser.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
+                        help="initial parameter value, repeatable (e.g. GUID_TIMEOUT=0.5)")
+
+
+def build(args: argparse.Namespace) -> MavSimServer:
+    if args.vehicles < 1:
+        raise ValueError("--vehicles must be >= 1")
+    if not 1 <= args.sysid_base <= 256 - args.vehicles:
+        raise ValueError("system ids must stay within 1..255")
+    swarm = MavSwarm(args.vehicles, sysid_base=args.sysid_base, poses=parse_poses(args.poses, args.vehicles),
+                     eta=args.eta, steering_limit=args.steering_limit, phi_max=args.phi_max,
+                     v_turn_min=args.v_turn_min, physics_hz=args.physics_hz, telemetry_hz=args.telemetry_hz,
+                     origin=args.origin, lateral=args.lateral, params=dict(args.param))
+    return MavSimServer(swarm, transport=args.transport, host=args.host, base_port=args.base_port,
+                        port_step=args.port_step, signing_key=mv.parse_key(args.signing_key),
+                        speedup=args.speedup)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run until SIGINT/SIGTERM; prints one JSON 'ready' line (the links) on stdout."""
+    try:
+        server = build(args)
+    except (ValueError, OSError) as exc:
+        print(f"mavsim: {exc}", file=sys.stderr)
+        return 2
+
+    def on_signal(signum: int, frame: Any) -> None:
+        server.stop()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def ready() -> None:
+        info = {"event": "ready", "transport": args.transport, "speedup": args.speedup,
+                "signing": args.signing_key is not None,
+                "vehicles": [{"index": l.index, "sysid": l.sysid, "url": l.url, "port": l.port,
+                              "client_url": l.client_url()} for l in server.links]}
+        print(json.dumps(info), flush=True)
+
+    cpu0, wall0 = time.process_time(), time.monotonic()
+    try:
+        server.run(ready)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
+        rejected = sum(l.rejected for l in server.links)
+        received = sum(l.received for l in server.links)
+        print(f"mavsim: stopped after {wall:.1f} s wall, {server.swarm.t:.1f} s simulated, "
+              f"cpu {100.0 * cpu / max(wall, 1e-9):.1f}%, {received} messages received, "
+              f"{rejected} rejected (signature)", file=sys.stderr, flush=True)
+        server.close()
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="lbcs mavsim", description=__doc__.split("\n\n")[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,55 @@
+"""The simulated swarm as a plant: latest command held (zero-order hold), RK4 physics.
+
+Pure logic, time passed in (seconds): the plant service paces it in real or sped-up time, the
+offline sampled simulator runs it flat out. A vehicle whose command is older than
+``command_timeout_s`` is stopped, as a real rover's failsafe would.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .kinematics import limit_steering, rk4_hold
+
+
+class SwarmPlant:
+    def __init__(self, poses: np.ndarray, eta: float, command_timeout_s: float = 0.5,
+                 phi_max: float | None = None, v_turn_min: float = 0.05) -> None:
+        """``phi_max`` set: a front-steered car's limits apply (no turning in place)."""
+        self.state = np.asarray(poses, dtype=np.float64).copy()
+        n = self.state.shape[0]
+        self.eta = float(eta)
+        self.command_timeout_s = float(command_timeout_s)
+        self.phi_max = phi_max
+        self.v_turn_min = v_turn_min
+        self._v_cmd = np.zeros(n)
+        self._w_cmd = np.zeros(n)
+        self._cmd_t = np.full(n, -math.inf)
+        self.applied_v = np.zeros(n)
+        self.applied_w = np.zeros(n)
+
+    @property
+    def n(self) -> int:
+        return int(self.state.shape[0])
+
+    def set_command(self, i: int, v_m_s: float, w_rad_s: float, stamp_s: float) -> None:
+        """Take a command if it is newer than the one held (late duplicates are ignored)."""
+        if stamp_s >= self._cmd_t[i]:
+            self._v_cmd[i], self._w_cmd[i], self._cmd_t[i] = v_m_s, w_rad_s, stamp_s
+
+    def command_age_s(self, t_s: float) -> np.ndarray:
+        return t_s - self._cmd_t
+
+    def step(self, t_s: float, dt: float) -> np.ndarray:
+        """Advance from t_s by dt with the commands held; stale commands become a stop."""
+        fresh = self.command_age_s(t_s) <= self.command_timeout_s
+        v = np.where(fresh, self._v_cmd, 0.0)
+        w = np.where(fresh, self._w_cmd, 0.0)
+        if self.phi_max is not None:
+            v, w = limit_steering(v, w, self.eta, self.phi_max, self.v_turn_min)
+        self.applied_v, self.applied_w = v, w
+        self.state = rk4_hold(self.state, v, w, self.eta, dt)
+        self.state[:, 2] = np.arctan2(np.sin(self.state[:, 2]), np.cos(self.state[:, 2]))
+        return self.state

@@ -1,0 +1,30 @@
+"""From a validated scenario to the control law's parameters and switching state."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from interfaces.scenario import Scenario
+from lbcs_control import ControlParams, SwitchConfig, SwitchingState
+
+
+def control_params(scenario: Scenario, form: str | None = None) -> ControlParams:
+    c, g = scenario.controller, scenario.geometry
+    return ControlParams.create(
+        n=scenario.n, waypoints=scenario.waypoints[:, :2], obstacles=scenario.obstacles,
+        alpha=c.alpha, delta=np.asarray(c.delta), gamma=np.asarray(c.gamma),
+        beta=np.asarray(c.beta), lam=np.asarray(c.lam), zeta=c.zeta, r_v=g.r_v, eta=g.eta,
+        v_max=g.v_max, chi=g.chi, phi_max=g.phi_max, form=form or c.form,
+    )
+
+
+def switch_config(scenario: Scenario, rule: str | None = None) -> SwitchConfig:
+    c = scenario.controller
+    return SwitchConfig(rule=rule or c.switching, rest_capture=c.rest_capture, pass_capture=c.pass_capture,
+                        capture_margin_m=c.capture_margin_m, rest_speed_m_s=c.rest_speed_m_s,
+                        rest_time_s=c.rest_time_s, stall_time_s=c.stall_time_s)
+
+
+def switching_state(scenario: Scenario, c0: np.ndarray, rule: str | None = None) -> SwitchingState:
+    return SwitchingState(waypoints=scenario.waypoints.copy(), c0=np.asarray(c0, dtype=float).copy(),
+                          config=switch_config(scenario, rule))

@@ -1,0 +1,175 @@
+"""Offline closed-loop simulation: the switched controller and the car-like plant, no network.
+
+The closed loop (3) + (24) is integrated with fixed-step RK4, the controller evaluated at every
+stage (the paper simulates (25) this way). Noise (31) is redrawn every step and held within it.
+Everything the paper plots is logged every ``log_every`` steps; safety figures are taken at
+every step.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from interfaces.scenario import Scenario
+from lbcs_control import Noise, SwitchEvent, lyapunov_from_sums
+
+from .kinematics import closed_loop_rk4
+from .metrics import RunningMetrics
+from .setup import control_params, switching_state
+
+ProgressFn = Callable[[float, float, int], None]  # (t_s, t_end_s, active p)
+
+
+@dataclass
+class SimLog:
+    """Samples every ``log_every`` steps. Shapes: K samples, n vehicles, m + 1 subsystems."""
+
+    t: np.ndarray  # (K,)
+    poses: np.ndarray  # (K, n, 3)
+    v: np.ndarray  # (K, n)
+    w: np.ndarray  # (K, n)
+    lyapunov: np.ndarray  # (K, m + 1)
+    p: np.ndarray  # (K,) active subsystem, 1-based
+    centroid: np.ndarray  # (K, 2)
+
+
+@dataclass
+class SimResult:
+    scenario: Scenario
+    log: SimLog
+    summary: dict
+    events: list[SwitchEvent] = field(default_factory=list)
+
+
+class _Recorder:
+    def __init__(self, capacity: int, n: int, m1: int) -> None:
+        self.k = 0
+        self.t = np.empty(capacity)
+        self.poses = np.empty((capacity, n, 3))
+        self.v = np.empty((capacity, n))
+        self.w = np.empty((capacity, n))
+        self.lyap = np.empty((capacity, m1))
+        self.p = np.empty(capacity, dtype=np.int64)
+        self.c = np.empty((capacity, 2))
+
+    def add(self, t, state, v, w, lyap, p, c) -> None:
+        k = self.k
+        self.t[k], self.poses[k], self.v[k], self.w[k] = t, state, v, w
+        self.lyap[k], self.p[k], self.c[k] = lyap, p, c
+        self.k += 1
+
+    def log(self) -> SimLog:
+        k = self.k
+        return SimLog(self.t[:k].copy(), self.poses[:k].copy(), self.v[:k].copy(),
+                      self.w[:k].copy(), self.lyap[:k].copy(), self.p[:k].copy(), self.c[:k].copy())
+
+
+def simulate(scenario: Scenario, *, form: str | None = None, switching: str | None = None,
+             xi: float | None = None, seed: int | None = None,
+             progress: ProgressFn | None = None) -> SimResult:
+    """Run the offline closed loop of ``scenario``; CLI-style overrides win over the file."""
+    wall0 = time.perf_counter()
+    params = control_params(scenario, form)
+    sim, geo = scenario.simulation, scenario.geometry
+    xi = scenario.noise.xi if xi is None else float(xi)
+    rng = np.random.default_rng(scenario.noise.seed if seed is None else seed)
+    n, q, m1 = scenario.n, scenario.obstacles.shape[0], params.n_subsystems
+    state = scenario.poses.astype(np.float64).copy()
+    switcher = switching_state(scenario, state[:, :2].mean(axis=0), switching)
+    metrics = RunningMetrics(n_landmarks=m1 - 1)
+    steps = int(round(sim.t_end / sim.dt))
+    rec = _Recorder(steps // sim.log_every + 2, n, m1)
+    fg, v, w, kap = np.empty((n, 2)), np.empty(n), np.empty(n), np.empty(n)
+    quiet = Noise.none(n, q)
+    exact = params.form == "exact"
+    speed_eps = 1e-3 * geo.v_max
+    converged_since: float | None = None
+    prev_lyap, prev_p = math.nan, 0
+    c_prev = state[:, :2].mean(axis=0)
+    stop_reason, k, t = "t_end", 0, 0.0
+    for k in range(steps + 1):
+        t = k * sim.dt
+        noise = Noise.draw(rng, xi, n, q) if xi > 0.0 else quiet
+        new_state, sums = closed_loop_rk4(
+            state, sim.dt, switcher.p - 1, params.waypoints, params.obstacles, params.alpha,
+            params.delta, params.gamma, params.beta, params.lam, params.zeta, params.r_v, exact,
+            noise.xi, noise.varpi, noise.rho, params.eta, params.v_max, params.chi, fg, v, w, kap)
+        xy = state[:, :2]
+        c = xy.mean(axis=0)
+        lyap = lyapunov_from_sums(xy, params, *sums)
+        if switcher.p == prev_p:
+            metrics.add_lyapunov_step(prev_lyap, lyap[switcher.p - 1])
+        prev_lyap, prev_p = lyap[switcher.p - 1], switcher.p
+        metrics.add_state(xy, params.obstacles, c, scenario.waypoints)
+        metrics.add_commands(v, w, geo.eta, speed_eps, geo.phi_max)
+        if k % sim.log_every == 0:
+            rec.add(t, state, v, w, lyap, switcher.p, c)
+        done = switcher.at_target(c) and float(np.max(np.hypot(v, 0.5 * geo.eta * w))) < speed_eps
+        converged_since = (converged_since if converged_since is not None else t) if done else None
+        speed_c = float(np.hypot(*(c - c_prev))) / sim.dt if k else math.inf
+        switcher.update(t, c, speed_c)
+        c_prev = c
+        if progress is not None and k % 1000 == 0:
+            progress(t, sim.t_end, switcher.p)
+        if switcher.stalled:
+            stop_reason = "stalled"
+            break
+        if sim.stop_on_convergence and converged_since is not None:
+            stop_reason = "converged"
+            break
+        if k == steps:
+            break
+        state = new_state
+    if k % sim.log_every != 0:
+        rec.add(t, state, v, w, lyap, switcher.p, c)
+    log = rec.log()
+    summary = _summary(scenario, params.form, switcher, metrics, log, converged_since, t,
+                       k, stop_reason, time.perf_counter() - wall0, xi)
+    return SimResult(scenario, log, summary, list(switcher.events))
+
+
+def _summary(scenario, form, switcher, metrics, log, converged_since, t_last, steps,
+             stop_reason, wall_s, xi) -> dict:
+    target = scenario.target
+    final_err = float(np.hypot(*(log.centroid[-1] - target[:2])))
+    r_v = scenario.geometry.r_v
+    return {
+        "scenario": scenario.name,
+        "form": form,
+        "switching": switcher.config.rule,
+        "xi": xi,
+        "n": scenario.n,
+        "converged": converged_since is not None,
+        "t_converged": converged_since,
+        "stop_reason": stop_reason,
+        "stalled": switcher.stalled,
+        "final_subsystem": switcher.p,
+        "final_centroid_error": final_err,
+        "min_separation": metrics.min_separation,
+        "protective_radius": r_v,
+        "collision_free": metrics.min_separation >= 2.0 * r_v
+        and metrics.min_obstacle_clearance >= r_v,
+        "min_obstacle_clearance": (None if math.isinf(metrics.min_obstacle_clearance)
+                                   else metrics.min_obstacle_clearance),
+        "landmark_closest_approach": metrics.landmark_closest[:-1],
+        "target_closest_approach": metrics.landmark_closest[-1],
+        "switch_times": switcher.switch_times,
+        "switch_reasons": [e.reason for e in switcher.events],
+        "lyapunov_monotone": metrics.lyapunov_violations == 0,
+        "lyapunov_violations": metrics.lyapunov_violations,
+        "lyapunov_max_rel_increase": metrics.lyapunov_max_rel_increase,
+        "max_speed": metrics.max_speed,
+        "max_turn_rate": metrics.max_turn_rate,
+        "turn_rate_bound": scenario.geometry.w_max,
+        "max_steering_angle": metrics.max_steering_angle,
+        "phi_max": scenario.geometry.phi_max,
+        "steering_limit_exceeded_fraction": metrics.steering_exceeded_fraction,
+        "t_end": t_last,
+        "steps": steps,
+        "wall_time_s": wall_s,
+    }

@@ -1,0 +1,447 @@
+"""sim_plant.mavsim: the core without sockets, and the simulator in its own process against
+plain pymavlink clients on loopback (UDP and TCP)."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import numpy as np
+import pytest
+
+from interfaces import mavlink as mv
+from interfaces.mavlink import mavlink
+from sim_plant.mavsim import MavSwarm
+
+ROOT = Path(__file__).resolve().parents[1]
+KEY = "00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff"
+WRONG_KEY = "ff" * 32
+
+
+# ---------------------------------------------------------------------------------------------
+# helpers (also used by tests/test_bridge.py)
+# ---------------------------------------------------------------------------------------------
+@contextlib.contextmanager
+def mavsim_process(*args: str, timeout: float = 10.0) -> Iterator[dict[str, Any]]:
+    """Start ``python -m sim_plant.mavsim --base-port 0 ARGS``; yield its ready info (with
+    'proc'); always stop it (SIGTERM, then SIGKILL) and check it exited 0."""
+    cmd = [sys.executable, "-m", "sim_plant.mavsim", "--base-port", "0", *args]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    clean_exit = None
+    try:
+        deadline = time.monotonic() + timeout
+        line = ""
+        while not line:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0 or proc.poll() is not None:
+                raise RuntimeError(f"mavsim did not start: rc={proc.poll()} {proc.stderr.read() if proc.poll() is not None else ''}")
+            ready, _, _ = select.select([proc.stdout], [], [], remaining)
+            if ready:
+                line = proc.stdout.readline()
+        info = json.loads(line)
+        info["proc"] = proc
+        yield info
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            clean_exit = proc.wait(timeout=5)
+            info["stderr"] = proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=5)
+        for f in (proc.stdout, proc.stderr):
+            f.close()
+    if clean_exit is not None:
+        assert clean_exit == 0
+
+
+def wait_msg(conn: Any, types: str | list[str], timeout: float,
+             pred: Callable[[Any], bool] = lambda m: True, keepalive: Callable[[], None] | None = None) -> Any:
+    """First message of the given type(s) satisfying pred within timeout s, else None."""
+    deadline = time.monotonic() + timeout
+    while (remaining := deadline - time.monotonic()) > 0:
+        if keepalive is not None:
+            keepalive()
+        m = conn.recv_match(type=types, blocking=True, timeout=min(remaining, 0.05))
+        if m is not None and pred(m):
+            return m
+    return None
+
+
+def connect(url: str, sysid: int, key: str | None = None, timeout: float = 5.0) -> Any:
+    """A pymavlink client: heartbeats until the vehicle's first heartbeat arrives."""
+    conn = mv.mavlink_connection(url, signing_key=key)
+    hb = wait_msg(conn, "HEARTBEAT", timeout, lambda m: m.get_srcSystem() == sysid,
+                  keepalive=lambda: mv.send_gcs_heartbeat(conn))
+    assert hb is not None, f"no heartbeat from {url}"
+    return conn
+
+
+def ack_for(conn: Any, command: int, timeout: float = 3.0) -> Any:
+    return wait_msg(conn, "COMMAND_ACK", timeout, lambda m: m.command == command)
+
+
+def heartbeat_where(conn: Any, sysid: int, pred: Callable[[Any], bool], timeout: float = 3.0) -> Any:
+    return wait_msg(conn, "HEARTBEAT", timeout, lambda m: m.get_srcSystem() == sysid and pred(m))
+
+
+def guided_armed(conn: Any, sysid: int) -> None:
+    mv.set_mode_command(conn, sysid, mv.GUIDED)
+    assert ack_for(conn, mavlink.MAV_CMD_DO_SET_MODE).result == mavlink.MAV_RESULT_ACCEPTED
+    mv.arm_command(conn, sysid, True)
+    assert ack_for(conn, mavlink.MAV_CMD_COMPONENT_ARM_DISARM).result == mavlink.MAV_RESULT_ACCEPTED
+
+
+def latest(conn: Any, mtype: str, timeout: float = 1.0) -> Any:
+    """The newest message of a type after draining what is queued."""
+    m = wait_msg(conn, mtype, timeout)
+    while (n := conn.recv_match(type=mtype, blocking=False)) is not None:
+        m = n
+    return m
+
+
+# ---------------------------------------------------------------------------------------------
+# core, no sockets, simulated time driven by the test
+# ---------------------------------------------------------------------------------------------
+def _cmd(mav: Any, command: int, *p: float) -> Any:
+    p = list(p) + [0.0] * (7 - len(p))
+    m = mavlink.MAVLink_command_long_message(1, 1, command, 0, *p)
+    m._header = mavlink.MAVLink_header(m.id, srcSystem=255, srcComponent=190)
+    return m
+
+
+def _target(vx: float, vy: float, yaw_rate: float | None, frame: int = mavlink.MAV_FRAME_BODY_OFFSET_NED) -> Any:
+    mask = mv.TYPE_MASK_VELOCITY if yaw_rate is None else mv.TYPE_MASK_VELOCITY_YAW_RATE
+    m = mavlink.MAVLink_set_position_target_local_ned_message(0, 1, 1, frame, mask, 0, 0, 0, vx, vy, 0,
+                                                              0, 0, 0, 0, yaw_rate or 0.0)
+    m._header = mavlink.MAVLink_header(m.id, srcSystem=255, srcComponent=190)
+    return m
+
+
+def _core(**kw: Any) -> MavSwarm:
+    sim = MavSwarm(1, **kw)
+    sim.handle(0, _cmd(None, mavlink.MAV_CMD_DO_SET_MODE, 1, mv.GUIDED))
+    sim.handle(0, _cmd(None, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1))
+    sim.drain()
+    return sim
+
+
+def _drive(sim: MavSwarm, target: Any, seconds: float, every: float = 0.1) -> None:
+    t = sim.t
+    while sim.t < t + seconds - 1e-9:
+        sim.handle(0, target)
+        sim.advance(sim.t + every)
+
+
+def test_core_turn_rate_and_speed_is_exact_kinematics():
+    sim = _core(poses=[[0.0, 0.0, 0.0]])
+    # forward 1 m/s, yaw rate -0.5 rad/s in NED = CCW 0.5 rad/s in ENU: a left circle
+    _drive(sim, _target(1.0, 0.0, -0.5), 2.0)
+    x, y, th = sim.state[0]
+    # exact solution of (3) for constant v, w from the centre: th = w t,
+    # x = (v/w) sin(th) + (eta/2)(cos(th) - 1), y = (v/w)(1 - cos(th)) + (eta/2) sin(th)
+    w, v, eta = 0.5, 1.0, 2.0
+    tt = 2.0
+    assert th == pytest.approx(w * tt, abs=1e-6)
+    assert x == pytest.approx(v / w * math.sin(w * tt) + eta / 2 * (math.cos(w * tt) - 1), abs=1e-6)
+    assert y == pytest.approx(v / w * (1 - math.cos(w * tt)) + eta / 2 * math.sin(w * tt), abs=1e-6)
+
+
+def test_core_speed_clamped_to_wp_speed_and_reverse():
+    sim = _core(poses=[[0.0, 0.0, 0.0]], params={"WP_SPEED": 1.5})
+    _drive(sim, _target(5.0, 0.0, 0.0), 1.0)
+    assert sim.v[0] == pytest.approx(1.5)
+    assert sim.state[0, 0] == pytest.approx(1.5, abs=1e-6)
+    _drive(sim, _target(-1.0, 0.0, 0.0), 1.0)      # yaw rate given: vx sign sets direction
+    assert sim.v[0] == pytest.approx(-1.0)
+    assert sim.state[0, 0] == pytest.approx(0.5, abs=1e-6)
+
+
+def test_core_lateral_mapping_ardupilot_vs_centre():
+    # ArduPilot: vy only adds to the speed magnitude
+    sim = _core(poses=[[0.0, 0.0, 0.0]])
+    _drive(sim, _target(0.6, 0.8, 0.0), 0.2)
+    assert (sim.v[0], sim.w[0]) == pytest.approx((1.0, 0.0))
+    # centre model: body-right -0.5 m/s (= 0.5 left) -> w = 2 * 0.5 / eta = 0.5 rad/s (CCW)
+    sim = _core(poses=[[0.0, 0.0, 0.0]], lateral="centre", eta=2.0)
+    _drive(sim, _target(1.0, -0.5, 0.0), 0.2)
+    assert (sim.v[0], sim.w[0]) == pytest.approx((1.0, 0.5))
+
+
+def test_core_velocity_only_turns_to_the_vector():
+    sim = _core(poses=[[0.0, 0.0, 0.0]])          # facing east
+    north = _target(1.0, 0.0, None, frame=mavlink.MAV_FRAME_LOCAL_NED)
+    _drive(sim, north, 6.0)
+    assert mv.theta_to_yaw(sim.state[0, 2]) == pytest.approx(0.0, abs=0.02)   # now facing north
+    y0 = sim.state[0, 1]
+    _drive(sim, north, 1.0)
+    assert sim.state[0, 1] - y0 == pytest.approx(1.0, abs=0.02)
+
+
+def test_core_steering_limit_no_turn_in_place():
+    sim = _core(poses=[[0.0, 0.0, 0.0]], steering_limit=True, v_turn_min=0.05)
+    _drive(sim, _target(0.0, 0.0, -1.0), 1.0)      # pure turn-rate request
+    # creeps at v_turn_min, |w| <= v tan(phi_max) / eta = 0.05 * 2 / 2
+    assert sim.v[0] == pytest.approx(0.05)
+    assert sim.w[0] == pytest.approx(0.05)
+    assert sim.state[0, 2] == pytest.approx(0.05, abs=1e-6)
+
+
+def test_core_timeout_stops_with_statustext():
+    sim = _core(poses=[[0.0, 0.0, 0.0]], params={"GUID_TIMEOUT": 0.5})
+    sim.handle(0, _target(1.0, 0.0, 0.0))
+    sim.advance(0.45)
+    assert sim.v[0] == pytest.approx(1.0)
+    sim.advance(0.6)
+    texts = [o.msg.text for o in sim.drain() if o.msg.get_type() == "STATUSTEXT"]
+    assert texts == ["target not received last 0.5 secs, stopping"]
+    assert sim.v[0] == 0.0
+    x = sim.state[0, 0]
+    assert x == pytest.approx(0.5, abs=0.02)
+    sim.advance(2.0)
+    assert sim.state[0, 0] == x
+
+
+def test_core_targets_ignored_unless_guided_and_armed():
+    sim = MavSwarm(1, poses=[[0.0, 0.0, 0.0]])
+    sim.handle(0, _cmd(None, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1))   # armed in MANUAL
+    sim.handle(0, _target(1.0, 0.0, 0.0))
+    sim.advance(1.0)
+    assert sim.state[0, 0] == 0.0
+    sim.handle(0, _cmd(None, mavlink.MAV_CMD_DO_SET_MODE, 1, mv.GUIDED))
+    sim.handle(0, _cmd(None, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0))   # disarmed in GUIDED
+    sim.handle(0, _target(1.0, 0.0, 0.0))
+    sim.advance(2.0)
+    assert sim.state[0, 0] == 0.0
+
+
+def test_core_telemetry_rates():
+    sim = MavSwarm(2, telemetry_hz=10.0)
+    sim.advance(10.0)
+    out = sim.drain()
+    count = {}
+    for o in out:
+        count[(o.index, o.msg.get_type())] = count.get((o.index, o.msg.get_type()), 0) + 1
+    for i in (0, 1):
+        assert count[(i, "HEARTBEAT")] in (10, 11)
+        assert count[(i, "LOCAL_POSITION_NED")] in (100, 101)
+        assert count[(i, "ATTITUDE")] in (100, 101)
+        assert count[(i, "GLOBAL_POSITION_INT")] in (100, 101)
+
+
+# ---------------------------------------------------------------------------------------------
+# the simulator process against pymavlink clients
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.integration
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("transport", ["udp", "tcp"])
+def test_heartbeat_mode_arm_unknown(transport):
+    with mavsim_process("--transport", transport, "--sysid-base", "7") as sim:
+        v = sim["vehicles"][0]
+        assert v["sysid"] == 7 and v["url"].startswith(transport + "in:")
+        c = connect(v["client_url"], 7)
+        hb = heartbeat_where(c, 7, lambda m: True)
+        assert (hb.type, hb.autopilot) == (10, 3)
+        assert (hb.base_mode, hb.custom_mode) == (65, mv.MANUAL)
+        assert hb.system_status == mavlink.MAV_STATE_ACTIVE and hb.mavlink_version == 3
+        assert hb.get_srcComponent() == 1
+
+        mv.set_mode_command(c, 7, mv.GUIDED)
+        ack = ack_for(c, mavlink.MAV_CMD_DO_SET_MODE)
+        assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+        assert (ack.target_system, ack.target_component) == (255, 190)
+        assert heartbeat_where(c, 7, lambda m: m.custom_mode == mv.GUIDED and m.base_mode == 9)
+
+        mv.arm_command(c, 7, True)
+        assert ack_for(c, mavlink.MAV_CMD_COMPONENT_ARM_DISARM).result == mavlink.MAV_RESULT_ACCEPTED
+        assert heartbeat_where(c, 7, lambda m: m.base_mode == 137)
+
+        # SET_MODE message: acked with command = SET_MODE's message id (11)
+        c.mav.set_mode_send(7, mv.MODE_FLAG_CUSTOM_MODE_ENABLED, mv.HOLD)
+        assert ack_for(c, mavlink.MAVLINK_MSG_ID_SET_MODE).result == mavlink.MAV_RESULT_ACCEPTED
+        assert heartbeat_where(c, 7, lambda m: m.custom_mode == mv.HOLD and m.base_mode == 129
+                               and m.system_status == mavlink.MAV_STATE_STANDBY)
+
+        mv.set_mode_command(c, 7, 99)
+        assert ack_for(c, mavlink.MAV_CMD_DO_SET_MODE).result == mavlink.MAV_RESULT_FAILED
+
+        mv.arm_command(c, 7, False)
+        assert ack_for(c, mavlink.MAV_CMD_COMPONENT_ARM_DISARM).result == mavlink.MAV_RESULT_ACCEPTED
+        assert heartbeat_where(c, 7, lambda m: m.base_mode == 1)
+
+        mv.command_long(c, 7, 31010)  # MAV_CMD_USER_1: not handled
+        assert ack_for(c, 31010).result == mavlink.MAV_RESULT_UNSUPPORTED
+
+        # a command for another system is ignored
+        mv.command_long(c, 8, 31010)
+        assert ack_for(c, 31010, timeout=0.5) is None
+        c.close()
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("transport", ["udp", "tcp"])
+def test_guided_velocity_moves_north_and_yaw_rate_sign(transport):
+    # facing north (theta = pi/2 in ENU, yaw 0)
+    with mavsim_process("--transport", transport, "--poses", "0,0,1.5707963267948966") as sim:
+        c = connect(sim["vehicles"][0]["client_url"], 1)
+        guided_armed(c, 1)
+        p0 = latest(c, "LOCAL_POSITION_NED")
+        assert abs(p0.x) < 1e-6 and abs(p0.y) < 1e-6
+        m = wait_msg(c, "LOCAL_POSITION_NED", 5.0, lambda m: m.x > 1.0,
+                     keepalive=lambda: mv.send_velocity_target(c, 1, 1.0, 0.0, 0.0))
+        assert m is not None, "rover did not move north"
+        assert abs(m.y) < 0.01 and m.vx == pytest.approx(1.0, abs=1e-3)
+        g = latest(c, "GLOBAL_POSITION_INT")
+        assert g.lat > int(-35.363261e7) and g.vx == pytest.approx(100, abs=1)
+        # clockwise yaw rate: yaw grows (turning right, towards east)
+        att = wait_msg(c, "ATTITUDE", 5.0, lambda m: m.yaw > 0.3,
+                       keepalive=lambda: mv.send_velocity_target(c, 1, 1.0, 0.0, 0.5))
+        assert att is not None and att.yawspeed == pytest.approx(0.5, abs=1e-3)
+        p = latest(c, "LOCAL_POSITION_NED")
+        assert p.vy > 0.0                       # heading east of north
+        c.close()
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(30)
+def test_velocity_only_local_ned_turns_north():
+    with mavsim_process("--poses", "0,0,0") as sim:   # facing east
+        c = connect(sim["vehicles"][0]["client_url"], 1)
+        guided_armed(c, 1)
+
+        def go_north():
+            mv.send_velocity_target(c, 1, 1.0, 0.0, None, frame=mavlink.MAV_FRAME_LOCAL_NED)
+
+        att = wait_msg(c, "ATTITUDE", 8.0, lambda m: abs(m.yaw) < 0.05, keepalive=go_north)
+        assert att is not None, "rover did not turn to face north"
+        x0 = latest(c, "LOCAL_POSITION_NED").x
+        m = wait_msg(c, "LOCAL_POSITION_NED", 5.0, lambda m: m.x > x0 + 0.5, keepalive=go_north)
+        assert m is not None and m.vx > 0.9
+        c.close()
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(30)
+def test_guid_timeout_stops_with_statustext_and_params():
+    with mavsim_process("--poses", "0,0,1.5707963267948966") as sim:
+        c = connect(sim["vehicles"][0]["client_url"], 1)
+        c.mav.param_set_send(1, 1, b"GUID_TIMEOUT", 0.5, mavlink.MAV_PARAM_TYPE_REAL32)
+        pv = wait_msg(c, "PARAM_VALUE", 3.0, lambda m: m.param_id == "GUID_TIMEOUT")
+        assert pv is not None and pv.param_value == pytest.approx(0.5)
+        c.mav.param_request_read_send(1, 1, b"WP_SPEED", -1)
+        pv = wait_msg(c, "PARAM_VALUE", 3.0, lambda m: m.param_id == "WP_SPEED")
+        assert pv.param_value == pytest.approx(2.0) and pv.param_count >= 3
+        c.mav.param_request_list_send(1, 1)
+        names = set()
+        wait_msg(c, "PARAM_VALUE", 3.0, lambda m: names.add(m.param_id) or len(names) == pv.param_count)
+        assert {"WP_SPEED", "GUID_TIMEOUT", "SYSID_THISMAV"} <= names
+
+        guided_armed(c, 1)
+        m = wait_msg(c, "LOCAL_POSITION_NED", 5.0, lambda m: m.vx > 0.9,
+                     keepalive=lambda: mv.send_velocity_target(c, 1, 1.0, 0.0, 0.0))
+        assert m is not None
+        t_last = time.monotonic()
+        mv.send_velocity_target(c, 1, 1.0, 0.0, 0.0)
+        st = wait_msg(c, "STATUSTEXT", 3.0, lambda m: "target not received" in m.text)
+        elapsed = time.monotonic() - t_last
+        assert st is not None and st.text == "target not received last 0.5 secs, stopping"
+        assert st.severity == mavlink.MAV_SEVERITY_WARNING
+        assert 0.4 < elapsed < 1.5
+        p = latest(c, "LOCAL_POSITION_NED")
+        assert p.vx == 0.0
+        time.sleep(0.3)  # a stopped rover stays put
+        assert latest(c, "LOCAL_POSITION_NED").x == pytest.approx(p.x)
+        c.close()
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(30)
+def test_message_interval_and_data_stream():
+    with mavsim_process() as sim:
+        c = connect(sim["vehicles"][0]["client_url"], 1)
+        mv.set_message_interval(c, 1, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 50.0)
+        assert ack_for(c, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL).result == mavlink.MAV_RESULT_ACCEPTED
+        mv.set_message_interval(c, 1, mavlink.MAVLINK_MSG_ID_ATTITUDE, 0)   # disable
+        assert ack_for(c, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL).result == mavlink.MAV_RESULT_ACCEPTED
+        latest(c, "LOCAL_POSITION_NED")
+        counts: dict[str, int] = {}
+        t0 = time.monotonic()
+        wait_msg(c, ["LOCAL_POSITION_NED", "ATTITUDE"], 1.0,
+                 lambda m: counts.__setitem__(m.get_type(), counts.get(m.get_type(), 0) + 1) and False)
+        rate = counts.get("LOCAL_POSITION_NED", 0) / (time.monotonic() - t0)
+        assert 40 <= rate <= 60, rate
+        assert counts.get("ATTITUDE", 0) == 0
+        # REQUEST_DATA_STREAM EXTRA1 (ATTITUDE) at 5 Hz
+        c.mav.request_data_stream_send(1, 1, mavlink.MAV_DATA_STREAM_EXTRA1, 5, 1)
+        assert wait_msg(c, "ATTITUDE", 2.0) is not None
+        mv.set_message_interval(c, 1, 999, 10.0)                              # not streamable
+        assert ack_for(c, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL).result == mavlink.MAV_RESULT_FAILED
+        c.close()
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(40)
+@pytest.mark.parametrize("transport", ["udp", "tcp"])
+def test_signing_rejects_unsigned_and_wrong_key(transport):
+    with mavsim_process("--transport", transport, "--signing-key", KEY) as sim:
+        url = sim["vehicles"][0]["client_url"]
+        # unsigned client: reads the (signed) heartbeats but its commands are dropped
+        plain = connect(url, 1)
+        mv.arm_command(plain, 1, True)
+        assert ack_for(plain, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, timeout=1.0) is None
+        plain.close()
+        # wrongly signed client: nothing decodes either way; check the effect with the right key
+        wrong = mv.mavlink_connection(url, signing_key=WRONG_KEY)
+        for _ in range(5):
+            mv.send_gcs_heartbeat(wrong)
+            mv.arm_command(wrong, 1, True)
+        good = connect(url, 1, key=KEY)
+        hb = heartbeat_where(good, 1, lambda m: True)
+        assert not mv.is_armed(hb.base_mode), "unsigned/wrongly signed arm was accepted"
+        assert good.mav.signing.goodsig_count > 0
+        mv.arm_command(good, 1, True)
+        assert ack_for(good, mavlink.MAV_CMD_COMPONENT_ARM_DISARM).result == mavlink.MAV_RESULT_ACCEPTED
+        assert heartbeat_where(good, 1, lambda m: mv.is_armed(m.base_mode))
+        wrong.close()
+        good.close()
+    # the simulator counted the rejected packets (unsigned arm + 10 wrongly signed)
+    rejected = int(sim["stderr"].rsplit(" rejected", 1)[0].rsplit(" ", 1)[1])
+    assert rejected >= 10
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(30)
+def test_several_vehicles_own_ids_and_ports():
+    with mavsim_process("--vehicles", "3", "--sysid-base", "10") as sim:
+        vs = sim["vehicles"]
+        assert [v["sysid"] for v in vs] == [10, 11, 12]
+        assert len({v["port"] for v in vs}) == 3
+        conns = [connect(v["client_url"], v["sysid"]) for v in vs]
+        # arm only vehicle 11; the others stay disarmed
+        mv.arm_command(conns[1], 11, True)
+        assert ack_for(conns[1], mavlink.MAV_CMD_COMPONENT_ARM_DISARM).result == 0
+        assert heartbeat_where(conns[1], 11, lambda m: mv.is_armed(m.base_mode))
+        assert heartbeat_where(conns[0], 10, lambda m: not mv.is_armed(m.base_mode))
+        assert heartbeat_where(conns[2], 12, lambda m: not mv.is_armed(m.base_mode))
+        for c in conns:
+            c.close()
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(30)
+def test_sigint_exits_zero():
+    with mavsim_process() as sim:
+        proc = sim["proc"]
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=5) == 0
+        assert "stopped" in proc.stderr.read()
