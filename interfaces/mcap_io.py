@@ -594,7 +594,7 @@ def read_messages(path: str | Path, keys: str | Sequence[str] | None = None, sta
                 return
             try:
                 for schema, channel, message in reader.iter_messages(
-                        topics=topics, start_time=start_ns, end_time=end_ns, log_time_order=True):
+                        topics=topics, starting_at=start_ns, ending_before=end_ns, log_time_order=True):
                     yield _make(schema, channel, message)
             except RecordingError:
                 raise

@@ -485,7 +485,7 @@ def _check_feasible(s: Scenario) -> None:
         if np.any(gap <= 0.0):
             i = int(np.argmin(gap))
             raise ScenarioError(
-                f"obstacles[{k}]", [ox, oy, orad],
+                f"obstacles[{k}]", [float(ox), float(oy), float(orad)],
                 f"vehicle {i} starts {gap[i] + r_v:.3f} m from the obstacle edge, need > r_V = {r_v:.3f} m "
                 "(initial W_ik must be > 0)")
     if s.controller.switching == "distance":

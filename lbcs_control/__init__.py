@@ -4,7 +4,7 @@ Shape convention: n vehicles, positions (n, 2), headings (n,); m landmarks plus 
 give m + 1 subsystems, p is 1-based. No I/O, no clock, no globals.
 """
 
-from .controller import ControlOutput, evaluate, lyapunov_from_sums
+from .controller import ControlOutput, evaluate
 from .params import FORMS, ControlParams, Noise
 from .potentials import (
     attraction_to_centroid, centroid, gradient_reference, landmark_attraction, lyapunov,
@@ -19,7 +19,7 @@ __all__ = [
     "ControlOutput", "ControlParams", "FORMS", "Noise", "RULES", "SwitchConfig", "SwitchEvent",
     "SwitchingState", "attraction_to_centroid", "centroid", "evaluate", "gradient_reference",
     "kappa", "landmark_attraction", "landmark_distances", "lyapunov", "lyapunov_all",
-    "lyapunov_from_sums", "obstacle_avoidance", "pair_avoidance", "phi_max_paper",
+    "obstacle_avoidance", "pair_avoidance", "phi_max_paper",
     "steering_angle_needed", "steering_laws", "subsystem_by_distance", "target_attraction",
     "turn_rate_bound",
 ]

@@ -20,6 +20,9 @@ import numpy as np
 from .kernels import field_kernel, steering_kernel
 from .params import ControlParams, Noise
 
+_UNUSED = np.zeros((1, 1))
+_UNUSED.setflags(write=False)
+
 
 @dataclass(frozen=True)
 class ControlOutput:
@@ -47,21 +50,16 @@ def evaluate(positions: np.ndarray, headings: np.ndarray, p: int, params: Contro
                          f"got {xy.shape} and {theta.shape}")
     if not 1 <= p <= params.n_subsystems:
         raise ValueError(f"subsystem p must be in 1..{params.n_subsystems}, got {p}")
-    nz = noise if noise is not None else Noise.none(n, params.obstacles.shape[0])
+    if noise is None or noise.xi == 0.0:
+        xi, varpi, rho = 0.0, _UNUSED, _UNUSED  # never read by the kernel when xi == 0
+    else:
+        xi, varpi, rho = noise.xi, noise.varpi, noise.rho
     exact = (form or params.form) == "exact"
     fg = np.empty((n, 2))
-    h, s_r, s_q, s_w = field_kernel(
-        xy, p - 1, params.waypoints, params.obstacles, params.alpha, params.delta, params.gamma,
-        params.beta, params.lam, params.zeta, params.r_v, exact, nz.xi, nz.varpi, nz.rho, fg)
+    lyap = np.empty(params.n_subsystems)
+    field_kernel(xy, p - 1, params.waypoints, params.obstacles, params.alpha, params.delta,
+                 params.gamma, params.beta, params.lam, params.zeta, params.r_v, exact, xi, varpi,
+                 rho, fg, lyap)
     v, w, k = np.empty(n), np.empty(n), np.empty(n)
     steering_kernel(fg, theta, params.eta, params.v_max, params.chi, v, w, k)
-    return ControlOutput(fg[:, 0], fg[:, 1], v, w, k,
-                         lyapunov_from_sums(xy, params, h, s_r, s_q, s_w))
-
-
-def lyapunov_from_sums(xy: np.ndarray, params: ControlParams, h: float, s_r: float,
-                       s_q: float, s_w: float) -> np.ndarray:
-    """(17) for every p from the kernel's sums: L_p = H (alpha + delta_p V_p + S_R + S_Q) + H S_W."""
-    c = xy.mean(axis=0)
-    v_all = 0.5 * ((c - params.waypoints) ** 2).sum(axis=1)
-    return h * (params.alpha + params.delta * v_all + s_r + s_q) + h * s_w
+    return ControlOutput(fg[:, 0], fg[:, 1], v, w, k, lyap)

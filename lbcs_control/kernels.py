@@ -20,10 +20,10 @@ from numba import njit
 
 @njit(cache=True, fastmath=False, nogil=True)
 def field_kernel(xy, p_idx, waypoints, obstacles, alpha, delta, gamma, beta, lam, zeta, r_v,
-                 exact, xi, varpi, rho, fg):
-    """Write f_ip, g_ip into ``fg`` (n, 2); return (H, sum gamma R, sum beta/Q, sum lambda/W).
+                 exact, xi, varpi, rho, fg, lyap):
+    """Write f_ip, g_ip into ``fg`` (n, 2) and every L_p (17)/(31) into ``lyap`` (m + 1,).
 
-    ``p_idx`` is the 0-based subsystem index. The returned sums give every L_p cheaply.
+    ``p_idx`` is the 0-based subsystem index. Returns (H, sum gamma R, sum beta/Q, sum lambda/W).
     """
     n = xy.shape[0]
     q = obstacles.shape[0]
@@ -129,6 +129,9 @@ def field_kernel(xy, p_idx, waypoints, obstacles, alpha, delta, gamma, beta, lam
             coh_y = gamma[i] * dy
         fg[i, 0] = tx * bracket + h * (lmx + coh_x - push[i, 0])
         fg[i, 1] = ty * bracket + h * (lmy + coh_y - push[i, 1])
+    for p in range(waypoints.shape[0]):
+        v = 0.5 * ((cx - waypoints[p, 0]) ** 2 + (cy - waypoints[p, 1]) ** 2)
+        lyap[p] = h * (alpha + delta[p] * v + s_r + s_q) + h * s_w
     return h, s_r, s_q, s_w
 
 

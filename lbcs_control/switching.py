@@ -131,7 +131,8 @@ class SwitchingState:
         return event
 
     def _resting_where_expected(self, centroid: np.ndarray) -> bool:
-        if self.p >= self.n_subsystems:
+        # Every L_p vanishes at the target: a swarm resting there has arrived, whatever p is.
+        if self.p >= self.n_subsystems or self.at_target(centroid):
             return self.at_target(centroid)
         lx, ly, lr = self.waypoints[self.p - 1]
         # Resting within capture of landmark p is not a stall: the rest rule switches on from there.

@@ -101,6 +101,8 @@ class ControllerNode:
         self.pose_timeout_ns = round(1e9 * (args.pose_timeout or live.pose_timeout_s))
         self.pose_ns = round(1e9 / live.plant_rate_hz)
         self.lockstep = args.lockstep
+        self.lockstep_timeout_s = 5.0
+        self.lockstep_timeouts = 0
         self.ids = scenario.vehicle_ids
         self.ctrl: SwitchedController = make_controller(scenario, form=args.form)
         self.poses = PoseTable(self.ids)
@@ -151,7 +153,11 @@ class ControllerNode:
                 break
             if self.lockstep:
                 due = (tick.scheduled_ns // self.pose_ns) * self.pose_ns
-                self.poses.wait_all_since(due, 0.5)
+                if not self.poses.wait_all_since(due, self.lockstep_timeout_s):
+                    self.lockstep_timeouts += 1
+                    svc.log.warning("lockstep: poses due at %.3f s missing after %.1f s; ticking "
+                                    "with older ones (%d so far)", due * 1e-9,
+                                    self.lockstep_timeout_s, self.lockstep_timeouts)
             self._do_tick(tick, timer.missed)
             now = time.monotonic()
             if now - last_rate_t >= 1.0:

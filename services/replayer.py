@@ -39,6 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--loop", action="store_true", help="start over at the end until interrupted")
     parser.add_argument("--spin-us", type=float, default=500.0,
                         help="busy-wait this long before each send for accuracy (default 500 us)")
+    parser.add_argument("--wait-subscribers", type=float, default=0.0, metavar="S",
+                        help="wait up to S seconds for a subscriber to match before starting (default 0)")
     add_common_args(parser)
 
 
@@ -87,7 +89,8 @@ def _replay(args: argparse.Namespace, messages) -> int:
         enc = zenoh.Encoding(MSGPACK_ENCODING)
         for m in messages:
             if m.key not in pubs:
-                pubs[m.key] = svc.session.declare_publisher(m.key, encoding=enc, express=True)
+                pubs[m.key] = svc.session.declare_publisher(
+                    m.key, encoding=enc, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
         svc._cleanup.append(lambda: [p.undeclare() for p in pubs.values()])
         last_mission: list[bytes] = []
         lock = threading.Lock()
@@ -101,6 +104,14 @@ def _replay(args: argparse.Namespace, messages) -> int:
         if any(m.key == svc.keys.mission for m in messages):
             q = svc.session.declare_queryable(svc.keys.mission, answer)
             svc._cleanup.append(q.undeclare)
+        if args.wait_subscribers > 0:
+            deadline = time.monotonic() + args.wait_subscribers
+            while not any(p.matching_status.matching for p in pubs.values()):
+                if time.monotonic() > deadline or svc.stop.wait(0.01):
+                    svc.log.warning("no subscriber after %.1f s: replaying anyway", args.wait_subscribers)
+                    break
+            else:
+                svc.stop.wait(0.2)  # let the new route settle before the first put
         svc.running()
         spin_ns = round(args.spin_us * 1e3)
         t0 = messages[0].log_time_ns

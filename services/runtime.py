@@ -216,12 +216,16 @@ class Service:
 
     # -- messaging -----------------------------------------------------------------------------
     def publisher(self, key: str, cls: type) -> Publisher:
-        pub = Publisher(self.session, key, cls)
+        # BLOCK, not Zenoh's default DROP: under a burst (lockstep, speed-up) a dropped pose or
+        # command is a lost control input; a full queue should slow the sender instead.
+        pub = Publisher(self.session, key, cls, congestion_control=zenoh.CongestionControl.BLOCK)
         self._cleanup.append(pub.close)
         return pub
 
     def subscribe(self, key: str, cls: type, handler) -> zenoh.Subscriber:
         def counted(msg, k, rx_ns):
+            if self.stop.is_set():  # shutting down: publishers may be gone already
+                return
             self.received += 1
             handler(msg, k, rx_ns)
 

@@ -64,12 +64,12 @@ def _derivative_into(state, v, w, eta, out):
 
 @njit(cache=True, nogil=True)
 def closed_loop_rk4(state, dt, p_idx, waypoints, obstacles, alpha, delta, gamma, beta, lam, zeta,
-                    r_v, exact, xi, varpi, rho, eta, v_max, chi, fg0, v0, w0, kappa0):
+                    r_v, exact, xi, varpi, rho, eta, v_max, chi, fg0, v0, w0, kappa0, lyap0):
     """One RK4 step of the closed loop (3) + (24): the controller is evaluated at every stage.
 
     Noise (varpi, rho) is held over the step. The first stage's f, g, v, w, kappa are left in
-    fg0, v0, w0, kappa0 (the commands at the start of the step); returns the field sums of
-    that stage and the new state.
+    fg0, v0, w0, kappa0 and every L_p in lyap0 (at the start of the step); returns the new
+    state and the field sums of that stage.
     """
     n = state.shape[0]
     ks = np.empty((4, n, 3))
@@ -78,6 +78,7 @@ def closed_loop_rk4(state, dt, p_idx, waypoints, obstacles, alpha, delta, gamma,
     v = np.empty(n)
     w = np.empty(n)
     kap = np.empty(n)
+    lyap = np.empty(waypoints.shape[0])
     sums = (0.0, 0.0, 0.0, 0.0)
     weights = (0.5, 0.5, 1.0)
     for s in range(4):
@@ -88,12 +89,12 @@ def closed_loop_rk4(state, dt, p_idx, waypoints, obstacles, alpha, delta, gamma,
         xy = np.ascontiguousarray(stage[:, :2])
         if s == 0:
             sums = field_kernel(xy, p_idx, waypoints, obstacles, alpha, delta, gamma, beta, lam,
-                                zeta, r_v, exact, xi, varpi, rho, fg0)
+                                zeta, r_v, exact, xi, varpi, rho, fg0, lyap0)
             steering_kernel(fg0, stage[:, 2].copy(), eta, v_max, chi, v0, w0, kappa0)
             _derivative_into(stage, v0, w0, eta, ks[0])
         else:
             field_kernel(xy, p_idx, waypoints, obstacles, alpha, delta, gamma, beta, lam, zeta,
-                         r_v, exact, xi, varpi, rho, fg)
+                         r_v, exact, xi, varpi, rho, fg, lyap)
             steering_kernel(fg, stage[:, 2].copy(), eta, v_max, chi, v, w, kap)
             _derivative_into(stage, v, w, eta, ks[s])
     new = np.empty_like(state)

@@ -16,7 +16,7 @@ from typing import Callable
 import numpy as np
 
 from interfaces.scenario import Scenario
-from lbcs_control import Noise, SwitchEvent, lyapunov_from_sums
+from lbcs_control import Noise, SwitchEvent
 
 from .kinematics import closed_loop_rk4
 from .metrics import RunningMetrics
@@ -85,6 +85,7 @@ def simulate(scenario: Scenario, *, form: str | None = None, switching: str | No
     steps = int(round(sim.t_end / sim.dt))
     rec = _Recorder(steps // sim.log_every + 2, n, m1)
     fg, v, w, kap = np.empty((n, 2)), np.empty(n), np.empty(n), np.empty(n)
+    lyap = np.empty(m1)
     quiet = Noise.none(n, q)
     exact = params.form == "exact"
     speed_eps = 1e-3 * geo.v_max
@@ -98,10 +99,10 @@ def simulate(scenario: Scenario, *, form: str | None = None, switching: str | No
         new_state, sums = closed_loop_rk4(
             state, sim.dt, switcher.p - 1, params.waypoints, params.obstacles, params.alpha,
             params.delta, params.gamma, params.beta, params.lam, params.zeta, params.r_v, exact,
-            noise.xi, noise.varpi, noise.rho, params.eta, params.v_max, params.chi, fg, v, w, kap)
+            noise.xi, noise.varpi, noise.rho, params.eta, params.v_max, params.chi, fg, v, w, kap,
+            lyap)
         xy = state[:, :2]
         c = xy.mean(axis=0)
-        lyap = lyapunov_from_sums(xy, params, *sums)
         if switcher.p == prev_p:
             metrics.add_lyapunov_step(prev_lyap, lyap[switcher.p - 1])
         prev_lyap, prev_p = lyap[switcher.p - 1], switcher.p
@@ -116,11 +117,11 @@ def simulate(scenario: Scenario, *, form: str | None = None, switching: str | No
         c_prev = c
         if progress is not None and k % 1000 == 0:
             progress(t, sim.t_end, switcher.p)
-        if switcher.stalled:
-            stop_reason = "stalled"
-            break
         if sim.stop_on_convergence and converged_since is not None:
             stop_reason = "converged"
+            break
+        if switcher.stalled:
+            stop_reason = "stalled"
             break
         if k == steps:
             break
@@ -149,6 +150,7 @@ def _summary(scenario, form, switcher, metrics, log, converged_since, t_last, st
         "stop_reason": stop_reason,
         "stalled": switcher.stalled,
         "final_subsystem": switcher.p,
+        "landmarks_visited": switcher.p == scenario.waypoints.shape[0],
         "final_centroid_error": final_err,
         "min_separation": metrics.min_separation,
         "protective_radius": r_v,

@@ -161,12 +161,13 @@ def test_kernel_matches_numpy_reference(n, form, xi):
     xy = spread_positions(rng, n, params.obstacles, box=10.0 * math.sqrt(n) + 10.0)
     noise = Noise.draw(rng, xi, n, 5)
     for p in (1, params.n_subsystems):
-        fg = np.empty((n, 2))
+        fg, lyap = np.empty((n, 2)), np.empty(params.n_subsystems)
         field_kernel(xy, p - 1, params.waypoints, params.obstacles, params.alpha, params.delta,
                      params.gamma, params.beta, params.lam, params.zeta, params.r_v,
-                     form == "exact", noise.xi, noise.varpi, noise.rho, fg)
+                     form == "exact", noise.xi, noise.varpi, noise.rho, fg, lyap)
         ref = gradient_reference(xy, p, params, noise, form=form)
         np.testing.assert_allclose(fg, ref, rtol=1e-10, atol=1e-12 * np.max(np.abs(ref)))
+        np.testing.assert_allclose(lyap, lyapunov_all(xy, params, noise), rtol=1e-10)
         out = evaluate(xy, np.zeros(n), p, params, noise, form=form)
         np.testing.assert_allclose(out.lyapunov, lyapunov_all(xy, params, noise), rtol=1e-10)
 

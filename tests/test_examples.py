@@ -69,10 +69,16 @@ def test_speed_and_turn_rate_bounds(result):
     assert np.all(np.abs(result.log.v) <= geo.v_max)
 
 
-def test_lyapunov_monotone_without_noise(result):
-    if result.summary["xi"] > 0:
-        pytest.skip("noise: L_p is not monotone (and need not be)")
-    assert result.summary["lyapunov_monotone"], result.summary["lyapunov_max_rel_increase"]
+def test_lyapunov_decreases_on_each_active_interval(result):
+    """Without noise L_p is non-increasing at every step while active; with the time-varying
+    noise of (31) it need not be step by step, but it still decreases over each interval."""
+    if result.summary["xi"] == 0:
+        assert result.summary["lyapunov_monotone"], result.summary["lyapunov_max_rel_increase"]
+    log = result.log
+    edges = np.flatnonzero(np.diff(log.p)) + 1
+    for start, end in zip(np.r_[0, edges], np.r_[edges, len(log.p)] - 1):
+        p = log.p[start]
+        assert log.lyapunov[end, p - 1] <= log.lyapunov[start, p - 1], f"L_{p} grew over its interval"
 
 
 def test_velocities_go_to_zero(result):

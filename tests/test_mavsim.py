@@ -77,13 +77,27 @@ def wait_msg(conn: Any, types: str | list[str], timeout: float,
     return None
 
 
-def connect(url: str, sysid: int, key: str | None = None, timeout: float = 5.0) -> Any:
-    """A pymavlink client: heartbeats until the vehicle's first heartbeat arrives."""
+def connect(url: str, sysid: int, key: str | None = None, timeout: float = 5.0,
+            heartbeat_hz: float | None = 10.0) -> Any:
+    """A pymavlink client: heartbeats until the vehicle's first heartbeat arrives, then (unless
+    heartbeat_hz is None) asks for faster vehicle heartbeats to keep the tests short."""
     conn = mv.mavlink_connection(url, signing_key=key)
     hb = wait_msg(conn, "HEARTBEAT", timeout, lambda m: m.get_srcSystem() == sysid,
                   keepalive=lambda: mv.send_gcs_heartbeat(conn))
     assert hb is not None, f"no heartbeat from {url}"
+    if heartbeat_hz is not None:
+        mv.set_message_interval(conn, sysid, mavlink.MAVLINK_MSG_ID_HEARTBEAT, heartbeat_hz)
+        ack = ack_for(conn, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL)
+        assert ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED
     return conn
+
+
+def current_heartbeat(conn: Any, sysid: int) -> Any:
+    """A heartbeat sent after everything this client sent before (MAV_CMD_REQUEST_MESSAGE)."""
+    mv.command_long(conn, sysid, mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HEARTBEAT)
+    assert ack_for(conn, mavlink.MAV_CMD_REQUEST_MESSAGE).result == mavlink.MAV_RESULT_ACCEPTED
+    # the requested heartbeat precedes its ACK; take the newest one queued
+    return latest(conn, "HEARTBEAT", timeout=0.5)
 
 
 def ack_for(conn: Any, command: int, timeout: float = 3.0) -> Any:
@@ -248,8 +262,12 @@ def test_heartbeat_mode_arm_unknown(transport):
     with mavsim_process("--transport", transport, "--sysid-base", "7") as sim:
         v = sim["vehicles"][0]
         assert v["sysid"] == 7 and v["url"].startswith(transport + "in:")
-        c = connect(v["client_url"], 7)
+        c = connect(v["client_url"], 7, heartbeat_hz=None)
+        t0 = time.monotonic()
         hb = heartbeat_where(c, 7, lambda m: True)
+        assert 0.7 < time.monotonic() - t0 < 1.3       # 1 Hz by default
+        mv.set_message_interval(c, 7, mavlink.MAVLINK_MSG_ID_HEARTBEAT, 10.0)
+        assert ack_for(c, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL).result == mavlink.MAV_RESULT_ACCEPTED
         assert (hb.type, hb.autopilot) == (10, 3)
         assert (hb.base_mode, hb.custom_mode) == (65, mv.MANUAL)
         assert hb.system_status == mavlink.MAV_STATE_ACTIVE and hb.mavlink_version == 3
@@ -396,7 +414,7 @@ def test_signing_rejects_unsigned_and_wrong_key(transport):
     with mavsim_process("--transport", transport, "--signing-key", KEY) as sim:
         url = sim["vehicles"][0]["client_url"]
         # unsigned client: reads the (signed) heartbeats but its commands are dropped
-        plain = connect(url, 1)
+        plain = connect(url, 1, heartbeat_hz=None)
         mv.arm_command(plain, 1, True)
         assert ack_for(plain, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, timeout=1.0) is None
         plain.close()
@@ -406,7 +424,7 @@ def test_signing_rejects_unsigned_and_wrong_key(transport):
             mv.send_gcs_heartbeat(wrong)
             mv.arm_command(wrong, 1, True)
         good = connect(url, 1, key=KEY)
-        hb = heartbeat_where(good, 1, lambda m: True)
+        hb = current_heartbeat(good, 1)
         assert not mv.is_armed(hb.base_mode), "unsigned/wrongly signed arm was accepted"
         assert good.mav.signing.goodsig_count > 0
         mv.arm_command(good, 1, True)

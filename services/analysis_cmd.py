@@ -1,0 +1,260 @@
+"""``lbcs plot`` and ``lbcs report``: the figures and JSON summary of ``lbcs sim``, from a recording.
+
+    lbcs plot FILE --out DIR [--prefix P]      trajectory.png, lyapunov.png, speeds.png
+    lbcs report FILE [--json OUT] [--prefix P] the summary (same keys as lbcs sim --json)
+
+Works on a live session's MCAP (``lbcs record``) and on a simulation exported with
+:func:`services.sim_export.write_sim_mcap`: a :class:`sim_plant.simulate.SimLog` is rebuilt with
+one sample per ControllerStatus (controller tick): the true poses (``plant/*/pose``; the
+controller's ``vehicle/*/pose`` if no plant poses were recorded) latest at the tick's stamp, the
+tick's commands, every L_p, the active subsystem and the true centroid. The summary figures
+are accumulated with :class:`sim_plant.metrics.RunningMetrics` over those samples (the offline
+simulator takes them at every integration step, so a live min-separation is sampled at the tick
+rate). Exit codes: 0 ok (report: converged), 1 report: not converged, 2 bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import bisect
+import json
+import math
+import sys
+import warnings
+from pathlib import Path
+from typing import Any
+
+ADD_ARGUMENTS_TAKES_NAME = True
+EXIT_OK, EXIT_NOT_CONVERGED, EXIT_BAD = 0, 1, 2
+
+
+class AnalysisError(Exception):
+    pass
+
+
+def add_arguments(parser: argparse.ArgumentParser, name: str = "report") -> None:
+    parser.add_argument("file", metavar="FILE", help="MCAP recording (live or exported simulation)")
+    parser.add_argument("--prefix", default=None, help="key prefix (default: the recording's, else lbcs/default)")
+    if name == "plot":
+        parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="directory for the PNGs")
+    else:
+        parser.add_argument("--json", type=Path, default=None, metavar="OUT", help="write the JSON summary here")
+        parser.add_argument("--quiet", action="store_true", help="no summary text")
+
+
+def load_log(path: str | Path, prefix: str | None = None):
+    """(SimLog, Scenario, summary dict) rebuilt from a recording."""
+    import numpy as np
+
+    from interfaces.codec import try_decode
+    from interfaces.keys import DEFAULT_PREFIX, Keys
+    from interfaces.mcap_io import read_messages, read_metadata
+    from interfaces.messages import Command, ControllerStatus, Impairment, Mission, MissionStatus, Pose
+    from interfaces.scenario import ScenarioError, scenario_from_dict
+    from sim_plant.simulate import SimLog
+
+    meta = read_metadata(path)
+    if prefix is None:
+        prefix = meta.get("lbcs.recording", {}).get("prefix") or DEFAULT_PREFIX
+    keys = Keys(prefix)
+    mission = None
+    plant: dict[str, list] = {}
+    seen: dict[str, list] = {}
+    cmds: dict[int, dict[str, Any]] = {}
+    status: list = []
+    impair: list = []
+    mstatus: list = []
+    t_first = t_last = None
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for m in read_messages(path, keys.everything):
+            t_first = m.log_time_ns if t_first is None else t_first
+            t_last = m.log_time_ns
+            cls = keys.message_type_for_key(m.key)
+            if cls not in (Mission, Pose, Command, ControllerStatus, Impairment, MissionStatus):
+                continue
+            msg = try_decode(cls, m.payload).msg
+            if msg is None:
+                continue
+            if cls is Mission and mission is None:
+                mission = msg
+            elif cls is Pose:
+                table = plant if m.key.startswith(keys.prefix + "/plant/") else seen
+                table.setdefault(msg.vehicle_id, []).append(msg)
+            elif cls is Command:
+                cmds.setdefault(msg.tick, {}).setdefault(msg.vehicle_id, msg)
+            elif cls is ControllerStatus:
+                status.append(msg)
+            elif cls is Impairment:
+                impair.append(msg)
+            elif cls is MissionStatus:
+                mstatus.append(msg)
+    for w in caught[:1]:
+        print(f"warning: {w.message}", file=sys.stderr)
+    if mission is None:
+        raise AnalysisError(f"{path}: no Mission message on {keys.mission}")
+    try:
+        scenario = scenario_from_dict(mission.scenario)
+    except ScenarioError as exc:
+        raise AnalysisError(f"{path}: mission scenario rejected: {exc}") from None
+    if mission_id_filter := mission.mission_id:
+        status = [s for s in status if s.mission_id == mission_id_filter]
+    if not status:
+        raise AnalysisError(f"{path}: no ControllerStatus on {keys.controller_status} for mission {mission.mission_id}")
+    source = plant if plant else seen
+    ids = scenario.vehicle_ids
+    missing = [v for v in ids if v not in source]
+    if missing:
+        raise AnalysisError(f"{path}: no poses recorded for vehicle(s) {', '.join(missing)}")
+    tables = {}
+    for vid in ids:
+        ps = sorted(source[vid], key=lambda p: p.stamp_ns)
+        tables[vid] = ([p.stamp_ns for p in ps], ps)
+    status.sort(key=lambda s: s.stamp_ns)
+    # drop status messages before every vehicle has a pose
+    first_pose = max(tables[v][0][0] for v in ids)
+    status = [s for s in status if s.stamp_ns >= first_pose and len(s.lyapunov) == s.n_subsystems]
+    if not status:
+        raise AnalysisError(f"{path}: no controller tick with every pose known")
+    n, m1 = len(ids), status[0].n_subsystems
+    K = len(status)
+    t = np.empty(K)
+    poses = np.empty((K, n, 3))
+    v = np.zeros((K, n))
+    w = np.zeros((K, n))
+    lyap = np.empty((K, m1))
+    p = np.empty(K, dtype=np.int64)
+    for k, s in enumerate(status):
+        t[k] = (s.stamp_ns - mission.stamp_ns) * 1e-9
+        group = cmds.get(s.tick, {})
+        for i, vid in enumerate(ids):
+            stamps, ps = tables[vid]
+            j = max(bisect.bisect_right(stamps, s.stamp_ns) - 1, 0)
+            pose = ps[j]
+            poses[k, i] = (pose.x_m, pose.y_m, pose.theta_rad)
+            c = group.get(vid)
+            if c is not None:
+                v[k, i], w[k, i] = c.v_m_s, c.w_rad_s
+            else:  # no command recorded for this tick: the speed the plant applied
+                v[k, i], w[k, i] = pose.v_m_s, pose.w_rad_s
+        lyap[k] = s.lyapunov
+        p[k] = s.subsystem
+    centroid = poses[:, :, :2].mean(axis=1)
+    log = SimLog(t=t, poses=poses, v=v, w=w, lyapunov=lyap, p=p, centroid=centroid)
+    extras = {"status": status, "impair": impair, "mstatus": mstatus, "meta": meta,
+              "span_s": 0.0 if t_first is None else (t_last - t_first) * 1e-9}
+    return log, scenario, summarize(log, scenario, extras)
+
+
+def summarize(log, scenario, extras: dict[str, Any]) -> dict[str, Any]:
+    """The lbcs sim summary keys, from a rebuilt log and the recorded statuses."""
+    import numpy as np
+
+    from sim_plant.metrics import RunningMetrics
+
+    geo = scenario.geometry
+    status = extras["status"]
+    m1 = log.lyapunov.shape[1]
+    metrics = RunningMetrics(n_landmarks=m1 - 1)
+    speed_eps = 1e-3 * geo.v_max
+    prev_l, prev_p = math.nan, 0
+    obstacles = np.ascontiguousarray(scenario.obstacles, dtype=float)
+    for k in range(len(log.t)):
+        xy = np.ascontiguousarray(log.poses[k, :, :2])
+        metrics.add_state(xy, obstacles, log.centroid[k], scenario.waypoints)
+        metrics.add_commands(np.ascontiguousarray(log.v[k]), np.ascontiguousarray(log.w[k]), geo.eta,
+                             speed_eps, geo.phi_max)
+        pk = int(log.p[k])
+        lk = float(log.lyapunov[k, pk - 1])
+        if pk == prev_p:
+            metrics.add_lyapunov_step(prev_l, lk)
+        prev_l, prev_p = lk, pk
+    last = status[-1]
+    t_conv = None
+    conv = [s.converged for s in status]
+    if conv[-1]:
+        j = len(conv) - 1
+        while j > 0 and conv[j - 1]:
+            j -= 1
+        t_conv = float(log.t[j])
+    xi = extras["impair"][-1].xi if extras["impair"] else scenario.noise.xi
+    mst = extras["mstatus"][-1] if extras["mstatus"] else None
+    if t_conv is not None:
+        stop_reason = "converged"
+    elif last.stalled:
+        stop_reason = "stalled"
+    elif mst is not None and mst.state != "running":
+        stop_reason = f"mission {mst.state}" + (f": {mst.reason}" if mst.reason else "")
+    else:
+        stop_reason = "end of recording"
+    target = scenario.target
+    r_v = geo.r_v
+    switch_times = [float(x) for x in last.switch_times_s]
+    sim_meta = extras["meta"].get("lbcs.recording", {}).get("sim_summary")
+    reasons = None
+    if sim_meta:
+        try:
+            reasons = json.loads(sim_meta).get("switch_reasons")
+        except ValueError:
+            reasons = None
+    return {
+        "scenario": scenario.name,
+        "form": scenario.controller.form,
+        "switching": scenario.controller.switching,
+        "xi": float(xi),
+        "n": scenario.n,
+        "converged": t_conv is not None,
+        "t_converged": t_conv,
+        "stop_reason": stop_reason,
+        "stalled": bool(last.stalled),
+        "final_subsystem": int(last.subsystem),
+        "final_centroid_error": float(np.hypot(*(log.centroid[-1] - target[:2]))),
+        "min_separation": metrics.min_separation,
+        "protective_radius": r_v,
+        "collision_free": metrics.min_separation >= 2.0 * r_v and metrics.min_obstacle_clearance >= r_v,
+        "min_obstacle_clearance": (None if math.isinf(metrics.min_obstacle_clearance)
+                                   else metrics.min_obstacle_clearance),
+        "landmark_closest_approach": metrics.landmark_closest[:-1],
+        "target_closest_approach": metrics.landmark_closest[-1],
+        "switch_times": switch_times,
+        "switch_reasons": reasons if isinstance(reasons, list) and len(reasons) == len(switch_times)
+        else ["recorded"] * len(switch_times),
+        "lyapunov_monotone": metrics.lyapunov_violations == 0,
+        "lyapunov_violations": metrics.lyapunov_violations,
+        "lyapunov_max_rel_increase": metrics.lyapunov_max_rel_increase,
+        "max_speed": metrics.max_speed,
+        "max_turn_rate": metrics.max_turn_rate,
+        "turn_rate_bound": geo.w_max,
+        "max_steering_angle": metrics.max_steering_angle,
+        "phi_max": geo.phi_max,
+        "steering_limit_exceeded_fraction": metrics.steering_exceeded_fraction,
+        "t_end": float(log.t[-1]),
+        "steps": int(len(log.t)),
+        "wall_time_s": float(extras["span_s"]),
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    from interfaces.mcap_io import RecordingError
+
+    from .sim_cmd import format_summary, json_safe
+
+    try:
+        log, scenario, summary = load_log(args.file, args.prefix)
+    except (RecordingError, AnalysisError, ValueError) as exc:
+        print(f"lbcs {getattr(args, 'command', 'report')}: error: {exc}", file=sys.stderr)
+        return EXIT_BAD
+    if getattr(args, "command", "report") == "plot":
+        from sim_plant.plots import write_figures
+
+        paths = write_figures(log, scenario, args.out)
+        print("figures written: " + ", ".join(str(p) for p in paths))
+        return EXIT_OK
+    if not args.quiet:
+        print(format_summary(summary, scenario.geometry.v_max))
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(json_safe(summary), indent=2, allow_nan=False) + "\n", encoding="utf-8")
+        if not args.quiet:
+            print(f"summary written to {args.json}")
+    return EXIT_OK if summary["converged"] else EXIT_NOT_CONVERGED

@@ -1,0 +1,144 @@
+"""Test harness for integration tests: a Zenoh peer in the test process that every service
+process connects to, on loopback with an explicit endpoint and multicast scouting off.
+
+Services run as real OS processes (``python -m services.cli ...``); their output goes to a log
+file that a failing test prints. Everything is stopped and the session closed at the end.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Callable
+
+import zenoh
+
+from interfaces.codec import RejectCounter
+from interfaces.keys import Keys
+from interfaces.session import Publisher, SessionConfig, open_session, subscribe_typed
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(cond: Callable[[], bool], timeout_s: float, what: str, interval_s: float = 0.02) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return
+        time.sleep(interval_s)
+    raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+
+
+class Bus:
+    def __init__(self, log_dir: Path, prefix: str = "lbcs/test") -> None:
+        self.log_dir = log_dir
+        self.keys = Keys(prefix)
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.session = open_session(SessionConfig(mode="peer", listen=(self.endpoint,)))
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.alive: dict[str, int] = {}
+        self._lock = threading.Lock()
+        self._subs: list = []
+        self._live = self.session.liveliness().declare_subscriber(
+            self.keys.alive_all, self._on_alive, history=True)
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr).split("/")[-2]
+        with self._lock:
+            delta = 1 if sample.kind == zenoh.SampleKind.PUT else -1
+            self.alive[name] = self.alive.get(name, 0) + delta
+
+    def is_alive(self, name: str) -> bool:
+        with self._lock:
+            return self.alive.get(name, 0) > 0
+
+    def args(self) -> list[str]:
+        return ["--connect", self.endpoint, "--prefix", self.keys.prefix]
+
+    def spawn(self, name: str, *argv: str, wait: bool = True, timeout_s: float = 60.0) -> subprocess.Popen:
+        log = open(self.log_dir / f"{name}.log", "ab")
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        proc = subprocess.Popen([sys.executable, "-m", "services.cli", *argv], cwd=ROOT, stdout=log,
+                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
+        log.close()
+        self.procs[name] = proc
+        if wait:
+            wait_for(lambda: self.is_alive(argv[0]) or proc.poll() is not None, timeout_s,
+                     f"{name} to declare its liveliness token")
+            assert proc.poll() is None, f"{name} exited with {proc.returncode}:\n{self.log(name)}"
+        return proc
+
+    def log(self, name: str) -> str:
+        path = self.log_dir / f"{name}.log"
+        return path.read_text(errors="replace")[-4000:] if path.exists() else ""
+
+    def stop(self, name: str, sig: int = signal.SIGTERM, timeout_s: float = 15.0) -> int:
+        proc = self.procs[name]
+        if proc.poll() is None:
+            proc.send_signal(sig)
+        try:
+            return proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+            raise AssertionError(f"{name} did not exit within {timeout_s} s of signal {sig}:\n{self.log(name)}")
+
+    def subscribe(self, key: str, cls: type, handler) -> RejectCounter:
+        counter = RejectCounter()
+        self._subs.append(subscribe_typed(self.session, key, cls, handler, counter))
+        return counter
+
+    def publisher(self, key: str, cls: type) -> Publisher:
+        return Publisher(self.session, key, cls)
+
+    def put_raw(self, key: str, payload: bytes) -> None:
+        self.session.put(key, payload)
+
+    def close(self) -> None:
+        for name, proc in self.procs.items():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        for proc in self.procs.values():
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        for sub in self._subs:
+            sub.undeclare()
+        self._live.undeclare()
+        self.session.close()
+
+
+class Latest:
+    """Keeps the latest message per key and every message in order (thread-safe)."""
+
+    def __init__(self) -> None:
+        self.by_key: dict[str, object] = {}
+        self.all: list[tuple[str, object, int]] = []
+        self._lock = threading.Lock()
+
+    def __call__(self, msg, key: str, rx_ns: int) -> None:
+        with self._lock:
+            self.by_key[key] = msg
+            self.all.append((key, msg, rx_ns))
+
+    def snapshot(self) -> list[tuple[str, object, int]]:
+        with self._lock:
+            return list(self.all)
+
+    def last(self, key: str):
+        with self._lock:
+            return self.by_key.get(key)

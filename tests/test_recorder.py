@@ -1,0 +1,487 @@
+"""lbcs record / replay / rerun / plot / report with real processes on loopback Zenoh.
+
+Every process gets explicit ``tcp/127.0.0.1:<free port>`` endpoints (multicast scouting is off
+by default in interfaces.session). Waits are on conditions with deadlines; every subprocess is
+killed at the end. Run as ``python tests/test_recorder.py publish PORT N_VEH RATE_HZ SECONDS``
+this file is also the high-rate publisher process.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PY = sys.executable
+PREFIX = "lbcs/default"
+T0 = 1_700_000_000_000_000_000
+pytestmark = pytest.mark.timeout(120)
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+# ----------------------------------------------------------------------------------------------
+# The publisher process
+
+
+def publish_main(port: int, n_veh: int, rate_hz: float, seconds: float) -> int:
+    import zenoh
+
+    from interfaces.codec import encode
+    from interfaces.keys import Keys
+    from interfaces.messages import Command, Pose
+    from interfaces.session import SessionConfig, open_session
+
+    k = Keys(PREFIX)
+    block = zenoh.CongestionControl.BLOCK
+    with open_session(SessionConfig(connect=(f"tcp/127.0.0.1:{port}",))) as s:
+        pubs = [(f"v{i}", s.declare_publisher(k.plant_pose(f"v{i}"), congestion_control=block),
+                 s.declare_publisher(k.command(f"v{i}"), congestion_control=block)) for i in range(n_veh)]
+        deadline = time.monotonic() + 30
+        while not all(p.matching_status.matching and c.matching_status.matching for _, p, c in pubs):
+            if time.monotonic() > deadline:
+                print("no subscriber", file=sys.stderr)
+                return 3
+            time.sleep(0.005)
+        rounds = int(round(seconds * rate_hz))
+        t0 = time.perf_counter()
+        sent = 0
+        for r in range(rounds):
+            due = t0 + r / rate_hz
+            while (left := due - time.perf_counter()) > 0:
+                time.sleep(min(left, 0.001))
+            st = time.time_ns()
+            for vid, p, c in pubs:
+                p.put(encode(Pose(vid, r, st, 0.01 * r, 1.0, 0.1, 0.5, 0.0)))
+                c.put(encode(Command(vid, r, st, 0.5, 0.0, 0.5, 0.0, r, st, r, False)))
+                sent += 2
+        elapsed = time.perf_counter() - t0
+        print(json.dumps({"sent": sent, "elapsed_s": elapsed, "rate": sent / elapsed}), flush=True)
+        for _, p, c in pubs:
+            p.undeclare()
+            c.undeclare()
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------
+# Helpers
+
+
+class Procs:
+    def __init__(self) -> None:
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self, args: list[str], **kw) -> subprocess.Popen:
+        p = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+        self.procs.append(p)
+        return p
+
+    def kill_all(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.kill()
+            try:
+                p.communicate(timeout=10)
+            except Exception:
+                pass
+
+
+@pytest.fixture
+def procs():
+    ps = Procs()
+    yield ps
+    ps.kill_all()
+
+
+def lbcs(*args: str) -> list[str]:
+    return [PY, "-m", "services.cli", *args]
+
+
+class HealthWatch:
+    """A test-side session that listens to the recorder and tracks its Health.received."""
+
+    def __init__(self, port: int, service: str = "recorder") -> None:
+        from interfaces.codec import RejectCounter
+        from interfaces.keys import Keys
+        from interfaces.messages import Health
+        from interfaces.session import SessionConfig, open_session, subscribe_typed
+
+        self.session = open_session(SessionConfig(connect=(f"tcp/127.0.0.1:{port}",)))
+        self.received = -1
+        self.cond = threading.Condition()
+
+        def on(msg, key, rx):
+            with self.cond:
+                self.received = max(self.received, msg.received)
+                self.cond.notify_all()
+
+        self.sub = subscribe_typed(self.session, Keys(PREFIX).health(service), Health, on, RejectCounter())
+
+    def wait(self, pred, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        with self.cond:
+            while not pred(self.received):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self.cond.wait(min(left, 0.1))
+        return True
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.session.close()
+
+
+def wait_exit(p: subprocess.Popen, timeout_s: float) -> tuple[int, str, str]:
+    out, err = p.communicate(timeout=timeout_s)
+    return p.returncode, out, err
+
+
+# ----------------------------------------------------------------------------------------------
+# Recorder
+
+
+def _start_recorder(procs: Procs, port: int, out: Path) -> subprocess.Popen:
+    return procs.start(lbcs("record", "--out", str(out), "--listen", f"tcp/127.0.0.1:{port}",
+                            "--keys", f"{PREFIX}/plant/**", "--keys", f"{PREFIX}/vehicle/**",
+                            "--log-level", "WARNING"))
+
+
+def test_records_every_message_at_full_rate_and_sigterm_finishes_file(procs: Procs, tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+
+    from interfaces.mcap_io import is_finished, read_messages
+
+    port, out = free_port(), tmp_path / "rec.mcap"
+    rec = _start_recorder(procs, port, out)
+    watch = HealthWatch(port)
+    try:
+        # 100 vehicles x (pose + command) at 100 Hz for 1 s: 20,000 messages at 20 k msg/s
+        pub = procs.start([PY, str(Path(__file__)), "publish", str(port), "100", "100", "1.0"])
+        code, pub_out, pub_err = wait_exit(pub, 60)
+        assert code == 0, pub_err
+        sent = json.loads(pub_out.strip().splitlines()[-1])
+        assert sent["sent"] == 20000 and sent["rate"] > 15000, sent
+        assert watch.wait(lambda n: n >= 20000, 20), f"recorder received {watch.received}"
+    finally:
+        watch.close()
+    rec.send_signal(signal.SIGTERM)
+    code, _, err = wait_exit(rec, 30)
+    assert code == 0, err
+    assert "recorded 20000 of 20000" in err and "lost 0" in err
+    assert is_finished(out)
+    with open(out, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics.chunk_count >= 1
+    msgs = list(read_messages(out))
+    assert len(msgs) == 20000
+    from interfaces.codec import decode
+    from interfaces.messages import Pose
+
+    seqs = sorted(decode(Pose, m.payload).seq for m in msgs if m.key == f"{PREFIX}/plant/v7/pose")
+    assert seqs == list(range(100))
+
+
+def test_kill9_leaves_readable_complete_chunks(procs: Procs, tmp_path: Path) -> None:
+    from interfaces.codec import decode
+    from interfaces.mcap_io import is_finished, read_messages
+    from interfaces.messages import Pose
+
+    port, out = free_port(), tmp_path / "killed.mcap"
+    rec = _start_recorder(procs, port, out)
+    watch = HealthWatch(port)
+    try:
+        pub = procs.start([PY, str(Path(__file__)), "publish", str(port), "10", "100", "6.0"])
+        # 2,000 msg/s: wait for > 5,000 received (> 2.5 s, so at least 2 periodic flushes)
+        assert watch.wait(lambda n: n >= 5000, 30), f"recorder received {watch.received}"
+    finally:
+        watch.close()
+    rec.send_signal(signal.SIGKILL)
+    rec.wait(10)
+    assert not is_finished(out)
+    with pytest.warns(UserWarning, match="truncated or was not finished"):
+        msgs = list(read_messages(out))
+    assert len(msgs) >= 2000  # at most ~1 s (one flush interval) is lost
+    for m in msgs:
+        if m.key.endswith("/pose"):
+            decode(Pose, m.payload)  # nothing garbled
+    pub.kill()
+
+
+# ----------------------------------------------------------------------------------------------
+# Replay
+
+
+def _timing_recording(path: Path) -> np.ndarray:
+    """300 poses with irregular gaps (2..12 ms), ~2 s in all; returns their log times."""
+    from interfaces.codec import encode
+    from interfaces.keys import Keys
+    from interfaces.mcap_io import McapRecorder
+    from interfaces.messages import Pose
+
+    k = Keys(PREFIX)
+    rng = np.random.default_rng(3)
+    gaps = rng.uniform(2e6, 12e6, 300).astype(np.int64)
+    times = T0 + np.cumsum(gaps)
+    with McapRecorder(path) as rec:
+        for i, t in enumerate(times):
+            rec.write(k.plant_pose("ugv0"), encode(Pose("ugv0", i, int(t), 0.0, 0.0, 0.0, 0.0, 0.0)), int(t))
+    return times
+
+
+@pytest.mark.parametrize("rate", [1.0, 2.0])
+def test_replay_reproduces_timing(procs: Procs, tmp_path: Path, rate: float) -> None:
+    """Inter-arrival times match the recording's (scaled by 1/rate): median error < 1 ms, 90th
+    percentile < 5 ms, and no accumulated drift (end of the schedule within 1 % + 5 ms)."""
+    from interfaces.codec import decode
+    from interfaces.messages import Pose
+    from interfaces.session import SessionConfig, open_session
+
+    path = tmp_path / "timing.mcap"
+    times = _timing_recording(path)
+    port = free_port()
+    arrivals: list[tuple[int, int]] = []
+    done = threading.Event()
+    session = open_session(SessionConfig(listen=(f"tcp/127.0.0.1:{port}",)))
+    try:
+        def cb(sample) -> None:
+            arrivals.append((time.perf_counter_ns(), decode(Pose, sample.payload.to_bytes()).seq))
+            if len(arrivals) == len(times):
+                done.set()
+
+        sub = session.declare_subscriber(f"{PREFIX}/plant/**", cb)
+        rp = procs.start(lbcs("replay", str(path), "--rate", str(rate), "--connect", f"tcp/127.0.0.1:{port}",
+                              "--wait-subscribers", "20", "--log-level", "WARNING"))
+        assert done.wait(60), f"received {len(arrivals)} of {len(times)}"
+        code, _, err = wait_exit(rp, 30)
+        assert code == 0, err
+        sub.undeclare()
+    finally:
+        session.close()
+    assert [s for _, s in arrivals] == list(range(len(times)))
+    arr = np.array([t for t, _ in arrivals], dtype=np.int64)
+    got = np.diff(arr) * 1e-9
+    want = np.diff(times) * 1e-9 / rate
+    err = np.abs(got - want)
+    # schedule error of each message against the wall-clock plan (offset removed): shows drift
+    sched = (arr - arr[0]) * 1e-9 - (times - times[0]) * 1e-9 / rate
+    sched -= np.median(sched)
+    # Tolerances (a shared 2-core box under load): inter-arrival median error < 1 ms, 90th
+    # percentile < 5 ms; absolute schedule error median < 1 ms, and at the end < 1 % + 5 ms.
+    assert np.median(err) < 1e-3, np.median(err)
+    assert np.percentile(err, 90) < 5e-3, np.percentile(err, 90)
+    assert np.median(np.abs(sched)) < 1e-3, np.median(np.abs(sched))
+    span_want = (times[-1] - times[0]) * 1e-9 / rate
+    assert abs(np.median(sched[-20:])) < 0.01 * span_want + 5e-3, sched[-20:]
+
+
+def test_replay_bad_file_exits_2_without_traceback(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.mcap"
+    bad.write_text("definitely not mcap\n")
+    r = subprocess.run(lbcs("replay", str(bad)), cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert "not an MCAP file" in r.stderr and "Traceback" not in r.stderr
+    r = subprocess.run(lbcs("replay", str(tmp_path / "missing.mcap")), cwd=ROOT, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 2 and "no such file" in r.stderr and "Traceback" not in r.stderr
+
+
+# ----------------------------------------------------------------------------------------------
+# Rerun: a synthetic live recording computed in-process with make_controller
+
+
+def synthetic_live_recording(path: Path, ticks: int = 160, xi: float = 0.3, xi_seed: int = 7) -> None:
+    """What a live run records: Mission, Impairment, impaired poses (vehicle/*/pose) at 50 Hz,
+    true poses (plant/*/pose), Commands and ControllerStatus at 20 Hz, plus stop-time holds."""
+    from interfaces.codec import encode
+    from interfaces.keys import Keys
+    from interfaces.mcap_io import McapRecorder
+    from interfaces.messages import Command, ControllerStatus, Impairment, Mission, Pose
+    from interfaces.scenario import load_scenario, scenario_to_dict
+    from sim_plant.sampled import make_controller, make_plant
+
+    k = Keys(PREFIX)
+    sc = load_scenario(ROOT / "scenarios" / "short_mission.toml")
+    ids = sc.vehicle_ids
+    ctrl = make_controller(sc)
+    plant = make_plant(sc)
+    rng = np.random.default_rng(11)
+    tick_ns, pose_ns, phys_ns = 50_000_000, 20_000_000, 10_000_000
+    base_tick = T0 // tick_ns + 1
+    t_mission = base_tick * tick_ns - 30_000_000
+    with McapRecorder(path, scenario=scenario_to_dict(sc)) as rec:
+        rec.write(k.mission, encode(Mission(0, t_mission, "live-1", scenario_to_dict(sc))), t_mission)
+        rec.write(k.impairment, encode(Impairment(0, t_mission, xi, xi_seed, 0.01, 0.0, 0.0, 0.0, 0.0, 1)),
+                  t_mission + 1000)
+        ctrl.set_noise(xi, xi_seed)  # the controller reacts to the Impairment message
+        latest = [None] * len(ids)
+        pseq = [0] * len(ids)
+        t_ns = t_mission
+        while t_ns < (base_tick + ticks) * tick_ns:
+            if t_ns % pose_ns == 0:
+                for i, vid in enumerate(ids):
+                    x, y, th = plant.state[i]
+                    true = Pose(vid, pseq[i], t_ns, float(x), float(y), float(th), 0.0, 0.0)
+                    seen = Pose(vid, pseq[i], t_ns, float(x + rng.normal(0, 0.01)), float(y + rng.normal(0, 0.01)),
+                                float(th), 0.0, 0.0)
+                    pseq[i] += 1
+                    rec.write(k.plant_pose(vid), encode(true), t_ns + 100_000)
+                    rec.write(k.pose(vid), encode(seen), t_ns + 300_000)
+                    latest[i] = seen
+            if t_ns % tick_ns == 0 and t_ns >= base_tick * tick_ns:
+                tick = t_ns // tick_ns
+                xy = np.array([[p.x_m, p.y_m] if p else [math.nan, math.nan] for p in latest])
+                th = np.array([p.theta_rad if p else math.nan for p in latest])
+                fresh = np.array([p is not None and t_ns - p.stamp_ns <= 500_000_000 for p in latest])
+                res = ctrl.tick(max(t_ns - t_mission, 0) * 1e-9, xy, th, fresh)
+                for i, vid in enumerate(ids):
+                    p = latest[i]
+                    rec.write(k.command(vid), encode(Command(
+                        vid, tick - base_tick, t_ns, float(res.v[i]), float(res.w[i]), float(res.velocity[i, 0]),
+                        float(res.velocity[i, 1]), p.seq if p else -1, p.stamp_ns if p else -1, tick,
+                        bool(res.hold[i]))), t_ns + 1_000_000)
+                    plant.set_command(i, float(res.v[i]), float(res.w[i]), t_ns * 1e-9)
+                lyap = tuple(float(a) for a in res.lyapunov) if np.all(np.isfinite(res.lyapunov)) else ()
+                rec.write(k.controller_status, encode(ControllerStatus(
+                    tick - base_tick, t_ns, tick, res.p, ctrl.params.n_subsystems, lyap, float(res.centroid[0]),
+                    float(res.centroid[1]), res.distance_to_target_m, 0, 1000, 0, tuple(0 for _ in ids), (),
+                    tuple(ctrl.switching.switch_times), res.stalled, res.converged, 0, "live-1")), t_ns + 1_100_000)
+            plant.step(t_ns * 1e-9, phys_ns * 1e-9)
+            t_ns += phys_ns
+        for vid in ids:  # the controller's stop-time holds
+            rec.write(k.command(vid), encode(Command(vid, 10**6, t_ns + 7, 0.0, 0.0, 0.0, 0.0, -1, -1, ticks, True)),
+                      t_ns + 2_000_000)
+
+
+@pytest.fixture(scope="module")
+def live_recording(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("live") / "live.mcap"
+    synthetic_live_recording(path)
+    return path
+
+
+def test_rerun_identical_for_unchanged_controller(live_recording: Path) -> None:
+    r = subprocess.run(lbcs("rerun", str(live_recording)), cwd=ROOT, capture_output=True, text=True, timeout=90)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "IDENTICAL" in r.stdout and "160 ticks x 4 vehicles" in r.stdout
+
+
+def test_rerun_detects_changed_parameter(live_recording: Path, tmp_path: Path) -> None:
+    out = tmp_path / "cmp.json"
+    r = subprocess.run(lbcs("rerun", str(live_recording), "--set", "controller.beta=12", "--json", str(out)),
+                       cwd=ROOT, capture_output=True, text=True, timeout=90)
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "DIVERGED" in r.stdout and "first divergence: tick" in r.stdout
+    rep = json.loads(out.read_text())
+    assert rep["identical"] is False and rep["first_divergence"]["vehicle"] in ("ugv0", "ugv1", "ugv2", "ugv3")
+    assert rep["max_abs_diff_v"] > 1e-9
+
+
+def test_rerun_noise_seed_matters(live_recording: Path) -> None:
+    from services.rerun_cmd import compare, load_inputs
+
+    mission, imps, poses, cmds, _ = load_inputs(live_recording, None)
+    assert compare(mission, imps, poses, cmds, form=None, sets=[])["identical"]
+    assert not compare(mission, [], poses, cmds, form=None, sets=[])["identical"]  # no xi: differs
+
+
+def test_rerun_bad_input(tmp_path: Path) -> None:
+    bad = tmp_path / "x.mcap"
+    bad.write_bytes(b"garbage")
+    r = subprocess.run(lbcs("rerun", str(bad)), cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    from interfaces.mcap_io import McapRecorder
+
+    empty = tmp_path / "empty.mcap"
+    McapRecorder(empty).close()
+    r = subprocess.run(lbcs("rerun", str(empty)), cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "no Mission" in r.stderr
+
+
+# ----------------------------------------------------------------------------------------------
+# Plot / report
+
+
+SUMMARY_KEYS = {
+    "scenario", "form", "switching", "xi", "n", "converged", "t_converged", "stop_reason", "stalled",
+    "final_subsystem", "final_centroid_error", "min_separation", "protective_radius", "collision_free",
+    "min_obstacle_clearance", "landmark_closest_approach", "target_closest_approach", "switch_times",
+    "switch_reasons", "lyapunov_monotone", "lyapunov_violations", "lyapunov_max_rel_increase", "max_speed",
+    "max_turn_rate", "turn_rate_bound", "max_steering_angle", "phi_max", "steering_limit_exceeded_fraction",
+    "t_end", "steps", "wall_time_s",
+}
+
+
+@pytest.fixture(scope="module")
+def sim_recording(tmp_path_factory):
+    from interfaces.scenario import load_scenario
+    from services.sim_export import write_sim_mcap
+    from sim_plant.simulate import simulate
+
+    result = simulate(load_scenario(ROOT / "scenarios" / "short_mission.toml"))
+    path = tmp_path_factory.mktemp("sim") / "sim.mcap"
+    write_sim_mcap(result, path, start_ns=T0)
+    return path, result
+
+
+def test_report_from_sim_mcap_matches_sim_summary(sim_recording, tmp_path: Path) -> None:
+    path, result = sim_recording
+    out = tmp_path / "report.json"
+    r = subprocess.run(lbcs("report", str(path), "--json", str(out)), cwd=ROOT, capture_output=True,
+                       text=True, timeout=90)
+    assert r.returncode == 0, r.stdout + r.stderr
+    rep = json.loads(out.read_text())
+    assert set(rep) == set(result.summary) == SUMMARY_KEYS
+    s = result.summary
+    assert rep["converged"] and abs(rep["t_converged"] - s["t_converged"]) < 1e-6
+    assert rep["switch_times"] == pytest.approx(s["switch_times"]) and rep["switch_reasons"] == s["switch_reasons"]
+    assert rep["final_subsystem"] == s["final_subsystem"]
+    assert abs(rep["final_centroid_error"] - s["final_centroid_error"]) < 1e-9
+    # sampled every log_every steps instead of every step: close, not equal
+    assert abs(rep["min_separation"] - s["min_separation"]) < 0.05
+    assert rep["max_speed"] <= s["max_speed"] + 1e-12 and rep["max_speed"] > 0.9 * s["max_speed"]
+
+
+def test_plot_from_sim_and_live_mcap(sim_recording, live_recording: Path, tmp_path: Path) -> None:
+    for src, name in ((sim_recording[0], "sim"), (live_recording, "live")):
+        out = tmp_path / name
+        r = subprocess.run(lbcs("plot", str(src), "--out", str(out)), cwd=ROOT, capture_output=True,
+                           text=True, timeout=120)
+        assert r.returncode == 0, r.stdout + r.stderr
+        for png in ("trajectory.png", "lyapunov.png", "speeds.png"):
+            data = (out / png).read_bytes()
+            assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
+
+
+def test_report_from_live_mcap(live_recording: Path, tmp_path: Path) -> None:
+    out = tmp_path / "live.json"
+    r = subprocess.run(lbcs("report", str(live_recording), "--json", str(out), "--quiet"), cwd=ROOT,
+                       capture_output=True, text=True, timeout=90)
+    assert r.returncode == 1, r.stdout + r.stderr  # 8 s of a 75 s mission: not converged
+    rep = json.loads(out.read_text())
+    assert set(rep) == SUMMARY_KEYS
+    assert rep["n"] == 4 and rep["steps"] == 160 and rep["xi"] == pytest.approx(0.3)
+    assert rep["stop_reason"] == "end of recording" and rep["collision_free"]
+
+
+if __name__ == "__main__":
+    if len(sys.argv) >= 2 and sys.argv[1] == "publish":
+        sys.path.insert(0, str(ROOT))
+        sys.exit(publish_main(int(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4]), float(sys.argv[5])))
+    print(__doc__)

@@ -1,0 +1,187 @@
+"""Bad scenarios are rejected with the documented errors naming the field (docs/scenarios.md)."""
+
+from __future__ import annotations
+
+import copy
+import math
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from interfaces.scenario import ScenarioError, load_scenario, scenario_from_dict
+
+ROOT = Path(__file__).resolve().parent.parent
+BASE = tomllib.loads((ROOT / "scenarios" / "short_mission.toml").read_text())
+
+
+def _set(path: str, value):
+    def mutate(d):
+        keys = path.split(".")
+        node = d
+        for k in keys[:-1]:
+            node = node.setdefault(k, {}) if not k.isdigit() else node[int(k)]
+        node[keys[-1] if not keys[-1].isdigit() else int(keys[-1])] = value
+    return mutate
+
+
+def _many(*mutations):
+    def mutate(d):
+        for m in mutations:
+            m(d)
+    return mutate
+
+
+# (id, mutation, field named, text in the reason, TOML snippet appended or None)
+CASES = [
+    ("overlapping_vehicles", _set("vehicles.poses", [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0],
+                                                     [5.0, 0.0, 0.0], [5.0, 5.0, 0.0]]),
+     "vehicles.poses[1]", "initial Q_ij must be > 0"),
+    ("vehicle_inside_obstacle_margin", _set("obstacles", [{"x": 1.0, "y": 1.0, "r": 1.0}]),
+     "obstacles[0]", "initial W_ik must be > 0"),
+    ("ordering_11_distance_rule", _many(_set("controller.switching", "distance"),
+                                        _set("target.x", 5.0), _set("target.y", 5.0)),
+     "target", "violates ordering (11)"),
+    ("ordering_11_landmark", _many(_set("controller.switching", "distance"),
+                                   _set("landmarks", [{"x": 60.0, "y": 0.0, "r": 2.0},
+                                                      {"x": 20.0, "y": 0.0, "r": 2.0}])),
+     "landmarks[1]", "violates ordering (11)"),
+    ("nan", _set("target.x", math.nan), "target.x", "must be finite"),
+    ("inf", _set("controller.zeta", math.inf), "controller.zeta", "must be finite"),
+    ("negative_landmark_radius", _set("landmarks", [{"x": 30.0, "y": 15.0, "r": -1.0}]),
+     "landmarks[0].r", "must be > 0"),
+    ("negative_obstacle_radius", _set("obstacles", [{"x": 80.0, "y": 80.0, "r": -2.0}]),
+     "obstacles[0].r", "must be > 0"),
+    ("zero_target_radius", _set("target.r", 0.0), "target.r", "must be > 0"),
+    ("unknown_key", _set("controller.gama", 0.1), "controller.gama", "unknown key"),
+    ("unknown_section", _set("bogus", {"a": 1}), "bogus", "unknown section"),
+    ("unknown_disc_key", _set("target.z", 1.0), "target.z", "unknown key"),
+    ("wrong_type_string", _set("simulation.dt", "0.01"), "simulation.dt", "must be a number"),
+    ("wrong_type_bool", _set("controller.alpha", True), "controller.alpha", "must be a number"),
+    ("wrong_type_int", _set("simulation.log_every", 2.5), "simulation.log_every", "must be an integer"),
+    ("wrong_choice", _set("controller.form", "approx"), "controller.form", "must be one of"),
+    ("xi_out_of_range", _set("noise.xi", 1.5), "noise.xi", "must be <= 1.0"),
+    ("gamma_wrong_length", _set("controller.gamma", [0.1, 0.2]), "controller.gamma", "list of 4"),
+    ("asymmetric_beta", _set("controller.beta", [[0, 1, 1, 1], [2, 0, 1, 1], [1, 1, 0, 1], [1, 1, 1, 0]]),
+     "controller.beta", "symmetric"),
+    ("dt_above_t_end", _set("simulation.dt", 500.0), "simulation.dt", "must not exceed"),
+    ("n_mismatch", _set("vehicles.n", 5), "vehicles.n", "does not match"),
+    ("missing_disc_key", _set("target", {"x": 1.0, "y": 2.0}), "target.r", "missing"),
+]
+
+
+@pytest.mark.parametrize("mutation,field,reason", [c[1:] for c in CASES], ids=[c[0] for c in CASES])
+def test_loader_rejects_with_field(mutation, field, reason):
+    data = copy.deepcopy(BASE)
+    mutation(data)
+    with pytest.raises(ScenarioError) as info:
+        scenario_from_dict(data)
+    assert info.value.field == field
+    assert reason in str(info.value)
+    assert str(info.value).startswith(f"scenario field '{field}' = ")
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, float) and math.isnan(v):
+        return "nan"
+    if isinstance(v, float) and math.isinf(v):
+        return "inf" if v > 0 else "-inf"
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v + '"'
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
+    return repr(v)
+
+
+def dump_toml(data: dict) -> str:
+    lines = []
+    for section, body in data.items():
+        if isinstance(body, list):
+            for item in body:
+                lines.append(f"[[{section}]]")
+                lines += [f"{k} = {_toml_value(v)}" for k, v in item.items()]
+        else:
+            lines.append(f"[{section}]")
+            lines += [f"{k} = {_toml_value(v)}" for k, v in body.items()]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def test_dump_toml_round_trips_the_base():
+    assert tomllib.loads(dump_toml(BASE)) == BASE
+
+
+@pytest.mark.parametrize("mutation,field,reason", [c[1:] for c in CASES], ids=[c[0] for c in CASES])
+def test_file_loader_rejects_with_field(tmp_path, mutation, field, reason):
+    data = copy.deepcopy(BASE)
+    mutation(data)
+    path = tmp_path / "bad.toml"
+    path.write_text(dump_toml(data))
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path)
+    assert info.value.field == field and reason in str(info.value)
+
+
+def lbcs(*args, cwd=ROOT):
+    return subprocess.run([sys.executable, "-m", "services.cli", *map(str, args)], cwd=cwd,
+                          capture_output=True, text=True, timeout=120)
+
+
+CLI_CASES = [c for c in CASES if c[0] in {
+    "overlapping_vehicles", "vehicle_inside_obstacle_margin", "ordering_11_distance_rule", "nan",
+    "negative_landmark_radius", "unknown_key", "wrong_type_string"}]
+
+
+@pytest.mark.parametrize("command", ["sim", "check"])
+@pytest.mark.parametrize("mutation,field,reason", [c[1:] for c in CLI_CASES],
+                         ids=[c[0] for c in CLI_CASES])
+def test_cli_exits_2_with_message_no_traceback(tmp_path, command, mutation, field, reason):
+    data = copy.deepcopy(BASE)
+    mutation(data)
+    path = tmp_path / "bad.toml"
+    path.write_text(dump_toml(data))
+    proc = lbcs(command, path, "--quiet") if command == "sim" else lbcs(command, path)
+    assert proc.returncode == 2, proc.stderr
+    assert f"error: scenario field '{field}' = " in proc.stderr
+    assert reason in proc.stderr
+    assert "Traceback" not in proc.stderr + proc.stdout
+
+
+def test_cli_rejects_missing_file_and_bad_toml(tmp_path):
+    proc = lbcs("sim", tmp_path / "nope.toml", "--quiet")
+    assert proc.returncode == 2 and "error: scenario field '<file>'" in proc.stderr
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[vehicles\nn = ")
+    proc = lbcs("check", bad)
+    assert proc.returncode == 2 and "not valid TOML" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_cli_override_is_validated(tmp_path):
+    """--xi outside [0, 1] and --switching distance on a misordered route are rejected too."""
+    proc = lbcs("sim", ROOT / "scenarios" / "short_mission.toml", "--xi", "2", "--quiet")
+    assert proc.returncode == 2 and "error: scenario field 'noise.xi' = 2.0" in proc.stderr
+    data = copy.deepcopy(BASE)  # arrival rule, target nearer than the landmark: fine ...
+    data["target"] = {"x": 10.0, "y": 0.0, "r": 3.0}
+    path = tmp_path / "misordered.toml"
+    path.write_text(dump_toml(data))
+    assert lbcs("check", path).returncode == 0
+    proc = lbcs("sim", path, "--switching", "distance", "--quiet")  # ... but not with (18)
+    assert proc.returncode == 2 and "violates ordering (11)" in proc.stderr
+    proc = lbcs("sim", ROOT / "scenarios" / "short_mission.toml", "--t-end", "-1", "--quiet")
+    assert proc.returncode == 2 and "simulation.t_end" in proc.stderr
+
+
+def test_check_prints_what_the_scenario_defines():
+    proc = lbcs("check", ROOT / "scenarios" / "ex8_3_obstacles.toml")
+    assert proc.returncode == 0, proc.stderr
+    out = proc.stdout
+    for text in ("n = 10", "r_V = 1.2530", "landmark 1", "landmark 3", "target", "obstacle 3",
+                 "d_LM1", "d_LM4", "(ordering (11)): yes"):
+        assert text in out, text
