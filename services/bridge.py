@@ -255,7 +255,8 @@ class VehicleLink:
                 ready, _, _ = select.select([conn.fd], [], [], 0.1)
                 if not ready:
                     continue
-                data = conn.recv()
+                # TCP: read the socket ourselves, pymavlink would print on EOF and retry
+                data = conn.port.recv(65536) if self.tcp else conn.recv()
             except (OSError, ValueError) as exc:
                 self.svc.log.warning("%s: link error: %s", self.vid, exc)
                 self._close()
@@ -317,8 +318,9 @@ class VehicleLink:
         with self.lock:
             yaw = self.st.att_yaw
             v, w = self.st.sent_v, self.st.sent_w
-            self.st.poses += 1
-        if yaw is None:
+            if yaw is not None:
+                self.st.poses += 1
+        if yaw is None:  # no heading yet
             return
         x_e, y_n, _ = mv.ned_to_enu(x_n, y_e, 0.0)
         pub = self.pose_pub
@@ -354,7 +356,8 @@ class VehicleLink:
             self._send(mv.set_message_interval, sysid, mid, hz)
 
     def _command_until(self, command: int, send, done, what: str, tries: int = 5) -> bool:
-        """Send a command until ``done()`` holds (checked on heartbeats), a few tries, 1 s each."""
+        """Send a command until it is acked ACCEPTED or ``done()`` holds (seen in a heartbeat);
+        a few tries, 1.5 s each."""
         for _ in range(tries):
             if self.svc.stop.is_set():
                 return False
@@ -363,12 +366,12 @@ class VehicleLink:
             send()
             deadline = time.monotonic() + 1.5
             while time.monotonic() < deadline and not self.svc.stop.is_set():
-                if done():
-                    self.svc.log.info("%s: %s", self.vid, what)
-                    return True
                 with self.lock:
                     result = self.st.acks.get(command)
-                if result not in (None, mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_IN_PROGRESS):
+                if done() or result == mavlink.MAV_RESULT_ACCEPTED:
+                    self.svc.log.info("%s: %s", self.vid, what)
+                    return True
+                if result not in (None, mavlink.MAV_RESULT_IN_PROGRESS):
                     self.svc.log.error("%s: %s refused (MAV_RESULT %d)", self.vid, what, result)
                     return False
                 self.svc.stop.wait(0.02)

@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "plot": ("services.analysis_cmd", "the paper's figures from a recording"),
     "report": ("services.analysis_cmd", "the JSON summary from a recording"),
     "check": ("services.sim_cmd", "validate a scenario file and print what it defines"),
+    "router": ("services.router_cmd", "a Zenoh router (for deployments across machines)"),
 }
 
 

@@ -113,6 +113,7 @@ class ControllerNode:
         svc.subscribe(svc.keys.impairment, Impairment, self._on_impairment)
         svc.subscribe(svc.keys.mission_status, MissionStatus, self._on_mission_status)
         svc.on_stop(self._hold_all)
+        svc.watch_peers(self._on_peer)
         self._tick = 0
         self._t0_ns = mission.stamp_ns
         self._xi_seed: tuple[float, int] | None = None
@@ -136,6 +137,11 @@ class ControllerNode:
                 if msg.landmark_index <= self.ctrl.switching.n_subsystems:
                     self.svc.log.info("resuming at subsystem %d", msg.landmark_index)
                     self.ctrl.switching.p = msg.landmark_index
+
+    def _on_peer(self, service: str, instance: str, alive: bool) -> None:
+        if service in ("plant", "bridge", "mission") and not self.svc.peers.get(service):
+            self.svc.log.warning("%s lost: vehicles without fresh poses are held", service)
+        self.svc.detail = "peers: " + ", ".join(sorted(k for k, v in self.svc.peers.items() if v))
 
     # -- the tick ------------------------------------------------------------------------------
     def run(self) -> int:

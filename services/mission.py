@@ -19,7 +19,6 @@ import time
 from dataclasses import dataclass, replace
 
 import numpy as np
-import zenoh
 
 from interfaces.codec import encode, try_decode
 from interfaces.messages import ControllerStatus, Impairment, Mission, MissionStatus, Pose
@@ -176,10 +175,7 @@ class MissionNode:
         svc.subscribe(svc.keys.plant_pose_all, Pose, self._on_plant_pose)
         svc.subscribe(svc.keys.controller_status, ControllerStatus, self._on_controller_status)
         svc.subscribe(svc.keys.impairment_set, Impairment, self._on_impairment_set)
-        self._peers: dict[str, bool] = {}
-        self._liveliness = svc.session.liveliness().declare_subscriber(
-            svc.keys.alive_all, self._on_liveliness, history=True)
-        svc._cleanup.append(self._liveliness.undeclare)
+        svc.watch_peers(self._on_peer)
 
     # -- inputs --------------------------------------------------------------------------------
     def _on_query(self, query) -> None:
@@ -213,15 +209,12 @@ class MissionNode:
                           imp.heading_sigma_rad, imp.delay_ms, imp.jitter_ms, imp.drop_prob)
         self._publish_impairment()
 
-    def _on_liveliness(self, sample) -> None:
-        key = str(sample.key_expr)
-        alive = sample.kind == zenoh.SampleKind.PUT
-        name = key.rsplit("/", 2)[-2] if key.count("/") >= 2 else key
-        self.svc.log.info("peer %s %s", key, "joined" if alive else "left")
-        self._peers[key] = alive
-        if not alive and name in ("controller", "plant", "bridge"):
-            self.reason = f"{name} lost"
-        elif alive and self.reason == f"{name} lost":
+    def _on_peer(self, service: str, instance: str, alive: bool) -> None:
+        if service not in ("controller", "plant", "bridge"):
+            return
+        if not self.svc.peers.get(service):
+            self.reason = f"{service} lost"
+        elif self.reason == f"{service} lost":
             self.reason = ""
 
     # -- the loop ------------------------------------------------------------------------------

@@ -233,6 +233,29 @@ class Service:
         self._cleanup.append(sub.undeclare)
         return sub
 
+    def watch_peers(self, on_change: Callable[[str, str, bool], None] | None = None) -> None:
+        """Follow every service's liveliness token: log joins and leaves (a killed peer's token
+        goes within milliseconds, a hung one's at lease expiry) and call
+        ``on_change(service, instance, alive)``. ``self.peers`` holds who is alive now."""
+        self.peers: dict[str, set[str]] = {}
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            parts = str(sample.key_expr).split("/")
+            service, instance = (parts[-2], parts[-1]) if len(parts) >= 2 else ("?", "?")
+            alive = sample.kind == zenoh.SampleKind.PUT
+            group = self.peers.setdefault(service, set())
+            was = bool(group)
+            (group.add if alive else group.discard)(instance)
+            if (service, instance) != (self.name, self.instance):
+                restarted = alive and was
+                self.log.info("peer %s/%s %s", service, instance,
+                              "joined (another instance is up)" if restarted else ("joined" if alive else "left"))
+                if on_change is not None:
+                    on_change(service, instance, alive)
+
+        sub = self.session.liveliness().declare_subscriber(self.keys.alive_all, on_sample, history=True)
+        self._cleanup.append(sub.undeclare)
+
     def wait_clock(self, timeout_s: float = 30.0) -> bool:
         """With --sim-time, wait for the first Clock message; True at once on wall time."""
         if isinstance(self.clock, SimClock):

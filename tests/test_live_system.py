@@ -213,3 +213,28 @@ def test_late_joining_controller_gets_the_mission_and_services_exit_cleanly(bus)
     for vid in vids:
         last = cmds.last(bus.keys.command(vid))
         assert last.hold and last.v_m_s == 0.0 and last.w_rad_s == 0.0, "no final zero command"
+
+
+def test_impairments_change_at_run_time(bus):
+    """`lbcs impair --drop 1` starves the controller (vehicles held); `--drop 0` restores it."""
+    status, imps = Latest(), Latest()
+    bus.subscribe(bus.keys.controller_status, ControllerStatus, status)
+    bus.subscribe(bus.keys.impairment, Impairment, imps)
+    start_system(bus, speedup=2.0)
+    wait_for(lambda: len(status.snapshot()) > 10 and not status.snapshot()[-1][1].stale, 30, "fresh poses")
+
+    def impair(*argv: str) -> None:
+        proc = subprocess.run([sys.executable, "-m", "services.cli", "impair", *bus.args(), *argv],
+                              cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+
+    impair("--drop", "1.0", "--xi", "0.3")
+    wait_for(lambda: imps.last(bus.keys.impairment).drop_prob == 1.0, 10, "the new impairment")
+    assert imps.last(bus.keys.impairment).xi == 0.3
+    wait_for(lambda: len(status.snapshot()[-1][1].stale) == 4, 10, "every vehicle held on stale poses")
+    impair("--drop", "0")
+    wait_for(lambda: not status.snapshot()[-1][1].stale, 10, "fresh poses again")
+    assert "noise level xi = 0.300" in bus.log("controller")
+    bad = subprocess.run([sys.executable, "-m", "services.cli", "impair", *bus.args(), "--drop", "1.5"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "drop_prob" in bad.stdout and "Traceback" not in bad.stderr
