@@ -208,6 +208,7 @@ def summarize(log, scenario, extras: dict[str, Any]) -> dict[str, Any]:
         "stop_reason": stop_reason,
         "stalled": bool(last.stalled),
         "final_subsystem": int(last.subsystem),
+        "landmarks_visited": int(last.subsystem) == scenario.waypoints.shape[0],
         "final_centroid_error": float(np.hypot(*(log.centroid[-1] - target[:2]))),
         "min_separation": metrics.min_separation,
         "protective_radius": r_v,

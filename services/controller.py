@@ -74,6 +74,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--form", choices=["paper", "exact"], default=None)
     parser.add_argument("--lockstep", action="store_true",
                         help="wait (bounded) for every pose due at each tick: reproducible runs")
+    parser.add_argument("--tick-offset-ms", type=float, default=3.0,
+                        help="wall time only: tick this long after each grid instant, when the "
+                             "poses the plant published on the same grid have arrived (default 3)")
     parser.add_argument("--mission-timeout", type=float, default=60.0, metavar="S")
 
 
@@ -101,6 +104,7 @@ class ControllerNode:
         self.pose_timeout_ns = round(1e9 * (args.pose_timeout or live.pose_timeout_s))
         self.pose_ns = round(1e9 / live.plant_rate_hz)
         self.lockstep = args.lockstep
+        self.tick_offset_ms = args.tick_offset_ms
         self.lockstep_timeout_s = 5.0
         self.lockstep_timeouts = 0
         self.ids = scenario.vehicle_ids
@@ -148,7 +152,9 @@ class ControllerNode:
         svc = self.svc
         if not svc.wait_clock():
             return EXIT_OK if svc.stop.is_set() else EXIT_FAILED
-        timer = TickTimer(svc.clock, round(1e9 / self.rate_hz))
+        # Simulated time: ticks exactly on the grid (what the offline sampled simulator does).
+        offset_ns = 0 if svc.args.sim_time else round(self.tick_offset_ms * 1e6)
+        timer = TickTimer(svc.clock, round(1e9 / self.rate_hz), offset_ns)
         svc.running()
         svc.log.info("mission %s: %d vehicles at %.1f Hz%s", self.mission.mission_id, len(self.ids),
                      self.rate_hz, " (lockstep)" if self.lockstep else "")

@@ -40,6 +40,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steering-limit", action="store_true",
                         help="front-steered car limits: |w| <= |v| tan(phi_max) / eta")
     parser.add_argument("--mission-timeout", type=float, default=60.0, metavar="S")
+    parser.add_argument("--latency-out", default=None, metavar="FILE",
+                        help="on exit, write pose-to-command latencies (wall time only) as JSON")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -68,6 +70,28 @@ def run(args: argparse.Namespace) -> int:
     return EXIT_FAILED
 
 
+class LatencyLog:
+    """Pose-to-command latency at the plant: command receipt minus the stamp of the pose it was
+    computed from, and minus the controller tick it belongs to (both wall ns)."""
+
+    def __init__(self, path: str, capacity: int = 2_000_000) -> None:
+        self.path = path
+        self.total: list[int] = []
+        self.from_tick: list[int] = []
+        self.capacity = capacity
+
+    def add(self, total_ns: int, from_tick_ns: int) -> None:
+        if len(self.total) < self.capacity:
+            self.total.append(total_ns)
+            self.from_tick.append(from_tick_ns)
+
+    def write(self) -> None:
+        import json
+
+        with open(self.path, "w", encoding="utf-8") as f:
+            json.dump({"pose_to_command_ns": self.total, "tick_to_plant_ns": self.from_tick}, f)
+
+
 class PlantNode:
     def __init__(self, svc: Service, scenario, args: argparse.Namespace, sim_time: bool) -> None:
         self.svc, self.scenario = svc, scenario
@@ -89,8 +113,13 @@ class PlantNode:
         self._cond = threading.Condition()
         self._pose_pubs = [svc.publisher(svc.keys.plant_pose(v), Pose) for v in self.ids]
         self._clock_pub = svc.publisher(svc.keys.clock, Clock) if sim_time else None
-        self._t0_wall = time.time_ns()
+        # Wall time: steps and poses fall on the wall-clock grid of the pose period, so that a
+        # controller ticking on the same grid (plus a small offset) samples fresh poses.
+        self._t0_wall = -(-time.time_ns() // self.pose_ns) * self.pose_ns
         self.lockstep_timeouts = 0
+        self.latency = LatencyLog(args.latency_out) if args.latency_out and not sim_time else None
+        if self.latency is not None:
+            svc.on_stop(self.latency.write)
         svc.subscribe(svc.keys.command_all, Command, self._on_command)
 
     def now_ns(self, sim_ns: int) -> int:
@@ -106,6 +135,8 @@ class PlantNode:
             self.plant.set_command(i, cmd.v_m_s, cmd.w_rad_s, stamp_s)
             self._cmd_stamp[i] = max(self._cmd_stamp[i], cmd.stamp_ns)
             self._cond.notify_all()
+        if self.latency is not None and cmd.pose_stamp_ns >= 0:
+            self.latency.add(rx_ns - cmd.pose_stamp_ns, rx_ns - cmd.stamp_ns)
 
     def _wait_commands(self, tick_ns: int) -> None:
         """Lockstep: every vehicle's command for the tick at ``tick_ns`` (bounded wait)."""
@@ -129,7 +160,7 @@ class PlantNode:
                      "lockstep" if self.lockstep else (f"sim time x{self.speedup:g}" if self.sim_time else "wall time"))
         if self.start_paused and not self._wait_first_commands():
             return EXIT_OK
-        wall0 = time.monotonic_ns()
+        wall0 = self._t0_wall if not self.sim_time else time.time_ns()
         sim_ns, steps = 0, 0
         last_rate = (time.monotonic(), 0)
         while not svc.stop.is_set():
@@ -169,7 +200,7 @@ class PlantNode:
         if self.speedup <= 0:  # as fast as possible
             return
         due = wall0 + sim_ns / self.speedup
-        wait_s = (due - time.monotonic_ns()) * 1e-9
+        wait_s = (due - time.time_ns()) * 1e-9
         if wait_s > 0:
             self.svc.stop.wait(wait_s) if wait_s > 0.002 else time.sleep(wait_s)
 

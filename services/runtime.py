@@ -112,27 +112,30 @@ class Tick:
 class TickTimer:
     """Fixed-rate ticks on a clock. On overrun the missed ticks are skipped, never burst."""
 
-    def __init__(self, clock: ClockSource, period_ns: int, start_ns: int | None = None) -> None:
+    def __init__(self, clock: ClockSource, period_ns: int, offset_ns: int = 0) -> None:
+        """Ticks at k * period + offset of the clock: on the same grid in every process."""
         self.clock = clock
         self.period_ns = int(period_ns)
-        now = clock.now_ns()
-        # Align to the period grid so that every controller ticks at the same instants.
-        self._next_index = -(-now // self.period_ns) if start_ns is None else start_ns // self.period_ns
+        self.offset_ns = int(offset_ns)
+        self._next_index = -(-(clock.now_ns() - self.offset_ns) // self.period_ns)
         self.missed = 0
+
+    def _at(self, index: int) -> int:
+        return index * self.period_ns + self.offset_ns
 
     def wait(self, stop: threading.Event) -> Tick | None:
         index = self._next_index
-        if not self.clock.wait_until(index * self.period_ns, stop):
+        if not self.clock.wait_until(self._at(index), stop):
             return None
         now = self.clock.now_ns()
-        behind = (now - index * self.period_ns) // self.period_ns
+        behind = (now - self._at(index)) // self.period_ns
         skipped = 0
         if behind >= 1:  # a whole period late: drop the ticks we cannot make up
             skipped = int(behind)
             index += skipped
             self.missed += skipped
         self._next_index = index + 1
-        return Tick(index, index * self.period_ns, now - index * self.period_ns, skipped)
+        return Tick(index, self._at(index), now - self._at(index), skipped)
 
 
 def add_common_args(parser: argparse.ArgumentParser) -> None:

@@ -447,7 +447,7 @@ def test_report_from_sim_mcap_matches_sim_summary(sim_recording, tmp_path: Path)
                        text=True, timeout=90)
     assert r.returncode == 0, r.stdout + r.stderr
     rep = json.loads(out.read_text())
-    assert set(rep) == set(result.summary) == SUMMARY_KEYS
+    assert set(rep) == set(result.summary) and SUMMARY_KEYS <= set(rep)
     s = result.summary
     assert rep["converged"] and abs(rep["t_converged"] - s["t_converged"]) < 1e-6
     assert rep["switch_times"] == pytest.approx(s["switch_times"]) and rep["switch_reasons"] == s["switch_reasons"]
@@ -469,13 +469,13 @@ def test_plot_from_sim_and_live_mcap(sim_recording, live_recording: Path, tmp_pa
             assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
 
 
-def test_report_from_live_mcap(live_recording: Path, tmp_path: Path) -> None:
+def test_report_from_live_mcap(live_recording: Path, sim_recording, tmp_path: Path) -> None:
     out = tmp_path / "live.json"
     r = subprocess.run(lbcs("report", str(live_recording), "--json", str(out), "--quiet"), cwd=ROOT,
                        capture_output=True, text=True, timeout=90)
     assert r.returncode == 1, r.stdout + r.stderr  # 8 s of a 75 s mission: not converged
     rep = json.loads(out.read_text())
-    assert set(rep) == SUMMARY_KEYS
+    assert set(rep) == set(sim_recording[1].summary)  # the keys of lbcs sim --json
     assert rep["n"] == 4 and rep["steps"] == 160 and rep["xi"] == pytest.approx(0.3)
     assert rep["stop_reason"] == "end of recording" and rep["collision_free"]
 

@@ -1,0 +1,180 @@
+"""Live message-path benchmark: pose-to-command latency, tick jitter and missed ticks.
+
+Starts mission, plant and controller as separate processes on loopback Zenoh, in wall time,
+for each configuration (default: n = 10 at 50 Hz and n = 100 at 20 Hz, 60 s each), with an echo
+process beside them for the bare Zenoh round trip measured in the same run. Prints a Markdown
+table. Latencies are measured at the plant: command receipt minus the stamp of the pose it was
+computed from (total), and minus the controller tick it belongs to (tick -> plant).
+
+    python benchmarks/bench_live.py [--duration 60] [--configs 10:50,100:20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from interfaces.codec import RejectCounter  # noqa: E402
+from interfaces.keys import Keys  # noqa: E402
+from interfaces.messages import ControllerStatus  # noqa: E402
+from interfaces.session import SessionConfig, open_session, subscribe_typed  # noqa: E402
+
+SCENARIO = """
+[meta]
+name = "bench_n{n}"
+[vehicles]
+n = {n}
+random = {{ seed = 3, center = [0.0, 0.0], spread_m = {spread}, min_gap_m = 0.5 }}
+[[landmarks]]
+x = 2000.0
+y = 0.0
+r = 4.0
+[target]
+x = 4000.0
+y = 0.0
+r = 4.0
+[simulation]
+t_end = 100000.0
+[live]
+controller_rate_hz = {rate}
+plant_rate_hz = 50.0
+physics_rate_hz = 100.0
+"""
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def echo(endpoint: str, prefix: str) -> None:
+    """The far end of the bare round trip: answer every ping at once."""
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    with open_session(SessionConfig(mode="peer", connect=(endpoint,))) as s:
+        pong = s.declare_publisher(f"{prefix}/bench/pong", express=True)
+        sub = s.declare_subscriber(f"{prefix}/bench/ping", lambda sample: pong.put(sample.payload))
+        stop.wait()
+        sub.undeclare()
+
+
+def pct(values, q) -> float:
+    return float(np.percentile(np.asarray(values, dtype=float), q)) if len(values) else float("nan")
+
+
+def run_config(n: int, rate: float, duration: float, workdir: Path) -> dict:
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    prefix = f"lbcs/bench{n}"
+    keys = Keys(prefix)
+    scn = workdir / f"bench_n{n}.toml"
+    scn.write_text(SCENARIO.format(n=n, rate=rate, spread=max(20.0, 4.0 * np.sqrt(n) * 2.2)))
+    lat_file = workdir / f"latency_n{n}.json"
+    statuses: list[tuple[ControllerStatus, int]] = []
+    rtts: list[int] = []
+    pong_evt = threading.Event()
+    procs: list[subprocess.Popen] = []
+    common = ["--connect", endpoint, "--prefix", prefix, "--log-level", "WARNING"]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+
+    def spawn(*argv: str) -> None:
+        procs.append(subprocess.Popen([sys.executable, *argv], cwd=ROOT, env=env))
+
+    with open_session(SessionConfig(mode="peer", listen=(endpoint,))) as session:
+        status_sub = subscribe_typed(session, keys.controller_status, ControllerStatus,
+                                     lambda m, k, rx: statuses.append((m, rx)), RejectCounter())
+        pong_sub = session.declare_subscriber(f"{prefix}/bench/pong", lambda s: pong_evt.set())
+        ping = session.declare_publisher(f"{prefix}/bench/ping", express=True)
+        spawn("-m", "services.cli", "mission", str(scn), *common)
+        time.sleep(1.0)
+        spawn("-m", "services.cli", "plant", *common, "--latency-out", str(lat_file))
+        spawn("-m", "services.cli", "controller", *common, "--rate-hz", str(rate))
+        spawn(__file__, "--echo", endpoint, prefix)
+        deadline = time.monotonic() + 60
+        while not statuses and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(2.0)  # warm-up: first ticks, JIT, connections
+        n0 = len(statuses)
+        t_end = time.monotonic() + duration
+        while time.monotonic() < t_end:
+            pong_evt.clear()
+            t0 = time.perf_counter_ns()
+            ping.put(b"x" * 70)
+            if pong_evt.wait(1.0):
+                rtts.append(time.perf_counter_ns() - t0)
+            time.sleep(0.1)
+        window = statuses[n0:]
+        for p in reversed(procs):
+            p.send_signal(signal.SIGTERM)
+        for p in procs:
+            p.wait(20)
+        status_sub.undeclare()
+        pong_sub.undeclare()
+        ping.undeclare()
+    lat = json.loads(lat_file.read_text())
+    total = lat["pose_to_command_ns"][len(lat["pose_to_command_ns"]) // 10:]
+    tick = lat["tick_to_plant_ns"][len(lat["tick_to_plant_ns"]) // 10:]
+    starts = np.array([m.stamp_ns + m.lateness_ns for m, _ in window], dtype=float)
+    period = 1e9 / rate
+    jitter = np.abs(np.diff(starts) - period) if len(starts) > 1 else np.array([np.nan])
+    compute = [m.compute_ns for m, _ in window]
+    ages = [a for m, _ in window for a in m.pose_age_ns if a >= 0]
+    return {
+        "n": n, "rate_hz": rate, "ticks": len(window),
+        "missed": (window[-1][0].missed_ticks - window[0][0].missed_ticks) if window else -1,
+        "total_p50": pct(total, 50), "total_p99": pct(total, 99), "total_max": max(total, default=np.nan),
+        "tick_p50": pct(tick, 50), "tick_p99": pct(tick, 99), "tick_max": max(tick, default=np.nan),
+        "age_p50": pct(ages, 50), "compute_p50": pct(compute, 50), "compute_p99": pct(compute, 99),
+        "jitter_p99": float(np.percentile(jitter, 99)), "jitter_max": float(np.max(jitter)),
+        "rtt_p50": pct(rtts, 50), "rtt_p99": pct(rtts, 99),
+    }
+
+
+def ms(ns: float) -> str:
+    return f"{ns / 1e6:.3f}"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=60.0, help="seconds measured per configuration")
+    ap.add_argument("--configs", default="10:50,100:20", help="n:rate_hz pairs")
+    ap.add_argument("--echo", nargs=2, metavar=("ENDPOINT", "PREFIX"), help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.echo:
+        echo(*args.echo)
+        return
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for item in args.configs.split(","):
+            n, rate = item.split(":")
+            rows.append(run_config(int(n), float(rate), args.duration, Path(tmp)))
+    print(f"## Live message path, {args.duration:.0f} s per configuration (ms unless noted)\n")
+    print("| n | rate | ticks | missed | pose->cmd p50 / p99 / max | tick->plant p50 / p99 / max | "
+          "pose age at tick p50 | compute p50 / p99 | tick jitter p99 / max | bare RTT p50 / p99 |")
+    print("|---:|---:|---:|---:|---|---|---:|---|---|---|")
+    for r in rows:
+        print(f"| {r['n']} | {r['rate_hz']:.0f} Hz | {r['ticks']} | {r['missed']} | "
+              f"{ms(r['total_p50'])} / {ms(r['total_p99'])} / {ms(r['total_max'])} | "
+              f"{ms(r['tick_p50'])} / {ms(r['tick_p99'])} / {ms(r['tick_max'])} | {ms(r['age_p50'])} | "
+              f"{ms(r['compute_p50'])} / {ms(r['compute_p99'])} | {ms(r['jitter_p99'])} / {ms(r['jitter_max'])} | "
+              f"{ms(r['rtt_p50'])} / {ms(r['rtt_p99'])} |")
+
+
+if __name__ == "__main__":
+    main()
