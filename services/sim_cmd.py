@@ -1,7 +1,7 @@
 """``lbcs sim`` and ``lbcs check``: offline closed-loop simulation of a scenario file, no network.
 
     lbcs sim SCENARIO [--form paper|exact] [--switching distance|arrival] [--xi X] [--seed N]
-                      [--t-end S] [--json FILE] [--plot DIR] [--quiet]
+                      [--t-end S] [--json FILE] [--plot DIR] [--out FILE.mcap] [--quiet]
     lbcs check SCENARIO
 
 Precedence of settings: command line > scenario file > defaults. Command-line overrides are
@@ -42,6 +42,8 @@ def add_arguments(parser: argparse.ArgumentParser, name: str = "sim") -> None:
                         help="write the JSON summary here (NaN/inf as null)")
     parser.add_argument("--plot", type=Path, default=None, metavar="DIR",
                         help="write trajectory.png, lyapunov.png and speeds.png here")
+    parser.add_argument("--out", type=Path, default=None, metavar="FILE.mcap",
+                        help="also write the run as an MCAP recording (same layout as a live one)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar, no summary text")
 
 
@@ -110,6 +112,12 @@ def _simulate_and_report(scenario, args: argparse.Namespace) -> int:
         paths = write_figures(result.log, scenario, args.plot)
         if not args.quiet:
             print("figures written: " + ", ".join(str(p) for p in paths))
+    if getattr(args, "out", None) is not None:
+        from services.sim_export import write_sim_mcap
+
+        write_sim_mcap(result, args.out)
+        if not args.quiet:
+            print(f"recording written to {args.out}")
     return EXIT_CONVERGED if summary["converged"] else EXIT_NOT_CONVERGED
 
 
