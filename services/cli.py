@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "report": ("services.analysis_cmd", "the JSON summary from a recording"),
     "check": ("services.sim_cmd", "validate a scenario file and print what it defines"),
     "router": ("services.router_cmd", "a Zenoh router (for deployments across machines)"),
+    "sweep": ("services.sweep", "parameter sweeps of scenarios, offline or live, with tables and plots"),
 }
 
 

@@ -1,0 +1,290 @@
+"""``lbcs up SCENARIO --plant mavlink``: the same mission through MAVLink.
+
+Instead of the simulated plant, the launcher starts ``lbcs mavsim`` (one simulated ArduPilot
+Rover per scenario vehicle, at the scenario's initial poses, MAVLink 2 on loopback ports the OS
+picks) and ``lbcs bridge`` (one ``--vehicle ID=URL@SYSID`` per vehicle, ``--arm``) between the
+rovers and the bus. Start order: recorder, mission, mavsim, bridge (then every vehicle must
+report GUIDED and armed on its LinkHealth), controller. Stop order (``STOP_ORDER`` of
+:mod:`services.launcher`): controller (hold commands), bridge (zero targets), mavsim, mission,
+recorder.
+
+Time: everything runs on wall time. The bridge stamps poses with the wall time of receipt and
+the controller, mission and bridge time out on wall time; a MAVLink vehicle, real or simulated,
+runs at 1x. ``mavsim --speedup K`` would run the vehicles K times faster than the controller's
+wall-time tick (a K-fold loop gain and a K-fold command delay in vehicle time), which is not
+the system under test, so ``--speedup`` other than 1 is refused here, as is ``--lockstep``
+(which needs the simulated plant's clock).
+
+Extra options of the MAVLink plant (read with ``getattr``, so they work as soon as
+``services.launcher.add_arguments`` declares them, and now through ``python -m
+services.launcher_mavlink``, which adds them): ``--steering-limit`` (front-steered limits in the
+simulator: no turning in place), ``--transport udp|tcp``, ``--signing-key``,
+``--sim-param NAME=VALUE`` (a ``mavsim --param``), ``--link-timeout S`` (bridge).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from interfaces.codec import RejectCounter
+from interfaces.messages import LinkHealth, MissionStatus
+from interfaces.scenario import ScenarioError, load_scenario
+from interfaces.session import SessionConfig, open_session, subscribe_typed
+
+from .launcher import Launcher
+from .runtime import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE
+
+READY_TIMEOUT_S = 20.0   # mavsim's ready line
+ARM_TIMEOUT_S = 30.0     # every vehicle GUIDED and armed after the bridge is up
+
+
+def add_mavlink_arguments(parser: argparse.ArgumentParser) -> None:
+    """The MAVLink-plant options that ``lbcs up`` does not declare (yet)."""
+    g = parser.add_argument_group("MAVLink plant (--plant mavlink)")
+    g.add_argument("--steering-limit", action="store_true",
+                   help="front-steered limits in the simulated rovers (no turning in place)")
+    g.add_argument("--transport", choices=("udp", "tcp"), default="udp", help="MAVLink transport")
+    g.add_argument("--signing-key", default=None, help="MAVLink 2 signing key (simulator and bridge)")
+    g.add_argument("--sim-param", action="append", default=[], metavar="NAME=VALUE",
+                   help="initial rover parameter (mavsim --param), repeatable")
+    g.add_argument("--link-timeout", type=float, default=None, metavar="S",
+                   help="bridge: no heartbeat for S seconds -> link lost (default 3)")
+
+
+class MavlinkLauncher(Launcher):
+    """:class:`services.launcher.Launcher` with mavsim + bridge in place of the plant, on wall time.
+
+    ``on_session``, if set, is called with the launcher's Zenoh session once it is open (the
+    benchmark subscribes to poses and commands there).
+    """
+
+    def __init__(self, args: argparse.Namespace, scenario_path: Path,
+                 on_session: Callable[[Any], None] | None = None) -> None:
+        super().__init__(args, scenario_path)
+        self.scenario = load_scenario(scenario_path)
+        self.on_session = on_session
+        self.links: dict[str, LinkHealth] = {}
+        self.lost: set[str] = set()  # vehicles whose link was up and went down
+        self.sim_info: dict[str, Any] | None = None
+
+    # -- processes -----------------------------------------------------------------------------
+    def common(self) -> list[str]:
+        # wall time: no --sim-time (the bridge refuses it; the vehicles are real-time)
+        return ["--connect", self.endpoint, "--prefix", self.args.prefix, "--log-level", "INFO"]
+
+    def mavsim_argv(self) -> list[str]:
+        a, scn = self.args, self.scenario
+        poses = ";".join(f"{x!r},{y!r},{th!r}" for x, y, th in scn.poses.tolist())
+        # NAME=VALUE forms: a value starting with '-' must not look like an option
+        argv = ["mavsim", "--vehicles", str(scn.n), "--base-port", "0", f"--poses={poses}",
+                f"--eta={float(scn.geometry.eta)!r}", f"--phi-max={float(scn.geometry.phi_max)!r}",
+                f"--physics-hz={float(scn.live.physics_rate_hz)!r}",
+                "--transport", getattr(a, "transport", "udp") or "udp"]
+        if getattr(a, "steering_limit", False):
+            argv.append("--steering-limit")
+        if getattr(a, "signing_key", None):
+            argv += ["--signing-key", a.signing_key]
+        for p in getattr(a, "sim_param", None) or []:
+            argv.append(f"--param={p}")
+        return argv
+
+    def bridge_argv(self, info: dict[str, Any]) -> list[str]:
+        a = self.args
+        argv = ["bridge", *self.common(), "--arm"]
+        for vid, v in zip(self.scenario.vehicle_ids, info["vehicles"]):
+            argv += ["--vehicle", f"{vid}={v['client_url']}@{v['sysid']}"]
+        if getattr(a, "signing_key", None):
+            argv += ["--signing-key", a.signing_key]
+        if getattr(a, "link_timeout", None):
+            argv += ["--link-timeout", str(a.link_timeout)]
+        return argv
+
+    def wait_ready_line(self, name: str, timeout_s: float = READY_TIMEOUT_S) -> dict[str, Any] | None:
+        """The JSON ``{"event": "ready", ...}`` line a child wrote to its log (None: not in time)."""
+        child = next(c for c in self.children if c.name == name)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and not self.stop.is_set():
+            try:
+                text = child.log_path.read_text(errors="replace")
+            except OSError:
+                text = ""
+            for line in text.splitlines():
+                if line.startswith("{") and '"ready"' in line:
+                    try:
+                        info = json.loads(line)
+                    except ValueError:
+                        continue
+                    if info.get("event") == "ready":
+                        return info
+            if child.proc.poll() is not None:
+                return None
+            time.sleep(0.05)
+        return None
+
+    def wait_armed(self, timeout_s: float = ARM_TIMEOUT_S) -> list[str]:
+        """Vehicle ids not yet GUIDED and armed after timeout_s (empty: all are)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            missing = [vid for vid in self.scenario.vehicle_ids
+                       if not ((h := self.links.get(vid)) is not None and h.connected and h.armed
+                               and h.mode == "GUIDED")]
+            if not missing or time.monotonic() > deadline or self.stop.is_set() \
+                    or self._dead_child() is not None:
+                return missing
+            time.sleep(0.05)
+
+    # -- bus -----------------------------------------------------------------------------------
+    def _on_link(self, msg: LinkHealth, key: str, rx_ns: int) -> None:
+        old = self.links.get(msg.vehicle_id)
+        self.links[msg.vehicle_id] = msg
+        if old is not None and old.connected and not msg.connected:
+            self.lost.add(msg.vehicle_id)
+            print(f"lbcs up: {msg.vehicle_id}: MAVLink link lost (no heartbeat for "
+                  f"{msg.heartbeat_age_s:.1f} s); the controller holds vehicles without fresh poses",
+                  file=sys.stderr, flush=True)
+        elif msg.connected and msg.vehicle_id in self.lost:
+            self.lost.discard(msg.vehicle_id)
+            print(f"lbcs up: {msg.vehicle_id}: MAVLink link back (mode {msg.mode}, "
+                  f"{'armed' if msg.armed else 'disarmed'})", file=sys.stderr, flush=True)
+
+    # -- main ----------------------------------------------------------------------------------
+    def run(self) -> int:
+        # Launcher.run plus the LinkHealth subscription and the on_session hook.
+        cfg = SessionConfig(mode="peer", listen=(self.endpoint,))
+        with open_session(cfg) as session:
+            live = session.liveliness().declare_subscriber(self.keys.alive_all, self._on_liveliness,
+                                                           history=True)
+            subs = [subscribe_typed(session, self.keys.mission_status, MissionStatus, self._on_status,
+                                    RejectCounter()),
+                    subscribe_typed(session, self.keys.link_all, LinkHealth, self._on_link, RejectCounter())]
+            if self.on_session is not None:
+                self.on_session(session)
+            try:
+                return self._run_services()
+            finally:
+                self.stop_all()
+                for sub in subs:
+                    sub.undeclare()
+                live.undeclare()
+
+    def _run_services(self) -> int:
+        a, scn = self.args, str(self.scenario_path)
+        common = self.common()
+        if a.record:
+            self.start("recorder", ["record", "--out", a.record, *common])
+            if not self.wait_alive("recorder"):
+                return self._failed_start("recorder")
+        mission = ["mission", scn, *common]
+        for flag, value in (("--xi", a.xi), ("--pos-sigma", a.pos_sigma), ("--delay-ms", a.delay_ms),
+                            ("--jitter-ms", a.jitter_ms), ("--drop", a.drop)):
+            if value is not None:
+                mission += [flag, str(value)]
+        self.start("mission", mission)
+        if not self.wait_alive("mission"):
+            return self._failed_start("mission")
+        self.start("mavsim", self.mavsim_argv())
+        info = self.wait_ready_line("mavsim")
+        if info is None:
+            return self._failed_start("mavsim")
+        self.sim_info = info
+        if len(info.get("vehicles", ())) != self.scenario.n:
+            print(f"lbcs up: mavsim serves {len(info.get('vehicles', ()))} rovers for "
+                  f"{self.scenario.n} vehicles", file=sys.stderr)
+            return EXIT_FAILED
+        self.start("bridge", self.bridge_argv(info))
+        if not self.wait_alive("bridge"):
+            return self._failed_start("bridge")
+        missing = self.wait_armed()
+        if missing:
+            if self.stop.is_set():
+                return EXIT_INTERRUPTED
+            if self._dead_child() is not None:
+                return self._failed_start("bridge")
+            state = ", ".join(f"{vid}: " + (f"{h.mode}, {'armed' if h.armed else 'disarmed'}, "
+                                             f"{'connected' if h.connected else 'no link'}"
+                                             if (h := self.links.get(vid)) else "no LinkHealth")
+                              for vid in missing)
+            print(f"lbcs up: vehicles not GUIDED and armed within {ARM_TIMEOUT_S:.0f} s ({state}); "
+                  f"see {self.log_dir / 'bridge.log'}", file=sys.stderr)
+            return EXIT_FAILED
+        ctrl = ["controller", *common] + (["--form", a.form] if a.form else [])
+        self.start("controller", ctrl)
+        if not self.wait_alive("controller"):
+            return self._failed_start("controller")
+        if not a.quiet:
+            urls = ", ".join(f"{vid}={v['client_url']}" for vid, v in
+                             zip(self.scenario.vehicle_ids, info["vehicles"]))
+            print(f"lbcs up: all services running over MAVLink ({urls}"
+                  f"{'; steering-limited' if getattr(a, 'steering_limit', False) else ''}); "
+                  f"logs in {self.log_dir}", flush=True)
+        return self._follow()
+
+
+def check_args(args: argparse.Namespace) -> str | None:
+    """Why these options cannot run over MAVLink (None: they can)."""
+    if args.speedup != 1.0:
+        return (f"--speedup {args.speedup:g} with --plant mavlink: MAVLink vehicles run at 1x wall "
+                "time (the bridge, controller and mission time out on wall time, and a sped-up "
+                "simulator would scale the loop gain); drop --speedup")
+    if args.lockstep:
+        return "--lockstep needs the simulated plant's clock; it is not available with --plant mavlink"
+    link_timeout = getattr(args, "link_timeout", None)
+    if link_timeout is not None and not (math.isfinite(link_timeout) and link_timeout > 0):
+        return f"--link-timeout = {link_timeout}: must be > 0"
+    return None
+
+
+def run_mavlink(args: argparse.Namespace, scenario_path: Path,
+                on_session: Callable[[Any], None] | None = None) -> int:
+    """``lbcs up --plant mavlink``: exit code 0 only when the mission succeeded."""
+    why = check_args(args)
+    if why:
+        print(f"error: {why}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        launcher = MavlinkLauncher(args, scenario_path, on_session)
+    except ScenarioError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+    def on_signal(signum, frame):
+        launcher.stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        return launcher.run()
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .launcher import add_arguments
+
+    parser = argparse.ArgumentParser(prog="python -m services.launcher_mavlink",
+                                     description="lbcs up --plant mavlink, with the MAVLink options")
+    parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    add_arguments(parser)
+    add_mavlink_arguments(parser)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m services.launcher_mavlink SCENARIO [--steering-limit] ...`` (``--plant`` is
+    forced to mavlink)."""
+    from .launcher import run
+
+    args = build_parser().parse_args(argv)
+    args.plant = "mavlink"
+    return run(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,226 @@
+"""Whole missions through MAVLink: ``lbcs mavsim`` (simulated ArduPilot Rovers) and
+``lbcs bridge`` in their own processes, real MAVLink 2 over UDP on loopback, real Zenoh, wall
+time (1x). Bounded: the short mission takes ~75 s, the rest use scenarios/mavlink_short.toml
+(3 UGVs, ~40 s)."""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import signal
+import subprocess
+import sys
+import time
+from typing import Iterator
+
+import numpy as np
+import pytest
+
+from interfaces.codec import try_decode
+from interfaces.keys import Keys
+from interfaces.mcap_io import read_messages
+from interfaces.messages import Command, ControllerStatus, LinkHealth, MissionStatus, Pose
+from interfaces.scenario import Scenario, load_scenario
+from livebus import ROOT, Latest, wait_for
+from sim_plant.sampled import simulate_sampled
+from test_mavsim import mavsim_process
+
+pytestmark = pytest.mark.integration
+
+SHORT = ROOT / "scenarios" / "short_mission.toml"
+MAV_SHORT = ROOT / "scenarios" / "mavlink_short.toml"
+
+
+# ---------------------------------------------------------------------------------------------
+# helpers
+# ---------------------------------------------------------------------------------------------
+def poses_arg(scenario: Scenario) -> str:
+    return "--poses=" + ";".join(f"{x!r},{y!r},{t!r}" for x, y, t in scenario.poses.tolist())
+
+
+def paths_by_vehicle(poses: list[Pose], ids: tuple[str, ...]) -> dict[str, np.ndarray]:
+    out = {}
+    for vid in ids:
+        rows = sorted((p.stamp_ns, p.x_m, p.y_m) for p in poses if p.vehicle_id == vid)
+        out[vid] = np.array([(x, y) for _, x, y in rows])
+    return out
+
+
+def min_separation(poses: list[Pose], ids: tuple[str, ...]) -> float:
+    """Smallest pair distance over the run, each vehicle at its latest pose at every arrival."""
+    index = {v: i for i, v in enumerate(ids)}
+    xy = np.full((len(ids), 2), np.nan)
+    best = math.inf
+    for p in sorted(poses, key=lambda p: p.stamp_ns):
+        xy[index[p.vehicle_id]] = (p.x_m, p.y_m)
+        if np.all(np.isfinite(xy)):
+            d = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1])
+            best = min(best, float(d[np.triu_indices(len(ids), 1)].min()))
+    return best
+
+
+def one_sided(a: np.ndarray, b: np.ndarray) -> float:
+    """Largest distance from a point of ``a`` to the nearest point of ``b`` (both (k, 2))."""
+    d = np.hypot(a[:, None, 0] - b[None, :, 0], a[:, None, 1] - b[None, :, 1])
+    return float(d.min(axis=1).max())
+
+
+def path_difference(live: dict[str, np.ndarray], ref, ids: tuple[str, ...]) -> tuple[float, float]:
+    """(max Hausdorff distance between each vehicle's live and reference path, max final-position
+    difference), m."""
+    worst = final = 0.0
+    for i, vid in enumerate(ids):
+        a, b = live[vid][::2], ref.poses[:, i, :2]
+        worst = max(worst, one_sided(a, b), one_sided(b, a))
+        final = max(final, float(np.hypot(*(live[vid][-1] - b[-1]))))
+    return worst, final
+
+
+def steering_share(cmds: list[Command], eta: float, phi_max: float, moving: float = 1e-3) -> tuple[float, float]:
+    """(share of moving commands, share of ticks with any command) needing atan(eta|w|/|v|) > phi_max."""
+    above, total, ticks = 0, 0, {}
+    for c in cmds:
+        if c.hold or math.hypot(c.v_m_s, 0.5 * eta * c.w_rad_s) <= moving:
+            continue
+        total += 1
+        hit = math.atan2(eta * abs(c.w_rad_s), abs(c.v_m_s)) > phi_max
+        above += hit
+        ticks[c.tick] = ticks.get(c.tick, False) or hit
+    return above / max(total, 1), sum(ticks.values()) / max(len(ticks), 1)
+
+
+@contextlib.contextmanager
+def mavlink_system(bus, scenario_path, *mavsim_args: str, bridge_args: tuple[str, ...] = (),
+                   links: Latest | None = None) -> Iterator[dict]:
+    """mission (wall time), mavsim, bridge --arm (all vehicles GUIDED and armed), controller."""
+    scenario = load_scenario(scenario_path)
+    links = links if links is not None else Latest()
+    bus.subscribe(bus.keys.link_all, LinkHealth, links)
+    bus.spawn("mission", "mission", str(scenario_path), *bus.args())
+    with mavsim_process("--vehicles", str(scenario.n), poses_arg(scenario), *mavsim_args) as sim:
+        vehicles = [f"{vid}={v['client_url']}@{v['sysid']}" for vid, v in zip(scenario.vehicle_ids, sim["vehicles"])]
+        bus.spawn("bridge", "bridge", *bus.args(), "--arm", *bridge_args,
+                  *(a for v in vehicles for a in ("--vehicle", v)))
+        wait_for(lambda: all((h := links.last(bus.keys.link(vid))) is not None and h.connected and h.armed
+                             and h.mode == "GUIDED" for vid in scenario.vehicle_ids), 20,
+                 "every vehicle GUIDED and armed")
+        bus.spawn("controller", "controller", *bus.args())
+        yield sim
+
+
+def wait_outcome(bus, status: Latest, timeout_s: float) -> MissionStatus:
+    key = bus.keys.mission_status
+    wait_for(lambda: (m := status.last(key)) is not None and m.state != "running", timeout_s,
+             "the mission outcome", interval_s=0.2)
+    return status.last(key)
+
+
+# ---------------------------------------------------------------------------------------------
+# tests
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.timeout(240)
+def test_up_plant_mavlink_completes_the_short_mission(tmp_path):
+    """`lbcs up short_mission.toml --plant mavlink --record`: succeeds, exits 0, collision-free,
+    and stays close to the offline sampled-data paths (which assume ideal, instant actuation)."""
+    rec = tmp_path / "run.mcap"
+    prefix = "lbcs/mavup"
+    t0 = time.monotonic()
+    proc = subprocess.run(
+        [sys.executable, "-m", "services.cli", "up", str(SHORT), "--plant", "mavlink", "--quiet",
+         "--record", str(rec), "--prefix", prefix, "--log-dir", str(tmp_path / "logs")],
+        cwd=ROOT, capture_output=True, text=True, timeout=220)
+    wall = time.monotonic() - t0
+    logs = "".join(f"\n--- {p.name}\n{p.read_text(errors='replace')[-3000:]}"
+                   for p in sorted((tmp_path / "logs").glob("*.log")))
+    assert proc.returncode == 0, proc.stdout + proc.stderr + logs
+    assert "mission succeeded" in proc.stdout
+
+    scenario = load_scenario(SHORT)
+    keys = Keys(prefix)
+    poses = [m for r in read_messages(rec, keys.plant_pose_all) if (m := try_decode(Pose, r.payload).msg)]
+    statuses = [m for r in read_messages(rec, keys.mission_status)
+                if (m := try_decode(MissionStatus, r.payload).msg)]
+    assert len(poses) > 20 * 30 * scenario.n  # ~20 Hz per vehicle for well over 30 s
+    final = [s for s in statuses if s.state != "running"]
+    assert final and final[0].state == "succeeded" and final[0].collisions == 0
+    sep = min_separation(poses, scenario.vehicle_ids)
+    assert sep > 2.0 * scenario.geometry.r_v, f"separation {sep:.3f} m < 2 r_V"
+    ref = simulate_sampled(scenario)
+    diff, end = path_difference(paths_by_vehicle(poses, scenario.vehicle_ids), ref, scenario.vehicle_ids)
+    print(f"\nshort mission over MAVLink: {final[0].elapsed_s:.1f} s mission time "
+          f"({wall:.0f} s wall in all), min separation {sep:.2f} m, path difference from the "
+          f"offline ideal {diff:.3f} m (final positions {end:.3f} m)")
+    assert diff < 1.0
+
+
+@pytest.mark.timeout(180)
+def test_steering_limited_rovers_still_complete(bus):
+    """Front-steered limits (no turning in place) in the simulator: the mission still succeeds
+    without collision; the path difference from the ideal offline run is printed."""
+    scenario = load_scenario(MAV_SHORT)
+    poses, cmds, status = Latest(), Latest(), Latest()
+    bus.subscribe(bus.keys.plant_pose_all, Pose, poses)
+    bus.subscribe(bus.keys.command_all, Command, cmds)
+    bus.subscribe(bus.keys.mission_status, MissionStatus, status)
+    with mavlink_system(bus, MAV_SHORT, "--steering-limit"):
+        outcome = wait_outcome(bus, status, 120)
+    assert outcome.state == "succeeded", outcome.reason
+    assert outcome.collisions == 0
+    ids, g = scenario.vehicle_ids, scenario.geometry
+    live_poses = [m for _, m, _ in poses.snapshot()]
+    sep = min_separation(live_poses, ids)
+    assert sep > 2.0 * g.r_v
+    live = paths_by_vehicle(live_poses, ids)
+    ideal = simulate_sampled(scenario)
+    limited = simulate_sampled(scenario, steering_limit=True, t_end_s=outcome.elapsed_s + 10.0)
+    diff_ideal, end_ideal = path_difference(live, ideal, ids)
+    diff_limited, _ = path_difference(live, limited, ids)
+    share_cmd, share_tick = steering_share([m for _, m, _ in cmds.snapshot()], g.eta, g.phi_max)
+    print(f"\nsteering-limited over MAVLink: succeeded at {outcome.elapsed_s:.1f} s, min separation "
+          f"{sep:.2f} m; path difference from the ideal offline run {diff_ideal:.3f} m (final "
+          f"{end_ideal:.3f} m), from the steering-limited offline run {diff_limited:.3f} m; "
+          f"commands needing > phi_max: {100 * share_cmd:.1f}% of moving commands, "
+          f"{100 * share_tick:.1f}% of ticks")
+    assert math.isfinite(diff_ideal)
+    # the limited run really is limited: at least one vehicle could not turn on the spot
+    assert share_cmd > 0.0 and diff_ideal > 0.05
+
+
+@pytest.mark.timeout(120)
+def test_lost_link_is_reported_and_the_controller_holds_the_vehicles(bus):
+    """kill -9 the simulator mid-mission: LinkHealth connected=False for every vehicle, and the
+    controller sends hold commands (zero v and w) once the poses are stale."""
+    scenario = load_scenario(MAV_SHORT)
+    ids = scenario.vehicle_ids
+    poses, cmds, links, ctrl = Latest(), Latest(), Latest(), Latest()
+    bus.subscribe(bus.keys.plant_pose_all, Pose, poses)
+    bus.subscribe(bus.keys.command_all, Command, cmds)
+    bus.subscribe(bus.keys.controller_status, ControllerStatus, ctrl)
+    with mavlink_system(bus, MAV_SHORT, bridge_args=("--link-timeout", "1.5"), links=links) as sim:
+        wait_for(lambda: all((p := poses.last(bus.keys.plant_pose(v))) is not None and abs(p.v_m_s) > 0.2
+                             for v in ids), 20, "every vehicle driving")
+        assert all(not m.hold for _, m, _ in cmds.snapshot()[-len(ids):])
+        sim["proc"].send_signal(signal.SIGKILL)
+        sim["proc"].wait(5)
+        t_kill, t_kill_ns = time.monotonic(), time.time_ns()
+        wait_for(lambda: all(not links.last(bus.keys.link(v)).connected for v in ids), 6,
+                 "LinkHealth connected=False for every vehicle")
+        t_lost = time.monotonic() - t_kill
+        assert all(links.last(bus.keys.link(v)).heartbeat_age_s > 1.5 for v in ids)
+        # no pose after the kill (nothing to publish), so the controller holds everyone
+        last_pose_ns = max(m.stamp_ns for _, m, _ in poses.snapshot())
+        assert last_pose_ns <= t_kill_ns + 50_000_000
+        pose_timeout_ns = round(scenario.live.pose_timeout_s * 1e9)
+        wait_for(lambda: any(m.stamp_ns > last_pose_ns + pose_timeout_ns + 500_000_000
+                             for _, m, _ in cmds.snapshot()[-len(ids):]), 5, "commands after the timeout")
+        late = [m for _, m, _ in cmds.snapshot() if m.stamp_ns > last_pose_ns + pose_timeout_ns + 60_000_000]
+        assert {m.vehicle_id for m in late} == set(ids)
+        assert all(m.hold and m.v_m_s == 0.0 and m.w_rad_s == 0.0 for m in late), \
+            "a vehicle got a motion command after its poses went stale"
+        assert set(ctrl.snapshot()[-1][1].stale) == set(ids)
+        for name in ("bridge", "controller", "mission"):
+            assert bus.procs[name].poll() is None, f"{name} died with the link"
+        print(f"\nlink loss: reported {t_lost:.2f} s after kill -9 (link timeout 1.5 s); "
+              f"{len(late)} hold commands after the poses went stale")
+    assert bus.stop("controller") == 0
+    assert bus.stop("bridge") == 0
