@@ -123,6 +123,11 @@ class Keys:
         return f"{self.prefix}/mission"
 
     @property
+    def mission_poses(self) -> str:
+        """Queryable of the mission service: the latest raw Pose of every vehicle (plant restarts)."""
+        return f"{self.prefix}/mission/poses"
+
+    @property
     def impairment(self) -> str:
         return f"{self.prefix}/mission/impairment"
 

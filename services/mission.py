@@ -12,7 +12,9 @@
 from __future__ import annotations
 
 import argparse
+import hashlib
 import heapq
+import json
 import math
 import threading
 import time
@@ -26,6 +28,9 @@ from interfaces.scenario import Scenario, ScenarioError, load_scenario, scenario
 from sim_plant.metrics import min_pair_distance
 
 from .runtime import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, add_common_args
+
+
+VEHICLE_LOST_S = 5.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -72,6 +77,11 @@ def run(args: argparse.Namespace) -> int:
     with Service("mission", args) as svc:
         return MissionNode(svc, scenario, impairment, args).run()
     return EXIT_FAILED
+
+
+def mission_id_for(scenario: Scenario) -> str:
+    digest = hashlib.sha256(json.dumps(scenario_to_dict(scenario), sort_keys=True).encode()).hexdigest()
+    return f"{scenario.name}-{digest[:8]}"
 
 
 class ImpairmentRelay:
@@ -156,7 +166,8 @@ class MissionNode:
         self.ids = scenario.vehicle_ids
         self.index = {v: i for i, v in enumerate(self.ids)}
         self.start_ns = 0 if args.sim_time else time.time_ns()
-        mission_id = args.mission_id or f"{scenario.name}-{time.strftime('%Y%m%dT%H%M%S')}"
+        # Deterministic: a restarted mission service carries on the same mission.
+        mission_id = args.mission_id or mission_id_for(scenario)
         self.mission = Mission(seq=0, stamp_ns=self.start_ns, mission_id=mission_id,
                                scenario=scenario_to_dict(scenario))
         self._mission_payload = encode(self.mission)
@@ -170,8 +181,11 @@ class MissionNode:
         self._imp_pub = svc.publisher(svc.keys.impairment, Impairment)
         self._status_pub = svc.publisher(svc.keys.mission_status, MissionStatus)
         self.relay = ImpairmentRelay(svc, self.ids, impairment)
-        self._queryable = svc.session.declare_queryable(svc.keys.mission, self._on_query)
-        svc._cleanup.append(self._queryable.undeclare)
+        self._last_pose: dict[str, Pose] = {}
+        self._last_rx_ns = np.full(len(self.ids), -1, dtype=np.int64)
+        for key, handler in ((svc.keys.mission, self._on_query), (svc.keys.mission_poses, self._on_poses_query)):
+            queryable = svc.session.declare_queryable(key, handler)
+            svc._cleanup.append(queryable.undeclare)
         svc.subscribe(svc.keys.plant_pose_all, Pose, self._on_plant_pose)
         svc.subscribe(svc.keys.controller_status, ControllerStatus, self._on_controller_status)
         svc.subscribe(svc.keys.impairment_set, Impairment, self._on_impairment_set)
@@ -184,12 +198,24 @@ class MissionNode:
         except Exception:
             self.svc.log.exception("cannot answer mission query")
 
+    def _on_poses_query(self, query) -> None:
+        """A restarted plant resumes from the poses last seen (not from the initial ones)."""
+        try:
+            with self._lock:
+                poses = list(self._last_pose.values())
+            for pose in poses:
+                query.reply(self.svc.keys.mission_poses, encode(pose))
+        except Exception:
+            self.svc.log.exception("cannot answer poses query")
+
     def _on_plant_pose(self, pose: Pose, key: str, rx_ns: int) -> None:
         i = self.index.get(pose.vehicle_id)
         if i is None:
             self.svc.rejects.add("unknown vehicle", f"{key}: {pose.vehicle_id!r}")
             return
         with self._lock:
+            self._last_pose[pose.vehicle_id] = pose
+            self._last_rx_ns[i] = self.svc.clock.now_ns()
             self.xy[i] = (pose.x_m, pose.y_m)
             self.speed[i] = math.hypot(pose.v_m_s, 0.5 * self.scenario.geometry.eta * pose.w_rad_s)
         self.relay.on_pose(pose)
@@ -270,7 +296,11 @@ class MissionNode:
             if p.converged:
                 self._end("succeeded", "controller reports convergence")
                 return
-        if p.collisions and scn.live.fail_on_collision:
+        silent = self._silent_vehicles()
+        if silent:
+            self._end("failed", f"vehicle {', '.join(silent)} stopped reporting (no pose for "
+                                f"{VEHICLE_LOST_S:.0f} s while the others report)")
+        elif p.collisions and scn.live.fail_on_collision:
             self._end("failed", f"collision: separation {p.min_separation_m:.3f} m < 2 r_V = "
                                 f"{2 * scn.geometry.r_v:.3f} m")
         elif p.stalled:
@@ -279,6 +309,17 @@ class MissionNode:
         elif self._elapsed_s() > self.t_limit_s:
             self._end("failed", f"time limit {self.t_limit_s:.0f} s reached, "
                                 f"{p.distance_to_target_m:.1f} m from the target")
+
+    def _silent_vehicles(self) -> list[str]:
+        with self._lock:
+            rx = self._last_rx_ns.copy()
+        if np.any(rx < 0):
+            return []
+        now = self.svc.clock.now_ns()
+        age_s = (now - rx) * 1e-9
+        if age_s.min() > 1.0:  # nobody reports: the plant or bridge is down, not one vehicle
+            return []
+        return [self.ids[i] for i in np.nonzero(age_s > VEHICLE_LOST_S)[0]]
 
     def _end(self, state: str, reason: str) -> None:
         self.state, self.reason = state, reason

@@ -10,7 +10,7 @@ import zenoh
 
 from interfaces.codec import try_decode
 from interfaces.keys import Keys
-from interfaces.messages import Mission
+from interfaces.messages import Mission, Pose
 from interfaces.scenario import Scenario, ScenarioError, scenario_from_dict
 
 LOG = logging.getLogger("lbcs.mission_client")
@@ -34,3 +34,19 @@ def fetch_mission(session: zenoh.Session, keys: Keys, stop: threading.Event,
                 LOG.warning("mission %s rejected: %s", result.msg.mission_id, exc)
         stop.wait(0.2)
     return None
+
+
+def fetch_last_poses(session: zenoh.Session, keys: Keys, timeout_s: float = 1.0) -> list[Pose]:
+    """The latest raw pose of each vehicle as the mission service last saw it (may be empty)."""
+    poses: list[Pose] = []
+    # Every reply has the same key: without NONE, Zenoh's consolidation would keep only one.
+    replies = session.get(keys.mission_poses, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE)
+    for reply in replies:
+        if reply.ok is None:
+            continue
+        result = try_decode(Pose, reply.ok.payload.to_bytes())
+        if result.msg is None:
+            LOG.warning("pose reply rejected: %s", result.reason)
+        else:
+            poses.append(result.msg)
+    return poses

@@ -19,7 +19,7 @@ from interfaces.messages import Clock, Command, Pose
 from interfaces.scenario import ScenarioError, load_scenario
 from sim_plant.sampled import make_plant
 
-from .mission_client import fetch_mission
+from .mission_client import fetch_last_poses, fetch_mission
 from .runtime import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, add_common_args
 
 
@@ -40,6 +40,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steering-limit", action="store_true",
                         help="front-steered car limits: |w| <= |v| tan(phi_max) / eta")
     parser.add_argument("--mission-timeout", type=float, default=60.0, metavar="S")
+    parser.add_argument("--no-resume", action="store_true",
+                        help="start from the scenario's initial poses even if the mission knows later ones")
+    parser.add_argument("--silence", action="append", default=[], metavar="VID@T",
+                        help="fault injection: stop publishing vehicle VID's pose from time T s on")
     parser.add_argument("--latency-out", default=None, metavar="FILE",
                         help="on exit, write pose-to-command latencies (wall time only) as JSON")
 
@@ -68,6 +72,19 @@ def run(args: argparse.Namespace) -> int:
         node = PlantNode(svc, scenario, args, sim_time=follow)
         return node.run()
     return EXIT_FAILED
+
+
+def parse_silence(items: list[str], index: dict[str, int]) -> dict[int, float]:
+    out = {}
+    for item in items:
+        vid, _, t = item.partition("@")
+        if vid not in index:
+            raise SystemExit(f"error: --silence {item!r}: vehicle {vid!r} is not in the mission")
+        try:
+            out[index[vid]] = float(t or 0.0)
+        except ValueError:
+            raise SystemExit(f"error: --silence {item!r}: time {t!r} is not a number") from None
+    return out
 
 
 class LatencyLog:
@@ -117,10 +134,27 @@ class PlantNode:
         # controller ticking on the same grid (plus a small offset) samples fresh poses.
         self._t0_wall = -(-time.time_ns() // self.pose_ns) * self.pose_ns
         self.lockstep_timeouts = 0
+        self.silence = parse_silence(args.silence, self.index)
+        self.start_ns = 0
+        if not args.no_resume:
+            self._resume(fetch_last_poses(svc.session, svc.keys))
         self.latency = LatencyLog(args.latency_out) if args.latency_out and not sim_time else None
         if self.latency is not None:
             svc.on_stop(self.latency.write)
         svc.subscribe(svc.keys.command_all, Command, self._on_command)
+
+    def _resume(self, poses: list[Pose]) -> None:
+        """Carry on from where the vehicles are (a restart must not teleport them back)."""
+        latest = {p.vehicle_id: p for p in poses if p.vehicle_id in self.index}
+        if len(latest) != len(self.ids):
+            return
+        for vid, p in latest.items():
+            self.plant.state[self.index[vid]] = (p.x_m, p.y_m, p.theta_rad)
+        if self.sim_time:
+            last = max(p.stamp_ns for p in latest.values())
+            self.start_ns = -(-last // self.pose_ns) * self.pose_ns
+            self.start_paused = False
+        self.svc.log.info("resuming from the mission's last poses (t = %.2f s)", self.start_ns * 1e-9)
 
     def now_ns(self, sim_ns: int) -> int:
         return sim_ns if self.sim_time else self._t0_wall + sim_ns
@@ -160,8 +194,8 @@ class PlantNode:
                      "lockstep" if self.lockstep else (f"sim time x{self.speedup:g}" if self.sim_time else "wall time"))
         if self.start_paused and not self._wait_first_commands():
             return EXIT_OK
-        wall0 = self._t0_wall if not self.sim_time else time.time_ns()
-        sim_ns, steps = 0, 0
+        sim_ns, steps = self.start_ns, 0
+        wall0 = self._t0_wall if not self.sim_time else time.time_ns() - round(sim_ns / max(self.speedup, 1e-9))
         last_rate = (time.monotonic(), 0)
         while not svc.stop.is_set():
             stamp = self.now_ns(sim_ns)
@@ -208,7 +242,10 @@ class PlantNode:
         with self._cond:
             state = self.plant.state.copy()
             v, w = self.plant.applied_v.copy(), self.plant.applied_w.copy()
+        t_s = (stamp_ns if self.sim_time else stamp_ns - self._t0_wall) * 1e-9
         for i, pub in enumerate(self._pose_pubs):
+            if i in self.silence and t_s >= self.silence[i]:
+                continue
             pub.put(Pose(vehicle_id=self.ids[i], seq=pub.next_seq(), stamp_ns=stamp_ns,
                          x_m=float(state[i, 0]), y_m=float(state[i, 1]), theta_rad=float(state[i, 2]),
                          v_m_s=float(v[i]), w_rad_s=float(w[i])))

@@ -17,6 +17,7 @@ import logging
 import os
 import signal
 import socket
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -186,7 +187,9 @@ class Service:
     def __exit__(self, exc_type, exc, tb) -> bool:
         self.state = "stopping"
         self.stop.set()
-        if exc is not None and not isinstance(exc, KeyboardInterrupt):
+        if isinstance(exc, SystemExit) and isinstance(exc.code, str):
+            print(exc.code, file=sys.stderr)  # a usage error found once the mission was known
+        elif exc is not None and not isinstance(exc, (KeyboardInterrupt, SystemExit)):
             self.log.error("%s failed: %s", self.name, exc, exc_info=(exc_type, exc, tb))
         for hook in self._stop_hooks:  # e.g. zero velocity, flush recordings
             self._run_quietly(hook)

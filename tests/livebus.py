@@ -41,6 +41,9 @@ def wait_for(cond: Callable[[], bool], timeout_s: float, what: str, interval_s: 
     raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}")
 
 
+SERVICE_OF_COMMAND = {"record": "recorder"}
+
+
 class Bus:
     def __init__(self, log_dir: Path, prefix: str = "lbcs/test") -> None:
         self.log_dir = log_dir
@@ -74,8 +77,9 @@ class Bus:
                                 stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
         log.close()
         self.procs[name] = proc
+        service = SERVICE_OF_COMMAND.get(argv[0], argv[0])
         if wait:
-            wait_for(lambda: self.is_alive(argv[0]) or proc.poll() is not None, timeout_s,
+            wait_for(lambda: self.is_alive(service) or proc.poll() is not None, timeout_s,
                      f"{name} to declare its liveliness token")
             assert proc.poll() is None, f"{name} exited with {proc.returncode}:\n{self.log(name)}"
         return proc

@@ -150,7 +150,7 @@ def test_up_plant_mavlink_completes_the_short_mission(tmp_path):
     print(f"\nshort mission over MAVLink: {final[0].elapsed_s:.1f} s mission time "
           f"({wall:.0f} s wall in all), min separation {sep:.2f} m, path difference from the "
           f"offline ideal {diff:.3f} m (final positions {end:.3f} m)")
-    assert diff < 1.0
+    assert diff < 0.5
 
 
 @pytest.mark.timeout(180)
@@ -184,6 +184,8 @@ def test_steering_limited_rovers_still_complete(bus):
     assert math.isfinite(diff_ideal)
     # the limited run really is limited: at least one vehicle could not turn on the spot
     assert share_cmd > 0.0 and diff_ideal > 0.05
+    # and the simulator's limits are the offline plant's: same paths to within half a metre
+    assert diff_limited < 0.5
 
 
 @pytest.mark.timeout(120)

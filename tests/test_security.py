@@ -78,11 +78,15 @@ def variant(path: Path, name: str, edit: Callable[[str], str]) -> Path:
     return new
 
 
-def start_router(log_dir: Path, config: Path, prefix_cmd: Sequence[str] = ()) -> subprocess.Popen:
+def start_router(log_dir: Path, config: Path, prefix_cmd: Sequence[str] = (),
+                 extra_args: Sequence[str] = ()) -> subprocess.Popen:
+    """``lbcs router --zenoh-config CONFIG EXTRA_ARGS`` (under ``prefix_cmd``), logging to
+    log_dir/router.log; returns once it is up."""
     log_path = log_dir / "router.log"
+    log_path.unlink(missing_ok=True)
     log = open(log_path, "ab")
     proc = subprocess.Popen([*prefix_cmd, sys.executable, "-m", "services.cli", "router", "--zenoh-config",
-                             str(config)], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
+                             str(config), *extra_args], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
                             stdin=subprocess.DEVNULL, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     log.close()
     wait_for(lambda: b" up (listen" in log_path.read_bytes() or proc.poll() is not None, 30,
@@ -107,7 +111,7 @@ def session(config: Path) -> zenoh.Session:
     return open_session(SessionConfig(config_file=str(config)))
 
 
-def delivered(sub_cfg: Path, key: str, publishers: dict[str, Path], duration_s: float = 1.5) -> set[str]:
+def delivered(sub_cfg: Path, key: str, publishers: dict[str, Path], duration_s: float = 1.0) -> set[str]:
     """Which of ``publishers`` (name -> config) get a put on ``key`` through to a subscriber on
     ``sub_cfg``. Each one puts its name every 50 ms for ``duration_s``; a publisher whose session
     cannot open at all is reported as delivering nothing."""
@@ -295,10 +299,9 @@ def test_liveliness_tokens_only_on_the_roles_own_key(secure):
 # ---------------------------------------------------------------------------------------------
 def run_short_mission(log_dir: Path, config_for: Callable[[str], Path], *, prefix: str,
                       cmd_prefix: Callable[[str], Sequence[str]] = lambda role: (),
-                      timeout_s: float = 120.0,
-                      watch: Callable[[], bool] | None = None) -> dict[str, str]:
+                      extra_args: Sequence[str] = (), timeout_s: float = 120.0) -> dict[str, str]:
     """Start mission (--exit-on-end), plant (--speedup 10 --start-paused) and controller, all with
-    --sim-time, each with ``--zenoh-config config_for(role)`` and run under ``cmd_prefix(role)``
+    --sim-time, each with ``--zenoh-config config_for(role) EXTRA_ARGS`` under ``cmd_prefix(role)``
     (e.g. ``ip netns exec NS``); wait for the mission to exit. Returns every service's log and
     asserts the mission succeeded."""
     argv = {
@@ -317,7 +320,7 @@ def run_short_mission(log_dir: Path, config_for: Callable[[str], Path], *, prefi
             log = open(logs[role], "wb")
             procs[role] = subprocess.Popen(
                 [*cmd_prefix(role), sys.executable, "-m", "services.cli", *args, "--sim-time",
-                 "--prefix", prefix, "--zenoh-config", str(config_for(role))],
+                 "--prefix", prefix, "--zenoh-config", str(config_for(role)), *extra_args],
                 cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                 env={**os.environ, "PYTHONUNBUFFERED": "1"})
             log.close()

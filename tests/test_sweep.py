@@ -1,0 +1,156 @@
+"""``lbcs sweep``: a tiny offline sweep end to end, bad specs, and a one-run live sweep."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from interfaces.scenario import load_scenario, scenario_to_dict
+from services.sweep import SpecError, build_scenario, load_spec, to_toml
+from sim_plant.simulate import simulate
+
+ROOT = Path(__file__).resolve().parent.parent
+SHORT = ROOT / "scenarios" / "short_mission.toml"
+
+
+def lbcs(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True,
+                          cwd=ROOT, timeout=timeout)
+
+
+def write_spec(tmp_path: Path, body: str, name: str = "spec.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(f'[sweep]\nname = "tiny"\nscenario = "{SHORT}"\n' + body, encoding="utf-8")
+    return path
+
+
+TINY = """
+mode = "offline"
+seeds = 2
+
+[grid]
+simulation.t_end = [30.0, 100.0]
+
+[set]
+noise.xi = 0.3
+simulation.stop_on_convergence = true
+
+[placement]
+rule = "fixed"
+"""
+
+
+def test_tiny_offline_sweep_writes_tables_and_plots_that_match_simulate(tmp_path):
+    spec_path = write_spec(tmp_path, TINY)
+    out = tmp_path / "out"
+    r = lbcs("sweep", str(spec_path), "--out", str(out), "--workers", "2", "--quiet")
+    assert r.returncode == 0, r.stderr
+    runs = [json.loads(line) for line in (out / "runs.jsonl").read_text().splitlines()]
+    assert len(runs) == 4
+    with (out / "cells.csv").open() as fh:
+        cells = list(csv.DictReader(fh))
+    assert [float(c["simulation.t_end"]) for c in cells] == [30.0, 100.0]
+    assert [int(c["runs"]) for c in cells] == [2, 2]
+    # 30 s is too short for the ~72 s mission; 100 s is enough
+    assert [float(c["success_rate"]) for c in cells] == [0.0, 1.0]
+    assert int(cells[0]["fail_not_converged"]) == 2
+    md = (out / "cells.md").read_text()
+    assert md.count("\n| 30.0 |") == 1 and md.count("\n| 100.0 |") == 1
+    for png in ("success.png", "time_to_target.png", "min_separation.png", "outcomes.png"):
+        assert (out / png).stat().st_size > 1000, png
+    assert "FAILS at simulation.t_end = 30.0" in (out / "limits.md").read_text()
+    # every run agrees with a direct `simulate` of the same cell and seed
+    base = load_scenario(SHORT)
+    for run in runs:
+        data = scenario_to_dict(base)
+        scn = base.with_overrides(
+            simulation=dict(data["simulation"], t_end=run["cell"]["simulation.t_end"], stop_on_convergence=True),
+            noise=dict(data["noise"], xi=0.3, seed=base.noise.seed + run["seed"]))
+        s = simulate(scn).summary
+        assert run["success"] == (s["converged"] and s["collision_free"])
+        assert run["min_separation_m"] == pytest.approx(s["min_separation"], rel=1e-12)
+        if run["success"]:
+            assert run["time_to_target_s"] == pytest.approx(s["t_converged"])
+
+
+def test_seeds_move_the_placement_and_seed_zero_is_the_file(tmp_path):
+    spec = load_spec(write_spec(tmp_path, 'seeds = 3\n[grid]\nnoise.xi = [0.0]\n'))
+    s0, s1, s2 = (build_scenario(spec, {"noise.xi": 0.0}, s) for s in spec.seeds)
+    base = load_scenario(SHORT)
+    assert (s0.poses == base.poses).all()
+    assert abs(s1.poses - base.poses).max() <= 0.5 + 0.3 and (s1.poses != s2.poses).any()
+    assert s1.noise.seed == base.noise.seed + 1
+    # vehicles.n: random placement, spread growing with sqrt(n)
+    spec = load_spec(write_spec(tmp_path, '[grid]\nvehicles.n = [4, 16]\n[placement]\nspread_per_sqrt_n_m = 8.0\n'))
+    a, b = (build_scenario(spec, {"vehicles.n": n}, 0) for n in (4, 16))
+    assert (a.n, b.n) == (4, 16)
+    assert np.ptp(b.poses[:, :2], axis=0).max() > np.ptp(a.poses[:, :2], axis=0).max()
+
+
+def test_scenario_toml_writer_round_trips():
+    import tomllib
+
+    from interfaces.scenario import scenario_from_dict
+
+    base = load_scenario(ROOT / "scenarios" / "ex8_3_obstacles.toml")
+    back = scenario_from_dict(tomllib.loads(to_toml(scenario_to_dict(base))))
+    assert scenario_to_dict(back) == scenario_to_dict(base)
+
+
+@pytest.mark.parametrize("body, key", [
+    ("[grid]\nnoise.xii = [0.1]\n", "grid.noise.xii"),
+    ("[grid]\nnoise.xi = [0.1, 2.0]\n", "grid.noise.xi"),
+    ("[grid]\nimpairment.drop_prob = 0.1\n", "grid.impairment.drop_prob"),
+    ("[set]\ncontroller.form = \"bogus\"\n", "set.controller.form"),
+    ("mode = \"online\"\n", "sweep.mode"),
+    ("seeds = 0\n", "sweep.seeds"),
+])
+def test_bad_spec_names_the_key_exit_2_no_traceback(tmp_path, body, key):
+    spec_path = write_spec(tmp_path, body)
+    with pytest.raises(SpecError) as exc:
+        load_spec(spec_path)
+    assert exc.value.key == key
+    r = lbcs("sweep", str(spec_path), "--out", str(tmp_path / "out"), "--quiet")
+    assert r.returncode == 2
+    assert f"'{key}'" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_dask_engine_missing_is_a_clear_error(tmp_path):
+    try:
+        import dask.distributed  # noqa: F401
+        pytest.skip("dask is installed")
+    except ImportError:
+        pass
+    r = lbcs("sweep", str(write_spec(tmp_path, "[grid]\nnoise.xi = [0.0]\n")), "--engine", "dask", "--quiet")
+    assert r.returncode == 2 and "dask is not installed" in r.stderr and "Traceback" not in r.stderr
+
+
+@pytest.mark.integration
+def test_tiny_live_sweep_runs_lbcs_up_and_records_success(tmp_path):
+    spec_path = write_spec(tmp_path, """
+mode = "live"
+seeds = 1
+
+[grid]
+impairment.delay_ms = [10.0]
+
+[live]
+speedup = 20.0
+timeout_s = 90.0
+""")
+    out = tmp_path / "out"
+    r = lbcs("sweep", str(spec_path), "--out", str(out), "--quiet", timeout=200)
+    assert r.returncode == 0, r.stderr
+    (run,) = [json.loads(line) for line in (out / "runs.jsonl").read_text().splitlines()]
+    assert run["success"] is True, run
+    assert run["reason"] == "converged" and run["time_to_target_s"] > 30
+    assert "--delay-ms" in run["command"] and "--prefix" in run["command"]
+    with (out / "cells.csv").open() as fh:
+        (cell,) = list(csv.DictReader(fh))
+    assert float(cell["success_rate"]) == 1.0
