@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import select
 import threading
@@ -458,6 +459,8 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, OSError, tomllib.TOMLDecodeError) as exc:
         print(f"error: {exc}")
         return EXIT_USAGE
+    # pymavlink logs every badly signed packet at INFO (tens a second with a wrong key).
+    logging.getLogger("pymavlink").setLevel(logging.WARNING)
     with Service("bridge", args) as svc:
         links = [VehicleLink(spec, opts, svc) for spec in specs]
 

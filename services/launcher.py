@@ -57,6 +57,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timeout", type=float, default=None, metavar="S",
                         help="wall seconds before giving up (default: from the mission's time limit)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    from .launcher_mavlink import add_mavlink_arguments  # here: launcher_mavlink imports us
+
+    add_mavlink_arguments(parser)
 
 
 @dataclass
@@ -147,19 +150,23 @@ class Launcher:
         self.status = msg
 
     # -- main ----------------------------------------------------------------------------------
+    def _subscriptions(self, session) -> list:
+        """What the launcher follows on the bus; subclasses add theirs."""
+        return [session.liveliness().declare_subscriber(self.keys.alive_all, self._on_liveliness,
+                                                        history=True),
+                subscribe_typed(session, self.keys.mission_status, MissionStatus, self._on_status,
+                                RejectCounter())]
+
     def run(self) -> int:
         cfg = SessionConfig(mode="peer", listen=(self.endpoint,))
         with open_session(cfg) as session:
-            live = session.liveliness().declare_subscriber(self.keys.alive_all, self._on_liveliness,
-                                                           history=True)
-            sub = subscribe_typed(session, self.keys.mission_status, MissionStatus, self._on_status,
-                                  RejectCounter())
+            subs = self._subscriptions(session)
             try:
                 return self._run_services()
             finally:
                 self.stop_all()
-                sub.undeclare()
-                live.undeclare()
+                for sub in subs:
+                    sub.undeclare()
 
     def _run_services(self) -> int:
         a, scn = self.args, str(self.scenario_path)
@@ -178,6 +185,7 @@ class Launcher:
             return self._failed_start("mission")
         plant = ["plant", *common, "--speedup", str(a.speedup), "--start-paused"]
         plant += ["--lockstep"] if a.lockstep else []
+        plant += ["--steering-limit"] if a.steering_limit else []
         self.start("plant", plant)
         if not self.wait_alive("plant"):
             return self._failed_start("plant")

@@ -34,9 +34,9 @@ from pathlib import Path
 from typing import Any, Callable
 
 from interfaces.codec import RejectCounter
-from interfaces.messages import LinkHealth, MissionStatus
+from interfaces.messages import LinkHealth
 from interfaces.scenario import ScenarioError, load_scenario
-from interfaces.session import SessionConfig, open_session, subscribe_typed
+from interfaces.session import subscribe_typed
 
 from .launcher import Launcher
 from .runtime import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE
@@ -46,10 +46,10 @@ ARM_TIMEOUT_S = 30.0     # every vehicle GUIDED and armed after the bridge is up
 
 
 def add_mavlink_arguments(parser: argparse.ArgumentParser) -> None:
-    """The MAVLink-plant options that ``lbcs up`` does not declare (yet)."""
+    """The options of ``lbcs up`` for the MAVLink plant (and ``--steering-limit`` for both)."""
     g = parser.add_argument_group("MAVLink plant (--plant mavlink)")
     g.add_argument("--steering-limit", action="store_true",
-                   help="front-steered limits in the simulated rovers (no turning in place)")
+                   help="front-steered limits in the simulated plant or rovers (no turning in place)")
     g.add_argument("--transport", choices=("udp", "tcp"), default="udp", help="MAVLink transport")
     g.add_argument("--signing-key", default=None, help="MAVLink 2 signing key (simulator and bridge)")
     g.add_argument("--sim-param", action="append", default=[], metavar="NAME=VALUE",
@@ -155,24 +155,12 @@ class MavlinkLauncher(Launcher):
                   f"{'armed' if msg.armed else 'disarmed'})", file=sys.stderr, flush=True)
 
     # -- main ----------------------------------------------------------------------------------
-    def run(self) -> int:
-        # Launcher.run plus the LinkHealth subscription and the on_session hook.
-        cfg = SessionConfig(mode="peer", listen=(self.endpoint,))
-        with open_session(cfg) as session:
-            live = session.liveliness().declare_subscriber(self.keys.alive_all, self._on_liveliness,
-                                                           history=True)
-            subs = [subscribe_typed(session, self.keys.mission_status, MissionStatus, self._on_status,
-                                    RejectCounter()),
-                    subscribe_typed(session, self.keys.link_all, LinkHealth, self._on_link, RejectCounter())]
-            if self.on_session is not None:
-                self.on_session(session)
-            try:
-                return self._run_services()
-            finally:
-                self.stop_all()
-                for sub in subs:
-                    sub.undeclare()
-                live.undeclare()
+    def _subscriptions(self, session) -> list:
+        subs = super()._subscriptions(session)
+        subs.append(subscribe_typed(session, self.keys.link_all, LinkHealth, self._on_link, RejectCounter()))
+        if self.on_session is not None:
+            self.on_session(session)
+        return subs
 
     def _run_services(self) -> int:
         a, scn = self.args, str(self.scenario_path)
@@ -272,7 +260,6 @@ def build_parser() -> argparse.ArgumentParser:
                                      description="lbcs up --plant mavlink, with the MAVLink options")
     parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     add_arguments(parser)
-    add_mavlink_arguments(parser)
     return parser
 
 

@@ -12,6 +12,8 @@ import logging
 import signal
 import threading
 
+import zenoh
+
 from interfaces.session import SessionConfig, add_session_args, open_session
 
 LOG = logging.getLogger("lbcs.router")
@@ -22,6 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    zenoh.try_init_log_from_env()  # RUST_LOG=zenoh::net::routing::interceptor::access_control=trace shows ACL decisions
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

@@ -40,6 +40,10 @@ written as runs finish), ``cells.csv`` and ``cells.md`` (one row per parameter c
 Exit codes: 0 the sweep ran (whatever the missions did: failures are results), 1 some runs
 could not be executed (errors, recorded in runs.jsonl), 2 bad spec or option
 (``error: sweep spec ...`` on stderr, never a traceback).
+
+Live runs keep, per run, the generated scenario file, the output of ``lbcs up`` and the service
+logs in ``--runs-dir`` (default ``OUT/live_runs``); the run's ``detail`` field quotes the
+mission's own reason.
 """
 
 from __future__ import annotations
@@ -540,10 +544,10 @@ def classify_live(state: str | None, reason_text: str) -> tuple[bool, str]:
     return False, "error"
 
 
-def run_live(task: RunTask, spec: SweepSpec, out_dir: Path, prefix_stem: str) -> dict:
+def run_live(task: RunTask, spec: SweepSpec, runs_dir: Path, prefix_stem: str) -> dict:
     """One live mission: ``lbcs up`` on the run's scenario file, impairments as flags."""
     wall0 = time.perf_counter()
-    run_dir = out_dir / "live_runs" / task.run_id
+    run_dir = runs_dir / task.run_id
     run_dir.mkdir(parents=True, exist_ok=True)
     scn_path = run_dir / "scenario.toml"
     scn_path.write_text(to_toml(task.scenario), encoding="utf-8")
@@ -995,6 +999,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="dask scheduler (tcp://host:8786) or ray address; default a local cluster")
     parser.add_argument("--seeds", type=int, default=None, metavar="N",
                         help="override the spec's seeds with 0..N-1 (quick look)")
+    parser.add_argument("--runs-dir", type=Path, default=None, metavar="DIR",
+                        help="live: per-run scenario file, lbcs up output and service logs "
+                             "(default OUT/live_runs)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
 
 
@@ -1017,7 +1024,7 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(spec.path, out / "spec.toml")
     records = execute(spec, tasks, out, workers=args.workers, engine=args.engine, scheduler=args.scheduler,
-                      quiet=args.quiet)
+                      quiet=args.quiet, runs_dir=args.runs_dir)
     rows = aggregate(spec, records)
     write_tables(spec, rows, out)
     r_v = next((r["protective_radius_m"] for r in records if r.get("protective_radius_m")), None)
@@ -1033,7 +1040,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def execute(spec: SweepSpec, tasks: list[RunTask], out: Path, *, workers: int | None = None,
-            engine: str = "local", scheduler: str | None = None, quiet: bool = True) -> list[dict]:
+            engine: str = "local", scheduler: str | None = None, quiet: bool = True,
+            runs_dir: Path | None = None) -> list[dict]:
     """Run every task, appending each record to ``out/runs.jsonl`` as it finishes."""
     from tqdm import tqdm
 
@@ -1059,15 +1067,16 @@ def execute(spec: SweepSpec, tasks: list[RunTask], out: Path, *, workers: int | 
                 emit(rec)
         else:
             stem = f"sweep{os.getpid()}-{int(time.time()) % 100000}"
+            runs_dir = runs_dir or out / "live_runs"
             n_par = workers or spec.live.parallel
             if n_par <= 1:
                 for t in tasks:
-                    emit(run_live(t, spec, out, stem))
+                    emit(run_live(t, spec, runs_dir, stem))
             else:
                 from concurrent.futures import ThreadPoolExecutor, as_completed
 
                 with ThreadPoolExecutor(max_workers=n_par) as pool:
-                    futures = [pool.submit(run_live, t, spec, out, stem) for t in tasks]
+                    futures = [pool.submit(run_live, t, spec, runs_dir, stem) for t in tasks]
                     for f in as_completed(futures):
                         emit(f.result())
     bar.close()

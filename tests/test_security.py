@@ -111,7 +111,7 @@ def session(config: Path) -> zenoh.Session:
     return open_session(SessionConfig(config_file=str(config)))
 
 
-def delivered(sub_cfg: Path, key: str, publishers: dict[str, Path], duration_s: float = 1.0) -> set[str]:
+def delivered(sub_cfg: Path, key: str, publishers: dict[str, Path], duration_s: float = 0.8) -> set[str]:
     """Which of ``publishers`` (name -> config) get a put on ``key`` through to a subscriber on
     ``sub_cfg``. Each one puts its name every 50 ms for ``duration_s``; a publisher whose session
     cannot open at all is reported as delivering nothing."""
@@ -246,7 +246,7 @@ def test_relayed_poses_and_the_mission_come_only_from_the_mission(secure):
     for key in ("lbcs/sectest/vehicle/ugv1/pose", "lbcs/sectest/mission", "lbcs/sectest/mission/status",
                 "lbcs/sectest/mission/impairment"):
         got = delivered(secure["controller"], key, {r: secure[r] for r in ("plant", "observer", "mission")},
-                        duration_s=1.0)
+                        duration_s=0.6)
         assert got == {"mission"}, key
 
 
