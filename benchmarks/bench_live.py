@@ -50,7 +50,7 @@ r = 4.0
 t_end = 100000.0
 [live]
 controller_rate_hz = {rate}
-plant_rate_hz = 50.0
+plant_rate_hz = {pose_rate}
 physics_rate_hz = 100.0
 """
 
@@ -74,17 +74,29 @@ def echo(endpoint: str, prefix: str) -> None:
         sub.undeclare()
 
 
+def rss_of(pid: int) -> float:
+    """Resident memory of a process, MB (Linux /proc)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
 def pct(values, q) -> float:
     return float(np.percentile(np.asarray(values, dtype=float), q)) if len(values) else float("nan")
 
 
-def run_config(n: int, rate: float, duration: float, workdir: Path) -> dict:
+def run_config(n: int, rate: float, duration: float, workdir: Path, pose_rate: float = 50.0) -> dict:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     prefix = f"lbcs/bench{n}"
     keys = Keys(prefix)
     scn = workdir / f"bench_n{n}.toml"
-    scn.write_text(SCENARIO.format(n=n, rate=rate, spread=max(20.0, 4.0 * np.sqrt(n) * 2.2)))
+    scn.write_text(SCENARIO.format(n=n, rate=rate, pose_rate=pose_rate,
+                                   spread=max(20.0, 4.0 * np.sqrt(n) * 2.2)))
     lat_file = workdir / f"latency_n{n}.json"
     statuses: list[tuple[ControllerStatus, int]] = []
     rtts: list[int] = []
@@ -120,6 +132,7 @@ def run_config(n: int, rate: float, duration: float, workdir: Path) -> dict:
                 rtts.append(time.perf_counter_ns() - t0)
             time.sleep(0.1)
         window = statuses[n0:]
+        rss_mb = [rss_of(p.pid) for p in procs[:3]]  # mission, plant, controller
         for p in reversed(procs):
             p.send_signal(signal.SIGTERM)
         for p in procs:
@@ -136,13 +149,14 @@ def run_config(n: int, rate: float, duration: float, workdir: Path) -> dict:
     compute = [m.compute_ns for m, _ in window]
     ages = [a for m, _ in window for a in m.pose_age_ns if a >= 0]
     return {
-        "n": n, "rate_hz": rate, "ticks": len(window),
+        "n": n, "rate_hz": rate, "pose_rate_hz": pose_rate, "ticks": len(window),
         "missed": (window[-1][0].missed_ticks - window[0][0].missed_ticks) if window else -1,
         "total_p50": pct(total, 50), "total_p99": pct(total, 99), "total_max": max(total, default=np.nan),
         "tick_p50": pct(tick, 50), "tick_p99": pct(tick, 99), "tick_max": max(tick, default=np.nan),
         "age_p50": pct(ages, 50), "compute_p50": pct(compute, 50), "compute_p99": pct(compute, 99),
         "jitter_p99": float(np.percentile(jitter, 99)), "jitter_max": float(np.max(jitter)),
         "rtt_p50": pct(rtts, 50), "rtt_p99": pct(rtts, 99),
+        "rss_mission": rss_mb[0], "rss_plant": rss_mb[1], "rss_controller": rss_mb[2],
     }
 
 
@@ -153,7 +167,8 @@ def ms(ns: float) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=60.0, help="seconds measured per configuration")
-    ap.add_argument("--configs", default="10:50,100:20", help="n:rate_hz pairs")
+    ap.add_argument("--configs", default="10:50,100:20",
+                    help="n:rate_hz[:pose_rate_hz] (pose rate default 50 Hz), comma-separated")
     ap.add_argument("--echo", nargs=2, metavar=("ENDPOINT", "PREFIX"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.echo:
@@ -162,18 +177,21 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for item in args.configs.split(","):
-            n, rate = item.split(":")
-            rows.append(run_config(int(n), float(rate), args.duration, Path(tmp)))
+            n, rate, *pose = item.split(":")
+            rows.append(run_config(int(n), float(rate), args.duration, Path(tmp),
+                                   float(pose[0]) if pose else 50.0))
     print(f"## Live message path, {args.duration:.0f} s per configuration (ms unless noted)\n")
-    print("| n | rate | ticks | missed | pose->cmd p50 / p99 / max | tick->plant p50 / p99 / max | "
-          "pose age at tick p50 | compute p50 / p99 | tick jitter p99 / max | bare RTT p50 / p99 |")
-    print("|---:|---:|---:|---:|---|---|---:|---|---|---|")
+    print("| n | rate (poses) | ticks | missed | pose->cmd p50 / p99 / max | tick->plant p50 / p99 / max | "
+          "pose age at tick p50 | compute p50 / p99 | tick jitter p99 / max | bare RTT p50 / p99 | "
+          "RSS controller / plant / mission (MB) |")
+    print("|---:|---:|---:|---:|---|---|---:|---|---|---|---|")
     for r in rows:
-        print(f"| {r['n']} | {r['rate_hz']:.0f} Hz | {r['ticks']} | {r['missed']} | "
+        print(f"| {r['n']} | {r['rate_hz']:.0f} Hz ({r['pose_rate_hz']:.0f} Hz) | {r['ticks']} | {r['missed']} | "
               f"{ms(r['total_p50'])} / {ms(r['total_p99'])} / {ms(r['total_max'])} | "
               f"{ms(r['tick_p50'])} / {ms(r['tick_p99'])} / {ms(r['tick_max'])} | {ms(r['age_p50'])} | "
               f"{ms(r['compute_p50'])} / {ms(r['compute_p99'])} | {ms(r['jitter_p99'])} / {ms(r['jitter_max'])} | "
-              f"{ms(r['rtt_p50'])} / {ms(r['rtt_p99'])} |")
+              f"{ms(r['rtt_p50'])} / {ms(r['rtt_p99'])} | "
+              f"{r['rss_controller']:.0f} / {r['rss_plant']:.0f} / {r['rss_mission']:.0f} |")
 
 
 if __name__ == "__main__":

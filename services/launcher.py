@@ -169,34 +169,42 @@ class Launcher:
                     sub.undeclare()
 
     def _run_services(self) -> int:
-        a, scn = self.args, str(self.scenario_path)
-        common = self.common()
-        if a.record:
-            self.start("recorder", ["record", "--out", a.record, *common])
-            if not self.wait_alive("recorder"):
-                return self._failed_start("recorder")
-        mission = ["mission", scn, *common]
+        """Recorder, mission, the plant side, then the controller; each up before the next."""
+        a, common = self.args, self.common()
+        if a.record and not self._start_and_wait("recorder", ["record", "--out", a.record, *common]):
+            return self._failed_start("recorder")
+        mission = ["mission", str(self.scenario_path), *common]
         for flag, value in (("--xi", a.xi), ("--pos-sigma", a.pos_sigma), ("--delay-ms", a.delay_ms),
                             ("--jitter-ms", a.jitter_ms), ("--drop", a.drop)):
             if value is not None:
                 mission += [flag, str(value)]
-        self.start("mission", mission)
-        if not self.wait_alive("mission"):
+        if not self._start_and_wait("mission", mission):
             return self._failed_start("mission")
+        failed = self._start_plant(common)
+        if failed is not None:
+            return failed
+        ctrl = ["controller", *common] + (["--lockstep"] if a.lockstep else [])
+        ctrl += ["--form", a.form] if a.form else []
+        if not self._start_and_wait("controller", ctrl):
+            return self._failed_start("controller")
+        if not a.quiet:
+            print(f"lbcs up: all services running{self._running_note()} (logs in {self.log_dir})", flush=True)
+        return self._follow()
+
+    def _start_and_wait(self, name: str, argv: list[str]) -> bool:
+        self.start(name, argv)
+        return self.wait_alive(name)
+
+    def _start_plant(self, common: list[str]) -> int | None:
+        """Start what publishes poses and takes commands; an exit code if that failed."""
+        a = self.args
         plant = ["plant", *common, "--speedup", str(a.speedup), "--start-paused"]
         plant += ["--lockstep"] if a.lockstep else []
         plant += ["--steering-limit"] if a.steering_limit else []
-        self.start("plant", plant)
-        if not self.wait_alive("plant"):
-            return self._failed_start("plant")
-        ctrl = ["controller", *common] + (["--lockstep"] if a.lockstep else [])
-        ctrl += ["--form", a.form] if a.form else []
-        self.start("controller", ctrl)
-        if not self.wait_alive("controller"):
-            return self._failed_start("controller")
-        if not a.quiet:
-            print(f"lbcs up: all services running (logs in {self.log_dir})", flush=True)
-        return self._follow()
+        return None if self._start_and_wait("plant", plant) else self._failed_start("plant")
+
+    def _running_note(self) -> str:
+        return ""
 
     def _failed_start(self, name: str) -> int:
         if self.stop.is_set():

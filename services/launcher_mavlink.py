@@ -162,21 +162,8 @@ class MavlinkLauncher(Launcher):
             self.on_session(session)
         return subs
 
-    def _run_services(self) -> int:
-        a, scn = self.args, str(self.scenario_path)
-        common = self.common()
-        if a.record:
-            self.start("recorder", ["record", "--out", a.record, *common])
-            if not self.wait_alive("recorder"):
-                return self._failed_start("recorder")
-        mission = ["mission", scn, *common]
-        for flag, value in (("--xi", a.xi), ("--pos-sigma", a.pos_sigma), ("--delay-ms", a.delay_ms),
-                            ("--jitter-ms", a.jitter_ms), ("--drop", a.drop)):
-            if value is not None:
-                mission += [flag, str(value)]
-        self.start("mission", mission)
-        if not self.wait_alive("mission"):
-            return self._failed_start("mission")
+    def _start_plant(self, common: list[str]) -> int | None:
+        """mavsim, then the bridge, then every vehicle GUIDED and armed."""
         self.start("mavsim", self.mavsim_argv())
         info = self.wait_ready_line("mavsim")
         if info is None:
@@ -186,33 +173,28 @@ class MavlinkLauncher(Launcher):
             print(f"lbcs up: mavsim serves {len(info.get('vehicles', ()))} rovers for "
                   f"{self.scenario.n} vehicles", file=sys.stderr)
             return EXIT_FAILED
-        self.start("bridge", self.bridge_argv(info))
-        if not self.wait_alive("bridge"):
+        if not self._start_and_wait("bridge", self.bridge_argv(info)):
             return self._failed_start("bridge")
         missing = self.wait_armed()
-        if missing:
-            if self.stop.is_set():
-                return EXIT_INTERRUPTED
-            if self._dead_child() is not None:
-                return self._failed_start("bridge")
-            state = ", ".join(f"{vid}: " + (f"{h.mode}, {'armed' if h.armed else 'disarmed'}, "
-                                             f"{'connected' if h.connected else 'no link'}"
-                                             if (h := self.links.get(vid)) else "no LinkHealth")
-                              for vid in missing)
-            print(f"lbcs up: vehicles not GUIDED and armed within {ARM_TIMEOUT_S:.0f} s ({state}); "
-                  f"see {self.log_dir / 'bridge.log'}", file=sys.stderr)
-            return EXIT_FAILED
-        ctrl = ["controller", *common] + (["--form", a.form] if a.form else [])
-        self.start("controller", ctrl)
-        if not self.wait_alive("controller"):
-            return self._failed_start("controller")
-        if not a.quiet:
-            urls = ", ".join(f"{vid}={v['client_url']}" for vid, v in
-                             zip(self.scenario.vehicle_ids, info["vehicles"]))
-            print(f"lbcs up: all services running over MAVLink ({urls}"
-                  f"{'; steering-limited' if getattr(a, 'steering_limit', False) else ''}); "
-                  f"logs in {self.log_dir}", flush=True)
-        return self._follow()
+        if not missing:
+            return None
+        if self.stop.is_set():
+            return EXIT_INTERRUPTED
+        if self._dead_child() is not None:
+            return self._failed_start("bridge")
+        state = ", ".join(f"{vid}: " + (f"{h.mode}, {'armed' if h.armed else 'disarmed'}, "
+                                         f"{'connected' if h.connected else 'no link'}"
+                                         if (h := self.links.get(vid)) else "no LinkHealth")
+                          for vid in missing)
+        print(f"lbcs up: vehicles not GUIDED and armed within {ARM_TIMEOUT_S:.0f} s ({state}); "
+              f"see {self.log_dir / 'bridge.log'}", file=sys.stderr)
+        return EXIT_FAILED
+
+    def _running_note(self) -> str:
+        urls = ", ".join(f"{vid}={v['client_url']}" for vid, v in
+                         zip(self.scenario.vehicle_ids, self.sim_info["vehicles"]))
+        limited = "; steering-limited" if getattr(self.args, "steering_limit", False) else ""
+        return f" over MAVLink ({urls}{limited})"
 
 
 def check_args(args: argparse.Namespace) -> str | None:

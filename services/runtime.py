@@ -13,6 +13,7 @@ Otherwise stamps are wall ``time.time_ns()``.
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import os
 import signal
@@ -218,6 +219,10 @@ class Service:
         self._stop_hooks.append(hook)
 
     def running(self) -> None:
+        """Start-up is over: move what it allocated out of the collector's way, so that a
+        full collection (tens of ms with a big heap) does not stall a tick."""
+        gc.collect()
+        gc.freeze()
         self.state = "running"
 
     # -- messaging -----------------------------------------------------------------------------

@@ -27,7 +27,6 @@ from test_mavsim import mavsim_process
 
 pytestmark = pytest.mark.integration
 
-SHORT = ROOT / "scenarios" / "short_mission.toml"
 MAV_SHORT = ROOT / "scenarios" / "mavlink_short.toml"
 
 
@@ -119,14 +118,14 @@ def wait_outcome(bus, status: Latest, timeout_s: float) -> MissionStatus:
 # tests
 # ---------------------------------------------------------------------------------------------
 @pytest.mark.timeout(240)
-def test_up_plant_mavlink_completes_the_short_mission(tmp_path):
-    """`lbcs up short_mission.toml --plant mavlink --record`: succeeds, exits 0, collision-free,
+def test_up_plant_mavlink_completes_the_mission(tmp_path):
+    """`lbcs up mavlink_short.toml --plant mavlink --record`: succeeds, exits 0, collision-free,
     and stays close to the offline sampled-data paths (which assume ideal, instant actuation)."""
     rec = tmp_path / "run.mcap"
     prefix = "lbcs/mavup"
     t0 = time.monotonic()
     proc = subprocess.run(
-        [sys.executable, "-m", "services.cli", "up", str(SHORT), "--plant", "mavlink", "--quiet",
+        [sys.executable, "-m", "services.cli", "up", str(MAV_SHORT), "--plant", "mavlink", "--quiet",
          "--record", str(rec), "--prefix", prefix, "--log-dir", str(tmp_path / "logs")],
         cwd=ROOT, capture_output=True, text=True, timeout=220)
     wall = time.monotonic() - t0
@@ -135,19 +134,19 @@ def test_up_plant_mavlink_completes_the_short_mission(tmp_path):
     assert proc.returncode == 0, proc.stdout + proc.stderr + logs
     assert "mission succeeded" in proc.stdout
 
-    scenario = load_scenario(SHORT)
+    scenario = load_scenario(MAV_SHORT)
     keys = Keys(prefix)
     poses = [m for r in read_messages(rec, keys.plant_pose_all) if (m := try_decode(Pose, r.payload).msg)]
     statuses = [m for r in read_messages(rec, keys.mission_status)
                 if (m := try_decode(MissionStatus, r.payload).msg)]
-    assert len(poses) > 20 * 30 * scenario.n  # ~20 Hz per vehicle for well over 30 s
+    assert len(poses) > 20 * 25 * scenario.n  # ~20 Hz per vehicle for well over 25 s
     final = [s for s in statuses if s.state != "running"]
     assert final and final[0].state == "succeeded" and final[0].collisions == 0
     sep = min_separation(poses, scenario.vehicle_ids)
     assert sep > 2.0 * scenario.geometry.r_v, f"separation {sep:.3f} m < 2 r_V"
     ref = simulate_sampled(scenario)
     diff, end = path_difference(paths_by_vehicle(poses, scenario.vehicle_ids), ref, scenario.vehicle_ids)
-    print(f"\nshort mission over MAVLink: {final[0].elapsed_s:.1f} s mission time "
+    print(f"\nmission over MAVLink: {final[0].elapsed_s:.1f} s mission time "
           f"({wall:.0f} s wall in all), min separation {sep:.2f} m, path difference from the "
           f"offline ideal {diff:.3f} m (final positions {end:.3f} m)")
     assert diff < 0.5
@@ -226,3 +225,36 @@ def test_lost_link_is_reported_and_the_controller_holds_the_vehicles(bus):
               f"{len(late)} hold commands after the poses went stale")
     assert bus.stop("controller") == 0
     assert bus.stop("bridge") == 0
+
+
+@pytest.mark.timeout(180)
+def test_bridge_killed_and_restarted_the_rovers_stop_then_finish(bus):
+    """kill -9 the bridge mid-mission: each rover stops on its own GUIDED timeout (0.5 s here,
+    as ArduPilot's GUID_TIMEOUT does), so it moves little while nobody commands it; a restarted
+    bridge reconnects and the mission completes."""
+    scenario = load_scenario(MAV_SHORT)
+    ids = scenario.vehicle_ids
+    poses, status = Latest(), Latest()
+    bus.subscribe(bus.keys.plant_pose_all, Pose, poses)
+    bus.subscribe(bus.keys.mission_status, MissionStatus, status)
+    with mavlink_system(bus, MAV_SHORT, "--param", "GUID_TIMEOUT=0.5") as sim:
+        wait_for(lambda: all((p := poses.last(bus.keys.plant_pose(v))) is not None and abs(p.v_m_s) > 0.2
+                             for v in ids), 20, "every vehicle driving")
+        bus.procs["bridge"].send_signal(signal.SIGKILL)
+        bus.procs["bridge"].wait(5)
+        before = {v: poses.last(bus.keys.plant_pose(v)) for v in ids}
+        n_before = len(poses.snapshot())
+        time.sleep(2.0)  # the outage: nobody bridges the rovers for 2 s
+        vehicles = [f"{vid}={v['client_url']}@{v['sysid']}" for vid, v in zip(ids, sim["vehicles"])]
+        bus.spawn("bridge2", "bridge", *bus.args(), "--arm", *(a for v in vehicles for a in ("--vehicle", v)))
+        wait_for(lambda: {m.vehicle_id for _, m, _ in poses.snapshot()[n_before:]} == set(ids), 20,
+                 "poses through the restarted bridge")
+        first_after = {}
+        for _, m, _ in poses.snapshot()[n_before:]:
+            first_after.setdefault(m.vehicle_id, m)
+        for v in ids:
+            moved = math.hypot(first_after[v].x_m - before[v].x_m, first_after[v].y_m - before[v].y_m)
+            # at most v_max over GUID_TIMEOUT plus the pose period, never the 2 s of the outage
+            assert moved < scenario.geometry.v_max * (0.5 + 0.2), f"{v} moved {moved:.2f} m without a bridge"
+        outcome = wait_outcome(bus, status, 120)
+        assert outcome.state == "succeeded", outcome.reason
