@@ -174,6 +174,13 @@ class Impairment:
     drop_prob: float = spec("Probability of dropping each pose, in [0, 1].", lo=0.0, hi=1.0)
     seed: int = spec("Seed of the impairment random generator.", lo=0, hi=UINT64_MAX)
 
+    @property
+    def pose_path_impaired(self) -> bool:
+        """True when poses must go through the mission's relay (noise, delay, jitter or drops);
+        otherwise the controller takes the plant's poses directly and nothing is relayed."""
+        return (self.pos_sigma_m > 0.0 or self.heading_sigma_rad > 0.0 or self.delay_ms > 0.0
+                or self.jitter_ms > 0.0 or self.drop_prob > 0.0)
+
 
 @dataclass(frozen=True, slots=True)
 class MissionStatus:

@@ -113,7 +113,11 @@ class ControllerNode:
         self._lock = threading.Lock()
         self._cmd_pubs = [svc.publisher(svc.keys.command(v), Command) for v in self.ids]
         self._status_pub = svc.publisher(svc.keys.controller_status, ControllerStatus)
-        svc.subscribe(svc.keys.pose_all, Pose, self._on_pose)
+        # Poses come straight from the plant unless the mission impairs them (then relayed).
+        self._relayed = False
+        self._impairment_known = threading.Event()
+        svc.subscribe(svc.keys.plant_pose_all, Pose, self._on_plant_pose)
+        svc.subscribe(svc.keys.pose_all, Pose, self._on_relayed_pose)
         svc.subscribe(svc.keys.impairment, Impairment, self._on_impairment)
         svc.subscribe(svc.keys.mission_status, MissionStatus, self._on_mission_status)
         svc.on_stop(self._hold_all)
@@ -123,11 +127,23 @@ class ControllerNode:
         self._xi_seed: tuple[float, int] | None = None
 
     # -- inputs (subscriber threads) -----------------------------------------------------------
-    def _on_pose(self, pose: Pose, key: str, rx_ns: int) -> None:
-        if not self.poses.update(pose):
+    def _on_plant_pose(self, pose: Pose, key: str, rx_ns: int) -> None:
+        self._take(pose, key, relayed=False)
+
+    def _on_relayed_pose(self, pose: Pose, key: str, rx_ns: int) -> None:
+        self._take(pose, key, relayed=True)
+
+    def _take(self, pose: Pose, key: str, relayed: bool) -> None:
+        if pose.vehicle_id not in self.poses.index:
             self.svc.rejects.add("unknown vehicle", f"{key}: vehicle_id {pose.vehicle_id!r} not in the mission")
+        elif relayed == self._relayed:
+            self.poses.update(pose)
 
     def _on_impairment(self, msg: Impairment, key: str, rx_ns: int) -> None:
+        if msg.pose_path_impaired != self._relayed:
+            self._relayed = msg.pose_path_impaired
+            self.svc.log.info("poses from %s", "the mission's impairment relay" if self._relayed else "the plant")
+        self._impairment_known.set()
         if self._xi_seed != (msg.xi, msg.xi_seed):
             with self._lock:
                 self.ctrl.set_noise(msg.xi, msg.xi_seed)
@@ -152,6 +168,8 @@ class ControllerNode:
         svc = self.svc
         if not svc.wait_clock():
             return EXIT_OK if svc.stop.is_set() else EXIT_FAILED
+        if not self._impairment_known.wait(3.0):  # published at start and once a second
+            svc.log.warning("no impairment message from the mission: taking the plant's poses")
         # Simulated time: ticks exactly on the grid (what the offline sampled simulator does).
         offset_ns = 0 if svc.args.sim_time else round(self.tick_offset_ms * 1e6)
         timer = TickTimer(svc.clock, round(1e9 / self.rate_hz), offset_ns)

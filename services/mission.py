@@ -1,9 +1,11 @@
 """``lbcs mission SCENARIO``: the mission, the pose-path impairments, progress and the outcome.
 
 - Publishes the mission (scenario, parameters) and answers late joiners on its queryable.
-- Relays poses from ``plant/<id>/pose`` to ``vehicle/<id>/pose``, the controller's input,
-  applying the impairments (Gaussian position and heading noise, delay with jitter, drops)
-  without touching the plant; supplies the paper's xi to the controller (Impairment message).
+- While any pose impairment is set (Gaussian position and heading noise, delay with jitter,
+  drops), relays poses from ``plant/<id>/pose`` to ``vehicle/<id>/pose`` with them applied and
+  the controller reads the relayed poses; with none set nothing is relayed and the controller
+  reads the plant's poses directly, so the mission is off the control path. The plant is never
+  touched. Supplies the paper's xi to the controller (Impairment message).
   Levels change at run time through ``mission/impairment/set`` (``lbcs impair``).
 - Follows progress (landmark k of m, distance, separation, collisions, stalls) and ends the
   mission with success or a reason, on ``mission/status``.
@@ -103,6 +105,8 @@ class ImpairmentRelay:
 
     def on_pose(self, pose: Pose) -> None:
         imp, rng = self.imp, self.rng
+        if not imp.pose_path_impaired:
+            return  # the controller reads the plant's poses directly
         if imp.drop_prob > 0.0 and rng.random() < imp.drop_prob:
             self.dropped += 1
             return

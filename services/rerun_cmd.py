@@ -3,7 +3,8 @@
     lbcs rerun FILE [--form paper|exact] [--set section.key=VALUE ...] [--prefix P] [--json OUT]
 
 From the recording: the Mission (scenario, stamp), the Impairment messages (xi, xi_seed), the
-poses the controller saw (``{prefix}/vehicle/*/pose``, indexed by vehicle and seq) and the
+poses the controller saw (``{prefix}/plant/*/pose``, or ``{prefix}/vehicle/*/pose`` while the
+Impairment in force impairs the pose path; indexed by vehicle and seq) and the
 Commands (``{prefix}/vehicle/*/cmd``). Commands are grouped by tick index; for each tick, in
 order, the exact controller input is rebuilt (for every vehicle the pose whose seq is the
 command's ``pose_seq``, NaN when -1; fresh = not hold; t_s = command stamp - mission stamp) and
@@ -92,7 +93,7 @@ def load_inputs(path: str | Path, prefix: str | None):
     if prefix is None:
         prefix = read_metadata(path).get("lbcs.recording", {}).get("prefix") or DEFAULT_PREFIX
     keys = Keys(prefix)
-    exprs = [keys.mission, keys.impairment, keys.pose_all, keys.command_all]
+    exprs = [keys.mission, keys.impairment, keys.pose_all, keys.plant_pose_all, keys.command_all]
     mission = None
     impairments, commands = [], []
     poses: dict[tuple[str, int], list] = {}
@@ -116,9 +117,9 @@ def load_inputs(path: str | Path, prefix: str | None):
                           file=sys.stderr)
             elif cls is Impairment:
                 impairments.append((m.log_time_ns, msg))
-            elif cls is Pose:
-                if m.key.startswith(keys.prefix + "/vehicle/"):
-                    poses.setdefault((msg.vehicle_id, msg.seq), []).append(msg)
+            elif cls is Pose:  # the controller reads plant poses, or relayed ones while impaired
+                source = "relayed" if m.key.startswith(keys.prefix + "/vehicle/") else "plant"
+                poses.setdefault((msg.vehicle_id, msg.seq), []).append((source, msg))
             elif cls is Command:
                 commands.append((m.log_time_ns, msg))
     for w in caught[:1]:
@@ -174,7 +175,7 @@ def compare(mission, impairments, poses, commands, *, form: str | None, sets: li
     ctrl = make_controller(scenario, form=form)
     n = len(ids)
     imp = sorted(impairments, key=lambda x: x[0])
-    k_imp, xi_seed = 0, None
+    k_imp, xi_seed, relayed = 0, None, False
     max_dv = max_dw = 0.0
     first: Divergence | None = None
     diverged_ticks = 0
@@ -185,6 +186,7 @@ def compare(mission, impairments, poses, commands, *, form: str | None, sets: li
             if xi_seed != (msg.xi, msg.xi_seed):
                 ctrl.set_noise(msg.xi, msg.xi_seed)
                 xi_seed = (msg.xi, msg.xi_seed)
+            relayed = msg.pose_path_impaired
             k_imp += 1
         missing = [v for v in ids if v not in group]
         if missing:
@@ -200,7 +202,8 @@ def compare(mission, impairments, poses, commands, *, form: str | None, sets: li
                 raise InputError(f"tick {tick}: command for {vid!r}, which is not in the mission")
             fresh[i] = not c.hold
             if c.pose_seq >= 0:
-                cands = poses.get((vid, c.pose_seq), [])
+                cands = [p for src, p in sorted(poses.get((vid, c.pose_seq), []),
+                                                key=lambda sp: sp[0] != ("relayed" if relayed else "plant"))]
                 pose = next((p for p in cands if p.stamp_ns == c.pose_stamp_ns), cands[0] if cands else None)
                 if pose is None:
                     missing_poses += 1

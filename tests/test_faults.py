@@ -111,18 +111,38 @@ def test_plant_killed_and_restarted_resumes_where_the_vehicles_were(bus, tmp_pat
 
 
 def test_mission_killed_and_restarted_carries_on_the_same_mission(bus):
+    """The mission is off the control path (no impairments): the swarm keeps going while it is
+    down, and a restarted mission service resumes supervising the same mission."""
     poses, cmds, status = observe(bus)
     common = start(bus)
     wait_landmark(bus, status)
     first_id = last_status(bus, status).mission_id
     kill9(bus, "mission")
-    # Without the relay the controller's poses go stale: every vehicle is held and stops.
     n0 = len(cmds.snapshot())
-    wait_for(lambda: sum(c.hold for _, c, _ in cmds.snapshot()[n0:]) >= 4 * 5, 20, "hold commands")
+    wait_for(lambda: len(cmds.snapshot()) > n0 + 4 * 40, 20, "commands while the mission is down")
+    assert not any(c.hold for _, c, _ in cmds.snapshot()[n0:]), "the controller stopped without the mission"
     bus.spawn("mission2", "mission", SHORT, *common)
     outcome = wait_outcome(bus, status)
     assert outcome.state == "succeeded", outcome.reason
     assert outcome.mission_id == first_id
+    assert_no_motion_on_stale_commands(poses, cmds)
+
+
+def test_impaired_mission_killed_holds_the_vehicles_until_it_is_back(bus):
+    """With pose impairments on, the controller reads the mission's relay: killing the mission
+    starves it, every vehicle is held (and stops), and the restarted mission finishes."""
+    poses, cmds, status = observe(bus)
+    common = [*bus.args(), "--sim-time"]
+    bus.spawn("mission", "mission", SHORT, *common, "--drop", "0.05")
+    bus.spawn("plant", "plant", *common, "--speedup", "5", "--start-paused")
+    bus.spawn("controller", "controller", *common)
+    wait_landmark(bus, status)
+    kill9(bus, "mission")
+    n0 = len(cmds.snapshot())
+    wait_for(lambda: sum(c.hold for _, c, _ in cmds.snapshot()[n0:]) >= 4 * 5, 20, "hold commands")
+    bus.spawn("mission2", "mission", SHORT, *common, "--drop", "0.05")
+    outcome = wait_outcome(bus, status)
+    assert outcome.state == "succeeded", outcome.reason
     assert_no_motion_on_stale_commands(poses, cmds)
 
 
