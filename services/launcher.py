@@ -23,6 +23,8 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
+import zenoh
+
 from interfaces.messages import MissionStatus
 from interfaces.scenario import ScenarioError, load_scenario
 from interfaces.session import SessionConfig, open_session, subscribe_typed
@@ -136,9 +138,7 @@ class Launcher:
                 child.proc.wait()
 
     # -- bus -----------------------------------------------------------------------------------
-    def _on_liveliness(self, sample) -> None:
-        import zenoh
-
+    def _on_liveliness(self, sample: zenoh.Sample) -> None:
         parts = str(sample.key_expr).split("/")
         name = parts[-2] if len(parts) >= 2 else ""
         with self._alive_cond:

@@ -187,9 +187,8 @@ class MissionNode:
         self.relay = ImpairmentRelay(svc, self.ids, impairment)
         self._last_pose: dict[str, Pose] = {}
         self._last_rx_ns = np.full(len(self.ids), -1, dtype=np.int64)
-        for key, handler in ((svc.keys.mission, self._on_query), (svc.keys.mission_poses, self._on_poses_query)):
-            queryable = svc.session.declare_queryable(key, handler)
-            svc._cleanup.append(queryable.undeclare)
+        svc.queryable(svc.keys.mission, self._on_query)
+        svc.queryable(svc.keys.mission_poses, self._on_poses_query)
         svc.subscribe(svc.keys.plant_pose_all, Pose, self._on_plant_pose)
         svc.subscribe(svc.keys.controller_status, ControllerStatus, self._on_controller_status)
         svc.subscribe(svc.keys.impairment_set, Impairment, self._on_impairment_set)
@@ -197,20 +196,14 @@ class MissionNode:
 
     # -- inputs --------------------------------------------------------------------------------
     def _on_query(self, query) -> None:
-        try:
-            query.reply(self.svc.keys.mission, self._mission_payload)
-        except Exception:
-            self.svc.log.exception("cannot answer mission query")
+        query.reply(self.svc.keys.mission, self._mission_payload)
 
     def _on_poses_query(self, query) -> None:
         """A restarted plant resumes from the poses last seen (not from the initial ones)."""
-        try:
-            with self._lock:
-                poses = list(self._last_pose.values())
-            for pose in poses:
-                query.reply(self.svc.keys.mission_poses, encode(pose))
-        except Exception:
-            self.svc.log.exception("cannot answer poses query")
+        with self._lock:
+            poses = list(self._last_pose.values())
+        for pose in poses:
+            query.reply(self.svc.keys.mission_poses, encode(pose))
 
     def _on_plant_pose(self, pose: Pose, key: str, rx_ns: int) -> None:
         i = self.index.get(pose.vehicle_id)

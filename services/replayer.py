@@ -91,7 +91,7 @@ def _replay(args: argparse.Namespace, messages) -> int:
             if m.key not in pubs:
                 pubs[m.key] = svc.session.declare_publisher(
                     m.key, encoding=enc, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
-        svc._cleanup.append(lambda: [p.undeclare() for p in pubs.values()])
+        svc.on_close(lambda: [p.undeclare() for p in pubs.values()])
         last_mission: list[bytes] = []
         lock = threading.Lock()
 
@@ -102,8 +102,7 @@ def _replay(args: argparse.Namespace, messages) -> int:
                 query.reply(svc.keys.mission, payload, encoding=enc)
 
         if any(m.key == svc.keys.mission for m in messages):
-            q = svc.session.declare_queryable(svc.keys.mission, answer)
-            svc._cleanup.append(q.undeclare)
+            svc.queryable(svc.keys.mission, answer)
         if args.wait_subscribers > 0:
             deadline = time.monotonic() + args.wait_subscribers
             while not any(p.matching_status.matching for p in pubs.values()):

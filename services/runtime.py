@@ -218,6 +218,20 @@ class Service:
         """Run ``hook`` first thing when stopping (before the session closes)."""
         self._stop_hooks.append(hook)
 
+    def on_close(self, fn: Callable[[], None]) -> None:
+        """Run ``fn`` while closing, before what was opened earlier (undeclare a queryable...)."""
+        self._cleanup.append(fn)
+
+    def queryable(self, key: str, handler: Callable[[zenoh.Query], None]) -> None:
+        """Answer queries on ``key``; an exception in ``handler`` is logged, never raised."""
+        def guarded(query: zenoh.Query) -> None:
+            try:
+                handler(query)
+            except Exception:
+                self.log.exception("answering a query on %s", key)
+
+        self.on_close(self.session.declare_queryable(key, guarded).undeclare)
+
     def running(self) -> None:
         """Start-up is over: move what it allocated out of the collector's way, so that a
         full collection (tens of ms with a big heap) does not stall a tick."""

@@ -6,7 +6,9 @@ recording stays readable."""
 from __future__ import annotations
 
 import math
+import random
 import signal
+import zlib
 
 import pytest
 
@@ -34,9 +36,14 @@ def last_status(bus, status):
     return status.last(bus.keys.mission_status)
 
 
-def wait_landmark(bus, status, k=2, timeout_s=60):
-    wait_for(lambda: (s := last_status(bus, status)) is not None and s.landmark_index >= k, timeout_s,
-             f"landmark index {k}")
+def wait_random_point(bus, status, request, lo_s=5.0, hi_s=45.0) -> float:
+    """Wait until a random mission time (seeded by the test's name, printed for a re-run)."""
+    seed = zlib.crc32(request.node.nodeid.encode())
+    t = random.Random(seed).uniform(lo_s, hi_s)
+    print(f"\nfault injected at mission time {t:.2f} s (seed {seed})")
+    wait_for(lambda: (s := last_status(bus, status)) is not None and s.elapsed_s >= t, 90,
+             f"mission time {t:.1f} s")
+    return t
 
 
 def wait_outcome(bus, status, timeout_s=120) -> MissionStatus:
@@ -83,10 +90,10 @@ def start(bus, recorder_path=None, client_of=None, speedup="5", alive=None):
     return common
 
 
-def test_plant_killed_and_restarted_resumes_where_the_vehicles_were(bus, tmp_path):
+def test_plant_killed_and_restarted_resumes_where_the_vehicles_were(bus, tmp_path, request):
     poses, cmds, status = observe(bus)
     common = start(bus, tmp_path / "s.mcap")
-    wait_landmark(bus, status)
+    wait_random_point(bus, status, request)
     kill9(bus, "plant")
     before = {vid: max((m for _, m, _ in poses.snapshot() if m.vehicle_id == vid), key=lambda m: m.stamp_ns)
               for vid in SCN.vehicle_ids}
@@ -110,12 +117,12 @@ def test_plant_killed_and_restarted_resumes_where_the_vehicles_were(bus, tmp_pat
     assert len(recorded) > 1000
 
 
-def test_mission_killed_and_restarted_carries_on_the_same_mission(bus):
+def test_mission_killed_and_restarted_carries_on_the_same_mission(bus, request):
     """The mission is off the control path (no impairments): the swarm keeps going while it is
     down, and a restarted mission service resumes supervising the same mission."""
     poses, cmds, status = observe(bus)
     common = start(bus)
-    wait_landmark(bus, status)
+    wait_random_point(bus, status, request)
     first_id = last_status(bus, status).mission_id
     kill9(bus, "mission")
     n0 = len(cmds.snapshot())
@@ -128,7 +135,7 @@ def test_mission_killed_and_restarted_carries_on_the_same_mission(bus):
     assert_no_motion_on_stale_commands(poses, cmds)
 
 
-def test_impaired_mission_killed_holds_the_vehicles_until_it_is_back(bus):
+def test_impaired_mission_killed_holds_the_vehicles_until_it_is_back(bus, request):
     """With pose impairments on, the controller reads the mission's relay: killing the mission
     starves it, every vehicle is held (and stops), and the restarted mission finishes."""
     poses, cmds, status = observe(bus)
@@ -136,7 +143,7 @@ def test_impaired_mission_killed_holds_the_vehicles_until_it_is_back(bus):
     bus.spawn("mission", "mission", SHORT, *common, "--drop", "0.05")
     bus.spawn("plant", "plant", *common, "--speedup", "5", "--start-paused")
     bus.spawn("controller", "controller", *common)
-    wait_landmark(bus, status)
+    wait_random_point(bus, status, request)
     kill9(bus, "mission")
     n0 = len(cmds.snapshot())
     wait_for(lambda: sum(c.hold for _, c, _ in cmds.snapshot()[n0:]) >= 4 * 5, 20, "hold commands")
