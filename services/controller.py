@@ -65,6 +65,33 @@ class PoseTable:
         return True
 
 
+def _offset_arg(text: str) -> float:
+    value = float(text)
+    if not (math.isfinite(value) and value >= 0.0):
+        raise argparse.ArgumentTypeError(f"--tick-offset-ms = {text}: must be a finite number >= 0")
+    return value
+
+
+class ArrivalLag:
+    """Recent pose arrival lags (receipt minus stamp, wall ns) -> the tick offset to use."""
+
+    MARGIN_NS = 500_000
+
+    def __init__(self, size: int = 1024) -> None:
+        self._lags = np.zeros(size, dtype=np.int64)
+        self._k = 0
+
+    def add(self, lag_ns: int) -> None:
+        self._lags[self._k % self._lags.size] = lag_ns
+        self._k += 1
+
+    def offset_ns(self, period_ns: int) -> int | None:
+        if self._k < 32:
+            return None
+        p95 = float(np.percentile(self._lags[: min(self._k, self._lags.size)], 95))
+        return int(min(max(p95 + self.MARGIN_NS, self.MARGIN_NS), period_ns // 2))
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_common_args(parser)
     parser.add_argument("--rate-hz", type=float, default=None,
@@ -74,9 +101,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--form", choices=["paper", "exact"], default=None)
     parser.add_argument("--lockstep", action="store_true",
                         help="wait (bounded) for every pose due at each tick: reproducible runs")
-    parser.add_argument("--tick-offset-ms", type=float, default=3.0,
-                        help="wall time only: tick this long after each grid instant, when the "
-                             "poses the plant published on the same grid have arrived (default 3)")
+    parser.add_argument("--tick-offset-ms", type=_offset_arg, default=None, metavar="MS",
+                        help="wall time only: tick this long after each grid instant, when the poses "
+                             "the plant published on the same grid have arrived (default: adaptive, "
+                             "the 95th percentile of pose arrival lags + 0.5 ms, within 0.5 ms and "
+                             "half a period)")
     parser.add_argument("--mission-timeout", type=float, default=60.0, metavar="S")
 
 
@@ -104,7 +133,8 @@ class ControllerNode:
         self.pose_timeout_ns = round(1e9 * (args.pose_timeout or live.pose_timeout_s))
         self.pose_ns = round(1e9 / live.plant_rate_hz)
         self.lockstep = args.lockstep
-        self.tick_offset_ms = args.tick_offset_ms
+        self.tick_offset_ms = args.tick_offset_ms  # None: adaptive
+        self.lag = ArrivalLag()
         self.lockstep_timeout_s = 5.0
         self.lockstep_timeouts = 0
         self.ids = scenario.vehicle_ids
@@ -128,16 +158,17 @@ class ControllerNode:
 
     # -- inputs (subscriber threads) -----------------------------------------------------------
     def _on_plant_pose(self, pose: Pose, key: str, rx_ns: int) -> None:
-        self._take(pose, key, relayed=False)
+        self._take(pose, key, rx_ns, relayed=False)
 
     def _on_relayed_pose(self, pose: Pose, key: str, rx_ns: int) -> None:
-        self._take(pose, key, relayed=True)
+        self._take(pose, key, rx_ns, relayed=True)
 
-    def _take(self, pose: Pose, key: str, relayed: bool) -> None:
+    def _take(self, pose: Pose, key: str, rx_ns: int, relayed: bool) -> None:
         if pose.vehicle_id not in self.poses.index:
             self.svc.rejects.add("unknown vehicle", f"{key}: vehicle_id {pose.vehicle_id!r} not in the mission")
         elif relayed == self._relayed:
             self.poses.update(pose)
+            self.lag.add(rx_ns - pose.stamp_ns)
 
     def _on_impairment(self, msg: Impairment, key: str, rx_ns: int) -> None:
         if msg.pose_path_impaired != self._relayed:
@@ -171,7 +202,8 @@ class ControllerNode:
         if not self._impairment_known.wait(3.0):  # published at start and once a second
             svc.log.warning("no impairment message from the mission: taking the plant's poses")
         # Simulated time: ticks exactly on the grid (what the offline sampled simulator does).
-        offset_ns = 0 if svc.args.sim_time else round(self.tick_offset_ms * 1e6)
+        adaptive = not svc.args.sim_time and self.tick_offset_ms is None
+        offset_ns = 0 if svc.args.sim_time else round((self.tick_offset_ms or 3.0) * 1e6)
         timer = TickTimer(svc.clock, round(1e9 / self.rate_hz), offset_ns)
         svc.running()
         svc.log.info("mission %s: %d vehicles at %.1f Hz%s", self.mission.mission_id, len(self.ids),
@@ -193,7 +225,17 @@ class ControllerNode:
             if now - last_rate_t >= 1.0:
                 svc.rate_hz = (self._tick - last_rate_k) / (now - last_rate_t)
                 last_rate_t, last_rate_k = now, self._tick
+                if adaptive:
+                    self._adapt_offset(timer)
         return EXIT_OK
+
+    def _adapt_offset(self, timer: TickTimer) -> None:
+        """Tick just after the poses of a batch have arrived (their lag grows with n)."""
+        new = self.lag.offset_ns(timer.period_ns)
+        if new is not None and abs(new - timer.offset_ns) > 250_000:
+            self.svc.log.info("tick offset %.2f -> %.2f ms (pose arrival lag p95 + 0.5 ms)",
+                              timer.offset_ns * 1e-6, new * 1e-6)
+            timer.offset_ns = new
 
     def _do_tick(self, tick, missed: int) -> None:
         t_start = time.perf_counter_ns()
