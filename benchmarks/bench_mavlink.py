@@ -43,6 +43,7 @@ from interfaces.messages import Command, MissionStatus, Pose  # noqa: E402
 from interfaces.scenario import Scenario, load_scenario  # noqa: E402
 from interfaces.session import subscribe_typed  # noqa: E402
 from services.launcher_mavlink import build_parser, run_mavlink  # noqa: E402
+from sim_plant.metrics import min_separation_from_poses, path_deviation, paths_from_poses  # noqa: E402
 from sim_plant.sampled import simulate_sampled  # noqa: E402
 
 MOVING_M_S = 1e-3  # a command moves the vehicle when its centre speed exceeds this (as simulate)
@@ -72,42 +73,6 @@ class Collector:
     def _on_status(self, msg: MissionStatus, key: str, rx_ns: int) -> None:
         if self.status is None or self.status.state == "running":
             self.status = msg
-
-
-def one_sided(a: np.ndarray, b: np.ndarray) -> float:
-    d = np.hypot(a[:, None, 0] - b[None, :, 0], a[:, None, 1] - b[None, :, 1])
-    return float(d.min(axis=1).max())
-
-
-def live_paths(poses: list[Pose], ids) -> dict[str, np.ndarray]:
-    out = {}
-    for vid in ids:
-        rows = sorted((p.stamp_ns, p.x_m, p.y_m) for p in poses if p.vehicle_id == vid)
-        out[vid] = np.array([(x, y) for _, x, y in rows])
-    return out
-
-
-def deviation(live: dict[str, np.ndarray], ref, ids) -> tuple[float, float]:
-    """(max over vehicles of the Hausdorff path distance, max final-position difference), m."""
-    worst = final = 0.0
-    for i, vid in enumerate(ids):
-        a, b = live[vid][::2], ref.poses[:, i, :2]
-        worst = max(worst, one_sided(a, b), one_sided(b, a))
-        final = max(final, float(np.hypot(*(live[vid][-1] - b[-1]))))
-    return worst, final
-
-
-def min_separation(poses: list[Pose], ids) -> float:
-    index = {v: i for i, v in enumerate(ids)}
-    xy = np.full((len(ids), 2), np.nan)
-    iu = np.triu_indices(len(ids), 1)
-    best = math.inf
-    for p in sorted(poses, key=lambda p: p.stamp_ns):
-        xy[index[p.vehicle_id]] = (p.x_m, p.y_m)
-        if np.all(np.isfinite(xy)):
-            d = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1])
-            best = min(best, float(d[iu].min()))
-    return best
 
 
 def needs_more(v: np.ndarray, w: np.ndarray, eta: float, phi_max: float) -> tuple[np.ndarray, np.ndarray]:
@@ -148,9 +113,9 @@ def run_one(scenario_path: Path, scenario: Scenario, limited: bool, workdir: Pat
     ideal = simulate_sampled(scenario)
     t_end = (st.elapsed_s if st else scenario.simulation.t_end) + 10.0
     offline_limited = simulate_sampled(scenario, steering_limit=True, t_end_s=t_end)
-    paths = live_paths(poses, ids)
-    dev_ideal, final_ideal = deviation(paths, ideal, ids)
-    dev_limited, _ = deviation(paths, offline_limited, ids)
+    paths = paths_from_poses(poses, ids)
+    dev_ideal, final_ideal = path_deviation(paths, ideal.poses, ids)
+    dev_limited, _ = path_deviation(paths, offline_limited.poses, ids)
     share_cmd, share_tick = steering_shares(cmds, g.eta, g.phi_max)
     moving, above = needs_more(ideal.v.ravel(), ideal.w.ravel(), g.eta, g.phi_max)
     return {
@@ -159,7 +124,7 @@ def run_one(scenario_path: Path, scenario: Scenario, limited: bool, workdir: Pat
         "completion_s": st.elapsed_s if st and st.state == "succeeded" else math.nan,
         "offline_s": float(ideal.t[-1]), "wall_s": wall,
         "dev_ideal_m": dev_ideal, "final_ideal_m": final_ideal, "dev_offline_limited_m": dev_limited,
-        "min_sep_m": min_separation(poses, ids), "two_rv_m": 2.0 * g.r_v,
+        "min_sep_m": min_separation_from_poses(poses, ids), "two_rv_m": 2.0 * g.r_v,
         "share_cmd": share_cmd, "share_tick": share_tick,
         "offline_share_cmd": float(above.sum() / max(moving.sum(), 1)),
         "poses": len(poses), "cmds": len(cmds),

@@ -107,3 +107,46 @@ class RunningMetrics:
     @property
     def steering_exceeded_fraction(self) -> float:
         return self.steering_exceeded / self.moving_samples if self.moving_samples else 0.0
+
+
+def one_sided_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Largest distance from a point of path ``a`` to the nearest point of path ``b`` ((k, 2) each)."""
+    d = np.hypot(a[:, None, 0] - b[None, :, 0], a[:, None, 1] - b[None, :, 1])
+    return float(d.min(axis=1).max())
+
+
+def path_deviation(paths: dict[str, np.ndarray], ref_poses: np.ndarray,
+                   ids: tuple[str, ...]) -> tuple[float, float]:
+    """How far live paths are from reference ones, in metres: (the largest Hausdorff distance
+    between a vehicle's path and its reference path, the largest final-position difference).
+
+    ``paths[vid]`` is (k, 2) in time order; ``ref_poses`` is a SimLog's (K, n, 3). Paths, not
+    time-aligned positions: a run that lags in time but goes the same way scores near zero.
+    """
+    worst = final = 0.0
+    for i, vid in enumerate(ids):
+        a, b = paths[vid][::2], ref_poses[:, i, :2]
+        worst = max(worst, one_sided_distance(a, b), one_sided_distance(b, a))
+        final = max(final, float(np.hypot(*(paths[vid][-1] - b[-1]))))
+    return worst, final
+
+
+def paths_from_poses(poses, ids: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """Each vehicle's path (k, 2) in stamp order, from Pose messages (vehicle_id, stamp_ns, x_m, y_m)."""
+    out = {}
+    for vid in ids:
+        rows = sorted((p.stamp_ns, p.x_m, p.y_m) for p in poses if p.vehicle_id == vid)
+        out[vid] = np.array([(x, y) for _, x, y in rows]).reshape(-1, 2)
+    return out
+
+
+def min_separation_from_poses(poses, ids: tuple[str, ...]) -> float:
+    """Smallest centre distance over a stream of Pose messages, each vehicle at its latest pose."""
+    index = {v: i for i, v in enumerate(ids)}
+    xy = np.full((len(ids), 2), np.nan)
+    best = math.inf
+    for p in sorted(poses, key=lambda p: p.stamp_ns):
+        xy[index[p.vehicle_id]] = (p.x_m, p.y_m)
+        if np.all(np.isfinite(xy)):
+            best = min(best, min_pair_distance(xy))
+    return best

@@ -18,6 +18,7 @@ from interfaces.messages import (
 )
 from interfaces.scenario import load_scenario
 from livebus import ROOT, Latest, wait_for
+from sim_plant.metrics import one_sided_distance
 from sim_plant.sampled import simulate_sampled
 
 pytestmark = pytest.mark.integration
@@ -75,12 +76,6 @@ def test_lockstep_run_reproduces_the_offline_sampled_simulation(bus):
     assert worst < 1e-6, f"live lockstep deviates from offline by {worst:.3g} m"
 
 
-def path_distance(points: np.ndarray, path: np.ndarray) -> float:
-    """Largest distance from any of ``points`` to the nearest point of ``path`` (both (k, 2))."""
-    d = np.hypot(points[:, None, 0] - path[None, :, 0], points[:, None, 1] - path[None, :, 1])
-    return float(d.min(axis=1).max())
-
-
 def test_free_running_speedup_follows_the_offline_paths(bus):
     """Free-running at 10x: each vehicle's path stays within 0.5 m of its offline path.
 
@@ -97,7 +92,7 @@ def test_free_running_speedup_follows_the_offline_paths(bus):
     for i, vid in enumerate(scenario.vehicle_ids):
         live = np.array([(m.x_m, m.y_m) for _, m, _ in poses.snapshot()
                          if m.vehicle_id == vid and m.stamp_ns <= 40e9][::5])
-        worst = max(worst, path_distance(live, ref.poses[:, i, :2]))
+        worst = max(worst, one_sided_distance(live, ref.poses[:, i, :2]))
     assert worst < 0.5, f"free-running 10x leaves the offline path by {worst:.3f} m"
 
 

@@ -13,7 +13,6 @@ import sys
 import time
 from typing import Iterator
 
-import numpy as np
 import pytest
 
 from interfaces.codec import try_decode
@@ -22,6 +21,7 @@ from interfaces.mcap_io import read_messages
 from interfaces.messages import Command, ControllerStatus, LinkHealth, MissionStatus, Pose
 from interfaces.scenario import Scenario, load_scenario
 from livebus import ROOT, Latest, wait_for
+from sim_plant.metrics import min_separation_from_poses, path_deviation, paths_from_poses
 from sim_plant.sampled import simulate_sampled
 from test_mavsim import mavsim_process
 
@@ -35,44 +35,6 @@ MAV_SHORT = ROOT / "scenarios" / "mavlink_short.toml"
 # ---------------------------------------------------------------------------------------------
 def poses_arg(scenario: Scenario) -> str:
     return "--poses=" + ";".join(f"{x!r},{y!r},{t!r}" for x, y, t in scenario.poses.tolist())
-
-
-def paths_by_vehicle(poses: list[Pose], ids: tuple[str, ...]) -> dict[str, np.ndarray]:
-    out = {}
-    for vid in ids:
-        rows = sorted((p.stamp_ns, p.x_m, p.y_m) for p in poses if p.vehicle_id == vid)
-        out[vid] = np.array([(x, y) for _, x, y in rows])
-    return out
-
-
-def min_separation(poses: list[Pose], ids: tuple[str, ...]) -> float:
-    """Smallest pair distance over the run, each vehicle at its latest pose at every arrival."""
-    index = {v: i for i, v in enumerate(ids)}
-    xy = np.full((len(ids), 2), np.nan)
-    best = math.inf
-    for p in sorted(poses, key=lambda p: p.stamp_ns):
-        xy[index[p.vehicle_id]] = (p.x_m, p.y_m)
-        if np.all(np.isfinite(xy)):
-            d = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1])
-            best = min(best, float(d[np.triu_indices(len(ids), 1)].min()))
-    return best
-
-
-def one_sided(a: np.ndarray, b: np.ndarray) -> float:
-    """Largest distance from a point of ``a`` to the nearest point of ``b`` (both (k, 2))."""
-    d = np.hypot(a[:, None, 0] - b[None, :, 0], a[:, None, 1] - b[None, :, 1])
-    return float(d.min(axis=1).max())
-
-
-def path_difference(live: dict[str, np.ndarray], ref, ids: tuple[str, ...]) -> tuple[float, float]:
-    """(max Hausdorff distance between each vehicle's live and reference path, max final-position
-    difference), m."""
-    worst = final = 0.0
-    for i, vid in enumerate(ids):
-        a, b = live[vid][::2], ref.poses[:, i, :2]
-        worst = max(worst, one_sided(a, b), one_sided(b, a))
-        final = max(final, float(np.hypot(*(live[vid][-1] - b[-1]))))
-    return worst, final
 
 
 def steering_share(cmds: list[Command], eta: float, phi_max: float, moving: float = 1e-3) -> tuple[float, float]:
@@ -142,10 +104,10 @@ def test_up_plant_mavlink_completes_the_mission(tmp_path):
     assert len(poses) > 20 * 25 * scenario.n  # ~20 Hz per vehicle for well over 25 s
     final = [s for s in statuses if s.state != "running"]
     assert final and final[0].state == "succeeded" and final[0].collisions == 0
-    sep = min_separation(poses, scenario.vehicle_ids)
+    sep = min_separation_from_poses(poses, scenario.vehicle_ids)
     assert sep > 2.0 * scenario.geometry.r_v, f"separation {sep:.3f} m < 2 r_V"
     ref = simulate_sampled(scenario)
-    diff, end = path_difference(paths_by_vehicle(poses, scenario.vehicle_ids), ref, scenario.vehicle_ids)
+    diff, end = path_deviation(paths_from_poses(poses, scenario.vehicle_ids), ref.poses, scenario.vehicle_ids)
     print(f"\nmission over MAVLink: {final[0].elapsed_s:.1f} s mission time "
           f"({wall:.0f} s wall in all), min separation {sep:.2f} m, path difference from the "
           f"offline ideal {diff:.3f} m (final positions {end:.3f} m)")
@@ -167,13 +129,13 @@ def test_steering_limited_rovers_still_complete(bus):
     assert outcome.collisions == 0
     ids, g = scenario.vehicle_ids, scenario.geometry
     live_poses = [m for _, m, _ in poses.snapshot()]
-    sep = min_separation(live_poses, ids)
+    sep = min_separation_from_poses(live_poses, ids)
     assert sep > 2.0 * g.r_v
-    live = paths_by_vehicle(live_poses, ids)
+    live = paths_from_poses(live_poses, ids)
     ideal = simulate_sampled(scenario)
     limited = simulate_sampled(scenario, steering_limit=True, t_end_s=outcome.elapsed_s + 10.0)
-    diff_ideal, end_ideal = path_difference(live, ideal, ids)
-    diff_limited, _ = path_difference(live, limited, ids)
+    diff_ideal, end_ideal = path_deviation(live, ideal.poses, ids)
+    diff_limited, _ = path_deviation(live, limited.poses, ids)
     share_cmd, share_tick = steering_share([m for _, m, _ in cmds.snapshot()], g.eta, g.phi_max)
     print(f"\nsteering-limited over MAVLink: succeeded at {outcome.elapsed_s:.1f} s, min separation "
           f"{sep:.2f} m; path difference from the ideal offline run {diff_ideal:.3f} m (final "
