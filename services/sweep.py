@@ -160,15 +160,20 @@ def _number(value: Any, key: str, *, lo: float | None = None, integer: bool = Fa
     return value
 
 
+def _read_toml(path: Path, field: str) -> dict:
+    """A TOML file as a dict; unreadable or invalid files raise SpecError naming ``field``."""
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise SpecError(field, f"cannot read {path}: {exc.strerror or exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise SpecError(field, f"{path} is not valid TOML: {exc}") from None
+
+
 def load_spec(path: str | Path, seeds_override: int | None = None) -> SweepSpec:
     """Read and validate a sweep spec, including every cell's scenario (nothing runs on a bad spec)."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise SpecError("<file>", f"cannot read {path}: {exc.strerror or exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise SpecError("<file>", f"{path} is not valid TOML: {exc}") from None
+    data = _read_toml(path, "<file>")
     for key in data:
         if key not in _SPEC_SECTIONS:
             raise SpecError(key, f"unknown section (known: {', '.join(sorted(_SPEC_SECTIONS))})")
@@ -186,12 +191,7 @@ def load_spec(path: str | Path, seeds_override: int | None = None) -> SweepSpec:
     scenario_path = Path(sweep["scenario"])
     if not scenario_path.is_absolute():
         scenario_path = (path.parent / scenario_path).resolve()
-    try:
-        base = tomllib.loads(scenario_path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise SpecError("sweep.scenario", f"cannot read {scenario_path}: {exc.strerror or exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise SpecError("sweep.scenario", f"{scenario_path} is not valid TOML: {exc}") from None
+    base = _read_toml(scenario_path, "sweep.scenario")
     base.setdefault("meta", {}).setdefault("name", scenario_path.stem)
     mode = sweep.get("mode", "offline")
     if mode not in MODES:
