@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 from interfaces.messages import (
     ID_CHARS, ID_MAX_LEN, Clock, Command, ControllerStatus, Health, Impairment, LinkHealth,
-    Mission, MissionStatus, Pose,
+    Mission, MissionOutcome, MissionStatus, Pose,
 )
 
 DEFAULT_PREFIX = "lbcs/default"
@@ -41,6 +41,7 @@ _PATTERNS: tuple[tuple[tuple[str, ...], type], ...] = (
     (("mission", "impairment"), Impairment),
     (("mission", "impairment", "set"), Impairment),
     (("mission", "status"), MissionStatus),
+    (("mission", "outcome"), MissionOutcome),
     (("clock",), Clock),
     (("health", "*"), Health),
 )
@@ -138,6 +139,11 @@ class Keys:
     @property
     def mission_status(self) -> str:
         return f"{self.prefix}/mission/status"
+
+    @property
+    def mission_outcome(self) -> str:
+        """How the mission ended (put once it has, then once a second)."""
+        return f"{self.prefix}/mission/outcome"
 
     @property
     def clock(self) -> str:

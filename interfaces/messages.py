@@ -26,6 +26,11 @@ DEFAULT_MAX_PAYLOAD = 64 * 1024
 ID_PATTERN = r"^[A-Za-z0-9_.\-]+$"
 ID_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_.-")
 ID_MAX_LEN = 128
+# Bounds that make a well-formed value meaningful: no local ENU field is 1,000 km across, and a
+# heading beyond 10^4 rad (1,600 turns unwrapped) is a broken sensor, not a vehicle.
+POSITION_LIMIT_M = 1e6
+HEADING_LIMIT_RAD = 1e4
+MAX_VEHICLES = 100_000
 
 MISSION_STATES = ("running", "succeeded", "failed", "aborted")
 HEALTH_STATES = ("starting", "running", "stopping")
@@ -69,9 +74,10 @@ class Pose:
     vehicle_id: str = _vid()
     seq: int = _seq()
     stamp_ns: int = _stamp()
-    x_m: float = spec("Position east of the world origin, m.")
-    y_m: float = spec("Position north of the world origin, m.")
-    theta_rad: float = spec("Heading, rad, counter-clockwise from +x (east); any real, wrap on use.")
+    x_m: float = spec("Position east of the world origin, m.", lo=-POSITION_LIMIT_M, hi=POSITION_LIMIT_M)
+    y_m: float = spec("Position north of the world origin, m.", lo=-POSITION_LIMIT_M, hi=POSITION_LIMIT_M)
+    theta_rad: float = spec("Heading, rad, counter-clockwise from +x (east); wrap on use.",
+                            lo=-HEADING_LIMIT_RAD, hi=HEADING_LIMIT_RAD)
     v_m_s: float = spec("Forward speed command being applied by the plant, m/s.")
     w_rad_s: float = spec("Turn-rate command being applied by the plant, rad/s (CCW positive).")
 
@@ -87,8 +93,10 @@ class Command:
     vehicle_id: str = _vid()
     seq: int = _seq()
     stamp_ns: int = _stamp()
-    v_m_s: float = spec("Forward speed command, m/s (body frame, along the heading).")
-    w_rad_s: float = spec("Turn-rate command, rad/s (CCW positive).")
+    v_m_s: float = spec("Forward speed command, m/s (body frame, along the heading); a plant clamps "
+                        "it to the vehicle's limit, |v| <= controller.v_max of the mission.")
+    w_rad_s: float = spec("Turn-rate command, rad/s (CCW positive); a plant clamps it to "
+                          "|w| <= 2 v_max / eta of the mission.")
     vx_m_s: float = spec("World-frame velocity of the vehicle centre, east component, m/s.")
     vy_m_s: float = spec("World-frame velocity of the vehicle centre, north component, m/s.")
     pose_seq: int = spec("seq of the Pose this command was computed from, -1 if none.", lo=-1, hi=UINT64_MAX)
@@ -263,7 +271,42 @@ class LinkHealth:
     system_id: int = spec("MAVLink system id of the vehicle.", lo=0, hi=255)
 
 
+@dataclass(frozen=True, slots=True)
+class MissionOutcome:
+    """How the mission ended, judged from what the vehicles reported (published once it has)."""
+
+    TYPE_NAME: ClassVar[str] = "MissionOutcome"
+    SCHEMA_VERSION: ClassVar[int] = 1
+    MAX_PAYLOAD_BYTES: ClassVar[int] = 8 * 1024 * 1024
+
+    seq: int = _seq()
+    stamp_ns: int = _stamp()
+    mission_id: str = spec("Mission identifier.")
+    state: str = spec("Final state (never 'running').", choices=MISSION_STATES[1:])
+    reason: str = spec("Why it ended so; names the vehicle when one vehicle decided it.")
+    elapsed_s: float = spec("Mission time at the end, s (system clock domain).", lo=0.0)
+    vehicle_ids: tuple[str, ...] = spec("Vehicles in mission order.", ident=True, max_items=MAX_VEHICLES)
+    distance_to_target_m: tuple[float, ...] = spec(
+        "Each vehicle's last reported distance to the target centre, m, in mission order; -1 if it "
+        "never reported.", lo=-1.0, max_items=MAX_VEHICLES)
+    arrival_radius_m: float = spec("Radius around the target centre every vehicle must be within: "
+                                   "target radius plus the formation's spread, m.", lo=0.0)
+    centroid_distance_m: float = spec("Distance from the reported centroid to the target centre, m; "
+                                      "-1 if unknown.", lo=-1.0)
+    min_separation_m: float = spec("Smallest centre-to-centre distance seen, m; -1 if unknown.", lo=-1.0)
+    collisions: int = spec("Number of collisions.", lo=0, hi=UINT64_MAX)
+    restarts: int = spec("Restarts of this mission service seen (0 for the first instance).",
+                         lo=0, hi=UINT64_MAX)
+
+    def check(self) -> str | None:
+        if len(self.distance_to_target_m) != len(self.vehicle_ids):
+            return (f"field 'distance_to_target_m': {len(self.distance_to_target_m)} values for "
+                    f"{len(self.vehicle_ids)} vehicle_ids")
+        return None
+
+
 MESSAGE_TYPES: tuple[type, ...] = (
     Pose, Command, ControllerStatus, Mission, Impairment, MissionStatus, Clock, Health, LinkHealth,
+    MissionOutcome,
 )
 MESSAGE_TYPES_BY_NAME: dict[str, type] = {cls.TYPE_NAME: cls for cls in MESSAGE_TYPES}

@@ -4,24 +4,37 @@ Keeps the latest pose per vehicle; on its own fixed-rate timer (never on message
 computes the commands for all vehicles with :class:`lbcs_control.loop.SwitchedController` and
 publishes them with a status message. A vehicle whose pose is older than the timeout gets a
 zero (hold) command and is flagged; overrun ticks are skipped and counted, never burst.
+Poses are checked before use (mission ids, key against payload, stamps from the future); a
+command that comes out non-finite or beyond the vehicle's limits is replaced by a hold and
+counted. While any vehicle reports (``LinkHealth``) that it is not under our control (link lost,
+not GUIDED, disarmed), the whole swarm holds.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import sys
 import threading
 import time
+from dataclasses import replace
 
 import numpy as np
 
-from interfaces.messages import Command, ControllerStatus, Impairment, Mission, MissionStatus, Pose
+from interfaces.messages import (
+    Command, ControllerStatus, Impairment, LinkHealth, Mission, MissionStatus, Pose,
+)
 from interfaces.scenario import Scenario
 from lbcs_control.loop import SwitchedController, TickResult
 from sim_plant.sampled import make_controller
 
 from .mission_client import fetch_mission
-from .runtime import EXIT_FAILED, EXIT_OK, Service, TickTimer, add_common_args
+from .runtime import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, TickTimer, add_common_args
+
+# A LinkHealth older than this (s, service clock) no longer says anything about its vehicle.
+LINK_REPORT_MAX_AGE_S = 3.0
+# How long a starting controller waits for the mission's status to learn the subsystem reached.
+RESUME_WAIT_S = 2.0
 
 
 class PoseTable:
@@ -111,8 +124,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.rate_hz is not None and not 0.1 <= args.rate_hz <= 1000.0:
-        print(f"error: --rate-hz = {args.rate_hz}: must be within 0.1..1000")
-        return 2
+        print(f"error: --rate-hz = {args.rate_hz}: must be within 0.1..1000", file=sys.stderr)
+        return EXIT_USAGE
     with Service("controller", args) as svc:
         got = fetch_mission(svc.session, svc.keys, svc.stop, args.mission_timeout)
         if got is None:
@@ -123,6 +136,18 @@ def run(args: argparse.Namespace) -> int:
         node = ControllerNode(svc, *got, args)
         return node.run()
     return EXIT_FAILED
+
+
+def sanitise(res: TickResult, v_max: float, w_max: float) -> tuple[TickResult, np.ndarray]:
+    """Hold every vehicle whose command is not finite or beyond the limits (|v| <= v_max,
+    |w| <= w_max): such a command is never sent. Returns the result and the (n,) mask held."""
+    slack = 1.0 + 1e-9
+    bad = ~(np.isfinite(res.v) & np.isfinite(res.w) & np.all(np.isfinite(res.velocity), axis=1)
+            & (np.abs(res.v) <= v_max * slack) & (np.abs(res.w) <= w_max * slack))
+    if not bad.any():
+        return res, bad
+    return replace(res, v=np.where(bad, 0.0, res.v), w=np.where(bad, 0.0, res.w),
+                   velocity=np.where(bad[:, None], 0.0, res.velocity), hold=res.hold | bad), bad
 
 
 class ControllerNode:
@@ -139,7 +164,15 @@ class ControllerNode:
         self.lockstep_timeouts = 0
         self.ids = scenario.vehicle_ids
         self.ctrl: SwitchedController = make_controller(scenario, form=args.form)
+        self.v_max, self.w_max = scenario.geometry.v_max, scenario.geometry.w_max
         self.poses = PoseTable(self.ids)
+        self.inputs = svc.vehicle_input(self.ids)
+        self.invalid_outputs = 0
+        self._tick = 0
+        self._t0_ns = mission.stamp_ns
+        self._xi_seed: tuple[float, int] | None = None
+        self._resume_p = threading.Event()
+        self._link_bad: dict[str, tuple[int, str]] = {}  # vid -> (clock ns of the report, why)
         self._lock = threading.Lock()
         self._cmd_pubs = [svc.publisher(svc.keys.command(v), Command) for v in self.ids]
         self._status_pub = svc.publisher(svc.keys.controller_status, ControllerStatus)
@@ -150,11 +183,9 @@ class ControllerNode:
         svc.subscribe(svc.keys.pose_all, Pose, self._on_relayed_pose)
         svc.subscribe(svc.keys.impairment, Impairment, self._on_impairment)
         svc.subscribe(svc.keys.mission_status, MissionStatus, self._on_mission_status)
+        svc.subscribe(svc.keys.link_all, LinkHealth, self._on_link)
         svc.on_stop(self._hold_all)
         svc.watch_peers(self._on_peer)
-        self._tick = 0
-        self._t0_ns = mission.stamp_ns
-        self._xi_seed: tuple[float, int] | None = None
 
     # -- inputs (subscriber threads) -----------------------------------------------------------
     def _on_plant_pose(self, pose: Pose, key: str, rx_ns: int) -> None:
@@ -164,9 +195,9 @@ class ControllerNode:
         self._take(pose, key, rx_ns, relayed=True)
 
     def _take(self, pose: Pose, key: str, rx_ns: int, relayed: bool) -> None:
-        if pose.vehicle_id not in self.poses.index:
-            self.svc.rejects.add("unknown vehicle", f"{key}: vehicle_id {pose.vehicle_id!r} not in the mission")
-        elif relayed == self._relayed:
+        if self.inputs.accept(pose, key) is None:
+            return
+        if relayed == self._relayed:
             self.poses.update(pose)
             self.lag.add(rx_ns - pose.stamp_ns)
 
@@ -183,11 +214,33 @@ class ControllerNode:
 
     def _on_mission_status(self, msg: MissionStatus, key: str, rx_ns: int) -> None:
         # A restarted controller resumes the subsystem the mission saw last (p is latched).
-        if msg.mission_id == self.mission.mission_id and msg.landmark_index > self.ctrl.switching.p:
+        if msg.mission_id != self.mission.mission_id:
+            return
+        if msg.landmark_index > self.ctrl.switching.p:
             with self._lock:
                 if msg.landmark_index <= self.ctrl.switching.n_subsystems:
                     self.svc.log.info("resuming at subsystem %d", msg.landmark_index)
                     self.ctrl.switching.p = msg.landmark_index
+        self._resume_p.set()
+
+    def _on_link(self, msg: LinkHealth, key: str, rx_ns: int) -> None:
+        if self.inputs.accept(msg, key) is None:
+            return
+        why = ("link lost" if not msg.connected else f"in {msg.mode}" if msg.mode != "GUIDED"
+               else "disarmed" if not msg.armed else "")
+        with self._lock:
+            was = self._link_bad.pop(msg.vehicle_id, None)
+            if why:
+                self._link_bad[msg.vehicle_id] = (self.svc.clock.now_ns(), why)
+        if bool(why) != (was is not None):
+            self.svc.log.warning("%s %s: the swarm holds", msg.vehicle_id, why) if why else \
+                self.svc.log.info("%s under control again", msg.vehicle_id)
+
+    def _unavailable(self, now_ns: int) -> list[str]:
+        """Vehicles that recently said they are not under our control."""
+        limit = round(LINK_REPORT_MAX_AGE_S * 1e9)
+        with self._lock:
+            return [vid for vid, (t, _) in self._link_bad.items() if now_ns - t <= limit]
 
     def _on_peer(self, service: str, instance: str, alive: bool) -> None:
         if service in ("plant", "bridge", "mission") and not self.svc.peers.get(service):
@@ -201,6 +254,9 @@ class ControllerNode:
             return EXIT_OK if svc.stop.is_set() else EXIT_FAILED
         if not self._impairment_known.wait(3.0):  # published at start and once a second
             svc.log.warning("no impairment message from the mission: taking the plant's poses")
+        if not self._resume_p.wait(RESUME_WAIT_S):  # status comes at ~10 Hz from a live mission
+            svc.log.warning("no mission status within %.0f s: starting at subsystem %d",
+                            RESUME_WAIT_S, self.ctrl.switching.p)
         # Simulated time: ticks exactly on the grid (what the offline sampled simulator does).
         adaptive = not svc.args.sim_time and self.tick_offset_ms is None
         offset_ns = 0 if svc.args.sim_time else round((self.tick_offset_ms or 3.0) * 1e6)
@@ -244,12 +300,25 @@ class ControllerNode:
         # A pose stamped after the tick (the plant ran ahead) counts as age 0.
         age = np.where(stamp >= 0, np.maximum(now_ns - stamp, 0), -1)
         fresh = (stamp >= 0) & (age <= self.pose_timeout_ns)
+        if self._link_bad and self._unavailable(now_ns):
+            fresh = np.zeros_like(fresh)
         t_s = max(now_ns - self._t0_ns, 0) * 1e-9
         with self._lock:
             res = self.ctrl.tick(t_s, xy, theta, fresh)
+        res = self._sanitised(res)
         compute_ns = time.perf_counter_ns() - t_start
         self._publish(tick, res, stamp, seq, age, compute_ns, missed)
         self._tick += 1
+
+    def _sanitised(self, res: TickResult) -> TickResult:
+        res, bad = sanitise(res, self.v_max, self.w_max)
+        if bad.any():
+            k = int(np.count_nonzero(bad))
+            self.invalid_outputs += k
+            self.svc.rejects.add("output: invalid command held",
+                                 f"{k} command(s) non-finite or beyond the limits, first "
+                                 f"{self.ids[int(np.argmax(bad))]}")
+        return res
 
     def _publish(self, tick, res: TickResult, stamp, seq, age, compute_ns: int, missed: int) -> None:
         ids, now_ns = self.ids, tick.scheduled_ns

@@ -1,21 +1,23 @@
 """``lbcs impair``: change noise and impairment levels of a running mission.
 
-Reads the mission's current Impairment, changes the fields given, and puts the result on
-``mission/impairment/set``; the mission applies it to the pose path and republishes it, and
-the controller takes the new xi from there. Only the fields given change.
+Reads the mission's current Impairment, changes the fields given, and sends the result as a
+query on ``mission/impairment/set``; the mission applies it to the pose path, republishes it
+and replies with the levels now in force (the acknowledgement), and the controller takes the
+new xi from there. Only the fields given change. No acknowledgement within ``--timeout`` is an
+error that names the likely causes (nobody listening, or access control denying this client).
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import threading
 from dataclasses import replace
 
 from interfaces.codec import RejectCounter, encode, try_decode
 from interfaces.messages import Impairment
 from interfaces.session import (
-    Publisher, add_session_args, keys_from_args, open_session, session_config_from_args,
-    subscribe_typed,
+    add_session_args, keys_from_args, open_session, session_config_from_args, subscribe_typed,
 )
 
 FIELDS = {"xi": "xi", "xi_seed": "xi_seed", "pos_sigma": "pos_sigma_m",
@@ -41,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
     changes = {field: getattr(args, arg) for arg, field in FIELDS.items() if getattr(args, arg) is not None}
     if not changes:
         print("error: nothing to change (give at least one of --xi, --pos-sigma, --heading-sigma, "
-              "--delay-ms, --jitter-ms, --drop, --seed, --xi-seed)")
+              "--delay-ms, --jitter-ms, --drop, --seed, --xi-seed)", file=sys.stderr)
         return 2
     keys = keys_from_args(args)
     current: list[Impairment] = []
@@ -53,19 +55,36 @@ def run(args: argparse.Namespace) -> int:
 
     with open_session(session_config_from_args(args)) as session:
         sub = subscribe_typed(session, keys.impairment, Impairment, on_impairment, RejectCounter())
-        if not got.wait(args.timeout):
-            print(f"error: no mission answered on {keys.impairment} within {args.timeout:.0f} s")
+        try:
+            if not got.wait(args.timeout):
+                print(f"error: no mission published its impairment on {keys.impairment} within "
+                      f"{args.timeout:.0f} s (is a mission running with this --prefix, and can this "
+                      f"client reach it: --connect)", file=sys.stderr)
+                return 1
+            new = replace(current[-1], seq=current[-1].seq + 1, **changes)
+            check = try_decode(Impairment, encode(new))  # the mission would reject it the same way
+            if check.msg is None:
+                print(f"error: {check.reason}", file=sys.stderr)
+                return 2
+            return _request(session, keys.impairment_set, new, changes, args.timeout)
+        finally:
             sub.undeclare()
-            return 1
-        new = replace(current[-1], seq=current[-1].seq + 1, **changes)
-        check = try_decode(Impairment, encode(new))  # the mission would reject it the same way
-        if check.msg is None:
-            print(f"error: {check.reason}")
-            sub.undeclare()
-            return 2
-        pub = Publisher(session, keys.impairment_set, Impairment)
-        pub.put(new)
-        print("impairment set: " + ", ".join(f"{k} = {v}" for k, v in changes.items()))
-        pub.close()
-        sub.undeclare()
-    return 0
+
+
+def _request(session, key: str, new: Impairment, changes: dict, timeout_s: float) -> int:
+    """Send the change as a query; the mission's reply is the acknowledgement."""
+    for reply in session.get(key, payload=encode(new), timeout=timeout_s):
+        if reply.ok is not None:
+            applied = try_decode(Impairment, reply.ok.payload.to_bytes()).msg
+            if applied is None:
+                continue
+            print("impairment set (acknowledged by the mission): "
+                  + ", ".join(f"{k} = {getattr(applied, k)}" for k in changes))
+            return 0
+        print(f"error: the mission refused the change: {reply.err.payload.to_bytes().decode(errors='replace')}",
+              file=sys.stderr)
+        return 1
+    print(f"error: no acknowledgement on {key} within {timeout_s:.0f} s: either no mission answers "
+          "requests there, or access control denies this client the query (secure profile: use the "
+          "operator role)", file=sys.stderr)
+    return 1

@@ -6,11 +6,18 @@ dependency order, waits for each one's liveliness token, shows progress, waits f
 mission's outcome and stops everything in order: controller first (it sends zero commands),
 then the plant or bridge, the mission, and the recorder last (it finalises the file).
 Exit code 0 only when the mission succeeded.
+
+It supervises (like systemd's ``Restart=on-failure`` or a ROS 2 launch ``respawn``): a service
+that dies is restarted with backoff while the swarm holds (the plant stops vehicles without
+fresh commands), a recorder into a new file; ``--no-respawn`` ends the run instead. Progress lines
+show the speed-up achieved, missed ticks, held vehicles and restarts; ``--json FILE`` writes the
+final summary.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import signal
@@ -19,13 +26,13 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
 import zenoh
 
-from interfaces.messages import MissionStatus
+from interfaces.messages import ControllerStatus, MissionOutcome, MissionStatus
 from interfaces.scenario import ScenarioError, load_scenario
 from interfaces.session import SessionConfig, open_session, subscribe_typed
 from interfaces.codec import RejectCounter
@@ -34,6 +41,9 @@ from interfaces.keys import DEFAULT_PREFIX, Keys
 from .runtime import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
 
 STOP_ORDER = ("controller", "bridge", "plant", "mavsim", "mission", "recorder")
+MAX_BACKOFF_S = 8.0
+# Simulated time that stands still this long (wall s) while services run ends the run.
+SIM_TIME_STOPPED_S = 120.0
 
 
 def default_scenario() -> Path:
@@ -44,7 +54,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scenario", nargs="?", default=None,
                         help="scenario TOML (default: the embedded short mission)")
     parser.add_argument("--speedup", type=float, default=1.0,
-                        help="simulated seconds per wall second (simulated plant)")
+                        help="simulated seconds per wall second, at most (simulated plant; default 1): "
+                             "a busy machine slows the run down, and the speed-up achieved is reported")
     parser.add_argument("--lockstep", action="store_true", help="plant and controller in lockstep")
     parser.add_argument("--record", metavar="FILE", default=None, help="record the session to MCAP")
     parser.add_argument("--plant", choices=["sim", "mavlink"], default="sim")
@@ -57,8 +68,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--prefix", default=DEFAULT_PREFIX)
     parser.add_argument("--log-dir", default=None, help="service logs (default out/logs/<time>)")
     parser.add_argument("--timeout", type=float, default=None, metavar="S",
-                        help="wall seconds before giving up (default: from the mission's time limit)")
+                        help="wall seconds before giving up (default: none beyond the mission's own "
+                             "time limit in mission time, and simulated time standing still for "
+                             f"{SIM_TIME_STOPPED_S:.0f} s)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    parser.add_argument("--no-respawn", action="store_true",
+                        help="end the run when a service dies (default: restart it with backoff)")
+    parser.add_argument("--max-restarts", type=int, default=5, metavar="N",
+                        help="restarts per service before the run fails (default 5)")
+    parser.add_argument("--json", metavar="FILE", default=None, help="write the final summary as JSON")
     from .launcher_mavlink import add_mavlink_arguments  # here: launcher_mavlink imports us
 
     add_mavlink_arguments(parser)
@@ -69,6 +87,46 @@ class Child:
     name: str
     proc: subprocess.Popen
     log_path: Path
+    argv: list[str] = field(default_factory=list)
+
+
+@dataclass
+class Restart:
+    service: str
+    reason: str
+    wall_s: float  # since the launcher started
+    mission_s: float
+
+
+def exit_reason(code: int) -> str:
+    if code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exited with code {code}"
+
+
+class SpeedTracker:
+    """The speed-up achieved: mission seconds per wall second, from the mission's status."""
+
+    def __init__(self) -> None:
+        self.first: tuple[float, float] | None = None
+        self.last: tuple[float, float] | None = None
+        self.still_since = time.monotonic()
+
+    def add(self, wall_s: float, mission_s: float) -> None:
+        if self.first is None:
+            self.first = (wall_s, mission_s)
+        if self.last is None or mission_s > self.last[1]:
+            self.still_since = wall_s
+        self.last = (wall_s, mission_s)
+
+    @property
+    def achieved(self) -> float | None:
+        if self.first is None or self.last is None or self.last[0] - self.first[0] < 0.5:
+            return None
+        return (self.last[1] - self.first[1]) / (self.last[0] - self.first[0])
 
 
 def free_port() -> int:
@@ -89,8 +147,14 @@ class Launcher:
         self.log_dir = Path(args.log_dir or Path("out") / "logs" / stamp)
         self.stop = threading.Event()
         self.status: MissionStatus | None = None
+        self.outcome: MissionOutcome | None = None
+        self.ctrl_status: ControllerStatus | None = None
         self.alive: set[str] = set()
         self._alive_cond = threading.Condition()
+        self.restarts: list[Restart] = []
+        self.recordings: list[str] = [args.record] if getattr(args, "record", None) else []
+        self.speed = SpeedTracker()
+        self.t0 = time.monotonic()
 
     # -- processes -----------------------------------------------------------------------------
     def common(self) -> list[str]:
@@ -101,11 +165,11 @@ class Launcher:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         log_path = self.log_dir / f"{name}.log"
         cmd = [sys.executable, "-m", "services.cli", *argv]
-        log = open(log_path, "wb")
+        log = open(log_path, "ab")
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
         log.close()
-        child = Child(name, proc, log_path)
+        child = Child(name, proc, log_path, list(argv))
         self.children.append(child)
         return child
 
@@ -148,6 +212,13 @@ class Launcher:
 
     def _on_status(self, msg: MissionStatus, key: str, rx_ns: int) -> None:
         self.status = msg
+        self.speed.add(time.monotonic(), msg.elapsed_s)
+
+    def _on_outcome(self, msg: MissionOutcome, key: str, rx_ns: int) -> None:
+        self.outcome = msg
+
+    def _on_ctrl_status(self, msg: ControllerStatus, key: str, rx_ns: int) -> None:
+        self.ctrl_status = msg
 
     # -- main ----------------------------------------------------------------------------------
     def _subscriptions(self, session) -> list:
@@ -155,7 +226,11 @@ class Launcher:
         return [session.liveliness().declare_subscriber(self.keys.alive_all, self._on_liveliness,
                                                         history=True),
                 subscribe_typed(session, self.keys.mission_status, MissionStatus, self._on_status,
-                                RejectCounter())]
+                                RejectCounter()),
+                subscribe_typed(session, self.keys.mission_outcome, MissionOutcome, self._on_outcome,
+                                RejectCounter()),
+                subscribe_typed(session, self.keys.controller_status, ControllerStatus,
+                                self._on_ctrl_status, RejectCounter())]
 
     def run(self) -> int:
         cfg = SessionConfig(mode="peer", listen=(self.endpoint,))
@@ -214,34 +289,149 @@ class Launcher:
         print(f"lbcs up: {what}; see {self.log_dir}", file=sys.stderr)
         return EXIT_FAILED
 
+    # -- supervision ---------------------------------------------------------------------------
+    RESPAWN = frozenset({"controller", "plant", "mission", "recorder", "bridge"})
+
+    def _respawn_argv(self, child: Child) -> list[str]:
+        """The argv of a restart: a recorder writes a new file (the old one stays readable)."""
+        if child.name != "recorder":
+            return child.argv
+        argv = list(child.argv)
+        k = argv.index("--out") + 1
+        base = Path(self.args.record)
+        argv[k] = str(base.with_name(f"{base.stem}.restart{len(self.recordings)}{base.suffix}"))
+        self.recordings.append(argv[k])
+        return argv
+
+    def _supervise(self, pending: dict[str, tuple[float, Child]]) -> str | None:
+        """Restart dead services (with backoff); why the run must end instead, if it must."""
+        now = time.monotonic()
+        for child in [c for c in self.children if c.proc.poll() is not None]:
+            self.children.remove(child)
+            why = exit_reason(child.proc.returncode)
+            count = sum(r.service == child.name for r in self.restarts)
+            if self.args.no_respawn or child.name not in self.RESPAWN:
+                return f"{child.name} {why}; see {child.log_path}"
+            if count >= self.args.max_restarts:
+                return f"{child.name} {why} after {count} restarts; see {child.log_path}"
+            delay = min(0.5 * 2 ** count, MAX_BACKOFF_S)
+            mission_s = self.status.elapsed_s if self.status else 0.0
+            self.restarts.append(Restart(child.name, why, now - self.t0, mission_s))
+            print(f"lbcs up: {child.name} {why}; restarting in {delay:.1f} s "
+                  f"(restart {count + 1} of at most {self.args.max_restarts})", file=sys.stderr, flush=True)
+            pending[child.name] = (now + delay, child)
+        for name, (due, child) in list(pending.items()):
+            if now >= due:
+                del pending[name]
+                new = self.start(name, self._respawn_argv(child))
+                extra = f" into {new.argv[new.argv.index('--out') + 1]}" if name == "recorder" else ""
+                print(f"lbcs up: {name} restarted{extra}", file=sys.stderr, flush=True)
+        return None
+
+    def _progress_line(self, st: MissionStatus) -> str:
+        sep = f"{st.min_separation_m:.2f}" if st.min_separation_m >= 0 else "-"
+        line = (f"t={st.elapsed_s:7.1f}s  landmark {min(st.landmark_index, st.n_landmarks + 1)}"
+                f"/{st.n_landmarks + 1}  distance {st.distance_to_target_m:8.2f} m  "
+                f"min sep {sep} m  collisions {st.collisions}")
+        if (x := self.speed.achieved) is not None and self._sim_time:
+            line += f"  x{x:.1f} (asked {self.args.speedup:g})"
+        cs = self.ctrl_status
+        if cs is not None:
+            line += f"  missed ticks {cs.missed_ticks}"
+            if cs.stale:
+                line += f"  held {len(cs.stale)}"
+        if self.restarts:
+            line += f"  restarts {len(self.restarts)}"
+        return line + (f"  [{st.reason}]" if st.reason else "")
+
+    @property
+    def _sim_time(self) -> bool:
+        return "--sim-time" in self.common()
+
     def _follow(self) -> int:
-        scn = load_scenario(self.scenario_path)
-        limit = self.args.timeout or (60.0 + 1.5 * (scn.live.t_limit_s or scn.simulation.t_end)
-                                      / max(self.args.speedup, 1.0))
-        deadline = time.monotonic() + limit
+        pending: dict[str, tuple[float, Child]] = {}
+        self.speed.still_since = time.monotonic()
+        deadline = time.monotonic() + self.args.timeout if self.args.timeout else math.inf
         last_print = 0.0
         while not self.stop.wait(0.1):
             st = self.status
             now = time.monotonic()
             if st is not None and not self.args.quiet and now - last_print >= 1.0:
                 last_print = now
-                sep = f"{st.min_separation_m:.2f}" if st.min_separation_m >= 0 else "-"
-                print(f"t={st.elapsed_s:7.1f}s  landmark {min(st.landmark_index, st.n_landmarks + 1)}"
-                      f"/{st.n_landmarks + 1}  distance {st.distance_to_target_m:8.2f} m  "
-                      f"min sep {sep} m  collisions {st.collisions}"
-                      + (f"  [{st.reason}]" if st.reason else ""), flush=True)
+                print(self._progress_line(st), flush=True)
             if st is not None and st.state != "running":
-                print(f"lbcs up: mission {st.state}: {st.reason} (t = {st.elapsed_s:.1f} s)", flush=True)
-                return EXIT_OK if st.state == "succeeded" else EXIT_FAILED
-            dead = self._dead_child()
-            if dead is not None:
-                print(f"lbcs up: {dead.name} exited unexpectedly (code {dead.proc.returncode}); "
-                      f"see {dead.log_path}", file=sys.stderr)
+                return self._finish(st)
+            why = self._supervise(pending)
+            if why is None and now - self.speed.still_since > SIM_TIME_STOPPED_S:
+                why = (f"mission time stood still at {st.elapsed_s if st else 0.0:.1f} s for "
+                       f"{SIM_TIME_STOPPED_S:.0f} s")
+            if why is None and now > deadline:
+                why = f"no outcome within --timeout {self.args.timeout:g} s"
+            if why is not None:
+                print(f"lbcs up: {why}", file=sys.stderr, flush=True)
+                self._write_json("failed", why)
                 return EXIT_FAILED
-            if now > deadline:
-                print(f"lbcs up: no outcome within {limit:.0f} s", file=sys.stderr)
-                return EXIT_FAILED
+        self._write_json("aborted", "interrupted")
         return EXIT_INTERRUPTED
+
+    def _finish(self, st: MissionStatus) -> int:
+        deadline = time.monotonic() + 2.0  # the outcome follows the final status at once
+        while (self.outcome is None or self.outcome.mission_id != st.mission_id) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        achieved = self.speed.achieved
+        speed = (f"; asked {self.args.speedup:g}x, achieved {achieved:.2f}x"
+                 if achieved is not None and self._sim_time else "")
+        restarts = ", ".join(f"{r.service} ({r.reason})" for r in self.restarts) or "none"
+        print(f"lbcs up: mission {st.state}: {st.reason} (t = {st.elapsed_s:.1f} s{speed}; "
+              f"restarts: {restarts})", flush=True)
+        self._write_json(st.state, st.reason, st)
+        return EXIT_OK if st.state == "succeeded" else EXIT_FAILED
+
+    def summary(self, state: str, reason: str, st: MissionStatus | None = None) -> dict:
+        """The final summary of the run (``--json``)."""
+        out = self.outcome if self.outcome is not None and st is not None \
+            and self.outcome.mission_id == st.mission_id else None
+        cs = self.ctrl_status
+        return {
+            "state": state, "reason": reason,
+            "mission_id": st.mission_id if st else None,
+            "mission_time_s": st.elapsed_s if st else None,
+            "wall_time_s": time.monotonic() - self.t0,
+            "speedup_asked": self.args.speedup if self._sim_time else None,
+            "speedup_achieved": self.speed.achieved if self._sim_time else None,
+            "landmark_index": st.landmark_index if st else None,
+            "min_separation_m": st.min_separation_m if st else None,
+            "collisions": st.collisions if st else None,
+            "missed_ticks": cs.missed_ticks if cs else None,
+            "arrival_radius_m": out.arrival_radius_m if out else None,
+            "centroid_distance_m": out.centroid_distance_m if out else None,
+            "vehicle_distance_to_target_m": dict(zip(out.vehicle_ids, out.distance_to_target_m)) if out else None,
+            "restarts": [r.__dict__ for r in self.restarts],
+            "recordings": self.recordings,
+            "log_dir": str(self.log_dir),
+        }
+
+    def _write_json(self, state: str, reason: str, st: MissionStatus | None = None) -> None:
+        if not self.args.json:
+            return
+        with open(self.args.json, "w", encoding="utf-8") as f:
+            json.dump(self.summary(state, reason, st), f, indent=2)
+            f.write("\n")
+
+
+def check_writable(path: str | None, what: str) -> str | None:
+    """Why ``path`` cannot be written (None: it can), checked before anything starts."""
+    if not path:
+        return None
+    target = Path(path)
+    parent = target.parent if str(target.parent) else Path(".")
+    if target.is_dir():
+        return f"{what} {path!r}: is a directory"
+    if not parent.is_dir():
+        return f"{what} {path!r}: directory {str(parent)!r} does not exist"
+    if not os.access(parent, os.W_OK) or (target.exists() and not os.access(target, os.W_OK)):
+        return f"{what} {path!r}: not writable"
+    return None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -254,6 +444,14 @@ def run(args: argparse.Namespace) -> int:
     if args.speedup < 0 or not math.isfinite(args.speedup):
         print(f"error: --speedup = {args.speedup}: must be a finite number >= 0", file=sys.stderr)
         return EXIT_USAGE
+    if args.max_restarts < 0:
+        print(f"error: --max-restarts = {args.max_restarts}: must be >= 0", file=sys.stderr)
+        return EXIT_USAGE
+    for out, what in ((args.json, "--json"), (args.record, "--record")):
+        problem = check_writable(out, what)
+        if problem:
+            print(f"error: {problem}", file=sys.stderr)
+            return EXIT_USAGE
     if args.plant == "mavlink":
         from .launcher_mavlink import run_mavlink  # issue 4: bridge + MAVLink simulator
 

@@ -7,8 +7,15 @@
   reads the plant's poses directly, so the mission is off the control path. The plant is never
   touched. Supplies the paper's xi to the controller (Impairment message).
   Levels change at run time through ``mission/impairment/set`` (``lbcs impair``).
-- Follows progress (landmark k of m, distance, separation, collisions, stalls) and ends the
-  mission with success or a reason, on ``mission/status``.
+- Follows progress (landmark k of m, distance, separation, collisions, stalls, held vehicles)
+  and ends the mission with success or a reason, on ``mission/status``; the outcome, once
+  reached, never changes, and is also put on ``mission/outcome`` with every vehicle's final
+  distance to the target.
+- Success is judged from what the vehicles report, not from what the controller believed
+  (:mod:`sim_plant.arrival`): the centroid in the target disc, every vehicle within the arrival
+  radius, every speed settled, and every command computed from a pose the plant really
+  published. A controller whose commands for a vehicle come from poses the plant never published
+  fails the mission with a reason naming the vehicle.
 """
 
 from __future__ import annotations
@@ -18,21 +25,38 @@ import hashlib
 import heapq
 import json
 import math
+import sys
 import threading
 import time
-from dataclasses import dataclass, replace
+from collections import deque
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from interfaces.codec import encode, try_decode
-from interfaces.messages import ControllerStatus, Impairment, Mission, MissionStatus, Pose
+from interfaces.messages import (
+    Command, ControllerStatus, Impairment, LinkHealth, Mission, MissionOutcome, MissionStatus, Pose,
+)
 from interfaces.scenario import Scenario, ScenarioError, load_scenario, scenario_to_dict
+from sim_plant.arrival import judge_arrival, scenario_arrival_radius_m
 from sim_plant.metrics import min_pair_distance
 
 from .runtime import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, add_common_args
 
 
 VEHICLE_LOST_S = 5.0
+# A LinkHealth older than this (s) no longer says anything about its vehicle.
+LINK_REPORT_MAX_AGE_S = 3.0
+# Commands are checked against the plant's poses this long (wall s) after they arrive, and once
+# the mission has seen the plant's poses up to the one the command names (they come over another
+# link, which a busy machine can delay): a pose still in flight is not one never published.
+COMMAND_CHECK_DELAY_S = 0.3
+# A command naming a pose later than any the plant published, this long (wall s): never published.
+COMMAND_CHECK_MAX_WAIT_S = 5.0
+# Poses of the plant kept per vehicle for that check (mission clock s).
+POSE_MEMORY_S = 10.0
+# Commands from poses the plant never published, for this long (mission clock s): a failure.
+DISAGREEMENT_S = 1.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -69,12 +93,12 @@ def run(args: argparse.Namespace) -> int:
     try:
         scenario = load_scenario(args.scenario)
     except ScenarioError as exc:
-        print(f"error: {exc}")
+        print(f"error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     impairment = impairment_from_args(scenario, args)
     check = try_decode(Impairment, encode(impairment))  # the same validation as on the wire
     if check.msg is None:
-        print(f"error: impairment {check.reason}")
+        print(f"error: impairment {check.reason}", file=sys.stderr)
         return EXIT_USAGE
     with Service("mission", args) as svc:
         return MissionNode(svc, scenario, impairment, args).run()
@@ -158,9 +182,110 @@ class Progress:
     collisions: int = 0
     in_collision: bool = False
     stalled: bool = False
-    converged: bool = False
+    held: tuple[str, ...] = ()  # vehicles the controller holds (stale poses, not under control)
     settled_since_ns: int | None = None
     last_status_ns: int = -1
+
+
+@dataclass
+class PoseMemory:
+    """The (stamp, seq) of each pose the plant published for one vehicle, for a bounded time."""
+
+    order: deque = field(default_factory=deque)
+    seq_at: dict = field(default_factory=dict)
+
+    def add(self, stamp_ns: int, seq: int, keep_ns: int) -> None:
+        self.order.append(stamp_ns)
+        self.seq_at[stamp_ns] = seq
+        while self.order and self.order[0] < stamp_ns - keep_ns:
+            self.seq_at.pop(self.order.popleft(), None)
+
+    def judge(self, stamp_ns: int, seq: int) -> bool | None:
+        """True: published; False: never published; None: cannot tell (too old, or later than
+        every pose seen so far: maybe still in flight)."""
+        if not self.order or stamp_ns < self.order[0] or stamp_ns > self.order[-1]:
+            return None
+        return self.seq_at.get(stamp_ns) == seq
+
+
+class ViewCheck:
+    """Is the controller's view of each vehicle the plant's? From the commands' pose stamps/seqs."""
+
+    def __init__(self, ids: tuple[str, ...]) -> None:
+        self.ids = ids
+        self.memory = {vid: PoseMemory() for vid in ids}
+        self.pending: deque[tuple[float, Command]] = deque()
+        self.bad_since: dict[str, int] = {}
+        self.bad_count: dict[str, int] = {}
+        self.last_bad: dict[str, Command] = {}
+        self._lock = threading.Lock()
+
+    def on_pose(self, pose: Pose) -> None:
+        with self._lock:
+            self.memory[pose.vehicle_id].add(pose.stamp_ns, pose.seq, round(POSE_MEMORY_S * 1e9))
+
+    def on_command(self, cmd: Command) -> None:
+        if cmd.pose_stamp_ns >= 0:
+            with self._lock:
+                self.pending.append((time.monotonic(), cmd))
+
+    def update(self, now_ns: int) -> tuple[str, str] | None:
+        """(vehicle, reason) once a vehicle's commands have come from unknown poses for too long."""
+        now = time.monotonic()
+        ready = now - COMMAND_CHECK_DELAY_S
+        later: list[tuple[float, Command]] = []
+        with self._lock:
+            while self.pending and self.pending[0][0] <= ready:
+                rx, cmd = self.pending.popleft()
+                memory = self.memory[cmd.vehicle_id]
+                verdict = memory.judge(cmd.pose_stamp_ns, cmd.pose_seq)
+                if verdict is None and memory.order and cmd.pose_stamp_ns > memory.order[-1]:
+                    if now - rx < COMMAND_CHECK_MAX_WAIT_S:
+                        later.append((rx, cmd))
+                        continue
+                    verdict = False  # a pose from the future the plant never reached
+                if verdict is True:
+                    self.bad_since.pop(cmd.vehicle_id, None)
+                    self.bad_count.pop(cmd.vehicle_id, None)
+                elif verdict is False:
+                    self.bad_since.setdefault(cmd.vehicle_id, now_ns)
+                    self.bad_count[cmd.vehicle_id] = self.bad_count.get(cmd.vehicle_id, 0) + 1
+                    self.last_bad[cmd.vehicle_id] = cmd
+            self.pending.extendleft(reversed(later))
+        for vid, since in self.bad_since.items():
+            if (now_ns - since) * 1e-9 >= DISAGREEMENT_S and self.bad_count[vid] >= 3:
+                cmd = self.last_bad[vid]
+                return vid, (f"the controller's view of {vid} disagrees with the plant: "
+                             f"{self.bad_count[vid]} commands in a row computed from poses the plant "
+                             f"never published (last: pose_stamp_ns {cmd.pose_stamp_ns}, pose_seq "
+                             f"{cmd.pose_seq})")
+        return None
+
+
+class SilenceTracker:
+    """Which vehicles stopped reporting: silent for VEHICLE_LOST_S while the others report.
+
+    When every vehicle is silent at once, the plant or bridge is down (not one vehicle); after
+    such an outage every vehicle gets VEHICLE_LOST_S again to report, so a bridge restart that
+    brings the vehicles back one by one is not mistaken for the loss of the late ones.
+    """
+
+    def __init__(self, n: int) -> None:
+        self.last_rx_ns = np.full(n, -1, dtype=np.int64)
+        self.outage_end_ns = -1
+
+    def silent(self, now_ns: int) -> np.ndarray:
+        """Indices of the vehicles lost at ``now_ns`` (empty while any was never seen)."""
+        rx = self.last_rx_ns
+        if np.any(rx < 0):
+            return np.zeros(0, dtype=np.int64)
+        age_s = (now_ns - rx) * 1e-9
+        if age_s.min() > 1.0:
+            self.outage_end_ns = now_ns
+            return np.zeros(0, dtype=np.int64)
+        if self.outage_end_ns >= 0 and (now_ns - self.outage_end_ns) * 1e-9 <= VEHICLE_LOST_S:
+            return np.zeros(0, dtype=np.int64)
+        return np.nonzero(age_s > VEHICLE_LOST_S)[0]
 
 
 class MissionNode:
@@ -176,22 +301,33 @@ class MissionNode:
                                scenario=scenario_to_dict(scenario))
         self._mission_payload = encode(self.mission)
         self.t_limit_s = args.t_limit or scenario.live.t_limit_s or scenario.simulation.t_end
+        self.arrival_radius_m = scenario_arrival_radius_m(scenario)
         self.progress = Progress()
-        self.state, self.reason = "running", ""
+        self.state, self.reason, self.note = "running", "", ""
+        self.outcome: MissionOutcome | None = None
         self.xy = np.full((len(self.ids), 2), math.nan)
         self.speed = np.full(len(self.ids), math.inf)
         self._lock = threading.Lock()
         self._mission_pub = svc.publisher(svc.keys.mission, Mission)
         self._imp_pub = svc.publisher(svc.keys.impairment, Impairment)
         self._status_pub = svc.publisher(svc.keys.mission_status, MissionStatus)
+        self._outcome_pub = svc.publisher(svc.keys.mission_outcome, MissionOutcome)
         self.relay = ImpairmentRelay(svc, self.ids, impairment)
+        self.view = ViewCheck(self.ids)
+        self.inputs = svc.vehicle_input(self.ids)
         self._last_pose: dict[str, Pose] = {}
-        self._last_rx_ns = np.full(len(self.ids), -1, dtype=np.int64)
+        self.silence = SilenceTracker(len(self.ids))
+        self._link_bad: dict[str, tuple[int, str]] = {}
+        self._lost_services: set[str] = set()
         svc.queryable(svc.keys.mission, self._on_query)
         svc.queryable(svc.keys.mission_poses, self._on_poses_query)
+        svc.queryable(svc.keys.impairment_set, self._on_impairment_query)
         svc.subscribe(svc.keys.plant_pose_all, Pose, self._on_plant_pose)
+        svc.subscribe(svc.keys.command_all, Command, self._on_command)
+        svc.subscribe(svc.keys.link_all, LinkHealth, self._on_link)
         svc.subscribe(svc.keys.controller_status, ControllerStatus, self._on_controller_status)
         svc.subscribe(svc.keys.impairment_set, Impairment, self._on_impairment_set)
+        svc.on_stop(self._on_stop)
         svc.watch_peers(self._on_peer)
 
     # -- inputs --------------------------------------------------------------------------------
@@ -206,46 +342,74 @@ class MissionNode:
             query.reply(self.svc.keys.mission_poses, encode(pose))
 
     def _on_plant_pose(self, pose: Pose, key: str, rx_ns: int) -> None:
-        i = self.index.get(pose.vehicle_id)
+        i = self.inputs.accept(pose, key)
         if i is None:
-            self.svc.rejects.add("unknown vehicle", f"{key}: {pose.vehicle_id!r}")
             return
         with self._lock:
             self._last_pose[pose.vehicle_id] = pose
-            self._last_rx_ns[i] = self.svc.clock.now_ns()
+            self.silence.last_rx_ns[i] = self.svc.clock.now_ns()
             self.xy[i] = (pose.x_m, pose.y_m)
             self.speed[i] = math.hypot(pose.v_m_s, 0.5 * self.scenario.geometry.eta * pose.w_rad_s)
+        self.view.on_pose(pose)
         self.relay.on_pose(pose)
+
+    def _on_command(self, cmd: Command, key: str, rx_ns: int) -> None:
+        # Commands arrive on the controller's link, the clock on the plant's: under load this
+        # process may see a command before the clock it was stamped by. The view check judges
+        # the stamps itself, against the plant's poses.
+        if self.inputs.accept(cmd, key, check_stamp=False) is not None:
+            self.view.on_command(cmd)
+
+    def _on_link(self, msg: LinkHealth, key: str, rx_ns: int) -> None:
+        if self.inputs.accept(msg, key) is None:
+            return
+        why = ("link lost" if not msg.connected else f"in {msg.mode}" if msg.mode != "GUIDED"
+               else "disarmed" if not msg.armed else "")
+        with self._lock:
+            if why:
+                self._link_bad[msg.vehicle_id] = (self.svc.clock.now_ns(), why)
+            else:
+                self._link_bad.pop(msg.vehicle_id, None)
 
     def _on_controller_status(self, st: ControllerStatus, key: str, rx_ns: int) -> None:
         if st.mission_id != self.mission.mission_id:
             return
         p = self.progress
         p.landmark_index = max(p.landmark_index, st.subsystem)
-        p.stalled, p.converged = st.stalled, st.converged
+        p.stalled, p.held = st.stalled, st.stale
         p.last_status_ns = self.svc.clock.now_ns()
 
-    def _on_impairment_set(self, imp: Impairment, key: str, rx_ns: int) -> None:
+    def _apply_impairment(self, imp: Impairment) -> None:
         self.relay.set(imp)
         self.svc.log.info("impairment changed: xi=%.3f pos_sigma=%.3f m heading_sigma=%.3f rad "
                           "delay=%.1f ms jitter=%.1f ms drop=%.3f", imp.xi, imp.pos_sigma_m,
                           imp.heading_sigma_rad, imp.delay_ms, imp.jitter_ms, imp.drop_prob)
         self._publish_impairment()
 
-    def _on_peer(self, service: str, instance: str, alive: bool) -> None:
-        if service not in ("controller", "plant", "bridge"):
+    def _on_impairment_set(self, imp: Impairment, key: str, rx_ns: int) -> None:
+        self._apply_impairment(imp)
+
+    def _on_impairment_query(self, query) -> None:
+        """An acknowledged change: the reply is the impairment now in force, or why not."""
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        result = try_decode(Impairment, payload)
+        if result.msg is None:
+            self.svc.rejects.add(result.key or "Impairment: rejected", result.reason)
+            query.reply_err(f"rejected: {result.reason}".encode())
             return
-        if not self.svc.peers.get(service):
-            self.reason = f"{service} lost"
-        elif self.reason == f"{service} lost":
-            self.reason = ""
+        self._apply_impairment(result.msg)
+        query.reply(self.svc.keys.impairment_set, encode(self.relay.imp))
+
+    def _on_peer(self, service: str, instance: str, alive: bool) -> None:
+        if service in ("controller", "plant", "bridge"):
+            (self._lost_services.discard if self.svc.peers.get(service) else self._lost_services.add)(service)
 
     # -- the loop ------------------------------------------------------------------------------
     def run(self) -> int:
         svc = self.svc
         svc.running()
-        svc.log.info("mission %s: %d vehicles, %d landmarks", self.mission.mission_id,
-                     len(self.ids), self.scenario.landmarks.shape[0])
+        svc.log.info("mission %s: %d vehicles, %d landmarks, arrival radius %.2f m", self.mission.mission_id,
+                     len(self.ids), self.scenario.landmarks.shape[0], self.arrival_radius_m)
         self._mission_pub.put(self.mission)
         self._publish_impairment()
         next_slow = 0.0
@@ -257,12 +421,14 @@ class MissionNode:
             if now >= next_slow:
                 self._mission_pub.put(replace(self.mission, seq=self._mission_pub.next_seq()))
                 self._publish_impairment()
+                if self.outcome is not None:
+                    self._outcome_pub.put(replace(self.outcome, seq=self._outcome_pub.next_seq()))
                 next_slow = now + 1.0
             if self.state != "running":
                 ended_at = ended_at or now
                 if self.args.exit_on_end and now - ended_at > 0.5:
                     break
-        return EXIT_OK if self.state in ("running", "succeeded") else EXIT_FAILED
+        return EXIT_OK if self.state in ("running", "succeeded", "aborted") else EXIT_FAILED
 
     def _elapsed_s(self) -> float:
         return max(self.svc.clock.now_ns() - self.start_ns, 0) * 1e-9
@@ -271,8 +437,14 @@ class MissionNode:
         if self.state != "running":
             return
         p, scn = self.progress, self.scenario
+        now = self.svc.clock.now_ns()
         with self._lock:
             xy, speed = self.xy.copy(), self.speed.copy()
+        self.note = self._running_note(now)
+        disagreement = self.view.update(now)
+        if disagreement is not None:
+            self._end("failed", disagreement[1])
+            return
         if np.all(np.isfinite(xy)):
             sep = min_pair_distance(xy) if len(self.ids) > 1 else math.inf
             p.min_separation_m = min(p.min_separation_m, sep)
@@ -280,56 +452,81 @@ class MissionNode:
             if colliding and not p.in_collision:
                 p.collisions += 1
             p.in_collision = colliding
-            c = xy.mean(axis=0)
-            tx, ty, tr = scn.target
-            p.distance_to_target_m = float(math.hypot(c[0] - tx, c[1] - ty))
-            settled = (p.landmark_index == scn.waypoints.shape[0] and p.distance_to_target_m <= tr
+            verdict = judge_arrival(xy, scn.target, self.arrival_radius_m, self.ids)
+            p.distance_to_target_m = verdict.centroid_distance_m
+            settled = (p.landmark_index == scn.waypoints.shape[0] and verdict.arrived and not p.held
                        and float(speed.max()) < scn.live.settle_speed_m_s)
-            now = self.svc.clock.now_ns()
             p.settled_since_ns = (p.settled_since_ns if p.settled_since_ns is not None else now) if settled else None
             if p.settled_since_ns is not None and (now - p.settled_since_ns) * 1e-9 >= scn.live.settle_time_s:
-                self._end("succeeded", f"at rest in the target, {p.distance_to_target_m:.2f} m from its centre")
+                self._end("succeeded", f"at rest in the target: {verdict.reason}")
                 return
-            if p.converged:
-                self._end("succeeded", "controller reports convergence")
-                return
-        silent = self._silent_vehicles()
+        silent = self._silent_vehicles(now)
         if silent:
             self._end("failed", f"vehicle {', '.join(silent)} stopped reporting (no pose for "
                                 f"{VEHICLE_LOST_S:.0f} s while the others report)")
         elif p.collisions and scn.live.fail_on_collision:
             self._end("failed", f"collision: separation {p.min_separation_m:.3f} m < 2 r_V = "
                                 f"{2 * scn.geometry.r_v:.3f} m")
-        elif p.stalled:
+        elif p.stalled and not p.held:
             self._end("failed", f"stalled at landmark {p.landmark_index}, "
                                 f"{p.distance_to_target_m:.1f} m from the target")
         elif self._elapsed_s() > self.t_limit_s:
+            why = f"; {self.note}" if self.note else ""
             self._end("failed", f"time limit {self.t_limit_s:.0f} s reached, "
-                                f"{p.distance_to_target_m:.1f} m from the target")
+                                f"{p.distance_to_target_m:.1f} m from the target{why}")
 
-    def _silent_vehicles(self) -> list[str]:
+    def _running_note(self, now_ns: int) -> str:
+        """What holds the swarm right now (lost services, vehicles not under control, held ones)."""
+        parts = [f"{s} lost" for s in sorted(self._lost_services)]
+        limit = round(LINK_REPORT_MAX_AGE_S * 1e9)
         with self._lock:
-            rx = self._last_rx_ns.copy()
-        if np.any(rx < 0):
-            return []
-        now = self.svc.clock.now_ns()
-        age_s = (now - rx) * 1e-9
-        if age_s.min() > 1.0:  # nobody reports: the plant or bridge is down, not one vehicle
-            return []
-        return [self.ids[i] for i in np.nonzero(age_s > VEHICLE_LOST_S)[0]]
+            links = sorted((vid, why) for vid, (t, why) in self._link_bad.items() if now_ns - t <= limit)
+        parts += [f"{vid} {why}" for vid, why in links[:4]]
+        held = self.progress.held
+        if held:
+            shown = ", ".join(held[:4]) + (f" +{len(held) - 4}" if len(held) > 4 else "")
+            parts.append(f"held: {shown}")
+        return "; ".join(parts)
+
+    def _silent_vehicles(self, now_ns: int) -> list[str]:
+        with self._lock:
+            return [self.ids[i] for i in self.silence.silent(now_ns)]
 
     def _end(self, state: str, reason: str) -> None:
+        """The outcome is final: nothing after this (a peer leaving at shutdown) changes it."""
+        if self.state != "running":
+            return
         self.state, self.reason = state, reason
+        with self._lock:
+            xy = self.xy.copy()
+        verdict = judge_arrival(xy, self.scenario.target, self.arrival_radius_m, self.ids)
+        p = self.progress
+        self.outcome = MissionOutcome(
+            seq=0, stamp_ns=self.svc.clock.now_ns(), mission_id=self.mission.mission_id, state=state,
+            reason=reason[:256], elapsed_s=self._elapsed_s(), vehicle_ids=self.ids,
+            distance_to_target_m=tuple(d if math.isfinite(d) else -1.0 for d in verdict.distance_to_target_m),
+            arrival_radius_m=self.arrival_radius_m,
+            centroid_distance_m=verdict.centroid_distance_m if math.isfinite(verdict.centroid_distance_m) else -1.0,
+            min_separation_m=p.min_separation_m if math.isfinite(p.min_separation_m) else -1.0,
+            collisions=p.collisions, restarts=0)
+        self._outcome_pub.put(replace(self.outcome, seq=self._outcome_pub.next_seq()))
         self.svc.log.info("mission %s %s: %s", self.mission.mission_id, state, reason)
+
+    def _on_stop(self) -> None:
+        """Stopped while running: the mission was aborted, and says so before the session closes."""
+        if self.state == "running":
+            self._end("aborted", "stopped by signal before the mission ended")
+            self._publish_status()
 
     def _publish_status(self) -> None:
         p = self.progress
         m = int(self.scenario.landmarks.shape[0])
         sep = p.min_separation_m if math.isfinite(p.min_separation_m) else -1.0
         dist = p.distance_to_target_m if math.isfinite(p.distance_to_target_m) else 0.0
+        reason = self.reason if self.state != "running" else self.note
         self._status_pub.put(MissionStatus(
             seq=self._status_pub.next_seq(), stamp_ns=self.svc.clock.now_ns(),
-            mission_id=self.mission.mission_id, state=self.state, reason=self.reason[:256],
+            mission_id=self.mission.mission_id, state=self.state, reason=reason[:256],
             landmark_index=min(p.landmark_index, m + 1), n_landmarks=m, distance_to_target_m=dist,
             min_separation_m=sep, collisions=p.collisions, stalled=p.stalled,
             elapsed_s=self._elapsed_s()))

@@ -2,16 +2,22 @@
 
 Physics at ``live.physics_rate_hz`` with the latest command held (zero-order hold), poses
 published at ``live.plant_rate_hz`` on ``plant/<id>/pose``. A vehicle whose command is older
-than the command timeout is stopped. With ``--sim-time`` the plant is the clock: it publishes
-``Clock`` every physics step, stamps everything in simulated ns from 0, and runs ``--speedup``
-times faster than the wall (like ArduPilot SITL's ``--speedup``). ``--lockstep`` (implies
-sim time) advances past each controller tick only once that tick's commands have arrived,
-as PX4's SITL lockstep does: runs become reproducible and as fast as the loop allows.
+than the command timeout is stopped; a command beyond the vehicle's limits is clamped to them
+and counted. With ``--sim-time`` the plant is the clock: it publishes ``Clock`` every physics
+step, stamps everything in simulated ns from 0, and runs at most ``--speedup`` times faster
+than the wall (like ArduPilot SITL's ``--speedup``). Simulated time never runs ahead of the
+control loop: at each controller tick the plant waits (bounded by ``--tick-wait``) for that
+tick's commands while a controller is sending, so a busy machine slows the run down instead
+of letting the vehicles drive blind; it never catches up by running faster than asked.
+``--lockstep`` waits longer (``--lockstep-timeout``) and with ``--speedup 0`` runs as fast as
+the loop allows, as PX4's SITL lockstep does: runs become reproducible.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
+import sys
 import threading
 import time
 
@@ -21,6 +27,7 @@ from sim_plant.sampled import make_plant
 
 from .mission_client import fetch_last_poses, fetch_mission
 from .runtime import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, add_common_args
+from .vehicle_input import VehicleInput
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -32,7 +39,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lockstep", action="store_true",
                         help="advance past a controller tick only once its commands arrived")
     parser.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
-                        help="wall seconds to wait for a tick's commands before advancing anyway")
+                        help="lockstep: wall seconds to wait for a tick's commands before advancing anyway")
+    parser.add_argument("--tick-wait", type=float, default=1.0, metavar="S",
+                        help="simulated time: wall seconds to wait for a tick's commands while the "
+                             "controller is sending (default 1.0; 0 = free-running, never wait)")
     parser.add_argument("--command-timeout", type=float, default=None, metavar="S")
     parser.add_argument("--start-paused", action="store_true",
                         help="hold simulated time at 0 until every vehicle has a command "
@@ -49,9 +59,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.speedup < 0:
-        print(f"error: --speedup = {args.speedup}: must be >= 0")
-        return EXIT_USAGE
+    for name in ("speedup", "tick_wait", "lockstep_timeout"):
+        value = getattr(args, name)
+        if not (math.isfinite(value) and value >= 0):
+            print(f"error: --{name.replace('_', '-')} = {value}: must be a finite number >= 0", file=sys.stderr)
+            return EXIT_USAGE
     if args.lockstep:
         args.sim_time = True
     scenario = None
@@ -59,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             scenario = load_scenario(args.scenario)
         except ScenarioError as exc:
-            print(f"error: {exc}")
+            print(f"error: {exc}", file=sys.stderr)
             return EXIT_USAGE
     # The plant is the clock source: it must not follow a clock itself.
     follow, args.sim_time = args.sim_time, False
@@ -109,6 +121,28 @@ class LatencyLog:
             json.dump({"pose_to_command_ns": self.total, "tick_to_plant_ns": self.from_tick}, f)
 
 
+# A controller counts as sending while its last command is this recent (wall s): the plant waits
+# for a tick's commands only then, so a dead or hung controller never freezes simulated time.
+CONTROLLER_ACTIVE_S = 2.0
+# Simulated time: a pacing debt beyond this (wall s) is forgiven, not caught up.
+MAX_PACE_DEBT_S = 0.05
+
+
+class SpeedMeter:
+    """Simulated seconds per wall second over the last few seconds (the speed-up achieved)."""
+
+    def __init__(self, window_s: float = 5.0) -> None:
+        self.window_s = window_s
+        self._marks: list[tuple[float, int]] = []
+
+    def add(self, wall_s: float, sim_ns: int) -> float:
+        self._marks.append((wall_s, sim_ns))
+        while len(self._marks) > 2 and wall_s - self._marks[1][0] >= self.window_s:
+            self._marks.pop(0)
+        (w0, s0), (w1, s1) = self._marks[0], self._marks[-1]
+        return (s1 - s0) * 1e-9 / (w1 - w0) if w1 > w0 else 0.0
+
+
 class PlantNode:
     def __init__(self, svc: Service, scenario, args: argparse.Namespace, sim_time: bool) -> None:
         self.svc, self.scenario = svc, scenario
@@ -118,6 +152,7 @@ class PlantNode:
         self.lockstep = args.lockstep
         self.start_paused = sim_time and (args.start_paused or args.lockstep)
         self.lockstep_timeout_s = args.lockstep_timeout
+        self.tick_wait_s = args.lockstep_timeout if args.lockstep else args.tick_wait
         self.plant = make_plant(scenario, steering_limit=args.steering_limit)
         if args.command_timeout is not None:
             self.plant.command_timeout_s = args.command_timeout
@@ -127,13 +162,15 @@ class PlantNode:
         self.pose_ns = round(1e9 / live.plant_rate_hz)
         self.tick_ns = round(1e9 / live.controller_rate_hz)
         self._cmd_stamp = [-1] * len(self.ids)
+        self._last_cmd_rx = -math.inf  # monotonic s
         self._cond = threading.Condition()
         self._pose_pubs = [svc.publisher(svc.keys.plant_pose(v), Pose) for v in self.ids]
         self._clock_pub = svc.publisher(svc.keys.clock, Clock) if sim_time else None
         # Wall time: steps and poses fall on the wall-clock grid of the pose period, so that a
         # controller ticking on the same grid (plus a small offset) samples fresh poses.
         self._t0_wall = -(-time.time_ns() // self.pose_ns) * self.pose_ns
-        self.lockstep_timeouts = 0
+        self.tick_waits = self.tick_wait_timeouts = 0
+        self.achieved = 0.0
         self.silence = parse_silence(args.silence, self.index)
         self.start_ns = 0
         if not args.no_resume:
@@ -141,6 +178,10 @@ class PlantNode:
         self.latency = LatencyLog(args.latency_out) if args.latency_out and not sim_time else None
         if self.latency is not None:
             svc.on_stop(self.latency.write)
+        # The clock the commands are checked against is this plant's own (it is the clock source).
+        self._sim_ns_now = self.start_ns
+        self.inputs = VehicleInput(self.ids, svc.keys, svc.rejects, self._now_for_checks,
+                                   args.stamp_tolerance, lambda: self.speedup if self.speedup > 0 else 20.0)
         svc.subscribe(svc.keys.command_all, Command, self._on_command)
 
     def _resume(self, poses: list[Pose]) -> None:
@@ -159,30 +200,45 @@ class PlantNode:
     def now_ns(self, sim_ns: int) -> int:
         return sim_ns if self.sim_time else self._t0_wall + sim_ns
 
+    def _now_for_checks(self) -> int:
+        return self._sim_ns_now if self.sim_time else time.time_ns()
+
     def _on_command(self, cmd: Command, key: str, rx_ns: int) -> None:
-        i = self.index.get(cmd.vehicle_id)
+        i = self.inputs.accept(cmd, key)
         if i is None:
-            self.svc.rejects.add("unknown vehicle", f"{key}: {cmd.vehicle_id!r}")
             return
         with self._cond:
             stamp_s = (cmd.stamp_ns if self.sim_time else cmd.stamp_ns - self._t0_wall) * 1e-9
-            self.plant.set_command(i, cmd.v_m_s, cmd.w_rad_s, stamp_s)
+            if self.plant.set_command(i, cmd.v_m_s, cmd.w_rad_s, stamp_s):
+                self.svc.rejects.add("Command: clamped to the vehicle's limits",
+                                     f"{key}: v_m_s = {cmd.v_m_s!r}, w_rad_s = {cmd.w_rad_s!r} beyond "
+                                     f"|v| <= {self.plant.v_max:g} m/s, |w| <= {self.plant.w_max:g} rad/s")
             self._cmd_stamp[i] = max(self._cmd_stamp[i], cmd.stamp_ns)
+            self._last_cmd_rx = time.monotonic()
             self._cond.notify_all()
         if self.latency is not None and cmd.pose_stamp_ns >= 0:
             self.latency.add(rx_ns - cmd.pose_stamp_ns, rx_ns - cmd.stamp_ns)
 
     def _wait_commands(self, tick_ns: int) -> None:
-        """Lockstep: every vehicle's command for the tick at ``tick_ns`` (bounded wait)."""
-        deadline = time.monotonic() + self.lockstep_timeout_s
+        """Every vehicle's command for the tick at ``tick_ns``: a bounded wait, and only while a
+        controller is sending (a dead one must not freeze simulated time)."""
+        if self.tick_wait_s <= 0.0:
+            return
+        deadline = time.monotonic() + self.tick_wait_s
         with self._cond:
+            if min(self._cmd_stamp) >= tick_ns:
+                return
+            if not self.lockstep and time.monotonic() - self._last_cmd_rx > CONTROLLER_ACTIVE_S:
+                return
+            self.tick_waits += 1
             while min(self._cmd_stamp) < tick_ns and not self.svc.stop.is_set():
                 left = deadline - time.monotonic()
                 if left <= 0:
-                    self.lockstep_timeouts += 1
-                    self.svc.log.warning("lockstep: no commands for the tick at %.3f s within %.1f s; "
-                                         "advancing (%d so far)", tick_ns * 1e-9,
-                                         self.lockstep_timeout_s, self.lockstep_timeouts)
+                    self.tick_wait_timeouts += 1
+                    if self.lockstep:
+                        self.svc.log.warning("lockstep: no commands for the tick at %.3f s within %.1f s; "
+                                             "advancing (%d so far)", tick_ns * 1e-9, self.tick_wait_s,
+                                             self.tick_wait_timeouts)
                     return
                 self._cond.wait(min(left, 0.05))
 
@@ -191,12 +247,18 @@ class PlantNode:
         svc.running()
         svc.log.info("%d vehicles, physics %.0f Hz, poses %.0f Hz, %s", len(self.ids),
                      1e9 / self.dt_ns, 1e9 / self.pose_ns,
-                     "lockstep" if self.lockstep else (f"sim time x{self.speedup:g}" if self.sim_time else "wall time"))
+                     "lockstep" if self.lockstep else (f"sim time x{self.speedup:g} (at most), "
+                                                       f"waiting up to {self.tick_wait_s:g} s per tick"
+                                                       if self.sim_time else "wall time"))
         if self.start_paused and not self._wait_first_commands():
             return EXIT_OK
         sim_ns, steps = self.start_ns, 0
-        wall0 = self._t0_wall if not self.sim_time else time.time_ns() - round(sim_ns / max(self.speedup, 1e-9))
-        last_rate = (time.monotonic(), 0)
+        self._sim_ns_now = sim_ns
+        if self.sim_time:
+            wall0 = time.time_ns() - round(sim_ns / self.speedup) if self.speedup > 0 else 0
+        else:
+            wall0 = self._t0_wall
+        meter, last_report = SpeedMeter(), time.monotonic()
         while not svc.stop.is_set():
             stamp = self.now_ns(sim_ns)
             if sim_ns % self.pose_ns == 0:
@@ -204,19 +266,27 @@ class PlantNode:
             if self._clock_pub is not None:
                 self._clock_pub.put(Clock(seq=self._clock_pub.next_seq(), stamp_ns=sim_ns,
                                           speedup=max(self.speedup, 1e-9), paused=False))
-            if self.lockstep and sim_ns % self.tick_ns < self.dt_ns:
+            if self.sim_time and sim_ns % self.tick_ns < self.dt_ns:
                 self._wait_commands(stamp - stamp % self.tick_ns)
             with self._cond:
                 self.plant.step(sim_ns * 1e-9, self.dt_ns * 1e-9)
             sim_ns += self.dt_ns
+            self._sim_ns_now = sim_ns
             steps += 1
-            self._pace(wall0, sim_ns)
+            wall0 = self._pace(wall0, sim_ns)
             now = time.monotonic()
-            if now - last_rate[0] >= 1.0:
-                svc.rate_hz = (steps - last_rate[1]) / (now - last_rate[0])
-                svc.detail = f"sim_t={sim_ns * 1e-9:.2f}s lockstep_timeouts={self.lockstep_timeouts}"
-                last_rate = (now, steps)
+            if now - last_report >= 1.0:
+                self._report(meter.add(now, sim_ns), steps, now - last_report, sim_ns)
+                last_report, steps = now, 0
         return EXIT_OK
+
+    def _report(self, achieved: float, steps: int, dt_s: float, sim_ns: int) -> None:
+        self.achieved = achieved
+        self.svc.rate_hz = steps / dt_s
+        self.svc.detail = (f"sim_t={sim_ns * 1e-9:.2f}s speedup achieved {achieved:.2f}x "
+                           f"(asked {self.speedup:g}x) tick_waits={self.tick_waits} "
+                           f"tick_wait_timeouts={self.tick_wait_timeouts} clamped={self.plant.clamped}"
+                           if self.sim_time else f"clamped={self.plant.clamped}")
 
     def _wait_first_commands(self) -> bool:
         """Publish the initial poses and a paused clock at t = 0 until the controller answers."""
@@ -230,13 +300,22 @@ class PlantNode:
                     return True
         return False
 
-    def _pace(self, wall0: int, sim_ns: int) -> None:
+    def _pace(self, wall0: int, sim_ns: int) -> int:
+        """Sleep until ``sim_ns`` is due; the (possibly re-anchored) wall time of sim 0.
+
+        Wall time: the vehicles are real-time, so a late step is made up at once. Simulated
+        time: a debt beyond ``MAX_PACE_DEBT_S`` is forgiven (re-anchored) instead of caught up,
+        so the clock never runs faster than ``--speedup`` after a stall.
+        """
         if self.speedup <= 0:  # as fast as possible
-            return
+            return wall0
         due = wall0 + sim_ns / self.speedup
         wait_s = (due - time.time_ns()) * 1e-9
         if wait_s > 0:
             self.svc.stop.wait(wait_s) if wait_s > 0.002 else time.sleep(wait_s)
+        elif self.sim_time and -wait_s > MAX_PACE_DEBT_S:
+            return time.time_ns() - round(sim_ns / self.speedup)
+        return wall0
 
     def _publish_poses(self, stamp_ns: int) -> None:
         with self._cond:

@@ -34,6 +34,8 @@ from interfaces.session import (
     subscribe_typed,
 )
 
+from .vehicle_input import DEFAULT_FUTURE_TOLERANCE_S, VehicleInput
+
 LOG = logging.getLogger("lbcs")
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
@@ -145,6 +147,19 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sim-time", action="store_true",
                         help="follow the plant's simulated clock (rates and timeouts in sim time)")
     parser.add_argument("--instance", default=None, help="instance name (default host-pid)")
+    parser.add_argument("--stamp-tolerance", type=_tolerance_arg, default=DEFAULT_FUTURE_TOLERANCE_S,
+                        metavar="S", help="reject a pose or command stamped more than S seconds ahead "
+                        f"of this service's clock (default {DEFAULT_FUTURE_TOLERANCE_S})")
+
+
+def _tolerance_arg(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--stamp-tolerance = {text!r}: not a number") from None
+    if not value > 0.0:  # also rejects NaN
+        raise argparse.ArgumentTypeError(f"--stamp-tolerance = {text}: must be > 0")
+    return value
 
 
 class Service:
@@ -280,6 +295,21 @@ class Service:
 
         sub = self.session.liveliness().declare_subscriber(self.keys.alive_all, on_sample, history=True)
         self._cleanup.append(sub.undeclare)
+
+    def vehicle_input(self, ids: tuple[str, ...]) -> VehicleInput:
+        """The per-vehicle message checks (mission ids, key, clock) counted in ``rejects``."""
+        clock = self.clock
+
+        def now_ns() -> int:
+            return clock.now_ns() if getattr(clock, "started", True) else -1
+
+        def rate() -> float:
+            # A run "as fast as possible" publishes a tiny speed-up: its rate is unknown, allow 20x.
+            speedup = getattr(clock, "speedup", 1.0)
+            return 20.0 if speedup < 1e-6 else speedup
+
+        return VehicleInput(ids, self.keys, self.rejects, now_ns,
+                            getattr(self.args, "stamp_tolerance", DEFAULT_FUTURE_TOLERANCE_S), rate)
 
     def wait_clock(self, timeout_s: float = 30.0) -> bool:
         """With --sim-time, wait for the first Clock message; True at once on wall time."""

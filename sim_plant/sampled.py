@@ -52,7 +52,7 @@ def make_controller(scenario: Scenario, xi: float | None = None, seed: int | Non
 def make_plant(scenario: Scenario, steering_limit: bool = False) -> SwarmPlant:
     g = scenario.geometry
     return SwarmPlant(scenario.poses, g.eta, scenario.live.command_timeout_s,
-                      phi_max=g.phi_max if steering_limit else None)
+                      phi_max=g.phi_max if steering_limit else None, v_max=g.v_max, w_max=g.w_max)
 
 
 def simulate_sampled(scenario: Scenario, timing: Timing | None = None, t_end_s: float | None = None,

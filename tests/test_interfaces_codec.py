@@ -18,7 +18,7 @@ from interfaces.codec import (
     DecodeError, Decoder, RejectCounter, decode, encode, message_spec, try_decode,
 )
 from interfaces.messages import (
-    MESSAGE_TYPES, Clock, Command, ControllerStatus, Health, Impairment, LinkHealth, Mission,
+    MESSAGE_TYPES, Clock, Command, ControllerStatus, Health, Impairment, LinkHealth, Mission, MissionOutcome,
     MissionStatus, Pose,
 )
 from interfaces.scenario import scenario_from_dict, scenario_to_dict
@@ -41,6 +41,8 @@ def samples() -> dict[type, Any]:
         Clock: Clock(7, 129, 2.0, False),
         Health: Health(8, 130, "controller", "host-1", "running", 100, 2, {"Pose.x_m: not finite": 2}, 20.0, "ok"),
         LinkHealth: LinkHealth(9, 131, "v0", True, 0.3, "GUIDED", True, 1),
+        MissionOutcome: MissionOutcome(10, 132, "m1", "succeeded", "at rest", 55.0, ("v0", "v1"),
+                                       (2.5, -1.0), 9.0, 0.4, 3.2, 0, 0),
     }
 
 

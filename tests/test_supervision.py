@@ -1,0 +1,123 @@
+"""`lbcs up` as a supervisor, and on a busy machine: real processes, the README's command.
+
+- a service killed with -9 is restarted with backoff and the mission completes; the restart and
+  its reason are in the final JSON summary; a recorder is restarted into a new file;
+- ``--no-respawn`` keeps the old behaviour: the run ends, naming the dead service;
+- with three busy loops beside it (started and stopped here), the short mission and the default
+  mission of ``./run.sh`` still succeed: the run slows down, the speed-up achieved is reported.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+
+from interfaces.mcap_io import read_messages
+from livebus import ROOT, wait_for
+
+pytestmark = pytest.mark.integration
+
+SHORT = str(ROOT / "scenarios" / "short_mission.toml")
+
+
+def up(tmp_path: Path, prefix: str, *argv: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "up", *argv, "--quiet", "--prefix", prefix,
+         "--log-dir", str(tmp_path / "logs"), "--json", str(tmp_path / "summary.json")],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def service_pid(service: str, prefix: str) -> int | None:
+    out = subprocess.run(["pgrep", "-f", f"services.cli {service} .*--prefix {prefix}( |$)"],
+                         capture_output=True, text=True).stdout.split()
+    return int(out[0]) if out else None
+
+
+def finish(proc: subprocess.Popen, timeout_s: float = 400) -> tuple[int, str, str]:
+    try:
+        out, err = proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+        raise AssertionError(f"lbcs up did not finish in {timeout_s} s:\n{out}\n{err}")
+    return proc.returncode, out, err
+
+
+def test_a_killed_controller_is_restarted_and_the_mission_completes(tmp_path):
+    prefix = "lbcs/sup1"
+    proc = up(tmp_path, prefix, SHORT, "--speedup", "5", "--record", str(tmp_path / "s.mcap"))
+    try:
+        wait_for(lambda: service_pid("controller", prefix) is not None and
+                 b"mission " in (tmp_path / "logs" / "controller.log").read_bytes(), 90, "the controller running")
+        time.sleep(3.0)  # well into the mission
+        os.kill(service_pid("controller", prefix), signal.SIGKILL)
+        wait_for(lambda: service_pid("record", prefix) is not None, 30, "the recorder")
+        time.sleep(2.0)
+        os.kill(service_pid("record", prefix), signal.SIGKILL)
+        rc, out, err = finish(proc)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert rc == 0 and summary["state"] == "succeeded", (out, err, summary)
+    reasons = {(r["service"], r["reason"]) for r in summary["restarts"]}
+    assert ("controller", "killed by SIGKILL") in reasons and ("recorder", "killed by SIGKILL") in reasons
+    assert "controller killed by SIGKILL; restarting" in err
+    log = (tmp_path / "logs" / "controller.log").read_text()
+    assert log.count("mission short_mission") >= 2, "the controller did not come back"
+    # The first recording was cut by the kill; the new one is whole and has the rest of the run.
+    assert len(summary["recordings"]) == 2
+    second = Path(summary["recordings"][1])
+    assert second.exists() and len(list(read_messages(second))) > 100
+
+
+def test_no_respawn_ends_the_run_naming_the_dead_service(tmp_path):
+    prefix = "lbcs/sup2"
+    proc = up(tmp_path, prefix, SHORT, "--speedup", "5", "--no-respawn")
+    try:
+        wait_for(lambda: service_pid("plant", prefix) is not None and
+                 (tmp_path / "logs" / "controller.log").exists() and
+                 b"mission " in (tmp_path / "logs" / "controller.log").read_bytes(), 90, "the system running")
+        os.kill(service_pid("plant", prefix), signal.SIGKILL)
+        rc, out, err = finish(proc, 60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert rc == 1 and summary["state"] == "failed" and "plant killed by SIGKILL" in summary["reason"], summary
+
+
+@contextmanager
+def busy_loops(n: int = 3):
+    """The machine made busy, as `shared/tools/loaded.sh` does: n CPU-bound processes."""
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+    try:
+        yield
+    finally:
+        for h in hogs:
+            h.kill()
+        for h in hogs:
+            h.wait()
+
+
+@pytest.mark.parametrize("scenario", [SHORT, None], ids=["short_mission", "run_sh_default"])
+def test_a_loaded_machine_slows_the_mission_down_and_never_fails_it(tmp_path, scenario):
+    """What `./run.sh` runs (`lbcs up --speedup 5`), with three busy loops on the two cores."""
+    prefix = f"lbcs/load{0 if scenario else 1}"
+    with busy_loops(3):
+        proc = up(tmp_path, prefix, *([scenario] if scenario else []), "--speedup", "5")
+        rc, out, err = finish(proc, 600)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert rc == 0 and summary["state"] == "succeeded", (out, err, summary)
+    assert "achieved" in out and 0 < summary["speedup_achieved"] <= 5.0 * 1.05, summary
+    assert summary["restarts"] == []
+    print(f"\nunder load: asked 5x, achieved {summary['speedup_achieved']:.2f}x, "
+          f"{summary['wall_time_s']:.1f} s wall, missed ticks {summary['missed_ticks']}")
