@@ -54,6 +54,10 @@ def evaluate(positions: np.ndarray, headings: np.ndarray, p: int, params: Contro
         xi, varpi, rho = 0.0, _UNUSED, _UNUSED  # never read by the kernel when xi == 0
     else:
         xi, varpi, rho = noise.xi, noise.varpi, noise.rho
+        q = params.obstacles.shape[0]
+        if varpi.shape != (n, n) or rho.shape != (n, q):  # the kernel does not bounds-check
+            raise ValueError(f"noise.varpi must be ({n}, {n}) and noise.rho ({n}, {q}), "
+                             f"got {varpi.shape} and {rho.shape}")
     exact = (form or params.form) == "exact"
     fg = np.empty((n, 2))
     lyap = np.empty(params.n_subsystems)

@@ -111,18 +111,56 @@ class Noise:
 
     ``varpi`` (n, n) is symmetric, ``rho`` (n, q); both in [-1, 1], redrawn by the caller at
     each control step (they are time-varying). ``NOISE_FREE`` leaves the law as (17)-(21).
+    Construction checks all of this: Q_ij and Q_ji are one pair, and the kernel reads varpi_ij
+    for i < j only while the numpy reference reads both, so an asymmetric varpi would make them
+    disagree silently.
     """
 
     xi: float
     varpi: np.ndarray
     rho: np.ndarray
 
+    def __post_init__(self) -> None:
+        if (isinstance(self.xi, bool) or not isinstance(self.xi, (int, float, np.number))
+                or not 0.0 <= self.xi <= 1.0):
+            raise ValueError(f"Noise.xi must be a number in [0, 1], got {self.xi!r}")
+        # The kernels want contiguous float64; store what is checked.
+        varpi = np.ascontiguousarray(self.varpi, dtype=np.float64)
+        rho = np.ascontiguousarray(self.rho, dtype=np.float64)
+        object.__setattr__(self, "xi", float(self.xi))
+        object.__setattr__(self, "varpi", varpi)
+        object.__setattr__(self, "rho", rho)
+        if varpi.ndim != 2 or varpi.shape[0] != varpi.shape[1]:
+            raise ValueError(f"Noise.varpi must be a square (n, n) array, got shape {varpi.shape}")
+        if rho.ndim != 2 or rho.shape[0] != varpi.shape[0]:
+            raise ValueError(f"Noise.rho must have shape ({varpi.shape[0]}, q), got {rho.shape}")
+        for name, arr in (("varpi", varpi), ("rho", rho)):
+            if not np.all(np.abs(arr) <= 1.0):  # also rejects NaN
+                bad = arr[~(np.abs(arr) <= 1.0)][0]
+                raise ValueError(f"Noise.{name} must lie in [-1, 1], got an entry {float(bad)!r}")
+        if not np.array_equal(varpi, varpi.T):
+            i, j = np.argwhere(varpi != varpi.T)[0]
+            raise ValueError(f"Noise.varpi must be symmetric (varpi_ij = varpi_ji), got "
+                             f"varpi[{i}, {j}] = {float(varpi[i, j])!r} and "
+                             f"varpi[{j}, {i}] = {float(varpi[j, i])!r}")
+
     @staticmethod
     def draw(rng: np.random.Generator, xi: float, n: int, q: int) -> "Noise":
+        if not 0.0 <= xi <= 1.0:
+            raise ValueError(f"Noise.xi must be a number in [0, 1], got {xi!r}")
         upper = np.triu(rng.uniform(-1.0, 1.0, size=(n, n)), 1)
-        return Noise(float(xi), upper + upper.T, rng.uniform(-1.0, 1.0, size=(n, q)))
+        return _trusted(float(xi), upper + upper.T, rng.uniform(-1.0, 1.0, size=(n, q)))
 
     @staticmethod
     def none(n: int, q: int) -> "Noise":
         zero = np.zeros(1)
-        return Noise(0.0, np.broadcast_to(zero[0], (n, n)), np.broadcast_to(zero[0], (n, q)))
+        return _trusted(0.0, np.broadcast_to(zero[0], (n, n)), np.broadcast_to(zero[0], (n, q)))
+
+
+def _trusted(xi: float, varpi: np.ndarray, rho: np.ndarray) -> Noise:
+    """A Noise built here, valid by construction: skip the O(n^2) checks (drawn every step)."""
+    noise = object.__new__(Noise)
+    object.__setattr__(noise, "xi", xi)
+    object.__setattr__(noise, "varpi", varpi)
+    object.__setattr__(noise, "rho", rho)
+    return noise
