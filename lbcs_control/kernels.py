@@ -8,6 +8,10 @@ the compile (a few seconds).
 
 Both forms share the loop: ``exact`` (the gradient of L_p) sums the brackets over every vehicle,
 ``paper`` ((20)-(21)) keeps vehicle i's own terms. Results match :mod:`lbcs_control.potentials`.
+With noise, the denominators are floored at half their noise-free value (see
+:func:`lbcs_control.potentials.noisy_denominators`); ``exact`` differentiates the floored value
+(slope 1/2 in Q_ij or W_ik where the floor acts), so it is the gradient of L_p as computed.
+``varpi`` is read for i < j only: :class:`lbcs_control.params.Noise` guarantees it is symmetric.
 """
 
 from __future__ import annotations
@@ -69,10 +73,12 @@ def field_kernel(xy, p_idx, waypoints, obstacles, alpha, delta, gamma, beta, lam
             dx = xi_ - xy[j, 0]
             dy = yi_ - xy[j, 1]
             qq = 0.5 * (dx * dx + dy * dy - four_r2)
+            slope = 1.0  # d(denominator)/dQ_ij: 1.0, or 0.5 where the floor 0.5 Q_ij acts
             if noisy:
                 qn = qq + xi * varpi[i, j]
                 if qn < 0.5 * qq:
                     qn = 0.5 * qq
+                    slope = 0.5
                 qq = qn
             inv = 1.0 / qq
             b_ij = beta[i, j]
@@ -81,7 +87,8 @@ def field_kernel(xy, p_idx, waypoints, obstacles, alpha, delta, gamma, beta, lam
             own[i] += b_ij * inv
             own[j] += b_ji * inv
             if exact:
-                c_i = (b_ij + b_ji) * inv * inv
+                # Differentiate what is floored, so exact stays the gradient of (31) as computed.
+                c_i = (b_ij + b_ji) * inv * inv * slope
                 c_j = c_i
             else:
                 c_i = 2.0 * b_ij * inv * inv
@@ -98,17 +105,21 @@ def field_kernel(xy, p_idx, waypoints, obstacles, alpha, delta, gamma, beta, lam
             dy = xy[i, 1] - obstacles[k, 1]
             rr = obstacles[k, 2] + r_v
             ww = 0.5 * (dx * dx + dy * dy - rr * rr)
+            slope = 1.0
             if noisy:
                 wn = ww + xi * rho[i, k]
                 if wn < 0.5 * ww:
                     wn = 0.5 * ww
+                    if exact:  # the printed form (33)-(34) keeps dW/dx_i as it is
+                        slope = 0.5
                 ww = wn
             inv = 1.0 / ww
             l_ik = lam[i, k]
             s_w += l_ik * inv
             own[i] += l_ik * inv
-            push[i, 0] += l_ik * inv * inv * dx
-            push[i, 1] += l_ik * inv * inv * dy
+            c_w = l_ik * inv * inv * slope
+            push[i, 0] += c_w * dx
+            push[i, 1] += c_w * dy
 
     base = alpha + d_p * v_p
     bracket_all = base + s_r + s_q + s_w

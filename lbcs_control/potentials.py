@@ -51,14 +51,25 @@ def noisy_denominators(xy: np.ndarray, params: ControlParams,
     """Q_ij + xi varpi_ij and W_ik + xi rho_ik of (31), floored at half the noise-free value.
 
     The floor keeps a noisy reading inside the domain D(L_p) (a denominator at or below zero
-    would turn repulsion into attraction); it only acts when xi exceeds Q/2 or W/2.
+    would turn repulsion into attraction); it only acts when xi exceeds Q/2 or W/2. The
+    ``exact`` form differentiates the floored value (slope 1/2 in Q or W where it acts), so it
+    stays the gradient of the L_p computed here; ``paper`` keeps the printed dQ/dx, dW/dx.
     """
+    q_pair, w_obs, _, _ = _floored_denominators(xy, params, noise)
+    return q_pair, w_obs
+
+
+def _floored_denominators(xy: np.ndarray, params: ControlParams, noise: Noise | None
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`noisy_denominators` and their slopes in Q_ij, W_ik: 1, or 1/2 where floored."""
     q_pair = pair_avoidance(xy, params.r_v)
     w_obs = obstacle_avoidance(xy, params.obstacles, params.r_v)
     if noise is None or noise.xi == 0.0:
-        return q_pair, w_obs
-    return (np.maximum(q_pair + noise.xi * noise.varpi, 0.5 * q_pair),
-            np.maximum(w_obs + noise.xi * noise.rho, 0.5 * w_obs))
+        return q_pair, w_obs, np.ones_like(q_pair), np.ones_like(w_obs)
+    q_noisy, w_noisy = q_pair + noise.xi * noise.varpi, w_obs + noise.xi * noise.rho
+    q_floor, w_floor = q_noisy < 0.5 * q_pair, w_noisy < 0.5 * w_obs
+    return (np.where(q_floor, 0.5 * q_pair, q_noisy), np.where(w_floor, 0.5 * w_obs, w_noisy),
+            np.where(q_floor, 0.5, 1.0), np.where(w_floor, 0.5, 1.0))
 
 
 def lyapunov_all(xy: np.ndarray, params: ControlParams, noise: Noise | None = None) -> np.ndarray:
@@ -93,7 +104,7 @@ def gradient_reference(xy: np.ndarray, p: int, params: ControlParams,
     h = target_attraction(xy, tau)
     v_p = 0.5 * float((c - lm) @ (c - lm))
     delta_p = float(params.delta[p - 1])
-    q_pair, w_obs = noisy_denominators(xy, params, noise)
+    q_pair, w_obs, q_slope, w_slope = _floored_denominators(xy, params, noise)
     off = ~np.eye(n, dtype=bool)
     inv_q = np.where(off, 1.0 / np.where(off, q_pair, 1.0), 0.0)
     inv_w = 1.0 / w_obs if w_obs.size else np.zeros((n, 0))
@@ -101,16 +112,19 @@ def gradient_reference(xy: np.ndarray, p: int, params: ControlParams,
     d_ik = xy[:, None, :] - params.obstacles[None, :, :2]
     dc = xy - c
     r_i = 0.5 * (dc[:, 0] ** 2 + params.zeta * dc[:, 1] ** 2)
-    obstacle_push = ((params.lam * inv_w ** 2)[:, :, None] * d_ik).sum(axis=1)
     if form == "exact":
+        # The gradient of L_p as computed: where the floor acts, d(0.5 Q)/dx is half dQ/dx.
+        obstacle_push = ((params.lam * inv_w ** 2 * w_slope)[:, :, None] * d_ik).sum(axis=1)
         bracket = (params.alpha + delta_p * v_p + float((params.gamma * r_i).sum())
                    + float((params.beta * inv_q).sum()) + float((params.lam * inv_w).sum()))
         cohesion = params.gamma[:, None] * dc - (params.gamma[:, None] * dc).mean(axis=0)
         cohesion = cohesion * np.array([1.0, params.zeta])
         b_sym = params.beta + params.beta.T
-        pair_push = ((b_sym * inv_q ** 2)[:, :, None] * d_ij).sum(axis=1)
+        pair_push = ((b_sym * inv_q ** 2 * q_slope)[:, :, None] * d_ij).sum(axis=1)
         first = np.outer(np.full(n, bracket), (c - tau) / n)
     elif form == "paper":
+        # (33)-(34) as printed differentiate Q and W, whatever the floor does to the reading.
+        obstacle_push = ((params.lam * inv_w ** 2)[:, :, None] * d_ik).sum(axis=1)
         bracket_i = (params.alpha + delta_p * v_p + params.gamma * r_i
                      + (params.beta * inv_q).sum(axis=1) + (params.lam * inv_w).sum(axis=1))
         cohesion = params.gamma[:, None] * dc
