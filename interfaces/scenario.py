@@ -19,7 +19,7 @@ from typing import Any, Mapping
 import numpy as np
 
 FORMS = ("paper", "exact")
-SWITCHING_RULES = ("distance", "arrival")
+SWITCHING_RULES = ("paper", "distance", "arrival")  # paper: (18) as printed, nothing added
 
 
 class ScenarioError(ValueError):
@@ -410,6 +410,10 @@ def _controller(section: Mapping[str, Any], n: int, m: int, q: int) -> Controlle
         b = np.array(beta)
         if not np.allclose(b, b.T):
             raise ScenarioError("controller.beta", beta, "must be symmetric (beta_ij = beta_ji)")
+    switching = _choice(section.get("switching", d.switching), "controller.switching", SWITCHING_RULES)
+    # "paper" is (18) with nothing added: the captures are off whatever the file says, so
+    # what is printed and sent on the wire is what runs.
+    additions = switching != "paper"
     return ControllerConfig(
         alpha=_number(section.get("alpha", d.alpha), "controller.alpha", lo=0.0, lo_open=True),
         delta=_per_index(section.get("delta", d.delta), "controller.delta", m + 1),
@@ -418,12 +422,13 @@ def _controller(section: Mapping[str, Any], n: int, m: int, q: int) -> Controlle
         lam=_matrix(section.get("lambda", d.lam), "controller.lambda", n, q),
         zeta=_number(section.get("zeta", d.zeta), "controller.zeta", lo=0.0, lo_open=True),
         form=_choice(section.get("form", d.form), "controller.form", FORMS),
-        switching=_choice(section.get("switching", d.switching), "controller.switching", SWITCHING_RULES),
-        rest_capture=_boolean(section.get("rest_capture", d.rest_capture), "controller.rest_capture"),
-        pass_capture=_boolean(section.get("pass_capture", d.pass_capture), "controller.pass_capture"),
+        switching=switching,
+        rest_capture=_boolean(section.get("rest_capture", d.rest_capture), "controller.rest_capture") and additions,
+        pass_capture=_boolean(section.get("pass_capture", d.pass_capture), "controller.pass_capture") and additions,
         capture_margin_m=_number(section.get("capture_margin_m", d.capture_margin_m), "controller.capture_margin_m", lo=0.0),
         rest_speed_m_s=_number(section.get("rest_speed_m_s", d.rest_speed_m_s), "controller.rest_speed_m_s", lo=0.0, lo_open=True),
-        rest_time_s=_number(section.get("rest_time_s", d.rest_time_s), "controller.rest_time_s", lo=0.0),
+        # A window of the law's commanded motion (lbcs_control.switching): 0 is no window.
+        rest_time_s=_number(section.get("rest_time_s", d.rest_time_s), "controller.rest_time_s", lo=0.0, lo_open=True),
         stall_time_s=_number(section.get("stall_time_s", d.stall_time_s), "controller.stall_time_s", lo=0.0, lo_open=True),
     )
 
@@ -488,7 +493,7 @@ def _check_feasible(s: Scenario) -> None:
                 f"obstacles[{k}]", [float(ox), float(oy), float(orad)],
                 f"vehicle {i} starts {gap[i] + r_v:.3f} m from the obstacle edge, need > r_V = {r_v:.3f} m "
                 "(initial W_ik must be > 0)")
-    if s.controller.switching == "distance":
+    if s.controller.switching in ("paper", "distance"):
         c0 = xy.mean(axis=0)
         d_lm = np.hypot(*(s.waypoints[:, :2] - c0).T)
         bad = np.nonzero(np.diff(d_lm) <= 0.0)[0]

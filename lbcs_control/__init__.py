@@ -12,14 +12,15 @@ from .potentials import (
 )
 from .steering import kappa, phi_max_paper, steering_angle_needed, steering_laws, turn_rate_bound
 from .switching import (
-    RULES, SwitchConfig, SwitchEvent, SwitchingState, landmark_distances, subsystem_by_distance,
+    RULES, SwitchConfig, SwitchEvent, SwitchingState, commanded_centroid_velocity, landmark_distances,
+    subsystem_by_distance,
 )
 
 __all__ = [
     "ControlOutput", "ControlParams", "FORMS", "Noise", "RULES", "SwitchConfig", "SwitchEvent",
-    "SwitchingState", "attraction_to_centroid", "centroid", "evaluate", "gradient_reference",
-    "kappa", "landmark_attraction", "landmark_distances", "lyapunov", "lyapunov_all",
-    "obstacle_avoidance", "pair_avoidance", "phi_max_paper",
+    "SwitchingState", "attraction_to_centroid", "centroid", "commanded_centroid_velocity",
+    "evaluate", "gradient_reference", "kappa", "landmark_attraction", "landmark_distances",
+    "lyapunov", "lyapunov_all", "obstacle_avoidance", "pair_avoidance", "phi_max_paper",
     "steering_angle_needed", "steering_laws", "subsystem_by_distance", "target_attraction",
     "turn_rate_bound",
 ]

@@ -1,10 +1,12 @@
 """The sampled-data controller: what a live controller does at each tick, as pure logic.
 
 At every tick the caller hands in the latest known poses and which of them are fresh; the
-controller evaluates the law for all vehicles, holds (zero command) every stale vehicle, and
-advances the latched switching state. Time is passed in as seconds; no clock, no I/O. The
-controller service and the offline sampled simulator both run exactly this code, so a lockstep
-live run and the offline run agree to rounding.
+controller evaluates the law for all vehicles, advances the latched switching state from the
+law's own commanded motion, and, if p changed, evaluates the law again so that the new L_p acts
+from this tick on. Every stale vehicle is held (zero command); while any is, the swarm is
+*held*: nothing switches, nothing is a stall, nothing has converged. Time is passed in as
+seconds; no clock, no I/O. The controller service and the offline sampled simulator both run
+exactly this code, so a lockstep live run and the offline run agree to rounding.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import numpy as np
 
 from .controller import evaluate
 from .params import ControlParams, Noise
-from .switching import SwitchEvent, SwitchingState
+from .switching import SwitchEvent, SwitchingState, commanded_centroid_velocity
 
 
 @dataclass(frozen=True)
@@ -32,6 +34,7 @@ class TickResult:
     switched: SwitchEvent | None
     stalled: bool
     converged: bool
+    held: bool = False  # any vehicle held: switching, stall and convergence are suspended
 
 
 class SwitchedController:
@@ -46,7 +49,6 @@ class SwitchedController:
         self._xi = 0.0
         self._rng = np.random.default_rng(seed)
         self.set_noise(xi, seed)
-        self._last: tuple[float, np.ndarray] | None = None
 
     @property
     def xi(self) -> float:
@@ -65,25 +67,29 @@ class SwitchedController:
         known = bool(np.all(np.isfinite(xy)) and np.all(np.isfinite(theta)))
         target = self.params.target
         if not known:
+            self.switching.update(t_s, np.full(2, math.nan), np.zeros(2), held=True)
             c = np.nanmean(xy, axis=0) if np.any(np.isfinite(xy)) else np.full(2, math.nan)
             zero = np.zeros(n)
             return TickResult(zero, zero.copy(), np.zeros((n, 2)), np.ones(n, bool),
                               np.full(self.params.n_subsystems, math.nan), self.switching.p, c,
-                              float(np.hypot(*(c - target))), None, False, False)
+                              float(np.hypot(*(c - target))), None, False, False, True)
         noise = (Noise.draw(self._rng, self._xi, n, self.params.obstacles.shape[0])
                  if self._xi > 0.0 else self._quiet)
-        out = evaluate(xy, theta, self.switching.p, self.params, noise)
         hold = ~np.asarray(fresh, dtype=bool)
+        if hold.shape != (n,):
+            raise ValueError(f"fresh must have shape ({n},), got {hold.shape}")
+        held = bool(hold.any())
+        c = xy.mean(axis=0)
+        out = evaluate(xy, theta, self.switching.p, self.params, noise)
+        event = self.switching.update(t_s, c, commanded_centroid_velocity(out.velocity), held)
+        if event is not None:  # the new L_p acts from this tick, same state and noise
+            out = evaluate(xy, theta, self.switching.p, self.params, noise)
         v = np.where(hold, 0.0, out.v)
         w = np.where(hold, 0.0, out.w)
         vel = np.where(hold[:, None], 0.0, out.velocity)
-        c = xy.mean(axis=0)
-        speed_c = math.inf
-        if self._last is not None and t_s > self._last[0]:
-            speed_c = float(np.hypot(*(c - self._last[1]))) / (t_s - self._last[0])
-        self._last = (t_s, c)
-        event = self.switching.update(t_s, c, speed_c)
         centre_speed = np.hypot(out.v, 0.5 * self.params.eta * out.w)
-        converged = self.switching.at_target(c) and float(centre_speed.max()) < self.settle_speed_m_s
+        converged = (not held and self.switching.at_target(c)
+                     and float(centre_speed.max()) < self.settle_speed_m_s)
         return TickResult(v, w, vel, hold, out.lyapunov, self.switching.p, c,
-                          float(np.hypot(*(c - target))), event, self.switching.stalled, converged)
+                          float(np.hypot(*(c - target))), event, self.switching.stalled, converged,
+                          held)

@@ -2,10 +2,16 @@
 
 (18) picks p from d = |x_C - x_C0|, the distance the centroid has moved from where it started.
 It is memoryless; the paper's switching sequence is simple (p0 < p1 < ...), so the state
-machine here latches p: it never switches back. Two additions (``NOTES.md`` points 2 and 6):
+machine here latches p: it never switches back. The rules (``SwitchConfig.rule``):
 
-- ``arrival``: switch from p to p + 1 when the centroid enters landmark p's disc;
-- ``rest_capture``: with either rule, also switch once the centroid has come to rest within
+- ``paper``: (18) as printed, nothing added (``rest_capture`` and ``pass_capture`` do not apply);
+- ``distance``: (18), plus rest capture when ``rest_capture`` is on (the default);
+- ``arrival``: switch from p to p + 1 when the centroid enters landmark p's disc, plus rest
+  capture and pass capture when they are on (both are by default).
+
+The additions (``NOTES.md`` points 2 and 6):
+
+- ``rest_capture``: also switch once the law has kept the centroid at rest (below) within
   ``capture_margin_m`` of landmark p's disc. Each L_p has a stationary point offset from its
   landmark towards the target, so without this the swarm can wait at landmark p for ever.
 - ``pass_capture`` (arrival rule): also switch once the centroid, within ``capture_margin_m``
@@ -13,18 +19,43 @@ machine here latches p: it never switches back. Two additions (``NOTES.md`` poin
   ``PASS_HYSTERESIS_M``). Every L_p vanishes at the target, so a swarm can sweep past a
   landmark just outside its disc and head on; without this, p would stay behind.
 
-A centroid at rest elsewhere (not within capture of landmark p, not inside the target disc)
-is a stall: reported, never waited on silently. Time is passed in: no clock here.
+"At rest" comes from the law, not from observed motion: the caller passes the centroid velocity
+the law commands (:func:`commanded_centroid_velocity`), held until the next call, and the swarm
+is at rest over a window T when the law's net commanded centroid displacement over the last T
+is below ``rest_speed_m_s * T``. A window, not the instantaneous command, because near the rest
+point of L_p the law chatters: H is large away from the target, so the normalised field (27)
+commands each vehicle back and forth at a good fraction of v_max around a point it never leaves
+(seen: 0.5 m/s per vehicle, 0.09 m/s for the centroid, at 20 Hz). T = ``rest_time_s`` for
+the rest capture and ``stall_time_s`` for a stall.
+
+A swarm with any vehicle held (stale poses, hold commands, a dead plant) is *held*: its poses
+may be stale and held vehicles do not follow the law, so while held nothing switches (no rule
+at all), the rest windows restart and nothing is a stall.
+
+A law-commanded rest anywhere no rule will switch from (not within capture of landmark p when
+rest capture is on, not inside the target disc) is a stall: reported, never waited on
+silently. Time is passed in: no clock here.
 """
 
 from __future__ import annotations
 
+import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
 
-RULES = ("distance", "arrival")
+RULES = ("paper", "distance", "arrival")
 PASS_HYSTERESIS_M = 0.1
+
+
+def commanded_centroid_velocity(velocity: np.ndarray) -> np.ndarray:
+    """Mean of the commanded centre velocities, (n, 2) -> (2,): the law's velocity of x_C.
+
+    With (24) and the kinematics (3) every centre moves as commanded ((25)), so this is how the
+    law moves the centroid, whatever the plant or the poses did.
+    """
+    return np.asarray(velocity, dtype=np.float64).mean(axis=0)
 
 
 def subsystem_by_distance(d: float, d_lm: np.ndarray) -> int:
@@ -50,6 +81,22 @@ class SwitchConfig:
     def __post_init__(self) -> None:
         if self.rule not in RULES:
             raise ValueError(f"switching rule must be one of {RULES}, got {self.rule!r}")
+        # rest_time_s and stall_time_s are windows (0 would call a single slow sample a rest);
+        # the others are thresholds where a negative or NaN value has no meaning.
+        for name, lo_open in (("capture_margin_m", False), ("rest_speed_m_s", True),
+                              ("rest_time_s", True), ("stall_time_s", True)):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and (value > 0.0 if lo_open else value >= 0.0)):
+                raise ValueError(f"{name} must be finite and {'>' if lo_open else '>='} 0, "
+                                 f"got {value!r}")
+
+    @property
+    def rest_capture_on(self) -> bool:
+        return self.rest_capture and self.rule != "paper"
+
+    @property
+    def pass_capture_on(self) -> bool:
+        return self.pass_capture and self.rule == "arrival"
 
 
 @dataclass(frozen=True)
@@ -70,8 +117,14 @@ class SwitchingState:
     p: int = 1
     events: list[SwitchEvent] = field(default_factory=list)
     stalled: bool = False
-    _rest_since: float | None = None
+    held: bool = False
     _closest: float = float("inf")  # closest approach to landmark p inside the capture zone
+    # Rest windows: the law's commanded centroid velocity, held (t, vx, vy), integrated into
+    # the net displacement _disp; each window keeps (t, displacement) samples over its span.
+    _last: tuple[float, float, float] | None = None
+    _disp: tuple[float, float] = (0.0, 0.0)
+    _rest_win: deque = field(default_factory=deque)
+    _stall_win: deque = field(default_factory=deque)
 
     @property
     def n_subsystems(self) -> int:
@@ -85,42 +138,78 @@ class SwitchingState:
         tx, ty, tr = self.waypoints[-1]
         return bool(np.hypot(centroid[0] - tx, centroid[1] - ty) <= tr)
 
-    def update(self, t_s: float, centroid: np.ndarray, centroid_speed_m_s: float) -> SwitchEvent | None:
-        """Advance with the centroid at time t_s; return the switch made, if any."""
+    def update(self, t_s: float, centroid: np.ndarray, commanded_velocity: np.ndarray,
+               held: bool = False) -> SwitchEvent | None:
+        """Advance at time t_s; return the switch made, if any.
+
+        ``commanded_velocity`` (2,) is the centroid velocity the law commands from this state
+        under the current p (:func:`commanded_centroid_velocity`), taken to act until the next
+        call. ``held`` is True while any vehicle is held. Call before acting on the law, and
+        evaluate it again if p changed, so that the new L_p acts from this step on.
+        """
         cfg = self.config
-        if centroid_speed_m_s < cfg.rest_speed_m_s:
-            if self._rest_since is None:
-                self._rest_since = t_s
-        else:
-            self._rest_since = None
-        rest_for = 0.0 if self._rest_since is None else t_s - self._rest_since
-        event = self._switch(t_s, centroid, rest_for)
+        self.held = bool(held)
+        if self.held:
+            # Held poses may be stale and held vehicles stop because they are told to: neither
+            # is the law at rest, and no geometric rule should act on stale positions.
+            self._restart_windows()
+            self.stalled = False
+            return None
+        if self._last is not None and t_s > self._last[0]:
+            dt = t_s - self._last[0]
+            self._disp = (self._disp[0] + self._last[1] * dt, self._disp[1] + self._last[2] * dt)
+        self._last = (t_s, float(commanded_velocity[0]), float(commanded_velocity[1]))
+        resting = self._at_rest(self._rest_win, t_s, cfg.rest_time_s)
+        event = self._switch(t_s, centroid, resting)
         if event is not None:
             self.events.append(event)
-            self._rest_since = None
-            rest_for = 0.0
-        self.stalled = rest_for >= cfg.stall_time_s and not self._resting_where_expected(centroid)
+            self._restart_windows()  # a new law acts from here: its rest is measured afresh
+            self.stalled = False
+            return event
+        self.stalled = (self._at_rest(self._stall_win, t_s, cfg.stall_time_s)
+                        and not self._resting_where_expected(centroid))
         return event
 
-    def _switch(self, t_s: float, centroid: np.ndarray, rest_for: float) -> SwitchEvent | None:
+    def _restart_windows(self) -> None:
+        self._last = None
+        self._disp = (0.0, 0.0)
+        self._rest_win.clear()
+        self._stall_win.clear()
+
+    def _at_rest(self, win: deque, t_s: float, span: float) -> bool:
+        """Net commanded displacement over the last ``span`` s below rest_speed * span?
+
+        ``win`` holds (t, integrated displacement) samples; the oldest kept is the latest at or
+        before t_s - span, so the window is full once that exists.
+        """
+        dx, dy = self._disp
+        win.append((t_s, dx, dy))
+        while len(win) > 1 and win[1][0] <= t_s - span:
+            win.popleft()
+        t0, x0, y0 = win[0]
+        if t0 > t_s - span:
+            return False
+        return math.hypot(dx - x0, dy - y0) < self.config.rest_speed_m_s * (t_s - t0)
+
+    def _switch(self, t_s: float, centroid: np.ndarray, resting: bool) -> SwitchEvent | None:
         m1 = self.n_subsystems
         if self.p >= m1:
             return None
         lx, ly, lr = self.waypoints[self.p - 1]
         gap = float(np.hypot(centroid[0] - lx, centroid[1] - ly))
         cfg = self.config
-        if cfg.rule == "distance":
+        if cfg.rule in ("paper", "distance"):
             d = float(np.hypot(centroid[0] - self.c0[0], centroid[1] - self.c0[1]))
             p_new = subsystem_by_distance(d, landmark_distances(self.c0, self.waypoints))
             if p_new > self.p:
                 return self._to(t_s, p_new, "distance")
         elif gap <= lr:
             return self._to(t_s, self.p + 1, "arrival")
-        elif cfg.pass_capture and gap <= lr + cfg.capture_margin_m:
+        elif cfg.pass_capture_on and gap <= lr + cfg.capture_margin_m:
             if gap > self._closest + PASS_HYSTERESIS_M:
                 return self._to(t_s, self.p + 1, "passed")
             self._closest = min(self._closest, gap)
-        if cfg.rest_capture and rest_for >= cfg.rest_time_s and gap <= lr + cfg.capture_margin_m:
+        if cfg.rest_capture_on and resting and gap <= lr + cfg.capture_margin_m:
             return self._to(t_s, self.p + 1, "rest")
         return None
 
@@ -131,10 +220,14 @@ class SwitchingState:
         return event
 
     def _resting_where_expected(self, centroid: np.ndarray) -> bool:
+        """Is a rest here one some rule will end (so not a stall)?"""
         # Every L_p vanishes at the target: a swarm resting there has arrived, whatever p is.
-        if self.p >= self.n_subsystems or self.at_target(centroid):
-            return self.at_target(centroid)
+        if self.at_target(centroid):
+            return True
+        if self.p >= self.n_subsystems or not self.config.rest_capture_on:
+            # Without rest capture nothing ends a rest: (18) needs motion, and the arrival rule
+            # would already have switched inside the disc. Resting in the disc under (18) short
+            # of d_LMp is a deadlock like any other.
+            return False
         lx, ly, lr = self.waypoints[self.p - 1]
-        # Resting within capture of landmark p is not a stall: the rest rule switches on from there.
-        margin = self.config.capture_margin_m if self.config.rest_capture else 0.0
-        return bool(np.hypot(centroid[0] - lx, centroid[1] - ly) <= lr + margin)
+        return bool(np.hypot(centroid[0] - lx, centroid[1] - ly) <= lr + self.config.capture_margin_m)

@@ -91,18 +91,24 @@ def simulate(scenario: Scenario, *, form: str | None = None, switching: str | No
     speed_eps = 1e-3 * geo.v_max
     converged_since: float | None = None
     prev_lyap, prev_p = math.nan, 0
-    c_prev = state[:, :2].mean(axis=0)
     stop_reason, k, t = "t_end", 0, 0.0
     for k in range(steps + 1):
         t = k * sim.dt
         noise = Noise.draw(rng, xi, n, q) if xi > 0.0 else quiet
-        new_state, sums = closed_loop_rk4(
-            state, sim.dt, switcher.p - 1, params.waypoints, params.obstacles, params.alpha,
-            params.delta, params.gamma, params.beta, params.lam, params.zeta, params.r_v, exact,
-            noise.xi, noise.varpi, noise.rho, params.eta, params.v_max, params.chi, fg, v, w, kap,
-            lyap)
+        step_args = (params.waypoints, params.obstacles, params.alpha, params.delta, params.gamma,
+                     params.beta, params.lam, params.zeta, params.r_v, exact, noise.xi,
+                     noise.varpi, noise.rho, params.eta, params.v_max, params.chi, fg, v, w, kap,
+                     lyap)
+        new_state, sums = closed_loop_rk4(state, sim.dt, switcher.p - 1, *step_args)
         xy = state[:, :2]
         c = xy.mean(axis=0)
+        # Switch on the law's own commanded centroid velocity over this step, the RK4 average
+        # of its stages (the first stage alone can sit still at a fixed point of the stepping
+        # while the law chatters), then step with the new L_p if p changed, as the live loop
+        # does: a switch acts from its own step.
+        vel_c = (new_state[:, :2].mean(axis=0) - c) / sim.dt
+        if switcher.update(t, c, vel_c) is not None:
+            new_state, sums = closed_loop_rk4(state, sim.dt, switcher.p - 1, *step_args)
         if switcher.p == prev_p:
             metrics.add_lyapunov_step(prev_lyap, lyap[switcher.p - 1])
         prev_lyap, prev_p = lyap[switcher.p - 1], switcher.p
@@ -112,9 +118,6 @@ def simulate(scenario: Scenario, *, form: str | None = None, switching: str | No
             rec.add(t, state, v, w, lyap, switcher.p, c)
         done = switcher.at_target(c) and float(np.max(np.hypot(v, 0.5 * geo.eta * w))) < speed_eps
         converged_since = (converged_since if converged_since is not None else t) if done else None
-        speed_c = float(np.hypot(*(c - c_prev))) / sim.dt if k else math.inf
-        switcher.update(t, c, speed_c)
-        c_prev = c
         if progress is not None and k % 1000 == 0:
             progress(t, sim.t_end, switcher.p)
         if sim.stop_on_convergence and converged_since is not None:

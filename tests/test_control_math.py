@@ -243,14 +243,14 @@ def test_rule_18_edge_cases():
 WAYPOINTS = np.array([[10.0, 0.0, 1.0], [20.0, 0.0, 1.0], [30.0, 0.0, 2.0]])
 
 
-def drive(state: SwitchingState, path, dt=0.1, t0=0.0):
-    """Feed a synthetic centroid path (K, 2), speed by finite differences."""
+def drive(state: SwitchingState, path, dt=0.1, t0=0.0, held=False):
+    """Feed a synthetic centroid path (K, 2): the commanded velocity at each sample is the one
+    that takes the centroid to the next sample in dt (what a law obeyed exactly would do)."""
     t = t0
-    prev = None
-    for c in path:
-        speed = math.inf if prev is None else float(np.hypot(*(c - prev))) / dt
-        state.update(t, c, speed)
-        prev = c
+    path = np.asarray(path, float)
+    for k, c in enumerate(path):
+        vel = (path[k + 1] - c) / dt if k + 1 < len(path) else np.zeros(2)
+        state.update(t, c, vel, held)
         t += dt
         if state.stalled:
             break
