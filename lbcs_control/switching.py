@@ -125,6 +125,7 @@ class SwitchingState:
     _disp: tuple[float, float] = (0.0, 0.0)
     _rest_win: deque = field(default_factory=deque)
     _stall_win: deque = field(default_factory=deque)
+    _d_lm: tuple | None = None  # (c0 it was computed from, d_LM1..d_LMm)
 
     @property
     def n_subsystems(self) -> int:
@@ -195,12 +196,17 @@ class SwitchingState:
         m1 = self.n_subsystems
         if self.p >= m1:
             return None
-        lx, ly, lr = self.waypoints[self.p - 1]
-        gap = float(np.hypot(centroid[0] - lx, centroid[1] - ly))
+        # Plain floats: this runs at every step of the offline simulator.
+        cx, cy = float(centroid[0]), float(centroid[1])
+        lx, ly, lr = self.waypoints[self.p - 1].tolist()
+        gap = math.hypot(cx - lx, cy - ly)
         cfg = self.config
         if cfg.rule in ("paper", "distance"):
-            d = float(np.hypot(centroid[0] - self.c0[0], centroid[1] - self.c0[1]))
-            p_new = subsystem_by_distance(d, landmark_distances(self.c0, self.waypoints))
+            c0x, c0y = float(self.c0[0]), float(self.c0[1])
+            if self._d_lm is None or self._d_lm[0] != (c0x, c0y):
+                self._d_lm = ((c0x, c0y), landmark_distances(self.c0, self.waypoints)[:-1].tolist())
+            d = math.hypot(cx - c0x, cy - c0y)
+            p_new = 1 + sum(1 for d_lm in self._d_lm[1] if d_lm <= d)  # (18), as subsystem_by_distance
             if p_new > self.p:
                 return self._to(t_s, p_new, "distance")
         elif gap <= lr:

@@ -92,6 +92,7 @@ def simulate(scenario: Scenario, *, form: str | None = None, switching: str | No
     converged_since: float | None = None
     prev_lyap, prev_p = math.nan, 0
     stop_reason, k, t = "t_end", 0, 0.0
+    c_next: np.ndarray | None = None  # centroid of new_state, the next step's c
     for k in range(steps + 1):
         t = k * sim.dt
         noise = Noise.draw(rng, xi, n, q) if xi > 0.0 else quiet
@@ -101,14 +102,16 @@ def simulate(scenario: Scenario, *, form: str | None = None, switching: str | No
                      lyap)
         new_state, sums = closed_loop_rk4(state, sim.dt, switcher.p - 1, *step_args)
         xy = state[:, :2]
-        c = xy.mean(axis=0)
+        c = c_next if c_next is not None else xy.mean(axis=0)
+        c_next = new_state[:, :2].mean(axis=0)
         # Switch on the law's own commanded centroid velocity over this step, the RK4 average
         # of its stages (the first stage alone can sit still at a fixed point of the stepping
         # while the law chatters), then step with the new L_p if p changed, as the live loop
         # does: a switch acts from its own step.
-        vel_c = (new_state[:, :2].mean(axis=0) - c) / sim.dt
+        vel_c = (c_next - c) / sim.dt
         if switcher.update(t, c, vel_c) is not None:
             new_state, sums = closed_loop_rk4(state, sim.dt, switcher.p - 1, *step_args)
+            c_next = new_state[:, :2].mean(axis=0)
         if switcher.p == prev_p:
             metrics.add_lyapunov_step(prev_lyap, lyap[switcher.p - 1])
         prev_lyap, prev_p = lyap[switcher.p - 1], switcher.p
