@@ -2,6 +2,9 @@
 
 The closed loop (3) + (24) is integrated with fixed-step RK4, the controller evaluated at every
 stage (the paper simulates (25) this way). Noise (31) is redrawn every step and held within it.
+The switching is advanced before each step, from the law's commanded centroid velocity over it
+(the same rule as :class:`lbcs_control.loop.SwitchedController`); if p changed, the step is
+taken with the new L_p.
 Everything the paper plots is logged every ``log_every`` steps; safety figures are taken at
 every step.
 """
