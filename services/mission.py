@@ -189,23 +189,28 @@ class Progress:
 
 @dataclass
 class PoseMemory:
-    """The (stamp, seq) of each pose the plant published for one vehicle, for a bounded time."""
+    """The (stamp, seq) of each pose the plant published for one vehicle, for a bounded time.
+    (A paused plant publishes many poses with one stamp: the pair identifies a pose.)"""
 
     order: deque = field(default_factory=deque)
-    seq_at: dict = field(default_factory=dict)
+    seen: set = field(default_factory=set)
 
     def add(self, stamp_ns: int, seq: int, keep_ns: int) -> None:
-        self.order.append(stamp_ns)
-        self.seq_at[stamp_ns] = seq
-        while self.order and self.order[0] < stamp_ns - keep_ns:
-            self.seq_at.pop(self.order.popleft(), None)
+        self.order.append((stamp_ns, seq))
+        self.seen.add((stamp_ns, seq))
+        while self.order and self.order[0][0] < stamp_ns - keep_ns:
+            self.seen.discard(self.order.popleft())
+
+    @property
+    def latest_ns(self) -> int:
+        return self.order[-1][0] if self.order else -1
 
     def judge(self, stamp_ns: int, seq: int) -> bool | None:
         """True: published; False: never published; None: cannot tell (too old, or later than
         every pose seen so far: maybe still in flight)."""
-        if not self.order or stamp_ns < self.order[0] or stamp_ns > self.order[-1]:
+        if not self.order or stamp_ns < self.order[0][0] or stamp_ns > self.order[-1][0]:
             return None
-        return self.seq_at.get(stamp_ns) == seq
+        return (stamp_ns, seq) in self.seen
 
 
 class ViewCheck:
@@ -225,7 +230,7 @@ class ViewCheck:
             self.memory[pose.vehicle_id].add(pose.stamp_ns, pose.seq, round(POSE_MEMORY_S * 1e9))
 
     def on_command(self, cmd: Command) -> None:
-        if cmd.pose_stamp_ns >= 0:
+        if cmd.pose_stamp_ns >= 0 and not cmd.hold:  # a hold moves nothing, whatever it saw
             with self._lock:
                 self.pending.append((time.monotonic(), cmd))
 
@@ -239,7 +244,7 @@ class ViewCheck:
                 rx, cmd = self.pending.popleft()
                 memory = self.memory[cmd.vehicle_id]
                 verdict = memory.judge(cmd.pose_stamp_ns, cmd.pose_seq)
-                if verdict is None and memory.order and cmd.pose_stamp_ns > memory.order[-1]:
+                if verdict is None and memory.order and cmd.pose_stamp_ns > memory.latest_ns:
                     if now - rx < COMMAND_CHECK_MAX_WAIT_S:
                         later.append((rx, cmd))
                         continue

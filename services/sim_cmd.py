@@ -1,6 +1,6 @@
 """``lbcs sim`` and ``lbcs check``: offline closed-loop simulation of a scenario file, no network.
 
-    lbcs sim SCENARIO [--form paper|exact] [--switching distance|arrival] [--xi X] [--seed N]
+    lbcs sim SCENARIO [--form paper|exact] [--switching paper|distance|arrival] [--xi X] [--seed N]
                       [--t-end S] [--json FILE] [--plot DIR] [--out FILE.mcap] [--quiet]
     lbcs check SCENARIO
 
@@ -8,7 +8,9 @@ Precedence of settings: command line > scenario file > defaults. Command-line ov
 applied to the scenario and validated again, so ``--switching distance`` on a route that
 violates ordering (11) is rejected like the file would be.
 
-Exit codes: 0 converged, 1 not converged (stalled, or still moving at t_end), 2 bad scenario
+Exit codes: 0 converged and arrived (every vehicle within the arrival radius of the target, as
+a live mission judges it: sim_plant.arrival), 1 not (stalled, still moving at t_end, or a vehicle
+outside), 2 bad scenario
 or bad option (``error: scenario field 'x.y' = value: reason`` on stderr, never a traceback).
 """
 
@@ -27,13 +29,17 @@ EXIT_CONVERGED, EXIT_NOT_CONVERGED, EXIT_BAD_INPUT = 0, 1, 2
 
 
 def add_arguments(parser: argparse.ArgumentParser, name: str = "sim") -> None:
+    from interfaces.scenario import SWITCHING_RULES
+
     parser.add_argument("scenario", metavar="SCENARIO", help="scenario TOML file (docs/scenarios.md)")
     if name == "check":
         return
     parser.add_argument("--form", choices=["paper", "exact"], default=None,
                         help="controller form: (20)-(21) as printed, or the exact gradient of L_p")
-    parser.add_argument("--switching", choices=["distance", "arrival"], default=None,
-                        help="switching rule: (18) by distance travelled, or on arrival at the landmark")
+    parser.add_argument("--switching", choices=SWITCHING_RULES, default=None,
+                        help="switching rule: paper = (18) as printed, nothing added; distance = (18) "
+                             "plus rest capture; arrival = on entering the landmark's disc, plus rest "
+                             "and pass capture (default: the scenario's)")
     parser.add_argument("--xi", type=float, default=None, help="noise level xi in [0, 1] of (31)")
     parser.add_argument("--seed", type=int, default=None, help="seed of the noise generator")
     parser.add_argument("--t-end", type=float, default=None, dest="t_end",
@@ -118,7 +124,7 @@ def _simulate_and_report(scenario, args: argparse.Namespace) -> int:
         write_sim_mcap(result, args.out)
         if not args.quiet:
             print(f"recording written to {args.out}")
-    return EXIT_CONVERGED if summary["converged"] else EXIT_NOT_CONVERGED
+    return EXIT_CONVERGED if summary["converged"] and summary["arrived"] else EXIT_NOT_CONVERGED
 
 
 def _progress_bar(t_end: float, disable: bool):
@@ -182,6 +188,7 @@ def format_summary(s: dict, v_max: float | None = None) -> str:
         f"xi = {s['xi']:g}",
         f"  {verdict}",
         f"  final centroid error      {_fmt(s['final_centroid_error'], '.3g')} m",
+        f"  arrived (every vehicle)   {'yes' if s['arrived'] else 'NO'}: {s['arrival_reason']}",
         f"  min separation            {_fmt(s['min_separation'])} m vs 2 r_V = {2 * r_v:.3f} m ({sep_ok})",
         f"  min obstacle clearance    {clear_line}",
         f"  switch times              {switches or 'none'}",

@@ -68,7 +68,7 @@ from typing import Any, Callable, Iterable, Mapping
 EXIT_OK, EXIT_RUN_ERRORS, EXIT_BAD_INPUT = 0, 1, 2
 MODES = ("offline", "live")
 ENGINES = ("local", "dask", "ray")
-FAILURE_REASONS = ("stalled", "collision", "not converged", "time limit", "error")
+FAILURE_REASONS = ("stalled", "collision", "not converged", "not arrived", "time limit", "error")
 _SPEC_SECTIONS = {"sweep", "grid", "set", "placement", "live"}
 _SWEEP_KEYS = {"name", "scenario", "mode", "seeds", "description"}
 _PLACEMENT_KEYS = {"rule", "jitter_m", "jitter_heading_rad", "spread_per_sqrt_n_m", "center",
@@ -481,11 +481,14 @@ def make_tasks(spec: SweepSpec) -> list[RunTask]:
 
 
 def classify_offline(summary: Mapping[str, Any]) -> tuple[bool, str]:
-    """(success, reason) of an offline run; a collision fails a run even if it converged."""
+    """(success, reason) of an offline run, judged as a live one is: a collision fails a run even
+    if it converged, and so does a vehicle outside the arrival radius (sim_plant.arrival)."""
     if not summary.get("collision_free", True):
         return False, "collision"
-    if summary.get("converged"):
+    if summary.get("converged") and summary.get("arrived", True):
         return True, "converged"
+    if summary.get("converged"):
+        return False, "not arrived"
     if summary.get("stalled"):
         return False, "stalled"
     return False, "not converged"
@@ -526,11 +529,6 @@ def run_offline(task: RunTask) -> dict:
     return record
 
 
-_FINAL = re.compile(r"lbcs up: mission (\w+): (.*) \(t = ([0-9.eE+-]+) s\)")
-_PROGRESS = re.compile(r"t=\s*([0-9.]+)s\s+landmark (\d+)/(\d+)\s+distance\s+([0-9.]+) m\s+"
-                       r"min sep (\S+) m\s+collisions (\d+)")
-
-
 def classify_live(state: str | None, reason_text: str) -> tuple[bool, str]:
     text = reason_text.lower()
     if state == "succeeded":
@@ -539,7 +537,7 @@ def classify_live(state: str | None, reason_text: str) -> tuple[bool, str]:
         return False, "collision"
     if "stalled" in text:
         return False, "stalled"
-    if "time limit" in text or "no outcome within" in text:
+    if "time limit" in text or "no outcome within" in text or "stood still" in text:
         return False, "time limit"
     return False, "error"
 
@@ -552,8 +550,9 @@ def run_live(task: RunTask, spec: SweepSpec, runs_dir: Path, prefix_stem: str) -
     scn_path = run_dir / "scenario.toml"
     scn_path.write_text(to_toml(task.scenario), encoding="utf-8")
     prefix = f"{prefix_stem}-{task.run_id}"
+    summary_path = run_dir / "summary.json"
     cmd = [sys.executable, "-m", "services.cli", "up", str(scn_path), "--speedup", str(spec.live.speedup),
-           "--prefix", prefix, "--log-dir", str(run_dir / "logs")]
+           "--prefix", prefix, "--log-dir", str(run_dir / "logs"), "--json", str(summary_path)]
     if spec.live.lockstep:
         cmd.append("--lockstep")
     flat = dict(_flatten(task.scenario))
@@ -573,19 +572,16 @@ def run_live(task: RunTask, spec: SweepSpec, runs_dir: Path, prefix_stem: str) -
         out = exc.stdout if isinstance(exc.stdout, str) else (exc.stdout or b"").decode(errors="replace")
         err, rc = "lbcs up: did not exit in time (killed by the sweep)", -1
     (run_dir / "up.log").write_text(out + "\n--- stderr ---\n" + err, encoding="utf-8")
-    state, reason_text, t_end = None, "", None
-    for m in _FINAL.finditer(out):
-        state, reason_text, t_end = m.group(1), m.group(2), float(m.group(3))
-    if state is None:
-        tail = [ln for ln in (err or "").splitlines() if ln.startswith("lbcs up:")]
-        reason_text = tail[-1] if tail else f"lbcs up exited with code {rc}, no mission outcome"
-    progress = list(_PROGRESS.finditer(out))
-    min_sep = None
-    collisions = 0
-    if progress:
-        last = progress[-1]
-        min_sep = None if last.group(5) == "-" else float(last.group(5))
-        collisions = int(last.group(6))
+    try:  # lbcs up's typed summary, never its printed lines
+        summary = json.loads(summary_path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        summary = {}
+    state = summary.get("state")
+    reason_text = summary.get("reason") or f"lbcs up exited with code {rc}, no summary"
+    t_end = summary.get("mission_time_s")
+    min_sep = summary.get("min_separation_m")
+    min_sep = None if min_sep is None or min_sep < 0 else min_sep
+    collisions = summary.get("collisions") or 0
     ok, reason = classify_live(state, reason_text)
     if ok and rc != 0:
         ok, reason = False, "error"
@@ -595,7 +591,8 @@ def run_live(task: RunTask, spec: SweepSpec, runs_dir: Path, prefix_stem: str) -
         time_to_target_s=t_end if ok else None, t_end_s=t_end,
         min_separation_m=min_sep, protective_radius_m=r_v, collisions=collisions,
         min_obstacle_clearance_m=None, landmark_closest_max_m=None, n=len(task.scenario["vehicles"]["poses"]),
-        speedup=spec.live.speedup,
+        speedup=spec.live.speedup, speedup_achieved=summary.get("speedup_achieved"),
+        restarts=len(summary.get("restarts") or []),
     )
     record["wall_s"] = time.perf_counter() - wall0
     return record
@@ -795,7 +792,8 @@ def limits_text(spec: SweepSpec, rows: list[dict], r_v: float | None) -> str:
 _COLUMNS = [  # (key, header, format)
     ("runs", "runs", "d"), ("success_rate", "success", ".0%"),
     ("fail_stalled", "stalled", "d"), ("fail_collision", "collision", "d"),
-    ("fail_not_converged", "not conv.", "d"), ("fail_time_limit", "time limit", "d"), ("fail_error", "error", "d"),
+    ("fail_not_converged", "not conv.", "d"), ("fail_not_arrived", "not arrived", "d"),
+    ("fail_time_limit", "time limit", "d"), ("fail_error", "error", "d"),
     ("t_target_mean_s", "t mean s", ".1f"), ("t_target_p50_s", "t p50 s", ".1f"), ("t_target_p90_s", "t p90 s", ".1f"),
     ("min_sep_min_m", "sep min m", ".3f"), ("min_sep_mean_m", "sep mean m", ".3f"),
     ("obstacle_clear_min_m", "obst. clear min m", ".3f"),

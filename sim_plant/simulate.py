@@ -21,6 +21,7 @@ import numpy as np
 from interfaces.scenario import Scenario
 from lbcs_control import Noise, SwitchEvent
 
+from .arrival import judge_arrival, scenario_arrival_radius_m
 from .kinematics import closed_loop_rk4
 from .metrics import RunningMetrics
 from .setup import control_params, switching_state
@@ -148,6 +149,8 @@ def _summary(scenario, form, switcher, metrics, log, converged_since, t_last, st
     target = scenario.target
     final_err = float(np.hypot(*(log.centroid[-1] - target[:2])))
     r_v = scenario.geometry.r_v
+    arrival = judge_arrival(log.poses[-1][:, :2], target, scenario_arrival_radius_m(scenario),
+                            scenario.vehicle_ids)
     return {
         "scenario": scenario.name,
         "form": form,
@@ -161,6 +164,10 @@ def _summary(scenario, form, switcher, metrics, log, converged_since, t_last, st
         "final_subsystem": switcher.p,
         "landmarks_visited": switcher.p == scenario.waypoints.shape[0],
         "final_centroid_error": final_err,
+        "arrived": arrival.arrived,
+        "arrival_reason": arrival.reason,
+        "arrival_radius_m": arrival.arrival_radius_m,
+        "vehicle_distance_to_target_m": dict(zip(scenario.vehicle_ids, arrival.distance_to_target_m)),
         "min_separation": metrics.min_separation,
         "protective_radius": r_v,
         "collision_free": metrics.min_separation >= 2.0 * r_v

@@ -204,3 +204,57 @@ def test_the_outcome_is_final_and_a_stopped_mission_says_aborted(bus):
     assert "stopped" in status.last(bus.keys.mission_status).reason
     assert outcome.last(bus.keys.mission_outcome).state == "aborted"
     assert math.isfinite(outcome.last(bus.keys.mission_outcome).elapsed_s)
+
+
+def test_a_held_swarm_is_held_not_stalled_and_impairments_are_acknowledged(bus):
+    """Every pose dropped for longer than the stall time: the swarm is held (status says so),
+    never 'stalled', nothing switches; `lbcs impair --drop 0` is acknowledged by the mission and
+    the mission then completes."""
+    import subprocess
+    import sys
+
+    poses, status, outcome, health, ctrl = observe(bus)
+    common = [*bus.args(), "--sim-time"]
+    bus.spawn("mission", "mission", SHORT, *common, "--drop", "1.0")
+    bus.spawn("plant", "plant", *common, "--speedup", "10", "--start-paused")
+    bus.spawn("controller", "controller", *common)
+    stall_ns = SCN.controller.stall_time_s * 1e9
+    wait_for(lambda: now_sim_ns(poses) > stall_ns + 10e9, 120, "longer than the stall time")
+    st = status.last(bus.keys.mission_status)
+    assert st.state == "running" and not st.stalled and "held" in st.reason, (st.state, st.stalled, st.reason)
+    assert not any(m.stalled for _, m, _ in ctrl.snapshot())
+    assert {m.subsystem for _, m, _ in ctrl.snapshot()} == {1}, "switched while held"
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "impair", *bus.args(), "--drop", "0"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0 and "acknowledged by the mission" in proc.stdout, proc.stdout + proc.stderr
+    end = wait_outcome(bus, status)
+    assert end.state == "succeeded", end.reason
+
+
+def test_an_unacknowledged_impairment_is_an_error(bus):
+    """Nobody answers the request (a mission that only publishes, as one denied by ACL would look):
+    `lbcs impair` says so and exits 1 instead of claiming success."""
+    import subprocess
+    import sys
+
+    from interfaces.messages import Impairment
+
+    pub = bus.publisher(bus.keys.impairment, Impairment)
+    stop = threading.Event()
+
+    def publish():
+        while not stop.wait(0.2):
+            pub.put(Impairment(seq=0, stamp_ns=0, xi=0.0, xi_seed=0, pos_sigma_m=0.0, heading_sigma_rad=0.0,
+                               delay_ms=0.0, jitter_ms=0.0, drop_prob=0.0, seed=0))
+
+    t = threading.Thread(target=publish, daemon=True)
+    t.start()
+    try:
+        proc = subprocess.run([sys.executable, "-m", "services.cli", "impair", *bus.args(), "--drop", "0.1",
+                               "--timeout", "3"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    finally:
+        stop.set()
+        t.join(5)
+        pub.close()
+    assert proc.returncode == 1 and "no acknowledgement" in proc.stderr, proc.stdout + proc.stderr
+    assert "Traceback" not in proc.stderr
