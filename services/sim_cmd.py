@@ -225,8 +225,11 @@ def describe(scenario) -> str:
     ]
     for k, (x, y, r) in enumerate(scenario.landmarks):
         lines.append(f"  landmark {k + 1:<3} ({x:.2f}, {y:.2f}) r = {r:g} m   d_LM{k + 1} = {d_lm[k]:.2f} m")
+    from sim_plant.arrival import scenario_arrival_radius_m
+
     tx, ty, tr = scenario.target
-    lines.append(f"  target       ({tx:.2f}, {ty:.2f}) r = {tr:g} m   d_LM{len(d_lm)} = {d_lm[-1]:.2f} m")
+    lines.append(f"  target       ({tx:.2f}, {ty:.2f}) r = {tr:g} m   d_LM{len(d_lm)} = {d_lm[-1]:.2f} m   "
+                 f"arrival radius (every vehicle) {scenario_arrival_radius_m(scenario):.2f} m")
     if scenario.obstacles.shape[0] == 0:
         lines.append("  obstacles    none")
     for k, (x, y, r) in enumerate(scenario.obstacles):

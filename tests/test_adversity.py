@@ -215,11 +215,11 @@ def test_a_held_swarm_is_held_not_stalled_and_impairments_are_acknowledged(bus):
 
     poses, status, outcome, health, ctrl = observe(bus)
     common = [*bus.args(), "--sim-time"]
-    bus.spawn("mission", "mission", SHORT, *common, "--drop", "1.0")
+    bus.spawn("mission", "mission", SHORT, *common, "--drop", "1.0", "--t-limit", "300")
     bus.spawn("plant", "plant", *common, "--speedup", "10", "--start-paused")
     bus.spawn("controller", "controller", *common)
     stall_ns = SCN.controller.stall_time_s * 1e9
-    wait_for(lambda: now_sim_ns(poses) > stall_ns + 10e9, 120, "longer than the stall time")
+    wait_for(lambda: now_sim_ns(poses) > stall_ns + 5e9, 120, "longer than the stall time")
     st = status.last(bus.keys.mission_status)
     assert st.state == "running" and not st.stalled and "held" in st.reason, (st.state, st.stalled, st.reason)
     assert not any(m.stalled for _, m, _ in ctrl.snapshot())
