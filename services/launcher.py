@@ -338,6 +338,9 @@ class Launcher:
         cs = self.ctrl_status
         if cs is not None:
             line += f"  missed ticks {cs.missed_ticks}"
+            ages = [a for a in cs.pose_age_ns if a >= 0]
+            if ages:
+                line += f"  pose age max {max(ages) * 1e-6:.0f} ms"
             if cs.stale:
                 line += f"  held {len(cs.stale)}"
         if self.restarts:

@@ -173,9 +173,13 @@ def test_malformed_payloads_are_counted_and_the_controller_keeps_its_rate(bus):
                 bus.put_raw(key, p)
                 sent += 1
         time.sleep(0.005)
-    elapsed = time.monotonic() - t0
-    ticks = len(ctrl_status.snapshot()) - n0
-    assert ticks >= 0.8 * 20.0 * elapsed, f"controller ticked {ticks} times in {elapsed:.1f} s under the flood"
+    during = [m for _, m, _ in ctrl_status.snapshot()[n0:]]
+    # Behaviour, not wall-clock rate (a shared machine may be slow): the controller kept ticking
+    # through the flood and skipped no tick of its clock.
+    assert len(during) > 10, f"controller published {len(during)} statuses during the flood"
+    ticks = [m.tick for m in during]
+    assert ticks == list(range(ticks[0], ticks[0] + len(ticks))), "ticks skipped under the flood"
+    assert during[-1].missed_ticks == during[0].missed_ticks
     for svc in ("controller", "plant", "mission"):
         wait_for(lambda s=svc: (h := health.last(bus.keys.health(s))) is not None and h.rejected > 0, 10,
                  f"{svc} health to count rejections")
