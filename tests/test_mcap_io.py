@@ -62,7 +62,7 @@ def test_round_trip_every_message_type(tmp_path: Path) -> None:
         assert m.payload == encode(msg)
         assert decode(type(msg), m.payload) == msg
         assert m.type_name == type(msg).TYPE_NAME
-        assert m.encoding == "msgpack"
+        assert m.encoding == "json"  # stored as JSON (Foxglove reads it), returned as the wire bytes
         assert m.publish_time_ns == msg.stamp_ns
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
@@ -72,6 +72,14 @@ def test_round_trip_every_message_type(tmp_path: Path) -> None:
         schema = summary.schemas[ch.schema_id]
         assert schema.encoding == "jsonschema" and schema.name == type(msg).TYPE_NAME
         assert json.loads(schema.data) == json_schema(type(msg))
+        assert ch.message_encoding == "json" and ch.metadata["lbcs.wire"] == "msgpack"
+    # every stored JSON message is valid against its channel's schema (what Foxglove reads)
+    import jsonschema
+
+    with open(path, "rb") as f:
+        for schema, ch, m in make_reader(f).iter_messages():
+            if ch.topic in {k for k, _ in items}:
+                jsonschema.validate(json.loads(m.data), json.loads(schema.data))
     meta = read_metadata(path)
     assert meta["lbcs.recording"]["prefix"] == "lbcs/default"
     assert json.loads(meta["lbcs.recording"]["scenario"])["meta"]["name"] == "short_mission"
@@ -87,6 +95,7 @@ def test_unknown_key_recorded_raw_without_schema(tmp_path: Path) -> None:
     assert [(m.key, m.payload, m.type_name) for m in got] == [
         ("lbcs/default/something/else", b"\x00\x01 not msgpack", None), ("other/prefix/x", b"abc", None)]
     assert got[0].publish_time_ns == T0  # no stamp: receive time
+    assert {m.encoding for m in got} == {"msgpack"}  # not msgpack at all: kept as the raw bytes
 
 
 def test_key_filter_and_time_range(tmp_path: Path) -> None:
@@ -196,7 +205,8 @@ def test_foxglove_channels_are_valid_json(tmp_path: Path) -> None:
     assert abs(q["x"] ** 2 + q["y"] ** 2 + q["z"] ** 2 + q["w"] ** 2 - 1.0) < 1e-12
     assert set(speeds[-1]["v"]) == {"ugv0", "ugv1", "ugv2", "ugv3"}
     # the derived channels are not bus messages: the default read skips them
-    assert all(m.encoding == "msgpack" for m in read_messages(path))
+    assert {m.encoding for m in read_messages(path)} == {"json"} and all(
+        m.type_name in ("Mission", "Pose", "ControllerStatus") for m in read_messages(path))
 
 
 def test_threaded_writes_lose_nothing(tmp_path: Path) -> None:
@@ -220,3 +230,137 @@ def test_threaded_writes_lose_nothing(tmp_path: Path) -> None:
     for j in range(4):
         seqs = sorted(decode(Pose, m.payload).seq for m in got if m.key == K.plant_pose(f"v{j}"))
         assert seqs == list(range(2000))
+
+
+# ----------------------------------------------------------------------------------------------
+# JSON storage: exact round trip to the wire form
+
+
+def test_json_storage_is_exact_for_int64_uint64_and_floats(tmp_path: Path) -> None:
+    import msgpack
+
+    path = tmp_path / "exact.mcap"
+    floats = [0.1, -0.0, 5e-324, 1.7976931348623157e308, 1 / 3, 2.0**-1074 * 3, 123456789.123456789, 1.0]
+    msgs = [Pose("ugv0", 2**64 - 1, 2**63 - 1, f, -f, f / 3, f, 0.0) for f in floats]
+    msgs.append(Command("ugv0", 0, 0, 0.5, -0.25, 1e-300, -1e300, 2**63 - 1, 2**63 - 1, 2**64 - 1, True))
+    payloads = [encode(m) for m in msgs]
+    # not JSON-expressible (NaN, inf, a float32, a bin field): stored raw, still returned exactly
+    odd = [msgpack.packb({"_t": "Pose", "x_m": float("nan")}), msgpack.packb({"v": float("inf")}),
+           msgpack.packb({"f": 1.5}, use_single_float=True), msgpack.packb({"b": b"\x00\x01"})]
+    with McapRecorder(path) as rec:
+        for i, p in enumerate(payloads + odd):
+            rec.write(K.plant_pose("ugv0"), p, T0 + i)
+        assert rec.raw_fallbacks == len(odd)
+    got = [m.payload for m in read_messages(path)]
+    assert got == payloads + odd
+    assert [m.encoding for m in read_messages(path)] == ["json"] * len(payloads) + ["msgpack"] * len(odd)
+    assert [decode(Pose, p) for p in got[: len(floats)]] == msgs[: len(floats)]
+    # the JSON text holds the integers exactly (a JSON reader with big ints gets them back)
+    with open(path, "rb") as f:
+        texts = [m.data for _, ch, m in make_reader(f).iter_messages() if ch.message_encoding == "json"
+                 and ch.topic == K.plant_pose("ugv0")]
+    assert b"18446744073709551615" in texts[0] and b"9223372036854775807" in texts[0]
+
+
+def test_msgpack_encoding_option_stores_raw_bytes(tmp_path: Path) -> None:
+    path = tmp_path / "raw.mcap"
+    items = one_of_each()
+    with McapRecorder(path, encoding="msgpack") as rec:
+        for i, (key, msg) in enumerate(items):
+            rec.write(key, encode(msg), T0 + i)
+    with open(path, "rb") as f:
+        stored = [(ch.message_encoding, m.data) for _, ch, m in make_reader(f).iter_messages()
+                  if not ch.topic.startswith("/")]
+    assert stored == [("msgpack", encode(msg)) for _, msg in items]
+    assert [m.payload for m in read_messages(path)] == [encode(msg) for _, msg in items]
+    assert read_metadata(path)["lbcs.recording"]["encoding"] == "msgpack"
+    with pytest.raises(ValueError, match="encoding 'cbor'"):
+        McapRecorder(tmp_path / "x.mcap", encoding="cbor")
+
+
+# ----------------------------------------------------------------------------------------------
+# Foxglove: official schema, valid messages, consistent scenes
+
+
+def test_scene_schema_is_the_official_file_and_messages_validate(tmp_path: Path) -> None:
+    import jsonschema
+
+    from interfaces.foxglove import FOXGLOVE_SCHEMA_DIR, LYAPUNOV_SCHEMA, SPEEDS_SCHEMA
+
+    official = (FOXGLOVE_SCHEMA_DIR / "SceneUpdate.json").read_bytes()
+    props = json.loads(official)["properties"]["entities"]["items"]["properties"]
+    for name in ("spheres", "triangles", "models"):  # the ones the hand-kept copy left empty
+        assert props[name]["items"]["properties"], name
+    path = tmp_path / "fox.mcap"
+    with McapRecorder(path) as rec:
+        rec.write(K.mission, encode(Mission(0, T0, "m1", scenario_dict())), T0)
+        for k in range(30):
+            t = T0 + k * 50_000_000
+            for i, vid in enumerate(("ugv0", "ugv1", "ugv2", "ugv3")):
+                rec.write(K.plant_pose(vid), encode(Pose(vid, k, t, 100.0 * k + i, 0.0, 0.0, 0.5, 0.1)), t)
+                rec.write(K.command(vid), encode(Command(vid, k, t, 0.7, 0.0, 0.7, 0.0, k, t, k, False)), t)
+            # a tick with no L_p (a controller that holds): no "active", not a null
+            lyap = () if k % 3 == 0 else (10.0, 20.0)
+            rec.write(K.controller_status, encode(ControllerStatus(
+                k, t, k, 1, 2, lyap, 1.0, 2.0, 30.0, 0, 0, 0, (0, 0, 0, 0), (), (), False, False, 0, "m1")), t)
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        chans = {ch.topic: ch for ch in summary.channels.values()}
+        assert summary.schemas[chans[SCENE_TOPIC].schema_id].data == official
+        by_topic: dict[str, list] = {}
+        for schema, ch, m in reader.iter_messages(topics=[SCENE_TOPIC, LYAPUNOV_TOPIC, SPEEDS_TOPIC]):
+            by_topic.setdefault(ch.topic, []).append(json.loads(m.data))
+    official_schema = json.loads(official)
+    for msg in by_topic[SCENE_TOPIC]:
+        jsonschema.validate(msg, official_schema)
+        xs = [a["pose"]["position"]["x"] - i for i, a in enumerate(_vehicles(msg)["arrows"])]
+        assert len(set(xs)) == 1, xs  # every vehicle of a scene at the same sample
+    for msg in by_topic[LYAPUNOV_TOPIC]:
+        jsonschema.validate(msg, LYAPUNOV_SCHEMA)
+    assert sum("active" not in m for m in by_topic[LYAPUNOV_TOPIC]) == 10
+    for msg in by_topic[SPEEDS_TOPIC]:
+        jsonschema.validate(msg, SPEEDS_SCHEMA)
+    last = by_topic[SPEEDS_TOPIC][-1]
+    assert last["v"]["ugv0"] == 0.5 and last["v_cmd"]["ugv0"] == 0.7  # applied beside commanded
+    # the last sample is shown too (a scene at close)
+    assert {a["pose"]["position"]["x"] for a in _vehicles(by_topic[SCENE_TOPIC][-1])["arrows"]} == {
+        2900.0, 2901.0, 2902.0, 2903.0}
+
+
+def _vehicles(scene: dict) -> dict:
+    return next(e for e in scene["entities"] if e["id"] == "vehicles")
+
+
+# ----------------------------------------------------------------------------------------------
+# Damaged files
+
+
+def _corrupt_one_chunk(src: Path, dst: Path, which: int = 2) -> int:
+    """Copy src to dst with garbage in the data of its chunk number ``which``; returns its message count."""
+    with open(src, "rb") as f:
+        summary = make_reader(f).get_summary()
+    cis = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    ci = cis[which]
+    data = bytearray(src.read_bytes())
+    mid = ci.chunk_start_offset + ci.chunk_length // 2
+    data[mid: mid + 64] = b"\xa5" * 64
+    dst.write_bytes(bytes(data))
+    with open(src, "rb") as f:  # times increase in these files, so chunks do not overlap
+        return sum(1 for _ in make_reader(f).iter_messages(start_time=ci.message_start_time,
+                                                           ending_at=ci.message_end_time))
+
+
+def test_damaged_chunk_in_finished_file_reads_the_rest(tmp_path: Path) -> None:
+    path = tmp_path / "full.mcap"
+    payloads, rec = _write_many(path, 5000)
+    rec.close()
+    bad = tmp_path / "bad.mcap"
+    lost = _corrupt_one_chunk(path, bad)
+    assert 0 < lost < 5000
+    with pytest.warns(UserWarning, match=rf"1 of \d+ chunks damaged, {lost} messages lost; recovered {5000 - lost}"):
+        got = list(read_messages(bad))
+    assert len(got) == 5000 - lost
+    seqs = [decode(Pose, m.payload).seq for m in got]
+    assert seqs == sorted(seqs) and set(seqs) < set(range(5000))
+    assert [m.payload for m in got] == [p for p in payloads if decode(Pose, p).seq in set(seqs)]
