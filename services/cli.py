@@ -26,6 +26,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "rerun": ("services.rerun_cmd", "re-run the controller against a recording and compare"),
     "plot": ("services.analysis_cmd", "the paper's figures from a recording"),
     "report": ("services.analysis_cmd", "the JSON summary from a recording"),
+    "info": ("services.info_cmd", "what a recording holds: channels, types, counts, rates, time range"),
+    "recover": ("services.recover_cmd", "rewrite the intact part of a cut or damaged recording"),
     "check": ("services.sim_cmd", "validate a scenario file and print what it defines"),
     "router": ("services.router_cmd", "a Zenoh router (for deployments across machines)"),
     "sweep": ("services.sweep", "parameter sweeps of scenarios, offline or live, with tables and plots"),

@@ -1,7 +1,7 @@
 """``lbcs record``: record the bus into an MCAP file.
 
     lbcs record [--out FILE] [--keys EXPR ...] [--scenario-meta SCENARIO.toml] [--compression zstd|lz4]
-                [Zenoh options]
+                [--encoding json|msgpack] [Zenoh options]
 
 A raw Zenoh subscriber (no decoding in the callback) puts ``(key, payload bytes, receive ns)``
 on an unbounded queue; one writer thread drains it into :class:`interfaces.mcap_io.McapRecorder`
@@ -34,6 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario-meta", default=None, metavar="SCENARIO",
                         help="scenario TOML file to store in the recording's metadata")
     parser.add_argument("--compression", choices=["zstd", "lz4", "none"], default="zstd")
+    parser.add_argument("--encoding", choices=["json", "msgpack"], default="json",
+                        help="how bus messages are stored: json (default; Foxglove shows and plots every "
+                             "channel, converted back to the exact msgpack bytes on replay) or msgpack (raw bytes)")
     parser.add_argument("--chunk-kib", type=int, default=256, help="chunk size, KiB (default 256)")
     parser.add_argument("--no-foxglove", action="store_true",
                         help="do not write the derived /scene and /plot/* JSON channels")
@@ -107,6 +110,7 @@ def run(args: argparse.Namespace) -> int:
         out.parent.mkdir(parents=True, exist_ok=True)
         recorder = McapRecorder(out, prefix=keys.prefix, scenario=scenario, compression=args.compression,
                                 chunk_size=args.chunk_kib * 1024, foxglove=not args.no_foxglove,
+                                encoding=args.encoding,
                                 metadata={"keys": json.dumps(exprs)})
     except OSError as exc:
         print(f"lbcs record: error: cannot write {out}: {exc.strerror or exc}", file=sys.stderr)

@@ -347,7 +347,7 @@ def _corrupt_one_chunk(src: Path, dst: Path, which: int = 2) -> int:
     data[mid: mid + 64] = b"\xa5" * 64
     dst.write_bytes(bytes(data))
     with open(src, "rb") as f:  # times increase in these files, so chunks do not overlap
-        return sum(1 for _ in make_reader(f).iter_messages(start_time=ci.message_start_time,
+        return sum(1 for _ in make_reader(f).iter_messages(starting_at=ci.message_start_time,
                                                            ending_at=ci.message_end_time))
 
 
