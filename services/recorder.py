@@ -151,7 +151,12 @@ def run(args: argparse.Namespace) -> int:
                 push(str(sample.key_expr), sample.payload.to_bytes(), rx)
 
         for expr in exprs:
-            subs.append(svc.session.declare_subscriber(expr, callback))
+            # direct callback (cheap: an append), in order with the replay sync queryable's
+            subs.append(svc.session.declare_subscriber(expr, zenoh.handlers.Callback(callback, indirect=False)))
+        from .replayer import declare_sync_queryable
+
+        sync = declare_sync_queryable(svc.session, keys.prefix, "recorder", lambda: f"received {received[0]}")
+        subs.append(sync)  # undeclared with the subscribers
         if not args.no_mission_query and any(_covers(e, keys.mission) for e in exprs):
             threading.Thread(target=_query_mission, args=(svc, push, received, counts_lock, closed),
                              daemon=True).start()

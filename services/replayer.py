@@ -7,7 +7,18 @@ Timing follows the recording's log times (receive times): message i goes out at
 never accumulate (a late message does not delay the ones after it). ``--start``/``--end`` are
 seconds from the first message of the recording. The last replayed Mission is also answered on
 the mission queryable, so a controller started against the replay finds its mission.
-Only the bus channels (msgpack) are replayed, never the derived Foxglove ones.
+Only the bus channels are replayed (as their exact msgpack wire bytes, whether the recording
+stored them as JSON or as msgpack), never the derived Foxglove ones. A damaged or cut file is
+replayed from its intact part, with a warning saying how much was lost.
+
+End of replay: Zenoh's session close drains the transmit queue for a bounded time only, so a
+subscriber that is behind (a loaded machine, ``--rate 5``) lost the last messages. Before it
+closes, the replayer sends a query on ``{prefix}/@sync/**`` and waits (``--sync-timeout``) for
+every answer: a query travels behind the data on the same link and priority, so an answer
+means that subscriber has received everything (its subscriber callbacks must be direct,
+``zenoh.handlers.Callback(fn, indirect=False)``, as the recorder's are, so that they run in
+order with the query's). ``lbcs record`` answers it (see :func:`declare_sync_queryable`); a
+subscriber that does not answer gets no such guarantee.
 
 Exit codes: 0 done (or interrupted), 2 bad file or option (one clear line, no traceback).
 """
@@ -23,6 +34,26 @@ import warnings
 
 EXIT_OK, EXIT_USAGE = 0, 2
 LOG = logging.getLogger("lbcs.replay")
+SYNC_CHUNK = "@sync"
+
+
+def sync_key(prefix: str, name: str = "**") -> str:
+    """The key expression of the end-of-replay sync queryables (``name``: one subscriber's)."""
+    return f"{prefix}/{SYNC_CHUNK}/{name}"
+
+
+def declare_sync_queryable(session, prefix: str, name: str, info=None):
+    """Answer the replayer's end-of-replay sync query (``info()``: optional reply text); returns it."""
+    import zenoh
+
+    key = sync_key(prefix, f"{name}/{session.info.zid}")
+
+    def answer(query: zenoh.Query) -> None:
+        query.reply(key, (info() if info is not None else name).encode())
+
+    # Direct (not indirect) callback: it runs on the receiving thread, in order with the direct
+    # subscriber callbacks of the data that came before the query.
+    return session.declare_queryable(key, zenoh.handlers.Callback(answer, indirect=False))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,6 +72,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="busy-wait this long before each send for accuracy (default 500 us)")
     parser.add_argument("--wait-subscribers", type=float, default=0.0, metavar="S",
                         help="wait up to S seconds for a subscriber to match before starting (default 0)")
+    parser.add_argument("--sync-timeout", type=float, default=60.0, metavar="S",
+                        help="at the end, wait up to S seconds for the subscribers that answer the sync query "
+                             "to have received everything (default 60; 0 = do not wait)")
     add_common_args(parser)
 
 
@@ -56,6 +90,8 @@ def run(args: argparse.Namespace) -> int:
         return _error(f"--rate = {args.rate}: must be a finite number > 0")
     if args.start is not None and args.end is not None and args.end <= args.start:
         return _error(f"--end = {args.end} must be after --start = {args.start}")
+    if not args.sync_timeout >= 0 or args.sync_timeout == float("inf"):
+        return _error(f"--sync-timeout = {args.sync_timeout}: must be a finite number >= 0")
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
@@ -66,8 +102,9 @@ def run(args: argparse.Namespace) -> int:
             start_ns = None if args.start is None else t_first + round(args.start * 1e9)
             end_ns = None if args.end is None else t_first + round(args.end * 1e9)
             messages = list(read_messages(args.file, args.keys, start_ns, end_ns))
-        for w in caught[:1]:
+        for w in caught[-1:]:
             LOG.warning("%s", w.message)
+            print(f"lbcs replay: warning: {w.message}", file=sys.stderr)
     except RecordingError as exc:
         return _error(str(exc))
     except OSError as exc:
@@ -134,9 +171,25 @@ def _replay(args: argparse.Namespace, messages) -> int:
             svc.rate_hz = sent / max((time.perf_counter_ns() - wall0) * 1e-9, 1e-9)
             if not args.loop:
                 break
+        synced = _final_sync(svc, args.sync_timeout) if args.sync_timeout > 0 and not svc.stop.is_set() else None
         svc.log.info("replay done: %d messages sent in %d round(s)", sent, rounds)
-        print(f"replayed {sent} messages", file=sys.stderr)
+        tail = "" if synced is None else (f", received by every one of {len(synced)} sync-aware subscriber(s)"
+                                          if synced else ", no subscriber answered the sync query "
+                                          "(delivery of the last messages not confirmed)")
+        print(f"replayed {sent} messages{tail}", file=sys.stderr)
     return EXIT_OK
+
+
+def _final_sync(svc, timeout_s: float) -> list[str]:
+    """Query every sync queryable behind the data just sent; the names of those that answered."""
+    names = []
+    try:
+        for reply in svc.session.get(sync_key(svc.keys.prefix), timeout=timeout_s):
+            if reply.ok is not None:
+                names.append(str(reply.ok.key_expr))
+    except Exception as exc:  # a failed sync must not turn a finished replay into an error
+        svc.log.warning("end-of-replay sync failed: %s", exc)
+    return names
 
 
 def _wait_until(due_ns: int, stop: threading.Event, spin_ns: int) -> bool:

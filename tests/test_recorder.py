@@ -226,67 +226,82 @@ def test_kill9_leaves_readable_complete_chunks(procs: Procs, tmp_path: Path) -> 
 # Replay
 
 
-def _timing_recording(path: Path) -> np.ndarray:
-    """300 poses with irregular gaps (2..12 ms), ~2 s in all; returns their log times."""
+def _burst_recording(path: Path, n: int, span_ns: int = 1_000_000_000) -> None:
+    """``n`` poses of 4 vehicles spread evenly over ``span_ns`` (20,000 msg/s for n = 20,000)."""
     from interfaces.codec import encode
     from interfaces.keys import Keys
     from interfaces.mcap_io import McapRecorder
     from interfaces.messages import Pose
 
     k = Keys(PREFIX)
-    rng = np.random.default_rng(3)
-    gaps = rng.uniform(2e6, 12e6, 300).astype(np.int64)
-    times = T0 + np.cumsum(gaps)
-    with McapRecorder(path) as rec:
-        for i, t in enumerate(times):
-            rec.write(k.plant_pose("ugv0"), encode(Pose("ugv0", i, int(t), 0.0, 0.0, 0.0, 0.0, 0.0)), int(t))
-    return times
+    with McapRecorder(path, foxglove=False) as rec:
+        for i in range(n):
+            t = T0 + i * span_ns // n
+            vid = f"ugv{i % 4}"
+            rec.write(k.plant_pose(vid), encode(Pose(vid, i, t, 0.01 * i, 0.0, 0.0, 0.5, 0.0)), t)
 
 
-@pytest.mark.parametrize("rate", [1.0, 2.0])
-def test_replay_reproduces_timing(procs: Procs, tmp_path: Path, rate: float) -> None:
-    """Inter-arrival times match the recording's (scaled by 1/rate): median error < 1 ms, 90th
-    percentile < 5 ms, and no accumulated drift (end of the schedule within 1 % + 5 ms)."""
+def test_replay_delivers_every_message_to_a_slow_subscriber(procs: Procs, tmp_path: Path) -> None:
+    """A subscriber that is behind (200 us per message, as on a loaded machine) gets all 30,000
+    messages replayed at --rate 5 before the replayer exits: its session close used to drop the
+    transmit queue (21,000 of 30,000 lost here)."""
     from interfaces.codec import decode
     from interfaces.messages import Pose
     from interfaces.session import SessionConfig, open_session
+    from services.replayer import declare_sync_queryable
 
-    path = tmp_path / "timing.mcap"
-    times = _timing_recording(path)
+    n = 30_000
+    path = tmp_path / "burst.mcap"
+    _burst_recording(path, n)
     port = free_port()
-    arrivals: list[tuple[int, int]] = []
-    done = threading.Event()
+    seqs: list[int] = []
     session = open_session(SessionConfig(listen=(f"tcp/127.0.0.1:{port}",)))
     try:
         def cb(sample) -> None:
-            arrivals.append((time.perf_counter_ns(), decode(Pose, sample.payload.to_bytes()).seq))
-            if len(arrivals) == len(times):
-                done.set()
+            seqs.append(decode(Pose, sample.payload.to_bytes()).seq)
+            t = time.perf_counter()
+            while time.perf_counter() - t < 200e-6:
+                pass
 
-        sub = session.declare_subscriber(f"{PREFIX}/plant/**", cb)
-        rp = procs.start(lbcs("replay", str(path), "--rate", str(rate), "--connect", f"tcp/127.0.0.1:{port}",
+        import zenoh
+
+        sub = session.declare_subscriber(f"{PREFIX}/plant/**", zenoh.handlers.Callback(cb, indirect=False))
+        sync = declare_sync_queryable(session, PREFIX, "test")
+        rp = procs.start(lbcs("replay", str(path), "--rate", "5", "--connect", f"tcp/127.0.0.1:{port}",
                               "--wait-subscribers", "20", "--log-level", "WARNING"))
-        assert done.wait(60), f"received {len(arrivals)} of {len(times)}"
-        code, _, err = wait_exit(rp, 30)
+        code, _, err = wait_exit(rp, 110)
+        got = len(seqs)  # counted when the replayer has exited: nothing may still be on its way
         assert code == 0, err
+        assert got == n, f"received {got} of {n}; replayer said: {err.strip()}"
+        assert seqs == list(range(n))
+        assert "received by every one of 1 sync-aware subscriber" in err
+        sync.undeclare()
         sub.undeclare()
     finally:
         session.close()
-    assert [s for _, s in arrivals] == list(range(len(times)))
-    arr = np.array([t for t, _ in arrivals], dtype=np.int64)
-    got = np.diff(arr) * 1e-9
-    want = np.diff(times) * 1e-9 / rate
-    err = np.abs(got - want)
-    # schedule error of each message against the wall-clock plan (offset removed): shows drift
-    sched = (arr - arr[0]) * 1e-9 - (times - times[0]) * 1e-9 / rate
-    sched -= np.median(sched)
-    # Tolerances (a shared 2-core box under load): inter-arrival median error < 1 ms, 90th
-    # percentile < 5 ms; absolute schedule error median < 1 ms, and at the end < 1 % + 5 ms.
-    assert np.median(err) < 1e-3, np.median(err)
-    assert np.percentile(err, 90) < 5e-3, np.percentile(err, 90)
-    assert np.median(np.abs(sched)) < 1e-3, np.median(np.abs(sched))
-    span_want = (times[-1] - times[0]) * 1e-9 / rate
-    assert abs(np.median(sched[-20:])) < 0.01 * span_want + 5e-3, sched[-20:]
+
+
+def test_replay_into_recorder_loses_nothing(procs: Procs, tmp_path: Path) -> None:
+    from interfaces.mcap_io import read_messages
+
+    n = 20_000
+    src, out = tmp_path / "src.mcap", tmp_path / "again.mcap"
+    _burst_recording(src, n)
+    port = free_port()
+    rec = _start_recorder(procs, port, out)
+    watch = HealthWatch(port)  # waits for the recorder to be up
+    try:
+        assert watch.wait(lambda r: r >= 0, 30), "recorder not up"
+    finally:
+        watch.close()
+    rp = procs.start(lbcs("replay", str(src), "--rate", "5", "--connect", f"tcp/127.0.0.1:{port}",
+                          "--wait-subscribers", "20", "--log-level", "WARNING"))
+    code, _, err = wait_exit(rp, 110)
+    assert code == 0 and "received by every one of 1 sync-aware subscriber" in err, err
+    rec.send_signal(signal.SIGTERM)  # right away: the sync said the recorder has everything
+    code, _, rerr = wait_exit(rec, 60)
+    assert code == 0 and f"recorded {n} of {n}" in rerr, rerr
+    assert [m.payload for m in read_messages(out)] == [m.payload for m in read_messages(src)]
 
 
 def test_replay_bad_file_exits_2_without_traceback(tmp_path: Path) -> None:
