@@ -65,7 +65,12 @@ class ReadStats:
     bytes_after_cut: int = 0
     messages: int = 0
     unconvertible: int = 0
-    notes: list[str] = field(default_factory=list)
+    lost_ranges: list[tuple[int, int]] = field(default_factory=list)  # log-time spans of damaged chunks
+
+    @property
+    def lost_from_ns(self) -> int | None:
+        """The earliest log time whose messages may be missing (None: nothing lost before the end)."""
+        return min((a for a, _ in self.lost_ranges), default=None)
 
     @property
     def intact(self) -> bool:
@@ -187,6 +192,7 @@ def _indexed(f, summary, keep: ChannelFilter, start_ns, end_ns, stats: ReadStats
                 records = _chunk_records(f, ci)
             except Exception:
                 stats.damaged_chunks += 1
+                stats.lost_ranges.append((ci.message_start_time, ci.message_end_time))
                 n = _indexed_count(f, ci)
                 stats.lost_messages = None if n is None or stats.lost_messages is None else stats.lost_messages + n
                 continue
@@ -227,6 +233,7 @@ def _streamed(f, path: Path, keep: ChannelFilter, start_ns, end_ns, stats: ReadS
                 except Exception:
                     stats.damaged_chunks += 1
                     stats.lost_messages = None
+                    stats.lost_ranges.append((rec.message_start_time, rec.message_end_time))
                     inner = []
                 for r in inner:
                     take(r)

@@ -10,7 +10,13 @@ controller's ``vehicle/*/pose`` if no plant poses were recorded) latest at the t
 tick's commands, every L_p, the active subsystem and the true centroid. The summary figures
 are accumulated with :class:`sim_plant.metrics.RunningMetrics` over those samples (the offline
 simulator takes them at every integration step, so a live min-separation is sampled at the tick
-rate). Exit codes: 0 ok (report: converged), 1 report: not converged, 2 bad input.
+rate). The speeds the plant applied (``Pose.v_m_s`` / ``w_rad_s`` of the plant poses: the
+command each vehicle was executing) are kept beside the commanded ones: ``speeds.png`` draws
+both and the summary's ``applied_speeds`` says how long each vehicle was held at v = 0 while
+commanded to move. ``controller_timing`` gives the recorded lateness, compute time and pose age,
+or "not measured" for an exported simulation (whose ControllerStatus carries placeholders).
+A cut or damaged recording is read from its intact part, with a warning saying what was lost.
+Exit codes: 0 ok (report: converged), 1 report: not converged, 2 bad input.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import json
 import math
 import sys
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -42,8 +49,28 @@ def add_arguments(parser: argparse.ArgumentParser, name: str = "report") -> None
         parser.add_argument("--quiet", action="store_true", help="no summary text")
 
 
+NOT_MEASURED = "not measured"
+
+
+@dataclass
+class Loaded:
+    """A recording rebuilt as a simulation log, with the applied speeds beside the commanded ones."""
+
+    log: Any  # sim_plant.simulate.SimLog: v, w = the commanded speeds
+    scenario: Any
+    summary: dict[str, Any]
+    applied_v: Any  # (K, n) Pose.v_m_s of the plant pose at each tick
+    applied_w: Any
+
+
 def load_log(path: str | Path, prefix: str | None = None):
     """(SimLog, Scenario, summary dict) rebuilt from a recording."""
+    r = load_recording(path, prefix)
+    return r.log, r.scenario, r.summary
+
+
+def load_recording(path: str | Path, prefix: str | None = None) -> Loaded:
+    """The recording rebuilt: log (commanded speeds), scenario, summary, applied speeds."""
     import numpy as np
 
     from interfaces.codec import try_decode
@@ -89,7 +116,7 @@ def load_log(path: str | Path, prefix: str | None = None):
                 impair.append(msg)
             elif cls is MissionStatus:
                 mstatus.append(msg)
-    for w in caught[:1]:
+    for w in caught[-1:]:
         print(f"warning: {w.message}", file=sys.stderr)
     if mission is None:
         raise AnalysisError(f"{path}: no Mission message on {keys.mission}")
@@ -122,6 +149,8 @@ def load_log(path: str | Path, prefix: str | None = None):
     poses = np.empty((K, n, 3))
     v = np.zeros((K, n))
     w = np.zeros((K, n))
+    av = np.zeros((K, n))
+    aw = np.zeros((K, n))
     lyap = np.empty((K, m1))
     p = np.empty(K, dtype=np.int64)
     for k, s in enumerate(status):
@@ -132,6 +161,7 @@ def load_log(path: str | Path, prefix: str | None = None):
             j = max(bisect.bisect_right(stamps, s.stamp_ns) - 1, 0)
             pose = ps[j]
             poses[k, i] = (pose.x_m, pose.y_m, pose.theta_rad)
+            av[k, i], aw[k, i] = pose.v_m_s, pose.w_rad_s
             c = group.get(vid)
             if c is not None:
                 v[k, i], w[k, i] = c.v_m_s, c.w_rad_s
@@ -142,8 +172,9 @@ def load_log(path: str | Path, prefix: str | None = None):
     centroid = poses[:, :, :2].mean(axis=1)
     log = SimLog(t=t, poses=poses, v=v, w=w, lyapunov=lyap, p=p, centroid=centroid)
     extras = {"status": status, "impair": impair, "mstatus": mstatus, "meta": meta,
-              "span_s": 0.0 if t_first is None else (t_last - t_first) * 1e-9}
-    return log, scenario, summarize(log, scenario, extras)
+              "span_s": 0.0 if t_first is None else (t_last - t_first) * 1e-9,
+              "applied_v": av, "applied_w": aw}
+    return Loaded(log, scenario, summarize(log, scenario, extras), av, aw)
 
 
 def summarize(log, scenario, extras: dict[str, Any]) -> dict[str, Any]:
@@ -197,7 +228,36 @@ def summarize(log, scenario, extras: dict[str, Any]) -> dict[str, Any]:
             reasons = json.loads(sim_meta).get("switch_reasons")
         except ValueError:
             reasons = None
+    av = extras.get("applied_v")
+    applied = None
+    if av is not None and av.size:
+        ids = scenario.vehicle_ids or tuple(f"v{i}" for i in range(av.shape[1]))
+        moving_cmd = np.abs(log.v) > speed_eps
+        held = (np.abs(av) <= speed_eps) & moving_cmd
+        frac = {vid: float(held[:, i].mean()) for i, vid in enumerate(ids)}
+        worst = max(frac, key=lambda k: frac[k])
+        applied = {
+            "source": "Pose.v_m_s / w_rad_s of the plant poses (the command each vehicle executed)",
+            "mean_abs_v_applied": float(np.abs(av).mean()), "mean_abs_v_commanded": float(np.abs(log.v).mean()),
+            "max_abs_v_applied": float(np.abs(av).max()),
+            "held_fraction": frac, "most_held_vehicle": worst, "most_held_fraction": frac[worst],
+        }
+    recorded_meta = extras["meta"].get("lbcs.recording", {})
+    not_measured = set(filter(None, recorded_meta.get("not_measured", "").split(",")))
+    timing: dict[str, Any] = {}
+    for name, values in (("lateness_ms", [s.lateness_ns * 1e-6 for s in status]),
+                         ("compute_ms", [s.compute_ns * 1e-6 for s in status]),
+                         ("pose_age_ms", [a * 1e-6 for s in status for a in s.pose_age_ns if a >= 0])):
+        field_name = "ControllerStatus." + name.replace("_ms", "_ns")
+        if field_name in not_measured or not values:
+            timing[name] = NOT_MEASURED
+        else:
+            arr = np.asarray(values)
+            timing[name] = {"median": float(np.median(arr)), "p99": float(np.percentile(arr, 99)),
+                            "max": float(arr.max())}
     return {
+        "applied_speeds": applied,
+        "controller_timing": timing,
         "scenario": scenario.name,
         "form": scenario.controller.form,
         "switching": scenario.controller.switching,
@@ -235,24 +295,47 @@ def summarize(log, scenario, extras: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def format_recorded(summary: dict[str, Any]) -> str:
+    """The lines only a recording has: applied against commanded speeds, controller timing."""
+    lines = []
+    a = summary.get("applied_speeds")
+    if a:
+        lines.append(f"applied speeds (from the plant poses): mean |v| {a['mean_abs_v_applied']:.3f} m/s "
+                     f"against {a['mean_abs_v_commanded']:.3f} m/s commanded; most held: {a['most_held_vehicle']}, "
+                     f"at v = 0 while commanded to move for {100 * a['most_held_fraction']:.0f} % of the ticks")
+    t = summary.get("controller_timing") or {}
+    parts = []
+    for name, label in (("lateness_ms", "tick lateness"), ("compute_ms", "compute time"), ("pose_age_ms", "pose age")):
+        x = t.get(name)
+        if x is None:
+            continue
+        parts.append(f"{label} {x}" if isinstance(x, str) else
+                     f"{label} median {x['median']:.2f} ms, p99 {x['p99']:.2f} ms")
+    if parts:
+        lines.append("controller timing: " + "; ".join(parts))
+    return "\n".join(lines)
+
+
 def run(args: argparse.Namespace) -> int:
     from interfaces.mcap_io import RecordingError
 
     from .sim_cmd import format_summary, json_safe
 
     try:
-        log, scenario, summary = load_log(args.file, args.prefix)
+        loaded = load_recording(args.file, args.prefix)
+        log, scenario, summary = loaded.log, loaded.scenario, loaded.summary
     except (RecordingError, AnalysisError, ValueError) as exc:
         print(f"lbcs {getattr(args, 'command', 'report')}: error: {exc}", file=sys.stderr)
         return EXIT_BAD
     if getattr(args, "command", "report") == "plot":
         from sim_plant.plots import write_figures
 
-        paths = write_figures(log, scenario, args.out)
+        paths = write_figures(log, scenario, args.out, applied=(loaded.applied_v, loaded.applied_w))
         print("figures written: " + ", ".join(str(p) for p in paths))
         return EXIT_OK
     if not args.quiet:
         print(format_summary(summary, scenario.geometry.v_max))
+        print(format_recorded(summary))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(json_safe(summary), indent=2, allow_nan=False) + "\n", encoding="utf-8")

@@ -16,6 +16,13 @@ Limits: the recording must cover the controller from its first tick (the switchi
 the noise generator start from scratch); the stop-time hold commands the controller publishes
 when it shuts down (pose_seq -1, hold, out-of-order tick) are recognised and skipped.
 
+A cut or damaged recording (``lbcs recover``'s input) is checked up to the first tick whose
+inputs are missing (a command, or the pose a command used): every tick before it is compared
+and the report says where and why it stopped (the controller's state depends on every tick,
+so later ticks cannot be checked). On an intact recording a missing input is an error (exit 2).
+An offline export (``lbcs sim --out F.mcap``) is refused at once: its commands come from the
+offline simulator's integration loop, not from a live controller's ticks.
+
 Exit codes: 0 identical (max |difference| <= 1e-12), 1 diverged, 2 bad input.
 """
 
@@ -83,15 +90,26 @@ def apply_sets(scenario_dict: dict[str, Any], sets: list[str]) -> dict[str, Any]
     return data
 
 
-def load_inputs(path: str | Path, prefix: str | None):
-    """(mission, impairments [(log_ns, Impairment)], poses {(vid, seq): [Pose]}, commands [(log_ns, Command)])."""
+def is_offline_export(meta: dict[str, dict[str, str]]) -> bool:
+    """True for a file written by ``lbcs sim --out`` (services.sim_export), not by ``lbcs record``."""
+    rec = meta.get("lbcs.recording", {})
+    return rec.get("source") == "lbcs sim" or "sim_summary" in rec or "lbcs.sim" in meta
+
+
+def load_inputs(path: str | Path, prefix: str | None, stats=None):
+    """(mission, impairments [(log_ns, Impairment)], poses {(vid, seq): [Pose]}, commands [(log_ns, Command)],
+    rejected); ``stats``: a :class:`interfaces.mcap_reader.ReadStats` filled with what the read lost."""
     from interfaces.codec import try_decode
     from interfaces.keys import DEFAULT_PREFIX, Keys
     from interfaces.mcap_io import read_messages, read_metadata
     from interfaces.messages import Command, Impairment, Mission, Pose
 
+    meta = read_metadata(path)
+    if is_offline_export(meta):
+        raise InputError(f"{path} is an offline simulation export (lbcs sim --out): lbcs rerun is meant for "
+                         "live recordings (lbcs record); compare an export with lbcs report instead")
     if prefix is None:
-        prefix = read_metadata(path).get("lbcs.recording", {}).get("prefix") or DEFAULT_PREFIX
+        prefix = meta.get("lbcs.recording", {}).get("prefix") or DEFAULT_PREFIX
     keys = Keys(prefix)
     exprs = [keys.mission, keys.impairment, keys.pose_all, keys.plant_pose_all, keys.command_all]
     mission = None
@@ -100,7 +118,7 @@ def load_inputs(path: str | Path, prefix: str | None):
     rejected = 0
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        for m in read_messages(path, exprs):
+        for m in read_messages(path, exprs, stats=stats):
             cls = keys.message_type_for_key(m.key)
             if cls is None:
                 continue
@@ -122,7 +140,7 @@ def load_inputs(path: str | Path, prefix: str | None):
                 poses.setdefault((msg.vehicle_id, msg.seq), []).append((source, msg))
             elif cls is Command:
                 commands.append((m.log_time_ns, msg))
-    for w in caught[:1]:
+    for w in caught[-1:]:
         print(f"warning: {w.message}", file=sys.stderr)
     if mission is None:
         raise InputError(f"{path}: no Mission message on {keys.mission} in the recording")
@@ -157,7 +175,11 @@ def group_ticks(commands, ids: tuple[str, ...]):
 
 
 def compare(mission, impairments, poses, commands, *, form: str | None, sets: list[str],
-            tolerance: float = TOLERANCE) -> dict[str, Any]:
+            tolerance: float = TOLERANCE, partial_ok: bool = False,
+            lost_from_ns: int | None = None) -> dict[str, Any]:
+    """Re-run every tick and compare. ``partial_ok`` (a cut or damaged file): stop at the first
+    tick whose inputs are missing, or that was recorded after ``lost_from_ns`` (the start of a
+    damaged part: whole ticks may be gone), and report the ticks before it, instead of raising."""
     import numpy as np
 
     from interfaces.scenario import ScenarioError, scenario_from_dict
@@ -172,6 +194,8 @@ def compare(mission, impairments, poses, commands, *, form: str | None, sets: li
     ticks, skipped, duplicates = group_ticks(commands, ids)
     if not ticks:
         raise InputError("no complete controller tick in the recording")
+    stopped: dict[str, Any] | None = None
+    compared = 0
     ctrl = make_controller(scenario, form=form)
     n = len(ids)
     imp = sorted(impairments, key=lambda x: x[0])
@@ -181,6 +205,9 @@ def compare(mission, impairments, poses, commands, *, form: str | None, sets: li
     diverged_ticks = 0
     missing_poses = 0
     for tick, log_ns, group in ticks:
+        if lost_from_ns is not None and log_ns >= lost_from_ns:
+            stopped = {"tick": tick, "reason": f"tick {tick}: recorded after the start of a damaged part of the file"}
+            break
         while k_imp < len(imp) and imp[k_imp][0] < log_ns:
             msg = imp[k_imp][1]
             if xi_seed != (msg.xi, msg.xi_seed):
@@ -190,12 +217,16 @@ def compare(mission, impairments, poses, commands, *, form: str | None, sets: li
             k_imp += 1
         missing = [v for v in ids if v not in group]
         if missing:
-            raise InputError(f"tick {tick}: no command recorded for vehicle(s) {', '.join(missing)} "
-                             "(the recording lost messages, or another controller ran)")
+            why = f"tick {tick}: no command recorded for vehicle(s) {', '.join(missing)}"
+            if not partial_ok:
+                raise InputError(why + " (the recording lost messages, or another controller ran)")
+            stopped = {"tick": tick, "reason": why}
+            break
         xy = np.full((n, 2), math.nan)
         theta = np.full(n, math.nan)
         fresh = np.zeros(n, dtype=bool)
         stamp = next(iter(group.values())).stamp_ns
+        absent = None
         for vid, c in group.items():
             i = index.get(vid)
             if i is None:
@@ -207,10 +238,15 @@ def compare(mission, impairments, poses, commands, *, form: str | None, sets: li
                 pose = next((p for p in cands if p.stamp_ns == c.pose_stamp_ns), cands[0] if cands else None)
                 if pose is None:
                     missing_poses += 1
-                    raise InputError(f"tick {tick}: pose seq {c.pose_seq} of {vid} used by the controller "
-                                     "is not in the recording")
+                    absent = f"tick {tick}: pose seq {c.pose_seq} of {vid} used by the controller is not in the recording"
+                    break
                 xy[i] = (pose.x_m, pose.y_m)
                 theta[i] = pose.theta_rad
+        if absent is not None:
+            if not partial_ok:
+                raise InputError(absent)
+            stopped = {"tick": tick, "reason": absent}
+            break
         t_s = max(stamp - mission.stamp_ns, 0) * 1e-9
         res = ctrl.tick(t_s, xy, theta, fresh)
         bad = False
@@ -225,11 +261,16 @@ def compare(mission, impairments, poses, commands, *, form: str | None, sets: li
                 if first is None:
                     first = Divergence(tick, vid, c.v_m_s, float(res.v[i]), c.w_rad_s, float(res.w[i]))
         diverged_ticks += bad
+        compared += 1
+    if compared == 0:
+        raise InputError(f"no tick can be checked: {stopped['reason'] if stopped else 'no complete tick'}")
     return {
         "mission_id": mission.mission_id,
-        "ticks": len(ticks),
+        "ticks": compared,
+        "ticks_recorded": len(ticks),
+        "stopped_early": stopped,
         "vehicles": n,
-        "commands_compared": len(ticks) * n,
+        "commands_compared": compared * n,
         "identical": first is None,
         "tolerance": tolerance,
         "max_abs_diff_v": max_dv,
@@ -246,14 +287,19 @@ def compare(mission, impairments, poses, commands, *, form: str | None, sets: li
 def run(args: argparse.Namespace) -> int:
     from interfaces.mcap_io import RecordingError
 
+    from interfaces.mcap_reader import ReadStats
+
+    stats = ReadStats()
     try:
-        mission, imps, poses, cmds, rejected = load_inputs(args.file, args.prefix)
+        mission, imps, poses, cmds, rejected = load_inputs(args.file, args.prefix, stats)
         report = compare(mission, imps, poses, cmds, form=args.form, sets=args.overrides,
-                         tolerance=args.tolerance)
+                         tolerance=args.tolerance, partial_ok=not stats.intact,
+                         lost_from_ns=stats.lost_from_ns)
     except (RecordingError, InputError, ValueError) as exc:
         print(f"lbcs rerun: error: {exc}", file=sys.stderr)
         return EXIT_BAD
     report["rejected_payloads"] = rejected
+    report["recording_damage"] = None if stats.intact else stats.describe(args.file)
     print(format_report(report))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
@@ -265,6 +311,10 @@ def format_report(r: dict[str, Any]) -> str:
     head = (f"mission {r['mission_id']}: {r['ticks']} ticks x {r['vehicles']} vehicles re-run"
             + (f" with {', '.join(r['overrides'])}" if r["overrides"] else "") + f" (form {r['form']})")
     diff = f"max |dv| = {r['max_abs_diff_v']:.3g} m/s, max |dw| = {r['max_abs_diff_w']:.3g} rad/s"
+    stop = r.get("stopped_early")
+    if stop:
+        head += (f"\n  PARTIAL: {r['ticks']} of {r['ticks_recorded']} recorded ticks checked; stopped at "
+                 f"{stop['reason']} (cut or damaged recording)")
     if r["identical"]:
         return f"{head}\n  IDENTICAL within {r['tolerance']:g}: {diff}"
     f = r["first_divergence"]

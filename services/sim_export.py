@@ -5,7 +5,11 @@ channels ``lbcs record`` writes (default prefix ``lbcs/default``): a Mission and
 at t = 0, then at every log sample k, for every vehicle, a Pose on ``plant/{vid}/pose`` (true
 pose) and on ``vehicle/{vid}/pose`` (what the controller saw: the same offline), a Command on
 ``vehicle/{vid}/cmd`` (pose_seq = k, tick = k) and one ControllerStatus; a MissionStatus at the
-end. ``log_time`` = ``stamp_ns`` = ``start_ns + t``. Metadata ``lbcs.sim`` holds the summary.
+end. ``log_time`` = ``stamp_ns`` = ``start_ns + t``. The ``lbcs.recording`` metadata holds
+``source = lbcs sim``, the summary (``sim_summary``) and ``not_measured``: the ControllerStatus
+fields an offline run does not measure (tick lateness, compute time, pose age). Those carry no
+value (``pose_age_ns`` is empty) or the placeholder 0 that the message's schema requires
+(``lateness_ns``, ``compute_ns``); readers (``lbcs report``) show them as "not measured".
 """
 
 from __future__ import annotations
@@ -23,6 +27,8 @@ from interfaces.keys import DEFAULT_PREFIX, Keys
 from interfaces.mcap_io import McapRecorder
 from interfaces.messages import Command, ControllerStatus, Impairment, Mission, MissionStatus, Pose
 from interfaces.scenario import scenario_to_dict
+
+NOT_MEASURED = "ControllerStatus.lateness_ns,ControllerStatus.compute_ns,ControllerStatus.pose_age_ns"
 
 if TYPE_CHECKING:  # pragma: no cover
     from sim_plant.simulate import SimResult
@@ -55,8 +61,8 @@ def write_sim_mcap(result: "SimResult", path: str | Path, *, prefix: str = DEFAU
     switch_times = [float(x) for x in summary.get("switch_times", [])]
     t_conv = summary.get("t_converged")
     target = sc.target[:2]
-    meta = {"source": "lbcs sim", "summary": json.dumps(_safe(summary))}
-    with McapRecorder(path, prefix=prefix, scenario=scen, metadata={"sim_summary": meta["summary"]}) as rec:
+    meta = {"source": "lbcs sim", "sim_summary": json.dumps(_safe(summary)), "not_measured": NOT_MEASURED}
+    with McapRecorder(path, prefix=prefix, scenario=scen, metadata=meta) as rec:
         rec.write(keys.mission, encode(Mission(seq=0, stamp_ns=t0, mission_id=mid, scenario=scen)), t0)
         im = sc.impairment
         rec.write(keys.impairment, encode(Impairment(
@@ -84,7 +90,7 @@ def write_sim_mcap(result: "SimResult", path: str | Path, *, prefix: str = DEFAU
                 lyapunov=tuple(float(a) for a in log.lyapunov[k]) if lyap_ok[k] else (),
                 centroid_x_m=float(c[0]), centroid_y_m=float(c[1]),
                 distance_to_target_m=float(np.hypot(*(c - target))), lateness_ns=0, compute_ns=0,
-                missed_ticks=0, pose_age_ns=tuple(0 for _ in ids), stale=(),
+                missed_ticks=0, pose_age_ns=(), stale=(),
                 switch_times_s=tuple(s for s in switch_times if s <= t + 1e-9),
                 stalled=bool(summary.get("stalled")) and k == len(log.t) - 1,
                 converged=t_conv is not None and t >= float(t_conv) - 1e-9,

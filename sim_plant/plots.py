@@ -6,7 +6,8 @@ functions only, so importing this module has no side effects and costs nothing.
 - :func:`plot_trajectory` positions and headings as arrows at 7 times, the centroid's path
   dashed, landmarks, target and obstacles as discs, start positions marked;
 - :func:`plot_lyapunov` every L_p against time, solid while active, dashed while inactive (log y);
-- :func:`plot_speeds` |v_i| against time.
+- :func:`plot_speeds` |v_i| against time (from a recording: the applied speeds solid, the
+  commanded ones dashed).
 
 :func:`write_figures` writes all three as ``trajectory.png``, ``lyapunov.png``, ``speeds.png``.
 """
@@ -178,8 +179,12 @@ def plot_lyapunov(log: "SimLog", scenario: "Scenario", ax: Any = None) -> Any:
     return fig
 
 
-def plot_speeds(log: "SimLog", scenario: "Scenario", ax: Any = None) -> Any:
-    """|v_i| against time for every vehicle, with v_max and the switch times."""
+def plot_speeds(log: "SimLog", scenario: "Scenario", ax: Any = None, applied: Any = None) -> Any:
+    """|v_i| against time for every vehicle, with v_max and the switch times.
+
+    ``applied``: the speeds the plant applied, (K, n) (a recording's Pose.v_m_s), drawn solid
+    with the commanded ``log.v`` dashed in the same colour; None: ``log.v`` only (offline sim).
+    """
     plt = _pyplot()
     if ax is None:
         fig, ax = plt.subplots(figsize=(10, 5), dpi=DPI)
@@ -188,9 +193,17 @@ def plot_speeds(log: "SimLog", scenario: "Scenario", ax: Any = None) -> Any:
     speeds = np.abs(log.v)
     colours = plt.get_cmap("tab20")
     ids = scenario.vehicle_ids or tuple(f"v{i}" for i in range(speeds.shape[1]))
-    for i in range(speeds.shape[1]):
-        ax.plot(log.t, speeds[:, i], lw=0.9, color=colours(i % 20),
-                label=ids[i] if speeds.shape[1] <= 12 else None)
+    few = speeds.shape[1] <= 12
+    if applied is None:
+        for i in range(speeds.shape[1]):
+            ax.plot(log.t, speeds[:, i], lw=0.9, color=colours(i % 20), label=ids[i] if few else None)
+    else:
+        got = np.abs(np.asarray(applied))
+        for i in range(speeds.shape[1]):
+            ax.plot(log.t, got[:, i], lw=1.1, color=colours(i % 20),
+                    label=f"{ids[i]} applied" if few else None)
+            ax.plot(log.t, speeds[:, i], lw=0.8, ls="--", color=colours(i % 20),
+                    label=f"{ids[i]} commanded" if few else None)
     ax.axhline(scenario.geometry.v_max, color="k", lw=1.0, ls="--", label="v_max")
     for t_s, p in _switch_times(log):
         ax.axvline(t_s, color="0.5", lw=0.8, ls=":")
@@ -199,22 +212,26 @@ def plot_speeds(log: "SimLog", scenario: "Scenario", ax: Any = None) -> Any:
     ax.set_xlabel("t (s)")
     ax.set_ylabel("|v_i| (m/s)")
     ax.set_title(f"{scenario.name}: speeds of the {speeds.shape[1]} vehicles "
-                 "(dotted: switch times)")
+                 + ("(solid: applied by the plant, dashed: commanded; " if applied is not None else "(")
+                 + "dotted: switch times)")
     ax.grid(True, alpha=0.3)
     ax.legend(loc="center right", fontsize=7, ncol=2, framealpha=0.85)
     fig.tight_layout()
     return fig
 
 
-def write_figures(log: "SimLog", scenario: "Scenario", out_dir: str | Path) -> list[Path]:
-    """Write ``trajectory.png``, ``lyapunov.png``, ``speeds.png`` into ``out_dir``; return the paths."""
+def write_figures(log: "SimLog", scenario: "Scenario", out_dir: str | Path, applied: Any = None) -> list[Path]:
+    """Write ``trajectory.png``, ``lyapunov.png``, ``speeds.png`` into ``out_dir``; return the paths.
+
+    ``applied``: (v, w) the plant applied, from a recording (see :func:`plot_speeds`)."""
     plt = _pyplot()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
     for name, fn in (("trajectory", plot_trajectory), ("lyapunov", plot_lyapunov),
                      ("speeds", plot_speeds)):
-        fig = fn(log, scenario)
+        fig = plot_speeds(log, scenario, applied=applied[0]) if fn is plot_speeds and applied is not None \
+            else fn(log, scenario)
         path = out / f"{name}.png"
         fig.savefig(path)
         plt.close(fig)
