@@ -3,9 +3,14 @@
     lbcs record [--out FILE] [--keys EXPR ...] [--scenario-meta SCENARIO.toml] [--compression zstd|lz4]
                 [--encoding json|msgpack] [Zenoh options]
 
-A raw Zenoh subscriber (no decoding in the callback) puts ``(key, payload bytes, receive ns)``
-on an unbounded queue; one writer thread drains it into :class:`interfaces.mcap_io.McapRecorder`
-(one channel per key, see ``docs/recording.md``). The Zenoh callback never blocks on the file.
+Each raw Zenoh subscriber delivers into a FIFO channel (filled by Zenoh's receive thread without
+Python, so the socket is drained at full speed even while Python is busy); one reader thread per
+subscriber takes ``(key, payload bytes, receive ns)`` from it onto an unbounded queue, and one
+writer thread drains that into :class:`interfaces.mcap_io.McapRecorder` (one channel per key,
+see ``docs/recording.md``). Nothing on the receive path waits for the file. The recorder
+answers ``lbcs replay``'s end-of-replay sync query from Zenoh's receive thread: every sample
+that came before the query is then in a FIFO, and is recorded (at stop the FIFOs are drained
+after the subscribers are undeclared).
 At start the recorder also queries the mission queryable, so a recording started after the
 mission still holds the Mission. SIGINT/SIGTERM drain the queue, finish the file (summary,
 indexes) and exit 0; the received and written counts are printed at the end.
@@ -22,6 +27,7 @@ import time
 from pathlib import Path
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+FIFO_CAPACITY = 200_000  # samples held per subscriber before Zenoh's receive thread waits (back-pressure)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -119,15 +125,18 @@ def run(args: argparse.Namespace) -> int:
     counts_lock = threading.Lock()
     received = [0]
     subs: list = []
+    readers: list[threading.Thread] = []
     closed = threading.Event()
 
     def finish() -> None:
-        # Stop the inputs first, then drain the queue, then finish the file.
+        # Stop the inputs first, drain the FIFOs and the queue, then finish the file.
         for sub in subs:
             try:
                 sub.undeclare()
             except Exception:
                 pass
+        for t in readers:
+            t.join(30.0)
         with counts_lock:
             closed.set()
         writer.stop()
@@ -140,19 +149,25 @@ def run(args: argparse.Namespace) -> int:
         push, now = writer.push, time.time_ns
         put_kind = zenoh.SampleKind.PUT
 
-        def callback(sample: zenoh.Sample) -> None:
-            rx = now()
-            if sample.kind != put_kind:
-                return
-            with counts_lock:  # callbacks of several subscribers may run concurrently
-                if closed.is_set():
+        def drain(fifo) -> None:
+            """Take every sample of one subscriber's FIFO until it is undeclared and empty."""
+            while True:
+                try:
+                    sample = fifo.recv()
+                except Exception:  # "channel is empty and closed": undeclared and drained
                     return
-                received[0] += 1
-                push(str(sample.key_expr), sample.payload.to_bytes(), rx)
+                rx = now()
+                if sample.kind != put_kind:
+                    continue
+                with counts_lock:  # the readers of several subscribers run concurrently
+                    received[0] += 1
+                    push(str(sample.key_expr), sample.payload.to_bytes(), rx)
 
         for expr in exprs:
-            # direct callback (cheap: an append), in order with the replay sync queryable's
-            subs.append(svc.session.declare_subscriber(expr, zenoh.handlers.Callback(callback, indirect=False)))
+            sub = svc.session.declare_subscriber(expr, zenoh.handlers.FifoChannel(FIFO_CAPACITY))
+            subs.append(sub)
+            readers.append(threading.Thread(target=drain, args=(sub.handler,), name="recorder-reader", daemon=True))
+            readers[-1].start()
         from .replayer import declare_sync_queryable
 
         sync = declare_sync_queryable(svc.session, keys.prefix, "recorder", lambda: f"received {received[0]}")

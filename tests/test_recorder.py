@@ -220,6 +220,21 @@ def test_kill9_leaves_readable_complete_chunks(procs: Procs, tmp_path: Path) -> 
         if m.key.endswith("/pose"):
             decode(Pose, m.payload)  # nothing garbled
     pub.kill()
+    fixed = tmp_path / "fixed.mcap"
+    r = subprocess.run(lbcs("recover", str(out), str(fixed)), cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and f"wrote {len(msgs) + _derived_count(out)} messages" in r.stdout, r.stdout + r.stderr
+    assert is_finished(fixed)
+    assert [m.payload for m in read_messages(fixed)] == [m.payload for m in msgs]
+
+
+def _derived_count(path: Path) -> int:
+    import warnings
+
+    from interfaces.mcap_io import read_messages
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return sum(1 for m in read_messages(path, include_derived=True) if m.key.startswith("/"))
 
 
 # ----------------------------------------------------------------------------------------------
