@@ -220,6 +220,11 @@ def summarize(log, scenario, extras: dict[str, Any]) -> dict[str, Any]:
         stop_reason = "end of recording"
     target = scenario.target
     r_v = geo.r_v
+    from sim_plant.arrival import judge_arrival, scenario_arrival_radius_m
+
+    # Judged as the mission and `lbcs sim` judge it: from where the vehicles were, not the status.
+    arrival = judge_arrival(log.poses[-1][:, :2], target, scenario_arrival_radius_m(scenario),
+                            scenario.vehicle_ids)
     switch_times = [float(x) for x in last.switch_times_s]
     sim_meta = extras["meta"].get("lbcs.recording", {}).get("sim_summary")
     reasons = None
@@ -270,6 +275,10 @@ def summarize(log, scenario, extras: dict[str, Any]) -> dict[str, Any]:
         "final_subsystem": int(last.subsystem),
         "landmarks_visited": int(last.subsystem) == scenario.waypoints.shape[0],
         "final_centroid_error": float(np.hypot(*(log.centroid[-1] - target[:2]))),
+        "arrived": arrival.arrived,
+        "arrival_reason": arrival.reason,
+        "arrival_radius_m": arrival.arrival_radius_m,
+        "vehicle_distance_to_target_m": dict(zip(scenario.vehicle_ids, arrival.distance_to_target_m)),
         "min_separation": metrics.min_separation,
         "protective_radius": r_v,
         "collision_free": metrics.min_separation >= 2.0 * r_v and metrics.min_obstacle_clearance >= r_v,

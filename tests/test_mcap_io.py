@@ -241,7 +241,10 @@ def test_json_storage_is_exact_for_int64_uint64_and_floats(tmp_path: Path) -> No
 
     path = tmp_path / "exact.mcap"
     floats = [0.1, -0.0, 5e-324, 1.7976931348623157e308, 1 / 3, 2.0**-1074 * 3, 123456789.123456789, 1.0]
-    msgs = [Pose("ugv0", 2**64 - 1, 2**63 - 1, f, -f, f / 3, f, 0.0) for f in floats]
+    def inside(x: float) -> float:  # positions and headings are bounded; speeds are not
+        return x if abs(x) <= 1e3 else 1e3 / 7
+
+    msgs = [Pose("ugv0", 2**64 - 1, 2**63 - 1, inside(f), -inside(f), inside(f / 3), f, -f) for f in floats]
     msgs.append(Command("ugv0", 0, 0, 0.5, -0.25, 1e-300, -1e300, 2**63 - 1, 2**63 - 1, 2**64 - 1, True))
     payloads = [encode(m) for m in msgs]
     # not JSON-expressible (NaN, inf, a float32, a bin field): stored raw, still returned exactly
