@@ -1,0 +1,532 @@
+"""The secure profile, generated: a CA, one certificate and password per credential, the router's
+access control and one Zenoh client config per credential (mutual TLS + user/password + ACL).
+
+One source of truth for deploy/secure (the shipped templates are checked against it in
+tests/test_security.py), for ``lbcs up --secure`` (a throwaway profile in a private temporary
+directory) and for operators who need per-vehicle pose ownership::
+
+    python -m services.secure_profile OUT --owner plant=ugv0,ugv1 --owner plant-b=ugv2,ugv3 \\
+        [--host 10.0.0.1 --port 7448 --san IP:10.0.0.1]
+
+writes into OUT (mode 0700, every file 0600 except the certificates): ``ca.pem``, ``ca-key.pem``,
+``<cred>.pem``/``<cred>-key.pem`` per credential, ``router.pem``/``router-key.pem``,
+``credentials.txt`` (the router's dictionary), ``router.json5`` and ``<cred>.json5``, all with
+absolute paths. A credential is a name (user name = certificate common name = ACL subject) and a
+role (controller, plant, bridge, mission, recorder, observer, operator); a plant or bridge
+credential owns a list of vehicles and may publish poses (and, for a bridge, link health) for
+those only. Existing certificates in OUT are kept (new ones issued only where missing).
+
+Also here: :func:`explain_connect_error`, the one-line reason a session could not be opened
+(unreachable, certificate, password), and :func:`explain_no_ack`, the reason an acknowledged
+request got no reply (denied by the ACL or nobody listening).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import secrets
+import shutil
+import socket
+import ssl
+import subprocess
+import sys
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import json5
+
+ROLES = ("controller", "plant", "bridge", "mission", "recorder", "observer", "operator")
+# Service (``lbcs <command>`` or its Service name) -> the credential it runs as by default.
+SERVICE_CREDENTIAL = {
+    "controller": "controller", "plant": "plant", "bridge": "bridge", "mission": "mission",
+    "record": "recorder", "recorder": "recorder", "observer": "observer", "launcher": "observer",
+    "topic": "observer", "impair": "operator", "replay": "operator", "param": "operator",
+    "operator": "operator",
+}
+DEFAULT_VEHICLES = ("ugv0", "ugv1", "ugv2", "ugv3")  # scenarios/short_mission.toml
+DEFAULT_PORT = 7448
+MARKER = ".lbcs-secure-profile"
+
+# Every key a recording may hold (a replay republishes them on their original keys).
+_TYPED_KEYS = ("plant/*/pose", "vehicle/*/pose", "vehicle/*/cmd", "vehicle/*/link", "controller/status",
+               "mission", "mission/impairment", "mission/impairment/set", "mission/status", "clock",
+               "health/*")
+_ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
+                 "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]
+_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
+
+
+class ProfileError(ValueError):
+    """A profile that cannot be generated (bad name, openssl failure...); one-line message."""
+
+
+@dataclass(frozen=True)
+class Credential:
+    """One login: ``name`` is the user name, the certificate's CN and the ACL subject.
+    ``vehicles`` (plant and bridge only): the vehicles whose poses it may publish; None = all."""
+
+    name: str
+    role: str
+    vehicles: tuple[str, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if not _ID.match(self.name) or self.name in ("router", "ca"):
+            raise ProfileError(f"credential name {self.name!r}: use letters, digits, '_', '.', '-' "
+                               "(not 'router' or 'ca')")
+        if self.role not in ROLES:
+            raise ProfileError(f"credential {self.name!r}: role {self.role!r} is not one of {', '.join(ROLES)}")
+        if self.vehicles is not None:
+            if self.role not in ("plant", "bridge"):
+                raise ProfileError(f"credential {self.name!r}: only plant and bridge credentials own vehicles")
+            for vid in self.vehicles:
+                if not _ID.match(vid):
+                    raise ProfileError(f"credential {self.name!r}: vehicle id {vid!r} is not a valid key chunk")
+
+
+def default_credentials(vehicles: Sequence[str] | None = DEFAULT_VEHICLES) -> tuple[Credential, ...]:
+    """One credential per role, named after it; plant and bridge own ``vehicles`` (None: all)."""
+    owned = None if vehicles is None else tuple(vehicles)
+    return tuple(Credential(role, role, owned if role in ("plant", "bridge") else None) for role in ROLES)
+
+
+# ---------------------------------------------------------------------------------------------
+# access control
+# ---------------------------------------------------------------------------------------------
+def _rule(rule_id: str, messages: Sequence[str], keys: Iterable[str], flow: str = "ingress") -> dict[str, Any]:
+    return {"id": rule_id, "permission": "allow", "flows": [flow], "messages": list(messages),
+            "key_exprs": list(keys)}
+
+
+def _role_rules(cred: Credential, p: str) -> list[dict[str, Any]]:
+    """The ingress rules one credential needs beyond reading (``p``: the prefix pattern)."""
+    n, role = cred.name, cred.role
+    vids = ["*"] if cred.vehicles is None else list(cred.vehicles)
+    alive = [_rule(f"{n}-alive", ["liveliness_token"], [f"{p}/alive/{role}/*"])]
+    if role == "controller":
+        return [_rule(f"{n}-put", ["put"], [f"{p}/vehicle/*/cmd", f"{p}/controller/status",
+                                            f"{p}/health/controller"]),
+                # acknowledged parameter changes: the controller answers them
+                _rule(f"{n}-serve", ["declare_queryable", "reply"], [f"{p}/controller/param/set"]), *alive]
+    if role == "plant":
+        return [_rule(f"{n}-put", ["put"], [*(f"{p}/plant/{v}/pose" for v in vids), f"{p}/clock",
+                                            f"{p}/health/plant"]), *alive]
+    if role == "bridge":
+        return [_rule(f"{n}-put", ["put"], [*(f"{p}/plant/{v}/pose" for v in vids),
+                                            *(f"{p}/vehicle/{v}/link" for v in vids),
+                                            f"{p}/health/bridge"]), *alive]
+    if role == "mission":
+        return [_rule(f"{n}-put", ["put"], [f"{p}/vehicle/*/pose", f"{p}/mission", f"{p}/mission/status",
+                                            f"{p}/mission/impairment", f"{p}/health/mission"]),
+                # the only one answering mission, restart (poses) and impairment-change queries
+                _rule(f"{n}-serve", ["declare_queryable", "reply"],
+                      [f"{p}/mission", f"{p}/mission/poses", f"{p}/mission/impairment/set"]), *alive]
+    if role == "recorder":
+        return [_rule(f"{n}-put", ["put"], [f"{p}/health/recorder"]), *alive]
+    if role == "operator":
+        return [_rule(f"{n}-ask", ["query"], [f"{p}/mission/impairment/set", f"{p}/controller/param/set"]),
+                # lbcs replay: recorded messages back on their original keys, as the service "replay"
+                _rule(f"{n}-replay", ["put"], [f"{p}/{k}" for k in _TYPED_KEYS]),
+                _rule(f"{n}-alive", ["liveliness_token"], [f"{p}/alive/replay/*", f"{p}/alive/impair/*"])]
+    return []  # observer: reads only
+
+
+def access_control(credentials: Sequence[Credential], prefix_pattern: str = "lbcs/*") -> dict[str, Any]:
+    """The router's ``access_control`` section: deny by default, everyone reads ``lbcs/**`` and
+    may ask the mission (and its poses), each credential sends only what its role owns."""
+    p = prefix_pattern
+    names = [c.name for c in credentials]
+    if len(set(names)) != len(names):
+        raise ProfileError(f"credential names must be unique: {names}")
+    rules = [
+        # The router forwards to a client whatever that client was allowed to ask for. (Egress must
+        # stay open: left to the deny default, samples and replies would vanish without a trace.)
+        _rule("deliver", _ALL_MESSAGES, ["lbcs/**"], flow="egress"),
+        _rule("subscribe", ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
+              ["lbcs/**"]),
+        # Late joiners fetch the mission; a restarted plant resumes from the mission's last poses.
+        _rule("ask-mission", ["query"], [f"{p}/mission", f"{p}/mission/poses"]),
+    ]
+    policies: list[dict[str, Any]] = [
+        {"id": "everyone-reads", "rules": ["deliver", "subscribe", "ask-mission"], "subjects": names}]
+    for cred in credentials:
+        own = _role_rules(cred, p)
+        rules += own
+        if own:
+            policies.append({"id": cred.name, "rules": [r["id"] for r in own], "subjects": [cred.name]})
+    subjects = [{"id": c.name, "usernames": [c.name], "cert_common_names": [c.name]} for c in credentials]
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+# ---------------------------------------------------------------------------------------------
+# Zenoh configs
+# ---------------------------------------------------------------------------------------------
+def router_config(directory: Path, credentials: Sequence[Credential], listen: Sequence[str],
+                  prefix_pattern: str = "lbcs/*") -> dict[str, Any]:
+    d = str(directory)
+    return {
+        "mode": "router",
+        "listen": {"endpoints": list(listen)},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {
+            "link": {
+                "tls": {"root_ca_certificate": f"{d}/ca.pem", "listen_private_key": f"{d}/router-key.pem",
+                        "listen_certificate": f"{d}/router.pem", "enable_mtls": True},
+                "tx": {"lease": 3000, "keep_alive": 4},
+            },
+            "auth": {"usrpwd": {"dictionary_file": f"{d}/credentials.txt"}},
+        },
+        "access_control": access_control(credentials, prefix_pattern),
+    }
+
+
+def client_config(directory: Path, name: str, password: str, endpoint: str) -> dict[str, Any]:
+    d = str(directory)
+    return {
+        "mode": "client",
+        "connect": {"endpoints": [endpoint]},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {
+            "link": {"tls": {"root_ca_certificate": f"{d}/ca.pem", "enable_mtls": True,
+                             "connect_private_key": f"{d}/{name}-key.pem",
+                             "connect_certificate": f"{d}/{name}.pem", "verify_name_on_connect": True}},
+            "auth": {"usrpwd": {"user": name, "password": password}},
+        },
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# certificates (openssl, as deploy/secure/make-certs.sh)
+# ---------------------------------------------------------------------------------------------
+def _openssl(args: Sequence[str], cwd: Path) -> None:
+    if shutil.which("openssl") is None:
+        raise ProfileError("openssl not found: install it (apt-get install openssl) to generate certificates")
+    r = subprocess.run(["openssl", *args], cwd=cwd, capture_output=True, text=True, timeout=60)
+    if r.returncode != 0:
+        last = (r.stderr.strip().splitlines() or ["no output"])[-1]
+        raise ProfileError(f"openssl {args[0]} failed: {last}")
+
+
+def _issue(directory: Path, name: str, san: str, usage: str) -> None:
+    _openssl(["req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes", "-subj", f"/CN={name}",
+              "-keyout", f"{name}-key.pem", "-out", f"{name}.csr"], directory)
+    (directory / f"{name}.ext").write_text(
+        f"subjectAltName={san}\nbasicConstraints=CA:FALSE\nextendedKeyUsage={usage}\n")
+    _openssl(["x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca-key.pem", "-CAcreateserial",
+              "-days", "365", "-extfile", f"{name}.ext", "-out", f"{name}.pem"], directory)
+    (directory / f"{name}.csr").unlink()
+    (directory / f"{name}.ext").unlink()
+
+
+def make_certificates(directory: Path, names: Sequence[str], router_sans: Sequence[str] = ()) -> None:
+    """CA (unless ``ca.pem`` and ``ca-key.pem`` exist), router certificate (localhost, 127.0.0.1 and
+    ``router_sans``) and one client certificate per name (CN = name), where missing."""
+    old = os.umask(0o077)
+    try:
+        if not (directory / "ca.pem").is_file() or not (directory / "ca-key.pem").is_file():
+            _openssl(["req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes",
+                      "-days", "365", "-subj", "/CN=lbcs-secure-ca", "-keyout", "ca-key.pem", "-out", "ca.pem"],
+                     directory)
+        if not (directory / "router.pem").is_file():
+            san = ",".join(["DNS:localhost", "IP:127.0.0.1", *router_sans])
+            _issue(directory, "router", san, "serverAuth,clientAuth")
+        for name in names:
+            if not (directory / f"{name}.pem").is_file() or not (directory / f"{name}-key.pem").is_file():
+                _issue(directory, name, f"DNS:{name}", "clientAuth")
+    finally:
+        os.umask(old)
+    for f in directory.glob("*.pem"):
+        f.chmod(0o600 if f.name.endswith("-key.pem") else 0o644)
+
+
+# ---------------------------------------------------------------------------------------------
+# a whole profile
+# ---------------------------------------------------------------------------------------------
+def _write_private(path: Path, text: str) -> None:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(text)
+    path.chmod(0o600)
+
+
+@dataclass
+class SecureProfile:
+    """A generated profile in ``directory``: start the router with :meth:`router_argv`, give each
+    service :meth:`service_args`, call :meth:`cleanup` at the end (removes the directory unless
+    it was asked to be kept)."""
+
+    directory: Path
+    endpoint: str
+    router_config: Path
+    configs: dict[str, Path]                       # credential name -> client config
+    credentials: tuple[Credential, ...]
+    keep: bool = False
+    passwords: dict[str, str] = field(default_factory=dict, repr=False)
+
+    def config_for(self, service: str) -> Path:
+        """The client config a service runs with (its own credential if one has its name, else its
+        role's default: launcher/topic -> observer, impair/replay -> operator, record -> recorder)."""
+        name = service if service in self.configs else SERVICE_CREDENTIAL.get(service, "")
+        if name not in self.configs:
+            raise ProfileError(f"no credential for service {service!r} in {self.directory}")
+        return self.configs[name]
+
+    def router_argv(self, python: str = sys.executable) -> list[str]:
+        return [python, "-m", "services.cli", "router", "--zenoh-config", str(self.router_config)]
+
+    def service_args(self, service: str) -> list[str]:
+        """Extra command-line arguments for ``lbcs <service>``: ``--zenoh-config <its file>``."""
+        return ["--zenoh-config", str(self.config_for(service))]
+
+    def cleanup(self) -> None:
+        if not self.keep:
+            shutil.rmtree(self.directory, ignore_errors=True)
+
+    def __enter__(self) -> "SecureProfile":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.cleanup()
+
+
+def _prepare_dir(directory: Path) -> None:
+    if directory.exists():
+        if not directory.is_dir():
+            raise ProfileError(f"{directory}: exists and is not a directory")
+        if any(directory.iterdir()) and not (directory / MARKER).exists():
+            raise ProfileError(f"{directory}: exists, is not empty and is not a profile made by this tool")
+    directory.mkdir(mode=0o700, parents=True, exist_ok=True)
+    directory.chmod(0o700)
+    (directory / MARKER).touch(mode=0o600)
+
+
+def write_profile(directory: Path, credentials: Sequence[Credential] | None = None, *,
+                  host: str = "127.0.0.1", port: int = DEFAULT_PORT, router_sans: Sequence[str] = (),
+                  extra_listen: Sequence[str] = (), prefix_pattern: str = "lbcs/*",
+                  keep: bool = True) -> SecureProfile:
+    """Generate (or refresh: new passwords, certificates kept) a profile in ``directory``."""
+    creds = tuple(credentials) if credentials is not None else default_credentials()
+    directory = directory.resolve()
+    _prepare_dir(directory)
+    make_certificates(directory, [c.name for c in creds], router_sans)
+    endpoint = f"tls/{host}:{port}" if ":" not in host else f"tls/[{host}]:{port}"
+    passwords = {c.name: secrets.token_hex(16) for c in creds}
+    _write_private(directory / "credentials.txt", "".join(f"{n}:{pw}\n" for n, pw in passwords.items()))
+    router = directory / "router.json5"
+    _write_private(router, json.dumps(router_config(directory, creds, [endpoint, *extra_listen],
+                                                    prefix_pattern), indent=2) + "\n")
+    configs = {}
+    for c in creds:
+        configs[c.name] = directory / f"{c.name}.json5"
+        _write_private(configs[c.name], json.dumps(client_config(directory, c.name, passwords[c.name], endpoint),
+                                                   indent=2) + "\n")
+    return SecureProfile(directory, endpoint, router, configs, creds, keep, passwords)
+
+
+def create_secure_profile(vehicles: Sequence[str] | None, *, keep_dir: str | Path | None = None,
+                          host: str = "127.0.0.1", port: int | None = None) -> SecureProfile:
+    """A throwaway profile for ``lbcs up --secure``: one credential per role (plant and bridge own
+    ``vehicles``) in a private temporary directory (0700), or in ``keep_dir``, kept at cleanup."""
+    if port is None:
+        with socket.socket() as s:
+            s.bind((host, 0))
+            port = s.getsockname()[1]
+    directory = Path(keep_dir) if keep_dir is not None else Path(tempfile.mkdtemp(prefix="lbcs-secure-"))
+    try:
+        return write_profile(directory, default_credentials(vehicles), host=host, port=port,
+                             keep=keep_dir is not None)
+    except BaseException:
+        if keep_dir is None:
+            shutil.rmtree(directory, ignore_errors=True)
+        raise
+
+
+# ---------------------------------------------------------------------------------------------
+# why a connection was refused / a request not acknowledged
+# ---------------------------------------------------------------------------------------------
+def _config_data(config: Any) -> dict[str, Any]:
+    """The json5 data of ``config``: a path, a SessionConfig (its config_file), a dict or None."""
+    if config is None:
+        return {}
+    if isinstance(config, Mapping):
+        return dict(config)
+    path = getattr(config, "config_file", config)
+    if path is None:
+        return {}
+    try:
+        data = json5.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def _get(data: Mapping[str, Any], path: str) -> Any:
+    node: Any = data
+    for part in path.split("/"):
+        if not isinstance(node, Mapping) or part not in node:
+            return None
+        node = node[part]
+    return node
+
+
+_EP = re.compile(r"^(tcp|tls|udp|quic|ws)/(\[[^\]]+\]|[^:/]+):(\d+)")
+
+
+def _tls_problem(host: str, port: int, data: Mapping[str, Any], timeout_s: float) -> str | None:
+    """None when a TLS handshake with the config's CA and client certificate is accepted by the
+    router, else what is wrong with the certificates."""
+    tls = _get(data, "transport/link/tls") or {}
+    ca, cert, key = (tls.get("root_ca_certificate"), tls.get("connect_certificate"), tls.get("connect_private_key"))
+    for what, path in (("CA certificate", ca), ("client certificate", cert), ("client key", key)):
+        if path and not Path(path).is_file():
+            return f"certificate: the {what} file {path} does not exist"
+    ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_CLIENT)
+    ctx.check_hostname = bool(tls.get("verify_name_on_connect", True))
+    try:
+        if ca:
+            ctx.load_verify_locations(ca)
+        else:
+            ctx.load_default_certs()
+        if cert and key:
+            ctx.load_cert_chain(cert, key)
+    except (ssl.SSLError, OSError) as exc:
+        return f"certificate: cannot load the certificates of this config ({exc.__class__.__name__}: {exc})"
+    try:
+        with socket.create_connection((host.strip("[]"), port), timeout=timeout_s) as raw:
+            with ctx.wrap_socket(raw, server_hostname=host.strip("[]")) as tls_sock:
+                tls_sock.settimeout(min(timeout_s, 1.0))
+                try:
+                    tls_sock.recv(1)  # the router answers a rejected client certificate with an alert
+                except (socket.timeout, TimeoutError):
+                    return None
+                except ssl.SSLError as exc:
+                    reason = exc.reason or str(exc)
+                    if not (cert and key):
+                        return ("certificate: the router requires a client certificate (mutual TLS) and "
+                                "this config gives none")
+                    return f"certificate: the router rejected this client certificate ({reason})"
+                except OSError:
+                    pass
+                return None
+    except ssl.SSLCertVerificationError as exc:
+        return (f"certificate: the router's certificate does not verify against {ca or 'the system CAs'} "
+                f"for {host} ({exc.verify_message})")
+    except ssl.SSLError as exc:
+        return f"certificate: TLS handshake with {host}:{port} failed ({exc.reason or exc})"
+    except OSError:
+        return None  # reachability was checked before; a race: let the caller's generic message stand
+
+
+def explain_connect_error(exc: BaseException, config: Any, timeout_s: float = 2.0) -> str:
+    """One line saying why ``zenoh.open`` failed for ``config`` (a config file path, a
+    ``SessionConfig`` or the config's data): unreachable, certificate or password. Probes the
+    configured endpoints (TCP, then a TLS handshake with the config's certificates)."""
+    data = _config_data(config)
+    endpoints = list(getattr(config, "connect", ()) or ()) or list(_get(data, "connect/endpoints") or [])
+    detail = str(exc).strip().splitlines()[0] if str(exc).strip() else exc.__class__.__name__
+    if not endpoints:
+        return f"cannot open the Zenoh session: no endpoint to connect to ({detail})"
+    reasons = []
+    for ep in endpoints:
+        m = _EP.match(ep)
+        if m is None:
+            reasons.append(f"{ep}: cannot diagnose this endpoint ({detail})")
+            continue
+        proto, host, port = m.group(1), m.group(2), int(m.group(3))
+        try:
+            socket.create_connection((host.strip("[]"), port), timeout=timeout_s).close()
+        except OSError as err:
+            why = "connection refused" if isinstance(err, ConnectionRefusedError) else (err.strerror or str(err))
+            reasons.append(f"unreachable: nothing answers at {ep} ({why}); is the router running there?")
+            continue
+        if proto == "tls":
+            problem = _tls_problem(host, port, data, timeout_s)
+            if problem is not None:
+                reasons.append(f"{problem} [{ep}]")
+                continue
+        user = _get(data, "transport/auth/usrpwd/user")
+        if user:
+            reasons.append(f"password: {ep} accepted the connection{' and certificate' if proto == 'tls' else ''} "
+                           f"but refused the login of user {user!r} (wrong password or unknown user)")
+        elif proto == "tls":
+            reasons.append(f"password: {ep} accepted the certificate but refused the session; this config has no "
+                           "user/password (transport/auth/usrpwd) and the router probably requires one")
+        else:
+            reasons.append(f"{ep} accepted TCP but refused the session: the router may require TLS "
+                           f"(tls/...) or a user/password ({detail})")
+    return "cannot open the Zenoh session: " + "; ".join(reasons)
+
+
+def explain_no_ack(session: Any, prefix: str, service: str, key: str, timeout_s: float,
+                   config: Any = None) -> str:
+    """One line for an acknowledged request on ``key`` that got no reply within ``timeout_s``:
+    if ``service`` (e.g. mission, controller) is alive, the request was most likely denied by the
+    access control (a denied query is dropped silently); otherwise nobody is listening."""
+    user = _get(_config_data(config), "transport/auth/usrpwd/user")
+    who = f" for user {user!r}" if user else ""
+    alive = []
+    try:
+        for reply in session.liveliness().get(f"{prefix}/alive/{service}/*", timeout=min(timeout_s, 2.0)):
+            if reply.ok is not None:
+                alive.append(str(reply.ok.key_expr))
+    except Exception:  # the session itself is gone: say so below
+        alive = []
+    if alive:
+        return (f"no acknowledgement on {key} within {timeout_s:g} s although {service} is running: the "
+                f"router's access control most likely denies this request{who} (it drops denied queries "
+                "silently); use a credential with the operator role")
+    return (f"no acknowledgement on {key} within {timeout_s:g} s: no {service} is running under {prefix} "
+            "(nobody listening; check --prefix and that the service is up)")
+
+
+# ---------------------------------------------------------------------------------------------
+# command line
+# ---------------------------------------------------------------------------------------------
+def parse_owner(value: str) -> Credential:
+    """``NAME=VID,VID...`` (a plant credential) or ``NAME:bridge=VID,...``."""
+    head, sep, tail = value.partition("=")
+    if not sep or not tail:
+        raise ProfileError(f"--owner {value!r}: expected NAME[:ROLE]=VEHICLE,VEHICLE,... (e.g. plant=ugv0,ugv1)")
+    name, _, role = head.partition(":")
+    role = role or ("bridge" if name.startswith("bridge") else "plant")
+    return Credential(name, role, tuple(v for v in tail.split(",") if v))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m services.secure_profile",
+                                 description="generate a secure profile (CA, certificates, passwords, "
+                                             "router ACL, one client config per credential)")
+    ap.add_argument("out", help="output directory (created 0700; must be new or made by this tool)")
+    ap.add_argument("--owner", action="append", default=[], metavar="NAME[:ROLE]=VID,...",
+                    help="a plant (or bridge) credential and the vehicles whose poses it may publish; "
+                         "repeatable. Without any: 'plant' and 'bridge' own --vehicles")
+    ap.add_argument("--vehicles", default=",".join(DEFAULT_VEHICLES),
+                    help=f"vehicles of the default plant and bridge credentials (default {','.join(DEFAULT_VEHICLES)})")
+    ap.add_argument("--host", default="127.0.0.1", help="the router's address (listen and connect)")
+    ap.add_argument("--port", type=int, default=DEFAULT_PORT)
+    ap.add_argument("--san", action="append", default=[], metavar="IP:ADDR|DNS:NAME",
+                    help="extra names in the router certificate")
+    ap.add_argument("--prefix-pattern", default="lbcs/*", help="key prefix pattern the rules apply to")
+    args = ap.parse_args(argv)
+    try:
+        owners = [parse_owner(o) for o in args.owner]
+        vehicles = tuple(v for v in args.vehicles.split(",") if v)
+        creds = [c for c in default_credentials(vehicles) if not (owners and c.role in ("plant", "bridge"))]
+        creds += owners
+        prof = write_profile(Path(args.out), creds, host=args.host, port=args.port, router_sans=args.san,
+                             prefix_pattern=args.prefix_pattern)
+    except (ProfileError, OSError) as exc:
+        print(f"secure_profile: {exc}", file=sys.stderr)
+        return 1
+    print(f"secure profile in {prof.directory}: router.json5, credentials.txt, "
+          + ", ".join(f"{n}.json5" for n in prof.configs) + f" (router at {prof.endpoint})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
