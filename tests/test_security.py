@@ -1,19 +1,24 @@
 """deploy/secure: mutual TLS + user/password + access control through ``lbcs router``.
 
-Every test works on copies of the shipped configs in tmp_path: fresh certificates
-(deploy/secure/make-certs.sh), fresh passwords (deploy/secure/set-passwords.sh), our own port.
-Checked: who can connect at all (certificate, user, password), who may publish what (a denied
-put is dropped silently by the router, so "not delivered" is what we can observe), and the
-short mission running with each service on its role's config.
+Every test works on profiles generated in tmp_path, never on the repository's files: fresh
+certificates (deploy/secure/make-certs.sh) and passwords (deploy/secure/set-passwords.sh, from
+the templates), or a whole profile from services/secure_profile.py, on our own port.
+Checked: who can connect at all (certificate, user, password) and why not, what each role may
+do (the table in docs/deploy.md, one test per cell; a denied put is dropped silently by the
+router, so "not delivered" is what we observe, proven against a later message on the same
+session that is delivered), per-vehicle pose ownership, and the short mission (and a plant and
+controller killed and restarted) with each service on its role's config.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
 import shutil
 import signal
+import stat
 import subprocess
 import sys
 import threading
@@ -21,19 +26,21 @@ import time
 from pathlib import Path
 from typing import Callable, Sequence
 
+import json5
 import pytest
 import zenoh
 
 from interfaces.codec import RejectCounter
 from interfaces.keys import Keys
-from interfaces.messages import MissionStatus
+from interfaces.messages import MissionStatus, Pose
 from interfaces.session import SessionConfig, build_zenoh_config, config_value, open_session, subscribe_typed
 from livebus import ROOT, free_port, wait_for
+from services import secure_profile as sp
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 
 SECURE = ROOT / "deploy" / "secure"
-ROLES = ("controller", "plant", "mission", "bridge", "recorder", "observer")
+ROLES = ("controller", "plant", "mission", "bridge", "recorder", "observer", "operator")
 SHORT = str(ROOT / "scenarios" / "short_mission.toml")
 
 
@@ -42,30 +49,25 @@ SHORT = str(ROOT / "scenarios" / "short_mission.toml")
 # ---------------------------------------------------------------------------------------------
 def secure_profile(out: Path, *, host: str = "127.0.0.1", port: int | None = None,
                    router_listen: Sequence[str] = (), router_sans: Sequence[str] = ()) -> dict[str, Path]:
-    """Copies of deploy/secure/*.json5 in ``out`` with fresh certificates and passwords, the router
-    at ``host:port`` (extra router listeners ``router_listen``, extra certificate names
+    """A profile in ``out`` made the operator's way: deploy/secure/make-certs.sh OUT, then
+    deploy/secure/set-passwords.sh OUT (the templates with fresh passwords and absolute paths),
+    the router at ``host:port`` (extra router listeners ``router_listen``, extra certificate names
     ``router_sans`` such as ``IP:10.0.0.1``). Returns {"router": path, role: path, ...,
     "credentials": path, "certs": dir}."""
     port = port or free_port()
-    out.mkdir(parents=True, exist_ok=True)
-    certs = out / "certs"
-    subprocess.run(["sh", str(SECURE / "make-certs.sh"), str(certs), *router_sans], check=True,
+    subprocess.run(["sh", str(SECURE / "make-certs.sh"), str(out), *router_sans], check=True,
                    capture_output=True, timeout=60)
-    creds = out / "credentials.txt"
-    paths: dict[str, Path] = {"certs": certs, "credentials": creds}
-    for name in ("router", *ROLES):
-        text = (SECURE / f"{name}.json5").read_text()
-        text = (text.replace("deploy/secure/out", str(certs))
-                    .replace("deploy/secure/credentials.txt", str(creds))
-                    .replace("127.0.0.1:7448", f"{host}:{port}"))
-        if name == "router" and router_listen:
-            listen = ", ".join(json.dumps(ep) for ep in (f"tls/{host}:{port}", *router_listen))
-            text = text.replace(f'endpoints: ["tls/{host}:{port}"]', f"endpoints: [{listen}]", 1)
-        paths[name] = out / f"{name}.json5"
-        paths[name].write_text(text)
-    shutil.copy(SECURE / "credentials.txt", creds)
     subprocess.run(["sh", str(SECURE / "set-passwords.sh"), str(out)], check=True, capture_output=True,
                    timeout=30)
+    paths: dict[str, Path] = {"certs": out, "credentials": out / "credentials.txt"}
+    for name in ("router", *ROLES):
+        path = out / f"{name}.json5"
+        text = path.read_text().replace("127.0.0.1:7448", f"{host}:{port}")
+        if name == "router" and router_listen:
+            listen = ",\n      ".join(json.dumps(ep) for ep in (f"tls/{host}:{port}", *router_listen))
+            text = text.replace(f'"tls/{host}:{port}"', listen, 1)
+        path.write_text(text)
+        paths[name] = path
     return paths
 
 
@@ -151,27 +153,74 @@ def opens(config: Path) -> bool:
 
 
 # ---------------------------------------------------------------------------------------------
-# the shipped files
+# the shipped files: templates only
 # ---------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("name", ("router", *ROLES))
-def test_shipped_secure_configs_load(name):
-    config = build_zenoh_config(SessionConfig(config_file=str(SECURE / f"{name}.json5")))
+def test_shipped_secure_templates_load_and_hold_no_secrets(name):
+    path = SECURE / f"{name}.json5"
+    config = build_zenoh_config(SessionConfig(config_file=str(path)))
     assert config_value(config, "scouting/multicast/enabled") is False
+    text = path.read_text()
+    assert "@SECURE_DIR@/" in text and "deploy/secure/out" not in text  # no repository-relative paths
     if name == "router":
         assert config_value(config, "listen/endpoints") == ["tls/127.0.0.1:7448"]  # loopback only
         assert config_value(config, "access_control/default_permission") == "deny"
     else:
         assert config_value(config, "mode") == "client"
         assert config_value(config, "transport/auth/usrpwd/user") == name
+        assert config_value(config, "transport/auth/usrpwd/password") == "@PASSWORD@"
         assert config_value(config, "transport/link/tls/enable_mtls") is True
+    assert not (SECURE / "credentials.txt").exists()
 
 
-def test_shipped_passwords_match_the_dictionary():
-    users = dict(line.split(":", 1) for line in (SECURE / "credentials.txt").read_text().split())
-    assert set(users) == set(ROLES)
+def test_shipped_templates_are_what_the_generator_makes():
+    """deploy/secure/*.json5 and services/secure_profile.py cannot drift apart."""
+    router = json5.loads((SECURE / "router.json5").read_text())
+    assert router == sp.router_config(Path("@SECURE_DIR@"), sp.default_credentials(), ["tls/127.0.0.1:7448"]), \
+        "regenerate: python -c 'from services.secure_profile import router_template as t; print(t(), end=\"\")' " \
+        "> deploy/secure/router.json5"
     for role in ROLES:
-        text = (SECURE / f"{role}.json5").read_text()
-        assert re.search(rf'user: "{role}", password: "{re.escape(users[role])}"', text), role
+        data = json5.loads((SECURE / f"{role}.json5").read_text())
+        assert data == sp.client_config(Path("@SECURE_DIR@"), role, "@PASSWORD@", "tls/127.0.0.1:7448"), role
+
+
+def _tree_digest(directory: Path) -> str:
+    h = hashlib.sha256()
+    for f in sorted(directory.rglob("*")):
+        if f.is_file():
+            h.update(f.relative_to(directory).as_posix().encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()
+
+
+def test_set_passwords_writes_private_files_outside_the_repository(tmp_path):
+    before = _tree_digest(SECURE)
+    out = tmp_path / "creds"
+    paths = secure_profile(out)
+    assert _tree_digest(SECURE) == before, "set-passwords.sh or make-certs.sh changed the repository's files"
+    assert stat.S_IMODE(out.stat().st_mode) == 0o700
+    for f in [*out.glob("*.json5"), out / "credentials.txt", *out.glob("*-key.pem")]:
+        assert stat.S_IMODE(f.stat().st_mode) == 0o600, f
+    users = dict(line.split(":", 1) for line in paths["credentials"].read_text().split())
+    assert set(users) == set(ROLES)
+    assert len(set(users.values())) == len(ROLES) and all(len(pw) == 32 for pw in users.values())
+    for role in ROLES:
+        config = build_zenoh_config(SessionConfig(config_file=str(paths[role])))
+        assert config_value(config, "transport/auth/usrpwd/password") == users[role]
+        cert = config_value(config, "transport/link/tls/connect_certificate")
+        assert Path(cert).is_absolute() and Path(cert).is_file(), cert   # works from any directory
+    router = build_zenoh_config(SessionConfig(config_file=str(paths["router"])))
+    assert config_value(router, "transport/auth/usrpwd/dictionary_file") == str(out.resolve() / "credentials.txt")
+    # run again: new passwords, same certificates
+    old = users
+    secure_profile(out)
+    new = dict(line.split(":", 1) for line in paths["credentials"].read_text().split())
+    assert all(new[r] != old[r] for r in ROLES)
+
+
+def test_the_output_directories_are_ignored_by_git():
+    for path in ("deploy/secure/out/credentials.txt", "secure-profile/operator.json5"):
+        r = subprocess.run(["git", "check-ignore", "-q", path], cwd=ROOT, timeout=10)
+        assert r.returncode == 0, f"{path} is not ignored by git"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -292,6 +341,195 @@ def test_liveliness_tokens_only_on_the_roles_own_key(secure):
             fake.undeclare()
         sub.undeclare()
     assert seen == {"lbcs/sectest/alive/plant/p1"}
+
+
+# ---------------------------------------------------------------------------------------------
+# what each role can and cannot do: docs/deploy.md's table, one test per cell
+# ---------------------------------------------------------------------------------------------
+T = "lbcs/acl"
+# Pose ownership in this profile: plant owns ugv0 and ugv1, bridge owns ugv2 and ugv3.
+OWNERS = {"plant": ("ugv0", "ugv1"), "bridge": ("ugv2", "ugv3")}
+SERVICE_OF_ROLE = {r: r for r in ROLES} | {"operator": "replay"}  # whose health/liveliness keys it uses
+ANYONE = frozenset(ROLES)
+
+# action -> (kind, key or key template, roles allowed). Kinds: put, token, serve, query, subscribe.
+ACTIONS: dict[str, tuple[str, str, frozenset[str]]] = {
+    "put vehicle/*/cmd": ("put", "vehicle/ugv0/cmd", frozenset({"controller", "operator"})),
+    "put plant/<plant's vehicle>/pose": ("put", "plant/ugv0/pose", frozenset({"plant", "operator"})),
+    "put plant/<bridge's vehicle>/pose": ("put", "plant/ugv3/pose", frozenset({"bridge", "operator"})),
+    "put vehicle/<bridge's vehicle>/link": ("put", "vehicle/ugv2/link", frozenset({"bridge", "operator"})),
+    "put vehicle/<plant's vehicle>/link": ("put", "vehicle/ugv0/link", frozenset({"operator"})),
+    "put vehicle/*/pose": ("put", "vehicle/ugv1/pose", frozenset({"mission", "operator"})),
+    "put mission": ("put", "mission", frozenset({"mission", "operator"})),
+    "put mission/status": ("put", "mission/status", frozenset({"mission", "operator"})),
+    "put mission/impairment": ("put", "mission/impairment", frozenset({"mission", "operator"})),
+    "put mission/impairment/set": ("put", "mission/impairment/set", frozenset({"operator"})),
+    "put controller/status": ("put", "controller/status", frozenset({"controller", "operator"})),
+    "put clock": ("put", "clock", frozenset({"plant", "operator"})),
+    "put its own health/<service>": ("put", "health/{service}", ANYONE - {"observer"}),
+    "put health/controller": ("put", "health/controller", frozenset({"controller", "operator"})),
+    "put any other key": ("put", "somewhere/else", frozenset()),
+    "liveliness token alive/<its service>/*": ("token", "alive/{service}/{role}", ANYONE - {"observer"}),
+    "liveliness token alive/controller/*": ("token", "alive/controller/by-{role}", frozenset({"controller"})),
+    "answer mission queries": ("serve", "mission", frozenset({"mission"})),
+    "answer mission/poses (plant restart)": ("serve", "mission/poses", frozenset({"mission"})),
+    "acknowledge mission/impairment/set": ("serve", "mission/impairment/set", frozenset({"mission"})),
+    "acknowledge controller/param/set": ("serve", "controller/param/set", frozenset({"controller"})),
+    "query mission": ("query", "mission", ANYONE),
+    "query mission/poses": ("query", "mission/poses", ANYONE),
+    "query mission/impairment/set (change impairments)": ("query", "mission/impairment/set", frozenset({"operator"})),
+    "query controller/param/set (change parameters)": ("query", "controller/param/set", frozenset({"operator"})),
+    "subscribe lbcs/**": ("subscribe", "**", ANYONE),
+}
+NO_MERGE = zenoh.ConsolidationMode.NONE  # every reply, not one per key
+CELLS = [(action, role) for action in ACTIONS for role in ROLES]
+
+
+class Listener:
+    """The far end of every cell: a mission-role session (its own credential, so that nothing
+    reaches it locally, without the router) subscribed to lbcs/acl/** (samples and
+    liveliness) that also answers queries on mission, mission/poses and mission/impairment/set,
+    plus a controller-role one answering controller/param/set. Everything it hears goes into
+    one ordered list, so a later "canary" proves an earlier message would have arrived."""
+
+    def __init__(self, mission: zenoh.Session, controller: zenoh.Session) -> None:
+        self.events: list[str] = []
+        self.cond = threading.Condition()
+        self._decl = [mission.declare_subscriber(f"{T}/**", self._on_sample),
+                      mission.liveliness().declare_subscriber(f"{T}/alive/**", self._on_token)]
+        for key in ("mission", "mission/poses", "mission/impairment/set"):
+            self._decl.append(mission.declare_queryable(f"{T}/{key}", self._on_query))
+        self._decl.append(controller.declare_queryable(f"{T}/controller/param/set", self._on_query))
+
+    def _add(self, event: str) -> None:
+        with self.cond:
+            self.events.append(event)
+            self.cond.notify_all()
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        self._add(sample.payload.to_bytes().decode(errors="replace"))
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._add(f"token {sample.key_expr}")
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        payload = query.payload.to_bytes().decode() if query.payload is not None else ""
+        self._add(f"query {query.key_expr} {payload}")
+        query.reply(query.key_expr, b"listener")
+
+    def wait(self, event: str, timeout_s: float = 10.0) -> bool:
+        with self.cond:
+            return self.cond.wait_for(lambda: event in self.events, timeout_s)
+
+    def seen(self, event: str) -> bool:
+        with self.cond:
+            return event in self.events
+
+    def close(self) -> None:
+        for d in self._decl:
+            d.undeclare()
+
+
+def canary(s: zenoh.Session, listener: Listener, tag: str) -> None:
+    """A query every role may send, answered by the listener: when it has arrived, whatever the
+    same session sent before has been routed (or dropped) by the router."""
+    replies = list(s.get(f"{T}/mission", payload=tag.encode(), timeout=10.0))
+    assert any(r.ok is not None for r in replies), "the canary query got no reply"
+    assert listener.wait(f"query {T}/mission {tag}"), "the canary never reached the listener"
+
+
+@pytest.fixture(scope="module")
+def acl(tmp_path_factory):
+    """A profile from services/secure_profile.py with per-vehicle ownership, its router, one open
+    session per role and the listener."""
+    out = tmp_path_factory.mktemp("acl") / "profile"
+    creds = [c for c in sp.default_credentials() if c.role not in OWNERS]
+    creds += [sp.Credential(role, role, vids) for role, vids in OWNERS.items()]
+    creds += [sp.Credential("listener-m", "mission"), sp.Credential("listener-c", "controller"),
+              sp.Credential("asker", "operator")]
+    prof = sp.write_profile(out, creds, port=free_port())
+    router = start_router(out, prof.router_config)
+    sessions: dict[str, zenoh.Session] = {}
+    try:
+        for role in ROLES:
+            sessions[role] = session(prof.configs[role])
+        for name in ("listener-m", "listener-c", "asker"):
+            sessions[name] = session(prof.configs[name])
+        listener = Listener(sessions["listener-m"], sessions["listener-c"])
+        time.sleep(0.2)  # (only to let the declarations settle; every check below waits on a canary)
+        for role in ROLES:
+            canary(sessions[role], listener, f"ready-{role}")
+        yield prof, sessions, listener
+        listener.close()
+    finally:
+        for s in sessions.values():
+            s.close()
+        rc = stop(router)
+        assert rc == 0, (out / "router.log").read_text()[-4000:]
+
+
+@pytest.mark.parametrize("action,role", CELLS, ids=[f"{r}-{a}" for a, r in CELLS])
+def test_role_table_cell(acl, action, role):
+    prof, sessions, listener = acl
+    kind, key, allowed = ACTIONS[action]
+    expected = role in allowed
+    s = sessions[role]
+    key = f"{T}/{key.format(service=SERVICE_OF_ROLE[role], role=role)}"
+    tag = f"{role}|{action}|{time.monotonic_ns()}"
+    if kind == "put":
+        s.put(key, tag.encode())
+        canary(s, listener, tag)
+        assert listener.seen(tag) is expected
+    elif kind == "token":
+        token = s.liveliness().declare_token(key)
+        try:
+            canary(s, listener, tag)
+            assert listener.seen(f"token {key}") is expected
+        finally:
+            token.undeclare()
+    elif kind == "serve":
+        q = s.declare_queryable(key, lambda query: query.reply(query.key_expr, tag.encode()))
+        try:
+            canary(s, listener, tag)  # the declaration has reached the router
+            replies = [r.ok.payload.to_bytes().decode() for r in sessions["asker"].get(key, timeout=2.0, consolidation=NO_MERGE)
+                       if r.ok is not None]
+            assert (tag in replies) is expected, replies
+        finally:
+            q.undeclare()
+    elif kind == "query":
+        replies = [r.ok.payload.to_bytes() for r in s.get(key, payload=tag.encode(), timeout=2.0, consolidation=NO_MERGE)
+                   if r.ok is not None]
+        assert (b"listener" in replies) is expected, replies
+        assert listener.seen(f"query {key} {tag}") is expected
+    elif kind == "subscribe":
+        got = threading.Event()
+        sub = s.declare_subscriber(key, lambda sample: got.set() if sample.payload.to_bytes() == tag.encode()
+                                   else None)
+        try:
+            canary(s, listener, tag)  # the declaration has reached the router
+            deadline = time.monotonic() + 10
+            while not got.is_set() and time.monotonic() < deadline:
+                sessions["listener-m"].put(f"{T}/mission/status", tag.encode())
+                got.wait(0.1)
+            assert got.is_set() is expected
+        finally:
+            sub.undeclare()
+    else:
+        raise AssertionError(kind)
+
+
+def test_role_table_in_the_docs_matches_the_tests():
+    """docs/deploy.md shows the same table (yes/no per role) as ACTIONS above."""
+    text = (ROOT / "docs" / "deploy.md").read_text()
+    rows = {}
+    for line in text.splitlines():
+        cells = [c.strip().replace("`", "") for c in line.strip().strip("|").split("|")]
+        if line.startswith("| ") and len(cells) == len(ROLES) + 1 and cells[0] in ACTIONS:
+            rows[cells[0]] = cells[1:]
+    assert set(rows) == set(ACTIONS), set(ACTIONS) ^ set(rows)
+    for action, (_, _, allowed) in ACTIONS.items():
+        assert rows[action] == ["yes" if r in allowed else "no" for r in ROLES], action
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,8 +1,9 @@
 #!/usr/bin/env sh
 # Certificates for the secure profile: a CA, the router's certificate and one client certificate
-# per role (CN = role name: controller, plant, mission, bridge, recorder, observer), EC P-256.
+# per role (CN = role name: controller, plant, mission, bridge, recorder, observer, operator),
+# EC P-256. OUT_DIR is made mode 0700.
 #
-# Usage: deploy/secure/make-certs.sh [OUT_DIR] [ROUTER_SAN...]
+# Usage: deploy/secure/make-certs.sh [OUT_DIR] [ROUTER_SAN...]   (then set-passwords.sh OUT_DIR)
 #   OUT_DIR      default deploy/secure/out (the path the shipped configs use)
 #   ROUTER_SAN   extra subjectAltName entries for the router certificate, e.g. IP:10.0.0.1 or
 #                DNS:hub.lan (localhost and 127.0.0.1 are always in); clients verify the router's
@@ -14,7 +15,9 @@ out=${1:-$(dirname "$0")/out}
 [ $# -gt 0 ] && shift
 san="DNS:localhost,IP:127.0.0.1"
 for extra in "$@"; do san="$san,$extra"; done
+umask 077
 mkdir -p "$out"
+chmod 0700 "$out"
 cd "$out"
 umask 077
 if [ ! -f ca.pem ] || [ ! -f ca-key.pem ]; then
@@ -30,7 +33,7 @@ issue() {  # issue NAME SAN EXTENDED_KEY_USAGE
   rm -f "$1.csr" "$1.ext"
 }
 issue router "$san" serverAuth,clientAuth
-for role in controller plant mission bridge recorder observer; do
+for role in controller plant mission bridge recorder observer operator; do
   issue "$role" "DNS:$role" clientAuth
 done
 chmod 0644 ./*.pem
