@@ -51,6 +51,7 @@ SERVICE_CREDENTIAL = {
 DEFAULT_VEHICLES = ("ugv0", "ugv1", "ugv2", "ugv3")  # scenarios/short_mission.toml
 DEFAULT_PORT = 7448
 MARKER = ".lbcs-secure-profile"
+SYSTEMD_CREDENTIALS = "/run/credentials"  # + /<unit>/: where LoadCredential= puts a unit's files (%d)
 
 # Every key a recording may hold (a replay republishes them on their original keys).
 _TYPED_KEYS = ("plant/*/pose", "vehicle/*/pose", "vehicle/*/cmd", "vehicle/*/link", "controller/status",
@@ -167,16 +168,23 @@ def access_control(credentials: Sequence[Credential], prefix_pattern: str = "lbc
 # Zenoh configs
 # ---------------------------------------------------------------------------------------------
 def router_config(directory: Path, credentials: Sequence[Credential], listen: Sequence[str],
-                  prefix_pattern: str = "lbcs/*") -> dict[str, Any]:
+                  prefix_pattern: str = "lbcs/*", *, systemd: bool = False) -> dict[str, Any]:
+    """The router's config; ``systemd``: paths into the unit's credentials directory
+    (``LoadCredential=`` names ca.pem, cert.pem, key.pem, credentials.txt)."""
     d = str(directory)
+    cert, key = (f"{SYSTEMD_CREDENTIALS}/lbcs-router.service/cert.pem",
+                 f"{SYSTEMD_CREDENTIALS}/lbcs-router.service/key.pem") if systemd else \
+        (f"{d}/router.pem", f"{d}/router-key.pem")
+    if systemd:
+        d = f"{SYSTEMD_CREDENTIALS}/lbcs-router.service"
     return {
         "mode": "router",
         "listen": {"endpoints": list(listen)},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {
             "link": {
-                "tls": {"root_ca_certificate": f"{d}/ca.pem", "listen_private_key": f"{d}/router-key.pem",
-                        "listen_certificate": f"{d}/router.pem", "enable_mtls": True},
+                "tls": {"root_ca_certificate": f"{d}/ca.pem", "listen_private_key": key,
+                        "listen_certificate": cert, "enable_mtls": True},
                 "tx": {"lease": 3000, "keep_alive": 4},
             },
             "auth": {"usrpwd": {"dictionary_file": f"{d}/credentials.txt"}},
@@ -185,16 +193,23 @@ def router_config(directory: Path, credentials: Sequence[Credential], listen: Se
     }
 
 
-def client_config(directory: Path, name: str, password: str, endpoint: str) -> dict[str, Any]:
+def client_config(directory: Path, name: str, password: str, endpoint: str, *,
+                  systemd: bool = False) -> dict[str, Any]:
+    """A client's config; ``systemd``: paths into the credentials directory of unit
+    ``lbcs-<name>.service`` (``LoadCredential=`` names ca.pem, cert.pem, key.pem)."""
     d = str(directory)
+    cert, key = f"{d}/{name}.pem", f"{d}/{name}-key.pem"
+    if systemd:
+        d = f"{SYSTEMD_CREDENTIALS}/lbcs-{name}.service"
+        cert, key = f"{d}/cert.pem", f"{d}/key.pem"
     return {
         "mode": "client",
         "connect": {"endpoints": [endpoint]},
         "scouting": {"multicast": {"enabled": False}},
         "transport": {
             "link": {"tls": {"root_ca_certificate": f"{d}/ca.pem", "enable_mtls": True,
-                             "connect_private_key": f"{d}/{name}-key.pem",
-                             "connect_certificate": f"{d}/{name}.pem", "verify_name_on_connect": True}},
+                             "connect_private_key": key,
+                             "connect_certificate": cert, "verify_name_on_connect": True}},
             "auth": {"usrpwd": {"user": name, "password": password}},
         },
     }
@@ -308,8 +323,10 @@ def _prepare_dir(directory: Path) -> None:
 def write_profile(directory: Path, credentials: Sequence[Credential] | None = None, *,
                   host: str = "127.0.0.1", port: int = DEFAULT_PORT, router_sans: Sequence[str] = (),
                   extra_listen: Sequence[str] = (), prefix_pattern: str = "lbcs/*",
-                  keep: bool = True) -> SecureProfile:
-    """Generate (or refresh: new passwords, certificates kept) a profile in ``directory``."""
+                  keep: bool = True, systemd: bool = False) -> SecureProfile:
+    """Generate (or refresh: new passwords, certificates kept) a profile in ``directory``;
+    ``systemd``: also ``<name>.systemd.json5`` per credential (and the router) for the units in
+    deploy/systemd, whose paths point into the unit's credentials directory."""
     creds = tuple(credentials) if credentials is not None else default_credentials()
     directory = directory.resolve()
     _prepare_dir(directory)
@@ -325,6 +342,12 @@ def write_profile(directory: Path, credentials: Sequence[Credential] | None = No
         configs[c.name] = directory / f"{c.name}.json5"
         _write_private(configs[c.name], json.dumps(client_config(directory, c.name, passwords[c.name], endpoint),
                                                    indent=2) + "\n")
+        if systemd:
+            _write_private(directory / f"{c.name}.systemd.json5", json.dumps(
+                client_config(directory, c.name, passwords[c.name], endpoint, systemd=True), indent=2) + "\n")
+    if systemd:
+        _write_private(directory / "router.systemd.json5", json.dumps(router_config(
+            directory, creds, [endpoint, *extra_listen], prefix_pattern, systemd=True), indent=2) + "\n")
     return SecureProfile(directory, endpoint, router, configs, creds, keep, passwords)
 
 
@@ -512,6 +535,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--san", action="append", default=[], metavar="IP:ADDR|DNS:NAME",
                     help="extra names in the router certificate")
     ap.add_argument("--prefix-pattern", default="lbcs/*", help="key prefix pattern the rules apply to")
+    ap.add_argument("--systemd", action="store_true",
+                    help="also <name>.systemd.json5 for the units in deploy/systemd (LoadCredential= paths)")
     args = ap.parse_args(argv)
     try:
         owners = [parse_owner(o) for o in args.owner]
@@ -519,7 +544,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         creds = [c for c in default_credentials(vehicles) if not (owners and c.role in ("plant", "bridge"))]
         creds += owners
         prof = write_profile(Path(args.out), creds, host=args.host, port=args.port, router_sans=args.san,
-                             prefix_pattern=args.prefix_pattern)
+                             prefix_pattern=args.prefix_pattern, systemd=args.systemd)
     except (ProfileError, OSError) as exc:
         print(f"secure_profile: {exc}", file=sys.stderr)
         return 1

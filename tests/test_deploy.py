@@ -1,12 +1,16 @@
-"""deploy/: every Zenoh config loads, a router-mode session routes, and the TLS profile works."""
+"""deploy/: every Zenoh config loads, a router-mode session routes, the TLS profile works, and the
+systemd units are sandboxed, each as its own user, and pass systemd-analyze verify and security."""
 
 from __future__ import annotations
 
+import re
+import shutil
 import subprocess
 import sys
 import threading
 from pathlib import Path
 
+import json5
 import pytest
 
 from interfaces.session import SessionConfig, build_zenoh_config, config_value, open_session
@@ -91,3 +95,124 @@ def test_mutual_tls_profile_admits_certified_clients_only(tmp_path):
     finally:
         router.terminate()
         assert router.wait(10) == 0
+
+
+# ---------------------------------------------------------------------------------------------
+# systemd units
+# ---------------------------------------------------------------------------------------------
+SYSTEMD = ROOT / "deploy" / "systemd"
+UNITS = sorted(SYSTEMD.glob("lbcs-*.service"))
+PREFIX = "/opt/lbcs"   # the install prefix: the only place code is run from
+SANDBOX = {"NoNewPrivileges": "yes", "ProtectSystem": "strict", "ProtectHome": "yes", "PrivateTmp": "yes",
+           "DynamicUser": "yes", "CapabilityBoundingSet": "", "RestrictSUIDSGID": "yes",
+           "ProtectKernelTunables": "yes", "ProtectKernelModules": "yes", "ProtectControlGroups": "yes",
+           "UMask": "0077", "EnvironmentFile": "/etc/lbcs/lbcs.env"}
+
+
+def unit_entries(path: Path) -> list[tuple[str, str, str]]:
+    """(section, key, value) of a unit file, in order (keys may repeat)."""
+    out, section = [], ""
+    for line in path.read_text().splitlines():
+        line = line.strip()
+        if not line or line.startswith(("#", ";")):
+            continue
+        if line.startswith("["):
+            section = line.strip("[]")
+            continue
+        key, sep, value = line.partition("=")
+        assert sep, f"{path.name}: not key=value: {line!r}"
+        out.append((section, key.strip(), value.strip()))
+    return out
+
+
+def test_there_is_a_unit_per_service():
+    assert {p.stem for p in UNITS} == {f"lbcs-{s}" for s in
+                                       ("router", "controller", "plant", "mission", "recorder", "bridge")}
+
+
+@pytest.mark.parametrize("unit", UNITS, ids=lambda p: p.name)
+def test_unit_runs_as_its_own_user_sandboxed_with_absolute_paths_from_one_place(unit):
+    entries = unit_entries(unit)
+    service = dict((k, v) for s, k, v in entries if s == "Service")
+    for key, value in SANDBOX.items():
+        assert service.get(key) == value, f"{unit.name}: {key}={service.get(key)!r}, want {value!r}"
+    assert service.get("User") == unit.stem, unit.name   # its own user, not shared, not root
+    exec_start = service["ExecStart"].split()
+    assert exec_start[0] == f"{PREFIX}/.venv/bin/lbcs"
+    assert exec_start[1] == {"recorder": "record"}.get(unit.stem[5:], unit.stem[5:])
+    # every file a unit names is absolute, under /etc/lbcs, the install prefix, or a systemd
+    # directory specifier (%d credentials, %S state); nothing relative to a working directory
+    for section, key, value in entries:
+        if key == "Documentation":
+            continue
+        for word in re.split(r"[\s:=]+", value):
+            if "/" in word and not word.startswith(("%d/", "%S/")) and word != "lbcs/default":
+                assert word.startswith(("/etc/lbcs/", f"{PREFIX}/")), f"{unit.name}: {key}={value}"
+    creds = [v.split(":", 1) for s, k, v in entries if k == "LoadCredential"]
+    names = {n for n, _ in creds}
+    assert {"zenoh.json5", "ca.pem", "cert.pem", "key.pem"} <= names, unit.name
+    assert dict(creds)["zenoh.json5"] == f"/etc/lbcs/secure/{unit.stem[5:]}.systemd.json5"
+    assert "--zenoh-config %d/zenoh.json5" in service["ExecStart"]
+
+
+def test_the_generated_systemd_configs_match_the_units(tmp_path):
+    """python -m services.secure_profile DIR --systemd writes what the units load, with paths
+    into each unit's credentials directory."""
+    from services import secure_profile as sp
+
+    prof = sp.write_profile(tmp_path / "secure", systemd=True)
+    for unit in UNITS:
+        name = unit.stem[5:]
+        creds = dict(v.split(":", 1) for s, k, v in unit_entries(unit) if k == "LoadCredential")
+        for cred_name, path in creds.items():
+            if cred_name == "bridge.toml":
+                continue  # the site's own bridge config
+            local = prof.directory / Path(path).name
+            assert local.is_file(), f"{unit.name} loads {path}: the generator makes no {local.name}"
+        data = json5.loads((prof.directory / f"{name}.systemd.json5").read_text())
+        tls = data["transport"]["link"]["tls"]
+        for key, value in tls.items():
+            if isinstance(value, str):
+                assert value.startswith(f"/run/credentials/{unit.stem}.service/"), (unit.name, key, value)
+                assert Path(value).name in creds, (unit.name, value)
+        if name == "router":
+            assert Path(data["transport"]["auth"]["usrpwd"]["dictionary_file"]).name in creds
+
+
+def installed_copy(tmp_path: Path) -> list[Path]:
+    """The units with the install prefix moved to tmp_path (where the real lbcs entry point is
+    linked), as an install into another prefix would do: systemd-analyze checks the executables."""
+    root = tmp_path / "opt-lbcs"
+    (root / ".venv" / "bin").mkdir(parents=True)
+    (root / ".venv" / "bin" / "lbcs").symlink_to(Path(sys.executable).with_name("lbcs"))
+    out = []
+    for unit in UNITS:
+        path = tmp_path / unit.name
+        path.write_text(unit.read_text().replace(PREFIX, str(root)))
+        out.append(path)
+    return out
+
+
+SYSTEMD_ANALYZE = shutil.which("systemd-analyze")
+
+
+@pytest.mark.skipif(SYSTEMD_ANALYZE is None, reason="systemd-analyze not installed (apt-get install systemd); "
+                    "the units are still checked by the parsing tests above")
+def test_systemd_analyze_verify_accepts_every_unit(tmp_path):
+    assert Path(sys.executable).with_name("lbcs").exists()
+    units = installed_copy(tmp_path)
+    r = subprocess.run([SYSTEMD_ANALYZE, "verify", *map(str, units)], capture_output=True, text=True, timeout=60)
+    # unknown or misspelt keys are only warnings (exit 0): any output at all fails the test
+    assert r.returncode == 0 and not r.stdout.strip() and not r.stderr.strip(), r.stdout + r.stderr
+
+
+@pytest.mark.skipif(SYSTEMD_ANALYZE is None, reason="systemd-analyze not installed")
+@pytest.mark.parametrize("unit", UNITS, ids=lambda p: p.name)
+def test_systemd_analyze_security_rates_each_unit_ok(unit, tmp_path):
+    r = subprocess.run([SYSTEMD_ANALYZE, "security", "--offline=yes", "--threshold=20", str(unit)],
+                       capture_output=True, text=True, timeout=60)
+    if "Unknown option" in r.stderr or "unrecognized option" in r.stderr:
+        pytest.skip(f"this systemd-analyze has no offline security check: {r.stderr.strip()}")
+    summary = (r.stdout.strip().splitlines() or ["no output"])[-1]
+    assert r.returncode == 0, f"{unit.name}: {summary}\n{r.stderr}"
+    assert " OK " in summary, summary
