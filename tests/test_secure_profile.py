@@ -1,0 +1,229 @@
+"""services/secure_profile.py: the throwaway profile of ``lbcs up --secure`` (private files, gone
+at cleanup unless kept), a real router started with it (a controller commands, an anonymous
+client cannot connect, a plant cannot command), and the one-line reasons for a refused
+connection and for an unacknowledged request."""
+
+from __future__ import annotations
+
+import json
+import stat
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from interfaces.codec import encode
+from interfaces.messages import Command
+from interfaces.session import SessionConfig, open_session
+from livebus import ROOT, free_port, wait_for
+from services import secure_profile as sp
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
+
+VEHICLES = ("ugv0", "ugv1")
+P = "lbcs/sp"
+
+
+def open_cfg(path: Path) -> zenoh.Session:
+    return open_session(SessionConfig(config_file=str(path)))
+
+
+def start_router(prof: sp.SecureProfile, log: Path) -> subprocess.Popen:
+    out = open(log, "wb")
+    proc = subprocess.Popen(prof.router_argv(), cwd=ROOT, stdout=out, stderr=subprocess.STDOUT,
+                            stdin=subprocess.DEVNULL)
+    out.close()
+    wait_for(lambda: b" up (listen" in log.read_bytes() or proc.poll() is not None, 30, "the router")
+    assert proc.poll() is None, log.read_text()
+    return proc
+
+
+def stop(proc: subprocess.Popen) -> int:
+    proc.terminate()
+    try:
+        return proc.wait(15)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.wait(5)
+
+
+def edited(src: Path, dst: Path, edit) -> Path:
+    data = json.loads(src.read_text())
+    edit(data)
+    dst.write_text(json.dumps(data))
+    return dst
+
+
+@pytest.fixture(scope="module")
+def running(tmp_path_factory):
+    logs = tmp_path_factory.mktemp("sp")
+    prof = sp.create_secure_profile(VEHICLES, port=free_port())
+    router = start_router(prof, logs / "router.log")
+    try:
+        yield prof, logs
+    finally:
+        rc = stop(router)
+        prof.cleanup()
+        assert rc == 0, (logs / "router.log").read_text()[-3000:]
+
+
+# ---------------------------------------------------------------------------------------------
+def test_a_throwaway_profile_is_private_and_removed_at_cleanup():
+    prof = sp.create_secure_profile(VEHICLES)
+    d = prof.directory
+    try:
+        assert stat.S_IMODE(d.stat().st_mode) == 0o700
+        secret = [*d.glob("*.json5"), d / "credentials.txt", *d.glob("*-key.pem")]
+        assert len(secret) >= 2 * len(sp.ROLES) + 2
+        for f in secret:
+            assert stat.S_IMODE(f.stat().st_mode) == 0o600, f
+        assert prof.service_args("controller") == ["--zenoh-config", str(d / "controller.json5")]
+        assert prof.config_for("record") == d / "recorder.json5"
+        assert prof.config_for("impair") == d / "operator.json5"
+        assert prof.config_for("launcher") == d / "observer.json5"
+        argv = prof.router_argv()
+        assert argv[1:4] == ["-m", "services.cli", "router"] and argv[-1] == str(d / "router.json5")
+        rules = json.loads((d / "router.json5").read_text())["access_control"]["rules"]
+        plant_keys = next(r["key_exprs"] for r in rules if r["id"] == "plant-put")
+        assert [k for k in plant_keys if "/plant/" in k] == [f"lbcs/*/plant/{v}/pose" for v in VEHICLES]
+    finally:
+        prof.cleanup()
+    assert not d.exists()
+
+
+def test_keep_credentials_keeps_them_and_refuses_a_foreign_directory(tmp_path):
+    keep = tmp_path / "creds"
+    prof = sp.create_secure_profile(VEHICLES, keep_dir=keep)
+    prof.cleanup()
+    assert (keep / "operator.json5").is_file() and stat.S_IMODE(keep.stat().st_mode) == 0o700
+    again = sp.create_secure_profile(VEHICLES, keep_dir=keep)  # ours: refreshed in place
+    assert again.passwords["operator"] != prof.passwords["operator"]
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    with pytest.raises(sp.ProfileError, match="not empty"):
+        sp.create_secure_profile(VEHICLES, keep_dir=foreign)
+    assert (foreign / "notes.txt").read_text() == "mine"
+
+
+def test_owner_option_parses_to_credentials():
+    assert sp.parse_owner("plant-b=ugv2,ugv3") == sp.Credential("plant-b", "plant", ("ugv2", "ugv3"))
+    assert sp.parse_owner("east:bridge=ugv4") == sp.Credential("east", "bridge", ("ugv4",))
+    with pytest.raises(sp.ProfileError, match="expected NAME"):
+        sp.parse_owner("plant")
+    with pytest.raises(sp.ProfileError, match="only plant and bridge"):
+        sp.Credential("x", "controller", ("ugv0",))
+
+
+# ---------------------------------------------------------------------------------------------
+def test_controller_commands_anonymous_cannot_connect_plant_cannot_command(running, tmp_path):
+    prof, _ = running
+    cmd_key, canary_key = f"{P}/vehicle/ugv0/cmd", f"{P}/health/plant"
+    got: list[tuple[str, bytes]] = []
+    cond = threading.Condition()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        with cond:
+            got.append((str(sample.key_expr), sample.payload.to_bytes()))
+            cond.notify_all()
+
+    cmd = encode(Command(vehicle_id="ugv0", seq=0, stamp_ns=1, v_m_s=0.5, w_rad_s=0.1, vx_m_s=0.5, vy_m_s=0.0,
+                         pose_seq=-1, pose_stamp_ns=-1, tick=1, hold=False))
+    with open_cfg(prof.config_for("bridge")) as listener:   # a command consumer of another role
+        subs = [listener.declare_subscriber(k, on_sample) for k in (cmd_key, canary_key)]
+        with open_cfg(prof.config_for("controller")) as ctrl:
+            deadline = time.monotonic() + 10
+            while (cmd_key, cmd) not in got and time.monotonic() < deadline:
+                ctrl.put(cmd_key, cmd)          # repeated until the subscription has propagated
+                with cond:
+                    cond.wait(0.1)
+            assert (cmd_key, cmd) in got, "the controller's command did not arrive"
+        with open_cfg(prof.config_for("plant")) as plant:
+            plant.put(cmd_key, b"spoofed by the plant")
+            plant.put(canary_key, b"canary")   # allowed, sent after: once here, the spoof was dropped
+            with cond:
+                assert cond.wait_for(lambda: (canary_key, b"canary") in got, 10)
+        assert (cmd_key, b"spoofed by the plant") not in got
+        for s in subs:
+            s.undeclare()
+    anonymous = {"mode": "client", "connect": {"endpoints": [prof.endpoint]},
+                 "scouting": {"multicast": {"enabled": False}}}
+    path = tmp_path / "anonymous.json5"
+    path.write_text(json.dumps(anonymous))
+    with pytest.raises(Exception):
+        open_cfg(path).close()
+
+
+# ---------------------------------------------------------------------------------------------
+def explain(path: Path) -> str:
+    try:
+        open_cfg(path).close()
+    except Exception as exc:
+        return sp.explain_connect_error(exc, path)
+    return "opened"
+
+
+def test_refusals_name_their_cause(running, tmp_path):
+    prof, _ = running
+    ctrl = prof.config_for("controller")
+    assert explain(ctrl) == "opened"
+
+    def no_cert(d):
+        tls = d["transport"]["link"]["tls"]
+        del tls["connect_certificate"], tls["connect_private_key"]
+        tls["enable_mtls"] = False
+
+    cases = {
+        "password": edited(ctrl, tmp_path / "pw.json5",
+                           lambda d: d["transport"]["auth"]["usrpwd"].update(password="wrong")),
+        "user": edited(ctrl, tmp_path / "user.json5",
+                       lambda d: d["transport"]["auth"]["usrpwd"].update(user="mallory")),
+        "no-cert": edited(ctrl, tmp_path / "nocert.json5", no_cert),
+        "unreachable": edited(ctrl, tmp_path / "unreach.json5",
+                              lambda d: d["connect"].update(endpoints=[f"tls/127.0.0.1:{free_port()}"])),
+        "missing-file": edited(ctrl, tmp_path / "missing.json5",
+                               lambda d: d["transport"]["link"]["tls"].update(root_ca_certificate="/nonexistent/ca.pem")),
+    }
+    other = sp.write_profile(tmp_path / "other", port=free_port())  # another CA
+    cases["foreign-ca"] = edited(other.configs["controller"], tmp_path / "foreign.json5",
+                                 lambda d: d["connect"].update(endpoints=[prof.endpoint]))
+    cases["foreign-client-cert"] = edited(
+        ctrl, tmp_path / "foreign-cert.json5", lambda d: d["transport"]["link"]["tls"].update(
+            connect_certificate=str(other.directory / "controller.pem"),
+            connect_private_key=str(other.directory / "controller-key.pem")))
+    msgs = {name: explain(path) for name, path in cases.items()}
+    for name, msg in msgs.items():
+        assert msg.startswith("cannot open the Zenoh session: ") and "\n" not in msg, (name, msg)
+    assert "password:" in msgs["password"] and "'controller'" in msgs["password"]
+    assert "password:" in msgs["user"] and "'mallory'" in msgs["user"]
+    assert "certificate:" in msgs["no-cert"] and "gives none" in msgs["no-cert"]
+    assert "unreachable:" in msgs["unreachable"]
+    assert "certificate:" in msgs["missing-file"] and "/nonexistent/ca.pem" in msgs["missing-file"]
+    assert "certificate:" in msgs["foreign-ca"] and "does not verify" in msgs["foreign-ca"]
+    assert "certificate:" in msgs["foreign-client-cert"] and "rejected" in msgs["foreign-client-cert"]
+
+
+def test_an_unacknowledged_request_says_denied_or_nobody_listening(running):
+    prof, _ = running
+    key = f"{P}/mission/impairment/set"
+    with open_cfg(prof.config_for("observer")) as observer:
+        # nobody serves it
+        assert not [r for r in observer.get(key, timeout=0.5) if r.ok is not None]
+        msg = sp.explain_no_ack(observer, P, "mission", key, 0.5, prof.config_for("observer"))
+        assert "no mission is running" in msg
+        with open_cfg(prof.config_for("mission")) as mission:
+            token = mission.liveliness().declare_token(f"{P}/alive/mission/m1")
+            q = mission.declare_queryable(key, lambda query: query.reply(key, b"applied"))
+            with open_cfg(prof.config_for("operator")) as operator:
+                wait_for(lambda: any(r.ok is not None for r in operator.get(key, timeout=1.0)), 10,
+                         "the operator's request to be acknowledged")
+            # the observer is not allowed to ask: its query is dropped, the mission is alive
+            assert not [r for r in observer.get(key, timeout=0.5) if r.ok is not None]
+            msg = sp.explain_no_ack(observer, P, "mission", key, 0.5, prof.config_for("observer"))
+            assert "access control most likely denies" in msg and "'observer'" in msg, msg
+            q.undeclare()
+            token.undeclare()
