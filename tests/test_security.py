@@ -32,7 +32,7 @@ import zenoh
 
 from interfaces.codec import RejectCounter
 from interfaces.keys import Keys
-from interfaces.messages import MissionStatus, Pose
+from interfaces.messages import Command, MissionStatus, Pose
 from interfaces.session import SessionConfig, build_zenoh_config, config_value, open_session, subscribe_typed
 from livebus import ROOT, free_port, wait_for
 from services import secure_profile as sp
@@ -600,3 +600,129 @@ def test_short_mission_through_the_secure_router(secure, tmp_path):
     assert "succeeded" in states, states[-5:]   # the observer saw the outcome on mission/status
     assert {"mission", "plant", "controller"} <= alive
     print(f"secure short mission: {wall:.1f} s wall")
+
+
+# ---------------------------------------------------------------------------------------------
+# faults under the secure profile: kill -9 and restart of plant, controller, mission; the router
+# ---------------------------------------------------------------------------------------------
+class SecureSystem:
+    """A router on a fresh profile from services/secure_profile.py (the plant owning the short
+    mission's vehicles, as ``lbcs up --secure`` makes it), an observer session, and services
+    started each with its own role's config."""
+
+    def __init__(self, log_dir: Path, prefix: str) -> None:
+        from test_faults import SCN
+        from livebus import Latest
+
+        self.log_dir, self.keys = log_dir, Keys(prefix)
+        self.prof = sp.create_secure_profile(SCN.vehicle_ids, port=free_port())
+        self.router = start_router(log_dir, self.prof.router_config)
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.obs = session(self.prof.config_for("observer"))
+        self.poses, self.cmds, self.status = Latest(), Latest(), Latest()
+        self.up: dict[str, int] = {}
+        self._subs = [
+            self.obs.liveliness().declare_subscriber(self.keys.alive_all, self._on_alive, history=True),
+            subscribe_typed(self.obs, self.keys.plant_pose_all, Pose, self.poses, RejectCounter()),
+            subscribe_typed(self.obs, self.keys.command_all, Command,
+                            self.cmds, RejectCounter()),
+            subscribe_typed(self.obs, self.keys.mission_status, MissionStatus, self.status, RejectCounter()),
+        ]
+
+    def _on_alive(self, s: zenoh.Sample) -> None:
+        name = str(s.key_expr).split("/")[-2]
+        self.up[name] = self.up.get(name, 0) + (1 if s.kind == zenoh.SampleKind.PUT else -1)
+
+    def text(self, name: str) -> str:
+        p = self.log_dir / f"{name}.log"
+        return p.read_text(errors="replace")[-3000:] if p.exists() else ""
+
+    def spawn(self, name: str, service: str, *argv: str) -> None:
+        log = open(self.log_dir / f"{name}.log", "ab")
+        self.procs[name] = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", *argv, "--sim-time", "--prefix", self.keys.prefix,
+             *self.prof.service_args(service)],
+            cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        log.close()
+        wait_for(lambda: self.up.get(service, 0) > 0 or self.procs[name].poll() is not None, 60,
+                 f"{name} to come up through the secure router")
+        assert self.procs[name].poll() is None, f"{name} exited:\n{self.text(name)}"
+
+    def last(self) -> MissionStatus | None:
+        return self.status.last(self.keys.mission_status)
+
+    def kill9(self, name: str) -> None:
+        self.procs[name].send_signal(signal.SIGKILL)
+        self.procs[name].wait(10)
+
+    def outcome(self, timeout_s: float = 150) -> MissionStatus:
+        wait_for(lambda: (s := self.last()) is not None and s.state != "running", timeout_s, "the mission outcome")
+        return self.last()
+
+    def close(self) -> None:
+        for name in ("controller2", "controller", "plant2", "plant", "mission2", "mission"):
+            if name in self.procs:
+                stop(self.procs[name])
+        for s in self._subs:
+            s.undeclare()
+        self.obs.close()
+        stop(self.router)
+        self.prof.cleanup()
+
+
+@pytest.fixture
+def system(tmp_path, request):
+    sys_ = SecureSystem(tmp_path, f"lbcs/sf{abs(hash(request.node.nodeid)) % 10**6}")
+    yield sys_
+    failed = getattr(request.node, "rep_call", None) is not None and request.node.rep_call.failed
+    sys_.close()
+    if failed:
+        for name in [*sys_.procs, "router"]:
+            print(f"----- {name} -----\n{sys_.text(name)}")
+
+
+@pytest.mark.parametrize("fault", ["plant", "controller", "mission", "router"])
+def test_kill9_and_restart_under_the_secure_profile(system, fault):
+    """As tests/test_faults.py on the open profile: the system carries on and the mission
+    succeeds. The plant case is the one that deadlocked: the restarted plant must resume from the
+    mission's last poses (query on mission/poses), not from the start poses."""
+    import math
+    from test_faults import SCN, assert_no_motion_on_stale_commands
+
+    s = system
+    s.spawn("mission", "mission", "mission", SHORT)
+    s.spawn("plant", "plant", "plant", "--speedup", "5", "--start-paused")
+    s.spawn("controller", "controller", "controller")
+    wait_for(lambda: (st := s.last()) is not None and st.elapsed_s >= 12, 90, "the mission under way")
+    if fault == "plant":
+        s.kill9("plant")
+        before = {vid: max((m for _, m, _ in s.poses.snapshot() if m.vehicle_id == vid), key=lambda m: m.stamp_ns)
+                  for vid in SCN.vehicle_ids}
+        wait_for(lambda: "plant lost" in s.last().reason, 15, "the mission to see the plant gone")
+        n_before = len(s.poses.snapshot())
+        s.spawn("plant2", "plant", "plant", "--speedup", "5")
+        wait_for(lambda: len(s.poses.snapshot()) > n_before + 8, 30, "poses from the restarted plant")
+        after: dict[str, Pose] = {}
+        for _, m, _ in s.poses.snapshot()[n_before:]:
+            after.setdefault(m.vehicle_id, m)
+        for vid in SCN.vehicle_ids:
+            jump = math.hypot(after[vid].x_m - before[vid].x_m, after[vid].y_m - before[vid].y_m)
+            assert jump < 0.05, f"{vid} jumped {jump:.3f} m across the plant restart (resumed from the start?)"
+    elif fault == "controller":
+        s.kill9("controller")
+        s.spawn("controller2", "controller", "controller")
+    elif fault == "mission":
+        first = s.last().mission_id
+        s.kill9("mission")
+        s.spawn("mission2", "mission", "mission", SHORT)
+        wait_for(lambda: s.up.get("mission", 0) > 0, 30, "the new mission")
+        assert s.outcome().mission_id == first
+    else:
+        s.router.send_signal(signal.SIGKILL)
+        s.router.wait(10)
+        s.router = start_router(s.log_dir, s.prof.router_config)
+    outcome = s.outcome()
+    assert outcome.state == "succeeded", outcome.reason
+    assert outcome.collisions == 0
+    assert_no_motion_on_stale_commands(s.poses, s.cmds)
