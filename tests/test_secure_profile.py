@@ -227,3 +227,47 @@ def test_an_unacknowledged_request_says_denied_or_nobody_listening(running):
             assert "access control most likely denies" in msg and "'observer'" in msg, msg
             q.undeclare()
             token.undeclare()
+
+
+# ---------------------------------------------------------------------------------------------
+LAUNCHER_HAS_SECURE = "--secure" in (ROOT / "services" / "launcher.py").read_text()
+
+
+@pytest.mark.skipif(not LAUNCHER_HAS_SECURE, reason="services/launcher.py has no --secure yet (patch in the lead's hands)")
+def test_lbcs_up_secure_runs_the_mission_and_leaves_no_credentials(tmp_path):
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    log = tmp_path / "up.log"
+    with open(log, "wb") as out:
+        proc = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--secure", "--speedup", "10",
+                                 "--prefix", "lbcs/upsec", "--log-dir", str(tmp_path / "logs")],
+                                cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                env={**__import__("os").environ, "TMPDIR": str(tmp), "PYTHONUNBUFFERED": "1"})
+    try:
+        wait_for(lambda: any(tmp.glob("lbcs-secure-*/router.json5")) or proc.poll() is not None, 60,
+                 "the throwaway profile")
+        profile = next(tmp.glob("lbcs-secure-*"))
+        assert stat.S_IMODE(profile.stat().st_mode) == 0o700
+        endpoint = json.loads((profile / "router.json5").read_text())["listen"]["endpoints"][0]
+        anonymous = tmp_path / "anonymous.json5"
+        anonymous.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [endpoint]},
+                                         "scouting": {"multicast": {"enabled": False}}}))
+        wait_for(lambda: b"all services running" in log.read_bytes() or proc.poll() is not None, 90,
+                 "the services")
+        with pytest.raises(Exception):
+            open_cfg(anonymous).close()        # an outside process cannot join lbcs up any more
+        assert proc.wait(150) == 0, log.read_text()[-3000:]
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            proc.wait(20)
+    text = log.read_text()
+    assert "mission succeeded" in text, text[-3000:]
+    assert not list(tmp.glob("lbcs-secure-*")), "the throwaway credentials were left behind"
+
+
+@pytest.mark.skipif(not LAUNCHER_HAS_SECURE, reason="services/launcher.py has no --secure yet")
+def test_keep_credentials_without_secure_is_a_usage_error():
+    r = subprocess.run([sys.executable, "-m", "services.cli", "up", "--keep-credentials", "/tmp/x"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "needs --secure" in r.stderr and "Traceback" not in r.stderr, r.stderr
