@@ -234,12 +234,16 @@ LAUNCHER_HAS_SECURE = "--secure" in (ROOT / "services" / "launcher.py").read_tex
 
 
 @pytest.mark.skipif(not LAUNCHER_HAS_SECURE, reason="services/launcher.py has no --secure yet (patch in the lead's hands)")
+@pytest.mark.timeout(300)
 def test_lbcs_up_secure_runs_the_mission_and_leaves_no_credentials(tmp_path):
     tmp = tmp_path / "tmp"
     tmp.mkdir()
     log = tmp_path / "up.log"
     with open(log, "wb") as out:
-        proc = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--secure", "--speedup", "10",
+        # (speedup 5 as in tests/test_faults.py: at 10 the 0.5 s simulated pose timeout is 50 ms of wall
+        # time, which the extra router hop misses on a loaded machine and the swarm is held)
+        proc = subprocess.Popen([sys.executable, "-m", "services.cli", "up", str(ROOT / "scenarios" / "short_mission.toml"),
+                                 "--secure", "--speedup", "5",
                                  "--prefix", "lbcs/upsec", "--log-dir", str(tmp_path / "logs")],
                                 cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 env={**__import__("os").environ, "TMPDIR": str(tmp), "PYTHONUNBUFFERED": "1"})
@@ -256,7 +260,7 @@ def test_lbcs_up_secure_runs_the_mission_and_leaves_no_credentials(tmp_path):
                  "the services")
         with pytest.raises(Exception):
             open_cfg(anonymous).close()        # an outside process cannot join lbcs up any more
-        assert proc.wait(150) == 0, log.read_text()[-3000:]
+        assert proc.wait(170) == 0, log.read_text()[-3000:]
     finally:
         if proc.poll() is None:
             proc.terminate()

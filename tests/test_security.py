@@ -610,12 +610,12 @@ class SecureSystem:
     mission's vehicles, as ``lbcs up --secure`` makes it), an observer session, and services
     started each with its own role's config."""
 
-    def __init__(self, log_dir: Path, prefix: str) -> None:
+    def __init__(self, log_dir: Path, prefix: str, vehicles: Sequence[str] | None = None) -> None:
         from test_faults import SCN
         from livebus import Latest
 
         self.log_dir, self.keys = log_dir, Keys(prefix)
-        self.prof = sp.create_secure_profile(SCN.vehicle_ids, port=free_port())
+        self.prof = sp.create_secure_profile(vehicles or SCN.vehicle_ids, port=free_port())
         self.router = start_router(log_dir, self.prof.router_config)
         self.procs: dict[str, subprocess.Popen] = {}
         self.obs = session(self.prof.config_for("observer"))
@@ -637,10 +637,11 @@ class SecureSystem:
         p = self.log_dir / f"{name}.log"
         return p.read_text(errors="replace")[-3000:] if p.exists() else ""
 
-    def spawn(self, name: str, service: str, *argv: str) -> None:
+    def spawn(self, name: str, service: str, *argv: str, sim_time: bool = True) -> None:
         log = open(self.log_dir / f"{name}.log", "ab")
         self.procs[name] = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", *argv, "--sim-time", "--prefix", self.keys.prefix,
+            [sys.executable, "-m", "services.cli", *argv, *(["--sim-time"] if sim_time else []),
+             "--prefix", self.keys.prefix,
              *self.prof.service_args(service)],
             cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             env={**os.environ, "PYTHONUNBUFFERED": "1"})
@@ -661,7 +662,7 @@ class SecureSystem:
         return self.last()
 
     def close(self) -> None:
-        for name in ("controller2", "controller", "plant2", "plant", "mission2", "mission"):
+        for name in ("controller2", "controller", "bridge2", "bridge", "plant2", "plant", "mission2", "mission"):
             if name in self.procs:
                 stop(self.procs[name])
         for s in self._subs:
@@ -726,3 +727,44 @@ def test_kill9_and_restart_under_the_secure_profile(system, fault):
     assert outcome.state == "succeeded", outcome.reason
     assert outcome.collisions == 0
     assert_no_motion_on_stale_commands(s.poses, s.cmds)
+
+
+@pytest.mark.timeout(200)
+def test_bridge_killed_and_restarted_under_the_secure_profile(tmp_path):
+    """tests/test_mavlink_mission.py's bridge fault on the secure profile: lbcs mavsim (MAVLink
+    on loopback UDP), the bridge on its role's credential owning the rovers' poses, kill -9,
+    a restarted bridge reconnects and the mission completes (wall time)."""
+    from interfaces.messages import LinkHealth
+    from interfaces.scenario import load_scenario
+    from livebus import Latest
+    from test_mavlink_mission import MAV_SHORT, poses_arg
+    from test_mavsim import mavsim_process
+
+    scenario = load_scenario(MAV_SHORT)
+    ids = scenario.vehicle_ids
+    s = SecureSystem(tmp_path, "lbcs/sfbridge", vehicles=ids)
+    links = Latest()
+    s._subs.append(subscribe_typed(s.obs, s.keys.link_all, LinkHealth, links, RejectCounter()))
+    try:
+        s.spawn("mission", "mission", "mission", str(MAV_SHORT), sim_time=False)
+        with mavsim_process("--vehicles", str(scenario.n), poses_arg(scenario), "--param", "GUID_TIMEOUT=0.5") as sim:
+            vehicles = [a for vid, v in zip(ids, sim["vehicles"]) for a in ("--vehicle", f"{vid}={v['client_url']}@{v['sysid']}")]
+            s.spawn("bridge", "bridge", "bridge", "--arm", *vehicles, sim_time=False)
+            wait_for(lambda: all((h := links.last(s.keys.link(v))) is not None and h.connected and h.armed
+                                 and h.mode == "GUIDED" for v in ids), 30, "every vehicle GUIDED and armed")
+            s.spawn("controller", "controller", "controller", sim_time=False)
+            wait_for(lambda: all((p := s.poses.last(s.keys.plant_pose(v))) is not None and abs(p.v_m_s) > 0.2
+                                 for v in ids), 30, "every vehicle driving")
+            s.kill9("bridge")
+            n_before = len(s.poses.snapshot())
+            s.spawn("bridge2", "bridge", "bridge", "--arm", *vehicles, sim_time=False)
+            wait_for(lambda: {m.vehicle_id for _, m, _ in s.poses.snapshot()[n_before:]} == set(ids), 30,
+                     "poses through the restarted bridge")
+            outcome = s.outcome(150)
+            assert outcome.state == "succeeded", outcome.reason
+    except BaseException:
+        for name in [*s.procs, "router"]:
+            print(f"----- {name} -----\n{s.text(name)}")
+        raise
+    finally:
+        s.close()
