@@ -33,7 +33,7 @@ from interfaces.keys import DEFAULT_PREFIX, Keys
 
 from .runtime import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
 
-STOP_ORDER = ("controller", "bridge", "plant", "mavsim", "mission", "recorder")
+STOP_ORDER = ("controller", "bridge", "plant", "mavsim", "mission", "recorder", "router")
 
 
 def default_scenario() -> Path:
@@ -59,6 +59,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timeout", type=float, default=None, metavar="S",
                         help="wall seconds before giving up (default: from the mission's time limit)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    parser.add_argument("--secure", action="store_true",
+                        help="run on the secure profile: a throwaway CA, a certificate and password per "
+                             "service and a router with access control, removed at the end (default: an "
+                             "open loopback peer that any local process can join and command vehicles on)")
+    parser.add_argument("--keep-credentials", metavar="DIR", default=None,
+                        help="with --secure: generate the credentials in DIR and keep them, for other "
+                             "tools during the run (lbcs impair --zenoh-config DIR/operator.json5, ...)")
     from .launcher_mavlink import add_mavlink_arguments  # here: launcher_mavlink imports us
 
     add_mavlink_arguments(parser)
@@ -91,6 +98,7 @@ class Launcher:
         self.status: MissionStatus | None = None
         self.alive: set[str] = set()
         self._alive_cond = threading.Condition()
+        self.secure = None  # services.secure_profile.SecureProfile with --secure
 
     # -- processes -----------------------------------------------------------------------------
     def common(self) -> list[str]:
@@ -100,6 +108,8 @@ class Launcher:
     def start(self, name: str, argv: list[str]) -> Child:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         log_path = self.log_dir / f"{name}.log"
+        if self.secure is not None and name != "router" and name != "mavsim":
+            argv = [*argv, *self.secure.service_args(name)]  # its own role's certificate and password
         cmd = [sys.executable, "-m", "services.cli", *argv]
         log = open(log_path, "wb")
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
@@ -158,8 +168,44 @@ class Launcher:
                                 RejectCounter())]
 
     def run(self) -> int:
-        cfg = SessionConfig(mode="peer", listen=(self.endpoint,))
-        with open_session(cfg) as session:
+        if getattr(self.args, "secure", False):
+            return self._run_secure()
+        return self._run_on(SessionConfig(mode="peer", listen=(self.endpoint,)))
+
+    def _run_secure(self) -> int:
+        """A throwaway secure profile, ``lbcs router`` on it, the services as its clients."""
+        from .secure_profile import ProfileError, create_secure_profile
+
+        try:
+            self.secure = create_secure_profile(load_scenario(self.scenario_path).vehicle_ids,
+                                                keep_dir=self.args.keep_credentials, port=self.port)
+        except (ProfileError, OSError) as exc:
+            print(f"lbcs up: cannot create the secure profile: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+        self.endpoint = self.secure.endpoint
+        try:
+            if self.secure.keep and not self.args.quiet:
+                print(f"lbcs up: credentials in {self.secure.directory} (e.g. lbcs impair --prefix "
+                      f"{self.args.prefix} --zenoh-config {self.secure.config_for('impair')})", flush=True)
+            router = self.start("router", ["router", "--zenoh-config", str(self.secure.router_config)])
+            deadline = time.monotonic() + 30
+            while b" up (listen" not in router.log_path.read_bytes():
+                if router.proc.poll() is not None or time.monotonic() > deadline or self.stop.wait(0.05):
+                    return self._failed_start("router")
+            return self._run_on(SessionConfig(config_file=str(self.secure.config_for("launcher"))))
+        finally:
+            self.stop_all()
+            self.secure.cleanup()
+
+    def _run_on(self, cfg: SessionConfig) -> int:
+        try:
+            session = open_session(cfg)
+        except Exception as exc:  # zenoh's own error: say why in one line
+            from .secure_profile import explain_connect_error
+
+            print(f"lbcs up: {explain_connect_error(exc, cfg)}", file=sys.stderr)
+            return EXIT_FAILED
+        with session:
             subs = self._subscriptions(session)
             try:
                 return self._run_services()
@@ -250,6 +296,9 @@ def run(args: argparse.Namespace) -> int:
         load_scenario(path)
     except ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if getattr(args, "keep_credentials", None) is not None and not getattr(args, "secure", False):
+        print("error: --keep-credentials DIR needs --secure", file=sys.stderr)
         return EXIT_USAGE
     if args.speedup < 0 or not math.isfinite(args.speedup):
         print(f"error: --speedup = {args.speedup}: must be a finite number >= 0", file=sys.stderr)
