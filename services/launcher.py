@@ -40,7 +40,7 @@ from interfaces.keys import DEFAULT_PREFIX, Keys
 
 from .runtime import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
 
-STOP_ORDER = ("controller", "bridge", "plant", "mavsim", "mission", "recorder")
+STOP_ORDER = ("controller", "bridge", "plant", "mavsim", "mission", "recorder", "router")
 MAX_BACKOFF_S = 8.0
 # Simulated time that stands still this long (wall s) while services run ends the run.
 SIM_TIME_STOPPED_S = 120.0
@@ -77,6 +77,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-restarts", type=int, default=5, metavar="N",
                         help="restarts per service before the run fails (default 5)")
     parser.add_argument("--json", metavar="FILE", default=None, help="write the final summary as JSON")
+    parser.add_argument("--secure", action="store_true",
+                        help="run on the secure profile: a throwaway CA, a certificate and password per "
+                             "service and a router with access control, removed at the end (default: an "
+                             "open loopback peer that any local process can join and command vehicles on)")
+    parser.add_argument("--keep-credentials", metavar="DIR", default=None,
+                        help="with --secure: generate the credentials in DIR and keep them, for other "
+                             "tools during the run (lbcs impair --zenoh-config DIR/operator.json5, ...)")
     from .launcher_mavlink import add_mavlink_arguments  # here: launcher_mavlink imports us
 
     add_mavlink_arguments(parser)
@@ -155,6 +162,7 @@ class Launcher:
         self.recordings: list[str] = [args.record] if getattr(args, "record", None) else []
         self.speed = SpeedTracker()
         self.t0 = time.monotonic()
+        self.secure = None  # services.secure_profile.SecureProfile with --secure
 
     # -- processes -----------------------------------------------------------------------------
     def common(self) -> list[str]:
@@ -164,12 +172,15 @@ class Launcher:
     def start(self, name: str, argv: list[str]) -> Child:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         log_path = self.log_dir / f"{name}.log"
-        cmd = [sys.executable, "-m", "services.cli", *argv]
+        full = list(argv)
+        if self.secure is not None and name != "router" and name != "mavsim":
+            full += self.secure.service_args(name)  # its own role's certificate and password
+        cmd = [sys.executable, "-m", "services.cli", *full]
         log = open(log_path, "ab")
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
         log.close()
-        child = Child(name, proc, log_path, list(argv))
+        child = Child(name, proc, log_path, list(argv))  # as asked: a restart adds the role again
         self.children.append(child)
         return child
 
@@ -233,8 +244,44 @@ class Launcher:
                                 self._on_ctrl_status, RejectCounter())]
 
     def run(self) -> int:
-        cfg = SessionConfig(mode="peer", listen=(self.endpoint,))
-        with open_session(cfg) as session:
+        if getattr(self.args, "secure", False):
+            return self._run_secure()
+        return self._run_on(SessionConfig(mode="peer", listen=(self.endpoint,)))
+
+    def _run_secure(self) -> int:
+        """A throwaway secure profile, ``lbcs router`` on it, the services as its clients."""
+        from .secure_profile import ProfileError, create_secure_profile
+
+        try:
+            self.secure = create_secure_profile(load_scenario(self.scenario_path).vehicle_ids,
+                                                keep_dir=self.args.keep_credentials, port=self.port)
+        except (ProfileError, OSError) as exc:
+            print(f"lbcs up: cannot create the secure profile: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+        self.endpoint = self.secure.endpoint
+        try:
+            if self.secure.keep and not self.args.quiet:
+                print(f"lbcs up: credentials in {self.secure.directory} (e.g. lbcs impair --prefix "
+                      f"{self.args.prefix} --zenoh-config {self.secure.config_for('impair')})", flush=True)
+            router = self.start("router", ["router", "--zenoh-config", str(self.secure.router_config)])
+            deadline = time.monotonic() + 30
+            while b" up (listen" not in router.log_path.read_bytes():
+                if router.proc.poll() is not None or time.monotonic() > deadline or self.stop.wait(0.05):
+                    return self._failed_start("router")
+            return self._run_on(SessionConfig(config_file=str(self.secure.config_for("launcher"))))
+        finally:
+            self.stop_all()
+            self.secure.cleanup()
+
+    def _run_on(self, cfg: SessionConfig) -> int:
+        try:
+            session = open_session(cfg)
+        except Exception as exc:  # zenoh's own error: say why in one line
+            from .secure_profile import explain_connect_error
+
+            print(f"lbcs up: {explain_connect_error(exc, cfg)}", file=sys.stderr)
+            return EXIT_FAILED
+        with session:
             subs = self._subscriptions(session)
             try:
                 return self._run_services()
@@ -443,6 +490,9 @@ def run(args: argparse.Namespace) -> int:
         load_scenario(path)
     except ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if getattr(args, "keep_credentials", None) is not None and not getattr(args, "secure", False):
+        print("error: --keep-credentials DIR needs --secure", file=sys.stderr)
         return EXIT_USAGE
     if args.speedup < 0 or not math.isfinite(args.speedup):
         print(f"error: --speedup = {args.speedup}: must be a finite number >= 0", file=sys.stderr)
