@@ -23,6 +23,7 @@ import zenoh
 
 from interfaces.codec import RejectCounter, encode, message_spec, try_decode
 from interfaces.keys import DEFAULT_PREFIX, Keys
+from interfaces.session_errors import SessionOpenError, explain_connect_error
 
 M = TypeVar("M")
 Handler = Callable[[Any, str, int], None]
@@ -128,8 +129,15 @@ def build_zenoh_config(cfg: SessionConfig) -> zenoh.Config:
 
 
 def open_session(cfg: SessionConfig | None = None) -> zenoh.Session:
-    """Open a Zenoh session; close it (``with`` or ``close()``), or the process may hang at exit."""
-    return zenoh.open(build_zenoh_config(cfg or SessionConfig()))
+    """Open a Zenoh session; close it (``with`` or ``close()``), or the process may hang at exit.
+    Raises :class:`SessionOpenError` with the cause in one line (unreachable, certificate,
+    password) when the session cannot be opened."""
+    cfg = cfg or SessionConfig()
+    config = build_zenoh_config(cfg)
+    try:
+        return zenoh.open(config)
+    except Exception as exc:  # zenoh's ZError: "Unable to connect to any of [...]"
+        raise SessionOpenError(explain_connect_error(exc, cfg)) from None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -278,5 +286,5 @@ def config_value(config: zenoh.Config, key: str) -> Any:
 __all__: Sequence[str] = (
     "SessionConfig", "validate_endpoint", "build_zenoh_config", "open_session", "add_session_args",
     "session_config_from_args", "keys_from_args", "Publisher", "subscribe_typed", "config_value",
-    "MSGPACK_ENCODING", "MODES",
+    "MSGPACK_ENCODING", "MODES", "SessionOpenError",
 )

@@ -63,10 +63,15 @@ def main(argv: list[str] | None = None) -> int:
     args.command = name
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
                         format=f"%(asctime)s {name} %(levelname)s %(message)s")
+    from interfaces.session_errors import SessionOpenError
+
     try:
         return int(module.run(args) or 0)
     except KeyboardInterrupt:
         return 130
+    except SessionOpenError as exc:  # a refused or unreachable router: the cause, no traceback
+        print(f"lbcs {name}: {exc}", file=sys.stderr)
+        return 1
 
 
 def _takes_name(module) -> bool:

@@ -14,8 +14,11 @@ import sys
 import threading
 from dataclasses import replace
 
+import zenoh
+
 from interfaces.codec import RejectCounter, encode, try_decode
 from interfaces.messages import Impairment
+from interfaces.session_errors import explain_no_ack
 from interfaces.session import (
     add_session_args, keys_from_args, open_session, session_config_from_args, subscribe_typed,
 )
@@ -66,14 +69,17 @@ def run(args: argparse.Namespace) -> int:
             if check.msg is None:
                 print(f"error: {check.reason}", file=sys.stderr)
                 return 2
-            return _request(session, keys.impairment_set, new, changes, args.timeout)
+            return _request(session, keys, new, changes, args)
         finally:
             sub.undeclare()
 
 
-def _request(session, key: str, new: Impairment, changes: dict, timeout_s: float) -> int:
+def _request(session, keys, new: Impairment, changes: dict, args: argparse.Namespace) -> int:
     """Send the change as a query; the mission's reply is the acknowledgement."""
-    for reply in session.get(key, payload=encode(new), timeout=timeout_s):
+    key, timeout_s = keys.impairment_set, args.timeout
+    replies = session.get(key, payload=encode(new), timeout=timeout_s,
+                          consolidation=zenoh.ConsolidationMode.NONE)
+    for reply in replies:
         if reply.ok is not None:
             applied = try_decode(Impairment, reply.ok.payload.to_bytes()).msg
             if applied is None:
@@ -84,7 +90,6 @@ def _request(session, key: str, new: Impairment, changes: dict, timeout_s: float
         print(f"error: the mission refused the change: {reply.err.payload.to_bytes().decode(errors='replace')}",
               file=sys.stderr)
         return 1
-    print(f"error: no acknowledgement on {key} within {timeout_s:.0f} s: either no mission answers "
-          "requests there, or access control denies this client the query (secure profile: use the "
-          "operator role)", file=sys.stderr)
+    print(f"error: {explain_no_ack(session, keys.prefix, 'mission', key, timeout_s, args.zenoh_config)}",
+          file=sys.stderr)
     return 1

@@ -34,7 +34,7 @@ import zenoh
 
 from interfaces.messages import ControllerStatus, MissionOutcome, MissionStatus
 from interfaces.scenario import ScenarioError, load_scenario
-from interfaces.session import SessionConfig, open_session, subscribe_typed
+from interfaces.session import SessionConfig, SessionOpenError, open_session, subscribe_typed
 from interfaces.codec import RejectCounter
 from interfaces.keys import DEFAULT_PREFIX, Keys
 
@@ -276,10 +276,8 @@ class Launcher:
     def _run_on(self, cfg: SessionConfig) -> int:
         try:
             session = open_session(cfg)
-        except Exception as exc:  # zenoh's own error: say why in one line
-            from .secure_profile import explain_connect_error
-
-            print(f"lbcs up: {explain_connect_error(exc, cfg)}", file=sys.stderr)
+        except SessionOpenError as exc:  # says why in one line
+            print(f"lbcs up: {exc}", file=sys.stderr)
             return EXIT_FAILED
         with session:
             subs = self._subscriptions(session)
