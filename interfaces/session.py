@@ -36,6 +36,8 @@ _ENDPOINT = re.compile(
     r"|unixsock-stream/[^#?\s]+)(?:[#?]\S*)?$"
 )
 _DEFAULT_LISTEN = {"peer": ["tcp/127.0.0.1:0"], "router": ["tcp/127.0.0.1:7447"], "client": []}
+# Where `lbcs up` listens by default, and so where a command given no endpoint looks for it.
+LOCAL_UP_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
 def validate_endpoint(endpoint: str) -> str:
@@ -175,8 +177,14 @@ def add_session_args(parser: argparse.ArgumentParser) -> None:
 
 
 def session_config_from_args(ns: argparse.Namespace) -> SessionConfig:
+    """The session the command line asks for. Given no endpoint and no config file at all, a
+    peer or client connects to a local `lbcs up` (``LOCAL_UP_ENDPOINT``), so that every command
+    finds a running system on this machine with no flags."""
+    connect = tuple(ns.connect or ())
+    if not connect and not ns.listen and not ns.zenoh_config and ns.mode in (None, "peer", "client"):
+        connect = (LOCAL_UP_ENDPOINT,)
     return SessionConfig(
-        mode=ns.mode, connect=tuple(ns.connect or ()), listen=tuple(ns.listen or ()),
+        mode=ns.mode, connect=connect, listen=tuple(ns.listen or ()),
         config_file=ns.zenoh_config, multicast_scouting=getattr(ns, "multicast_scouting", None),
     )
 
@@ -286,5 +294,5 @@ def config_value(config: zenoh.Config, key: str) -> Any:
 __all__: Sequence[str] = (
     "SessionConfig", "validate_endpoint", "build_zenoh_config", "open_session", "add_session_args",
     "session_config_from_args", "keys_from_args", "Publisher", "subscribe_typed", "config_value",
-    "MSGPACK_ENCODING", "MODES", "SessionOpenError",
+    "MSGPACK_ENCODING", "MODES", "SessionOpenError", "LOCAL_UP_ENDPOINT",
 )

@@ -34,7 +34,9 @@ import zenoh
 
 from interfaces.messages import ControllerStatus, MissionOutcome, MissionStatus
 from interfaces.scenario import ScenarioError, load_scenario
-from interfaces.session import SessionConfig, SessionOpenError, open_session, subscribe_typed
+from interfaces.session import (
+    LOCAL_UP_ENDPOINT, SessionConfig, SessionOpenError, open_session, subscribe_typed, validate_endpoint,
+)
 from interfaces.codec import RejectCounter
 from interfaces.keys import DEFAULT_PREFIX, Keys
 
@@ -66,6 +68,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--jitter-ms", type=float, default=None)
     parser.add_argument("--drop", type=float, default=None, metavar="P")
     parser.add_argument("--prefix", default=DEFAULT_PREFIX)
+    parser.add_argument("--listen", metavar="EP", default=LOCAL_UP_ENDPOINT,
+                        help=f"where the system listens (default {LOCAL_UP_ENDPOINT}, where every other "
+                             "lbcs command looks when given no --connect; if it is taken, a free port is "
+                             "used and printed)")
     parser.add_argument("--log-dir", default=None, help="service logs (default out/logs/<time>)")
     parser.add_argument("--timeout", type=float, default=None, metavar="S",
                         help="wall seconds before giving up (default: none beyond the mission's own "
@@ -142,13 +148,27 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def pick_endpoint(wanted: str) -> tuple[str, int]:
+    """``wanted`` (a tcp/HOST:PORT endpoint) if its port is free, else the same host on a free port."""
+    host, _, port_text = wanted.rpartition("/")[2].rpartition(":")
+    port = int(port_text)
+    try:
+        with socket.socket() as s:
+            s.bind((host.strip("[]"), port))
+        return wanted, port
+    except OSError:
+        other = free_port()
+        print(f"lbcs up: {wanted} is taken (another lbcs up?); listening on tcp/{host}:{other} instead: "
+              f"give other commands --connect tcp/{host}:{other}", file=sys.stderr, flush=True)
+        return f"tcp/{host}:{other}", other
+
+
 class Launcher:
     def __init__(self, args: argparse.Namespace, scenario_path: Path) -> None:
         self.args = args
         self.scenario_path = scenario_path
         self.keys = Keys(args.prefix)
-        self.port = free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.endpoint, self.port = pick_endpoint(getattr(args, "listen", None) or f"tcp/127.0.0.1:{free_port()}")
         self.children: list[Child] = []
         stamp = time.strftime("%Y%m%d-%H%M%S")
         self.log_dir = Path(args.log_dir or Path("out") / "logs" / stamp)
@@ -308,7 +328,8 @@ class Launcher:
         if not self._start_and_wait("controller", ctrl):
             return self._failed_start("controller")
         if not a.quiet:
-            print(f"lbcs up: all services running{self._running_note()} (logs in {self.log_dir})", flush=True)
+            print(f"lbcs up: all services running{self._running_note()} on {self.endpoint}, prefix "
+                  f"{a.prefix} (logs in {self.log_dir})", flush=True)
         return self._follow()
 
     def _start_and_wait(self, name: str, argv: list[str]) -> bool:
@@ -494,6 +515,14 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     if args.speedup < 0 or not math.isfinite(args.speedup):
         print(f"error: --speedup = {args.speedup}: must be a finite number >= 0", file=sys.stderr)
+        return EXIT_USAGE
+    if not str(args.listen).startswith("tcp/"):
+        print(f"error: --listen {args.listen!r}: lbcs up listens on a tcp/HOST:PORT endpoint", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        validate_endpoint(args.listen)
+    except ValueError as exc:
+        print(f"error: --listen: {exc}", file=sys.stderr)
         return EXIT_USAGE
     if args.max_restarts < 0:
         print(f"error: --max-restarts = {args.max_restarts}: must be >= 0", file=sys.stderr)

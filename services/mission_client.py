@@ -19,8 +19,14 @@ LOG = logging.getLogger("lbcs.mission_client")
 def fetch_mission(session: zenoh.Session, keys: Keys, stop: threading.Event,
                   timeout_s: float = 30.0) -> tuple[Mission, Scenario] | None:
     """Ask ``keys.mission`` until a valid mission answers; None on timeout or stop."""
-    deadline = time.monotonic() + timeout_s
+    start = time.monotonic()
+    deadline, warned = start + timeout_s, False
     while not stop.is_set() and time.monotonic() < deadline:
+        if not warned and time.monotonic() - start > 5.0:
+            warned = True  # say so within seconds, not at the timeout
+            LOG.warning("no mission answers on %s yet; is `lbcs up` or `lbcs mission` running, and "
+                        "can this process reach it (--connect, --prefix)? still trying for %.0f s",
+                        keys.mission, deadline - time.monotonic())
         for reply in session.get(keys.mission, timeout=1.0):
             if reply.ok is None:
                 continue

@@ -121,3 +121,37 @@ def test_a_loaded_machine_slows_the_mission_down_and_never_fails_it(tmp_path, sc
     assert summary["restarts"] == []
     print(f"\nunder load: asked 5x, achieved {summary['speedup_achieved']:.2f}x, "
           f"{summary['wall_time_s']:.1f} s wall, missed ticks {summary['missed_ticks']}")
+
+
+def test_other_commands_find_a_local_lbcs_up_with_no_flags(tmp_path):
+    """`lbcs up` listens on its stated default endpoint and prints it; `lbcs impair` with no
+    --connect reaches it and is acknowledged; Ctrl-C then stops the run in order."""
+    import socket
+
+    def port_free() -> bool:
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", 7447))
+                return True
+            except OSError:
+                return False
+
+    wait_for(port_free, 120, "port 7447 to be free (another lbcs up on this machine)")
+    prefix = "lbcs/stated"
+    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "up", SHORT, "--speedup", "2", "--prefix",
+                             prefix, "--log-dir", str(tmp_path / "logs")], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        line = ""
+        deadline = time.monotonic() + 120
+        while "all services running" not in line and time.monotonic() < deadline and proc.poll() is None:
+            line = proc.stdout.readline()
+        assert "on tcp/127.0.0.1:7447" in line, line
+        imp = subprocess.run([sys.executable, "-m", "services.cli", "impair", "--prefix", prefix, "--xi", "0.1"],
+                             cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert imp.returncode == 0 and "acknowledged by the mission" in imp.stdout, imp.stdout + imp.stderr
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err
