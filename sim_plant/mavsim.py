@@ -82,8 +82,21 @@ MSG_HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 MSG_LOCAL_POSITION_NED = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 MSG_ATTITUDE = mavlink.MAVLINK_MSG_ID_ATTITUDE
 MSG_GLOBAL_POSITION_INT = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
-STREAMED = (MSG_HEARTBEAT, MSG_LOCAL_POSITION_NED, MSG_ATTITUDE, MSG_GLOBAL_POSITION_INT)
+MSG_SYS_STATUS = mavlink.MAVLINK_MSG_ID_SYS_STATUS
+STREAMED = (MSG_HEARTBEAT, MSG_LOCAL_POSITION_NED, MSG_ATTITUDE, MSG_GLOBAL_POSITION_INT, MSG_SYS_STATUS)
 _COL = {mid: k for k, mid in enumerate(STREAMED)}
+# Messages ArduPilot Rover streams (GCS_MAVLink_Rover.cpp, STREAM_* tables) that mavsim does not
+# produce: SET_MESSAGE_INTERVAL for them is ACCEPTED (as ArduPilot does) but nothing is sent.
+ARDUPILOT_STREAMED_NOT_SIMULATED = frozenset(getattr(mavlink, f"MAVLINK_MSG_ID_{n}") for n in (
+    "POWER_STATUS", "MEMINFO", "GPS_RAW_INT", "GPS_RTK", "NAV_CONTROLLER_OUTPUT", "SYSTEM_TIME",
+    "RC_CHANNELS", "RC_CHANNELS_RAW", "SERVO_OUTPUT_RAW", "VFR_HUD", "RAW_IMU", "SCALED_IMU2",
+    "SCALED_PRESSURE", "SENSOR_OFFSETS", "MISSION_CURRENT", "BATTERY_STATUS", "EKF_STATUS_REPORT",
+    "VIBRATION", "AHRS", "AHRS2", "HWSTATUS", "RANGEFINDER", "DISTANCE_SENSOR", "WIND",
+    "POSITION_TARGET_GLOBAL_INT", "RPM", "ESC_TELEMETRY_1_TO_4", "GPS_GLOBAL_ORIGIN", "HOME_POSITION",
+    "EXTENDED_SYS_STATE", "AUTOPILOT_VERSION", "FENCE_STATUS", "SIMSTATE",
+) if hasattr(mavlink, f"MAVLINK_MSG_ID_{n}"))
+# A finite float that int() can take: a NaN or inf command parameter must not raise.
+_INT_LIMIT = 2.0 ** 31
 DATA_STREAMS = {
     mavlink.MAV_DATA_STREAM_ALL: (MSG_LOCAL_POSITION_NED, MSG_GLOBAL_POSITION_INT, MSG_ATTITUDE),
     mavlink.MAV_DATA_STREAM_POSITION: (MSG_LOCAL_POSITION_NED, MSG_GLOBAL_POSITION_INT),
@@ -104,6 +117,8 @@ PARAM_TABLE: tuple[tuple[str, int, float], ...] = (
     ("GUID_TIMEOUT", R32, 3.0),
     ("ATC_STR_ANG_P", R32, 2.0),
     ("ATC_STR_RAT_MAX", R32, 120.0),
+    ("ATC_ACCEL_MAX", R32, 1.0),     # AR_ATTCONTROL_THR_ACCEL_MAX (AR_AttitudeControl.cpp)
+    ("ATC_DECEL_MAX", R32, 0.0),     # 0: use ATC_ACCEL_MAX, as Rover does
 )
 PARAM_NAMES = tuple(p[0] for p in PARAM_TABLE)
 
@@ -131,6 +146,21 @@ class _Rover:
     armed: bool
     params: dict[str, float]
     pos_text_sent: bool = False
+
+
+def _as_int(x: Any) -> int | None:
+    """int(x) for a finite value within int32 (command params are floats); None otherwise."""
+    try:
+        f = float(x)
+    except (TypeError, ValueError):
+        return None
+    if not math.isfinite(f) or abs(f) >= _INT_LIMIT:
+        return None
+    return int(f)
+
+
+def _finite_or(x: float, default: float) -> float:
+    return float(x) if math.isfinite(x) else default
 
 
 def _ack(cmd: int, result: int, msg: Any) -> Any:
@@ -185,6 +215,9 @@ class MavSwarm:
         self.timeout = np.zeros(n)
         self.hdg_p = np.zeros(n)
         self.rate_max = np.zeros(n)
+        self.accel_max = np.zeros(n)  # m/s/s, inf: no limit
+        self.decel_max = np.zeros(n)
+        self.bad_values = 0  # targets/commands with NaN/inf fields (sanitised as Rover does)
         table_defaults = {name: val for name, _, val in PARAM_TABLE}
         for key in (params or {}):
             if key not in table_defaults:
@@ -200,6 +233,8 @@ class MavSwarm:
             self._param_changed(i)
         self.interval = np.full((n, len(STREAMED)), 1.0 / telemetry_hz if telemetry_hz > 0 else np.inf)
         self.interval[:, _COL[MSG_HEARTBEAT]] = 1.0
+        self.interval[:, _COL[MSG_SYS_STATUS]] = 1.0
+        self.other_interval: list[dict[int, float]] = [{} for _ in range(n)]
         self.default_interval = self.interval[0].copy()
         self.due = np.zeros((n, len(STREAMED)))
         self.outbox: list[Outgoing] = []
@@ -237,6 +272,12 @@ class MavSwarm:
 
     def _physics_step(self) -> None:
         v, w = self._commanded()
+        # ATC_ACCEL_MAX / ATC_DECEL_MAX: speed changes are rate-limited (AR_AttitudeControl::
+        # get_desired_speed_accel_limited, used by calc_throttle and by stop_vehicle's stop)
+        dv = np.asarray(v, dtype=float) - self.v
+        slowing = np.abs(np.asarray(v, dtype=float)) < np.abs(self.v)
+        lim = np.where(slowing, self.decel_max, self.accel_max) * self.dt
+        v = self.v + np.clip(dv, -lim, lim)
         if self.steering_limit:
             v, w = limit_steering(v, w, self.eta, self.phi_max, self.v_turn_min)
         self.v, self.w = np.asarray(v, dtype=float), np.asarray(w, dtype=float)
@@ -249,7 +290,10 @@ class MavSwarm:
         err = mv.wrap_pi(self.t_theta - self.state[:, 2])
         w_hdg = np.clip(self.hdg_p * err, -self.rate_max, self.rate_max)
         w = np.where(kind == T_TURN_RATE, self.t_w, np.where(kind == T_HEADING, w_hdg, 0.0))
-        return v, w
+        # disarmed: AP_MotorsUGV::output() zeroes the throttle (no motion) while the GUIDED
+        # target is still taken and timed (the mode does not check arming)
+        armed = np.array([r.armed for r in self.rovers])
+        return np.where(armed, v, 0.0), np.where(armed, w, 0.0)
 
     def _check_timeouts(self) -> None:
         active = self.kind != T_NONE
@@ -262,8 +306,10 @@ class MavSwarm:
                                                       mv.guided_timeout_text(self.timeout[i])), False))
 
     def _stop(self, i: int) -> None:
+        """Drop the GUIDED target: the rover decelerates (ATC_DECEL_MAX) to a stop."""
         self.kind[i] = T_NONE
-        self.v[i] = 0.0
+        if not np.isfinite(self.decel_max[i]):
+            self.v[i] = 0.0
         self.w[i] = 0.0
 
     def _emit_due(self) -> None:
@@ -282,6 +328,9 @@ class MavSwarm:
             return mavlink.MAVLink_heartbeat_message(
                 mv.MAV_TYPE_GROUND_ROVER, mv.MAV_AUTOPILOT_ARDUPILOTMEGA,
                 mv.rover_base_mode(r.mode, r.armed), r.mode, mv.rover_system_status(r.mode), 3)
+        if msg_id == MSG_SYS_STATUS:
+            # no sensors simulated: present/enabled/health 0; no battery (-1 / -1 / -1)
+            return mavlink.MAVLink_sys_status_message(0, 0, 0, 0, 0, -1, -1, 0, 0, 0, 0, 0, 0)
         x_e, y_n, theta = (float(c) for c in self.state[i])
         d = car_derivative(self.state[i:i + 1], self.v[i:i + 1], self.w[i:i + 1], self.eta)[0]
         vn, ve = float(d[1]), float(d[0])
@@ -310,6 +359,8 @@ class MavSwarm:
         self.timeout[i] = max(p["GUID_TIMEOUT"], 0.1)
         self.hdg_p[i] = p["ATC_STR_ANG_P"]
         self.rate_max[i] = math.radians(p["ATC_STR_RAT_MAX"]) if p["ATC_STR_RAT_MAX"] > 0 else np.inf
+        self.accel_max[i] = p["ATC_ACCEL_MAX"] if p["ATC_ACCEL_MAX"] > 0 else np.inf
+        self.decel_max[i] = p["ATC_DECEL_MAX"] if p["ATC_DECEL_MAX"] > 0 else self.accel_max[i]
 
     def speed_max(self, i: int) -> float:
         p = self.rovers[i].params
@@ -321,6 +372,10 @@ class MavSwarm:
         r = self.rovers[i]
         target = getattr(msg, "target_system", None)
         if target is not None and target not in (0, r.sysid):
+            return
+        # MAVLink_routing::check_and_forward: our system id but another component -> not ours
+        comp = getattr(msg, "target_component", None)
+        if comp is not None and comp not in (0, 1):
             return
         mtype = msg.get_type()
         if mtype == "COMMAND_LONG":
@@ -344,7 +399,9 @@ class MavSwarm:
                 self.outbox.append(Outgoing(i, self._param_value(i, name), True))
         elif mtype == "PARAM_SET":
             name = msg.param_id
-            if name in r.params and math.isfinite(msg.param_value):
+            if name in r.params and not math.isfinite(msg.param_value):
+                self.bad_values += 1  # GCS_Param: NaN/inf PARAM_SET is ignored
+            elif name in r.params:
                 ptype = PARAM_TABLE[PARAM_NAMES.index(name)][1]
                 value = float(msg.param_value) if ptype == R32 else float(round(msg.param_value))
                 if name == "SYSID_THISMAV":
@@ -357,14 +414,25 @@ class MavSwarm:
             rate = msg.req_message_rate if msg.start_stop == 1 else 0
             for mid in ids:
                 self._set_interval(i, mid, 1.0 / rate if rate > 0 else np.inf)
+        elif mtype == "SET_POSITION_TARGET_GLOBAL_INT":
+            pass  # not simulated (Rover handles it in GUIDED); dropped like an unsupported frame
         # anything else (HEARTBEAT from a GCS, SYSTEM_TIME, RADIO_STATUS...) is ignored
 
     def _command(self, i: int, msg: Any, cmd: int, p: Sequence[float]) -> None:
         result = mavlink.MAV_RESULT_UNSUPPORTED
         r = self.rovers[i]
         if cmd == mavlink.MAV_CMD_DO_SET_MODE:
-            result = self._set_mode(i, int(p[0]), int(p[1]))
+            base, custom = _as_int(p[0]), _as_int(p[1])
+            if base is None or custom is None:
+                self.bad_values += 1
+                # a NaN base mode has no custom-mode flag -> UNSUPPORTED; a NaN mode number is
+                # no mode Rover knows -> FAILED (GCS_MAVLINK::_set_mode_common)
+                result = mavlink.MAV_RESULT_UNSUPPORTED if base is None else mavlink.MAV_RESULT_FAILED
+            else:
+                result = self._set_mode(i, base, custom)
         elif cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            if not math.isfinite(p[0]):
+                self.bad_values += 1
             if p[0] == 1.0:
                 if r.armed:
                     result = mavlink.MAV_RESULT_ACCEPTED
@@ -376,27 +444,36 @@ class MavSwarm:
                     self.outbox.append(Outgoing(i, _text(mavlink.MAV_SEVERITY_INFO, "Throttle armed"), False))
             elif p[0] == 0.0:
                 if r.armed:
-                    r.armed = False
-                    self._stop(i)
+                    r.armed = False  # the throttle goes to zero; a GUIDED target stays (and times out)
+                    self.v[i] = self.w[i] = 0.0
                     self.outbox.append(Outgoing(i, _text(mavlink.MAV_SEVERITY_INFO, "Throttle disarmed"), False))
                 result = mavlink.MAV_RESULT_ACCEPTED
             else:
-                result = mavlink.MAV_RESULT_DENIED
+                result = mavlink.MAV_RESULT_UNSUPPORTED  # neither 1 nor 0 (GCS_Common.cpp)
         elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
-            mid, us = int(p[0]), p[1]
-            if mid not in _COL:
+            mid, us = _as_int(p[0]), _as_int(p[1])
+            if mid is None or us is None:
+                self.bad_values += 1
                 result = mavlink.MAV_RESULT_FAILED
-            else:
-                if us < 0:
-                    interval = np.inf
-                elif us == 0:
+            elif mid in _COL:
+                # GCS_MAVLINK::set_message_interval: -1 stop, 0 default, < 1 ms -> 1 ms, <= 60 s
+                if us == 0:
                     interval = self.default_interval[_COL[mid]]
+                elif us < 0:
+                    interval = np.inf
                 else:
-                    interval = us * 1e-6
+                    interval = min(max(us, 1000), 60_000_000) * 1e-6
                 self._set_interval(i, mid, interval)
                 result = mavlink.MAV_RESULT_ACCEPTED
+            elif mid in ARDUPILOT_STREAMED_NOT_SIMULATED:
+                self.other_interval[i][mid] = us * 1e-6 if us > 0 else (np.inf if us < 0 else 1.0)
+                result = mavlink.MAV_RESULT_ACCEPTED
+            else:
+                result = mavlink.MAV_RESULT_FAILED
         elif cmd == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:
-            mid = int(p[0])
+            mid = _as_int(p[0])
+            if mid is None:
+                self.bad_values += 1
             if mid in _COL:
                 iv = self.interval[i, _COL[mid]]
                 us = -1 if not np.isfinite(iv) else int(round(iv * 1e6))
@@ -405,7 +482,9 @@ class MavSwarm:
             else:
                 result = mavlink.MAV_RESULT_FAILED
         elif cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
-            mid = int(p[0])
+            mid = _as_int(p[0])
+            if mid is None:
+                self.bad_values += 1
             if mid in _COL:
                 self.outbox.append(Outgoing(i, self._make(i, mid), True))
                 result = mavlink.MAV_RESULT_ACCEPTED
@@ -420,21 +499,21 @@ class MavSwarm:
 
     def _set_mode(self, i: int, base_mode: int, custom_mode: int) -> int:
         if not base_mode & mv.MODE_FLAG_CUSTOM_MODE_ENABLED:
-            return mavlink.MAV_RESULT_DENIED
+            return mavlink.MAV_RESULT_UNSUPPORTED  # GCS_MAVLINK::_set_mode_common
         if custom_mode not in ACCEPTED_MODES:
             if custom_mode in mv.ROVER_MODES:
                 self.outbox.append(Outgoing(i, _text(mavlink.MAV_SEVERITY_WARNING,
                                                      f"mavsim: mode {mv.mode_name(custom_mode)} not simulated"), False))
             return mavlink.MAV_RESULT_FAILED
         r = self.rovers[i]
-        if custom_mode != r.mode or custom_mode == mv.GUIDED:
-            self._stop(i)  # entering any mode (GUIDED too) starts stopped
+        if custom_mode != r.mode:  # Rover::set_mode: the mode it is in already is a no-op
+            self._stop(i)  # entering another mode (GUIDED too: ModeGuided::_enter) starts stopped
         r.mode = custom_mode
         return mavlink.MAV_RESULT_ACCEPTED
 
     def _position_target(self, i: int, msg: Any) -> None:
         r = self.rovers[i]
-        if r.mode != mv.GUIDED or not r.armed:
+        if r.mode != mv.GUIDED:  # in_guided_mode() only: arming is not checked
             return
         frame = msg.coordinate_frame
         if frame not in mv.SUPPORTED_TARGET_FRAMES:
@@ -458,16 +537,30 @@ class MavSwarm:
         theta = float(self.state[i, 2])
         yaw_now = float(mv.theta_to_yaw(theta))
         vmax = self.speed_max(i)
-        speed = min(math.hypot(msg.vx, msg.vy), vmax)
-        yaw_t = math.atan2(msg.vy, msg.vx) + (yaw_now if body else 0.0)
+        used = ([msg.vx, msg.vy] if not vel_ignore else []) + ([msg.yaw] if not yaw_ignore else []) \
+            + ([msg.yaw_rate] if not rate_ignore else [])
+        if not all(math.isfinite(x) for x in used):
+            self.bad_values += 1
+        # NaN handling as Rover's arithmetic does it: safe_sqrt(NaN) = 0 (no speed), a NaN
+        # heading holds the current one, constrain_float(NaN) = 0 for the turn rate; +-inf
+        # saturates at WP_SPEED / ATC_STR_RAT_MAX
+        speed = math.hypot(msg.vx, msg.vy)
+        speed = min(speed, vmax) if not math.isnan(speed) else 0.0
+        vel_dir = math.atan2(msg.vy, msg.vx)
+        yaw_t = (_finite_or(vel_dir, 0.0) + yaw_now) if body else _finite_or(vel_dir, yaw_now)
         if not yaw_ignore:
-            yaw_t = msg.yaw + (yaw_now if body else 0.0)
+            yaw_t = (_finite_or(msg.yaw, 0.0) + yaw_now) if body else _finite_or(msg.yaw, yaw_now)
         direction = -1.0 if (not vel_ignore and (not yaw_ignore or not rate_ignore) and msg.vx < 0) else 1.0
-        w_rate = float(mv.yaw_rate_to_w(msg.yaw_rate))
+        rate = msg.yaw_rate if not math.isnan(msg.yaw_rate) else 0.0
+        # AR_AttitudeControl::get_steering_out_rate caps the desired rate at ATC_STR_RAT_MAX
+        rate = min(max(rate, -self.rate_max[i]), self.rate_max[i])
+        w_rate = float(mv.yaw_rate_to_w(rate))
         if not vel_ignore and yaw_ignore and not rate_ignore and self.lateral == "centre":
             fwd, right = (msg.vx, msg.vy) if body else mv.local_ned_to_body_ned(msg.vx, msg.vy, yaw_now)
-            self._set_target(i, T_TURN_RATE, min(max(float(fwd), -vmax), vmax),
-                             w_rate + float(mv.lateral_to_w(-float(right), self.eta)), 0.0)
+            fwd, right = _finite_or(float(fwd), 0.0), _finite_or(float(right), 0.0)
+            w_c = w_rate + float(mv.lateral_to_w(-right, self.eta))
+            self._set_target(i, T_TURN_RATE, min(max(fwd, -vmax), vmax),
+                             min(max(w_c, -self.rate_max[i]), self.rate_max[i]), 0.0)
         elif not vel_ignore and yaw_ignore and rate_ignore:
             self._set_target(i, T_HEADING, speed, 0.0, yaw_t)
         elif not vel_ignore and yaw_ignore and not rate_ignore:
@@ -643,6 +736,8 @@ class MavSimServer:
         self.selector.register(self._wake_r, selectors.EVENT_READ, ("wake", None))
         self.running = False
         self.loops = 0
+        self.errors = 0          # messages whose handling raised (counted, logged, loop goes on)
+        self._last_error_log = -math.inf
 
     def stop(self) -> None:
         self.running = False
@@ -708,8 +803,18 @@ class MavSimServer:
         self.swarm.advance(self.clock())
         self._flush()
         for m in msgs:
-            self.swarm.handle(link.index, m)
+            try:
+                self.swarm.handle(link.index, m)
+            except Exception as exc:  # one bad message must never take every rover down
+                self._count_error(f"rover {link.index}: {m.get_type()}: {exc!r}")
         self._flush({link.index: peer})
+
+    def _count_error(self, what: str) -> None:
+        self.errors += 1
+        now = time.monotonic()
+        if now - self._last_error_log >= 1.0:  # at most one line a second
+            self._last_error_log = now
+            print(f"mavsim: error #{self.errors} handling {what}", file=sys.stderr, flush=True)
 
     def run(self, ready: Callable[[], None] | None = None) -> None:
         self.running = True
@@ -722,7 +827,10 @@ class MavSimServer:
             wait = self.clock.wall_until(self.swarm.next_event_time())
             wait = min(max(wait, 0.0), 0.5)
             for key, _ in self.selector.select(wait):
-                self._on_readable(key)
+                try:
+                    self._on_readable(key)
+                except Exception as exc:
+                    self._count_error(f"socket event: {exc!r}")
 
     def close(self) -> None:
         for link in self.links:
@@ -856,7 +964,8 @@ def run(args: argparse.Namespace) -> int:
         received = sum(l.received for l in server.links)
         print(f"mavsim: stopped after {wall:.1f} s wall, {server.swarm.t:.1f} s simulated, "
               f"cpu {100.0 * cpu / max(wall, 1e-9):.1f}%, {received} messages received, "
-              f"{rejected} rejected (signature)", file=sys.stderr, flush=True)
+              f"{rejected} rejected (signature), {server.swarm.bad_values} with NaN/inf fields, "
+              f"{server.errors} handling errors", file=sys.stderr, flush=True)
         server.close()
     return 0
 

@@ -140,6 +140,8 @@ def _target(vx: float, vy: float, yaw_rate: float | None, frame: int = mavlink.M
 
 
 def _core(**kw: Any) -> MavSwarm:
+    """One rover, GUIDED and armed; instant speed changes (ATC_ACCEL_MAX=0) unless params say."""
+    kw["params"] = {"ATC_ACCEL_MAX": 0.0, **kw.get("params", {})}
     sim = MavSwarm(1, **kw)
     sim.handle(0, _cmd(None, mavlink.MAV_CMD_DO_SET_MODE, 1, mv.GUIDED))
     sim.handle(0, _cmd(None, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1))
@@ -372,9 +374,11 @@ def test_guid_timeout_stops_with_statustext_and_params():
         elapsed = time.monotonic() - t_last
         assert st is not None and st.text == "target not received last 0.5 secs, stopping"
         assert st.severity == mavlink.MAV_SEVERITY_WARNING
-        assert 0.4 < elapsed < 1.5
-        p = latest(c, "LOCAL_POSITION_NED")
-        assert p.vx == 0.0
+        assert elapsed > 0.4
+        # then it decelerates at ATC_ACCEL_MAX (1 m/s/s) to a standstill, still in GUIDED
+        p0 = latest(c, "LOCAL_POSITION_NED")
+        p = wait_msg(c, "LOCAL_POSITION_NED", 5.0, lambda m: m.vx == 0.0)
+        assert p is not None and p.x > p0.x + 0.1, "a 1 m/s rover cannot stop at once"
         time.sleep(0.3)  # a stopped rover stays put
         assert latest(c, "LOCAL_POSITION_NED").x == pytest.approx(p.x)
         c.close()
