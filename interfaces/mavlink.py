@@ -370,6 +370,13 @@ def set_message_interval(conn: Any, target_system: int, msg_id: int, rate_hz: fl
     command_long(conn, target_system, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), interval_us)
 
 
+def param_set(conn: Any, target_system: int, name: str, value: float, *, target_component: int = 1,
+              param_type: int = mavlink.MAV_PARAM_TYPE_REAL32) -> None:
+    """PARAM_SET (the vehicle answers with PARAM_VALUE, which confirms the value it took)."""
+    refresh_signing_timestamp(conn.mav)
+    conn.mav.param_set_send(target_system, target_component, name.encode()[:16], float(value), param_type)
+
+
 def send_gcs_heartbeat(conn: Any) -> None:
     """A GCS/companion heartbeat (type GCS, autopilot INVALID)."""
     refresh_signing_timestamp(conn.mav)
