@@ -56,6 +56,11 @@ def add_mavlink_arguments(parser: argparse.ArgumentParser) -> None:
                    help="initial rover parameter (mavsim --param), repeatable")
     g.add_argument("--link-timeout", type=float, default=None, metavar="S",
                    help="bridge: no heartbeat for S seconds -> link lost (default 3)")
+    g.add_argument("--vehicle", dest="mav_vehicles", action="append", default=[], metavar="ID=URL[@SYSID]",
+                   help="drive a vehicle already running elsewhere (SITL or real) instead of starting "
+                        "lbcs mavsim; one per scenario vehicle, e.g. ugv0=tcp:127.0.0.1:5762@1")
+    g.add_argument("--guid-timeout", type=float, default=None, metavar="S",
+                   help="bridge: set each vehicle's GUID_TIMEOUT to S seconds at link-up")
 
 
 class MavlinkLauncher(Launcher):
@@ -73,6 +78,7 @@ class MavlinkLauncher(Launcher):
         self.links: dict[str, LinkHealth] = {}
         self.lost: set[str] = set()  # vehicles whose link was up and went down
         self.sim_info: dict[str, Any] | None = None
+        self.external = external_vehicles(args, self.scenario.vehicle_ids)
 
     # -- processes -----------------------------------------------------------------------------
     def common(self) -> list[str]:
@@ -95,15 +101,23 @@ class MavlinkLauncher(Launcher):
             argv.append(f"--param={p}")
         return argv
 
-    def bridge_argv(self, info: dict[str, Any]) -> list[str]:
+    def vehicle_urls(self, info: dict[str, Any] | None) -> list[str]:
+        """``ID=URL@SYSID`` per scenario vehicle: given ones (``--vehicle``), else mavsim's."""
+        if info is None:
+            return list(self.external)
+        return [f"{vid}={v['client_url']}@{v['sysid']}" for vid, v in zip(self.scenario.vehicle_ids, info["vehicles"])]
+
+    def bridge_argv(self, info: dict[str, Any] | None) -> list[str]:
         a = self.args
         argv = ["bridge", *self.common(), "--arm"]
-        for vid, v in zip(self.scenario.vehicle_ids, info["vehicles"]):
-            argv += ["--vehicle", f"{vid}={v['client_url']}@{v['sysid']}"]
+        for spec in self.vehicle_urls(info):
+            argv += ["--vehicle", spec]
         if getattr(a, "signing_key", None):
             argv += ["--signing-key", a.signing_key]
         if getattr(a, "link_timeout", None):
             argv += ["--link-timeout", str(a.link_timeout)]
+        if getattr(a, "guid_timeout", None):
+            argv += ["--guid-timeout", str(a.guid_timeout)]
         return argv
 
     def wait_ready_line(self, name: str, timeout_s: float = READY_TIMEOUT_S) -> dict[str, Any] | None:
@@ -163,7 +177,12 @@ class MavlinkLauncher(Launcher):
         return subs
 
     def _start_plant(self, common: list[str]) -> int | None:
-        """mavsim, then the bridge, then every vehicle GUIDED and armed."""
+        """mavsim (unless the vehicles run elsewhere), then the bridge, then every vehicle
+        GUIDED and armed."""
+        if self.external:
+            if not self._start_and_wait("bridge", self.bridge_argv(None)):
+                return self._failed_start("bridge")
+            return self._wait_all_armed()
         self.start("mavsim", self.mavsim_argv())
         info = self.wait_ready_line("mavsim")
         if info is None:
@@ -175,6 +194,9 @@ class MavlinkLauncher(Launcher):
             return EXIT_FAILED
         if not self._start_and_wait("bridge", self.bridge_argv(info)):
             return self._failed_start("bridge")
+        return self._wait_all_armed()
+
+    def _wait_all_armed(self) -> int | None:
         missing = self.wait_armed()
         if not missing:
             return None
@@ -191,10 +213,32 @@ class MavlinkLauncher(Launcher):
         return EXIT_FAILED
 
     def _running_note(self) -> str:
-        urls = ", ".join(f"{vid}={v['client_url']}" for vid, v in
-                         zip(self.scenario.vehicle_ids, self.sim_info["vehicles"]))
+        urls = ", ".join(self.vehicle_urls(self.sim_info))
         limited = "; steering-limited" if getattr(self.args, "steering_limit", False) else ""
         return f" over MAVLink ({urls}{limited})"
+
+
+def external_vehicles(args: argparse.Namespace, vehicle_ids: list[str]) -> list[str]:
+    """The ``--vehicle ID=URL[@SYSID]`` list checked against the scenario (ValueError: unusable).
+    Empty: start lbcs mavsim."""
+    from .bridge import parse_vehicle
+
+    given = list(getattr(args, "mav_vehicles", None) or [])
+    if not given:
+        return []
+    specs = {}
+    for text in given:
+        spec = parse_vehicle(text)
+        if spec.vid in specs:
+            raise ValueError(f"--vehicle {spec.vid} given twice")
+        specs[spec.vid] = text
+    missing = [v for v in vehicle_ids if v not in specs]
+    extra = [v for v in specs if v not in vehicle_ids]
+    if missing or extra:
+        raise ValueError(f"--vehicle must name every scenario vehicle ({', '.join(vehicle_ids)}) once"
+                         + (f"; missing {', '.join(missing)}" if missing else "")
+                         + (f"; not in the scenario: {', '.join(extra)}" if extra else ""))
+    return [specs[v] for v in vehicle_ids]
 
 
 def check_args(args: argparse.Namespace) -> str | None:
@@ -205,6 +249,11 @@ def check_args(args: argparse.Namespace) -> str | None:
                 "simulator would scale the loop gain); drop --speedup")
     if args.lockstep:
         return "--lockstep needs the simulated plant's clock; it is not available with --plant mavlink"
+    if getattr(args, "mav_vehicles", None) and (getattr(args, "sim_param", None) or getattr(args, "steering_limit", False)):
+        return "--sim-param / --steering-limit configure lbcs mavsim, which --vehicle does not start"
+    gt = getattr(args, "guid_timeout", None)
+    if gt is not None and not (math.isfinite(gt) and 0.1 <= gt <= 60.0):
+        return f"--guid-timeout = {gt}: must be within 0.1..60 s"
     link_timeout = getattr(args, "link_timeout", None)
     if link_timeout is not None and not (math.isfinite(link_timeout) and link_timeout > 0):
         return f"--link-timeout = {link_timeout}: must be > 0"
@@ -220,7 +269,7 @@ def run_mavlink(args: argparse.Namespace, scenario_path: Path,
         return EXIT_USAGE
     try:
         launcher = MavlinkLauncher(args, scenario_path, on_session)
-    except ScenarioError as exc:
+    except (ScenarioError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_USAGE
 
