@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
+import numpy as np
 import pytest
 
 from interfaces import mavlink as mv
@@ -225,7 +226,7 @@ def test_core_timeout_stops_with_statustext():
     assert sim.state[0, 0] == x
 
 
-def test_core_targets_ignored_unless_guided_and_armed():
+def test_core_targets_ignored_unless_guided_no_motion_while_disarmed():
     sim = MavSwarm(1, poses=[[0.0, 0.0, 0.0]])
     sim.handle(0, _cmd(None, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1))   # armed in MANUAL
     sim.handle(0, _target(1.0, 0.0, 0.0))
@@ -236,6 +237,96 @@ def test_core_targets_ignored_unless_guided_and_armed():
     sim.handle(0, _target(1.0, 0.0, 0.0))
     sim.advance(2.0)
     assert sim.state[0, 0] == 0.0
+    # GUIDED takes the target while disarmed (Rover does not check arming) but the throttle is
+    # zero; armed while the target is still fresh (GUID_TIMEOUT 3 s), it drives
+    sim.handle(0, _target(1.0, 0.0, 0.0))
+    assert sim.kind[0] != 0
+    sim.handle(0, _cmd(None, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1))
+    sim.advance(sim.t + 1.0)
+    assert sim.state[0, 0] > 0.3
+
+
+def _result(sim: MavSwarm, command: int) -> int:
+    acks = [o.msg.result for o in sim.drain() if o.msg.get_type() == "COMMAND_ACK" and o.msg.command == command]
+    assert len(acks) == 1
+    return acks[0]
+
+
+def test_core_matches_rover_answers():
+    sim = MavSwarm(1)
+    for arg in (2.0, float("nan")):  # arm/disarm with neither 1 nor 0: UNSUPPORTED (GCS_Common)
+        sim.handle(0, _cmd(None, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, arg))
+        assert _result(sim, mavlink.MAV_CMD_COMPONENT_ARM_DISARM) == mavlink.MAV_RESULT_UNSUPPORTED
+    sim.handle(0, _cmd(None, mavlink.MAV_CMD_DO_SET_MODE, 0, mv.GUIDED))   # no custom-mode flag
+    assert _result(sim, mavlink.MAV_CMD_DO_SET_MODE) == mavlink.MAV_RESULT_UNSUPPORTED
+    sim.handle(0, _cmd(None, mavlink.MAV_CMD_DO_SET_MODE, 1, float("nan")))
+    assert _result(sim, mavlink.MAV_CMD_DO_SET_MODE) == mavlink.MAV_RESULT_FAILED
+    assert sim.rovers[0].mode == mv.MANUAL
+    # SET_MESSAGE_INTERVAL: SYS_STATUS streamed, VFR_HUD accepted (not simulated), unknown or
+    # non-finite ids FAILED
+    sim.handle(0, _cmd(None, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_SYS_STATUS, 200000))
+    assert _result(sim, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL) == mavlink.MAV_RESULT_ACCEPTED
+    sim.advance(1.0)
+    assert sum(o.msg.get_type() == "SYS_STATUS" for o in sim.drain()) in (5, 6)
+    sim.handle(0, _cmd(None, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_VFR_HUD, 100000))
+    assert _result(sim, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL) == mavlink.MAV_RESULT_ACCEPTED
+    for mid, us in ((9999, 1e5), (float("inf"), 1e5), (float("nan"), 1e5), (mavlink.MAVLINK_MSG_ID_ATTITUDE, float("nan"))):
+        sim.handle(0, _cmd(None, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mid, us))
+        assert _result(sim, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL) == mavlink.MAV_RESULT_FAILED
+    sim.handle(0, _cmd(None, mavlink.MAV_CMD_REQUEST_MESSAGE, float("nan")))
+    assert _result(sim, mavlink.MAV_CMD_REQUEST_MESSAGE) == mavlink.MAV_RESULT_FAILED
+    assert sim.bad_values >= 5
+    # addressed to another component of our system: not for the autopilot
+    m = mavlink.MAVLink_command_long_message(1, 5, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+    m._header = mavlink.MAVLink_header(m.id, srcSystem=255, srcComponent=190)
+    sim.handle(0, m)
+    assert sim.drain() == [] and not sim.rovers[0].armed
+
+
+def test_core_guided_again_is_a_no_op_and_yaw_rate_is_capped():
+    sim = _core(poses=[[0.0, 0.0, 0.0]])
+    _drive(sim, _target(1.0, 0.0, -10.0), 1.0)    # 10 rad/s asked: ATC_STR_RAT_MAX 120 deg/s
+    assert sim.w[0] == pytest.approx(math.radians(120.0))
+    sim.handle(0, _cmd(None, mavlink.MAV_CMD_DO_SET_MODE, 1, mv.GUIDED))  # GUIDED while GUIDED
+    assert _result(sim, mavlink.MAV_CMD_DO_SET_MODE) == mavlink.MAV_RESULT_ACCEPTED
+    sim.advance(sim.t + 0.1)
+    assert sim.v[0] == pytest.approx(1.0)       # still driving: Rover::set_mode returned at once
+
+
+def test_core_nan_fields_are_sanitised_like_rover():
+    sim = _core(poses=[[0.0, 0.0, 0.0]])
+    _drive(sim, _target(1.0, 0.0, 0.0), 0.5)
+    nan = float("nan")
+    sim.handle(0, _target(nan, 0.0, 0.0))       # safe_sqrt(NaN) = 0: speed 0
+    sim.advance(sim.t + 0.2)
+    assert sim.v[0] == 0.0
+    sim.handle(0, _target(1.0, 0.0, nan))       # constrain_float(NaN): no turn
+    sim.advance(sim.t + 0.2)
+    assert (sim.v[0], sim.w[0]) == (1.0, 0.0)
+    sim.handle(0, _target(float("inf"), 0.0, float("-inf")))  # saturate
+    sim.advance(sim.t + 0.2)
+    assert (sim.v[0], sim.w[0]) == pytest.approx((2.0, math.radians(120.0)))
+    vel_only = mavlink.MAVLink_set_position_target_local_ned_message(
+        0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, mv.TYPE_MASK_VELOCITY, 0, 0, 0, nan, nan, 0, 0, 0, 0, 0, 0)
+    vel_only._header = mavlink.MAVLink_header(vel_only.id, srcSystem=255, srcComponent=190)
+    sim.handle(0, vel_only)
+    sim.advance(sim.t + 1.0)
+    assert np.isfinite(sim.state).all() and sim.bad_values == 4   # NaN, NaN, inf, NaN
+
+
+def test_core_speed_changes_are_limited_by_atc_accel_max():
+    sim = _core(poses=[[0.0, 0.0, 0.0]], params={"ATC_ACCEL_MAX": 1.0, "GUID_TIMEOUT": 1.0})
+    _drive(sim, _target(2.0, 0.0, 0.0), 0.5)
+    assert sim.v[0] == pytest.approx(0.5, abs=0.011)   # 1 m/s/s from rest
+    _drive(sim, _target(2.0, 0.0, 0.0), 2.0)
+    assert sim.v[0] == pytest.approx(2.0)
+    x0 = sim.state[0, 0]
+    sim.advance(sim.t + 1.05)                           # guided timeout: decelerate, not stop dead
+    assert 0.0 < sim.v[0] < 2.0
+    sim.advance(sim.t + 3.0)
+    assert sim.v[0] == 0.0
+    # 2 m/s to rest at 1 m/s/s: 2 m, on top of ~1 s at 2 m/s until the timeout (last target <= 0.1 s before)
+    assert sim.state[0, 0] - x0 == pytest.approx(2.0 + 1.9, abs=0.15)
 
 
 def test_core_telemetry_rates():
