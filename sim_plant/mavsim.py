@@ -95,6 +95,10 @@ ARDUPILOT_STREAMED_NOT_SIMULATED = frozenset(getattr(mavlink, f"MAVLINK_MSG_ID_{
     "POSITION_TARGET_GLOBAL_INT", "RPM", "ESC_TELEMETRY_1_TO_4", "GPS_GLOBAL_ORIGIN", "HOME_POSITION",
     "EXTENDED_SYS_STATE", "AUTOPILOT_VERSION", "FENCE_STATUS", "SIMSTATE",
 ) if hasattr(mavlink, f"MAVLINK_MSG_ID_{n}"))
+SYS_SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+               | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_GPS
+               | mavlink.MAV_SYS_STATUS_AHRS | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)
+SYS_FENCE = mavlink.MAV_SYS_STATUS_GEOFENCE
 # A finite float that int() can take: a NaN or inf command parameter must not raise.
 _INT_LIMIT = 2.0 ** 31
 DATA_STREAMS = {
@@ -329,8 +333,10 @@ class MavSwarm:
                 mv.MAV_TYPE_GROUND_ROVER, mv.MAV_AUTOPILOT_ARDUPILOTMEGA,
                 mv.rover_base_mode(r.mode, r.armed), r.mode, mv.rover_system_status(r.mode), 3)
         if msg_id == MSG_SYS_STATUS:
-            # no sensors simulated: present/enabled/health 0; no battery (-1 / -1 / -1)
-            return mavlink.MAVLink_sys_status_message(0, 0, 0, 0, 0, -1, -1, 0, 0, 0, 0, 0, 0)
+            # the sensors a rover reports, all healthy; GEOFENCE healthy (not breached) although
+            # not present, as GCS_MAVLINK::update_sensor_status_flags does; no battery monitor
+            return mavlink.MAVLink_sys_status_message(SYS_SENSORS, SYS_SENSORS, SYS_SENSORS | SYS_FENCE,
+                                                      0, 0, -1, -1, 0, 0, 0, 0, 0, 0)
         x_e, y_n, theta = (float(c) for c in self.state[i])
         d = car_derivative(self.state[i:i + 1], self.v[i:i + 1], self.w[i:i + 1], self.eta)[0]
         vn, ve = float(d[1]), float(d[0])

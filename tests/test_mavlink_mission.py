@@ -23,7 +23,10 @@ from interfaces.scenario import Scenario, load_scenario
 from livebus import ROOT, Latest, wait_for
 from sim_plant.metrics import min_separation_from_poses, path_deviation, paths_from_poses
 from sim_plant.sampled import simulate_sampled
-from test_mavsim import mavsim_process
+from interfaces import mavlink as mv
+from interfaces.mavlink import mavlink
+from test_bridge import standstill
+from test_mavsim import ack_for, connect, mavsim_process
 
 pytestmark = pytest.mark.integration
 
@@ -189,24 +192,27 @@ def test_lost_link_is_reported_and_the_controller_holds_the_vehicles(bus):
     assert bus.stop("bridge") == 0
 
 
-@pytest.mark.timeout(180)
-def test_bridge_killed_and_restarted_the_rovers_stop_then_finish(bus):
-    """kill -9 the bridge mid-mission: each rover stops on its own GUIDED timeout (0.5 s here,
-    as ArduPilot's GUID_TIMEOUT does), so it moves little while nobody commands it; a restarted
-    bridge reconnects and the mission completes."""
+@pytest.mark.timeout(200)
+@pytest.mark.parametrize("outage_s", [2.0, 5.5])  # 5.5: longer than the mission's 5 s lost-vehicle limit
+def test_bridge_killed_and_restarted_the_rovers_stop_then_finish(bus, outage_s):
+    """kill -9 the bridge mid-mission: each rover stops on its own GUIDED timeout (set to 0.5 s by
+    the bridge's --guid-timeout, PARAM_SET at link-up), decelerating at ATC_ACCEL_MAX, so it moves
+    little while nobody commands it; a restarted bridge reconnects and the mission completes."""
     scenario = load_scenario(MAV_SHORT)
     ids = scenario.vehicle_ids
     poses, status = Latest(), Latest()
     bus.subscribe(bus.keys.plant_pose_all, Pose, poses)
     bus.subscribe(bus.keys.mission_status, MissionStatus, status)
-    with mavlink_system(bus, MAV_SHORT, "--param", "GUID_TIMEOUT=0.5") as sim:
+    with mavlink_system(bus, MAV_SHORT, bridge_args=("--guid-timeout", "0.5")) as sim:
+        wait_for(lambda: bus.log("bridge").count("GUID_TIMEOUT = 0.5 s (confirmed") == len(ids), 10,
+                 "GUID_TIMEOUT set on every rover")
         wait_for(lambda: all((p := poses.last(bus.keys.plant_pose(v))) is not None and abs(p.v_m_s) > 0.2
                              for v in ids), 20, "every vehicle driving")
         bus.procs["bridge"].send_signal(signal.SIGKILL)
         bus.procs["bridge"].wait(5)
         before = {v: poses.last(bus.keys.plant_pose(v)) for v in ids}
         n_before = len(poses.snapshot())
-        time.sleep(2.0)  # the outage: nobody bridges the rovers for 2 s
+        time.sleep(outage_s)  # the outage itself: nobody bridges the rovers
         vehicles = [f"{vid}={v['client_url']}@{v['sysid']}" for vid, v in zip(ids, sim["vehicles"])]
         bus.spawn("bridge2", "bridge", *bus.args(), "--arm", *(a for v in vehicles for a in ("--vehicle", v)))
         wait_for(lambda: {m.vehicle_id for _, m, _ in poses.snapshot()[n_before:]} == set(ids), 20,
@@ -216,7 +222,50 @@ def test_bridge_killed_and_restarted_the_rovers_stop_then_finish(bus):
             first_after.setdefault(m.vehicle_id, m)
         for v in ids:
             moved = math.hypot(first_after[v].x_m - before[v].x_m, first_after[v].y_m - before[v].y_m)
-            # at most v_max over GUID_TIMEOUT plus the pose period, never the 2 s of the outage
-            assert moved < scenario.geometry.v_max * (0.5 + 0.2), f"{v} moved {moved:.2f} m without a bridge"
+            # at most v_max over GUID_TIMEOUT and the pose period, plus the stop from v_max at
+            # ATC_ACCEL_MAX (1 m/s/s: v^2 / 2a); never the whole outage
+            v_max = scenario.geometry.v_max
+            assert moved < v_max * (0.5 + 0.2) + v_max ** 2 / 2.0, f"{v} moved {moved:.2f} m without a bridge"
         outcome = wait_outcome(bus, status, 120)
         assert outcome.state == "succeeded", outcome.reason
+
+
+@pytest.mark.timeout(150)
+def test_manual_mid_mission_is_in_link_health_and_the_bridge_holds(bus):
+    """A pilot (a second MAVLink client on the rover's link, as an RC mode switch would) sets
+    MANUAL on one rover mid-mission: its LinkHealth says MANUAL within a heartbeat, the bridge
+    sends only zero targets to it (poses carry v = 0), and the rover stays put. Back in GUIDED,
+    the bridge forwards the controller's commands again. (The mission-level hold is the
+    mission's and controller's part.)"""
+    scenario = load_scenario(MAV_SHORT)
+    ids = scenario.vehicle_ids
+    poses, links = Latest(), Latest()
+    bus.subscribe(bus.keys.plant_pose_all, Pose, poses)
+    with mavlink_system(bus, MAV_SHORT, links=links) as sim:
+        vid, v0 = ids[0], sim["vehicles"][0]
+        pk, lk = bus.keys.plant_pose(vid), bus.keys.link(vid)
+        wait_for(lambda: (p := poses.last(pk)) is not None and abs(p.v_m_s) > 0.2, 20, f"{vid} driving")
+        pilot = connect(v0["client_url"], v0["sysid"], heartbeat_hz=None)
+        try:
+            mv.set_mode_command(pilot, v0["sysid"], mv.MANUAL)
+            assert ack_for(pilot, mavlink.MAV_CMD_DO_SET_MODE).result == mavlink.MAV_RESULT_ACCEPTED
+            wait_for(lambda: links.last(lk).mode == "MANUAL" and links.last(lk).connected
+                     and links.last(lk).armed, 5, "LinkHealth: MANUAL")
+            n = len(poses.snapshot())
+            wait_for(lambda: sum(m.vehicle_id == vid for _, m, _ in poses.snapshot()[n:]) >= 10, 5, "poses")
+            mine = [m for _, m, _ in poses.snapshot()[n:] if m.vehicle_id == vid]
+            assert all(m.v_m_s == 0.0 and m.w_rad_s == 0.0 for m in mine), "the bridge drove a MANUAL rover"
+            # MANUAL without RC input: the rover comes to rest and stays there
+            wait_for(lambda: standstill(poses, pk), 8, f"{vid} at rest in MANUAL")
+            assert "sending zero targets (mode MANUAL)" in bus.log("bridge")
+            mv.set_mode_command(pilot, v0["sysid"], mv.GUIDED)
+            assert ack_for(pilot, mavlink.MAV_CMD_DO_SET_MODE).result == mavlink.MAV_RESULT_ACCEPTED
+            wait_for(lambda: links.last(lk).mode == "GUIDED", 5, "LinkHealth: GUIDED again")
+            wait_for(lambda: poses.last(pk).v_m_s != 0.0 or poses.last(pk).w_rad_s != 0.0, 10,
+                     "the controller's commands forwarded again")
+        finally:
+            pilot.close()
+        for name in ("bridge", "controller", "mission"):
+            assert bus.procs[name].poll() is None, f"{name} died"
+    assert bus.stop("controller") == 0
+    assert bus.stop("bridge") == 0
