@@ -22,9 +22,20 @@ SITL serving UDP, ``tcp:HOST:PORT``, a serial device...). The bridge
   LOCAL_POSITION_NED as is: every rover must share one EKF origin (SITL/mavsim do; real rovers
   after SET_GPS_GLOBAL_ORIGIN). ``--position global`` converts GLOBAL_POSITION_INT around
   ``--origin LAT,LON``, which puts rovers with different EKF origins into one frame;
-* publishes ``LinkHealth`` on ``keys.link(id)`` at 1 Hz and on every change; a vehicle with no
-  heartbeat for ``--link-timeout`` s is reported lost (connected = false); a TCP link is then
-  reopened every second until it comes back.
+* publishes ``LinkHealth`` on ``keys.link(id)`` at 1 Hz and on every change of connected / mode /
+  armed / system id: connected = heartbeats within ``--link-timeout`` on an open connection;
+  mode and armed as the last heartbeat says. A TCP link that is lost (or not listening yet) is
+  retried forever with backoff (0.5 s doubling to 5 s); only the receive thread opens and
+  closes a connection, so nothing closes a socket under a reader;
+* sends zero targets while the vehicle is not connected, not in GUIDED (a pilot chose MANUAL or
+  HOLD) or disarmed, whatever the controller says; targets go out from one sender thread per
+  vehicle that does nothing else (non-blocking sockets, no bus I/O), so nothing delays them;
+* rejects and counts NaN/inf positions and positions beyond ``POSITION_BOUND_M`` (1e6 m) in x or
+  y, never publishing them; logs STATUSTEXT at most 5 lines per vehicle per 10 s;
+* re-sends its SET_MESSAGE_INTERVAL requests every 5 s (a relay such as MAVProxy lowers the
+  rates about 10 s after it starts, unless run with ``--streamrate -1``);
+* with ``--guid-timeout S`` sets the vehicle's GUID_TIMEOUT by PARAM_SET at each link-up and
+  checks the PARAM_VALUE answer.
 
 On SIGINT/SIGTERM the bridge sends zero targets to every vehicle (and with ``--on-exit hold``
 or ``disarm`` also switches to HOLD or disarms) before it closes.
@@ -289,7 +300,7 @@ class VehicleLink:
         self._send_gcs_heartbeat(force=True)
         return True
 
-    def _close(self) -> None:
+    def _close(self, publish: bool = True) -> None:
         with self.send_lock:  # never under a write in progress
             with self.lock:
                 conn, self.conn = self.conn, None
@@ -298,7 +309,8 @@ class VehicleLink:
                     conn.close()
                 except OSError:
                     pass
-        self._mark_down("connection closed")
+        if publish:
+            self._mark_down("connection closed")
 
     def _mark_down(self, why: str) -> None:
         with self.lock:
@@ -710,7 +722,7 @@ def run(args: argparse.Namespace) -> int:
                 link.sender.join(timeout=1.0)
             for link in links:
                 link.stop_vehicle()
-                link._close()
+                link._close(publish=False)  # the bridge going away is not a vehicle's link loss
                 svc.log.info("%s: %s; %d positions rejected", link.vid, link.send_stats.summary(),
                              link.st.rejected_positions)
 

@@ -19,7 +19,9 @@ Extra options of the MAVLink plant (read with ``getattr``, so they work as soon 
 ``services.launcher.add_arguments`` declares them, and now through ``python -m
 services.launcher_mavlink``, which adds them): ``--steering-limit`` (front-steered limits in the
 simulator: no turning in place), ``--transport udp|tcp``, ``--signing-key``,
-``--sim-param NAME=VALUE`` (a ``mavsim --param``), ``--link-timeout S`` (bridge).
+``--sim-param NAME=VALUE`` (a ``mavsim --param``), ``--link-timeout S`` and ``--guid-timeout S``
+(bridge), and ``--vehicle ID=URL[@SYSID]`` once per scenario vehicle: vehicles already running
+elsewhere (SITL or real rovers), driven through the bridge without starting ``lbcs mavsim``.
 """
 
 from __future__ import annotations

@@ -15,7 +15,8 @@ What is simulated (matching Rover/GCS_MAVLink_Rover.cpp and Rover/mode_guided.cp
   and GUIDED are accepted; with no RC input every mode but GUIDED holds the vehicle still.
   AUTO/RTL/SMART_RTL are refused (FAILED) because they are not simulated.
 * MAV_CMD_COMPONENT_ARM_DISARM, acked; "Throttle armed"/"Throttle disarmed" STATUSTEXT.
-* SET_POSITION_TARGET_LOCAL_NED only in GUIDED and armed, frames LOCAL_NED, LOCAL_OFFSET_NED,
+* SET_POSITION_TARGET_LOCAL_NED only in GUIDED (armed or not: a disarmed rover takes and times
+  the target but its throttle is zero, as AP_MotorsUGV does), frames LOCAL_NED, LOCAL_OFFSET_NED,
   BODY_NED, BODY_OFFSET_NED, decoded with Rover's type_mask rules (Rover reads only the x/y bits
   of each group). Accelerations must be masked out (otherwise the STATUSTEXT Rover sends and
   the target is dropped); position targets are not simulated (dropped, with a STATUSTEXT once).
@@ -33,20 +34,28 @@ What is simulated (matching Rover/GCS_MAVLink_Rover.cpp and Rover/mode_guided.cp
     yaw rate only: heading / turn rate with zero speed.
 
   A velocity/heading/turn-rate target not renewed for more than GUID_TIMEOUT seconds stops the
-  vehicle with the STATUSTEXT "target not received last %.1f secs, stopping".
+  vehicle with the STATUSTEXT "target not received last %.1f secs, stopping". Turn rates are
+  capped at ATC_STR_RAT_MAX; speed changes (stops too) are limited to ATC_ACCEL_MAX /
+  ATC_DECEL_MAX (default 1 m/s/s; 0 = instant). Setting the mode the rover is in is a no-op.
+* Bad input never stops the loop: NaN/inf fields are sanitised as Rover's arithmetic does (NaN
+  speed -> 0, NaN turn rate -> 0, +-inf saturates) and counted; non-finite command parameters
+  are answered FAILED/UNSUPPORTED; any exception in a handler is caught, counted and logged.
+  The table in docs/mavlink.md lists each behaviour with its ArduPilot source.
 * LOCAL_POSITION_NED, ATTITUDE, GLOBAL_POSITION_INT at ``--telemetry-hz`` (default 10 Hz), set
   per message by MAV_CMD_SET_MESSAGE_INTERVAL (and read by MAV_CMD_GET_MESSAGE_INTERVAL), per
   stream by REQUEST_DATA_STREAM (POSITION: LOCAL_POSITION_NED + GLOBAL_POSITION_INT, EXTRA1:
   ATTITUDE, ALL: both); MAV_CMD_REQUEST_MESSAGE sends one now.
 * PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET over a small table (:data:`PARAM_TABLE`).
 * Other commands: COMMAND_ACK MAV_RESULT_UNSUPPORTED. Other messages (GCS heartbeats...) are
-  ignored. Messages addressed to another system id are ignored.
+  ignored. Messages addressed to another system id, or to another component than 0/1, are
+  ignored. SET_MESSAGE_INTERVAL is ACCEPTED for the messages Rover streams (SYS_STATUS is
+  sent at 1 Hz; others such as VFR_HUD are accepted but not produced).
 * MAVLink 2 signing with ``--signing-key``: outgoing packets are signed; incoming packets that
   are unsigned (except RADIO_STATUS, as ArduPilot) or carry a wrong signature are dropped.
 
 Vehicle model: the car-like model (3) of :mod:`sim_plant.kinematics`, one ``rk4_hold`` step of
-all rovers at once every 1/physics_hz simulated seconds, (v, w) held over the step and applied
-as commanded (no actuator lag). ``--steering-limit`` passes (v, w) through ``limit_steering``
+all rovers at once every 1/physics_hz simulated seconds, (v, w) held over the step; w applied as
+commanded, v rate-limited by ATC_ACCEL_MAX (no other actuator lag). ``--steering-limit`` passes (v, w) through ``limit_steering``
 (eta, phi_max = atan 2, v_turn_min) so the car cannot turn in place. Reported velocities are the
 centre-point velocity of (3). Simulated time runs ``--speedup`` times wall time; every period
 (heartbeat, telemetry, GUID_TIMEOUT) is in simulated time, as with SITL's speedup.
