@@ -275,3 +275,27 @@ def test_vehicle_state_reaches_link_health_and_the_bridge_holds(bus):
     finally:
         rover.close()
     assert bus.stop("bridge") == 0
+
+
+@pytest.mark.timeout(90)
+def test_bridge_re_requests_rates_a_relay_lowered(bus):
+    """A relay (MAVProxy without --streamrate -1) sets the rover's streams to 4 Hz after a while;
+    the bridge asks for its 20 Hz again within its re-request period (5 s)."""
+    with mavsim_process("--transport", "udp") as sim:
+        url = sim["vehicles"][0]["client_url"]
+        bus.spawn("bridge", "bridge", *bus.args(), "--vehicle", f"ugv0={url}@1", "--telemetry-hz", "20")
+        relay = connect(url, 1, heartbeat_hz=None)
+
+        def interval_us(mid: int) -> int | None:
+            mv.command_long(relay, 1, mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, mid)
+            m = wait_msg(relay, "MESSAGE_INTERVAL", 2.0, lambda m: m.message_id == mid)
+            return None if m is None else m.interval_us
+
+        pos = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+        wait_for(lambda: interval_us(pos) == 50_000, 15, "the bridge's 20 Hz")
+        mv.set_message_interval(relay, 1, pos, 4.0)          # what the relay does
+        assert ack_for(relay, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL).result == mavlink.MAV_RESULT_ACCEPTED
+        assert interval_us(pos) == 250_000
+        wait_for(lambda: interval_us(pos) == 50_000, 12, "20 Hz asked for again")
+        relay.close()
+    assert bus.stop("bridge") == 0

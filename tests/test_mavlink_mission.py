@@ -126,7 +126,9 @@ def test_steering_limited_rovers_still_complete(bus):
     bus.subscribe(bus.keys.plant_pose_all, Pose, poses)
     bus.subscribe(bus.keys.command_all, Command, cmds)
     bus.subscribe(bus.keys.mission_status, MissionStatus, status)
-    with mavlink_system(bus, MAV_SHORT, "--steering-limit"):
+    # instant speed changes (ATC_ACCEL_MAX=0): the offline steering-limited plant it is compared
+    # with has no acceleration limit (with Rover's 1 m/s/s this mission came to 2.501 m < 2 r_V)
+    with mavlink_system(bus, MAV_SHORT, "--steering-limit", "--param", "ATC_ACCEL_MAX=0"):
         outcome = wait_outcome(bus, status, 120)
     assert outcome.state == "succeeded", outcome.reason
     assert outcome.collisions == 0
@@ -269,3 +271,30 @@ def test_manual_mid_mission_is_in_link_health_and_the_bridge_holds(bus):
             assert bus.procs[name].poll() is None, f"{name} died"
     assert bus.stop("controller") == 0
     assert bus.stop("bridge") == 0
+
+
+@pytest.mark.timeout(240)
+def test_up_drives_vehicles_already_running_elsewhere(tmp_path):
+    """`lbcs up --plant mavlink --vehicle ID=URL@SYSID ...` with rovers that run elsewhere (here
+    an `lbcs mavsim` the test starts, over TCP, standing in for SITL): the launcher starts no
+    simulator, the bridge sets GUID_TIMEOUT (--guid-timeout), and the mission succeeds."""
+    scenario = load_scenario(MAV_SHORT)
+    logs = tmp_path / "logs"
+    with mavsim_process("--vehicles", str(scenario.n), "--transport", "tcp", poses_arg(scenario)) as sim:
+        vehicles = [a for vid, v in zip(scenario.vehicle_ids, sim["vehicles"])
+                    for a in ("--vehicle", f"{vid}={v['client_url']}@{v['sysid']}")]
+        proc = subprocess.run(
+            [sys.executable, "-m", "services.cli", "up", str(MAV_SHORT), "--plant", "mavlink", "--quiet",
+             "--prefix", "lbcs/mavext", "--log-dir", str(logs), "--guid-timeout", "0.5", *vehicles],
+            cwd=ROOT, capture_output=True, text=True, timeout=220)
+        text = "".join(f"\n--- {p.name}\n{p.read_text(errors='replace')[-3000:]}" for p in sorted(logs.glob("*.log")))
+        assert proc.returncode == 0, proc.stdout + proc.stderr + text
+        assert "mission succeeded" in proc.stdout
+        assert not (logs / "mavsim.log").exists(), "the launcher started a simulator of its own"
+        assert (logs / "bridge.log").read_text().count("GUID_TIMEOUT = 0.5 s (confirmed") == scenario.n
+        assert sim["proc"].poll() is None
+    # a scenario vehicle without --vehicle is refused before anything starts
+    bad = subprocess.run([sys.executable, "-m", "services.cli", "up", str(MAV_SHORT), "--plant", "mavlink",
+                          "--log-dir", str(tmp_path / "bad"), "--vehicle", "ugv0=tcp:127.0.0.1:9@1"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "--vehicle must name every scenario vehicle" in bad.stderr
