@@ -425,8 +425,9 @@ class VehicleLink:
             if up:
                 self._on_link_up()
             elif old != (st.mode, st.armed):
-                self.svc.log.warning("%s: vehicle now %s, %s", self.vid, mv.mode_name(st.mode),
-                                     "armed" if st.armed else "disarmed")
+                drivable = st.mode == mv.GUIDED and st.armed
+                self.svc.log.log(logging.INFO if drivable else logging.WARNING, "%s: vehicle now %s, %s",
+                                 self.vid, mv.mode_name(st.mode), "armed" if st.armed else "disarmed")
                 self.publish_link(force=True)
             return
         if st.sysid is None or src != st.sysid:
