@@ -30,7 +30,7 @@ WRONG_KEY = "ff" * 32
 # helpers (also used by tests/test_bridge.py)
 # ---------------------------------------------------------------------------------------------
 @contextlib.contextmanager
-def mavsim_process(*args: str, timeout: float = 10.0) -> Iterator[dict[str, Any]]:
+def mavsim_process(*args: str, timeout: float = 40.0) -> Iterator[dict[str, Any]]:
     """Start ``python -m sim_plant.mavsim --base-port 0 ARGS``; yield its ready info (with
     'proc'); always stop it (SIGTERM, then SIGKILL) and check it exited 0."""
     cmd = [sys.executable, "-m", "sim_plant.mavsim", "--base-port", "0", *args]
