@@ -261,6 +261,8 @@ class VehicleLink:
         self.setup_done = False
         self.pose_pub = svc.publisher(svc.keys.plant_pose(self.vid), Pose)
         self.link_pub = svc.publisher(svc.keys.link(self.vid), LinkHealth)
+        # The same meaning checks as every consumer: the key's vehicle, no stamp from the future.
+        self.inputs = svc.vehicle_input((self.vid,))
         svc.subscribe(svc.keys.command(self.vid), Command, self._on_command)
         self._last_link_pub = 0.0
         self._last_link_state: tuple | None = None
@@ -597,6 +599,8 @@ class VehicleLink:
 
     # ---- commands ----------------------------------------------------------------------------
     def _on_command(self, cmd: Command, key: str, rx_ns: int) -> None:
+        if self.inputs.accept(cmd, key) is None:
+            return
         if not (math.isfinite(cmd.v_m_s) and math.isfinite(cmd.w_rad_s)):
             with self.lock:
                 self.st.bad_commands += 1
