@@ -428,6 +428,9 @@ class VehicleLink:
                 self._on_link_up()
             elif old != (st.mode, st.armed):
                 drivable = st.mode == mv.GUIDED and st.armed
+                if not drivable:  # the autopilot ignores guided targets now: poses say v = w = 0 at once
+                    with self.lock:
+                        st.sent_v = st.sent_w = 0.0
                 self.svc.log.log(logging.INFO if drivable else logging.WARNING, "%s: vehicle now %s, %s",
                                  self.vid, mv.mode_name(st.mode), "armed" if st.armed else "disarmed")
                 self.publish_link(force=True)

@@ -16,7 +16,7 @@ from interfaces.codec import RejectCounter, encode
 from interfaces.keys import Keys
 from interfaces.messages import Command, Impairment, Pose
 from interfaces.session import (
-    Publisher, SessionConfig, add_session_args, build_zenoh_config, config_value, keys_from_args,
+    LOCAL_UP_ENDPOINT, Publisher, SessionConfig, add_session_args, build_zenoh_config, config_value, keys_from_args,
     open_session, session_config_from_args, subscribe_typed, validate_endpoint,
 )
 
@@ -92,7 +92,9 @@ def test_cli_args(tmp_path: Path) -> None:
     assert cfg == SessionConfig(mode="client", connect=("tcp/127.0.0.1:1", "tcp/127.0.0.1:2"),
                                 listen=("tcp/127.0.0.1:3",))
     assert keys_from_args(ns) == Keys("lbcs/s2")
-    assert session_config_from_args(parse([])) == SessionConfig()
+    # Given no endpoint and no file at all, a command looks for a local `lbcs up`.
+    assert session_config_from_args(parse([])) == SessionConfig(connect=(LOCAL_UP_ENDPOINT,))
+    assert session_config_from_args(parse(["--listen", "tcp/127.0.0.1:5"])).connect == ()
     assert keys_from_args(parse([])) == Keys()
 
 
