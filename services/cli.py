@@ -31,12 +31,26 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "check": ("services.sim_cmd", "validate a scenario file and print what it defines"),
     "router": ("services.router_cmd", "a Zenoh router (for deployments across machines)"),
     "sweep": ("services.sweep", "parameter sweeps of scenarios, offline or live, with tables and plots"),
+    "topic": ("services.topic_cmd", "bus keys: list (types, rates), echo KEY (decoded), hz KEY (rate)"),
+    "node": ("services.node_cmd", "service instances on the bus: liveliness and latest health"),
 }
+
+
+def version() -> str:
+    """The installed lbcs-swarm version (from the package metadata)."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as dist_version
+
+    try:
+        return dist_version("lbcs-swarm")
+    except PackageNotFoundError:
+        return "unknown (not installed: pip install -e .)"
 
 
 def _usage() -> str:
     width = max(map(len, COMMANDS))
-    lines = ["usage: lbcs COMMAND [options]   (lbcs COMMAND --help for its options)", "", "commands:"]
+    lines = ["usage: lbcs COMMAND [options]   (lbcs COMMAND --help for its options; lbcs --version)", "",
+             "commands:"]
     lines += [f"  {name:<{width}}  {text}" for name, (_, text) in COMMANDS.items()]
     return "\n".join(lines)
 
@@ -46,6 +60,9 @@ def main(argv: list[str] | None = None) -> int:
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())
         return 0 if argv else 2
+    if argv[0] == "--version":
+        print(f"lbcs-swarm {version()}")
+        return 0
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:
         print(f"lbcs: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)

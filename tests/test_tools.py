@@ -1,0 +1,222 @@
+"""``lbcs topic list/echo/hz`` and ``lbcs node list`` as real processes against real services.
+
+The services (mission, plant, controller) and the tools run as separate OS processes on a
+loopback Zenoh bus with explicit endpoints (tests/livebus.py); the tests read the tools'
+``--json`` output, never their human text.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from interfaces.codec import encode
+from interfaces.messages import Pose
+from interfaces.scenario import load_scenario
+from livebus import ROOT, Latest, wait_for
+from services.topic_cmd import period_stats, resolve_key
+from test_live_system import SHORT, start_system
+
+VIDS = load_scenario(SHORT).vehicle_ids
+
+
+def tool(bus, *argv: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess:
+    """Run ``lbcs ARGV... <bus session args>`` to its end."""
+    return subprocess.run([sys.executable, "-m", "services.cli", *argv, *bus.args()], cwd=ROOT,
+                          capture_output=True, text=True, stdin=subprocess.DEVNULL, timeout=timeout_s)
+
+
+def json_lines(proc: subprocess.CompletedProcess) -> list[dict]:
+    assert "Traceback" not in proc.stderr, proc.stderr
+    return [json.loads(line) for line in proc.stdout.splitlines() if line.strip()]
+
+
+def start_tool(bus, *argv: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "services.cli", *argv, *bus.args()], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
+                            text=True)
+
+
+def read_lines(proc: subprocess.Popen, n: int, timeout_s: float) -> list[str]:
+    """The first ``n`` lines of a running tool's stdout (fails after ``timeout_s``)."""
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(proc.stdout.readline() for _ in range(n)),
+                              daemon=True)
+    reader.start()
+    reader.join(timeout_s)
+    if reader.is_alive():
+        proc.kill()
+        raise AssertionError(f"no {n} lines from {proc.args} within {timeout_s:.0f} s: {lines}")
+    return lines
+
+
+@pytest.fixture
+def system(bus):
+    """mission + plant + controller in real time (the short mission lasts ~70 s of it)."""
+    poses = Latest()
+    bus.subscribe(bus.keys.plant_pose_all, Pose, poses)
+    start_system(bus, speedup=1.0)
+    wait_for(lambda: len(poses.snapshot()) > 10, 60, "poses from the plant")
+    return bus
+
+
+@pytest.mark.integration
+def test_tools_see_the_running_system(system):
+    bus, vid = system, VIDS[0]
+
+    # node list: every service, with the instance of its real process and its health
+    def nodes() -> dict[str, dict]:
+        r = tool(bus, "node", "list", "--json")
+        assert r.returncode == 0, r.stderr
+        (doc,) = json_lines(r)
+        assert doc["prefix"] == bus.keys.prefix
+        return {n["service"]: n for n in doc["nodes"]}
+
+    seen: dict[str, dict] = {}
+
+    def all_running() -> bool:
+        seen.clear()
+        seen.update(nodes())
+        return all(seen.get(s, {}).get("state") == "running" and seen[s]["received"] > 0
+                   for s in ("mission", "plant", "controller"))
+
+    wait_for(all_running, 60, "node list to show mission, plant and controller running and receiving",
+             interval_s=0.5)
+    for service in ("mission", "plant", "controller"):
+        node = seen[service]
+        assert node["alive"] is True
+        assert node["instance"].endswith(f"-{bus.procs[service].pid}"), node
+        assert node["rejected"] == 0 and node["top_rejections"] == [], node
+    assert seen["controller"]["rate_hz"] > 0
+
+    # topic echo: three decoded poses of that vehicle
+    r = tool(bus, "topic", "echo", f"plant/{vid}/pose", "--count", "3", "--json", "--timeout", "30")
+    assert r.returncode == 0, r.stderr
+    msgs = json_lines(r)
+    assert len(msgs) == 3
+    assert all(m["key"] == bus.keys.plant_pose(vid) and m["type"] == "Pose" for m in msgs)
+    assert all(m["msg"]["vehicle_id"] == vid for m in msgs)
+    assert [m["msg"]["seq"] for m in msgs] == sorted(m["msg"]["seq"] for m in msgs)
+
+    # a wildcard, given as a full key: commands of every vehicle
+    r = tool(bus, "topic", "echo", f"{bus.keys.prefix}/vehicle/*/cmd", "--count", "12", "--json",
+             "--timeout", "30")
+    assert r.returncode == 0, r.stderr
+    cmds = json_lines(r)
+    assert len(cmds) == 12 and all(c["type"] == "Command" for c in cmds)
+    assert {c["msg"]["vehicle_id"] for c in cmds} <= set(VIDS)
+    assert all(c["key"] == bus.keys.command(c["msg"]["vehicle_id"]) for c in cmds)
+
+    # topic hz: a rate, and the period statistics that go with it
+    r = tool(bus, "topic", "hz", f"plant/{vid}/pose", "--count", "3", "--window", "2", "--json")
+    assert r.returncode == 0, r.stderr
+    reports = json_lines(r)
+    assert len(reports) == 3
+    last = reports[-1]
+    assert last["rate_hz"] > 0 and last["samples"] >= 2 and last["keys"] == 1
+    assert 0 < last["min_period_s"] <= last["max_period_s"] and last["std_period_s"] >= 0
+
+    # topic list: the pose and command keys with their types, health of every service
+    r = tool(bus, "topic", "list", "--json", "--window", "2.5")
+    assert r.returncode == 0, r.stderr
+    (doc,) = json_lines(r)
+    topics = {t["key"]: t for t in doc["topics"]}
+    for v in VIDS:
+        assert topics[bus.keys.plant_pose(v)]["type"] == "Pose"
+        assert topics[bus.keys.command(v)]["type"] == "Command"
+        assert topics[bus.keys.plant_pose(v)]["rate_hz"] > 0
+    for service in ("mission", "plant", "controller"):
+        assert topics[bus.keys.health(service)]["type"] == "Health"
+    assert topics[bus.keys.mission_status]["type"] == "MissionStatus"
+    assert all(t["rejected"] == 0 for t in topics.values())
+
+
+@pytest.mark.integration
+def test_ctrl_c_and_a_closed_pipe_end_the_tools_quietly(system):
+    bus = system
+    echo = start_tool(bus, "topic", "echo", "plant/*/pose")
+    hz = start_tool(bus, "topic", "hz", "plant/*/pose", "--json")
+    read_lines(echo, 2, 30)
+    read_lines(hz, 1, 30)
+    for proc in (echo, hz):
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode in (0, 130), err
+        assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+
+    # `lbcs topic echo KEY | head -2`: the reader goes away, the writer ends with 0 and no traceback
+    piped = start_tool(bus, "topic", "echo", "plant/*/pose", "--json")
+    read_lines(piped, 2, 30)
+    piped.stdout.close()
+    piped.wait(30)
+    err = piped.stderr.read()
+    assert piped.returncode == 0, err
+    assert "Traceback" not in err and "BrokenPipe" not in err, err
+
+
+def test_echo_shows_a_rejected_payload_with_its_reason(bus):
+    """Garbage on a typed key is shown with the codec's reason naming the field, beside good poses."""
+    proc = start_tool(bus, "topic", "echo", "plant/*/pose", "--count", "6", "--json", "--timeout", "60")
+    good = Pose(vehicle_id="a", seq=0, stamp_ns=1, x_m=1.0, y_m=2.0, theta_rad=0.0, v_m_s=0.0, w_rad_s=0.0)
+    bad = encode(good).replace(b"x_m", b"x_q")  # an unknown field, same length
+    deadline = time.monotonic() + 60
+    while proc.poll() is None and time.monotonic() < deadline:
+        bus.put_raw(bus.keys.plant_pose("a"), encode(good))
+        bus.put_raw(bus.keys.plant_pose("b"), bad)
+        time.sleep(0.05)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    msgs = [json.loads(line) for line in out.splitlines()]
+    assert len(msgs) == 6 and all(m["type"] == "Pose" for m in msgs)
+    oks = [m for m in msgs if "msg" in m]
+    errors = [m for m in msgs if "error" in m]
+    assert oks and errors
+    assert all(m["key"] == bus.keys.plant_pose("a") and m["msg"]["x_m"] == 1.0 for m in oks)
+    assert all(m["key"] == bus.keys.plant_pose("b") and "field 'x_m': missing" in m["error"] for m in errors)
+
+
+def test_tools_on_an_empty_bus_say_so(bus):
+    r = tool(bus, "node", "list", "--json", "--window", "1")
+    assert r.returncode == 1 and "no service under" in r.stderr and "Traceback" not in r.stderr
+    assert json.loads(r.stdout) == {"prefix": bus.keys.prefix, "nodes": []}
+    r = tool(bus, "topic", "echo", "clock", "--count", "1", "--timeout", "1", "--json")
+    assert r.returncode == 1 and r.stdout == "" and "0 of 1 messages" in r.stderr
+    r = tool(bus, "topic", "list", "--window", "1")
+    assert r.returncode == 1 and "nothing published under" in r.stderr
+
+
+@pytest.mark.parametrize("argv, named", [
+    (("topic", "echo", "plant//pose"), "KEY 'plant//pose'"),
+    (("topic", "hz", "clock", "--window", "-1"), "--window = -1"),
+    (("topic", "echo", "clock", "--count", "0"), "--count = 0"),
+    (("topic", "list", "--window", "nan"), "--window = nan"),
+    (("node", "list", "--window", "x"), "--window = 'x'"),
+    (("topic", "echo", "clock", "--connect", "tcp/nowhere"), "invalid Zenoh endpoint"),
+])
+def test_bad_options_exit_2_naming_the_value(argv, named):
+    r = subprocess.run([sys.executable, "-m", "services.cli", *argv], cwd=ROOT, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 2, r.stderr
+    assert named in r.stderr and "Traceback" not in r.stderr
+
+
+def test_keys_resolve_against_the_prefix():
+    assert resolve_key("plant/*/pose", "lbcs/x") == "lbcs/x/plant/*/pose"
+    assert resolve_key("/clock", "lbcs/x") == "lbcs/x/clock"
+    assert resolve_key("lbcs/x/vehicle/**", "lbcs/x") == "lbcs/x/vehicle/**"
+    with pytest.raises(ValueError, match="KEY ''"):
+        resolve_key("", "lbcs/x")
+
+
+def test_period_statistics():
+    s = period_stats([0.0, 0.1, 0.3, 0.6])
+    assert s["rate_hz"] == pytest.approx(5.0)
+    assert (s["min_period_s"], s["max_period_s"]) == pytest.approx((0.1, 0.3))
+    assert s["std_period_s"] == pytest.approx((((0.1 - 0.2) ** 2 + 0 + (0.3 - 0.2) ** 2) / 3) ** 0.5)
+    assert period_stats([1.0])["rate_hz"] is None
