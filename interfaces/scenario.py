@@ -14,7 +14,7 @@ import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
@@ -188,6 +188,9 @@ def load_scenario(path: str | Path) -> Scenario:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError("<file>", str(path), f"not valid TOML: {exc}") from None
+    if not data:
+        raise ScenarioError("<file>", str(path), "empty file (nothing but blanks or comments): a scenario "
+                            "needs at least [vehicles] and [target] (docs/scenarios.md)")
     data.setdefault("meta", {}).setdefault("name", path.stem)
     return scenario_from_dict(data)
 
@@ -196,6 +199,8 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
     """Validate a parsed scenario mapping (TOML or the mission message) into a :class:`Scenario`."""
     if not isinstance(data, Mapping):
         raise ScenarioError("<root>", data, "must be a table")
+    if not data:
+        raise ScenarioError("<root>", data, "empty scenario: it needs at least [vehicles] and [target]")
     for key in data:
         if key not in _SECTION_KEYS:
             raise ScenarioError(str(key), data[key], f"unknown section (known: {', '.join(sorted(_SECTION_KEYS))})")
@@ -364,25 +369,113 @@ def _random_poses(spec: Any, n: int, r_v: float, obstacles: np.ndarray) -> np.nd
     cx, cy = (_number(v, "vehicles.random.center") for v in center)
     spread = _number(spec.get("spread_m", 10.0), "vehicles.random.spread_m", lo=0.0, lo_open=True)
     gap = _number(spec.get("min_gap_m", 0.5), "vehicles.random.min_gap_m", lo=0.0)
-    rng = np.random.default_rng(seed)
     min_dist = 2.0 * r_v + gap
-    placed: list[np.ndarray] = []
-    for _ in range(200 * n + 1000):
-        if len(placed) == n:
-            break
-        cand = np.array([cx, cy]) + rng.uniform(-spread / 2, spread / 2, size=2)
-        if placed and np.min(np.linalg.norm(np.array(placed) - cand, axis=1)) < min_dist:
-            continue
-        if obstacles.size and np.any(
-            np.linalg.norm(obstacles[:, :2] - cand, axis=1) < obstacles[:, 2] + r_v + gap
-        ):
-            continue
-        placed.append(cand)
+    _check_packing(n, spread, min_dist)
+    rng = np.random.default_rng(seed)
+    placed, tries = _place_discs(rng, n, (cx, cy), spread, min_dist, obstacles, r_v, gap)
     if len(placed) < n:
-        raise ScenarioError("vehicles.random.spread_m", spread,
-                            f"cannot place {n} vehicles {min_dist:.2f} m apart; enlarge the area")
+        cover = n * math.pi * min_dist ** 2 / 4.0 / (spread + min_dist) ** 2
+        raise ScenarioError(
+            "vehicles.random.spread_m", spread,
+            f"placed only {len(placed)} of {n} vehicles {min_dist:.2f} m apart (2 r_V + min_gap_m) in "
+            f"{tries:,} random draws: {n} discs would cover {100 * cover:.0f} % of the area, and random "
+            f"placement jams near {100 * RANDOM_JAMMING_COVERAGE:.0f} % (less with obstacles); enlarge "
+            f"spread_m to about {_spread_for_cover(n, min_dist, 0.4):.0f} m or give vehicles.poses")
     theta = rng.uniform(-math.pi, math.pi, size=n)
-    return np.column_stack([np.array(placed), theta])
+    return np.column_stack([np.array(placed).reshape(-1, 2), theta])
+
+
+# Random placement is random sequential adsorption: discs of diameter d = 2 r_V + min_gap_m
+# dropped one by one, each kept if it is d from every kept one. It can never exceed the
+# densest packing, and in practice jams near 55 % of the area (the RSA jamming coverage of
+# discs, 0.547); past that no number of draws places the rest. Both are checked up front so
+# that an impossible request fails at once, and the draws are capped so a hopeless one stops.
+RANDOM_JAMMING_COVERAGE = 0.547
+MAX_PLACEMENT_DRAWS = 2_000_000
+JAMMING_CHECK_MIN_N = 100  # below, edge effects dominate and the capped draws are cheap anyway
+
+
+def max_discs_in_square(side_m: float, min_dist_m: float) -> int:
+    """Most points that fit in a square of ``side_m`` at least ``min_dist_m`` apart: Oler's bound
+    n <= 2 A / (sqrt(3) d^2) + P / (2 d) + 1 for a convex region of area A and perimeter P."""
+    if min_dist_m <= 0.0:
+        return math.inf  # type: ignore[return-value]
+    ratio = side_m / min_dist_m
+    return int(math.floor(2.0 * ratio * ratio / math.sqrt(3.0) + 2.0 * ratio + 1.0 + 1e-9))
+
+
+def _spread_for_cover(n: int, min_dist: float, cover: float) -> float:
+    """The square side s for which n discs of diameter ``min_dist`` cover ``cover`` of (s + d)^2."""
+    return math.sqrt(n * math.pi * min_dist ** 2 / 4.0 / cover) - min_dist
+
+
+def _check_packing(n: int, spread: float, min_dist: float) -> None:
+    """Fail fast, with the reason, when ``n`` vehicles cannot fit ``min_dist`` apart at all."""
+    if min_dist <= 0.0 or n <= 1:
+        return
+    limit = max_discs_in_square(spread, min_dist)
+    if n > limit:
+        # the smallest side whose bound admits n: solve 2 r^2 / sqrt 3 + 2 r + 1 = n for r = s / d
+        a, b, c = 2.0 / math.sqrt(3.0), 2.0, 1.0 - n
+        need = (-b + math.sqrt(b * b - 4 * a * c)) / (2 * a) * min_dist
+        raise ScenarioError(
+            "vehicles.random.spread_m", spread,
+            f"cannot place {n} vehicles {min_dist:.2f} m apart (2 r_V + min_gap_m) in a {spread:g} m square: "
+            f"at most {limit} fit even packed perfectly (Oler's packing bound); random placement needs "
+            f"spread_m of about {_spread_for_cover(n, min_dist, 0.4):.0f} m (the bound alone: {need:.0f} m)")
+    cover = n * math.pi * min_dist ** 2 / 4.0 / (spread + min_dist) ** 2
+    if n >= JAMMING_CHECK_MIN_N and cover > RANDOM_JAMMING_COVERAGE:
+        raise ScenarioError(
+            "vehicles.random.spread_m", spread,
+            f"cannot place {n} vehicles {min_dist:.2f} m apart at random in a {spread:g} m square: they would "
+            f"cover {100 * cover:.0f} % of it and random placement jams near "
+            f"{100 * RANDOM_JAMMING_COVERAGE:.0f} %; enlarge spread_m to about "
+            f"{_spread_for_cover(n, min_dist, 0.4):.0f} m or give vehicles.poses")
+
+
+def _place_discs(rng: np.random.Generator, n: int, center: tuple[float, float], spread: float,
+                 min_dist: float, obstacles: np.ndarray, r_v: float,
+                 gap: float) -> tuple[list[tuple[float, float]], int]:
+    """Draw centres uniformly in the square until ``n`` are ``min_dist`` apart and clear of the
+    obstacles by ``r_v + gap``; at most ``200 n + 1000`` (and MAX_PLACEMENT_DRAWS) draws.
+
+    A grid of cells ``min_dist`` wide makes each draw cost O(1): a centre closer than
+    ``min_dist`` can only be in the 3 x 3 cells around. The draws and the decisions are those of
+    the plain pairwise check, so a seed places the vehicles where it always did."""
+    cx, cy = center
+    half = spread / 2.0
+    cell = min_dist if min_dist > 0.0 else 1.0
+    grid: dict[tuple[int, int], list[tuple[float, float]]] = {}
+    placed: list[tuple[float, float]] = []
+    obs = [(float(ox), float(oy), float(r) + r_v + gap) for ox, oy, r in obstacles]
+    uniform, sqrt, floor = rng.uniform, math.sqrt, math.floor
+    limit = min(200 * n + 1000, MAX_PLACEMENT_DRAWS)
+    tries = 0
+    get = grid.get
+    while len(placed) < n and tries < limit:
+        tries += 1
+        dx, dy = uniform(-half, half, size=2)
+        x, y = cx + float(dx), cy + float(dy)
+        i, j = floor(x / cell), floor(y / cell)
+        if _any_within(get, i, j, x, y, min_dist, sqrt):
+            continue
+        if obs and any(sqrt((ox - x) * (ox - x) + (oy - y) * (oy - y)) < rr for ox, oy, rr in obs):
+            continue
+        placed.append((x, y))
+        grid.setdefault((i, j), []).append((x, y))
+    return placed, tries
+
+
+def _any_within(get: Callable[..., Any], i: int, j: int, x: float, y: float, min_dist: float,
+                sqrt: Callable[[float], float]) -> bool:
+    """True when a centre in the 3 x 3 cells around (i, j) is closer than ``min_dist`` to (x, y)."""
+    for di in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            for px, py in get((i + di, j + dj), ()):
+                ex, ey = px - x, py - y
+                if sqrt(ex * ex + ey * ey) < min_dist:
+                    return True
+    return False
 
 
 def _per_index(value: Any, name: str, length: int, *, lo: float = 0.0) -> tuple[float, ...] | float:
@@ -476,15 +569,13 @@ def _live(section: Mapping[str, Any]) -> LiveConfig:
 def _check_feasible(s: Scenario) -> None:
     """Initial state inside the domain D(L_p) of (17), landmarks ordered as (11) asks."""
     r_v, xy = s.geometry.r_v, s.poses[:, :2]
-    if s.n > 1:
-        diff = xy[:, None, :] - xy[None, :, :]
-        dist = np.sqrt((diff ** 2).sum(-1)) + np.eye(s.n) * 1e9
-        i, j = np.unravel_index(np.argmin(dist), dist.shape)
-        if dist[i, j] <= 2.0 * r_v:
-            raise ScenarioError(
-                f"vehicles.poses[{j}]", xy[j].tolist(),
-                f"overlaps vehicle {i}: centres {dist[i, j]:.3f} m apart, need > 2 r_V = {2 * r_v:.3f} m "
-                "(initial Q_ij must be > 0)")
+    pair = _closest_pair_within(xy, 2.0 * r_v)
+    if pair is not None:
+        i, j, d = pair
+        raise ScenarioError(
+            f"vehicles.poses[{j}]", xy[j].tolist(),
+            f"overlaps vehicle {i}: centres {d:.3f} m apart, need > 2 r_V = {2 * r_v:.3f} m "
+            "(initial Q_ij must be > 0)")
     for k, (ox, oy, orad) in enumerate(s.obstacles):
         gap = np.hypot(xy[:, 0] - ox, xy[:, 1] - oy) - (orad + r_v)
         if np.any(gap <= 0.0):
@@ -493,6 +584,7 @@ def _check_feasible(s: Scenario) -> None:
                 f"obstacles[{k}]", [float(ox), float(oy), float(orad)],
                 f"vehicle {i} starts {gap[i] + r_v:.3f} m from the obstacle edge, need > r_V = {r_v:.3f} m "
                 "(initial W_ik must be > 0)")
+    _check_waypoints(s)
     if s.controller.switching in ("paper", "distance"):
         c0 = xy.mean(axis=0)
         d_lm = np.hypot(*(s.waypoints[:, :2] - c0).T)
@@ -504,6 +596,70 @@ def _check_feasible(s: Scenario) -> None:
                 where, s.waypoints[k].tolist(),
                 f"violates ordering (11) of the distance rule: d_LM = {d_lm[k]:.3f} m is not greater than "
                 f"the previous {d_lm[k - 1]:.3f} m from the initial centroid (use switching = \"arrival\")")
+
+
+_PAIRWISE_MAX_N = 2000  # up to here one n x n distance matrix; beyond, a grid of cells
+
+
+def _closest_pair_within(xy: np.ndarray, limit: float) -> tuple[int, int, float] | None:
+    """The closest pair (i < j, distance) of the points if it is ``<= limit``, else None. Of equal
+    distances the first (i, then j) is taken. O(n) with a grid of cells ``limit`` wide."""
+    n = xy.shape[0]
+    if n < 2:
+        return None
+    if n <= _PAIRWISE_MAX_N:
+        diff = xy[:, None, :] - xy[None, :, :]
+        dist = np.sqrt((diff ** 2).sum(-1)) + np.eye(n) * 1e9
+        i, j = np.unravel_index(np.argmin(dist), dist.shape)
+        return (int(i), int(j), float(dist[i, j])) if dist[i, j] <= limit else None
+    cell = limit if limit > 0.0 else 1.0
+    cells = np.floor(xy / cell).astype(np.int64)
+    grid: dict[tuple[int, int], list[int]] = {}
+    for k, (ci, cj) in enumerate(cells.tolist()):
+        grid.setdefault((ci, cj), []).append(k)
+    cand_i: list[int] = []
+    cand_j: list[int] = []
+    for (ci, cj), members in grid.items():
+        for di, dj in ((0, 0), (1, -1), (1, 0), (1, 1), (0, 1)):  # each neighbouring cell pair once
+            others = members if (di, dj) == (0, 0) else grid.get((ci + di, cj + dj))
+            if not others:
+                continue
+            for a_pos, a in enumerate(members):
+                for b in (others[a_pos + 1:] if (di, dj) == (0, 0) else others):
+                    cand_i.append(min(a, b))
+                    cand_j.append(max(a, b))
+    if not cand_i:
+        return None
+    ii, jj = np.array(cand_i), np.array(cand_j)
+    dist = np.sqrt(((xy[ii] - xy[jj]) ** 2).sum(-1))
+    close = dist <= limit
+    if not close.any():
+        return None
+    ii, jj, dist = ii[close], jj[close], dist[close]
+    best = np.lexsort((jj, ii, dist))[0]
+    return int(ii[best]), int(jj[best]), float(dist[best])
+
+
+def _check_waypoints(s: Scenario) -> None:
+    """A landmark or the target whose centre is inside an obstacle steers the swarm into it; a
+    waypoint at the centre of the one before it is no route (the target repeating the last
+    landmark adds a subsystem with nothing to do)."""
+    names = [f"landmarks[{k}]" for k in range(s.landmarks.shape[0])] + ["target"]
+    for name, (wx, wy, wr) in zip(names, s.waypoints):
+        for k, (ox, oy, orad) in enumerate(s.obstacles):
+            d = math.hypot(wx - ox, wy - oy)
+            if d < orad:
+                raise ScenarioError(
+                    name, [float(wx), float(wy), float(wr)],
+                    f"centre lies inside obstacles[{k}] (centre ({ox:g}, {oy:g}), r = {orad:g} m: "
+                    f"{d:.3f} m from its centre); the swarm would be steered into the obstacle")
+    for k in range(1, len(names)):
+        (px, py, _), (wx, wy, wr) = s.waypoints[k - 1], s.waypoints[k]
+        if px == wx and py == wy:
+            raise ScenarioError(
+                names[k], [float(wx), float(wy), float(wr)],
+                f"same centre as {names[k - 1]} ({px:g}, {py:g}): consecutive waypoints must differ"
+                + (" (drop the last landmark, or move the target)" if names[k] == "target" else ""))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -9,6 +9,7 @@ import sys
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from interfaces.scenario import ScenarioError, load_scenario, scenario_from_dict
@@ -72,6 +73,21 @@ CASES = [
     ("dt_above_t_end", _set("simulation.dt", 500.0), "simulation.dt", "must not exceed"),
     ("n_mismatch", _set("vehicles.n", 5), "vehicles.n", "does not match"),
     ("missing_disc_key", _set("target", {"x": 1.0, "y": 2.0}), "target.r", "missing"),
+    ("landmark_inside_obstacle", _set("obstacles", [{"x": 31.0, "y": 16.0, "r": 3.0}]),
+     "landmarks[0]", "centre lies inside obstacles[0]"),
+    ("target_inside_obstacle", _set("obstacles", [{"x": 80.0, "y": 80.0, "r": 5.0},
+                                                  {"x": 55.0, "y": 6.0, "r": 2.0}]),
+     "target", "centre lies inside obstacles[1]"),
+    ("target_equal_to_last_landmark", _set("target", {"x": 30.0, "y": 15.0, "r": 3.0}),
+     "target", "same centre as landmarks[0]"),
+    ("landmark_repeated", _set("landmarks", [{"x": 30.0, "y": 15.0, "r": 4.0}, {"x": 30.0, "y": 15.0, "r": 2.0}]),
+     "landmarks[1]", "same centre as landmarks[0]"),
+    ("random_beyond_packing_bound", _set("vehicles", {"n": 1000, "random": {"seed": 0, "spread_m": 20.0}}),
+     "vehicles.random.spread_m", "at most 65 fit even packed perfectly (Oler's packing bound)"),
+    ("random_beyond_jamming", _set("vehicles", {"n": 200, "random": {"seed": 0, "spread_m": 45.6}}),
+     "vehicles.random.spread_m", "random placement jams near 55 %"),
+    ("random_draws_run_out", _set("vehicles", {"n": 50, "random": {"seed": 0, "spread_m": 20.4}}),
+     "vehicles.random.spread_m", "random draws"),
 ]
 
 
@@ -138,7 +154,8 @@ def lbcs(*args, cwd=ROOT):
 
 CLI_CASES = [c for c in CASES if c[0] in {
     "overlapping_vehicles", "vehicle_inside_obstacle_margin", "ordering_11_distance_rule", "nan",
-    "negative_landmark_radius", "unknown_key", "wrong_type_string"}]
+    "negative_landmark_radius", "unknown_key", "wrong_type_string", "landmark_inside_obstacle",
+    "target_equal_to_last_landmark", "random_beyond_packing_bound"}]
 
 
 @pytest.mark.parametrize("command", ["sim", "check"])
@@ -188,3 +205,108 @@ def test_check_prints_what_the_scenario_defines():
     for text in ("n = 10", "r_V = 1.2530", "landmark 1", "landmark 3", "target", "obstacle 3",
                  "d_LM1", "d_LM4", "(ordering (11)): yes"):
         assert text in out, text
+
+
+@pytest.mark.parametrize("text", ["", "\n\n  \n", "# only a comment\n# and another\n"])
+def test_empty_file_says_empty_file(tmp_path, text):
+    path = tmp_path / "empty.toml"
+    path.write_text(text)
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path)
+    assert info.value.field == "<file>" and "empty file" in str(info.value)
+    proc = lbcs("check", path)
+    assert proc.returncode == 2 and "empty file" in proc.stderr and "missing section" not in proc.stderr
+    assert "Traceback" not in proc.stderr
+    with pytest.raises(ScenarioError, match="empty scenario") as info:
+        scenario_from_dict({})
+    assert info.value.field == "<root>"
+
+
+def _random_scenario(tmp_path: Path, n: int, spread_m: float, seed: int = 1) -> Path:
+    path = tmp_path / f"random_{n}.toml"
+    path.write_text(f"[vehicles]\nn = {n}\nrandom = {{ seed = {seed}, spread_m = {spread_m} }}\n"
+                    "[target]\nx = 5000.0\ny = 5000.0\nr = 50.0\n")
+    return path
+
+
+def test_check_of_100000_vehicles_in_a_small_area_fails_at_once_saying_why(tmp_path):
+    """It used to hang (n = 5000 took 85 s): the packing bound is checked before any draw."""
+    proc = lbcs("check", _random_scenario(tmp_path, 100_000, 50.0))
+    assert proc.returncode == 2, proc.stderr
+    assert "error: scenario field 'vehicles.random.spread_m' = 50.0: cannot place 100000 vehicles" in proc.stderr
+    assert "Oler's packing bound" in proc.stderr and "enlarge" not in proc.stderr.split("bound")[0]
+    assert "Traceback" not in proc.stderr
+
+
+def _old_random_placement(n: int, spread: float, min_dist: float, seed: int,
+                          obstacles: np.ndarray, r_v: float, gap: float) -> np.ndarray | None:
+    """The pairwise placement the scenario loader used before its grid (the reference)."""
+    rng = np.random.default_rng(seed)
+    placed: list[np.ndarray] = []
+    for _ in range(200 * n + 1000):
+        if len(placed) == n:
+            break
+        cand = np.array([0.0, 0.0]) + rng.uniform(-spread / 2, spread / 2, size=2)
+        if placed and np.min(np.linalg.norm(np.array(placed) - cand, axis=1)) < min_dist:
+            continue
+        if obstacles.size and np.any(np.linalg.norm(obstacles[:, :2] - cand, axis=1) < obstacles[:, 2] + r_v + gap):
+            continue
+        placed.append(cand)
+    if len(placed) < n:
+        return None
+    return np.column_stack([np.array(placed), rng.uniform(-math.pi, math.pi, size=n)])
+
+
+@pytest.mark.parametrize("n, spread_m, seed", [(4, 20.0, 0), (30, 40.0, 3), (60, 45.0, 7), (400, 120.0, 11)])
+def test_random_placement_is_where_it_always_was(n, spread_m, seed):
+    """The grid decides as the pairwise check did, draw for draw: the same seed, the same poses."""
+    obstacles = [{"x": 3.0, "y": 2.0, "r": 4.0}, {"x": -10.0, "y": 5.0, "r": 2.5}]
+    data = {"vehicles": {"n": n, "random": {"seed": seed, "spread_m": spread_m, "min_gap_m": 0.5}},
+            "target": {"x": 500.0, "y": 500.0, "r": 5.0}, "obstacles": obstacles}
+    scenario = scenario_from_dict(data)
+    r_v = scenario.geometry.r_v
+    ref = _old_random_placement(n, spread_m, 2 * r_v + 0.5, seed, scenario.obstacles, r_v, 0.5)
+    assert ref is not None
+    assert np.array_equal(scenario.poses, ref)
+
+
+def test_many_random_vehicles_are_placed_apart(tmp_path):
+    scenario = load_scenario(_random_scenario(tmp_path, 3000, 350.0))
+    xy = scenario.poses[:, :2]
+    d_min = min(float(np.sqrt(((xy[i + 1:] - xy[i]) ** 2).sum(-1)).min()) for i in range(len(xy) - 1))
+    assert scenario.n == 3000 and d_min >= 2 * scenario.geometry.r_v + 0.5
+    assert np.abs(xy).max() <= 175.0
+
+
+def test_closest_pair_by_grid_equals_the_distance_matrix():
+    from interfaces import scenario as sc
+
+    rng = np.random.default_rng(5)
+    for trial in range(6):
+        xy = rng.uniform(0.0, 150.0, size=(sc._PAIRWISE_MAX_N + 50, 2))
+        if trial % 2:
+            xy[700], xy[9] = xy[40], xy[3]  # exact duplicates: ties at distance 0
+        if trial == 4:
+            xy = np.round(xy)  # many equal distances
+        diff = xy[:, None, :] - xy[None, :, :]
+        dist = np.sqrt((diff ** 2).sum(-1)) + np.eye(len(xy)) * 1e9
+        i, j = np.unravel_index(np.argmin(dist), dist.shape)
+        for limit in (0.3, 2.5):
+            expect = (int(i), int(j), float(dist[i, j])) if dist[i, j] <= limit else None
+            assert sc._closest_pair_within(xy, limit) == expect
+
+
+def test_overlap_among_many_vehicles_names_the_pair():
+    rng = np.random.default_rng(2)
+    poses = [[float(x), float(y), 0.0] for x, y in rng.permutation(np.mgrid[0:60, 0:50].reshape(2, -1).T * 4.0)]
+    poses[2999] = [poses[1234][0] + 0.5, poses[1234][1], 0.0]
+    with pytest.raises(ScenarioError) as info:
+        scenario_from_dict({"vehicles": {"poses": poses}, "target": {"x": 900.0, "y": 900.0, "r": 5.0}})
+    assert info.value.field == "vehicles.poses[2999]" and "overlaps vehicle 1234" in str(info.value)
+
+
+def test_version_flag_prints_the_package_version():
+    from importlib.metadata import version
+
+    proc = lbcs("--version")
+    assert proc.returncode == 0 and proc.stdout.strip() == f"lbcs-swarm {version('lbcs-swarm')}"
