@@ -605,6 +605,13 @@ def _r_v(scn: Mapping[str, Any]) -> float:
     return protective_radius(g["eps1"], g["eps2"], g["eta"], g["l"])
 
 
+DASK_CONNECT_TIMEOUT_S = 20.0
+
+
+class EngineError(RuntimeError):
+    """The engine cannot run (scheduler unreachable): one line for the user, exit 2."""
+
+
 class Engine:
     """Runs offline tasks; yields records as they finish."""
 
@@ -630,14 +637,25 @@ class Engine:
                     yield f.result()
 
     def _dask(self, fn, tasks):
+        """On the scheduler ``--scheduler tcp://host:8786`` (its workers need the same lbcs-swarm
+        installed), else on a cluster of ``workers`` processes of this machine, bound to loopback."""
+        import logging
+
         from dask.distributed import Client, LocalCluster, as_completed
 
+        for name in ("distributed", "dask"):  # their INFO lines would drown the sweep's own output
+            logger = logging.getLogger(name)
+            logger.setLevel(max(logger.getEffectiveLevel(), logging.WARNING))
         if self.scheduler:
-            client = Client(self.scheduler)
+            try:
+                client = Client(self.scheduler, timeout=DASK_CONNECT_TIMEOUT_S)
+            except (OSError, TimeoutError, ValueError) as exc:
+                raise EngineError(f"--scheduler {self.scheduler}: cannot reach the dask scheduler "
+                                  f"({type(exc).__name__}: {exc})") from None
             cluster = None
         else:
             cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
-                                   dashboard_address=None)
+                                   host="127.0.0.1", dashboard_address=None)
             client = Client(cluster)
         try:
             futures = client.map(fn, tasks, pure=False)
@@ -1021,8 +1039,12 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or Path("out") / "sweeps" / spec.name
     out.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(spec.path, out / "spec.toml")
-    records = execute(spec, tasks, out, workers=args.workers, engine=args.engine, scheduler=args.scheduler,
-                      quiet=args.quiet, runs_dir=args.runs_dir)
+    try:
+        records = execute(spec, tasks, out, workers=args.workers, engine=args.engine, scheduler=args.scheduler,
+                          quiet=args.quiet, runs_dir=args.runs_dir)
+    except EngineError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     rows = aggregate(spec, records)
     write_tables(spec, rows, out)
     r_v = next((r["protective_radius_m"] for r in records if r.get("protective_radius_m")), None)

@@ -121,14 +121,96 @@ def test_bad_spec_names_the_key_exit_2_no_traceback(tmp_path, body, key):
     assert f"'{key}'" in r.stderr and "Traceback" not in r.stderr
 
 
-def test_dask_engine_missing_is_a_clear_error(tmp_path):
-    try:
-        import dask.distributed  # noqa: F401
-        pytest.skip("dask is installed")
-    except ImportError:
-        pass
-    r = lbcs("sweep", str(write_spec(tmp_path, "[grid]\nnoise.xi = [0.0]\n")), "--engine", "dask", "--quiet")
-    assert r.returncode == 2 and "dask is not installed" in r.stderr and "Traceback" not in r.stderr
+def lbcs_without(modules: tuple[str, ...], *args: str) -> subprocess.CompletedProcess:
+    """``lbcs ARGS`` in a Python where importing ``modules`` fails, as it does where they are not
+    installed (whether or not this machine has them)."""
+    code = ("import sys\n"
+            f"for name in {modules!r}: sys.modules[name] = None\n"
+            "from services.cli import main\n"
+            f"sys.exit(main({list(args)!r}))\n")
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+
+
+@pytest.mark.parametrize("engine, modules, text", [
+    ("dask", ("dask", "dask.distributed", "distributed"), "dask is not installed: pip install 'lbcs-swarm[sweep]'"),
+    ("ray", ("ray",), "ray is not installed: pip install 'ray'"),
+])
+def test_missing_engine_is_a_clear_error(tmp_path, engine, modules, text):
+    """Ray stays optional (not in any extra): without it, --engine ray says so in one line."""
+    spec = str(write_spec(tmp_path, "[grid]\nnoise.xi = [0.0]\n"))
+    r = lbcs_without(modules, "sweep", spec, "--engine", engine, "--out", str(tmp_path / "out"), "--quiet")
+    assert r.returncode == 2, r.stderr
+    assert f"error: sweep spec key '--engine': {text}" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "out").exists()
+
+
+DASK_SPEC = """
+mode = "offline"
+seeds = 3
+
+[grid]
+noise.xi = [0.0, 0.5]
+
+[set]
+simulation.t_end = 100.0
+simulation.stop_on_convergence = true
+
+[placement]
+jitter_m = 0.5
+"""
+# everything a run measures, except how long the machine took
+OUTCOME_FIELDS = ("run_id", "cell_index", "cell", "seed", "success", "reason", "time_to_target_s",
+                  "min_separation_m", "min_obstacle_clearance_m", "landmark_closest_approach_m",
+                  "final_centroid_error_m", "final_subsystem", "stop_reason", "t_end_s", "steps",
+                  "max_steering_angle_rad", "lyapunov_violations", "n", "xi", "noise_seed")
+
+
+def read_runs(out: Path) -> dict[str, dict]:
+    runs = [json.loads(line) for line in (out / "runs.jsonl").read_text().splitlines()]
+    return {r["run_id"]: {k: r.get(k) for k in OUTCOME_FIELDS} for r in runs}
+
+
+def test_dask_engine_on_a_local_cluster_gives_the_local_engine_results(tmp_path):
+    """The same seeds give the same outcomes on dask workers (a scheduler given with --scheduler,
+    as on other machines, and the engine's own local cluster) as in the local process pool."""
+    from dask.distributed import LocalCluster
+
+    spec = str(write_spec(tmp_path, DASK_SPEC))
+    r = lbcs("sweep", spec, "--out", str(tmp_path / "local"), "--workers", "2", "--quiet")
+    assert r.returncode == 0, r.stderr
+    local = read_runs(tmp_path / "local")
+    assert len(local) == 6 and {r["seed"] for r in local.values()} == {0, 1, 2}
+    assert any(r["success"] for r in local.values())
+
+    with LocalCluster(n_workers=2, processes=True, threads_per_worker=1, host="127.0.0.1",
+                      dashboard_address=None) as cluster:
+        assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
+        r = lbcs("sweep", spec, "--out", str(tmp_path / "dask"), "--engine", "dask",
+                 "--scheduler", cluster.scheduler_address, "--quiet", timeout=240)
+        assert r.returncode == 0, r.stderr
+        ran = cluster.scheduler.task_prefixes["run_offline"].state_counts["memory"]
+    assert ran >= 6  # the runs went through this scheduler to its workers
+    assert read_runs(tmp_path / "dask") == local
+
+    r = lbcs("sweep", spec, "--out", str(tmp_path / "dask_own"), "--engine", "dask", "--workers", "2",
+             "--quiet", timeout=240)
+    assert r.returncode == 0, r.stderr
+    assert "INFO" not in r.stderr  # dask's chatter stays quiet
+    assert read_runs(tmp_path / "dask_own") == local
+    cells_local = (tmp_path / "local" / "cells.csv").read_text()
+    assert (tmp_path / "dask" / "cells.csv").read_text().splitlines()[0] == cells_local.splitlines()[0]
+
+
+def test_unreachable_dask_scheduler_is_one_line(tmp_path):
+    from livebus import free_port
+
+    spec = str(write_spec(tmp_path, "[grid]\nnoise.xi = [0.0]\n"))
+    address = f"tcp://127.0.0.1:{free_port()}"
+    r = lbcs("sweep", spec, "--engine", "dask", "--scheduler", address, "--out", str(tmp_path / "out"),
+             "--quiet", timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert f"error: --scheduler {address}: cannot reach the dask scheduler" in r.stderr
+    assert "Traceback" not in r.stderr
 
 
 @pytest.mark.integration
