@@ -72,8 +72,8 @@ def format_rows(rows: list[dict[str, Any]]) -> str:
                       "-" if r["received"] is None else str(r["received"]),
                       "-" if r["rejected"] is None else str(r["rejected"]), top))
     widths = [max(len(row[i]) for row in table) for i in range(len(head) - 1)]
-    return "\n".join("  ".join(c.ljust(w) for c, w in zip(row[:-1], widths)) + "  " + row[-1]
-                     for row in table).rstrip()
+    return "\n".join(("  ".join(c.ljust(w) for c, w in zip(row[:-1], widths)) + "  " + row[-1]).rstrip()
+                     for row in table)
 
 
 def node_list(args: argparse.Namespace) -> int:
