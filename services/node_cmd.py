@@ -2,11 +2,12 @@
 
     lbcs node list [--window S] [--json]
 
-Who is up comes from the liveliness tokens ``<prefix>/alive/<service>/<instance>`` (queried,
-so instances that started before this tool are seen); what each one is doing comes from the
+Who is up comes from the liveliness tokens ``<prefix>/alive/<service>/<instance>`` (a
+liveliness subscriber with history, so instances that started before this tool are seen); what each one is doing comes from the
 latest Health message of that instance on ``<prefix>/health/<service>`` (published once a
 second): state, rate, payloads received and rejected, and the top rejection reasons. The tool
-waits until every instance has reported its health, or ``--window`` seconds.
+listens for at least 1.5 s (a health period and then some), then stops once the tokens and the
+health reports name the same instances, or after ``--window`` seconds.
 
 An instance that publishes health but holds no token is listed with ``alive: false`` (its
 token went, e.g. a hung process at lease expiry); one with a token but no health within the
@@ -27,20 +28,34 @@ from typing import Any
 from services.topic_cmd import EXIT_NOTHING, EXIT_OK, emit, positive, run_quietly
 
 TOP_REASONS = 3
+MIN_LISTEN_S = 1.5  # more than the 1 s health period
 
 
-def _alive_instances(session: Any, keys: Any, timeout_s: float) -> set[tuple[str, str]]:
-    """(service, instance) of every liveliness token under ``alive/**``."""
-    found: set[tuple[str, str]] = set()
-    head = keys.prefix + "/alive/"
-    for reply in session.liveliness().get(keys.alive_all, timeout=timeout_s):
-        if reply.ok is None:
-            continue
-        key = str(reply.ok.key_expr)
-        parts = key[len(head):].split("/") if key.startswith(head) else []
-        if len(parts) == 2:
-            found.add((parts[0], parts[1]))
-    return found
+class AliveSet:
+    """(service, instance) of the liveliness tokens under ``alive/**``, kept current by a
+    liveliness subscriber with history (tokens of peers arrive as this session meets them)."""
+
+    def __init__(self, prefix: str) -> None:
+        self._head = prefix + "/alive/"
+        self._lock = threading.Lock()
+        self._alive: set[tuple[str, str]] = set()
+
+    def __call__(self, sample: Any) -> None:
+        import zenoh
+
+        key = str(sample.key_expr)
+        parts = key[len(self._head):].split("/") if key.startswith(self._head) else []
+        if len(parts) != 2:
+            return
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add((parts[0], parts[1]))
+            else:
+                self._alive.discard((parts[0], parts[1]))
+
+    def snapshot(self) -> set[tuple[str, str]]:
+        with self._lock:
+            return set(self._alive)
 
 
 def node_rows(alive: set[tuple[str, str]], health: dict[tuple[str, str], Any]) -> list[dict[str, Any]]:
@@ -89,20 +104,28 @@ def node_list(args: argparse.Namespace) -> int:
         with lock:
             health[(msg.service, msg.instance)] = msg
 
+    alive = AliveSet(keys.prefix)
     with open_session(session_config_from_args(args)) as session:
         sub = subscribe_typed(session, keys.health_all, Health, on_health, RejectCounter())
+        live = session.liveliness().declare_subscriber(keys.alive_all, alive, history=True)
         try:
-            deadline = time.monotonic() + args.window
-            alive = _alive_instances(session, keys, min(args.window, 2.0))
-            while time.monotonic() < deadline:
-                with lock:
-                    if alive and alive <= set(health):
+            # Peers are met one by one and each reports its health once a second: listen for at
+            # least a health period, then stop once tokens and health reports name the same
+            # instances (or at the end of the window).
+            t0 = time.monotonic()
+            while (elapsed := time.monotonic() - t0) < args.window:
+                if elapsed >= min(MIN_LISTEN_S, args.window):
+                    with lock:
+                        reported = set(health)
+                    tokens = alive.snapshot()
+                    if tokens and tokens == reported:
                         break
                 time.sleep(0.05)
         finally:
+            live.undeclare()
             sub.undeclare()
     with lock:
-        rows = node_rows(alive, dict(health))
+        rows = node_rows(alive.snapshot(), dict(health))
     if args.json:
         emit(json.dumps({"prefix": keys.prefix, "nodes": rows}))
     elif rows:

@@ -28,7 +28,6 @@ import os
 import queue
 import re
 import sys
-import threading
 import time
 from dataclasses import asdict
 from typing import Any, Callable, Iterable

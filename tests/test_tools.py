@@ -84,16 +84,15 @@ def test_tools_see_the_running_system(system):
         seen.clear()
         seen.update(nodes())
         return all(seen.get(s, {}).get("state") == "running" and seen[s]["received"] > 0
-                   for s in ("mission", "plant", "controller"))
+                   for s in ("mission", "plant", "controller")) and seen["controller"]["rate_hz"] > 0
 
-    wait_for(all_running, 60, "node list to show mission, plant and controller running and receiving",
-             interval_s=0.5)
+    wait_for(all_running, 60, "node list to show mission, plant and controller running and receiving, "
+             "and the controller's tick rate", interval_s=0.5)
     for service in ("mission", "plant", "controller"):
         node = seen[service]
         assert node["alive"] is True
         assert node["instance"].endswith(f"-{bus.procs[service].pid}"), node
         assert node["rejected"] == 0 and node["top_rejections"] == [], node
-    assert seen["controller"]["rate_hz"] > 0
 
     # topic echo: three decoded poses of that vehicle
     r = tool(bus, "topic", "echo", f"plant/{vid}/pose", "--count", "3", "--json", "--timeout", "30")
@@ -220,3 +219,23 @@ def test_period_statistics():
     assert (s["min_period_s"], s["max_period_s"]) == pytest.approx((0.1, 0.3))
     assert s["std_period_s"] == pytest.approx((((0.1 - 0.2) ** 2 + 0 + (0.3 - 0.2) ** 2) / 3) ** 0.5)
     assert period_stats([1.0])["rate_hz"] is None
+
+
+def test_node_rows_join_tokens_and_health():
+    from interfaces.messages import Health
+    from services.node_cmd import node_rows
+
+    def health(service: str, instance: str, reasons: dict[str, int]) -> Health:
+        return Health(seq=0, stamp_ns=0, service=service, instance=instance, state="running", received=9,
+                      rejected=sum(reasons.values()), rejected_by_reason=reasons, rate_hz=20.0, detail="")
+
+    rows = node_rows({("controller", "a"), ("plant", "b")},
+                     {("controller", "a"): health("controller", "a", {"x": 1, "y": 5, "z": 5, "w": 2}),
+                      ("mission", "c"): health("mission", "c", {})})
+    by = {(r["service"], r["instance"]): r for r in rows}
+    assert [(r["service"], r["instance"]) for r in rows] == [("controller", "a"), ("mission", "c"), ("plant", "b")]
+    assert by[("controller", "a")]["alive"] and by[("controller", "a")]["rejected"] == 13
+    assert by[("controller", "a")]["top_rejections"] == [
+        {"reason": "y", "count": 5}, {"reason": "z", "count": 5}, {"reason": "w", "count": 2}]
+    assert by[("mission", "c")]["alive"] is False and by[("mission", "c")]["state"] == "running"
+    assert by[("plant", "b")]["alive"] and by[("plant", "b")]["state"] is None
