@@ -29,6 +29,7 @@ import queue
 import re
 import sys
 import time
+from collections import deque
 from dataclasses import asdict
 from typing import Any, Callable, Iterable
 
@@ -303,7 +304,7 @@ def topic_hz(args: argparse.Namespace) -> int:
         print(f"lbcs topic hz: error: {exc}", file=sys.stderr)
         return EXIT_BAD
     inbox = Inbox()
-    times: list[float] = []
+    times: deque[float] = deque()
     seen_keys: set[str] = set()
     reports = 0
     with _session(args) as session:
@@ -320,8 +321,8 @@ def topic_hz(args: argparse.Namespace) -> int:
                     continue
                 next_report = now + 1.0
                 while times and times[0] < now - args.window:
-                    times.pop(0)
-                stats = period_stats(times)
+                    times.popleft()
+                stats = period_stats(list(times))
                 reports += 1
                 if args.json:
                     emit(json.dumps({"key": expr, "samples": len(times), "window_s": args.window,
