@@ -35,6 +35,11 @@ from .runtime import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, TickTimer, add_c
 LINK_REPORT_MAX_AGE_S = 3.0
 # How long a starting controller waits for the mission's status to learn the subsystem reached.
 RESUME_WAIT_S = 2.0
+# Simulated time: how long (wall s) a tick waits for a vehicle whose pose was fresh at the last
+# tick and is stale now. On a busy machine the pose is usually in flight (a relay hop, a slow
+# callback thread); the plant waits for this tick's commands meanwhile, so waiting costs wall
+# time only. A vehicle that stays stale (drops, a dead plant) is held without waiting again.
+STALE_GRACE_S = 0.25
 
 
 class PoseTable:
@@ -65,6 +70,17 @@ class PoseTable:
     def snapshot(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         with self._lock:
             return self.xy.copy(), self.theta.copy(), self.stamp_ns.copy(), self.seq.copy()
+
+    def wait_fresh(self, mask: np.ndarray, t_ns: int, timeout_s: float) -> bool:
+        """Wait until every vehicle in ``mask`` has a pose stamped at or after ``t_ns``."""
+        deadline = time.monotonic() + timeout_s
+        with self._lock:
+            while np.any(mask & (self.stamp_ns < t_ns)):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self.changed.wait(min(left, 0.02))
+        return True
 
     def wait_all_since(self, t_ns: int, timeout_s: float) -> bool:
         """Lockstep: wait until every vehicle has a pose stamped at or after t_ns."""
@@ -172,6 +188,8 @@ class ControllerNode:
         self._t0_ns = mission.stamp_ns
         self._xi_seed: tuple[float, int] | None = None
         self._resume_p = threading.Event()
+        self._was_fresh = np.zeros(len(self.ids), dtype=bool)
+        self.stale_waits = 0
         self._link_bad: dict[str, tuple[int, str]] = {}  # vid -> (clock ns of the report, why)
         self._lock = threading.Lock()
         self._cmd_pubs = [svc.publisher(svc.keys.command(v), Command) for v in self.ids]
@@ -276,6 +294,8 @@ class ControllerNode:
                     svc.log.warning("lockstep: poses due at %.3f s missing after %.1f s; ticking "
                                     "with older ones (%d so far)", due * 1e-9,
                                     self.lockstep_timeout_s, self.lockstep_timeouts)
+            elif svc.args.sim_time and self._was_fresh.any():
+                self._grace(tick.scheduled_ns)
             self._do_tick(tick, timer.missed)
             now = time.monotonic()
             if now - last_rate_t >= 1.0:
@@ -284,6 +304,15 @@ class ControllerNode:
                 if adaptive:
                     self._adapt_offset(timer)
         return EXIT_OK
+
+    def _grace(self, now_ns: int) -> None:
+        """Give a pose that just went stale a short (wall) chance to arrive; see STALE_GRACE_S."""
+        oldest_fresh = now_ns - self.pose_timeout_ns
+        with self.poses._lock:
+            late = self._was_fresh & (self.poses.stamp_ns < oldest_fresh)
+        if late.any():
+            self.stale_waits += 1
+            self.poses.wait_fresh(late, oldest_fresh, STALE_GRACE_S)
 
     def _adapt_offset(self, timer: TickTimer) -> None:
         """Tick just after the poses of a batch have arrived (their lag grows with n)."""
@@ -300,6 +329,7 @@ class ControllerNode:
         # A pose stamped after the tick (the plant ran ahead) counts as age 0.
         age = np.where(stamp >= 0, np.maximum(now_ns - stamp, 0), -1)
         fresh = (stamp >= 0) & (age <= self.pose_timeout_ns)
+        self._was_fresh = fresh.copy()
         if self._link_bad and self._unavailable(now_ns):
             fresh = np.zeros_like(fresh)
         t_s = max(now_ns - self._t0_ns, 0) * 1e-9
