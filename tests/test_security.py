@@ -480,12 +480,16 @@ def test_role_table_cell(acl, action, role):
     if kind == "put":
         s.put(key, tag.encode())
         canary(s, listener, tag)
-        assert listener.seen(tag) is expected
+        # An allowed put can reach the listener's sample callback after the canary's query
+        # callback (two callback paths; seen on a busy machine): wait for it. A denied one must
+        # still be absent once the canary has come through.
+        assert (listener.wait(tag) if expected else listener.seen(tag)) is expected
     elif kind == "token":
         token = s.liveliness().declare_token(key)
         try:
             canary(s, listener, tag)
-            assert listener.seen(f"token {key}") is expected
+            token_tag = f"token {key}"
+            assert (listener.wait(token_tag) if expected else listener.seen(token_tag)) is expected
         finally:
             token.undeclare()
     elif kind == "serve":
