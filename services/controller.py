@@ -30,9 +30,8 @@ from sim_plant.sampled import make_controller
 
 from .mission_client import fetch_mission
 from .runtime import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, TickTimer, add_common_args
+from .vehicle_input import LINK_REPORT_MAX_AGE_S, LinkWatch, not_controlled_reason
 
-# A LinkHealth older than this (s, service clock) no longer says anything about its vehicle.
-LINK_REPORT_MAX_AGE_S = 3.0
 # How long a starting controller waits for the mission's status to learn the subsystem reached.
 RESUME_WAIT_S = 2.0
 # Simulated time: how long (wall s) a tick waits for a vehicle whose pose was fresh at the last
@@ -190,7 +189,7 @@ class ControllerNode:
         self._resume_p = threading.Event()
         self._was_fresh = np.zeros(len(self.ids), dtype=bool)
         self.stale_waits = 0
-        self._link_bad: dict[str, tuple[int, str]] = {}  # vid -> (clock ns of the report, why)
+        self.links = LinkWatch(LINK_REPORT_MAX_AGE_S)
         self._lock = threading.Lock()
         self._cmd_pubs = [svc.publisher(svc.keys.command(v), Command) for v in self.ids]
         self._status_pub = svc.publisher(svc.keys.controller_status, ControllerStatus)
@@ -244,21 +243,10 @@ class ControllerNode:
     def _on_link(self, msg: LinkHealth, key: str, rx_ns: int) -> None:
         if self.inputs.accept(msg, key) is None:
             return
-        why = ("link lost" if not msg.connected else f"in {msg.mode}" if msg.mode != "GUIDED"
-               else "disarmed" if not msg.armed else "")
-        with self._lock:
-            was = self._link_bad.pop(msg.vehicle_id, None)
-            if why:
-                self._link_bad[msg.vehicle_id] = (self.svc.clock.now_ns(), why)
-        if bool(why) != (was is not None):
+        why = not_controlled_reason(msg.connected, msg.mode, msg.armed)
+        if self.links.update(msg.vehicle_id, why, self.svc.clock.now_ns()):
             self.svc.log.warning("%s %s: the swarm holds", msg.vehicle_id, why) if why else \
                 self.svc.log.info("%s under control again", msg.vehicle_id)
-
-    def _unavailable(self, now_ns: int) -> list[str]:
-        """Vehicles that recently said they are not under our control."""
-        limit = round(LINK_REPORT_MAX_AGE_S * 1e9)
-        with self._lock:
-            return [vid for vid, (t, _) in self._link_bad.items() if now_ns - t <= limit]
 
     def _on_peer(self, service: str, instance: str, alive: bool) -> None:
         if service in ("plant", "bridge", "mission") and not self.svc.peers.get(service):
@@ -330,7 +318,7 @@ class ControllerNode:
         age = np.where(stamp >= 0, np.maximum(now_ns - stamp, 0), -1)
         fresh = (stamp >= 0) & (age <= self.pose_timeout_ns)
         self._was_fresh = fresh.copy()
-        if self._link_bad and self._unavailable(now_ns):
+        if self.links.current(now_ns):
             fresh = np.zeros_like(fresh)
         t_s = max(now_ns - self._t0_ns, 0) * 1e-9
         with self._lock:

@@ -42,11 +42,10 @@ from sim_plant.arrival import judge_arrival, scenario_arrival_radius_m
 from sim_plant.metrics import min_pair_distance
 
 from .runtime import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, add_common_args
+from .vehicle_input import LINK_REPORT_MAX_AGE_S, LinkWatch, not_controlled_reason
 
 
 VEHICLE_LOST_S = 5.0
-# A LinkHealth older than this (s) no longer says anything about its vehicle.
-LINK_REPORT_MAX_AGE_S = 3.0
 # Commands are checked against the plant's poses this long (wall s) after they arrive, and once
 # the mission has seen the plant's poses up to the one the command names (they come over another
 # link, which a busy machine can delay): a pose still in flight is not one never published.
@@ -322,7 +321,7 @@ class MissionNode:
         self.inputs = svc.vehicle_input(self.ids)
         self._last_pose: dict[str, Pose] = {}
         self.silence = SilenceTracker(len(self.ids))
-        self._link_bad: dict[str, tuple[int, str]] = {}
+        self.links = LinkWatch(LINK_REPORT_MAX_AGE_S)
         self._lost_services: set[str] = set()
         svc.queryable(svc.keys.mission, self._on_query)
         svc.queryable(svc.keys.mission_poses, self._on_poses_query)
@@ -366,15 +365,9 @@ class MissionNode:
             self.view.on_command(cmd)
 
     def _on_link(self, msg: LinkHealth, key: str, rx_ns: int) -> None:
-        if self.inputs.accept(msg, key) is None:
-            return
-        why = ("link lost" if not msg.connected else f"in {msg.mode}" if msg.mode != "GUIDED"
-               else "disarmed" if not msg.armed else "")
-        with self._lock:
-            if why:
-                self._link_bad[msg.vehicle_id] = (self.svc.clock.now_ns(), why)
-            else:
-                self._link_bad.pop(msg.vehicle_id, None)
+        if self.inputs.accept(msg, key) is not None:
+            self.links.update(msg.vehicle_id, not_controlled_reason(msg.connected, msg.mode, msg.armed),
+                              self.svc.clock.now_ns())
 
     def _on_controller_status(self, st: ControllerStatus, key: str, rx_ns: int) -> None:
         if st.mission_id != self.mission.mission_id:
@@ -483,10 +476,7 @@ class MissionNode:
     def _running_note(self, now_ns: int) -> str:
         """What holds the swarm right now (lost services, vehicles not under control, held ones)."""
         parts = [f"{s} lost" for s in sorted(self._lost_services)]
-        limit = round(LINK_REPORT_MAX_AGE_S * 1e9)
-        with self._lock:
-            links = sorted((vid, why) for vid, (t, why) in self._link_bad.items() if now_ns - t <= limit)
-        parts += [f"{vid} {why}" for vid, why in links[:4]]
+        parts += [f"{vid} {why}" for vid, why in self.links.current(now_ns)[:4]]
         held = self.progress.held
         if held:
             shown = ", ".join(held[:4]) + (f" +{len(held) - 4}" if len(held) > 4 else "")

@@ -185,3 +185,18 @@ def test_judge_arrival_names_the_vehicle_outside():
     assert bad.reason.startswith(ids[0]) or bad.reason.startswith(ids[1])
     unseen = judge_arrival(np.full((4, 2), np.nan), scn.target, radius, ids)
     assert not unseen.arrived and "no position" in unseen.reason
+
+
+def test_link_watch_names_vehicles_not_under_control_while_their_reports_are_recent():
+    from services.vehicle_input import LinkWatch, not_controlled_reason
+
+    assert not_controlled_reason(True, "GUIDED", True) == ""
+    assert not_controlled_reason(False, "GUIDED", True) == "link lost"
+    assert not_controlled_reason(True, "MANUAL", True) == "in MANUAL"
+    assert not_controlled_reason(True, "GUIDED", False) == "disarmed"
+    watch = LinkWatch(max_age_s=3.0)
+    assert watch.update("a", "in MANUAL", 0) is True
+    assert watch.update("a", "in MANUAL", 1 * S) is False  # no change of state
+    assert watch.current(2 * S) == [("a", "in MANUAL")]
+    assert watch.current(5 * S) == []  # an old report says nothing (a dead bridge is silent)
+    assert watch.update("a", "", 5 * S) is True and watch.current(5 * S) == []
