@@ -230,10 +230,32 @@ def test_an_unacknowledged_request_says_denied_or_nobody_listening(running):
 
 
 # ---------------------------------------------------------------------------------------------
-LAUNCHER_HAS_SECURE = "--secure" in (ROOT / "services" / "launcher.py").read_text()
+def test_lbcs_impair_is_acknowledged_for_the_operator_and_an_error_for_a_denied_role(running, tmp_path):
+    """Issue 13: a role the ACL denies gets exit 1 and the likely cause, never "impairment set"."""
+    prof, logs = running
+    short = str(ROOT / "scenarios" / "short_mission.toml")
+    log = open(tmp_path / "mission.log", "wb")
+    mission = subprocess.Popen([sys.executable, "-m", "services.cli", "mission", short, "--prefix", P,
+                                "--zenoh-config", str(prof.config_for("mission"))], cwd=ROOT, stdout=log,
+                               stderr=subprocess.STDOUT)
+    log.close()
+
+    def impair(role: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "services.cli", "impair", "--prefix", P, "--drop", "0.1",
+                               "--timeout", "15", "--zenoh-config", str(prof.config_for(role))],
+                              cwd=ROOT, capture_output=True, text=True, timeout=120)
+
+    try:
+        ok = impair("impair")  # the operator's credential
+        assert ok.returncode == 0 and "acknowledged by the mission" in ok.stdout, ok.stdout + ok.stderr
+        denied = impair("observer")
+        assert denied.returncode == 1 and "denies" in denied.stderr, denied.stdout + denied.stderr
+        assert "Traceback" not in denied.stderr and "impairment set" not in denied.stdout
+    finally:
+        mission.terminate()
+        mission.wait(20)
 
 
-@pytest.mark.skipif(not LAUNCHER_HAS_SECURE, reason="services/launcher.py has no --secure yet (patch in the lead's hands)")
 @pytest.mark.timeout(300)
 def test_lbcs_up_secure_runs_the_mission_and_leaves_no_credentials(tmp_path):
     tmp = tmp_path / "tmp"
@@ -270,7 +292,6 @@ def test_lbcs_up_secure_runs_the_mission_and_leaves_no_credentials(tmp_path):
     assert not list(tmp.glob("lbcs-secure-*")), "the throwaway credentials were left behind"
 
 
-@pytest.mark.skipif(not LAUNCHER_HAS_SECURE, reason="services/launcher.py has no --secure yet")
 def test_keep_credentials_without_secure_is_a_usage_error():
     r = subprocess.run([sys.executable, "-m", "services.cli", "up", "--keep-credentials", "/tmp/x"], cwd=ROOT,
                        capture_output=True, text=True, timeout=60)
