@@ -58,15 +58,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--speedup", type=float, default=1.0,
                         help="simulated seconds per wall second, at most (simulated plant; default 1): "
                              "a busy machine slows the run down, and the speed-up achieved is reported")
-    parser.add_argument("--lockstep", action="store_true", help="plant and controller in lockstep")
-    parser.add_argument("--record", metavar="FILE", default=None, help="record the session to MCAP")
-    parser.add_argument("--plant", choices=["sim", "mavlink"], default="sim")
-    parser.add_argument("--form", choices=["paper", "exact"], default=None)
-    parser.add_argument("--xi", type=float, default=None)
-    parser.add_argument("--pos-sigma", type=float, default=None, metavar="M")
-    parser.add_argument("--delay-ms", type=float, default=None)
-    parser.add_argument("--jitter-ms", type=float, default=None)
-    parser.add_argument("--drop", type=float, default=None, metavar="P")
+    parser.add_argument("--lockstep", action="store_true",
+                        help="plant and controller in strict lockstep: reproducible, as the offline sampled "
+                             "simulation (with --speedup 0: as fast as the loop allows)")
+    parser.add_argument("--record", metavar="FILE", default=None, help="record the session to MCAP (default: none)")
+    parser.add_argument("--plant", choices=["sim", "mavlink"], default="sim",
+                        help="simulated vehicles, or MAVLink rovers (mavsim, or --vehicle ID=URL) (default sim)")
+    parser.add_argument("--form", choices=["paper", "exact"], default=None,
+                        help="control law: (20)-(21) as printed, or the exact gradient (default: the scenario's)")
+    parser.add_argument("--xi", type=float, default=None,
+                        help="the paper's noise level xi in [0, 1] (default: the scenario's noise.xi)")
+    parser.add_argument("--pos-sigma", type=float, default=None, metavar="M",
+                        help="Gaussian position noise on the poses, m (default: the scenario's, 0)")
+    parser.add_argument("--delay-ms", type=float, default=None,
+                        help="fixed pose delay, ms (default: the scenario's, 0)")
+    parser.add_argument("--jitter-ms", type=float, default=None,
+                        help="random extra pose delay (std-dev), ms (default: the scenario's, 0)")
+    parser.add_argument("--drop", type=float, default=None, metavar="P",
+                        help="pose drop probability in [0, 1] (default: the scenario's, 0)")
     parser.add_argument("--prefix", default=DEFAULT_PREFIX)
     parser.add_argument("--listen", metavar="EP", default=LOCAL_UP_ENDPOINT,
                         help=f"where the system listens (default {LOCAL_UP_ENDPOINT}, where every other "
@@ -129,7 +138,7 @@ class SpeedTracker:
         self.still_since = time.monotonic()
 
     def add(self, wall_s: float, mission_s: float) -> None:
-        if self.first is None:
+        if self.first is None and mission_s > 0.0:  # not the start-up pause at t = 0
             self.first = (wall_s, mission_s)
         if self.last is None or mission_s > self.last[1]:
             self.still_since = wall_s
@@ -352,8 +361,9 @@ class Launcher:
             return EXIT_INTERRUPTED
         dead = self._dead_child()
         what = f"{dead.name} exited with code {dead.proc.returncode}" if dead else f"{name} did not come up"
-        print(f"lbcs up: {what}; see {self.log_dir}", file=sys.stderr)
-        return EXIT_FAILED
+        why = last_error_line(dead.log_path) if dead else ""
+        print(f"lbcs up: {what}{': ' + why if why else ''}; see {self.log_dir}", file=sys.stderr)
+        return EXIT_USAGE if dead is not None and dead.proc.returncode == EXIT_USAGE else EXIT_FAILED
 
     # -- supervision ---------------------------------------------------------------------------
     RESPAWN = frozenset({"controller", "plant", "mission", "recorder", "bridge"})
@@ -421,13 +431,19 @@ class Launcher:
         pending: dict[str, tuple[float, Child]] = {}
         self.speed.still_since = time.monotonic()
         deadline = time.monotonic() + self.args.timeout if self.args.timeout else math.inf
-        last_print = 0.0
+        last_print, said_compiling = 0.0, False
         while not self.stop.wait(0.1):
             st = self.status
             now = time.monotonic()
             if st is not None and not self.args.quiet and now - last_print >= 1.0:
                 last_print = now
-                print(self._progress_line(st), flush=True)
+                if st.elapsed_s == 0.0 and self.ctrl_status is None:
+                    if not said_compiling and now - self.speed.still_since > 3.0:
+                        said_compiling = True  # numba compiles on the first tick after an install
+                        print("lbcs up: waiting for the controller's first tick (the first run after an "
+                              "install compiles the control law, about 20 s)", flush=True)
+                else:
+                    print(self._progress_line(st), flush=True)
             if st is not None and st.state != "running":
                 return self._finish(st)
             why = self._supervise(pending)
@@ -486,6 +502,16 @@ class Launcher:
         with open(self.args.json, "w", encoding="utf-8") as f:
             json.dump(self.summary(state, reason, st), f, indent=2)
             f.write("\n")
+
+
+def last_error_line(log_path: Path) -> str:
+    """The service's own one-line reason (``error: ...``) from its log, if it wrote one."""
+    try:
+        lines = log_path.read_text(errors="replace").splitlines()
+    except OSError:
+        return ""
+    errors = [ln for ln in lines if ln.startswith("error:") or " ERROR " in ln]
+    return errors[-1].removeprefix("error: ")[:300] if errors else ""
 
 
 def check_writable(path: str | None, what: str) -> str | None:

@@ -128,6 +128,22 @@ CONTROLLER_ACTIVE_S = 2.0
 MAX_PACE_DEBT_S = 0.05
 
 
+class _OwnSimTime:
+    """The plant's own simulated time as its service clock (it publishes it; it follows none)."""
+
+    def __init__(self, node: "PlantNode") -> None:
+        self.node = node
+
+    def now_ns(self) -> int:
+        return self.node._sim_ns_now
+
+    def wait_until(self, t_ns: int, stop: threading.Event) -> bool:
+        while self.node._sim_ns_now < t_ns:
+            if stop.wait(0.01):
+                return False
+        return True
+
+
 class SpeedMeter:
     """Simulated seconds per wall second over the last few seconds (the speed-up achieved)."""
 
@@ -180,6 +196,8 @@ class PlantNode:
             svc.on_stop(self.latency.write)
         # The clock the commands are checked against is this plant's own (it is the clock source).
         self._sim_ns_now = self.start_ns
+        if sim_time:  # its health is stamped in the simulated time it publishes, as everyone's
+            svc.clock = _OwnSimTime(self)
         self.inputs = VehicleInput(self.ids, svc.keys, svc.rejects, self._now_for_checks,
                                    args.stamp_tolerance, lambda: self.speedup if self.speedup > 0 else 20.0)
         svc.subscribe(svc.keys.command_all, Command, self._on_command)
