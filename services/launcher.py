@@ -76,7 +76,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="random extra pose delay (std-dev), ms (default: the scenario's, 0)")
     parser.add_argument("--drop", type=float, default=None, metavar="P",
                         help="pose drop probability in [0, 1] (default: the scenario's, 0)")
-    parser.add_argument("--prefix", default=DEFAULT_PREFIX)
+    parser.add_argument("--prefix", default=DEFAULT_PREFIX,
+                        help=f"key prefix lbcs/<swarm> of every message (default {DEFAULT_PREFIX})")
+    parser.epilog = ("examples:  lbcs up --speedup 5   |   lbcs up scenarios/ex8_3_obstacles.toml --speedup 20 "
+                     "--record s.mcap --json summary.json   |   lbcs up --drop 0.1 --delay-ms 50")
     parser.add_argument("--listen", metavar="EP", default=LOCAL_UP_ENDPOINT,
                         help=f"where the system listens (default {LOCAL_UP_ENDPOINT}, where every other "
                              "lbcs command looks when given no --connect; if it is taken, a free port is "
