@@ -1,6 +1,6 @@
 """Benchmark: one controller evaluation for all vehicles (5 obstacles) and each shipped example.
 
-    /work/venv/bin/python benchmarks/bench_control.py [--reps N] [--no-examples]
+    .venv/bin/python benchmarks/bench_control.py [--reps N] [--no-examples]
 
 Prints a Markdown table. Goals on a 2-core machine: n = 10 under 20 us, n = 1000 under 5 ms,
 example 8.3 under 5 s. The ``evaluate`` column is the public API (validation, allocation,

@@ -1,6 +1,6 @@
 """Benchmark: how the control law and the offline simulator scale with the number of vehicles.
 
-    /work/venv/bin/python benchmarks/bench_scale.py [--sizes 10,50,...] [--budget-s 0.3]
+    .venv/bin/python benchmarks/bench_scale.py [--sizes 10,50,...] [--budget-s 0.3]
 
 For n = 10, 50, 100, 200, 500, 1000 vehicles (random placement at constant density, spread
 7.6 m * sqrt(n), 3 obstacles, 2 waypoints) it measures, median over repetitions:
