@@ -105,7 +105,7 @@ def test_cli_rejects_bad_values(argv: list[str], capsys: pytest.CaptureFixture[s
     assert "error" in capsys.readouterr().err
 
 
-def wait_for(predicate: Any, timeout_s: float = 10.0) -> bool:
+def wait_for(predicate: Any, timeout_s: float = 30.0) -> bool:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if predicate():
@@ -148,12 +148,17 @@ def test_loopback_pub_sub_typed() -> None:
             sent = [Pose("v1", pub.next_seq(), time.time_ns(), float(i), 2.0 * i, 0.1, 0.5, 0.0) for i in range(5)]
             for msg in sent:
                 pub.put(msg)
-            pub_session.put(keys.pose("v1"), b"\xc1garbage", encoding=zenoh.Encoding("application/msgpack"))
-            pub_session.put(keys.pose("v2"), encode(Command("v2", 0, 1, 0.0, 0.0, 0.0, 0.0, -1, -1, 0, True)))
+            # BLOCK: a plain put drops under congestion (Zenoh's default), as a busy machine showed
+            block = zenoh.CongestionControl.BLOCK
+            pub_session.put(keys.pose("v1"), b"\xc1garbage", encoding=zenoh.Encoding("application/msgpack"),
+                            congestion_control=block)
+            pub_session.put(keys.pose("v2"), encode(Command("v2", 0, 1, 0.0, 0.0, 0.0, 0.0, -1, -1, 0, True)),
+                            congestion_control=block)
             assert wait_for(lambda: counter.total >= 2 and len(got) >= 5)
             with pytest.raises(TypeError):
                 pub.put(Command("v1", 0, 1, 0.0, 0.0, 0.0, 0.0, -1, -1, 0, True))  # type: ignore[arg-type]
-        pub_session.put(keys.impairment_set, encode(Impairment(0, 1, 0.1, 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0)))
+        pub_session.put(keys.impairment_set, encode(Impairment(0, 1, 0.1, 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0)),
+                        congestion_control=zenoh.CongestionControl.BLOCK)
         assert wait_for(lambda: "handler_error: RuntimeError" in counter.snapshot())
         time.sleep(0.1)
         sub.undeclare()
