@@ -308,6 +308,7 @@ class MissionNode:
         self.arrival_radius_m = scenario_arrival_radius_m(scenario)
         self.progress = Progress()
         self.state, self.reason, self.note = "running", "", ""
+        self._unsettled = ""  # why the swarm does not count as at rest yet (see _why_not_settled)
         self.outcome: MissionOutcome | None = None
         self.xy = np.full((len(self.ids), 2), math.nan)
         self.speed = np.full(len(self.ids), math.inf)
@@ -452,8 +453,8 @@ class MissionNode:
             p.in_collision = colliding
             verdict = judge_arrival(xy, scn.target, self.arrival_radius_m, self.ids)
             p.distance_to_target_m = verdict.centroid_distance_m
-            settled = (p.landmark_index == scn.waypoints.shape[0] and verdict.arrived and not p.held
-                       and float(speed.max()) < scn.live.settle_speed_m_s)
+            self._unsettled = self._why_not_settled(verdict, speed)
+            settled = not self._unsettled
             p.settled_since_ns = (p.settled_since_ns if p.settled_since_ns is not None else now) if settled else None
             if p.settled_since_ns is not None and (now - p.settled_since_ns) * 1e-9 >= scn.live.settle_time_s:
                 self._end("succeeded", f"at rest in the target: {verdict.reason}")
@@ -469,9 +470,24 @@ class MissionNode:
             self._end("failed", f"stalled at landmark {p.landmark_index}, "
                                 f"{p.distance_to_target_m:.1f} m from the target")
         elif self._elapsed_s() > self.t_limit_s:
-            why = f"; {self.note}" if self.note else ""
+            why = "".join(f"; {w}" for w in (self._unsettled, self.note) if w)
             self._end("failed", f"time limit {self.t_limit_s:.0f} s reached, "
                                 f"{p.distance_to_target_m:.1f} m from the target{why}")
+
+    def _why_not_settled(self, verdict, speed: np.ndarray) -> str:
+        """What keeps the mission from succeeding now ("" when the swarm counts as at rest)."""
+        p, scn = self.progress, self.scenario
+        if p.landmark_index < scn.waypoints.shape[0]:
+            return f"still heading for landmark {p.landmark_index} of {scn.landmarks.shape[0]}"
+        if not verdict.arrived:
+            return f"not arrived: {verdict.reason}"
+        if p.held:
+            return "vehicles held"
+        fastest = int(np.argmax(speed))
+        if float(speed[fastest]) >= scn.live.settle_speed_m_s:
+            return (f"not at rest: {self.ids[fastest]} at {float(speed[fastest]):.3f} m/s "
+                    f">= live.settle_speed_m_s {scn.live.settle_speed_m_s:g}")
+        return ""
 
     def _running_note(self, now_ns: int) -> str:
         """What holds the swarm right now (lost services, vehicles not under control, held ones)."""

@@ -39,15 +39,18 @@ def limit_steering(v: np.ndarray, w: np.ndarray, eta: float, phi_max: float,
                    v_turn_min: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """What a front-steered car can follow: |w| <= |v| tan(phi_max) / eta (no turning in place).
 
-    ``v_turn_min`` > 0 lets a car that is asked to turn with little speed creep forward at that
-    speed (in the commanded direction, forward when v = 0) so it can still turn.
+    ``v_turn_min`` > 0 lets a car that is asked for a turn it cannot follow at the commanded
+    speed (|w| above the cap at |v|) creep at ``v_turn_min`` (in the commanded direction, forward
+    when v = 0) so it can still turn. A turn it can follow never raises the speed: near rest the
+    law asks for tiny (v, w), and creeping then would keep the car moving at v_turn_min forever.
     """
     v = np.asarray(v, dtype=float)
     w = np.asarray(w, dtype=float)
+    ratio = math.tan(phi_max) / eta
     if v_turn_min > 0.0:
-        creep = (np.abs(v) < v_turn_min) & (w != 0.0)
+        creep = (np.abs(v) < v_turn_min) & (np.abs(w) > np.abs(v) * ratio)
         v = np.where(creep, np.where(v < 0.0, -v_turn_min, v_turn_min), v)
-    w_cap = np.abs(v) * math.tan(phi_max) / eta
+    w_cap = np.abs(v) * ratio
     return v, np.clip(w, -w_cap, w_cap)
 
 

@@ -324,3 +324,14 @@ def test_moving_resets_rest_timer():
     path = [far] * 40 + [far + [0.5, 0]] + [far + [0.5, 0]] * 40  # 4 s rest, a jump, 4 s rest
     drive(s, np.array(path))
     assert not s.stalled
+
+
+def test_limit_steering_creeps_only_for_turns_it_cannot_follow():
+    """A front-steered car creeps at v_turn_min to turn in place, but a turn it can already follow
+    at the commanded speed (the law's tiny (v, w) near rest) keeps that speed: no creep, no cap."""
+    from sim_plant.kinematics import limit_steering
+    eta, phi, v_min = 2.0, math.atan(2.0), 0.05  # cap |w| <= |v| tan(phi) / eta = |v|
+    v, w = limit_steering(np.array([0.0, 0.0017, 0.0017, -0.01, 0.3]),
+                          np.array([-1.0, -3.8e-6, 0.5, 0.02, 0.9]), eta, phi, v_min)
+    np.testing.assert_allclose(v, [0.05, 0.0017, 0.05, -0.05, 0.3])
+    np.testing.assert_allclose(w, [-0.05, -3.8e-6, 0.05, 0.02, 0.3])
