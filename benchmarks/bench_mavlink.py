@@ -42,7 +42,8 @@ from interfaces.keys import Keys  # noqa: E402
 from interfaces.messages import Command, MissionStatus, Pose  # noqa: E402
 from interfaces.scenario import Scenario, load_scenario  # noqa: E402
 from interfaces.session import subscribe_typed  # noqa: E402
-from services.launcher_mavlink import build_parser, run_mavlink  # noqa: E402
+from services.launcher import add_arguments  # noqa: E402
+from services.launcher_mavlink import run_mavlink  # noqa: E402
 from sim_plant.metrics import min_separation_from_poses, path_deviation, paths_from_poses  # noqa: E402
 from sim_plant.sampled import simulate_sampled  # noqa: E402
 
@@ -100,7 +101,9 @@ def run_one(scenario_path: Path, scenario: Scenario, limited: bool, workdir: Pat
     argv = [str(scenario_path), "--prefix", prefix, "--log-dir", str(workdir / ("limited" if limited else "free"))]
     argv += ["--steering-limit"] if limited else []
     argv += ["--quiet"] if quiet else []
-    args = build_parser().parse_args(argv)
+    parser = argparse.ArgumentParser(prog="bench_mavlink")
+    add_arguments(parser)
+    args = parser.parse_args(argv)
     args.plant = "mavlink"
     col = Collector()
     t0 = time.monotonic()

@@ -18,7 +18,7 @@ import json
 import math
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeGuard
 
 from interfaces.keys import Keys
 
@@ -102,7 +102,7 @@ def _color(r: float, g: float, b: float, a: float = 1.0) -> dict[str, float]:
     return {"r": r, "g": g, "b": b, "a": a}
 
 
-def _entity(stamp_ns: int, eid: str, **prims: list) -> dict[str, Any]:
+def _entity(stamp_ns: int, eid: str, **prims: list[Any]) -> dict[str, Any]:
     ent: dict[str, Any] = {"timestamp": _time(stamp_ns), "frame_id": "world", "id": eid,
                            "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False, "metadata": []}
     for name in ENTITY_ARRAYS:
@@ -110,7 +110,7 @@ def _entity(stamp_ns: int, eid: str, **prims: list) -> dict[str, Any]:
     return ent
 
 
-def _finite(x: Any) -> bool:
+def _finite(x: Any) -> TypeGuard[float]:
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
 
@@ -121,10 +121,10 @@ class FoxgloveDerived:
         self.keys = keys
         self.period_ns = round(1e9 / scene_hz)
         self.next_ns: int | None = None
-        self.plant: dict[str, dict] = {}
-        self.seen: dict[str, dict] = {}
-        self.commanded: dict[str, dict] = {}
-        self.scenario: dict | None = None
+        self.plant: dict[str, dict[str, Any]] = {}
+        self.seen: dict[str, dict[str, Any]] = {}
+        self.commanded: dict[str, dict[str, Any]] = {}
+        self.scenario: dict[str, Any] | None = None
         self.t0_ns: int | None = None
         self.path: list[tuple[float, float]] = []
         self.path_stride = 1
@@ -175,7 +175,7 @@ class FoxgloveDerived:
             self.t0_ns = stamp_ns
         return (stamp_ns - self.t0_ns) * 1e-9
 
-    def _lyapunov(self, obj: dict, log_time_ns: int) -> bytes:
+    def _lyapunov(self, obj: dict[str, Any], log_time_ns: int) -> bytes:
         stamp = int(obj["stamp_ns"]) if _finite(obj.get("stamp_ns")) else log_time_ns
         lyap = [float(x) for x in obj.get("lyapunov") or [] if _finite(x)]
         p = int(obj.get("subsystem") or 1)
@@ -231,7 +231,7 @@ class FoxgloveDerived:
                 "points": pts, "color": _color(0.8, 0.2, 0.8), "colors": [], "indices": []}]))
         scene = json.dumps({"deletions": [], "entities": entities}, allow_nan=False).encode()
 
-        def by_id(table: dict[str, dict], field: str) -> dict[str, float]:
+        def by_id(table: dict[str, dict[str, Any]], field: str) -> dict[str, float]:
             return {v: float(table[v][field]) for v in sorted(table) if _finite(table[v].get(field))}
 
         vs = by_id(poses, "v_m_s")
@@ -242,7 +242,7 @@ class FoxgloveDerived:
         return [(SCENE_TOPIC, log_time_ns, scene), (SPEEDS_TOPIC, log_time_ns, speeds)]
 
     @staticmethod
-    def _disc(disc: Any, color: dict) -> dict | None:
+    def _disc(disc: Any, color: dict[str, Any]) -> dict[str, Any] | None:
         if not isinstance(disc, dict) or not all(_finite(disc.get(k)) for k in "xyr"):
             return None
         d = 2.0 * float(disc["r"])

@@ -20,6 +20,8 @@ key                                     message             meaning
 
 from __future__ import annotations
 
+from typing import Any
+
 from dataclasses import dataclass
 
 from interfaces.messages import (
@@ -184,7 +186,7 @@ class Keys:
             return validate_id(parts[1], f"vehicle id in key {key!r}")
         raise ValueError(f"key {key!r} is not a per-vehicle key under {self.prefix!r}")
 
-    def message_type_for_key(self, key: str) -> type | None:
+    def message_type_for_key(self, key: str) -> type[Any] | None:
         """The message class carried on ``key``, or None (unknown key, or a liveliness token)."""
         parts = self._suffix(key)
         if parts is None:
@@ -201,6 +203,6 @@ class Keys:
         return tuple((f"{self.prefix}/{'/'.join(p)}", cls) for p, cls in _PATTERNS)
 
 
-def message_type_for_key(key: str, prefix: str = DEFAULT_PREFIX) -> type | None:
+def message_type_for_key(key: str, prefix: str = DEFAULT_PREFIX) -> type[Any] | None:
     """Module-level shortcut of :meth:`Keys.message_type_for_key`."""
     return Keys(prefix).message_type_for_key(key)

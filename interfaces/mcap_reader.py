@@ -25,7 +25,7 @@ import os
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, BinaryIO, Callable, Iterator, Sequence
 
 from mcap.exceptions import EndOfFile
 from mcap.reader import make_reader
@@ -143,7 +143,7 @@ def _in_range(t: int, start_ns: int | None, end_ns: int | None) -> bool:
     return (start_ns is None or t >= start_ns) and (end_ns is None or t < end_ns)
 
 
-def _chunk_records(f, ci: ChunkIndex) -> list:
+def _chunk_records(f: BinaryIO, ci: ChunkIndex) -> list[Any]:
     f.seek(ci.chunk_start_offset)
     data = f.read(ci.chunk_length)
     rec = next(iter(StreamReader(io.BytesIO(data), skip_magic=True, emit_chunks=True).records))
@@ -152,7 +152,7 @@ def _chunk_records(f, ci: ChunkIndex) -> list:
     return breakup_chunk(rec, validate_crc=True)
 
 
-def _indexed_count(f, ci: ChunkIndex) -> int | None:
+def _indexed_count(f: BinaryIO, ci: ChunkIndex) -> int | None:
     """Messages in a chunk, from its message index records (None if they cannot be read)."""
     if not ci.message_index_offsets:
         return None
@@ -172,7 +172,8 @@ def _indexed_count(f, ci: ChunkIndex) -> int | None:
         return None
 
 
-def _indexed(f, summary, keep: ChannelFilter, start_ns, end_ns, stats: ReadStats) -> Iterator[Record]:
+def _indexed(f: BinaryIO, summary: Any, keep: ChannelFilter, start_ns: int | None, end_ns: int | None,
+             stats: ReadStats) -> Iterator[Record]:
     schemas, channels = summary.schemas, summary.channels
     wanted = {cid for cid, ch in channels.items() if keep(ch)}
     cis = sorted(summary.chunk_indexes, key=lambda c: (c.message_start_time, c.chunk_start_offset))
@@ -181,7 +182,7 @@ def _indexed(f, summary, keep: ChannelFilter, start_ns, end_ns, stats: ReadStats
             if (not ci.message_index_offsets or wanted & set(ci.message_index_offsets))
             and (end_ns is None or ci.message_start_time < end_ns)
             and (start_ns is None or ci.message_end_time >= start_ns)]
-    heap: list = []
+    heap: list[tuple[int, int, Any]] = []
     order = 0
     i = 0
     while i < len(todo) or heap:
@@ -207,14 +208,15 @@ def _indexed(f, summary, keep: ChannelFilter, start_ns, end_ns, stats: ReadStats
             yield schemas.get(ch.schema_id), ch, msg
 
 
-def _streamed(f, path: Path, keep: ChannelFilter, start_ns, end_ns, stats: ReadStats) -> Iterator[Record]:
+def _streamed(f: BinaryIO, path: Path, keep: ChannelFilter, start_ns: int | None, end_ns: int | None,
+              stats: ReadStats) -> Iterator[Record]:
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     out: list[tuple[int, int, Message]] = []
     size = os.fstat(f.fileno()).st_size
     good_end = 0
 
-    def take(r) -> None:
+    def take(r: Any) -> None:
         if isinstance(r, Schema):
             schemas[r.id] = r
         elif isinstance(r, Channel):

@@ -76,7 +76,7 @@ class McapRecorder:
     finishes the file (summary, indexes); it is idempotent.
     """
 
-    def __init__(self, path: str | Path, *, prefix: str = DEFAULT_PREFIX, scenario: dict | None = None,
+    def __init__(self, path: str | Path, *, prefix: str = DEFAULT_PREFIX, scenario: dict[str, Any] | None = None,
                  metadata: dict[str, str] | None = None, chunk_size: int = DEFAULT_CHUNK_SIZE,
                  compression: str = "zstd", flush_interval_s: float = DEFAULT_FLUSH_S,
                  foxglove: bool = True, scene_hz: float = 10.0, encoding: str = JSON_ENCODING) -> None:
@@ -120,7 +120,7 @@ class McapRecorder:
             for topic in DERIVED_TOPICS:
                 name, data = derived_schema_bytes(topic)
                 self._channel(topic, JSON_ENCODING, name, data)
-        self._writer.flush()
+        self._writer.flush()  # type: ignore[no-untyped-call]  # mcap's writer is untyped
 
     # -- channels ------------------------------------------------------------------------------
     def _channel(self, topic: str, encoding: str, schema_name: str | None, schema: bytes | None,
@@ -200,7 +200,7 @@ class McapRecorder:
     def _maybe_flush_locked(self) -> None:
         now = time.monotonic_ns()
         if now - self._last_flush >= self._flush_ns:
-            self._writer.flush()
+            self._writer.flush()  # type: ignore[no-untyped-call]  # mcap's writer is untyped
             self._last_flush = now
 
     def maybe_flush(self) -> None:
@@ -212,7 +212,7 @@ class McapRecorder:
     def flush(self) -> None:
         with self._lock:
             if not self._closed:
-                self._writer.flush()
+                self._writer.flush()  # type: ignore[no-untyped-call]  # mcap's writer is untyped
                 self._last_flush = time.monotonic_ns()
 
     def close(self) -> None:
@@ -226,7 +226,7 @@ class McapRecorder:
                         self._add_derived(self._derived.finish())
                     except Exception:
                         pass
-                self._writer.finish()
+                self._writer.finish()  # type: ignore[no-untyped-call]
             finally:
                 self._file.flush()
                 try:

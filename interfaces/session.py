@@ -224,7 +224,7 @@ class Publisher(Generic[M]):
         self._pub.put(encode(msg))
 
     def close(self) -> None:
-        self._pub.undeclare()
+        self._pub.undeclare()  # type: ignore[no-untyped-call]  # zenoh's stub leaves it untyped
 
     def __enter__(self) -> "Publisher[M]":
         return self
@@ -254,7 +254,7 @@ class _ErrorLog:
 
 def subscribe_typed(session: zenoh.Session, key: str, cls: type[M], handler: Callable[[M, str, int], None],
                     counter: RejectCounter, *, logger: logging.Logger | None = None,
-                    clock: Callable[[], int] = time.time_ns) -> zenoh.Subscriber:
+                    clock: Callable[[], int] = time.time_ns) -> zenoh.Subscriber[None]:
     """Subscribe to ``key``; decode each sample as ``cls`` and call ``handler(msg, key, rx_ns)``.
 
     ``rx_ns`` is ``clock()`` at receipt (wall ``time.time_ns()`` by default). Rejected payloads are

@@ -123,9 +123,9 @@ class SwitchingState:
     # the net displacement _disp; each window keeps (t, displacement) samples over its span.
     _last: tuple[float, float, float] | None = None
     _disp: tuple[float, float] = (0.0, 0.0)
-    _rest_win: deque = field(default_factory=deque)
-    _stall_win: deque = field(default_factory=deque)
-    _d_lm: tuple | None = None  # (c0 it was computed from, d_LM1..d_LMm)
+    _rest_win: deque[tuple[float, float, float]] = field(default_factory=deque)
+    _stall_win: deque[tuple[float, float, float]] = field(default_factory=deque)
+    _d_lm: tuple[tuple[float, float], list[float]] | None = None  # (c0 it was computed from, d_LM1..d_LMm)
 
     @property
     def n_subsystems(self) -> int:
@@ -177,7 +177,7 @@ class SwitchingState:
         self._rest_win.clear()
         self._stall_win.clear()
 
-    def _at_rest(self, win: deque, t_s: float, span: float) -> bool:
+    def _at_rest(self, win: deque[tuple[float, float, float]], t_s: float, span: float) -> bool:
         """Net commanded displacement over the last ``span`` s below rest_speed * span?
 
         ``win`` holds (t, integrated displacement) samples; the oldest kept is the latest at or

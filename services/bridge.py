@@ -285,7 +285,7 @@ class VehicleLink:
     # ---- connection (receive thread only) ----------------------------------------------------
     def _open(self) -> bool:
         try:
-            kw = {"retries": 0} if self.tcp else {}
+            kw: dict[str, Any] = {"retries": 0} if self.tcp else {}
             conn = mv.mavlink_connection(self.spec.url, source_system=self.opts["source_system"],
                                          source_component=self.opts["source_component"],
                                          signing_key=self.key, **kw)

@@ -42,6 +42,8 @@ def recording_info(path: str | Path) -> dict[str, Any]:
             summary = None
     stats = ReadStats()
     chans: dict[int, dict[str, Any]] = {}
+    start: int | None
+    end: int | None
     if summary is not None and summary.statistics is not None:
         st = summary.statistics
         start, end, total, chunks = st.message_start_time, st.message_end_time, st.message_count, st.chunk_count

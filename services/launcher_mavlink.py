@@ -5,7 +5,7 @@ Rover per scenario vehicle, at the scenario's initial poses, MAVLink 2 on loopba
 picks) and ``lbcs bridge`` (one ``--vehicle ID=URL@SYSID`` per vehicle, ``--arm``) between the
 rovers and the bus. Start order: recorder, mission, mavsim, bridge (then every vehicle must
 report GUIDED and armed on its LinkHealth), controller. Stop order (``STOP_ORDER`` of
-:mod:`services.launcher`): controller (hold commands), bridge (zero targets), mavsim, mission,
+:mod:`services.supervisor`): controller (hold commands), bridge (zero targets), mavsim, mission,
 recorder.
 
 Time: everything runs on wall time. The bridge stamps poses with the wall time of receipt and
@@ -15,9 +15,8 @@ wall-time tick (a K-fold loop gain and a K-fold command delay in vehicle time), 
 the system under test, so ``--speedup`` other than 1 is refused here, as is ``--lockstep``
 (which needs the simulated plant's clock).
 
-Extra options of the MAVLink plant (read with ``getattr``, so they work as soon as
-``services.launcher.add_arguments`` declares them, and now through ``python -m
-services.launcher_mavlink``, which adds them): ``--steering-limit`` (front-steered limits in the
+Extra options of the MAVLink plant (declared here by :func:`add_mavlink_arguments`, which
+``lbcs up`` adds to its own): ``--steering-limit`` (front-steered limits in the
 simulator: no turning in place), ``--transport udp|tcp``, ``--signing-key``,
 ``--sim-param NAME=VALUE`` (a ``mavsim --param``), ``--link-timeout S`` and ``--guid-timeout S``
 (bridge), and ``--vehicle ID=URL[@SYSID]`` once per scenario vehicle: vehicles already running
@@ -33,15 +32,15 @@ import signal
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 from interfaces.codec import RejectCounter
 from interfaces.messages import LinkHealth
 from interfaces.scenario import ScenarioError, load_scenario
 from interfaces.session import subscribe_typed
 
-from .launcher import Launcher
 from .runtime import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE
+from .supervisor import Launcher
 
 READY_TIMEOUT_S = 20.0   # mavsim's ready line
 ARM_TIMEOUT_S = 30.0     # every vehicle GUIDED and armed after the bridge is up
@@ -66,7 +65,7 @@ def add_mavlink_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 class MavlinkLauncher(Launcher):
-    """:class:`services.launcher.Launcher` with mavsim + bridge in place of the plant, on wall time.
+    """:class:`services.supervisor.Launcher` with mavsim + bridge in place of the plant, on wall time.
 
     ``on_session``, if set, is called with the launcher's Zenoh session once it is open (the
     benchmark subscribes to poses and commands there).
@@ -220,7 +219,7 @@ class MavlinkLauncher(Launcher):
         return f" over MAVLink ({urls}{limited})"
 
 
-def external_vehicles(args: argparse.Namespace, vehicle_ids: list[str]) -> list[str]:
+def external_vehicles(args: argparse.Namespace, vehicle_ids: Sequence[str]) -> list[str]:
     """The ``--vehicle ID=URL[@SYSID]`` list checked against the scenario (ValueError: unusable).
     Empty: start lbcs mavsim."""
     from .bridge import parse_vehicle
@@ -284,27 +283,3 @@ def run_mavlink(args: argparse.Namespace, scenario_path: Path,
     finally:
         for s, h in old.items():
             signal.signal(s, h)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    from .launcher import add_arguments
-
-    parser = argparse.ArgumentParser(prog="python -m services.launcher_mavlink",
-                                     description="lbcs up --plant mavlink, with the MAVLink options")
-    parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
-    add_arguments(parser)
-    return parser
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m services.launcher_mavlink SCENARIO [--steering-limit] ...`` (``--plant`` is
-    forced to mavlink)."""
-    from .launcher import run
-
-    args = build_parser().parse_args(argv)
-    args.plant = "mavlink"
-    return run(args)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -128,7 +128,11 @@ def _replay(args: argparse.Namespace, messages) -> int:
             if m.key not in pubs:
                 pubs[m.key] = svc.session.declare_publisher(
                     m.key, encoding=enc, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
-        svc.on_close(lambda: [p.undeclare() for p in pubs.values()])
+        def undeclare_all() -> None:
+            for p in pubs.values():
+                p.undeclare()
+
+        svc.on_close(undeclare_all)
         last_mission: list[bytes] = []
         lock = threading.Lock()
 
@@ -142,7 +146,8 @@ def _replay(args: argparse.Namespace, messages) -> int:
             svc.queryable(svc.keys.mission, answer)
         if args.wait_subscribers > 0:
             deadline = time.monotonic() + args.wait_subscribers
-            while not any(p.matching_status.matching for p in pubs.values()):
+            # zenoh's stub types matching_status as bool; at run time it is a MatchingStatus
+            while not any(p.matching_status.matching for p in pubs.values()):  # type: ignore[attr-defined]
                 if time.monotonic() > deadline or svc.stop.wait(0.01):
                     svc.log.warning("no subscriber after %.1f s: replaying anyway", args.wait_subscribers)
                     break

@@ -22,7 +22,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
-from typing import Callable, Protocol
+from typing import Callable, Protocol, TypeVar
 
 import zenoh
 
@@ -39,6 +39,8 @@ from .vehicle_input import DEFAULT_FUTURE_TOLERANCE_S, VehicleInput
 LOG = logging.getLogger("lbcs")
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+M = TypeVar("M")
 
 
 class ClockSource(Protocol):
@@ -179,16 +181,23 @@ class Service:
         self.log = logging.getLogger(f"lbcs.{name}")
         self._stop_hooks: list[Callable[[], None]] = []
         self._cleanup: list[Callable[[], None]] = []
-        self.session: zenoh.Session | None = None
+        self._session: zenoh.Session | None = None
         self.clock: ClockSource = WallClock()
         self._signal = 0
 
     # -- lifecycle -----------------------------------------------------------------------------
+    @property
+    def session(self) -> zenoh.Session:
+        """The open session (from ``with Service(...)`` on)."""
+        if self._session is None:
+            raise RuntimeError(f"{self.name}: the session is used before the service started")
+        return self._session
+
     def __enter__(self) -> "Service":
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._on_signal)
-        self.session = open_session(session_config_from_args(self.args))
-        self._cleanup.append(self.session.close)
+        self._session = open_session(session_config_from_args(self.args))
+        self._cleanup.append(self._session.close)
         token = self.session.liveliness().declare_token(self.keys.alive(self.name, self.instance))
         self._cleanup.append(token.undeclare)
         if self.args.sim_time:
@@ -255,10 +264,10 @@ class Service:
         self.state = "running"
 
     # -- messaging -----------------------------------------------------------------------------
-    def publisher(self, key: str, cls: type) -> Publisher:
+    def publisher(self, key: str, cls: type[M]) -> Publisher[M]:
         # BLOCK, not Zenoh's default DROP: under a burst (lockstep, speed-up) a dropped pose or
         # command is a lost control input; a full queue should slow the sender instead.
-        pub = Publisher(self.session, key, cls, congestion_control=zenoh.CongestionControl.BLOCK)
+        pub: Publisher[M] = Publisher(self.session, key, cls, congestion_control=zenoh.CongestionControl.BLOCK)
         self._cleanup.append(pub.close)
         return pub
 

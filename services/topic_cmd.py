@@ -212,7 +212,7 @@ def topic_list(args: argparse.Namespace) -> int:
                 entry["times"].append(t)
         finally:
             sub.undeclare()
-    topics = []
+    topics: list[dict[str, Any]] = []
     for key in sorted(seen):
         e = seen[key]
         topics.append({"key": key, "type": e["type"], "count": len(e["times"]),
@@ -221,11 +221,11 @@ def topic_list(args: argparse.Namespace) -> int:
     if args.json:
         emit(json.dumps({"prefix": keys.prefix, "window_s": args.window, "topics": topics}))
     else:
-        width = max((len(t["key"]) for t in topics), default=3)
-        for t in topics:
-            rate = "-" if t["rate_hz"] is None else f"{t['rate_hz']:.1f} Hz"
-            bad = f"  ({t['rejected']} of {t['count']} payloads do not decode)" if t["rejected"] else ""
-            emit(f"{t['key']:<{width}}  {t['type'] or '?':<16}  {rate:>10}{bad}")
+        width = max((len(row["key"]) for row in topics), default=3)
+        for row in topics:
+            rate = "-" if row["rate_hz"] is None else f"{row['rate_hz']:.1f} Hz"
+            bad = f"  ({row['rejected']} of {row['count']} payloads do not decode)" if row["rejected"] else ""
+            emit(f"{row['key']:<{width}}  {row['type'] or '?':<16}  {rate:>10}{bad}")
     if not topics:
         print(f"lbcs topic list: nothing published under {keys.prefix}/** within {args.window:g} s "
               "(is a system running with this --prefix, and can this tool reach it: --connect)",

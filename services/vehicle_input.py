@@ -27,8 +27,10 @@ LINK_REPORT_MAX_AGE_S = 3.0
 
 
 class VehicleMessage(Protocol):
-    vehicle_id: str
-    stamp_ns: int
+    @property
+    def vehicle_id(self) -> str: ...
+    @property
+    def stamp_ns(self) -> int: ...
 
 
 class VehicleInput:

@@ -52,24 +52,25 @@ def _include_obstacle_passes(idx: np.ndarray, log: "SimLog", obstacles: np.ndarr
     So the figure shows the swarm while it splits around an obstacle or squeezes through a gap.
     Obstacles closer together than one snapshot spacing share one snapshot.
     """
-    idx = list(idx)
-    if len(idx) < 3 or obstacles.shape[0] == 0:
-        return np.asarray(idx)
+    idx_list = [int(i) for i in idx]
+    if len(idx_list) < 3 or obstacles.shape[0] == 0:
+        return np.asarray(idx_list)
     gaps = np.hypot(log.centroid[:, None, 0] - obstacles[None, :, 0],
                     log.centroid[:, None, 1] - obstacles[None, :, 1])
-    passes = sorted({int(k) for k in np.argmin(gaps, axis=0) if idx[0] < k < idx[-1]})
-    spacing = (idx[-1] - idx[0]) / (len(idx) - 1)
-    free, placed = list(range(1, len(idx) - 1)), []
+    passes = sorted({int(k) for k in np.argmin(gaps, axis=0) if idx_list[0] < k < idx_list[-1]})
+    spacing = (idx_list[-1] - idx_list[0]) / (len(idx_list) - 1)
+    free = list(range(1, len(idx_list) - 1))
+    placed: list[int] = []
     for k in passes:
         if not free:
             break
         if any(abs(k - q) < 0.5 * spacing for q in placed):
             continue
-        j = min(free, key=lambda f: abs(idx[f] - k))
-        idx[j] = k
+        j = min(free, key=lambda f: abs(idx_list[f] - k))
+        idx_list[j] = k
         free.remove(j)
         placed.append(k)
-    return np.unique(idx)
+    return np.unique(idx_list)
 
 
 def _switch_times(log: "SimLog") -> list[tuple[float, int]]:
