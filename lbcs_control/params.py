@@ -110,7 +110,7 @@ class Noise:
     """The paper's noise (31): Q_ij -> Q_ij + xi varpi_ij, W_ik -> W_ik + xi rho_ik.
 
     ``varpi`` (n, n) is symmetric, ``rho`` (n, q); both in [-1, 1], redrawn by the caller at
-    each control step (they are time-varying). ``NOISE_FREE`` leaves the law as (17)-(21).
+    each control step (they are time-varying). No noise (``noise=None``) leaves the law as (17)-(21).
     Construction checks all of this: Q_ij and Q_ji are one pair, and the kernel reads varpi_ij
     for i < j only while the numpy reference reads both, so an asymmetric varpi would make them
     disagree silently.

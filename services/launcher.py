@@ -562,7 +562,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"error: {problem}", file=sys.stderr)
             return EXIT_USAGE
     if args.plant == "mavlink":
-        from .launcher_mavlink import run_mavlink  # issue 4: bridge + MAVLink simulator
+        from .launcher_mavlink import run_mavlink  # bridge + MAVLink simulator
 
         return run_mavlink(args, path)
     launcher = Launcher(args, path)

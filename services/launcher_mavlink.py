@@ -15,9 +15,8 @@ wall-time tick (a K-fold loop gain and a K-fold command delay in vehicle time), 
 the system under test, so ``--speedup`` other than 1 is refused here, as is ``--lockstep``
 (which needs the simulated plant's clock).
 
-Extra options of the MAVLink plant (read with ``getattr``, so they work as soon as
-``services.launcher.add_arguments`` declares them, and now through ``python -m
-services.launcher_mavlink``, which adds them): ``--steering-limit`` (front-steered limits in the
+Extra options of the MAVLink plant (:func:`add_mavlink_arguments`, declared by
+``services.launcher.add_arguments`` and by ``python -m services.launcher_mavlink``): ``--steering-limit`` (front-steered limits in the
 simulator: no turning in place), ``--transport udp|tcp``, ``--signing-key``,
 ``--sim-param NAME=VALUE`` (a ``mavsim --param``), ``--link-timeout S`` and ``--guid-timeout S``
 (bridge), and ``--vehicle ID=URL[@SYSID]`` once per scenario vehicle: vehicles already running
@@ -94,12 +93,12 @@ class MavlinkLauncher(Launcher):
         argv = ["mavsim", "--vehicles", str(scn.n), "--base-port", "0", f"--poses={poses}",
                 f"--eta={float(scn.geometry.eta)!r}", f"--phi-max={float(scn.geometry.phi_max)!r}",
                 f"--physics-hz={float(scn.live.physics_rate_hz)!r}",
-                "--transport", getattr(a, "transport", "udp") or "udp"]
-        if getattr(a, "steering_limit", False):
+                "--transport", a.transport]
+        if a.steering_limit:
             argv.append("--steering-limit")
-        if getattr(a, "signing_key", None):
+        if a.signing_key:
             argv += ["--signing-key", a.signing_key]
-        for p in getattr(a, "sim_param", None) or []:
+        for p in a.sim_param:
             argv.append(f"--param={p}")
         return argv
 
@@ -114,11 +113,11 @@ class MavlinkLauncher(Launcher):
         argv = ["bridge", *self.common(), "--arm"]
         for spec in self.vehicle_urls(info):
             argv += ["--vehicle", spec]
-        if getattr(a, "signing_key", None):
+        if a.signing_key:
             argv += ["--signing-key", a.signing_key]
-        if getattr(a, "link_timeout", None):
+        if a.link_timeout:
             argv += ["--link-timeout", str(a.link_timeout)]
-        if getattr(a, "guid_timeout", None):
+        if a.guid_timeout:
             argv += ["--guid-timeout", str(a.guid_timeout)]
         return argv
 
@@ -216,7 +215,7 @@ class MavlinkLauncher(Launcher):
 
     def _running_note(self) -> str:
         urls = ", ".join(self.vehicle_urls(self.sim_info))
-        limited = "; steering-limited" if getattr(self.args, "steering_limit", False) else ""
+        limited = "; steering-limited" if self.args.steering_limit else ""
         return f" over MAVLink ({urls}{limited})"
 
 
@@ -225,7 +224,7 @@ def external_vehicles(args: argparse.Namespace, vehicle_ids: list[str]) -> list[
     Empty: start lbcs mavsim."""
     from .bridge import parse_vehicle
 
-    given = list(getattr(args, "mav_vehicles", None) or [])
+    given = list(args.mav_vehicles)
     if not given:
         return []
     specs = {}
@@ -251,12 +250,12 @@ def check_args(args: argparse.Namespace) -> str | None:
                 "simulator would scale the loop gain); drop --speedup")
     if args.lockstep:
         return "--lockstep needs the simulated plant's clock; it is not available with --plant mavlink"
-    if getattr(args, "mav_vehicles", None) and (getattr(args, "sim_param", None) or getattr(args, "steering_limit", False)):
+    if args.mav_vehicles and (args.sim_param or args.steering_limit):
         return "--sim-param / --steering-limit configure lbcs mavsim, which --vehicle does not start"
-    gt = getattr(args, "guid_timeout", None)
+    gt = args.guid_timeout
     if gt is not None and not (math.isfinite(gt) and 0.1 <= gt <= 60.0):
         return f"--guid-timeout = {gt}: must be within 0.1..60 s"
-    link_timeout = getattr(args, "link_timeout", None)
+    link_timeout = args.link_timeout
     if link_timeout is not None and not (math.isfinite(link_timeout) and link_timeout > 0):
         return f"--link-timeout = {link_timeout}: must be > 0"
     return None

@@ -5,8 +5,9 @@ channels ``lbcs record`` writes (default prefix ``lbcs/default``): a Mission and
 at t = 0, then at every log sample k, for every vehicle, a Pose on ``plant/{vid}/pose`` (true
 pose) and on ``vehicle/{vid}/pose`` (what the controller saw: the same offline), a Command on
 ``vehicle/{vid}/cmd`` (pose_seq = k, tick = k) and one ControllerStatus; a MissionStatus at the
-end. ``log_time`` = ``stamp_ns`` = ``start_ns + t``. The ``lbcs.recording`` metadata holds
-``source = lbcs sim``, the summary (``sim_summary``) and ``not_measured``: the ControllerStatus
+end. ``log_time`` = ``stamp_ns`` = ``start_ns + t``. The ``lbcs.recording`` metadata record
+(written by :class:`interfaces.mcap_io.McapRecorder`) also holds the summary (``sim_summary``,
+its presence marks an offline export) and ``not_measured``: the ControllerStatus
 fields an offline run does not measure (tick lateness, compute time, pose age). Those carry no
 value (``pose_age_ns`` is empty) or the placeholder 0 that the message's schema requires
 (``lateness_ns``, ``compute_ns``); readers (``lbcs report``) show them as "not measured".
@@ -28,22 +29,12 @@ from interfaces.mcap_io import McapRecorder
 from interfaces.messages import Command, ControllerStatus, Impairment, Mission, MissionStatus, Pose
 from interfaces.scenario import scenario_to_dict
 
+from .sim_cmd import json_safe
+
 NOT_MEASURED = "ControllerStatus.lateness_ns,ControllerStatus.compute_ns,ControllerStatus.pose_age_ns"
 
 if TYPE_CHECKING:  # pragma: no cover
     from sim_plant.simulate import SimResult
-
-
-def _safe(value):
-    if isinstance(value, dict):
-        return {str(k): _safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_safe(v) for v in value]
-    if hasattr(value, "tolist"):
-        return _safe(value.tolist())
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def write_sim_mcap(result: "SimResult", path: str | Path, *, prefix: str = DEFAULT_PREFIX,
@@ -61,7 +52,7 @@ def write_sim_mcap(result: "SimResult", path: str | Path, *, prefix: str = DEFAU
     switch_times = [float(x) for x in summary.get("switch_times", [])]
     t_conv = summary.get("t_converged")
     target = sc.target[:2]
-    meta = {"source": "lbcs sim", "sim_summary": json.dumps(_safe(summary)), "not_measured": NOT_MEASURED}
+    meta = {"sim_summary": json.dumps(json_safe(summary)), "not_measured": NOT_MEASURED}
     with McapRecorder(path, prefix=prefix, scenario=scen, metadata=meta) as rec:
         rec.write(keys.mission, encode(Mission(seq=0, stamp_ns=t0, mission_id=mid, scenario=scen)), t0)
         im = sc.impairment

@@ -8,7 +8,6 @@ lockstep live run reproduces it to rounding, and a free-running one within the s
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -90,12 +89,3 @@ def simulate_sampled(scenario: Scenario, timing: Timing | None = None, t_end_s: 
         centroid=np.array([r[6] for r in rows]),
     )
 
-
-def max_deviation_m(a: SimLog, b: SimLog) -> float:
-    """Largest vehicle position difference between two logs at the times both have (nearest)."""
-    idx = np.clip(np.searchsorted(b.t, a.t), 0, len(b.t) - 1)
-    keep = np.abs(b.t[idx] - a.t) < 1e-6
-    if not np.any(keep):
-        return math.inf
-    d = a.poses[keep, :, :2] - b.poses[idx[keep], :, :2]
-    return float(np.max(np.hypot(d[..., 0], d[..., 1])))
