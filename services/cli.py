@@ -30,7 +30,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "recover": ("services.recover_cmd", "rewrite the intact part of a cut or damaged recording"),
     "check": ("services.sim_cmd", "validate a scenario file and print what it defines"),
     "router": ("services.router_cmd", "a Zenoh router (for deployments across machines)"),
-    "sweep": ("services.sweep", "parameter sweeps of scenarios, offline or live, with tables and plots"),
+    "sweep": ("services.sweep.cli", "parameter sweeps of scenarios, offline or live, with tables and plots"),
     "topic": ("services.topic_cmd", "bus keys: list (types, rates), echo KEY (decoded), hz KEY (rate)"),
     "node": ("services.node_cmd", "service instances on the bus: liveliness and latest health"),
 }

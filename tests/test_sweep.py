@@ -12,7 +12,9 @@ import numpy as np
 import pytest
 
 from interfaces.scenario import load_scenario, scenario_to_dict
-from services.sweep import SpecError, build_scenario, load_spec, to_toml
+from services.sweep.build import build_scenario, load_spec
+from services.sweep.runs import to_toml
+from services.sweep.spec import SpecError
 from sim_plant.simulate import simulate
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -1,0 +1,159 @@
+"""One sweep run, offline (``simulate`` in a worker) or live (``lbcs up``), and its record."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any, Mapping
+
+import tomli_w
+
+from .build import RunTask
+from .spec import SweepSpec, flatten
+
+# live: scenario paths that ``lbcs up`` also takes as command-line flags
+LIVE_FLAGS = {
+    "noise.xi": "--xi", "impairment.pos_sigma_m": "--pos-sigma", "impairment.delay_ms": "--delay-ms",
+    "impairment.jitter_ms": "--jitter-ms", "impairment.drop_prob": "--drop",
+}
+
+
+def classify_offline(summary: Mapping[str, Any]) -> tuple[bool, str]:
+    """(success, reason) of an offline run, judged as a live one is: a collision fails a run even
+    if it converged, and so does a vehicle outside the arrival radius (sim_plant.arrival)."""
+    if not summary.get("collision_free", True):
+        return False, "collision"
+    if summary.get("converged") and summary.get("arrived", True):
+        return True, "converged"
+    if summary.get("converged"):
+        return False, "not arrived"
+    if summary.get("stalled"):
+        return False, "stalled"
+    return False, "not converged"
+
+
+def run_offline(task: RunTask) -> dict:
+    """One offline run (executed in a worker process). Never raises: errors are recorded."""
+    wall0 = time.perf_counter()
+    record = {"run_id": task.run_id, "cell_index": task.cell_index, "cell": task.cell, "seed": task.seed,
+              "mode": "offline"}
+    try:
+        from interfaces.scenario import scenario_from_dict
+        from sim_plant.simulate import simulate
+
+        scenario = scenario_from_dict(task.scenario)
+        s = simulate(scenario).summary
+        ok, reason = classify_offline(s)
+        lca = s.get("landmark_closest_approach") or []
+        record.update(
+            success=ok, reason=reason,
+            time_to_target_s=s["t_converged"] if ok else None,
+            min_separation_m=s["min_separation"], protective_radius_m=s["protective_radius"],
+            min_obstacle_clearance_m=s["min_obstacle_clearance"],
+            landmark_closest_max_m=max(lca) if lca else None,
+            landmark_closest_approach_m=list(lca),
+            final_centroid_error_m=s["final_centroid_error"], final_subsystem=s["final_subsystem"],
+            stop_reason=s["stop_reason"], t_end_s=s["t_end"], steps=s["steps"],
+            sim_wall_s=s["wall_time_s"],
+            wall_ms_per_step=1e3 * s["wall_time_s"] / max(s["steps"], 1),
+            max_steering_angle_rad=s["max_steering_angle"],
+            steering_limit_exceeded_fraction=s["steering_limit_exceeded_fraction"],
+            lyapunov_violations=s["lyapunov_violations"], n=s["n"], xi=s["xi"],
+            noise_seed=scenario.noise.seed,
+        )
+    except Exception as exc:  # a broken run is a result, not a crash of the sweep
+        record.update(success=False, reason="error", error=f"{type(exc).__name__}: {exc}")
+    record["wall_s"] = time.perf_counter() - wall0
+    return record
+
+
+def classify_live(state: str | None, reason_text: str) -> tuple[bool, str]:
+    text = reason_text.lower()
+    if state == "succeeded":
+        return True, "converged"
+    if "collision" in text:
+        return False, "collision"
+    if "stalled" in text:
+        return False, "stalled"
+    if "time limit" in text or "no outcome within" in text or "stood still" in text:
+        return False, "time limit"
+    return False, "error"
+
+
+def run_live(task: RunTask, spec: SweepSpec, runs_dir: Path, prefix_stem: str) -> dict:
+    """One live mission: ``lbcs up`` on the run's scenario file, impairments as flags."""
+    wall0 = time.perf_counter()
+    run_dir = runs_dir / task.run_id
+    run_dir.mkdir(parents=True, exist_ok=True)
+    scn_path = run_dir / "scenario.toml"
+    scn_path.write_text(to_toml(task.scenario), encoding="utf-8")
+    prefix = f"{prefix_stem}-{task.run_id}"
+    summary_path = run_dir / "summary.json"
+    cmd = [sys.executable, "-m", "services.cli", "up", str(scn_path), "--speedup", str(spec.live.speedup),
+           "--prefix", prefix, "--log-dir", str(run_dir / "logs"), "--json", str(summary_path)]
+    if spec.live.lockstep:
+        cmd.append("--lockstep")
+    flat = dict(flatten(task.scenario))
+    for path, flag in LIVE_FLAGS.items():
+        value = flat.get(path)
+        if value is not None:
+            cmd += [flag, repr(float(value))]
+    if spec.live.timeout_s is not None:
+        cmd += ["--timeout", str(spec.live.timeout_s)]
+    record = {"run_id": task.run_id, "cell_index": task.cell_index, "cell": task.cell, "seed": task.seed,
+              "mode": "live", "prefix": prefix, "command": cmd[2:]}
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, stdin=subprocess.DEVNULL,
+                              timeout=(spec.live.timeout_s or 3600.0) + 120.0)
+        out, err, rc = proc.stdout, proc.stderr, proc.returncode
+    except subprocess.TimeoutExpired as exc:
+        out = exc.stdout if isinstance(exc.stdout, str) else (exc.stdout or b"").decode(errors="replace")
+        err, rc = "lbcs up: did not exit in time (killed by the sweep)", -1
+    (run_dir / "up.log").write_text(out + "\n--- stderr ---\n" + err, encoding="utf-8")
+    try:  # lbcs up's typed summary, never its printed lines
+        summary = json.loads(summary_path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        summary = {}
+    state = summary.get("state")
+    reason_text = summary.get("reason") or f"lbcs up exited with code {rc}, no summary"
+    t_end = summary.get("mission_time_s")
+    min_sep = summary.get("min_separation_m")
+    min_sep = None if min_sep is None or min_sep < 0 else min_sep
+    collisions = summary.get("collisions") or 0
+    ok, reason = classify_live(state, reason_text)
+    if ok and rc != 0:
+        ok, reason = False, "error"
+    r_v = _r_v(task.scenario)
+    record.update(
+        success=ok, reason=reason, detail=reason_text, exit_code=rc,
+        time_to_target_s=t_end if ok else None, t_end_s=t_end,
+        min_separation_m=min_sep, protective_radius_m=r_v, collisions=collisions,
+        min_obstacle_clearance_m=None, landmark_closest_max_m=None, n=len(task.scenario["vehicles"]["poses"]),
+        speedup=spec.live.speedup, speedup_achieved=summary.get("speedup_achieved"),
+        restarts=len(summary.get("restarts") or []),
+    )
+    record["wall_s"] = time.perf_counter() - wall0
+    return record
+
+
+def _r_v(scn: Mapping[str, Any]) -> float:
+    from interfaces.scenario import protective_radius
+
+    g = scn["vehicle"]
+    return protective_radius(g["eps1"], g["eps2"], g["eta"], g["l"])
+
+
+def to_toml(data: Mapping[str, Any]) -> str:
+    """A scenario mapping as TOML; None values (absent keys in TOML) are left out."""
+    return tomli_w.dumps(_without_none(data))
+
+
+def _without_none(value: Any) -> Any:
+    if isinstance(value, Mapping):
+        return {k: _without_none(v) for k, v in value.items() if v is not None}
+    if isinstance(value, (list, tuple)):
+        return [_without_none(v) for v in value]
+    return value
