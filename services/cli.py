@@ -20,7 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "mission": ("services.mission", "mission service: scenario, impairments, progress, outcome"),
     "impair": ("services.impair_cmd", "change noise and impairment levels of a running mission"),
     "bridge": ("services.bridge", "MAVLink rover bridge (same Zenoh interface as the plant)"),
-    "mavsim": ("sim_plant.mavsim", "ArduPilot-Rover-like MAVLink simulator of N rovers"),
+    "mavsim": ("services.mavsim_cmd", "ArduPilot-Rover-like MAVLink simulator of N rovers"),
     "record": ("services.recorder", "record the bus into an MCAP file"),
     "replay": ("services.replayer", "replay an MCAP recording onto the bus"),
     "rerun": ("services.rerun_cmd", "re-run the controller against a recording and compare"),
@@ -56,6 +56,13 @@ def _usage() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _dispatch(argv)
+    except KeyboardInterrupt:  # Ctrl-C at any point, start-up included: interrupted, quietly
+        return 130
+
+
+def _dispatch(argv: list[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())
@@ -84,8 +91,6 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return int(module.run(args) or 0)
-    except KeyboardInterrupt:
-        return 130
     except SessionOpenError as exc:  # a refused or unreachable router: the cause, no traceback
         print(f"lbcs {name}: {exc}", file=sys.stderr)
         return 1

@@ -1,5 +1,6 @@
-"""sim_plant.mavsim: the core without sockets, and the simulator in its own process against
-plain pymavlink clients on loopback (UDP and TCP)."""
+"""sim_plant.mavsim: the core without sockets, and ``lbcs mavsim`` (services.mavsim_cmd,
+services.mavsim_server) in its own process against plain pymavlink clients on loopback (UDP
+and TCP)."""
 
 from __future__ import annotations
 
@@ -31,9 +32,9 @@ WRONG_KEY = "ff" * 32
 # ---------------------------------------------------------------------------------------------
 @contextlib.contextmanager
 def mavsim_process(*args: str, timeout: float = 40.0) -> Iterator[dict[str, Any]]:
-    """Start ``python -m sim_plant.mavsim --base-port 0 ARGS``; yield its ready info (with
+    """Start ``python -m services.mavsim_cmd --base-port 0 ARGS``; yield its ready info (with
     'proc'); always stop it (SIGTERM, then SIGKILL) and check it exited 0."""
-    cmd = [sys.executable, "-m", "sim_plant.mavsim", "--base-port", "0", *args]
+    cmd = [sys.executable, "-m", "services.mavsim_cmd", "--base-port", "0", *args]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     clean_exit = None
     try:
@@ -556,3 +557,32 @@ def test_sigint_exits_zero():
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=5) == 0
         assert "stopped" in proc.stderr.read()
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("after_import", [
+    "numpy",                    # pymavlink and the simulator still to import
+    "services.mavsim_server",   # the last import: options, binding the links and the ready line to come
+])
+def test_sigint_during_startup_exits_interrupted_quietly(after_import):
+    """Ctrl-C before the ready line: exit 130, no traceback, no ready line. ``-X importtime``
+    reports each import as it ends, which tells where start-up is without a clock."""
+    cmd = [sys.executable, "-X", "importtime", "-m", "services.cli", "mavsim", "--base-port", "0"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        seen = []
+        for line in proc.stderr:
+            seen.append(line)
+            if line.split("|")[-1].strip() == after_import:
+                break
+        assert seen and seen[-1].split("|")[-1].strip() == after_import, "".join(seen[-5:])
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 130, (after_import, proc.returncode, err[-2000:])
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err[-2000:]
+    assert '"ready"' not in out
