@@ -29,7 +29,10 @@ import sys
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # pragma: no cover
+    from sim_plant.summary import RecordedRunSummary
 
 ADD_ARGUMENTS_TAKES_NAME = True
 EXIT_OK, EXIT_NOT_CONVERGED, EXIT_BAD = 0, 1, 2
@@ -58,13 +61,13 @@ class Loaded:
 
     log: Any  # sim_plant.simulate.SimLog: v, w = the commanded speeds
     scenario: Any
-    summary: dict[str, Any]
+    summary: "RecordedRunSummary"
     applied_v: Any  # (K, n) Pose.v_m_s of the plant pose at each tick
     applied_w: Any
 
 
 def load_log(path: str | Path, prefix: str | None = None):
-    """(SimLog, Scenario, summary dict) rebuilt from a recording."""
+    """(SimLog, Scenario, RecordedRunSummary) rebuilt from a recording."""
     r = load_recording(path, prefix)
     return r.log, r.scenario, r.summary
 
@@ -177,17 +180,28 @@ def load_recording(path: str | Path, prefix: str | None = None) -> Loaded:
     return Loaded(log, scenario, summarize(log, scenario, extras), av, aw)
 
 
-def summarize(log, scenario, extras: dict[str, Any]) -> dict[str, Any]:
-    """The lbcs sim summary keys, from a rebuilt log and the recorded statuses."""
+def summarize(log, scenario, extras: dict[str, Any]) -> "RecordedRunSummary":
+    """The lbcs sim summary, from a rebuilt log and the recorded statuses, plus what only a
+    recording has (applied speeds, controller timing)."""
+    from sim_plant.summary import RecordedRunSummary, run_summary_fields
+
+    speed_eps = 1e-3 * scenario.geometry.v_max
+    metrics = _metrics(log, scenario, speed_eps)
+    # Arrival is judged as the mission and `lbcs sim` judge it: from where the vehicles were.
+    fields = run_summary_fields(scenario, metrics, log.poses[-1], log.centroid[-1],
+                                _outcome(log, scenario, extras))
+    return RecordedRunSummary(**fields, applied_speeds=_applied_speeds(log, scenario, extras, speed_eps),
+                              controller_timing=_controller_timing(extras))
+
+
+def _metrics(log, scenario, speed_eps: float):
+    """The summary figures accumulated over the ticks, as the simulator does over its steps."""
     import numpy as np
 
     from sim_plant.metrics import RunningMetrics
 
     geo = scenario.geometry
-    status = extras["status"]
-    m1 = log.lyapunov.shape[1]
-    metrics = RunningMetrics(n_landmarks=m1 - 1)
-    speed_eps = 1e-3 * geo.v_max
+    metrics = RunningMetrics(n_landmarks=log.lyapunov.shape[1] - 1)
     prev_l, prev_p = math.nan, 0
     obstacles = np.ascontiguousarray(scenario.obstacles, dtype=float)
     for k in range(len(log.t)):
@@ -200,6 +214,14 @@ def summarize(log, scenario, extras: dict[str, Any]) -> dict[str, Any]:
         if pk == prev_p:
             metrics.add_lyapunov_step(prev_l, lk)
         prev_l, prev_p = lk, pk
+    return metrics
+
+
+def _outcome(log, scenario, extras: dict[str, Any]):
+    """How the recorded run ended: convergence from the statuses, the mission's own state."""
+    from sim_plant.summary import RunOutcome
+
+    status = extras["status"]
     last = status[-1]
     t_conv = None
     conv = [s.converged for s in status]
@@ -218,35 +240,53 @@ def summarize(log, scenario, extras: dict[str, Any]) -> dict[str, Any]:
         stop_reason = f"mission {mst.state}" + (f": {mst.reason}" if mst.reason else "")
     else:
         stop_reason = "end of recording"
-    target = scenario.target
-    r_v = geo.r_v
-    from sim_plant.arrival import judge_arrival, scenario_arrival_radius_m
-
-    # Judged as the mission and `lbcs sim` judge it: from where the vehicles were, not the status.
-    arrival = judge_arrival(log.poses[-1][:, :2], target, scenario_arrival_radius_m(scenario),
-                            scenario.vehicle_ids)
     switch_times = [float(x) for x in last.switch_times_s]
-    sim_meta = extras["meta"].get("lbcs.recording", {}).get("sim_summary")
-    reasons = None
-    if sim_meta:
-        try:
-            reasons = json.loads(sim_meta).get("switch_reasons")
-        except ValueError:
-            reasons = None
+    reasons = _recorded_switch_reasons(extras["meta"])
+    if not (isinstance(reasons, list) and len(reasons) == len(switch_times)):
+        reasons = ["recorded"] * len(switch_times)
+    return RunOutcome(
+        form=scenario.controller.form, switching=scenario.controller.switching, xi=float(xi),
+        t_converged=t_conv, stop_reason=stop_reason, stalled=bool(last.stalled),
+        final_subsystem=int(last.subsystem), switch_times=switch_times, switch_reasons=reasons,
+        t_end=float(log.t[-1]), steps=int(len(log.t)), wall_time_s=float(extras["span_s"]))
+
+
+def _recorded_switch_reasons(meta: dict[str, Any]) -> Any:
+    """The switch reasons an offline export keeps in its metadata (a live recording has none)."""
+    sim_meta = meta.get("lbcs.recording", {}).get("sim_summary")
+    if not sim_meta:
+        return None
+    try:
+        return json.loads(sim_meta).get("switch_reasons")
+    except ValueError:
+        return None
+
+
+def _applied_speeds(log, scenario, extras: dict[str, Any], speed_eps: float) -> dict[str, Any] | None:
+    """How the applied speeds (plant poses) compare with the commanded ones."""
+    import numpy as np
+
     av = extras.get("applied_v")
-    applied = None
-    if av is not None and av.size:
-        ids = scenario.vehicle_ids or tuple(f"v{i}" for i in range(av.shape[1]))
-        moving_cmd = np.abs(log.v) > speed_eps
-        held = (np.abs(av) <= speed_eps) & moving_cmd
-        frac = {vid: float(held[:, i].mean()) for i, vid in enumerate(ids)}
-        worst = max(frac, key=lambda k: frac[k])
-        applied = {
-            "source": "Pose.v_m_s / w_rad_s of the plant poses (the command each vehicle executed)",
-            "mean_abs_v_applied": float(np.abs(av).mean()), "mean_abs_v_commanded": float(np.abs(log.v).mean()),
-            "max_abs_v_applied": float(np.abs(av).max()),
-            "held_fraction": frac, "most_held_vehicle": worst, "most_held_fraction": frac[worst],
-        }
+    if av is None or not av.size:
+        return None
+    ids = scenario.vehicle_ids or tuple(f"v{i}" for i in range(av.shape[1]))
+    moving_cmd = np.abs(log.v) > speed_eps
+    held = (np.abs(av) <= speed_eps) & moving_cmd
+    frac = {vid: float(held[:, i].mean()) for i, vid in enumerate(ids)}
+    worst = max(frac, key=lambda k: frac[k])
+    return {
+        "source": "Pose.v_m_s / w_rad_s of the plant poses (the command each vehicle executed)",
+        "mean_abs_v_applied": float(np.abs(av).mean()), "mean_abs_v_commanded": float(np.abs(log.v).mean()),
+        "max_abs_v_applied": float(np.abs(av).max()),
+        "held_fraction": frac, "most_held_vehicle": worst, "most_held_fraction": frac[worst],
+    }
+
+
+def _controller_timing(extras: dict[str, Any]) -> dict[str, Any]:
+    """Median, p99 and max of the recorded lateness, compute time and pose age (ms)."""
+    import numpy as np
+
+    status = extras["status"]
     recorded_meta = extras["meta"].get("lbcs.recording", {})
     not_measured = set(filter(None, recorded_meta.get("not_measured", "").split(",")))
     timing: dict[str, Any] = {}
@@ -260,48 +300,7 @@ def summarize(log, scenario, extras: dict[str, Any]) -> dict[str, Any]:
             arr = np.asarray(values)
             timing[name] = {"median": float(np.median(arr)), "p99": float(np.percentile(arr, 99)),
                             "max": float(arr.max())}
-    return {
-        "applied_speeds": applied,
-        "controller_timing": timing,
-        "scenario": scenario.name,
-        "form": scenario.controller.form,
-        "switching": scenario.controller.switching,
-        "xi": float(xi),
-        "n": scenario.n,
-        "converged": t_conv is not None,
-        "t_converged": t_conv,
-        "stop_reason": stop_reason,
-        "stalled": bool(last.stalled),
-        "final_subsystem": int(last.subsystem),
-        "landmarks_visited": int(last.subsystem) == scenario.waypoints.shape[0],
-        "final_centroid_error": float(np.hypot(*(log.centroid[-1] - target[:2]))),
-        "arrived": arrival.arrived,
-        "arrival_reason": arrival.reason,
-        "arrival_radius_m": arrival.arrival_radius_m,
-        "vehicle_distance_to_target_m": dict(zip(scenario.vehicle_ids, arrival.distance_to_target_m)),
-        "min_separation": metrics.min_separation,
-        "protective_radius": r_v,
-        "collision_free": metrics.min_separation >= 2.0 * r_v and metrics.min_obstacle_clearance >= r_v,
-        "min_obstacle_clearance": (None if math.isinf(metrics.min_obstacle_clearance)
-                                   else metrics.min_obstacle_clearance),
-        "landmark_closest_approach": metrics.landmark_closest[:-1],
-        "target_closest_approach": metrics.landmark_closest[-1],
-        "switch_times": switch_times,
-        "switch_reasons": reasons if isinstance(reasons, list) and len(reasons) == len(switch_times)
-        else ["recorded"] * len(switch_times),
-        "lyapunov_monotone": metrics.lyapunov_violations == 0,
-        "lyapunov_violations": metrics.lyapunov_violations,
-        "lyapunov_max_rel_increase": metrics.lyapunov_max_rel_increase,
-        "max_speed": metrics.max_speed,
-        "max_turn_rate": metrics.max_turn_rate,
-        "turn_rate_bound": geo.w_max,
-        "max_steering_angle": metrics.max_steering_angle,
-        "phi_max": geo.phi_max,
-        "steering_limit_exceeded_fraction": metrics.steering_exceeded_fraction,
-        "t_end": float(log.t[-1]),
-        "steps": int(len(log.t)),
-        "wall_time_s": float(extras["span_s"]),
-    }
+    return timing
 
 
 def format_recorded(summary: dict[str, Any]) -> str:
@@ -328,7 +327,7 @@ def format_recorded(summary: dict[str, Any]) -> str:
 def run(args: argparse.Namespace) -> int:
     from interfaces.mcap_io import RecordingError
 
-    from .sim_cmd import format_summary, json_safe
+    from .sim_cmd import format_summary
 
     try:
         loaded = load_recording(args.file, args.prefix)
@@ -347,7 +346,7 @@ def run(args: argparse.Namespace) -> int:
         print(format_recorded(summary))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(json_safe(summary), indent=2, allow_nan=False) + "\n", encoding="utf-8")
+        args.json.write_text(json.dumps(summary.to_json(), indent=2, allow_nan=False) + "\n", encoding="utf-8")
         if not args.quiet:
             print(f"summary written to {args.json}")
     return EXIT_OK if summary["converged"] else EXIT_NOT_CONVERGED

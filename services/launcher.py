@@ -476,28 +476,30 @@ class Launcher:
         return EXIT_OK if st.state == "succeeded" else EXIT_FAILED
 
     def summary(self, state: str, reason: str, st: MissionStatus | None = None) -> dict:
-        """The final summary of the run (``--json``)."""
+        """The final summary of the run (``--json``): a LiveRunSummary (docs/tools.md)."""
+        from sim_plant.summary import LiveRunSummary
+
         out = self.outcome if self.outcome is not None and st is not None \
             and self.outcome.mission_id == st.mission_id else None
         cs = self.ctrl_status
-        return {
-            "state": state, "reason": reason,
-            "mission_id": st.mission_id if st else None,
-            "mission_time_s": st.elapsed_s if st else None,
-            "wall_time_s": time.monotonic() - self.t0,
-            "speedup_asked": self.args.speedup if self._sim_time else None,
-            "speedup_achieved": self.speed.achieved if self._sim_time else None,
-            "landmark_index": st.landmark_index if st else None,
-            "min_separation_m": st.min_separation_m if st else None,
-            "collisions": st.collisions if st else None,
-            "missed_ticks": cs.missed_ticks if cs else None,
-            "arrival_radius_m": out.arrival_radius_m if out else None,
-            "centroid_distance_m": out.centroid_distance_m if out else None,
-            "vehicle_distance_to_target_m": dict(zip(out.vehicle_ids, out.distance_to_target_m)) if out else None,
-            "restarts": [r.__dict__ for r in self.restarts],
-            "recordings": self.recordings,
-            "log_dir": str(self.log_dir),
-        }
+        return LiveRunSummary(
+            state=state, reason=reason,
+            mission_id=st.mission_id if st else None,
+            mission_time_s=st.elapsed_s if st else None,
+            wall_time_s=time.monotonic() - self.t0,
+            speedup_asked=self.args.speedup if self._sim_time else None,
+            speedup_achieved=self.speed.achieved if self._sim_time else None,
+            landmark_index=st.landmark_index if st else None,
+            min_separation_m=st.min_separation_m if st else None,
+            collisions=st.collisions if st else None,
+            missed_ticks=cs.missed_ticks if cs else None,
+            arrival_radius_m=out.arrival_radius_m if out else None,
+            centroid_distance_m=out.centroid_distance_m if out else None,
+            vehicle_distance_to_target_m=dict(zip(out.vehicle_ids, out.distance_to_target_m)) if out else None,
+            restarts=[r.__dict__ for r in self.restarts],
+            recordings=self.recordings,
+            log_dir=str(self.log_dir),
+        ).to_json()
 
     def _write_json(self, state: str, reason: str, st: MissionStatus | None = None) -> None:
         if not self.args.json:

@@ -21,7 +21,7 @@ import json
 import math
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 ADD_ARGUMENTS_TAKES_NAME = True
 
@@ -108,7 +108,7 @@ def _simulate_and_report(scenario, args: argparse.Namespace) -> int:
         print(format_summary(summary, scenario.geometry.v_max))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(json_safe(summary), indent=2, allow_nan=False) + "\n",
+        args.json.write_text(json.dumps(summary.to_json(), indent=2, allow_nan=False) + "\n",
                              encoding="utf-8")
         if not args.quiet:
             print(f"summary written to {args.json}")
@@ -124,7 +124,7 @@ def _simulate_and_report(scenario, args: argparse.Namespace) -> int:
         write_sim_mcap(result, args.out)
         if not args.quiet:
             print(f"recording written to {args.out}")
-    return EXIT_CONVERGED if summary["converged"] and summary["arrived"] else EXIT_NOT_CONVERGED
+    return EXIT_CONVERGED if summary.converged and summary.arrived else EXIT_NOT_CONVERGED
 
 
 def _progress_bar(t_end: float, disable: bool):
@@ -143,26 +143,13 @@ def _progress_bar(t_end: float, disable: bool):
     return bar, progress
 
 
-def json_safe(value: Any) -> Any:
-    """Plain JSON data: numpy scalars and arrays unwrapped, NaN and inf as None."""
-    if isinstance(value, dict):
-        return {str(k): json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [json_safe(v) for v in value]
-    if hasattr(value, "tolist"):  # numpy scalar or array
-        return json_safe(value.tolist())
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
 def _fmt(x: Any, spec: str = ".3f") -> str:
     if x is None or (isinstance(x, float) and not math.isfinite(x)):
         return "-"
     return format(x, spec)
 
 
-def format_summary(s: dict, v_max: float | None = None) -> str:
+def format_summary(s: Mapping[str, Any], v_max: float | None = None) -> str:
     """A short human summary of a run."""
     r_v = s["protective_radius"]
     vmax_text = "" if v_max is None else f" vs v_max = {v_max:.3f} m/s"

@@ -29,8 +29,6 @@ from interfaces.mcap_io import McapRecorder
 from interfaces.messages import Command, ControllerStatus, Impairment, Mission, MissionStatus, Pose
 from interfaces.scenario import scenario_to_dict
 
-from .sim_cmd import json_safe
-
 NOT_MEASURED = "ControllerStatus.lateness_ns,ControllerStatus.compute_ns,ControllerStatus.pose_age_ns"
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -49,15 +47,15 @@ def write_sim_mcap(result: "SimResult", path: str | Path, *, prefix: str = DEFAU
     mid = mission_id or f"sim-{sc.name}"
     scen = scenario_to_dict(sc)
     n_sub = int(log.lyapunov.shape[1])
-    switch_times = [float(x) for x in summary.get("switch_times", [])]
-    t_conv = summary.get("t_converged")
+    switch_times = [float(x) for x in summary.switch_times]
+    t_conv = summary.t_converged
     target = sc.target[:2]
-    meta = {"sim_summary": json.dumps(json_safe(summary)), "not_measured": NOT_MEASURED}
+    meta = {"sim_summary": json.dumps(summary.to_json()), "not_measured": NOT_MEASURED}
     with McapRecorder(path, prefix=prefix, scenario=scen, metadata=meta) as rec:
         rec.write(keys.mission, encode(Mission(seq=0, stamp_ns=t0, mission_id=mid, scenario=scen)), t0)
         im = sc.impairment
         rec.write(keys.impairment, encode(Impairment(
-            seq=0, stamp_ns=t0, xi=float(summary.get("xi", sc.noise.xi)), xi_seed=int(sc.noise.seed),
+            seq=0, stamp_ns=t0, xi=float(summary.xi), xi_seed=int(sc.noise.seed),
             pos_sigma_m=0.0, heading_sigma_rad=0.0, delay_ms=0.0, jitter_ms=0.0, drop_prob=0.0,
             seed=int(im.seed))), t0)
         lyap_ok = np.all(np.isfinite(log.lyapunov), axis=1)
@@ -83,17 +81,17 @@ def write_sim_mcap(result: "SimResult", path: str | Path, *, prefix: str = DEFAU
                 distance_to_target_m=float(np.hypot(*(c - target))), lateness_ns=0, compute_ns=0,
                 missed_ticks=0, pose_age_ns=(), stale=(),
                 switch_times_s=tuple(s for s in switch_times if s <= t + 1e-9),
-                stalled=bool(summary.get("stalled")) and k == len(log.t) - 1,
+                stalled=summary.stalled and k == len(log.t) - 1,
                 converged=t_conv is not None and t >= float(t_conv) - 1e-9,
                 rejected=0, mission_id=mid)), st)
         st_end = t0 + round(float(log.t[-1]) * 1e9)
-        state = "succeeded" if summary.get("converged") else ("failed" if summary.get("stalled") else "aborted")
-        sep = summary.get("min_separation")
+        state = "succeeded" if summary.converged else ("failed" if summary.stalled else "aborted")
+        sep = summary.min_separation
         rec.write(keys.mission_status, encode(MissionStatus(
-            seq=0, stamp_ns=st_end, mission_id=mid, state=state, reason=str(summary.get("stop_reason", "")),
+            seq=0, stamp_ns=st_end, mission_id=mid, state=state, reason=summary.stop_reason,
             landmark_index=int(log.p[-1]), n_landmarks=n_sub - 1,
             distance_to_target_m=float(np.hypot(*(log.centroid[-1] - target))),
             min_separation_m=float(sep) if sep is not None and math.isfinite(sep) else -1.0,
-            collisions=0 if summary.get("collision_free", True) else 1, stalled=bool(summary.get("stalled")),
+            collisions=0 if summary.collision_free else 1, stalled=summary.stalled,
             elapsed_s=float(log.t[-1]))), st_end)
     return path

@@ -21,10 +21,10 @@ import numpy as np
 from interfaces.scenario import Scenario
 from lbcs_control import Noise, SwitchEvent
 
-from .arrival import judge_arrival, scenario_arrival_radius_m
 from .kinematics import closed_loop_rk4
 from .metrics import RunningMetrics
 from .setup import control_params, switching_state
+from .summary import RunOutcome, RunSummary, summarize_run
 
 ProgressFn = Callable[[float, float, int], None]  # (t_s, t_end_s, active p)
 
@@ -46,7 +46,7 @@ class SimLog:
 class SimResult:
     scenario: Scenario
     log: SimLog
-    summary: dict
+    summary: RunSummary
     events: list[SwitchEvent] = field(default_factory=list)
 
 
@@ -145,49 +145,10 @@ def simulate(scenario: Scenario, *, form: str | None = None, switching: str | No
 
 
 def _summary(scenario, form, switcher, metrics, log, converged_since, t_last, steps,
-             stop_reason, wall_s, xi) -> dict:
-    target = scenario.target
-    final_err = float(np.hypot(*(log.centroid[-1] - target[:2])))
-    r_v = scenario.geometry.r_v
-    arrival = judge_arrival(log.poses[-1][:, :2], target, scenario_arrival_radius_m(scenario),
-                            scenario.vehicle_ids)
-    return {
-        "scenario": scenario.name,
-        "form": form,
-        "switching": switcher.config.rule,
-        "xi": xi,
-        "n": scenario.n,
-        "converged": converged_since is not None,
-        "t_converged": converged_since,
-        "stop_reason": stop_reason,
-        "stalled": switcher.stalled,
-        "final_subsystem": switcher.p,
-        "landmarks_visited": switcher.p == scenario.waypoints.shape[0],
-        "final_centroid_error": final_err,
-        "arrived": arrival.arrived,
-        "arrival_reason": arrival.reason,
-        "arrival_radius_m": arrival.arrival_radius_m,
-        "vehicle_distance_to_target_m": dict(zip(scenario.vehicle_ids, arrival.distance_to_target_m)),
-        "min_separation": metrics.min_separation,
-        "protective_radius": r_v,
-        "collision_free": metrics.min_separation >= 2.0 * r_v
-        and metrics.min_obstacle_clearance >= r_v,
-        "min_obstacle_clearance": (None if math.isinf(metrics.min_obstacle_clearance)
-                                   else metrics.min_obstacle_clearance),
-        "landmark_closest_approach": metrics.landmark_closest[:-1],
-        "target_closest_approach": metrics.landmark_closest[-1],
-        "switch_times": switcher.switch_times,
-        "switch_reasons": [e.reason for e in switcher.events],
-        "lyapunov_monotone": metrics.lyapunov_violations == 0,
-        "lyapunov_violations": metrics.lyapunov_violations,
-        "lyapunov_max_rel_increase": metrics.lyapunov_max_rel_increase,
-        "max_speed": metrics.max_speed,
-        "max_turn_rate": metrics.max_turn_rate,
-        "turn_rate_bound": scenario.geometry.w_max,
-        "max_steering_angle": metrics.max_steering_angle,
-        "phi_max": scenario.geometry.phi_max,
-        "steering_limit_exceeded_fraction": metrics.steering_exceeded_fraction,
-        "t_end": t_last,
-        "steps": steps,
-        "wall_time_s": wall_s,
-    }
+             stop_reason, wall_s, xi) -> RunSummary:
+    outcome = RunOutcome(
+        form=form, switching=switcher.config.rule, xi=xi, t_converged=converged_since,
+        stop_reason=stop_reason, stalled=switcher.stalled, final_subsystem=switcher.p,
+        switch_times=switcher.switch_times, switch_reasons=[e.reason for e in switcher.events],
+        t_end=t_last, steps=steps, wall_time_s=wall_s)
+    return summarize_run(scenario, metrics, log.poses[-1], log.centroid[-1], outcome)

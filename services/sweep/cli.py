@@ -128,7 +128,7 @@ def execute(spec: SweepSpec, tasks: list[RunTask], out: Path, *, workers: int | 
     """Run every task, appending each record to ``out/runs.jsonl`` as it finishes."""
     from tqdm import tqdm
 
-    from ..sim_cmd import json_safe
+    from sim_plant.summary import json_safe
 
     jsonl = out / "runs.jsonl"
     records: list[dict] = []

@@ -11,6 +11,8 @@ from typing import Any, Mapping
 
 import tomli_w
 
+from sim_plant.summary import LiveRunSummary, RunSummary
+
 from .build import RunTask
 from .spec import SweepSpec, flatten
 
@@ -21,16 +23,16 @@ LIVE_FLAGS = {
 }
 
 
-def classify_offline(summary: Mapping[str, Any]) -> tuple[bool, str]:
+def classify_offline(summary: RunSummary) -> tuple[bool, str]:
     """(success, reason) of an offline run, judged as a live one is: a collision fails a run even
     if it converged, and so does a vehicle outside the arrival radius (sim_plant.arrival)."""
-    if not summary.get("collision_free", True):
+    if not summary.collision_free:
         return False, "collision"
-    if summary.get("converged") and summary.get("arrived", True):
+    if summary.converged and summary.arrived:
         return True, "converged"
-    if summary.get("converged"):
+    if summary.converged:
         return False, "not arrived"
-    if summary.get("stalled"):
+    if summary.stalled:
         return False, "stalled"
     return False, "not converged"
 
@@ -45,29 +47,29 @@ def run_offline(task: RunTask) -> dict:
         from sim_plant.simulate import simulate
 
         scenario = scenario_from_dict(task.scenario)
-        s = simulate(scenario).summary
-        ok, reason = classify_offline(s)
-        lca = s.get("landmark_closest_approach") or []
-        record.update(
-            success=ok, reason=reason,
-            time_to_target_s=s["t_converged"] if ok else None,
-            min_separation_m=s["min_separation"], protective_radius_m=s["protective_radius"],
-            min_obstacle_clearance_m=s["min_obstacle_clearance"],
-            landmark_closest_max_m=max(lca) if lca else None,
-            landmark_closest_approach_m=list(lca),
-            final_centroid_error_m=s["final_centroid_error"], final_subsystem=s["final_subsystem"],
-            stop_reason=s["stop_reason"], t_end_s=s["t_end"], steps=s["steps"],
-            sim_wall_s=s["wall_time_s"],
-            wall_ms_per_step=1e3 * s["wall_time_s"] / max(s["steps"], 1),
-            max_steering_angle_rad=s["max_steering_angle"],
-            steering_limit_exceeded_fraction=s["steering_limit_exceeded_fraction"],
-            lyapunov_violations=s["lyapunov_violations"], n=s["n"], xi=s["xi"],
-            noise_seed=scenario.noise.seed,
-        )
+        record.update(offline_record(simulate(scenario).summary), noise_seed=scenario.noise.seed)
     except Exception as exc:  # a broken run is a result, not a crash of the sweep
         record.update(success=False, reason="error", error=f"{type(exc).__name__}: {exc}")
     record["wall_s"] = time.perf_counter() - wall0
     return record
+
+
+def offline_record(s: RunSummary) -> dict[str, Any]:
+    """The sweep's per-run fields (docs/sweeps.md) from the run's summary."""
+    ok, reason = classify_offline(s)
+    lca = list(s.landmark_closest_approach)
+    return dict(
+        success=ok, reason=reason, time_to_target_s=s.t_converged if ok else None,
+        min_separation_m=s.min_separation, protective_radius_m=s.protective_radius,
+        min_obstacle_clearance_m=s.min_obstacle_clearance,
+        landmark_closest_max_m=max(lca) if lca else None, landmark_closest_approach_m=lca,
+        final_centroid_error_m=s.final_centroid_error, final_subsystem=s.final_subsystem,
+        stop_reason=s.stop_reason, t_end_s=s.t_end, steps=s.steps, sim_wall_s=s.wall_time_s,
+        wall_ms_per_step=1e3 * s.wall_time_s / max(s.steps, 1),
+        max_steering_angle_rad=s.max_steering_angle,
+        steering_limit_exceeded_fraction=s.steering_limit_exceeded_fraction,
+        lyapunov_violations=s.lyapunov_violations, n=s.n, xi=s.xi,
+    )
 
 
 def classify_live(state: str | None, reason_text: str) -> tuple[bool, str]:
@@ -114,29 +116,31 @@ def run_live(task: RunTask, spec: SweepSpec, runs_dir: Path, prefix_stem: str) -
         err, rc = "lbcs up: did not exit in time (killed by the sweep)", -1
     (run_dir / "up.log").write_text(out + "\n--- stderr ---\n" + err, encoding="utf-8")
     try:  # lbcs up's typed summary, never its printed lines
-        summary = json.loads(summary_path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        summary = {}
-    state = summary.get("state")
-    reason_text = summary.get("reason") or f"lbcs up exited with code {rc}, no summary"
-    t_end = summary.get("mission_time_s")
-    min_sep = summary.get("min_separation_m")
-    min_sep = None if min_sep is None or min_sep < 0 else min_sep
-    collisions = summary.get("collisions") or 0
-    ok, reason = classify_live(state, reason_text)
-    if ok and rc != 0:
-        ok, reason = False, "error"
-    r_v = _r_v(task.scenario)
-    record.update(
-        success=ok, reason=reason, detail=reason_text, exit_code=rc,
-        time_to_target_s=t_end if ok else None, t_end_s=t_end,
-        min_separation_m=min_sep, protective_radius_m=r_v, collisions=collisions,
-        min_obstacle_clearance_m=None, landmark_closest_max_m=None, n=len(task.scenario["vehicles"]["poses"]),
-        speedup=spec.live.speedup, speedup_achieved=summary.get("speedup_achieved"),
-        restarts=len(summary.get("restarts") or []),
-    )
+        summary = LiveRunSummary.from_json(json.loads(summary_path.read_text(encoding="utf-8")))
+    except (OSError, ValueError, TypeError, AttributeError):
+        summary = None
+    record.update(live_record(summary, rc, task, spec))
     record["wall_s"] = time.perf_counter() - wall0
     return record
+
+
+def live_record(summary: LiveRunSummary | None, rc: int, task: RunTask, spec: SweepSpec) -> dict[str, Any]:
+    """The sweep's per-run fields of a live run from ``lbcs up``'s summary (None: it wrote none)."""
+    reason_text = (summary.reason if summary else "") or f"lbcs up exited with code {rc}, no summary"
+    t_end = summary.mission_time_s if summary else None
+    min_sep = summary.min_separation_m if summary else None
+    ok, reason = classify_live(summary.state if summary else None, reason_text)
+    if ok and rc != 0:
+        ok, reason = False, "error"
+    return dict(
+        success=ok, reason=reason, detail=reason_text, exit_code=rc,
+        time_to_target_s=t_end if ok else None, t_end_s=t_end,
+        min_separation_m=None if min_sep is None or min_sep < 0 else min_sep,  # < 0: none measured
+        protective_radius_m=_r_v(task.scenario), collisions=(summary.collisions if summary else None) or 0,
+        min_obstacle_clearance_m=None, landmark_closest_max_m=None, n=len(task.scenario["vehicles"]["poses"]),
+        speedup=spec.live.speedup, speedup_achieved=summary.speedup_achieved if summary else None,
+        restarts=len(summary.restarts) if summary else 0,
+    )
 
 
 def _r_v(scn: Mapping[str, Any]) -> float:
