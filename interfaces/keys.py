@@ -80,10 +80,6 @@ class Keys:
     def __post_init__(self) -> None:
         validate_prefix(self.prefix)
 
-    @classmethod
-    def for_swarm(cls, swarm: str) -> "Keys":
-        return cls(f"lbcs/{validate_id(swarm, 'swarm name')}")
-
     def _vehicle(self, root: str, vid: str, leaf: str) -> str:
         return f"{self.prefix}/{root}/{validate_id(vid, 'vehicle id')}/{leaf}"
 

@@ -214,12 +214,6 @@ def body_to_world_enu(vx_fwd: Any, vy_left: Any, theta: Any) -> tuple[Any, Any]:
     return vx_fwd * c - vy_left * s, vx_fwd * s + vy_left * c
 
 
-def world_enu_to_body(v_e: Any, v_n: Any, theta: Any) -> tuple[Any, Any]:
-    """ENU world (east, north) velocity -> body (forward, left) at heading theta."""
-    c, s = np.cos(theta), np.sin(theta)
-    return v_e * c + v_n * s, -v_e * s + v_n * c
-
-
 def body_ned_to_local_ned(vx_fwd: Any, vy_right: Any, yaw: Any) -> tuple[Any, Any]:
     """MAVLink body (forward, right) vector -> LOCAL_NED (north, east) at yaw (CW from north)."""
     c, s = np.cos(yaw), np.sin(yaw)
@@ -230,12 +224,6 @@ def local_ned_to_body_ned(v_n: Any, v_e: Any, yaw: Any) -> tuple[Any, Any]:
     """LOCAL_NED (north, east) vector -> MAVLink body (forward, right) at yaw."""
     c, s = np.cos(yaw), np.sin(yaw)
     return v_n * c + v_e * s, -v_n * s + v_e * c
-
-
-def centre_body_velocity(v: Any, w: Any, eta: float) -> tuple[Any, Any]:
-    """Body (forward, left) velocity of the vehicle centre in the car-like model (3):
-    forward v, left (eta/2) w."""
-    return v, 0.5 * eta * w
 
 
 def lateral_to_w(vy_left: Any, eta: float) -> Any:

@@ -34,7 +34,7 @@ def test_default_layout() -> None:
 
 def test_custom_prefix_and_swarm() -> None:
     assert Keys("lbcs/field_2").command("ugv-3") == "lbcs/field_2/vehicle/ugv-3/cmd"
-    assert Keys.for_swarm("alpha").prefix == "lbcs/alpha"
+    assert Keys("lbcs/alpha").prefix == "lbcs/alpha"
 
 
 @pytest.mark.parametrize("prefix", ["", "lbcs/", "/lbcs", "lbcs//x", "lbcs/*", "lbcs/**", "lbcs/$x",

@@ -9,6 +9,13 @@ import pytest
 
 from interfaces import mavlink as mv
 
+
+def world_enu_to_body(v_e: float, v_n: float, theta: float) -> tuple[float, float]:
+    """ENU world (east, north) velocity -> body (forward, left) at heading theta: the inverse
+    of ``body_to_world_enu`` (nothing but these tests needs it)."""
+    c, s = math.cos(theta), math.sin(theta)
+    return v_e * c + v_n * s, -v_e * s + v_n * c
+
 PI = math.pi
 
 
@@ -80,7 +87,8 @@ def test_body_frames():
     # facing north (theta = pi/2, yaw = 0): forward = north, left = west
     assert mv.body_to_world_enu(1.0, 0.0, PI / 2) == pytest.approx((0.0, 1.0))
     assert mv.body_to_world_enu(0.0, 1.0, PI / 2) == pytest.approx((-1.0, 0.0))
-    assert mv.world_enu_to_body(-1.0, 0.0, PI / 2) == pytest.approx((0.0, 1.0))
+    assert world_enu_to_body(-1.0, 0.0, PI / 2) == pytest.approx((0.0, 1.0))
+    assert mv.body_to_world_enu(*world_enu_to_body(0.3, -0.8, 0.7), 0.7) == pytest.approx((0.3, -0.8))
     # NED body: facing east (yaw = pi/2): forward = east, right = south
     assert mv.body_ned_to_local_ned(1.0, 0.0, PI / 2) == pytest.approx((0.0, 1.0))
     assert mv.body_ned_to_local_ned(0.0, 1.0, PI / 2) == pytest.approx((-1.0, 0.0))
@@ -93,9 +101,9 @@ def test_body_frames():
 
 
 def test_centre_lateral_mapping():
-    v, lat = mv.centre_body_velocity(1.0, 0.5, eta=2.0)
-    assert (v, lat) == pytest.approx((1.0, 0.5))
+    lat = 0.5 * 2.0 * 0.5  # the centre of (3) moves left at (eta / 2) w: eta = 2, w = 0.5
     assert mv.lateral_to_w(lat, eta=2.0) == pytest.approx(0.5)
+    assert mv.lateral_to_w(0.5 * 3.0 * -0.2, eta=3.0) == pytest.approx(-0.2)
 
 
 def test_rover_base_mode_numbers():
