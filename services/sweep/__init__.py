@@ -4,6 +4,3 @@ One module per concept: ``spec`` (the spec file), ``build`` (one run's scenario)
 (an offline or live run and its record), ``engines`` (where offline runs execute), ``report``
 (per-cell rows, tables, limits), ``plots``, ``cli``.
 """
-
-
-
