@@ -5,8 +5,9 @@ channels ``lbcs record`` writes (default prefix ``lbcs/default``): a Mission and
 at t = 0, then at every log sample k, for every vehicle, a Pose on ``plant/{vid}/pose`` (true
 pose) and on ``vehicle/{vid}/pose`` (what the controller saw: the same offline), a Command on
 ``vehicle/{vid}/cmd`` (pose_seq = k, tick = k) and one ControllerStatus; a MissionStatus at the
-end. ``log_time`` = ``stamp_ns`` = ``start_ns + t``. The ``lbcs.recording`` metadata holds
-``source = lbcs sim``, the summary (``sim_summary``) and ``not_measured``: the ControllerStatus
+end. ``log_time`` = ``stamp_ns`` = ``start_ns + t``. The ``lbcs.recording`` metadata record
+(written by :class:`interfaces.mcap_io.McapRecorder`) also holds the summary (``sim_summary``,
+its presence marks an offline export) and ``not_measured``: the ControllerStatus
 fields an offline run does not measure (tick lateness, compute time, pose age). Those carry no
 value (``pose_age_ns`` is empty) or the placeholder 0 that the message's schema requires
 (``lateness_ns``, ``compute_ns``); readers (``lbcs report``) show them as "not measured".
@@ -34,18 +35,6 @@ if TYPE_CHECKING:  # pragma: no cover
     from sim_plant.simulate import SimResult
 
 
-def _safe(value):
-    if isinstance(value, dict):
-        return {str(k): _safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_safe(v) for v in value]
-    if hasattr(value, "tolist"):
-        return _safe(value.tolist())
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
 def write_sim_mcap(result: "SimResult", path: str | Path, *, prefix: str = DEFAULT_PREFIX,
                    start_ns: int | None = None, mission_id: str | None = None) -> Path:
     """Write ``result`` as a recording at ``path``; returns the path."""
@@ -58,15 +47,15 @@ def write_sim_mcap(result: "SimResult", path: str | Path, *, prefix: str = DEFAU
     mid = mission_id or f"sim-{sc.name}"
     scen = scenario_to_dict(sc)
     n_sub = int(log.lyapunov.shape[1])
-    switch_times = [float(x) for x in summary.get("switch_times", [])]
-    t_conv = summary.get("t_converged")
+    switch_times = [float(x) for x in summary.switch_times]
+    t_conv = summary.t_converged
     target = sc.target[:2]
-    meta = {"source": "lbcs sim", "sim_summary": json.dumps(_safe(summary)), "not_measured": NOT_MEASURED}
+    meta = {"sim_summary": json.dumps(summary.to_json()), "not_measured": NOT_MEASURED}
     with McapRecorder(path, prefix=prefix, scenario=scen, metadata=meta) as rec:
         rec.write(keys.mission, encode(Mission(seq=0, stamp_ns=t0, mission_id=mid, scenario=scen)), t0)
         im = sc.impairment
         rec.write(keys.impairment, encode(Impairment(
-            seq=0, stamp_ns=t0, xi=float(summary.get("xi", sc.noise.xi)), xi_seed=int(sc.noise.seed),
+            seq=0, stamp_ns=t0, xi=float(summary.xi), xi_seed=int(sc.noise.seed),
             pos_sigma_m=0.0, heading_sigma_rad=0.0, delay_ms=0.0, jitter_ms=0.0, drop_prob=0.0,
             seed=int(im.seed))), t0)
         lyap_ok = np.all(np.isfinite(log.lyapunov), axis=1)
@@ -92,17 +81,17 @@ def write_sim_mcap(result: "SimResult", path: str | Path, *, prefix: str = DEFAU
                 distance_to_target_m=float(np.hypot(*(c - target))), lateness_ns=0, compute_ns=0,
                 missed_ticks=0, pose_age_ns=(), stale=(),
                 switch_times_s=tuple(s for s in switch_times if s <= t + 1e-9),
-                stalled=bool(summary.get("stalled")) and k == len(log.t) - 1,
+                stalled=summary.stalled and k == len(log.t) - 1,
                 converged=t_conv is not None and t >= float(t_conv) - 1e-9,
                 rejected=0, mission_id=mid)), st)
         st_end = t0 + round(float(log.t[-1]) * 1e9)
-        state = "succeeded" if summary.get("converged") else ("failed" if summary.get("stalled") else "aborted")
-        sep = summary.get("min_separation")
+        state = "succeeded" if summary.converged else ("failed" if summary.stalled else "aborted")
+        sep = summary.min_separation
         rec.write(keys.mission_status, encode(MissionStatus(
-            seq=0, stamp_ns=st_end, mission_id=mid, state=state, reason=str(summary.get("stop_reason", "")),
+            seq=0, stamp_ns=st_end, mission_id=mid, state=state, reason=summary.stop_reason,
             landmark_index=int(log.p[-1]), n_landmarks=n_sub - 1,
             distance_to_target_m=float(np.hypot(*(log.centroid[-1] - target))),
             min_separation_m=float(sep) if sep is not None and math.isfinite(sep) else -1.0,
-            collisions=0 if summary.get("collision_free", True) else 1, stalled=bool(summary.get("stalled")),
+            collisions=0 if summary.collision_free else 1, stalled=summary.stalled,
             elapsed_s=float(log.t[-1]))), st_end)
     return path
