@@ -29,7 +29,7 @@ import sys
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Mapping
 
 if TYPE_CHECKING:  # pragma: no cover
     from sim_plant.summary import RecordedRunSummary
@@ -119,8 +119,8 @@ def load_recording(path: str | Path, prefix: str | None = None) -> Loaded:
                 impair.append(msg)
             elif cls is MissionStatus:
                 mstatus.append(msg)
-    for w in caught[-1:]:
-        print(f"warning: {w.message}", file=sys.stderr)
+    for warned in caught[-1:]:
+        print(f"warning: {warned.message}", file=sys.stderr)
     if mission is None:
         raise AnalysisError(f"{path}: no Mission message on {keys.mission}")
     try:
@@ -175,7 +175,7 @@ def load_recording(path: str | Path, prefix: str | None = None) -> Loaded:
     centroid = poses[:, :, :2].mean(axis=1)
     log = SimLog(t=t, poses=poses, v=v, w=w, lyapunov=lyap, p=p, centroid=centroid)
     extras = {"status": status, "impair": impair, "mstatus": mstatus, "meta": meta,
-              "span_s": 0.0 if t_first is None else (t_last - t_first) * 1e-9,
+              "span_s": 0.0 if t_first is None or t_last is None else (t_last - t_first) * 1e-9,
               "applied_v": av, "applied_w": aw}
     return Loaded(log, scenario, summarize(log, scenario, extras), av, aw)
 
@@ -303,7 +303,7 @@ def _controller_timing(extras: dict[str, Any]) -> dict[str, Any]:
     return timing
 
 
-def format_recorded(summary: dict[str, Any]) -> str:
+def format_recorded(summary: Mapping[str, Any]) -> str:
     """The lines only a recording has: applied against commanded speeds, controller timing."""
     lines = []
     a = summary.get("applied_speeds")

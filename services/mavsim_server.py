@@ -185,8 +185,8 @@ class MavSimServer:
 
     def _flush(self, reply_to: dict[int, Any] | None = None) -> None:
         for out in self.swarm.drain():
-            link = self.links[out.index]
-            only = reply_to.get(out.index) if (out.reply_only and reply_to) else None
+            link = self.links[out.rover]
+            only = reply_to.get(out.rover) if (out.reply_only and reply_to) else None
             link.send(link.encode(out.msg), only)
 
     def _on_readable(self, key: selectors.SelectorKey) -> None:
@@ -223,6 +223,8 @@ class MavSimServer:
                 self._deliver(link, link.parse(peer[0], data), addr)
             return
         sock = key.fileobj  # tcp client
+        if not isinstance(sock, socket.socket):
+            return
         try:
             data = sock.recv(65536)
         except (BlockingIOError, InterruptedError):

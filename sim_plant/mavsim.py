@@ -140,7 +140,7 @@ DEFAULT_ORIGIN = (-35.363261, 149.165230, 584.0)
 
 
 class Outgoing(NamedTuple):
-    index: int          # rover index
+    rover: int          # rover index
     msg: Any            # pymavlink message object
     reply_only: bool    # True: only to the peer the request came from
 
@@ -307,7 +307,7 @@ class MavSwarm:
             return
         expired = active & (self.t - self.t_time > self.timeout + 1e-9)
         for i in np.flatnonzero(expired):
-            self._stop(i)
+            self._stop(int(i))
             self.outbox.append(Outgoing(int(i), _text(mavlink.MAV_SEVERITY_WARNING,
                                                       mv.guided_timeout_text(self.timeout[i])), False))
 
@@ -401,10 +401,10 @@ class MavSwarm:
             for name in PARAM_NAMES:
                 self.outbox.append(Outgoing(i, self._param_value(i, name), True))
         elif mtype == "PARAM_REQUEST_READ":
-            name = msg.param_id if msg.param_index < 0 else (
+            wanted: str | None = msg.param_id if msg.param_index < 0 else (
                 PARAM_NAMES[msg.param_index] if msg.param_index < len(PARAM_NAMES) else None)
-            if name in r.params:
-                self.outbox.append(Outgoing(i, self._param_value(i, name), True))
+            if wanted in r.params:
+                self.outbox.append(Outgoing(i, self._param_value(i, wanted), True))
         elif mtype == "PARAM_SET":
             name = msg.param_id
             if name in r.params and not math.isfinite(msg.param_value):
@@ -493,7 +493,7 @@ class MavSwarm:
             mid = _as_int(p[0])
             if mid is None:
                 self.bad_values += 1
-            if mid in _COL:
+            if mid is not None and mid in _COL:
                 self.outbox.append(Outgoing(i, self._make(i, mid), True))
                 result = mavlink.MAV_RESULT_ACCEPTED
             else:

@@ -196,4 +196,4 @@ class LiveRunSummary:
         values["recordings"] = list(values["recordings"] or [])
         values["state"] = values["state"] or ""
         values["reason"] = values["reason"] or ""
-        return cls(**values)
+        return cls(**values)  # type: ignore[arg-type]  # the JSON form is checked by its readers

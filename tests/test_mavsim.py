@@ -336,7 +336,7 @@ def test_core_telemetry_rates():
     out = sim.drain()
     count = {}
     for o in out:
-        count[(o.index, o.msg.get_type())] = count.get((o.index, o.msg.get_type()), 0) + 1
+        count[(o.rover, o.msg.get_type())] = count.get((o.rover, o.msg.get_type()), 0) + 1
     for i in (0, 1):
         assert count[(i, "HEARTBEAT")] in (10, 11)
         assert count[(i, "LOCAL_POSITION_NED")] in (100, 101)
