@@ -24,13 +24,13 @@ from typing import Any
 
 from dataclasses import dataclass
 
+from interfaces.ids import ID_CHARS, id_problem
 from interfaces.messages import (
-    ID_CHARS, ID_MAX_LEN, Clock, Command, ControllerStatus, Health, Impairment, LinkHealth,
+    Clock, Command, ControllerStatus, Health, Impairment, LinkHealth,
     Mission, MissionOutcome, MissionStatus, Pose,
 )
 
 DEFAULT_PREFIX = "lbcs/default"
-_FORBIDDEN = "*$#?"
 
 # Key suffixes after the prefix; "*" stands for one identifier chunk.
 _PATTERNS: tuple[tuple[tuple[str, ...], type], ...] = (
@@ -51,14 +51,9 @@ _PATTERNS: tuple[tuple[tuple[str, ...], type], ...] = (
 
 def validate_id(value: str, what: str = "id") -> str:
     """Check one key chunk (vehicle id, service, instance, prefix chunk); returns it unchanged."""
-    if not isinstance(value, str) or not value:
-        raise ValueError(f"{what} {value!r}: must be a non-empty string")
-    bad = sorted(set(value) - ID_CHARS)
-    if bad:
-        hint = " (wildcards *, $, #, ? are not allowed)" if any(c in _FORBIDDEN for c in bad) else ""
-        raise ValueError(f"{what} {value!r}: contains {''.join(bad)!r}; use letters, digits, '_', '.', '-'{hint}")
-    if len(value) > ID_MAX_LEN:
-        raise ValueError(f"{what} {value!r}: longer than {ID_MAX_LEN} characters")
+    problem = id_problem(value)
+    if problem:
+        raise ValueError(f"{what} {value!r}: {problem}")
     return value
 
 

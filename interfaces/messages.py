@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
+from interfaces.ids import ID_CHARS as ID_CHARS, ID_MAX_LEN as ID_MAX_LEN, ID_PATTERN as ID_PATTERN  # noqa: F401 (re-exported)
 from interfaces.scenario import ScenarioError, scenario_from_dict
 
 UINT64_MAX = 2**64 - 1
@@ -23,9 +24,6 @@ INT64_MAX = 2**63 - 1
 MAX_STR_LEN = 256
 MAX_ITEMS = 4096
 DEFAULT_MAX_PAYLOAD = 64 * 1024
-ID_PATTERN = r"^[A-Za-z0-9_.\-]+$"
-ID_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_.-")
-ID_MAX_LEN = 128
 # Bounds that make a well-formed value meaningful: no local ENU field is 1,000 km across, and a
 # heading beyond 10^4 rad (1,600 turns unwrapped) is a broken sensor, not a vehicle.
 POSITION_LIMIT_M = 1e6

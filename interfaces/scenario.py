@@ -18,6 +18,8 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from interfaces.ids import id_problem
+
 FORMS = ("paper", "exact")
 SWITCHING_RULES = ("paper", "distance", "arrival")  # paper: (18) as printed, nothing added
 
@@ -349,8 +351,9 @@ def _vehicles(section: Mapping[str, Any], geometry: VehicleGeometry,
         raise ScenarioError("vehicles.ids", ids_raw, f"must be a list of {n} names")
     ids = tuple(_string(v, f"vehicles.ids[{i}]") for i, v in enumerate(ids_raw))
     for i, vid in enumerate(ids):
-        if not vid or not all(c.isalnum() or c in "-_" for c in vid):
-            raise ScenarioError(f"vehicles.ids[{i}]", vid, "must be non-empty letters, digits, '-' or '_'")
+        problem = id_problem(vid)
+        if problem:  # an id is a key chunk: the services build keys from it
+            raise ScenarioError(f"vehicles.ids[{i}]", vid, problem)
     if len(set(ids)) != n:
         raise ScenarioError("vehicles.ids", ids_raw, "names must be unique")
     return poses, ids

@@ -12,6 +12,8 @@ import importlib
 import logging
 import sys
 
+from .exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
+
 COMMANDS: dict[str, tuple[str, str]] = {
     "up": ("services.launcher", "start the whole live system and run a mission to its end"),
     "sim": ("services.sim_cmd", "offline closed-loop simulation of a scenario (no network)"),
@@ -59,27 +61,27 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return _dispatch(argv)
     except KeyboardInterrupt:  # Ctrl-C at any point, start-up included: interrupted, quietly
-        return 130
+        return EXIT_INTERRUPTED
 
 
 def _dispatch(argv: list[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())
-        return 0 if argv else 2
+        return EXIT_OK if argv else EXIT_USAGE
     if argv[0] == "--version":
         print(f"lbcs-swarm {version()}")
-        return 0
+        return EXIT_OK
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:
         print(f"lbcs: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     module_name, text = COMMANDS[name]
     try:
         module = importlib.import_module(module_name)
     except ModuleNotFoundError as exc:
         print(f"lbcs {name}: not available in this build ({exc.name} missing)", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     parser = argparse.ArgumentParser(prog=f"lbcs {name}", description=text)
     parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     module.add_arguments(parser, name) if _takes_name(module) else module.add_arguments(parser)
@@ -93,7 +95,7 @@ def _dispatch(argv: list[str] | None) -> int:
         return int(module.run(args) or 0)
     except SessionOpenError as exc:  # a refused or unreachable router: the cause, no traceback
         print(f"lbcs {name}: {exc}", file=sys.stderr)
-        return 1
+        return EXIT_FAILED
 
 
 def _takes_name(module) -> bool:

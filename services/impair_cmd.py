@@ -23,6 +23,8 @@ from interfaces.session import (
     add_session_args, keys_from_args, open_session, session_config_from_args, subscribe_typed,
 )
 
+from .exit_codes import EXIT_FAILED, EXIT_OK, EXIT_USAGE
+
 FIELDS = {"xi": "xi", "xi_seed": "xi_seed", "pos_sigma": "pos_sigma_m",
           "heading_sigma": "heading_sigma_rad", "delay_ms": "delay_ms", "jitter_ms": "jitter_ms",
           "drop": "drop_prob", "seed": "seed"}
@@ -47,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
     if not changes:
         print("error: nothing to change (give at least one of --xi, --pos-sigma, --heading-sigma, "
               "--delay-ms, --jitter-ms, --drop, --seed, --xi-seed)", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     keys = keys_from_args(args)
     current: list[Impairment] = []
     got = threading.Event()
@@ -63,12 +65,12 @@ def run(args: argparse.Namespace) -> int:
                 print(f"error: no mission published its impairment on {keys.impairment} within "
                       f"{args.timeout:.0f} s (is a mission running with this --prefix, and can this "
                       f"client reach it: --connect)", file=sys.stderr)
-                return 1
+                return EXIT_FAILED
             new = replace(current[-1], seq=current[-1].seq + 1, **changes)
             check = try_decode(Impairment, encode(new))  # the mission would reject it the same way
             if check.msg is None:
                 print(f"error: {check.reason}", file=sys.stderr)
-                return 2
+                return EXIT_USAGE
             return _request(session, keys, new, changes, args)
         finally:
             sub.undeclare()
@@ -86,10 +88,10 @@ def _request(session, keys, new: Impairment, changes: dict, args: argparse.Names
                 continue
             print("impairment set (acknowledged by the mission): "
                   + ", ".join(f"{k} = {getattr(applied, k)}" for k in changes))
-            return 0
+            return EXIT_OK
         print(f"error: the mission refused the change: {reply.err.payload.to_bytes().decode(errors='replace')}",
               file=sys.stderr)
-        return 1
+        return EXIT_FAILED
     print(f"error: {explain_no_ack(session, keys.prefix, 'mission', key, timeout_s, args.zenoh_config)}",
           file=sys.stderr)
-    return 1
+    return EXIT_FAILED

@@ -34,11 +34,10 @@ from interfaces.session import (
     subscribe_typed,
 )
 
+from .exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE  # noqa: F401 (re-exported)
 from .vehicle_input import DEFAULT_FUTURE_TOLERANCE_S, VehicleInput
 
 LOG = logging.getLogger("lbcs")
-
-EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 M = TypeVar("M")
 

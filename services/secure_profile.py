@@ -39,6 +39,8 @@ from typing import Any, Iterable, Sequence
 
 from interfaces.session_errors import explain_connect_error, explain_no_ack  # noqa: F401 (re-exported)
 
+from .exit_codes import EXIT_FAILED
+
 ROLES = ("controller", "plant", "bridge", "mission", "recorder", "observer", "operator")
 # Service (``lbcs <command>`` or its Service name) -> the credential it runs as by default.
 SERVICE_CREDENTIAL = {
@@ -408,7 +410,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                              prefix_pattern=args.prefix_pattern, systemd=args.systemd)
     except (ProfileError, OSError) as exc:
         print(f"secure_profile: {exc}", file=sys.stderr)
-        return 1
+        return EXIT_FAILED
     print(f"secure profile in {prof.directory}: router.json5, credentials.txt, "
           + ", ".join(f"{n}.json5" for n in prof.configs) + f" (router at {prof.endpoint})")
     return 0

@@ -102,3 +102,13 @@ def test_no_import_cycles_between_our_modules():
     graph = {m: {d for d in deps if not (d in packages and m.startswith(d + "."))} for m, deps in graph.items()}
     cycle = find_cycle(graph)
     assert cycle is None, "import cycle: " + " -> ".join(cycle)
+
+
+def test_scenario_vocabulary_is_the_laws():
+    """interfaces and lbcs_control may not import each other, so the scenario keeps its own list
+    of law forms and switching rules (to name them in its errors); this keeps the two one list."""
+    from interfaces import scenario
+    from lbcs_control import FORMS, RULES
+
+    assert scenario.FORMS == FORMS
+    assert scenario.SWITCHING_RULES == RULES

@@ -310,3 +310,20 @@ def test_version_flag_prints_the_package_version():
 
     proc = lbcs("--version")
     assert proc.returncode == 0 and proc.stdout.strip() == f"lbcs-swarm {version('lbcs-swarm')}"
+
+
+@pytest.mark.parametrize("vid, problem", [("vé", "ASCII"), ("a*b", "wildcards"), ("a/b", "'/'"), ("", "non-empty")])
+def test_vehicle_id_is_a_key_chunk(tmp_path, vid, problem):
+    """One definition of an id (interfaces/ids.py) for the scenario and the keys: an id the
+    scenario accepts is one the services can build keys from, and one they reject fails here."""
+    from interfaces.keys import Keys
+
+    path = tmp_path / "ids.toml"
+    path.write_text(f'[vehicles]\nposes = [[0.0, 0.0, 0.0], [3.0, 0.0, 0.0]]\nids = ["{vid}", "ok.1"]\n'
+                    '[target]\nx = 10.0\ny = 0.0\nr = 2.0\n', encoding="utf-8")
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(path)
+    assert err.value.field == "vehicles.ids[0]" and problem in str(err.value)
+    path.write_text(path.read_text(encoding="utf-8").replace(f'"{vid}"', '"ugv-0_a"'), encoding="utf-8")
+    scenario = load_scenario(path)
+    assert [Keys("lbcs/t").plant_pose(v) for v in scenario.vehicle_ids]  # keys build for both ids
