@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import re
 import shutil
+import socket
 import subprocess
 import sys
 import threading
@@ -40,19 +41,29 @@ def exchange(pub_cfg: SessionConfig, sub_cfg: SessionConfig, key: str, timeout_s
             sub.undeclare()
 
 
-def start_router(tmp_path: Path, *argv: str) -> subprocess.Popen:
+def accepts(port: int) -> bool:
+    """Does something accept TCP connections on 127.0.0.1:port (the router's listener)?"""
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=1.0):
+            return True
+    except OSError:
+        return False
+
+
+def start_router(tmp_path: Path, port: int, *argv: str) -> subprocess.Popen:
+    """``lbcs router ARGV``, returned once it accepts connections on ``port`` (not once it printed
+    something: every line of its log names the router)."""
     log = open(tmp_path / "router.log", "wb")
     proc = subprocess.Popen([sys.executable, "-m", "services.cli", "router", *argv], cwd=ROOT,
                             stdout=log, stderr=subprocess.STDOUT)
-    wait_for(lambda: b"router" in (tmp_path / "router.log").read_bytes() or proc.poll() is not None,
-             30, "the router to come up")
+    wait_for(lambda: proc.poll() is not None or accepts(port), 30, "the router to accept connections")
     assert proc.poll() is None, (tmp_path / "router.log").read_text()
     return proc
 
 
 def test_clients_talk_through_a_router_session(tmp_path):
     port = free_port()
-    router = start_router(tmp_path, "--listen", f"tcp/127.0.0.1:{port}")
+    router = start_router(tmp_path, port, "--listen", f"tcp/127.0.0.1:{port}")
     try:
         client = SessionConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))
         assert exchange(client, client, "lbcs/deploytest/x", timeout_s=20)
@@ -78,7 +89,7 @@ def tls_configs(tmp_path: Path, port: int) -> tuple[Path, Path]:
 def test_mutual_tls_profile_admits_certified_clients_only(tmp_path):
     port = free_port()
     router_cfg, client_cfg = tls_configs(tmp_path, port)
-    router = start_router(tmp_path, "--zenoh-config", str(router_cfg))
+    router = start_router(tmp_path, port, "--zenoh-config", str(router_cfg))
     try:
         client = SessionConfig(config_file=str(client_cfg))
         assert exchange(client, client, "lbcs/tlstest/x", timeout_s=20), (tmp_path / "router.log").read_text()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import signal
 import subprocess
@@ -44,12 +45,15 @@ def wait_outcome(bus, status: Latest, timeout_s: float) -> MissionStatus:
 
 def test_up_completes_the_short_mission(tmp_path):
     """`lbcs up` (the README's main command) starts everything, succeeds and exits 0."""
+    summary_path = tmp_path / "summary.json"
     proc = subprocess.run(
         [sys.executable, "-m", "services.cli", "up", SHORT, "--speedup", "10", "--quiet",
-         "--prefix", "lbcs/uptest", "--log-dir", str(tmp_path)],
+         "--prefix", "lbcs/uptest", "--log-dir", str(tmp_path), "--json", str(summary_path)],
         cwd=ROOT, capture_output=True, text=True, timeout=180)
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert "mission succeeded" in proc.stdout
+    summary = json.loads(summary_path.read_text(encoding="utf-8"))  # read, not parsed from print
+    assert summary["state"] == "succeeded" and summary["collisions"] == 0, summary
+    assert summary["mission_time_s"] > 0 and summary["restarts"] == []
 
 
 def test_lockstep_run_reproduces_the_offline_sampled_simulation(bus):
