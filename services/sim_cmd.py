@@ -1,7 +1,8 @@
 """``lbcs sim`` and ``lbcs check``: offline closed-loop simulation of a scenario file, no network.
 
     lbcs sim SCENARIO [--form paper|exact] [--switching paper|distance|arrival] [--xi X] [--seed N]
-                      [--t-end S] [--json FILE] [--plot DIR] [--out FILE.mcap] [--quiet]
+                      [--t-end S] [--engine auto|compiled|python] [--json FILE] [--plot DIR]
+                      [--out FILE.mcap] [--quiet]
     lbcs check SCENARIO
 
 Precedence of settings: command line > scenario file > defaults. Command-line overrides are
@@ -44,6 +45,10 @@ def add_arguments(parser: argparse.ArgumentParser, name: str = "sim") -> None:
     parser.add_argument("--seed", type=int, default=None, help="seed of the noise generator")
     parser.add_argument("--t-end", type=float, default=None, dest="t_end",
                         help="simulated time to run, s")
+    parser.add_argument("--engine", choices=["auto", "compiled", "python"], default="auto",
+                        help="closed loop: compiled (one numba kernel), python (the readable "
+                             "reference, same trajectory to rounding), auto: compiled when it "
+                             "supports the options (default)")
     parser.add_argument("--json", type=Path, default=None, metavar="FILE",
                         help="write the JSON summary here (NaN/inf as null)")
     parser.add_argument("--plot", type=Path, default=None, metavar="DIR",
@@ -95,17 +100,20 @@ def apply_overrides(scenario, *, form=None, switching=None, xi=None, seed=None, 
 
 
 def _simulate_and_report(scenario, args: argparse.Namespace) -> int:
-    from sim_plant.simulate import simulate
+    from sim_plant.simulate import EngineUnsupported, simulate
 
     bar, progress = _progress_bar(scenario.simulation.t_end, disable=args.quiet)
     try:
-        result = simulate(scenario, progress=progress)
+        result = simulate(scenario, progress=progress, engine=getattr(args, "engine", "auto"))
+    except EngineUnsupported as exc:
+        print(f"error: --engine: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     finally:
         if bar is not None:
             bar.close()
     summary = result.summary
     if not args.quiet:
-        print(format_summary(summary, scenario.geometry.v_max))
+        print(format_summary(summary, scenario.geometry.v_max) + f" [{result.engine} loop]")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(summary.to_json(), indent=2, allow_nan=False) + "\n",

@@ -48,6 +48,7 @@ class SimResult:
     log: SimLog
     summary: RunSummary
     events: list[SwitchEvent] = field(default_factory=list)
+    engine: str = "python"  # the loop that ran: "python" (the reference) or "compiled"
 
 
 class _Recorder:
@@ -73,21 +74,73 @@ class _Recorder:
                       self.w[:k].copy(), self.lyap[:k].copy(), self.p[:k].copy(), self.c[:k].copy())
 
 
+ENGINES = ("auto", "compiled", "python")
+
+
+class EngineUnsupported(ValueError):
+    """``engine="compiled"`` was asked for options only the Python reference runs."""
+
+
 def simulate(scenario: Scenario, *, form: str | None = None, switching: str | None = None,
              xi: float | None = None, seed: int | None = None,
-             progress: ProgressFn | None = None) -> SimResult:
-    """Run the offline closed loop of ``scenario``; CLI-style overrides win over the file."""
+             progress: ProgressFn | None = None, engine: str = "auto") -> SimResult:
+    """Run the offline closed loop of ``scenario``; CLI-style overrides win over the file.
+
+    ``engine``: ``python`` is the readable reference loop below; ``compiled``
+    (:mod:`sim_plant.compiled_loop`) runs the same steps in one numba kernel, the same
+    trajectory to rounding; ``auto`` (the default) is compiled unless the options need the
+    reference (:func:`sim_plant.compiled_loop.unsupported` says why). ``SimResult.engine``
+    names the one that ran.
+    """
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
     wall0 = time.perf_counter()
     params = control_params(scenario, form)
-    sim, geo = scenario.simulation, scenario.geometry
+    sim = scenario.simulation
     xi = scenario.noise.xi if xi is None else float(xi)
     rng = np.random.default_rng(scenario.noise.seed if seed is None else seed)
-    n, q, m1 = scenario.n, scenario.obstacles.shape[0], params.n_subsystems
-    state = scenario.poses.astype(np.float64).copy()
-    switcher = switching_state(scenario, state[:, :2].mean(axis=0), switching)
+    n, m1 = scenario.n, params.n_subsystems
+    switcher = switching_state(scenario, scenario.poses.astype(np.float64)[:, :2].mean(axis=0),
+                               switching)
     metrics = RunningMetrics(n_landmarks=m1 - 1)
     steps = int(round(sim.t_end / sim.dt))
     rec = _Recorder(steps // sim.log_every + 2, n, m1)
+    ran = _choose_engine(engine, scenario, params, switcher.config.rule)
+    if ran == "compiled":
+        from .compiled_loop import run_compiled
+
+        k, t, stop_reason, converged_since = run_compiled(scenario, params, switcher, metrics,
+                                                          rec, xi, rng, progress)
+    else:
+        k, t, stop_reason, converged_since = _python_loop(scenario, params, switcher, metrics,
+                                                          rec, xi, rng, progress)
+    log = rec.log()
+    summary = _summary(scenario, params.form, switcher, metrics, log, converged_since, t,
+                       k, stop_reason, time.perf_counter() - wall0, xi)
+    return SimResult(scenario, log, summary, list(switcher.events), engine=ran)
+
+
+def _choose_engine(engine: str, scenario: Scenario, params, rule: str) -> str:
+    if engine == "python":
+        return "python"
+    from .compiled_loop import unsupported
+
+    reason = unsupported(scenario, params, rule)
+    if reason is None:
+        return "compiled"
+    if engine == "compiled":
+        raise EngineUnsupported(f"engine 'compiled' does not support {reason}; "
+                                "use engine 'python' or 'auto'")
+    return "python"
+
+
+def _python_loop(scenario: Scenario, params, switcher, metrics: RunningMetrics, rec: _Recorder,
+                 xi: float, rng: np.random.Generator, progress: ProgressFn | None):
+    """The reference closed loop; returns (last step, its time, stop reason, converged since)."""
+    sim, geo = scenario.simulation, scenario.geometry
+    n, q, m1 = scenario.n, scenario.obstacles.shape[0], params.n_subsystems
+    state = scenario.poses.astype(np.float64).copy()
+    steps = int(round(sim.t_end / sim.dt))
     fg, v, w, kap = np.empty((n, 2)), np.empty(n), np.empty(n), np.empty(n)
     lyap = np.empty(m1)
     quiet = Noise.none(n, q)
@@ -138,10 +191,7 @@ def simulate(scenario: Scenario, *, form: str | None = None, switching: str | No
         state = new_state
     if k % sim.log_every != 0:
         rec.add(t, state, v, w, lyap, switcher.p, c)
-    log = rec.log()
-    summary = _summary(scenario, params.form, switcher, metrics, log, converged_since, t,
-                       k, stop_reason, time.perf_counter() - wall0, xi)
-    return SimResult(scenario, log, summary, list(switcher.events))
+    return k, t, stop_reason, converged_since
 
 
 def _summary(scenario, form, switcher, metrics, log, converged_since, t_last, steps,
