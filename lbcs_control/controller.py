@@ -16,13 +16,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from .kernels import field_kernel, steering_kernel
 from .params import ControlParams, Noise
-
-_UNUSED = np.zeros((1, 1))
-_UNUSED.setflags(write=False)
-
 
 @dataclass(frozen=True)
 class ControlOutput:
@@ -44,26 +41,58 @@ def evaluate(positions: np.ndarray, headings: np.ndarray, p: int, params: Contro
     """f, g (20)-(21) or the exact gradient, kappa (27), v, w (24), and every L_p (17)/(31)."""
     xy = np.ascontiguousarray(positions, dtype=np.float64)
     theta = np.ascontiguousarray(headings, dtype=np.float64)
-    n = xy.shape[0]
-    if xy.shape != (n, 2) or theta.shape != (n,) or n != params.n:
-        raise ValueError(f"positions must be ({params.n}, 2) and headings ({params.n},), "
+    n = params.gamma.shape[0]
+    if xy.shape != (n, 2) or theta.shape != (n,):
+        raise ValueError(f"positions must be ({n}, 2) and headings ({n},), "
                          f"got {xy.shape} and {theta.shape}")
-    if not 1 <= p <= params.n_subsystems:
-        raise ValueError(f"subsystem p must be in 1..{params.n_subsystems}, got {p}")
-    if noise is None or noise.xi == 0.0:
-        xi, varpi, rho = 0.0, _UNUSED, _UNUSED  # never read by the kernel when xi == 0
+    m1 = params.waypoints.shape[0]
+    if not 1 <= p <= m1:
+        raise ValueError(f"subsystem p must be in 1..{m1}, got {p}")
+    out = np.empty((5, n))
+    lyap = np.empty(m1)
+    exact = (form or params.form) == "exact"
+    if noise is None or noise.xi == 0.0:  # the common case: two arguments fewer to dispatch
+        _evaluate_quiet_kernel(xy, theta, p - 1, params.waypoints, params.obstacles, params.alpha,
+                               params.delta, params.gamma, params.beta, params.lam, params.zeta,
+                               params.r_v, exact, params.eta, params.v_max, params.chi, out, lyap)
     else:
-        xi, varpi, rho = noise.xi, noise.varpi, noise.rho
+        varpi, rho = noise.varpi, noise.rho
         q = params.obstacles.shape[0]
         if varpi.shape != (n, n) or rho.shape != (n, q):  # the kernel does not bounds-check
             raise ValueError(f"noise.varpi must be ({n}, {n}) and noise.rho ({n}, {q}), "
                              f"got {varpi.shape} and {rho.shape}")
-    exact = (form or params.form) == "exact"
+        _evaluate_kernel(xy, theta, p - 1, params.waypoints, params.obstacles, params.alpha,
+                         params.delta, params.gamma, params.beta, params.lam, params.zeta,
+                         params.r_v, exact, noise.xi, varpi, rho, params.eta, params.v_max,
+                         params.chi, out, lyap)
+    # Filled directly: the frozen dataclass __init__ (one object.__setattr__ per field) costs
+    # more than the kernels at n = 10. Same object, same fields.
+    result = object.__new__(ControlOutput)
+    fields = result.__dict__
+    fields["f"], fields["g"], fields["v"], fields["w"] = out[0], out[1], out[2], out[3]
+    fields["kappa"], fields["lyapunov"] = out[4], lyap
+    return result
+
+
+@njit(cache=True, nogil=True)
+def _evaluate_kernel(xy, theta, p_idx, waypoints, obstacles, alpha, delta, gamma, beta, lam, zeta,
+                     r_v, exact, xi, varpi, rho, eta, v_max, chi, out, lyap):
+    """Both kernels in one call (one dispatch from Python): f, g, v, w, kappa into rows of
+    ``out`` (5, n), every L_p into ``lyap``."""
+    n = xy.shape[0]
     fg = np.empty((n, 2))
-    lyap = np.empty(params.n_subsystems)
-    field_kernel(xy, p - 1, params.waypoints, params.obstacles, params.alpha, params.delta,
-                 params.gamma, params.beta, params.lam, params.zeta, params.r_v, exact, xi, varpi,
-                 rho, fg, lyap)
-    v, w, k = np.empty(n), np.empty(n), np.empty(n)
-    steering_kernel(fg, theta, params.eta, params.v_max, params.chi, v, w, k)
-    return ControlOutput(fg[:, 0], fg[:, 1], v, w, k, lyap)
+    field_kernel(xy, p_idx, waypoints, obstacles, alpha, delta, gamma, beta, lam, zeta, r_v,
+                 exact, xi, varpi, rho, fg, lyap)
+    for i in range(n):
+        out[0, i] = fg[i, 0]
+        out[1, i] = fg[i, 1]
+    steering_kernel(fg, theta, eta, v_max, chi, out[2], out[3], out[4])
+
+
+@njit(cache=True, nogil=True)
+def _evaluate_quiet_kernel(xy, theta, p_idx, waypoints, obstacles, alpha, delta, gamma, beta, lam,
+                           zeta, r_v, exact, eta, v_max, chi, out, lyap):
+    """:func:`_evaluate_kernel` without noise (xi = 0: the noise arrays are never read)."""
+    unused = np.zeros((1, 1))
+    _evaluate_kernel(xy, theta, p_idx, waypoints, obstacles, alpha, delta, gamma, beta, lam, zeta,
+                     r_v, exact, 0.0, unused, unused, eta, v_max, chi, out, lyap)

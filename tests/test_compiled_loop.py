@@ -172,3 +172,28 @@ def _params(scenario):
     from sim_plant.setup import control_params
 
     return control_params(scenario)
+
+
+@pytest.mark.parametrize("form", ["exact", "paper"])
+@pytest.mark.parametrize("xi", [0.0, 0.7])
+def test_evaluate_one_call_is_the_two_kernels_bit_for_bit(form, xi):
+    from lbcs_control import ControlParams, evaluate
+    from lbcs_control.kernels import field_kernel, steering_kernel
+
+    rng = np.random.default_rng(5)
+    n, q = 7, 2
+    xy = np.column_stack([np.arange(n) * 4.0, rng.uniform(-1, 1, n)])
+    theta = rng.uniform(-np.pi, np.pi, n)
+    params = ControlParams.create(n=n, waypoints=np.array([[50.0, 9.0], [90.0, 0.0]]),
+                                  obstacles=np.array([[10.0, 8.0, 2.0], [20.0, -9.0, 3.0]]))
+    noise = Noise.draw(rng, xi, n, q) if xi else Noise.none(n, q)
+    out = evaluate(xy, theta, 2, params, noise if xi else None, form=form)
+    fg, lyap = np.empty((n, 2)), np.empty(2)
+    v, w, k = np.empty(n), np.empty(n), np.empty(n)
+    field_kernel(xy, 1, params.waypoints, params.obstacles, params.alpha, params.delta,
+                 params.gamma, params.beta, params.lam, params.zeta, params.r_v, form == "exact",
+                 noise.xi, noise.varpi, noise.rho, fg, lyap)
+    steering_kernel(fg, theta, params.eta, params.v_max, params.chi, v, w, k)
+    for got, want in ((out.f, fg[:, 0]), (out.g, fg[:, 1]), (out.v, v), (out.w, w),
+                      (out.kappa, k), (out.lyapunov, lyap)):
+        assert got.shape == want.shape and np.array_equal(got, want)
