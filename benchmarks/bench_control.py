@@ -47,17 +47,21 @@ def setup(n: int, seed: int = 0):
     return xy, theta, params
 
 
-def median_time(fn, reps: int, warmup: int = 20) -> float:
-    for _ in range(warmup):
-        fn()
-    samples = []
+def median_times(fns: dict, reps: int, warmup: int = 20) -> dict[str, float]:
+    """Median time per call of each function, timed in interleaved batches so that a busy
+    machine slows every variant alike."""
+    for fn in fns.values():
+        for _ in range(warmup):
+            fn()
+    samples: dict[str, list[float]] = {name: [] for name in fns}
     batch = max(1, reps // 50)
     for _ in range(max(reps // batch, 5)):
-        t0 = time.perf_counter()
-        for _ in range(batch):
-            fn()
-        samples.append((time.perf_counter() - t0) / batch)
-    return statistics.median(samples)
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            for _ in range(batch):
+                fn()
+            samples[name].append((time.perf_counter() - t0) / batch)
+    return {name: statistics.median(s) for name, s in samples.items()}
 
 
 def bench_controller(n: int, reps: int) -> dict[str, float]:
@@ -85,11 +89,8 @@ def bench_controller(n: int, reps: int) -> dict[str, float]:
         steering_kernel(f_g, th, params.eta, params.v_max, params.chi, vv, ww, kk)
         return ControlOutput(f_g[:, 0], f_g[:, 1], vv, ww, kk, ly)
 
-    return {
-        "evaluate": median_time(lambda: evaluate(xy, theta, 1, params), reps),
-        "two calls": median_time(two_calls, reps),
-        "kernels": median_time(kernels, reps),
-    }
+    return median_times({"evaluate": lambda: evaluate(xy, theta, 1, params),
+                         "two calls": two_calls, "kernels": kernels}, reps)
 
 
 def fmt_time(s: float) -> str:
