@@ -35,14 +35,19 @@ from numba import njit
 
 from interfaces.scenario import Scenario
 from lbcs_control import ControlParams, SwitchEvent, SwitchingState, landmark_distances
+from lbcs_control import switching as reference_switching
 
 from .kinematics import closed_loop_rk4
 from .metrics import RunningMetrics, min_obstacle_clearance, min_pair_distance, steering_stats
 
 SUPPORTED_RULES = ("paper", "distance", "arrival")
+RULE_CODES = {"paper": 0, "distance": 1, "arrival": 2}
+RULE_ARRIVAL = 2
 SUPPORTED_FORMS = ("paper", "exact")
 REASONS = ("distance", "arrival", "passed", "rest")
-PASS_HYSTERESIS_M = 0.1  # lbcs_control.switching.PASS_HYSTERESIS_M, checked by unsupported()
+# lbcs_control.switching.PASS_HYSTERESIS_M as a literal: numba's on-disk cache does not notice
+# a change in another module, so unsupported() compares the two instead.
+PASS_HYSTERESIS_M = 0.1
 PROGRESS_EVERY = 1000  # steps between progress calls, as the Python loop
 NOISE_CHUNK_BYTES = 8 << 20  # pre-drawn noise held at once
 
@@ -66,13 +71,11 @@ N_CI = 7
 
 def unsupported(scenario: Scenario, params: ControlParams, rule: str) -> str | None:
     """Why the compiled loop cannot run this closed loop (None: it can)."""
-    from lbcs_control import switching
-
     if rule not in SUPPORTED_RULES:
         return f"switching rule {rule!r} (compiled: {', '.join(SUPPORTED_RULES)})"
     if params.form not in SUPPORTED_FORMS:
         return f"controller form {params.form!r} (compiled: {', '.join(SUPPORTED_FORMS)})"
-    if switching.PASS_HYSTERESIS_M != PASS_HYSTERESIS_M:
+    if reference_switching.PASS_HYSTERESIS_M != PASS_HYSTERESIS_M:
         return "pass-capture hysteresis changed in lbcs_control.switching"
     if scenario.n < 1:
         return "no vehicles"
@@ -146,7 +149,7 @@ def _switch(ist, fs, cf, ci, wp3, c0, d_lm, events, t_s, cx, cy, resting):
     lx, ly, lr = wp3[p - 1, 0], wp3[p - 1, 1], wp3[p - 1, 2]
     gap = math.hypot(cx - lx, cy - ly)
     margin = cf[C_MARGIN]
-    if ci[K_RULE] != 2:  # paper, distance: (18)
+    if ci[K_RULE] != RULE_ARRIVAL:  # paper, distance: (18)
         d = math.hypot(cx - c0[0], cy - c0[1])
         p_new = 1
         for j in range(d_lm.shape[0]):
@@ -354,12 +357,13 @@ def run_compiled(scenario: Scenario, params: ControlParams, switcher: SwitchingS
     n, q, m1 = scenario.n, params.obstacles.shape[0], params.n_subsystems
     steps = int(round(sim.t_end / sim.dt))
     cf = np.zeros(N_CF)
-    cf[C_DT], cf[C_SPEED_EPS], cf[C_ETA], cf[C_PHI_MAX] = sim.dt, 1e-3 * geo.v_max, geo.eta, geo.phi_max
+    cf[C_DT], cf[C_SPEED_EPS] = sim.dt, 1e-3 * geo.v_max
+    cf[C_ETA], cf[C_PHI_MAX] = geo.eta, geo.phi_max
     cf[C_MARGIN], cf[C_REST_SPEED] = cfg.capture_margin_m, cfg.rest_speed_m_s
     cf[C_REST_T], cf[C_STALL_T] = cfg.rest_time_s, cfg.stall_time_s
     ci = np.zeros(N_CI, dtype=np.int64)
     ci[K_STEPS], ci[K_LOG_EVERY], ci[K_STOP_CONV] = steps, sim.log_every, sim.stop_on_convergence
-    ci[K_RULE] = SUPPORTED_RULES.index(cfg.rule)
+    ci[K_RULE] = RULE_CODES[cfg.rule]
     ci[K_REST_ON], ci[K_PASS_ON] = cfg.rest_capture_on, cfg.pass_capture_on
     ci[K_EXACT] = params.form == "exact"
     fs = np.zeros(N_FS)

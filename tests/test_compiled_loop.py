@@ -73,7 +73,8 @@ def assert_same_run(a, b) -> None:
         elif isinstance(vb, list) and vb and isinstance(vb[0], float):
             assert va == pytest.approx(vb, rel=1e-9, abs=1e-12), key
         elif isinstance(vb, dict):
-            assert va.keys() == vb.keys() and list(va.values()) == pytest.approx(list(vb.values())), key
+            assert va.keys() == vb.keys(), key
+            assert list(va.values()) == pytest.approx(list(vb.values())), key
         else:
             assert va == vb, key
 
