@@ -66,7 +66,7 @@ def evaluate(positions: np.ndarray, headings: np.ndarray, p: int, params: Contro
                          params.r_v, exact, noise.xi, varpi, rho, params.eta, params.v_max,
                          params.chi, out, lyap)
     # Filled directly: the frozen dataclass __init__ (one object.__setattr__ per field) costs
-    # more than the kernels at n = 10. Same object, same fields.
+    # ~1.3 us of a ~5 us call at n = 10. Same object, same fields.
     result = object.__new__(ControlOutput)
     fields = result.__dict__
     fields["f"], fields["g"], fields["v"], fields["w"] = out[0], out[1], out[2], out[3]
@@ -75,8 +75,11 @@ def evaluate(positions: np.ndarray, headings: np.ndarray, p: int, params: Contro
 
 
 @njit(cache=True, nogil=True)
-def _evaluate_kernel(xy, theta, p_idx, waypoints, obstacles, alpha, delta, gamma, beta, lam, zeta,
-                     r_v, exact, xi, varpi, rho, eta, v_max, chi, out, lyap):
+def _evaluate_kernel(xy: np.ndarray, theta: np.ndarray, p_idx: int, waypoints: np.ndarray,
+                     obstacles: np.ndarray, alpha: float, delta: np.ndarray, gamma: np.ndarray,
+                     beta: np.ndarray, lam: np.ndarray, zeta: float, r_v: float, exact: bool,
+                     xi: float, varpi: np.ndarray, rho: np.ndarray, eta: float, v_max: float,
+                     chi: float, out: np.ndarray, lyap: np.ndarray) -> None:
     """Both kernels in one call (one dispatch from Python): f, g, v, w, kappa into rows of
     ``out`` (5, n), every L_p into ``lyap``."""
     n = xy.shape[0]
@@ -90,8 +93,11 @@ def _evaluate_kernel(xy, theta, p_idx, waypoints, obstacles, alpha, delta, gamma
 
 
 @njit(cache=True, nogil=True)
-def _evaluate_quiet_kernel(xy, theta, p_idx, waypoints, obstacles, alpha, delta, gamma, beta, lam,
-                           zeta, r_v, exact, eta, v_max, chi, out, lyap):
+def _evaluate_quiet_kernel(xy: np.ndarray, theta: np.ndarray, p_idx: int, waypoints: np.ndarray,
+                           obstacles: np.ndarray, alpha: float, delta: np.ndarray,
+                           gamma: np.ndarray, beta: np.ndarray, lam: np.ndarray, zeta: float,
+                           r_v: float, exact: bool, eta: float, v_max: float, chi: float,
+                           out: np.ndarray, lyap: np.ndarray) -> None:
     """:func:`_evaluate_kernel` without noise (xi = 0: the noise arrays are never read)."""
     unused = np.zeros((1, 1))
     _evaluate_kernel(xy, theta, p_idx, waypoints, obstacles, alpha, delta, gamma, beta, lam, zeta,
