@@ -54,6 +54,19 @@ def limit_steering(v: np.ndarray, w: np.ndarray, eta: float, phi_max: float,
     return v, np.clip(w, -w_cap, w_cap)
 
 
+def vehicle_step(state: np.ndarray, v: np.ndarray, w: np.ndarray, eta: float, dt: float,
+                 phi_max: float | None = None, v_turn_min: float = 0.0
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The vehicles' physics for one step, shared by every simulated plant (the RK4 swarm and
+    ``lbcs mavsim``): front-steered limits when ``phi_max`` is set, then (3) with (v, w) held
+    for ``dt``, headings wrapped to (-pi, pi]. Returns (new state, applied v, applied w)."""
+    if phi_max is not None:
+        v, w = limit_steering(v, w, eta, phi_max, v_turn_min)
+    new = rk4_hold(state, v, w, eta, dt)
+    new[:, 2] = np.arctan2(np.sin(new[:, 2]), np.cos(new[:, 2]))
+    return new, np.asarray(v, dtype=float), np.asarray(w, dtype=float)
+
+
 @njit(cache=True, nogil=True)
 def _derivative_into(state, v, w, eta, out):
     for i in range(state.shape[0]):

@@ -53,10 +53,11 @@ What is simulated (matching Rover/GCS_MAVLink_Rover.cpp and Rover/mode_guided.cp
 * MAVLink 2 signing with ``--signing-key``: outgoing packets are signed; incoming packets that
   are unsigned (except RADIO_STATUS, as ArduPilot) or carry a wrong signature are dropped.
 
-Vehicle model: the car-like model (3) of :mod:`sim_plant.kinematics`, one ``rk4_hold`` step of
-all rovers at once every 1/physics_hz simulated seconds, (v, w) held over the step; w applied as
-commanded, v rate-limited by ATC_ACCEL_MAX (no other actuator lag). ``--steering-limit`` passes (v, w) through ``limit_steering``
-(eta, phi_max = atan 2, v_turn_min) so the car cannot turn in place. Reported velocities are the
+Vehicle model: the simulated plant's own physics, :func:`sim_plant.kinematics.vehicle_step` (the
+car-like model (3), RK4 with (v, w) held), for all rovers at once every 1/physics_hz simulated
+seconds; w applied as commanded, v rate-limited by ATC_ACCEL_MAX (no other actuator lag).
+``--steering-limit`` applies its front-steered limits (eta, phi_max = atan 2, v_turn_min) so the
+car cannot turn in place. Reported velocities are the
 centre-point velocity of (3). Simulated time runs ``--speedup`` times wall time; every period
 (heartbeat, telemetry, GUID_TIMEOUT) is in simulated time, as with SITL's speedup.
 
@@ -75,7 +76,7 @@ import numpy as np
 
 from interfaces import mavlink as mv
 from interfaces.mavlink import mavlink
-from sim_plant.kinematics import car_derivative, limit_steering, rk4_hold
+from sim_plant.kinematics import car_derivative, vehicle_step
 
 # ---------------------------------------------------------------------------------------------
 # Core
@@ -284,11 +285,9 @@ class MavSwarm:
         slowing = np.abs(np.asarray(v, dtype=float)) < np.abs(self.v)
         lim = np.where(slowing, self.decel_max, self.accel_max) * self.dt
         v = self.v + np.clip(dv, -lim, lim)
-        if self.steering_limit:
-            v, w = limit_steering(v, w, self.eta, self.phi_max, self.v_turn_min)
-        self.v, self.w = np.asarray(v, dtype=float), np.asarray(w, dtype=float)
-        self.state = rk4_hold(self.state, self.v, self.w, self.eta, self.dt)
-        self.state[:, 2] = mv.wrap_pi(self.state[:, 2])
+        self.state, self.v, self.w = vehicle_step(self.state, v, w, self.eta, self.dt,
+                                                  self.phi_max if self.steering_limit else None,
+                                                  self.v_turn_min)
 
     def _commanded(self) -> tuple[np.ndarray, np.ndarray]:
         kind = self.kind

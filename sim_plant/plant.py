@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from .kinematics import limit_steering, rk4_hold
+from .kinematics import vehicle_step
 
 
 class SwarmPlant:
@@ -60,9 +60,6 @@ class SwarmPlant:
         fresh = self.command_age_s(t_s) <= self.command_timeout_s
         v = np.where(fresh, self._v_cmd, 0.0)
         w = np.where(fresh, self._w_cmd, 0.0)
-        if self.phi_max is not None:
-            v, w = limit_steering(v, w, self.eta, self.phi_max, self.v_turn_min)
-        self.applied_v, self.applied_w = v, w
-        self.state = rk4_hold(self.state, v, w, self.eta, dt)
-        self.state[:, 2] = np.arctan2(np.sin(self.state[:, 2]), np.cos(self.state[:, 2]))
+        self.state, self.applied_v, self.applied_w = vehicle_step(
+            self.state, v, w, self.eta, dt, self.phi_max, self.v_turn_min)
         return self.state
