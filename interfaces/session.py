@@ -16,14 +16,14 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Generic, Mapping, Sequence, TypeVar
+from typing import Any, Callable, Generic, Sequence, TypeVar
 
 import json5
 import zenoh
 
 from interfaces.codec import RejectCounter, encode, message_spec, try_decode
 from interfaces.keys import DEFAULT_PREFIX, Keys
-from interfaces.session_errors import SessionOpenError, explain_connect_error
+from interfaces.session_errors import SessionOpenError, config_lookup, explain_connect_error
 
 M = TypeVar("M")
 Handler = Callable[[Any, str, int], None]
@@ -71,13 +71,7 @@ class SessionConfig:
             raise ValueError(f"Zenoh config file {self.config_file!r}: not found")
 
 
-def _file_has(data: Mapping[str, Any], path: str) -> bool:
-    node: Any = data
-    for part in path.split("/"):
-        if not isinstance(node, Mapping) or part not in node:
-            return False
-        node = node[part]
-    return True
+_ABSENT = object()
 
 
 def _read_file(path: str) -> tuple[zenoh.Config, dict[str, Any]]:
@@ -112,7 +106,7 @@ def build_zenoh_config(cfg: SessionConfig) -> zenoh.Config:
         "scouting/gossip/enabled": True,
     }
     for key, value in defaults.items():
-        if not _file_has(data, key) and (key != "listen/endpoints" or value):
+        if config_lookup(data, key, _ABSENT) is _ABSENT and (key != "listen/endpoints" or value):
             _insert(config, key, value)
     overrides: dict[str, Any] = {}
     if cfg.mode is not None:

@@ -39,11 +39,12 @@ def _config_data(config: Any) -> dict[str, Any]:
     return data if isinstance(data, dict) else {}
 
 
-def _get(data: Mapping[str, Any], path: str) -> Any:
+def config_lookup(data: Mapping[str, Any], path: str, default: Any = None) -> Any:
+    """The value at ``path`` ("transport/auth/usrpwd/user") of a Zenoh config dict, or ``default``."""
     node: Any = data
     for part in path.split("/"):
         if not isinstance(node, Mapping) or part not in node:
-            return None
+            return default
         node = node[part]
     return node
 
@@ -54,7 +55,7 @@ _EP = re.compile(r"^(tcp|tls|udp|quic|ws)/(\[[^\]]+\]|[^:/]+):(\d+)")
 def _tls_problem(host: str, port: int, data: Mapping[str, Any], timeout_s: float) -> str | None:
     """None when a TLS handshake with the config's CA and client certificate is accepted by the
     router, else what is wrong with the certificates."""
-    tls = _get(data, "transport/link/tls") or {}
+    tls = config_lookup(data, "transport/link/tls") or {}
     ca, cert, key = (tls.get("root_ca_certificate"), tls.get("connect_certificate"), tls.get("connect_private_key"))
     for what, path in (("CA certificate", ca), ("client certificate", cert), ("client key", key)):
         if path and not Path(path).is_file():
@@ -101,7 +102,7 @@ def explain_connect_error(exc: BaseException, config: Any, timeout_s: float = 2.
     ``SessionConfig`` or the config's data): unreachable, certificate or password. Probes the
     configured endpoints (TCP, then a TLS handshake with the config's certificates)."""
     data = _config_data(config)
-    endpoints = list(getattr(config, "connect", ()) or ()) or list(_get(data, "connect/endpoints") or [])
+    endpoints = list(getattr(config, "connect", ()) or ()) or list(config_lookup(data, "connect/endpoints") or [])
     detail = str(exc).strip().splitlines()[0] if str(exc).strip() else exc.__class__.__name__
     if not endpoints:
         return f"cannot open the Zenoh session: no endpoint to connect to ({detail})"
@@ -123,7 +124,7 @@ def explain_connect_error(exc: BaseException, config: Any, timeout_s: float = 2.
             if problem is not None:
                 reasons.append(f"{problem} [{ep}]")
                 continue
-        user = _get(data, "transport/auth/usrpwd/user")
+        user = config_lookup(data, "transport/auth/usrpwd/user")
         if user:
             reasons.append(f"password: {ep} accepted the connection{' and certificate' if proto == 'tls' else ''} "
                            f"but refused the login of user {user!r} (wrong password or unknown user)")
@@ -141,7 +142,7 @@ def explain_no_ack(session: Any, prefix: str, service: str, key: str, timeout_s:
     """One line for an acknowledged request on ``key`` that got no reply within ``timeout_s``:
     if ``service`` (e.g. mission, controller) is alive, the request was most likely denied by the
     access control (a denied query is dropped silently); otherwise nobody is listening."""
-    user = _get(_config_data(config), "transport/auth/usrpwd/user")
+    user = config_lookup(_config_data(config), "transport/auth/usrpwd/user")
     who = f" for user {user!r}" if user else ""
     alive = []
     try:

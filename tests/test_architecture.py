@@ -112,3 +112,16 @@ def test_scenario_vocabulary_is_the_laws():
 
     assert scenario.FORMS == FORMS
     assert scenario.SWITCHING_RULES == RULES
+
+
+def test_scenario_switching_defaults_are_the_laws():
+    """The scenario's [controller] defaults for the switching options are SwitchConfig's."""
+    from dataclasses import fields
+
+    from interfaces.scenario import ControllerConfig
+    from lbcs_control import SwitchConfig
+
+    ours, law = ControllerConfig(), SwitchConfig()
+    for f in fields(SwitchConfig):
+        mine = ours.switching if f.name == "rule" else getattr(ours, f.name)
+        assert mine == getattr(law, f.name), f.name
