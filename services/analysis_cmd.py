@@ -35,7 +35,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from sim_plant.summary import RecordedRunSummary
 
 ADD_ARGUMENTS_TAKES_NAME = True
-EXIT_OK, EXIT_NOT_CONVERGED, EXIT_BAD = 0, 1, 2
+from .exit_codes import EXIT_FAILED as EXIT_NOT_CONVERGED, EXIT_OK, EXIT_USAGE as EXIT_BAD
 
 
 class AnalysisError(Exception):

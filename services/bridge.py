@@ -57,6 +57,7 @@ from interfaces.keys import validate_id
 
 from .mavlink_link import VehicleLink, VehicleSpec
 from .runtime import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, add_common_args
+from .timing import RateMeter
 
 DEFAULTS: dict[str, Any] = {
     "arm": False, "guided": False, "rate_hz": 20.0, "telemetry_hz": 20.0, "command_timeout_s": 0.5,
@@ -196,7 +197,7 @@ def run(args: argparse.Namespace) -> int:
                      ", ".join(f"{s.vid}={s.url}" for s in specs))
         period = 0.1  # heartbeats, link health, re-requests: the targets have their own threads
         next_t = time.monotonic()
-        last_rate = (time.monotonic(), 0)
+        poses_rate = RateMeter()
         while not svc.stop.is_set():
             now = time.monotonic()
             for link in links:
@@ -204,11 +205,10 @@ def run(args: argparse.Namespace) -> int:
                     link.tick(now)
                 except Exception:  # never let one vehicle's bookkeeping stop the others
                     svc.log.exception("%s: tick", link.vid)
-            if now - last_rate[0] >= 1.0:
-                poses = sum(link.st.poses for link in links)
-                svc.rate_hz = (poses - last_rate[1]) / (now - last_rate[0])
+            rate = poses_rate.update(sum(link.st.poses for link in links))
+            if rate is not None:
+                svc.rate_hz = rate
                 svc.detail = " ".join(link.detail() for link in links)[:256]
-                last_rate = (now, poses)
             next_t += period
             if next_t < now:  # overrun: skip, never burst
                 next_t = now + period

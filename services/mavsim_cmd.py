@@ -27,7 +27,7 @@ from sim_plant.mavsim import DEFAULT_ORIGIN, PARAM_NAMES, MavSwarm
 
 from .mavsim_server import MavSimServer
 
-EXIT_OK, EXIT_USAGE, EXIT_INTERRUPTED = 0, 2, 130
+from .exit_codes import EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
 
 
 def parse_poses(spec: str | None, n: int) -> np.ndarray | None:

@@ -26,7 +26,8 @@ import threading
 import time
 from pathlib import Path
 
-EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+from .exit_codes import EXIT_FAILED, EXIT_OK, EXIT_USAGE
+from .timing import RateMeter
 FIFO_CAPACITY = 200_000  # samples held per subscriber before Zenoh's receive thread waits (back-pressure)
 
 
@@ -177,14 +178,13 @@ def run(args: argparse.Namespace) -> int:
                              daemon=True).start()
         svc.running()
         svc.log.info("recording %s into %s", ", ".join(exprs), out)
-        last_t, last_n = time.monotonic(), 0
+        meter = RateMeter()
         while not svc.stop.wait(1.0):
             n = received[0]
-            t = time.monotonic()
-            svc.rate_hz = (n - last_n) / (t - last_t)
+            rate = meter.update(n)
+            svc.rate_hz = svc.rate_hz if rate is None else rate
             svc.received = n
             svc.detail = f"written {writer.written}, queue {len(writer.queue)}"
-            last_t, last_n = t, n
     # Service.__exit__ ran finish(): the queue is drained and the file finished.
     n_rx = received[0]
     text = (f"recorded {writer.written} of {n_rx} messages received into {out} "

@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-EXIT_OK, EXIT_BAD = 0, 2
+from .exit_codes import EXIT_OK, EXIT_USAGE as EXIT_BAD
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -32,7 +32,8 @@ import threading
 import time
 import warnings
 
-EXIT_OK, EXIT_USAGE = 0, 2
+from .exit_codes import EXIT_OK, EXIT_USAGE
+from .timing import sleep_until
 LOG = logging.getLogger("lbcs.replay")
 SYNC_CHUNK = "@sync"
 
@@ -165,7 +166,7 @@ def _replay(args: argparse.Namespace, messages) -> int:
             wall0 = time.perf_counter_ns()
             for m in messages:
                 due = wall0 + round((m.log_time_ns - t0) * scale)
-                if not _wait_until(due, svc.stop, spin_ns):
+                if not sleep_until(due, svc.stop, time.perf_counter_ns, spin_ns, spin=True):
                     break
                 pubs[m.key].put(m.payload)
                 if m.key == svc.keys.mission:
@@ -195,15 +196,3 @@ def _final_sync(svc, timeout_s: float) -> list[str]:
     except Exception as exc:  # a failed sync must not turn a finished replay into an error
         svc.log.warning("end-of-replay sync failed: %s", exc)
     return names
-
-
-def _wait_until(due_ns: int, stop: threading.Event, spin_ns: int) -> bool:
-    """Sleep until perf_counter_ns() >= due_ns (coarse wait, then a short spin); False if stopped."""
-    while True:
-        left = due_ns - time.perf_counter_ns()
-        if left <= 0:
-            return not stop.is_set()
-        if left > spin_ns:
-            if stop.wait(min((left - spin_ns) * 1e-9, 0.1)):
-                return False
-        # else spin

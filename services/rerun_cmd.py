@@ -37,7 +37,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-EXIT_SAME, EXIT_DIVERGED, EXIT_BAD = 0, 1, 2
+from .exit_codes import EXIT_FAILED as EXIT_DIVERGED, EXIT_OK as EXIT_SAME, EXIT_USAGE as EXIT_BAD
 TOLERANCE = 1e-12
 
 

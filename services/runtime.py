@@ -35,6 +35,7 @@ from interfaces.session import (
 )
 
 from .exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE  # noqa: F401 (re-exported)
+from .timing import sleep_until
 from .vehicle_input import DEFAULT_FUTURE_TOLERANCE_S, VehicleInput
 
 LOG = logging.getLogger("lbcs")
@@ -55,12 +56,7 @@ class WallClock:
         return time.time_ns()
 
     def wait_until(self, t_ns: int, stop: threading.Event) -> bool:
-        while not stop.is_set():
-            remaining = (t_ns - time.time_ns()) * 1e-9
-            if remaining <= 0.0:
-                return True
-            stop.wait(min(remaining, 0.1)) if remaining > 0.002 else time.sleep(remaining)
-        return False
+        return sleep_until(t_ns, stop, time.time_ns)
 
 
 class SimClock:

@@ -26,7 +26,7 @@ from typing import Any, Mapping
 
 ADD_ARGUMENTS_TAKES_NAME = True
 
-EXIT_CONVERGED, EXIT_NOT_CONVERGED, EXIT_BAD_INPUT = 0, 1, 2
+from .exit_codes import EXIT_FAILED as EXIT_NOT_CONVERGED, EXIT_OK as EXIT_CONVERGED, EXIT_USAGE as EXIT_BAD_INPUT
 
 
 def add_arguments(parser: argparse.ArgumentParser, name: str = "sim") -> None:

@@ -33,7 +33,7 @@ from collections import deque
 from dataclasses import asdict
 from typing import Any, Callable, Iterable
 
-EXIT_OK, EXIT_NOTHING, EXIT_BAD = 0, 1, 2
+from .exit_codes import EXIT_FAILED as EXIT_NOTHING, EXIT_OK, EXIT_USAGE as EXIT_BAD
 
 
 class PipeClosed(Exception):

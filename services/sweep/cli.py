@@ -63,7 +63,7 @@ from .report import aggregate, limits_text, write_tables
 from .runs import run_live, run_offline
 from .spec import SpecError, SweepSpec
 
-EXIT_OK, EXIT_RUN_ERRORS, EXIT_BAD_INPUT = 0, 1, 2
+from ..exit_codes import EXIT_FAILED as EXIT_RUN_ERRORS, EXIT_OK, EXIT_USAGE as EXIT_BAD_INPUT
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
