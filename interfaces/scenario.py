@@ -158,7 +158,7 @@ class Scenario:
 # Parsing
 
 
-_SECTION_KEYS: dict[str, set[str]] = {
+SECTION_KEYS: dict[str, set[str]] = {
     "meta": {"name", "description"},
     "vehicles": {"n", "poses", "random", "ids"},
     "vehicle": {"eps1", "eps2", "l", "eta", "v_max", "phi_max", "chi"},
@@ -204,15 +204,15 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
     if not data:
         raise ScenarioError("<root>", data, "empty scenario: it needs at least [vehicles] and [target]")
     for key in data:
-        if key not in _SECTION_KEYS:
-            raise ScenarioError(str(key), data[key], f"unknown section (known: {', '.join(sorted(_SECTION_KEYS))})")
+        if key not in SECTION_KEYS:
+            raise ScenarioError(str(key), data[key], f"unknown section (known: {', '.join(sorted(SECTION_KEYS))})")
     for section in ("meta", "vehicles", "vehicle", "controller", "target", "noise", "impairment", "simulation", "live"):
         value = data.get(section, {})
         if not isinstance(value, Mapping):
             raise ScenarioError(section, value, "must be a table")
         for key in value:
-            if key not in _SECTION_KEYS[section]:
-                known = ", ".join(sorted(_SECTION_KEYS[section]))
+            if key not in SECTION_KEYS[section]:
+                known = ", ".join(sorted(SECTION_KEYS[section]))
                 raise ScenarioError(f"{section}.{key}", value[key], f"unknown key (known: {known})")
     if "vehicles" not in data:
         raise ScenarioError("vehicles", None, "missing section")

@@ -216,7 +216,7 @@ def _read_live(raw: Mapping[str, Any]) -> LiveOptions:
 
 def _check_path(path: str, spec_key: str) -> None:
     """A dotted path must name a scenario section or key (``landmarks[0].x`` indexes arrays)."""
-    from interfaces.scenario import _SECTION_KEYS  # the scenario's own list of keys
+    from interfaces.scenario import SECTION_KEYS  # the scenario's own list of keys
 
     parts = path.split(".")
     m = re.fullmatch(r"(landmarks|obstacles)(?:\[(\d+)\])?", parts[0])
@@ -227,14 +227,14 @@ def _check_path(path: str, spec_key: str) -> None:
             raise SpecError(spec_key, f"unknown scenario path '{path}' (disc keys: x, y, r)")
         return
     section = parts[0]
-    if section not in _SECTION_KEYS:
+    if section not in SECTION_KEYS:
         raise SpecError(spec_key, f"unknown scenario section '{section}' "
-                                  f"(known: {', '.join(sorted(_SECTION_KEYS))})")
+                                  f"(known: {', '.join(sorted(SECTION_KEYS))})")
     if len(parts) == 1:
         return
-    if parts[1] not in _SECTION_KEYS[section]:
+    if parts[1] not in SECTION_KEYS[section]:
         raise SpecError(spec_key, f"unknown scenario key '{section}.{parts[1]}' "
-                                  f"(known in [{section}]: {', '.join(sorted(_SECTION_KEYS[section]))})")
+                                  f"(known in [{section}]: {', '.join(sorted(SECTION_KEYS[section]))})")
     if len(parts) > 2 and not (section == "vehicles" and parts[1] == "random" and len(parts) == 3
                                or section == "target"):
         raise SpecError(spec_key, f"unknown scenario path '{path}'")
