@@ -8,6 +8,9 @@ key                                     message             meaning
 ``{p}/vehicle/{vid}/cmd``               Command             velocity command to one vehicle
 ``{p}/vehicle/{vid}/link``              LinkHealth          MAVLink link state of one vehicle
 ``{p}/controller/status``               ControllerStatus    per-tick controller summary
+``{p}/controller/param``                ParamChange         a parameter change the controller applied
+``{p}/controller/param/set``            ParamChange         request to change a parameter (a query)
+``{p}/controller/param/get``            ParamValues         the parameters in force (a query)
 ``{p}/mission``                         Mission             the mission (also a queryable)
 ``{p}/mission/impairment``              Impairment          impairment levels in force
 ``{p}/mission/impairment/set``          Impairment          request to change the levels
@@ -24,7 +27,7 @@ from dataclasses import dataclass
 
 from interfaces.messages import (
     ID_CHARS, ID_MAX_LEN, Clock, Command, ControllerStatus, Health, Impairment, LinkHealth,
-    Mission, MissionOutcome, MissionStatus, Pose,
+    Mission, MissionOutcome, MissionStatus, ParamChange, ParamValues, Pose,
 )
 
 DEFAULT_PREFIX = "lbcs/default"
@@ -37,6 +40,9 @@ _PATTERNS: tuple[tuple[tuple[str, ...], type], ...] = (
     (("vehicle", "*", "cmd"), Command),
     (("vehicle", "*", "link"), LinkHealth),
     (("controller", "status"), ControllerStatus),
+    (("controller", "param"), ParamChange),
+    (("controller", "param", "set"), ParamChange),
+    (("controller", "param", "get"), ParamValues),
     (("mission",), Mission),
     (("mission", "impairment"), Impairment),
     (("mission", "impairment", "set"), Impairment),
@@ -118,6 +124,21 @@ class Keys:
     @property
     def controller_status(self) -> str:
         return f"{self.prefix}/controller/status"
+
+    @property
+    def param(self) -> str:
+        """Every parameter change the controller applied, with the tick it acts from (recorded)."""
+        return f"{self.prefix}/controller/param"
+
+    @property
+    def param_set(self) -> str:
+        """Queryable of the controller: change a parameter at run time; the reply is the ack."""
+        return f"{self.prefix}/controller/param/set"
+
+    @property
+    def param_get(self) -> str:
+        """Queryable of the controller: the parameters in force."""
+        return f"{self.prefix}/controller/param/get"
 
     @property
     def mission(self) -> str:

@@ -305,8 +305,52 @@ class MissionOutcome:
         return None
 
 
+@dataclass(frozen=True, slots=True)
+class ParamChange:
+    """A run-time change of one controller parameter (``lbcs param set``): the request (a query
+    on ``controller/param/set``), the controller's answer to it, and, once applied, the record
+    the controller puts on ``controller/param`` (what ``lbcs rerun`` replays)."""
+
+    TYPE_NAME: ClassVar[str] = "ParamChange"
+    SCHEMA_VERSION: ClassVar[int] = 1
+    MAX_PAYLOAD_BYTES: ClassVar[int] = 8 * 1024 * 1024
+
+    seq: int = _seq()
+    stamp_ns: int = _stamp()
+    mission_id: str = spec("Mission the change belongs to; empty in a request (the running mission).")
+    name: str = spec("Parameter as SECTION.KEY of a scenario file, e.g. controller.beta.", ident=True)
+    value_json: str = spec("The value as JSON text, as a scenario file would give it (number, string, "
+                           "boolean, or a list for per-vehicle and per-pair values).",
+                           max_len=8 * 1024 * 1024 - 1024)
+    applied: bool = spec("Answer and record: True when applied from from_tick on; False: rejected "
+                         "(reason says why). Ignored in a request.")
+    reason: str = spec("Why the change was rejected (names the field and the value); empty otherwise.",
+                       max_len=4096)
+    from_tick: int = spec("Controller tick from which the value acts (applied before that tick is "
+                          "computed); -1 in a request or a rejection.", lo=-1, hi=INT64_MAX)
+    from_stamp_ns: int = spec("Scheduled time of from_tick, ns (system clock domain); -1 in a request "
+                              "or a rejection.", lo=-1, hi=INT64_MAX)
+
+
+@dataclass(frozen=True, slots=True)
+class ParamValues:
+    """The controller's run-time parameters now in force (the answer to ``lbcs param get``)."""
+
+    TYPE_NAME: ClassVar[str] = "ParamValues"
+    SCHEMA_VERSION: ClassVar[int] = 1
+    MAX_PAYLOAD_BYTES: ClassVar[int] = 8 * 1024 * 1024
+
+    seq: int = _seq()
+    stamp_ns: int = _stamp()
+    mission_id: str = spec("Mission identifier.")
+    tick: int = spec("Ticks computed so far (the next tick's number is at least this).", lo=0, hi=UINT64_MAX)
+    values: dict[str, Any] = spec("Every parameter that can change at run time, SECTION.KEY -> value "
+                                  "as a scenario file gives it.")
+    changes: int = spec("Run-time changes applied so far.", lo=0, hi=UINT64_MAX)
+
+
 MESSAGE_TYPES: tuple[type, ...] = (
     Pose, Command, ControllerStatus, Mission, Impairment, MissionStatus, Clock, Health, LinkHealth,
-    MissionOutcome,
+    MissionOutcome, ParamChange, ParamValues,
 )
 MESSAGE_TYPES_BY_NAME: dict[str, type] = {cls.TYPE_NAME: cls for cls in MESSAGE_TYPES}

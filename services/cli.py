@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "plant": ("services.plant", "simulated vehicles service (real time or sped up, lockstep)"),
     "mission": ("services.mission", "mission service: scenario, impairments, progress, outcome"),
     "impair": ("services.impair_cmd", "change noise and impairment levels of a running mission"),
+    "param": ("services.param_cmd", "read or change the running controller's parameters (acknowledged)"),
     "bridge": ("services.bridge", "MAVLink rover bridge (same Zenoh interface as the plant)"),
     "mavsim": ("sim_plant.mavsim", "ArduPilot-Rover-like MAVLink simulator of N rovers"),
     "record": ("services.recorder", "record the bus into an MCAP file"),

@@ -21,13 +21,15 @@ from dataclasses import replace
 
 import numpy as np
 
+from interfaces.codec import encode
 from interfaces.messages import (
-    Command, ControllerStatus, Impairment, LinkHealth, Mission, MissionStatus, Pose,
+    Command, ControllerStatus, Impairment, LinkHealth, Mission, MissionStatus, ParamChange, ParamValues, Pose,
 )
 from interfaces.scenario import Scenario
 from lbcs_control.loop import SwitchedController, TickResult
 from sim_plant.sampled import make_controller
 
+from .live_params import LiveParams, ParamDesk
 from .mission_client import fetch_mission
 from .runtime import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, TickTimer, add_common_args
 from .vehicle_input import LINK_REPORT_MAX_AGE_S, LinkWatch, not_controlled_reason
@@ -203,6 +205,12 @@ class ControllerNode:
         svc.subscribe(svc.keys.link_all, LinkHealth, self._on_link)
         svc.on_stop(self._hold_all)
         svc.watch_peers(self._on_peer)
+        # lbcs param: changes checked on arrival, applied at the next tick boundary, recorded.
+        self.params = ParamDesk(LiveParams(scenario, args.form), mission.mission_id)
+        self._param_pub = svc.publisher(svc.keys.param, ParamChange)
+        svc.queryable(svc.keys.param_set, self._on_param_set)
+        svc.queryable(svc.keys.param_get, self._on_param_get)
+        svc.on_stop(self._refuse_queued_params)
 
     # -- inputs (subscriber threads) -----------------------------------------------------------
     def _on_plant_pose(self, pose: Pose, key: str, rx_ns: int) -> None:
@@ -247,6 +255,36 @@ class ControllerNode:
         if self.links.update(msg.vehicle_id, why, self.svc.clock.now_ns()):
             self.svc.log.warning("%s %s: the swarm holds", msg.vehicle_id, why) if why else \
                 self.svc.log.info("%s under control again", msg.vehicle_id)
+
+    def _on_param_set(self, query) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        rejection = self.params.offer(payload, query, self.svc.clock.now_ns())
+        if rejection is not None:  # else the tick that applies it answers (_apply_params)
+            self.svc.rejects.add("ParamChange: rejected", rejection.reason)
+            query.reply(self.svc.keys.param_set, encode(rejection))
+
+    def _on_param_get(self, query) -> None:
+        msg = self.params.values(self._tick, self.svc.clock.now_ns())
+        query.reply(self.svc.keys.param_get, encode(msg))
+
+    def _apply_params(self, tick) -> None:
+        """Before ``tick`` is computed (caller holds self._lock): queued changes, acknowledged."""
+        for ack, query in self.params.apply_due(self.ctrl, tick.index, tick.scheduled_ns):
+            if ack.applied:
+                ack = replace(ack, seq=self._param_pub.next_seq())
+                self._param_pub.put(ack)
+                self.svc.log.info("%s = %s from tick %d", ack.name, ack.value_json, ack.from_tick)
+            self._reply(query, ack)
+
+    def _reply(self, query, ack: ParamChange) -> None:
+        try:  # the asker may have given up; the change is applied and recorded all the same
+            query.reply(self.svc.keys.param_set, encode(ack))
+        except Exception as exc:
+            self.svc.log.warning("could not acknowledge %s: %s", ack.name, exc)
+
+    def _refuse_queued_params(self) -> None:
+        for query in self.params.drain():
+            query.reply_err(b"the controller stopped before applying the change")
 
     def _on_peer(self, service: str, instance: str, alive: bool) -> None:
         if service in ("plant", "bridge", "mission") and not self.svc.peers.get(service):
@@ -322,6 +360,7 @@ class ControllerNode:
             fresh = np.zeros_like(fresh)
         t_s = max(now_ns - self._t0_ns, 0) * 1e-9
         with self._lock:
+            self._apply_params(tick)
             res = self.ctrl.tick(t_s, xy, theta, fresh)
         res = self._sanitised(res)
         compute_ns = time.perf_counter_ns() - t_start

@@ -10,7 +10,9 @@ order, the exact controller input is rebuilt (for every vehicle the pose whose s
 command's ``pose_seq``, NaN when -1; fresh = not hold; t_s = command stamp - mission stamp) and
 a fresh ``make_controller(scenario)`` computes v, w, compared with the recorded ones.
 Impairment changes are applied, as the controller does, when (xi, xi_seed) changes, before the
-first tick whose commands were received after the Impairment.
+first tick whose commands were received after the Impairment. Parameter changes made at run time
+(``lbcs param set``; the ParamChange records on ``{prefix}/controller/param``) are applied before
+the tick they name (``from_tick``), as the controller applied them.
 
 Limits: the recording must cover the controller from its first tick (the switching state and
 the noise generator start from scratch); the stop-time hold commands the controller publishes
@@ -96,13 +98,14 @@ def is_offline_export(meta: dict[str, dict[str, str]]) -> bool:
     return rec.get("source") == "lbcs sim" or "sim_summary" in rec or "lbcs.sim" in meta
 
 
-def load_inputs(path: str | Path, prefix: str | None, stats=None):
+def load_inputs(path: str | Path, prefix: str | None, stats=None, params: list | None = None):
     """(mission, impairments [(log_ns, Impairment)], poses {(vid, seq): [Pose]}, commands [(log_ns, Command)],
-    rejected); ``stats``: a :class:`interfaces.mcap_reader.ReadStats` filled with what the read lost."""
+    rejected); ``stats``: a :class:`interfaces.mcap_reader.ReadStats` filled with what the read lost;
+    ``params``: a list that receives the recorded ParamChange messages (run-time parameter changes)."""
     from interfaces.codec import try_decode
     from interfaces.keys import DEFAULT_PREFIX, Keys
     from interfaces.mcap_io import read_messages, read_metadata
-    from interfaces.messages import Command, Impairment, Mission, Pose
+    from interfaces.messages import Command, Impairment, Mission, ParamChange, Pose
 
     meta = read_metadata(path)
     if is_offline_export(meta):
@@ -111,7 +114,7 @@ def load_inputs(path: str | Path, prefix: str | None, stats=None):
     if prefix is None:
         prefix = meta.get("lbcs.recording", {}).get("prefix") or DEFAULT_PREFIX
     keys = Keys(prefix)
-    exprs = [keys.mission, keys.impairment, keys.pose_all, keys.plant_pose_all, keys.command_all]
+    exprs = [keys.mission, keys.impairment, keys.pose_all, keys.plant_pose_all, keys.command_all, keys.param]
     mission = None
     impairments, commands = [], []
     poses: dict[tuple[str, int], list] = {}
@@ -140,6 +143,8 @@ def load_inputs(path: str | Path, prefix: str | None, stats=None):
                 poses.setdefault((msg.vehicle_id, msg.seq), []).append((source, msg))
             elif cls is Command:
                 commands.append((m.log_time_ns, msg))
+            elif cls is ParamChange and params is not None and m.key == keys.param:
+                params.append(msg)
     for w in caught[-1:]:
         print(f"warning: {w.message}", file=sys.stderr)
     if mission is None:
@@ -176,14 +181,17 @@ def group_ticks(commands, ids: tuple[str, ...]):
 
 def compare(mission, impairments, poses, commands, *, form: str | None, sets: list[str],
             tolerance: float = TOLERANCE, partial_ok: bool = False,
-            lost_from_ns: int | None = None) -> dict[str, Any]:
+            lost_from_ns: int | None = None, param_changes: list | None = None) -> dict[str, Any]:
     """Re-run every tick and compare. ``partial_ok`` (a cut or damaged file): stop at the first
     tick whose inputs are missing, or that was recorded after ``lost_from_ns`` (the start of a
-    damaged part: whole ticks may be gone), and report the ticks before it, instead of raising."""
+    damaged part: whole ticks may be gone), and report the ticks before it, instead of raising.
+    ``param_changes``: the recorded ParamChange messages, applied before the tick each names."""
     import numpy as np
 
     from interfaces.scenario import ScenarioError, scenario_from_dict
     from sim_plant.sampled import make_controller
+
+    from .live_params import LiveParams, ParamError, decode_value
 
     try:
         scenario = scenario_from_dict(apply_sets(mission.scenario, sets))
@@ -197,6 +205,8 @@ def compare(mission, impairments, poses, commands, *, form: str | None, sets: li
     stopped: dict[str, Any] | None = None
     compared = 0
     ctrl = make_controller(scenario, form=form)
+    changes = _param_schedule(param_changes or [], mission.mission_id)
+    live, k_param, applied = LiveParams(scenario, form), 0, []
     n = len(ids)
     imp = sorted(impairments, key=lambda x: x[0])
     k_imp, xi_seed, relayed = 0, None, False
@@ -215,6 +225,14 @@ def compare(mission, impairments, poses, commands, *, form: str | None, sets: li
                 xi_seed = (msg.xi, msg.xi_seed)
             relayed = msg.pose_path_impaired
             k_imp += 1
+        while k_param < len(changes) and changes[k_param].from_tick <= tick:
+            change = changes[k_param]
+            try:
+                live.apply(ctrl, change.name, decode_value(change.name, change.value_json))
+            except ParamError as exc:
+                raise InputError(f"recorded parameter change before tick {change.from_tick}: {exc}") from None
+            applied.append(f"{change.name}={change.value_json}@{change.from_tick}")
+            k_param += 1
         missing = [v for v in ids if v not in group]
         if missing:
             why = f"tick {tick}: no command recorded for vehicle(s) {', '.join(missing)}"
@@ -280,8 +298,16 @@ def compare(mission, impairments, poses, commands, *, form: str | None, sets: li
         "stop_holds_skipped": skipped,
         "duplicate_commands": duplicates,
         "overrides": sets,
-        "form": form or scenario.controller.form,
+        "param_changes": applied,
+        "form": live.form or live.scenario.controller.form,
     }
+
+
+def _param_schedule(changes: list, mission_id: str) -> list:
+    """The applied changes of this mission in the order the controller applied them."""
+    mine = [c for c in changes if c.applied and c.mission_id == mission_id and c.from_tick >= 0]
+    unique = {(c.from_tick, c.seq, c.name): c for c in mine}  # a recorder restart may record one twice
+    return [unique[k] for k in sorted(unique)]
 
 
 def run(args: argparse.Namespace) -> int:
@@ -290,11 +316,12 @@ def run(args: argparse.Namespace) -> int:
     from interfaces.mcap_reader import ReadStats
 
     stats = ReadStats()
+    params: list = []
     try:
-        mission, imps, poses, cmds, rejected = load_inputs(args.file, args.prefix, stats)
+        mission, imps, poses, cmds, rejected = load_inputs(args.file, args.prefix, stats, params)
         report = compare(mission, imps, poses, cmds, form=args.form, sets=args.overrides,
                          tolerance=args.tolerance, partial_ok=not stats.intact,
-                         lost_from_ns=stats.lost_from_ns)
+                         lost_from_ns=stats.lost_from_ns, param_changes=params)
     except (RecordingError, InputError, ValueError) as exc:
         print(f"lbcs rerun: error: {exc}", file=sys.stderr)
         return EXIT_BAD
@@ -311,6 +338,8 @@ def format_report(r: dict[str, Any]) -> str:
     head = (f"mission {r['mission_id']}: {r['ticks']} ticks x {r['vehicles']} vehicles re-run"
             + (f" with {', '.join(r['overrides'])}" if r["overrides"] else "") + f" (form {r['form']})")
     diff = f"max |dv| = {r['max_abs_diff_v']:.3g} m/s, max |dw| = {r['max_abs_diff_w']:.3g} rad/s"
+    if r.get("param_changes"):
+        head += f"\n  run-time parameter changes applied (name=value@tick): {', '.join(r['param_changes'])}"
     stop = r.get("stopped_early")
     if stop:
         head += (f"\n  PARTIAL: {r['ticks']} of {r['ticks_recorded']} recorded ticks checked; stopped at "

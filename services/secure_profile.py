@@ -54,7 +54,7 @@ SYSTEMD_CREDENTIALS = "/run/credentials"  # + /<unit>/: where LoadCredential= pu
 
 # Every key a recording may hold (a replay republishes them on their original keys).
 _TYPED_KEYS = ("plant/*/pose", "vehicle/*/pose", "vehicle/*/cmd", "vehicle/*/link", "controller/status",
-               "mission", "mission/impairment", "mission/impairment/set", "mission/status", "clock",
+               "controller/param", "mission", "mission/impairment", "mission/impairment/set", "mission/status", "clock",
                "health/*")
 _ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
                  "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]
@@ -109,9 +109,10 @@ def _role_rules(cred: Credential, p: str) -> list[dict[str, Any]]:
     alive = [_rule(f"{n}-alive", ["liveliness_token"], [f"{p}/alive/{role}/*"])]
     if role == "controller":
         return [_rule(f"{n}-put", ["put"], [f"{p}/vehicle/*/cmd", f"{p}/controller/status",
-                                            f"{p}/health/controller"]),
-                # acknowledged parameter changes: the controller answers them
-                _rule(f"{n}-serve", ["declare_queryable", "reply"], [f"{p}/controller/param/set"]), *alive]
+                                            f"{p}/controller/param", f"{p}/health/controller"]),
+                # acknowledged parameter changes and the values in force: the controller answers them
+                _rule(f"{n}-serve", ["declare_queryable", "reply"],
+                      [f"{p}/controller/param/set", f"{p}/controller/param/get"]), *alive]
     if role == "plant":
         return [_rule(f"{n}-put", ["put"], [*(f"{p}/plant/{v}/pose" for v in vids), f"{p}/clock",
                                             f"{p}/health/plant"]), *alive]
@@ -149,7 +150,8 @@ def access_control(credentials: Sequence[Credential], prefix_pattern: str = "lbc
         _rule("subscribe", ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
               ["lbcs/**"]),
         # Late joiners fetch the mission; a restarted plant resumes from the mission's last poses.
-        _rule("ask-mission", ["query"], [f"{p}/mission", f"{p}/mission/poses"]),
+        # Everyone may read the controller's parameters in force (lbcs param get).
+        _rule("ask-mission", ["query"], [f"{p}/mission", f"{p}/mission/poses", f"{p}/controller/param/get"]),
     ]
     policies: list[dict[str, Any]] = [
         {"id": "everyone-reads", "rules": ["deliver", "subscribe", "ask-mission"], "subjects": names}]

@@ -19,6 +19,7 @@ from interfaces.codec import (
 )
 from interfaces.messages import (
     MESSAGE_TYPES, Clock, Command, ControllerStatus, Health, Impairment, LinkHealth, Mission, MissionOutcome,
+    ParamChange, ParamValues,
     MissionStatus, Pose,
 )
 from interfaces.scenario import scenario_from_dict, scenario_to_dict
@@ -43,6 +44,8 @@ def samples() -> dict[type, Any]:
         LinkHealth: LinkHealth(9, 131, "v0", True, 0.3, "GUIDED", True, 1),
         MissionOutcome: MissionOutcome(10, 132, "m1", "succeeded", "at rest", 55.0, ("v0", "v1"),
                                        (2.5, -1.0), 9.0, 0.4, 3.2, 0, 0),
+        ParamChange: ParamChange(11, 133, "m1", "controller.beta", "12", True, "", 40, 2_000_000_000),
+        ParamValues: ParamValues(12, 134, "m1", 41, {"controller.beta": 12.0, "controller.form": "exact"}, 1),
     }
 
 

@@ -6,7 +6,7 @@ import pytest
 
 from interfaces.keys import DEFAULT_PREFIX, Keys, message_type_for_key
 from interfaces.messages import (
-    Clock, Command, ControllerStatus, Health, Impairment, LinkHealth, Mission, MissionOutcome, MissionStatus, Pose,
+    Clock, Command, ControllerStatus, Health, Impairment, LinkHealth, Mission, MissionOutcome, MissionStatus, ParamChange, Pose,
 )
 
 
@@ -90,5 +90,6 @@ def test_patterns_cover_every_typed_key() -> None:
     pats = dict(Keys().patterns())
     assert pats["lbcs/default/vehicle/*/cmd"] is Command
     assert pats["lbcs/default/mission"] is Mission
-    assert len(pats) == 12
+    assert len(pats) == 15
+    assert pats["lbcs/default/controller/param"] is ParamChange
     assert pats["lbcs/default/mission/outcome"] is MissionOutcome

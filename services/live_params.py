@@ -1,0 +1,163 @@
+"""Run-time changes of the controller's parameters (``lbcs param set``), as pure logic.
+
+A change names a scenario key (``controller.beta``) and a value as a scenario file would give
+it. It is checked the way a scenario is, by validating the whole scenario with the change in
+(:func:`interfaces.scenario.scenario_from_dict`), so a rejection names the field and the value
+exactly as ``lbcs check`` would, and a value that would be refused in a file is refused here.
+The controller service queues accepted changes and applies them at the start of a tick
+(:meth:`LiveParams.apply`); ``lbcs rerun`` applies the recorded ones at the same ticks. No clock,
+no I/O.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+from typing import Any
+
+from interfaces.codec import try_decode
+from interfaces.messages import ParamChange, ParamValues
+from interfaces.scenario import Scenario, ScenarioError, scenario_from_dict, scenario_to_dict
+from lbcs_control.loop import SwitchedController
+from sim_plant.setup import control_params, switch_config
+
+# The controller keys of a scenario file (docs/scenarios.md); all of them act on the next tick.
+NAMES: tuple[str, ...] = tuple(f"controller.{k}" for k in (
+    "alpha", "delta", "gamma", "beta", "lambda", "zeta", "form", "switching", "rest_capture",
+    "pass_capture", "capture_margin_m", "rest_speed_m_s", "rest_time_s", "stall_time_s"))
+
+
+REASON_MAX_LEN = 4096  # ParamChange.reason
+
+
+class ParamError(ValueError):
+    """A change that cannot be applied; the message names the parameter and the value."""
+
+
+def parse_value(text: str) -> Any:
+    """A command-line VALUE: JSON if it parses (12, true, [1, 2]), else the text itself (paper)."""
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
+
+
+def decode_value(name: str, value_json: str) -> Any:
+    """The value of a ParamChange; ParamError if ``value_json`` is not JSON."""
+    try:
+        return json.loads(value_json)
+    except ValueError:
+        raise ParamError(f"{name} = {value_json[:80]!r}: the value is not JSON text") from None
+
+
+def encode_value(value: Any) -> str:
+    """JSON text of a value; NaN and infinities are refused here, not silently sent as NaN."""
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ParamError(f"value {value!r}: must be finite (no NaN or inf)")
+    try:
+        return json.dumps(value, allow_nan=False)
+    except ValueError:
+        raise ParamError(f"value {value!r}: must be finite (no NaN or inf)") from None
+
+
+class LiveParams:
+    """The scenario the controller runs now, and the changes to it.
+
+    ``form`` is the controller's ``--form`` (None: the scenario's); setting ``controller.form``
+    at run time replaces it.
+    """
+
+    def __init__(self, scenario: Scenario, form: str | None = None) -> None:
+        self.scenario = scenario
+        self.form = form
+        self.changes = 0
+
+    def values(self) -> dict[str, Any]:
+        """Every parameter that can change, SECTION.KEY -> value in force."""
+        section = scenario_to_dict(self.scenario)["controller"]
+        out = {f"controller.{k}": v for k, v in section.items()}
+        if self.form is not None:
+            out["controller.form"] = self.form
+        return out
+
+    def check(self, name: str, value: Any) -> Scenario:
+        """The scenario with the change in, validated; ParamError naming the field and value."""
+        if name not in NAMES:
+            raise ParamError(f"unknown parameter {name!r} (known: {', '.join(NAMES)})")
+        data = scenario_to_dict(self.scenario)
+        data["controller"][name.split(".", 1)[1]] = value
+        try:
+            return scenario_from_dict(data)
+        except ScenarioError as exc:
+            raise ParamError(str(exc)) from None
+
+    def apply(self, ctrl: SwitchedController, name: str, value: Any) -> None:
+        """Check and apply a change to ``ctrl`` (call between ticks). The latched subsystem p,
+        the rest and stall windows and the noise generator carry on; only the law changes."""
+        new = self.check(name, value)
+        form = None if name == "controller.form" else self.form
+        params = control_params(new, form)
+        ctrl.params = params
+        ctrl.switching.config = switch_config(new)
+        self.scenario, self.form = new, form
+        self.changes += 1
+
+
+class ParamDesk:
+    """The controller's side of ``lbcs param``: requests checked as they come (any thread),
+    accepted ones queued until the next tick boundary, where :meth:`apply_due` applies them and
+    returns the acknowledgements. ``token`` is whatever the caller answers through (a query)."""
+
+    def __init__(self, live: LiveParams, mission_id: str) -> None:
+        self.live = live
+        self.mission_id = mission_id
+        self._lock = threading.Lock()
+        self._due: list[tuple[str, Any, str, Any]] = []
+
+    def offer(self, payload: bytes, token: Any, stamp_ns: int) -> ParamChange | None:
+        """Queue a request; the rejection to answer at once, or None when it was queued."""
+        got = try_decode(ParamChange, payload)
+        if got.msg is None:
+            return self._rejection("unknown", "", stamp_ns, f"not a ParamChange: {got.reason}")
+        req = got.msg
+        try:
+            if req.mission_id and req.mission_id != self.mission_id:
+                raise ParamError(f"mission_id {req.mission_id!r}: this controller runs mission "
+                                 f"{self.mission_id!r}")
+            value = decode_value(req.name, req.value_json)
+            self.live.check(req.name, value)
+        except ParamError as exc:
+            return self._rejection(req.name, req.value_json, stamp_ns, str(exc))
+        with self._lock:
+            self._due.append((req.name, value, req.value_json, token))
+        return None
+
+    def apply_due(self, ctrl: SwitchedController, tick: int, stamp_ns: int) -> list[tuple[ParamChange, Any]]:
+        """Apply every queued change before tick ``tick`` is computed (in arrival order); returns
+        (acknowledgement, token) per change: applied from this tick, or why not (an earlier
+        change of the same batch can make a later one invalid)."""
+        with self._lock:
+            due, self._due = self._due, []
+        out = []
+        for name, value, value_json, token in due:
+            try:
+                self.live.apply(ctrl, name, value)
+            except ParamError as exc:
+                out.append((self._rejection(name, value_json, stamp_ns, str(exc)), token))
+                continue
+            out.append((ParamChange(0, stamp_ns, self.mission_id, name, value_json, True, "", tick, stamp_ns),
+                        token))
+        return out
+
+    def drain(self) -> list[Any]:
+        """The tokens of changes still queued (the controller is stopping)."""
+        with self._lock:
+            due, self._due = self._due, []
+        return [token for *_, token in due]
+
+    def values(self, tick: int, stamp_ns: int) -> ParamValues:
+        return ParamValues(0, stamp_ns, self.mission_id, tick, self.live.values(), self.live.changes)
+
+    def _rejection(self, name: str, value_json: str, stamp_ns: int, reason: str) -> ParamChange:
+        return ParamChange(0, stamp_ns, self.mission_id, name, value_json, False, reason[:REASON_MAX_LEN], -1, -1)
