@@ -296,3 +296,37 @@ def test_keep_credentials_without_secure_is_a_usage_error():
     r = subprocess.run([sys.executable, "-m", "services.cli", "up", "--keep-credentials", "/tmp/x"], cwd=ROOT,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "needs --secure" in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_lbcs_param_is_acknowledged_for_the_operator_and_an_error_for_a_denied_role(running, tmp_path):
+    """Anyone may read the controller's parameters; only the operator may change them: a denied
+    role gets exit 1 naming the access control, and nothing is applied."""
+    prof, logs = running
+    short = str(ROOT / "scenarios" / "short_mission.toml")
+    procs = []
+    for svc, argv in (("mission", ["mission", short]), ("controller", ["controller"])):
+        log = open(tmp_path / f"{svc}.log", "wb")
+        procs.append(subprocess.Popen([sys.executable, "-m", "services.cli", *argv, "--prefix", P,
+                                       "--zenoh-config", str(prof.config_for(svc))], cwd=ROOT, stdout=log,
+                                      stderr=subprocess.STDOUT))
+        log.close()
+
+    def param(role: str, *argv: str, timeout_s: int = 30) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "services.cli", "param", *argv, "--prefix", P,
+                               "--timeout", str(timeout_s), "--zenoh-config", str(prof.config_for(role))],
+                              cwd=ROOT, capture_output=True, text=True, timeout=120)
+
+    try:
+        ok = param("param", "set", "controller.beta", "12")  # the operator's credential
+        assert ok.returncode == 0 and "acknowledged by the controller" in ok.stdout, \
+            ok.stdout + ok.stderr + (tmp_path / "controller.log").read_text()[-2000:]
+        denied = param("observer", "set", "controller.beta", "3", timeout_s=10)
+        assert denied.returncode == 1 and "denies" in denied.stderr, denied.stdout + denied.stderr
+        assert "Traceback" not in denied.stderr and "acknowledged" not in denied.stdout
+        read = param("observer", "get", "controller.beta")  # reading is allowed: 12, not 3
+        assert read.returncode == 0 and read.stdout.strip() == "controller.beta = 12.0", read.stdout + read.stderr
+    finally:
+        for proc in procs:
+            proc.terminate()
+        for proc in procs:
+            proc.wait(20)

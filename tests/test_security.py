@@ -365,6 +365,7 @@ ACTIONS: dict[str, tuple[str, str, frozenset[str]]] = {
     "put mission/impairment": ("put", "mission/impairment", frozenset({"mission", "operator"})),
     "put mission/impairment/set": ("put", "mission/impairment/set", frozenset({"operator"})),
     "put controller/status": ("put", "controller/status", frozenset({"controller", "operator"})),
+    "put controller/param": ("put", "controller/param", frozenset({"controller", "operator"})),
     "put clock": ("put", "clock", frozenset({"plant", "operator"})),
     "put its own health/<service>": ("put", "health/{service}", ANYONE - {"observer"}),
     "put health/controller": ("put", "health/controller", frozenset({"controller", "operator"})),
@@ -375,10 +376,12 @@ ACTIONS: dict[str, tuple[str, str, frozenset[str]]] = {
     "answer mission/poses (plant restart)": ("serve", "mission/poses", frozenset({"mission"})),
     "acknowledge mission/impairment/set": ("serve", "mission/impairment/set", frozenset({"mission"})),
     "acknowledge controller/param/set": ("serve", "controller/param/set", frozenset({"controller"})),
+    "answer controller/param/get": ("serve", "controller/param/get", frozenset({"controller"})),
     "query mission": ("query", "mission", ANYONE),
     "query mission/poses": ("query", "mission/poses", ANYONE),
     "query mission/impairment/set (change impairments)": ("query", "mission/impairment/set", frozenset({"operator"})),
     "query controller/param/set (change parameters)": ("query", "controller/param/set", frozenset({"operator"})),
+    "query controller/param/get (read parameters)": ("query", "controller/param/get", ANYONE),
     "subscribe lbcs/**": ("subscribe", "**", ANYONE),
 }
 NO_MERGE = zenoh.ConsolidationMode.NONE  # every reply, not one per key
@@ -399,7 +402,8 @@ class Listener:
                       mission.liveliness().declare_subscriber(f"{T}/alive/**", self._on_token)]
         for key in ("mission", "mission/poses", "mission/impairment/set"):
             self._decl.append(mission.declare_queryable(f"{T}/{key}", self._on_query))
-        self._decl.append(controller.declare_queryable(f"{T}/controller/param/set", self._on_query))
+        for key in ("controller/param/set", "controller/param/get"):
+            self._decl.append(controller.declare_queryable(f"{T}/{key}", self._on_query))
 
     def _add(self, event: str) -> None:
         with self.cond:
