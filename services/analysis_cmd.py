@@ -328,8 +328,13 @@ def format_recorded(summary: dict[str, Any]) -> str:
 def run(args: argparse.Namespace) -> int:
     from interfaces.mcap_io import RecordingError
 
+    from .out_paths import check_outputs
     from .sim_cmd import format_summary, json_safe
 
+    command = getattr(args, "command", "report")
+    out = (args.out, "--out", True) if command == "plot" else (args.json, "--json", False)
+    if not check_outputs(command, out):
+        return EXIT_BAD
     try:
         loaded = load_recording(args.file, args.prefix)
         log, scenario, summary = loaded.log, loaded.scenario, loaded.summary

@@ -315,6 +315,10 @@ def run(args: argparse.Namespace) -> int:
 
     from interfaces.mcap_reader import ReadStats
 
+    from .out_paths import check_outputs
+
+    if not check_outputs("rerun", (args.json, "--json", False)):
+        return EXIT_BAD
     stats = ReadStats()
     params: list = []
     try:

@@ -66,6 +66,11 @@ def run(args: argparse.Namespace) -> int:
     except ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    from .out_paths import check_outputs
+
+    if not check_outputs("sim", (args.json, "--json", False), (args.plot, "--plot", True),
+                         (args.out, "--out", False)):
+        return EXIT_BAD_INPUT  # before the run, not a traceback after it
     return _simulate_and_report(scenario, args)
 
 

@@ -239,3 +239,45 @@ def test_node_rows_join_tokens_and_health():
         {"reason": "y", "count": 5}, {"reason": "z", "count": 5}, {"reason": "w", "count": 2}]
     assert by[("mission", "c")]["alive"] is False and by[("mission", "c")]["state"] == "running"
     assert by[("plant", "b")]["alive"] and by[("plant", "b")]["state"] is None
+
+
+# ---------------------------------------------------------------------------------------------
+# output paths and pipes of the offline tools (sim, report, plot, rerun)
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    path = tmp_path_factory.mktemp("export") / "sim.mcap"
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "sim", SHORT, "--t-end", "5", "--quiet",
+                           "--out", str(path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert path.exists(), proc.stdout + proc.stderr
+    return path
+
+
+UNWRITABLE = [
+    ("sim", "--json", "{blocker}/x.json"), ("sim", "--plot", "{blocker}/figs"), ("sim", "--out", "{dir}"),
+    ("sim", "--json", "/proc/lbcs-none/x.json"), ("report", "--json", "{blocker}/x.json"),
+    ("plot", "--out", "{blocker}"), ("rerun", "--json", "{dir}"),
+]
+
+
+@pytest.mark.parametrize("command,option,where", UNWRITABLE, ids=[f"{c}{o}-{w}" for c, o, w in UNWRITABLE])
+def test_an_unwritable_output_fails_before_the_run_in_one_line(exported, tmp_path, command, option, where):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a directory")
+    path = where.format(blocker=blocker, dir=tmp_path)
+    # ex8_1 runs for seconds: a check after the run would print its summary first
+    first = str(ROOT / "scenarios" / "ex8_1_obstacle_free.toml") if command == "sim" else str(exported)
+    proc = subprocess.run([sys.executable, "-m", "services.cli", command, first, option, path], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert proc.stdout == "" and "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"lbcs {command}: error: {option} ") and path in lines[0], lines
+
+
+@pytest.mark.parametrize("command", ["report", "info"])
+def test_a_closed_pipe_ends_an_offline_tool_quietly(exported, command):
+    proc = subprocess.Popen([sys.executable, "-m", "services.cli", command, str(exported)], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()  # the reader is gone before the first line: every write fails
+    err = proc.stderr.read().decode()
+    assert proc.wait(120) in (0, 1) and "Traceback" not in err and "BrokenPipe" not in err, err
