@@ -164,9 +164,10 @@ def add_session_args(parser: argparse.ArgumentParser) -> None:
     """Add --zenoh-config, --connect, --listen, --mode, --multicast-scouting and --prefix."""
     group = parser.add_argument_group("Zenoh")
     group.add_argument("--zenoh-config", metavar="FILE", default=None,
-                       help="Zenoh json5 config file (command-line options override it)")
+                       help="Zenoh json5 config file (command-line options override it; default: none)")
     group.add_argument("--connect", metavar="EP", action="append", type=_endpoint_arg, default=[],
-                       help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+                       help=f"endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable; default: a local "
+                            f"lbcs up at {LOCAL_UP_ENDPOINT} when no endpoint or config file is given)")
     group.add_argument("--listen", metavar="EP", action="append", type=_endpoint_arg, default=[],
                        help="endpoint to listen on (repeatable; default loopback only)")
     group.add_argument("--mode", choices=MODES, default=None, help="Zenoh mode (default peer)")

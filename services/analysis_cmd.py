@@ -43,9 +43,13 @@ def add_arguments(parser: argparse.ArgumentParser, name: str = "report") -> None
     parser.add_argument("file", metavar="FILE", help="MCAP recording (live or exported simulation)")
     parser.add_argument("--prefix", default=None, help="key prefix (default: the recording's, else lbcs/default)")
     if name == "plot":
-        parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="directory for the PNGs")
+        parser.add_argument("--out", type=Path, required=True, metavar="DIR",
+                            help="directory for trajectory.png, lyapunov.png and speeds.png (created if missing)")
+        parser.epilog = "example:  lbcs plot session.mcap --out figs"
     else:
-        parser.add_argument("--json", type=Path, default=None, metavar="OUT", help="write the JSON summary here")
+        parser.add_argument("--json", type=Path, default=None, metavar="FILE",
+                            help="also write the JSON summary to this file (default: none)")
+        parser.epilog = "examples:  lbcs report session.mcap   |   lbcs report session.mcap --json summary.json --quiet"
         parser.add_argument("--quiet", action="store_true", help="no summary text")
 
 

@@ -69,15 +69,11 @@ def main(argv: list[str] | None = None) -> int:
     if name not in COMMANDS:
         print(f"lbcs: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
-    module_name, text = COMMANDS[name]
     try:
-        module = importlib.import_module(module_name)
+        module, parser = build_parser(name)
     except ModuleNotFoundError as exc:
         print(f"lbcs {name}: not available in this build ({exc.name} missing)", file=sys.stderr)
         return 2
-    parser = argparse.ArgumentParser(prog=f"lbcs {name}", description=text)
-    parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
-    module.add_arguments(parser, name) if _takes_name(module) else module.add_arguments(parser)
     args = parser.parse_args(rest)
     args.command = name
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
@@ -94,6 +90,17 @@ def main(argv: list[str] | None = None) -> int:
     except SessionOpenError as exc:  # a refused or unreachable router: the cause, no traceback
         print(f"lbcs {name}: {exc}", file=sys.stderr)
         return 1
+
+
+def build_parser(name: str) -> tuple[object, argparse.ArgumentParser]:
+    """(module, argument parser) of subcommand ``name``; ModuleNotFoundError if not installed."""
+    module_name, text = COMMANDS[name]
+    module = importlib.import_module(module_name)
+    parser = argparse.ArgumentParser(prog=f"lbcs {name}", description=text)
+    parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+                        help="least severe log messages shown on stderr (default INFO)")
+    module.add_arguments(parser, name) if _takes_name(module) else module.add_arguments(parser)
+    return module, parser
 
 
 def _quiet_stdout() -> None:

@@ -30,16 +30,18 @@ FIELDS = {"xi": "xi", "xi_seed": "xi_seed", "pos_sigma": "pos_sigma_m",
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_session_args(parser)
-    parser.add_argument("--xi", type=float, help="paper noise level in [0, 1]")
-    parser.add_argument("--xi-seed", type=int)
-    parser.add_argument("--pos-sigma", type=float, metavar="M", help="position noise std-dev, m")
-    parser.add_argument("--heading-sigma", type=float, metavar="RAD")
-    parser.add_argument("--delay-ms", type=float)
-    parser.add_argument("--jitter-ms", type=float)
-    parser.add_argument("--drop", type=float, metavar="P", help="pose drop probability")
-    parser.add_argument("--seed", type=int, help="impairment random seed")
+    keep = "default: unchanged"
+    parser.add_argument("--xi", type=float, help=f"the paper's noise level in [0, 1] of (31) ({keep})")
+    parser.add_argument("--xi-seed", type=int, help=f"seed of the xi noise ({keep})")
+    parser.add_argument("--pos-sigma", type=float, metavar="M", help=f"position noise std-dev, m ({keep})")
+    parser.add_argument("--heading-sigma", type=float, metavar="RAD", help=f"heading noise std-dev, rad ({keep})")
+    parser.add_argument("--delay-ms", type=float, metavar="MS", help=f"fixed delay of each pose, ms ({keep})")
+    parser.add_argument("--jitter-ms", type=float, metavar="MS", help=f"std-dev of extra random delay, ms ({keep})")
+    parser.add_argument("--drop", type=float, metavar="P", help=f"pose drop probability in [0, 1] ({keep})")
+    parser.add_argument("--seed", type=int, help=f"seed of the impairment generator ({keep})")
     parser.add_argument("--timeout", type=float, default=10.0, metavar="S",
-                        help="how long to wait for the mission's current impairment")
+                        help="how long to wait for the mission's impairment and acknowledgement (default 10 s)")
+    parser.epilog = "examples:  lbcs impair --drop 0.1 --delay-ms 50   |   lbcs impair --xi 0.5 --pos-sigma 0.01"
 
 
 def run(args: argparse.Namespace) -> int:

@@ -24,6 +24,7 @@ EXIT_OK, EXIT_BAD = 0, 2
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", metavar="FILE", help="MCAP recording")
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
+    parser.epilog = "examples:  lbcs info session.mcap   |   lbcs info session.mcap --json"
 
 
 def recording_info(path: str | Path) -> dict[str, Any]:

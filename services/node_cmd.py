@@ -141,6 +141,7 @@ def node_list(args: argparse.Namespace) -> int:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from interfaces.session import add_session_args
 
+    parser.epilog = "examples: lbcs node list; lbcs node list --json --prefix lbcs/swarm2"
     sub = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
     p = sub.add_parser("list", help="service instances: liveliness and latest health",
                        description="List the service instances on the bus (liveliness tokens) with "

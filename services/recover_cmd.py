@@ -26,6 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("output", metavar="OUT", help="new MCAP file to write (must not be IN)")
     parser.add_argument("--compression", choices=["zstd", "lz4", "none"], default="zstd",
                         help="compression of OUT's chunks (default zstd)")
+    parser.epilog = "example:  lbcs recover cut.mcap whole.mcap"
 
 
 def recover(src: str | Path, dst: str | Path, compression: str = "zstd") -> dict[str, Any]:

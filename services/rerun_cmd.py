@@ -52,9 +52,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--form", choices=["paper", "exact"], default=None,
                         help="controller form (default: the mission scenario's)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                        help="override a scenario value, e.g. controller.beta=12 (VALUE as JSON; repeatable)")
+                        help="override a scenario value, e.g. controller.beta=12 (VALUE as JSON; repeatable; "
+                             "default: none, the recorded mission as it ran)")
     parser.add_argument("--prefix", default=None, help="key prefix (default: the recording's, else lbcs/default)")
-    parser.add_argument("--json", type=Path, default=None, metavar="OUT", help="write the comparison as JSON")
+    parser.add_argument("--json", type=Path, default=None, metavar="FILE",
+                        help="also write the comparison to this JSON file (default: none)")
+    parser.epilog = ("examples:  lbcs rerun session.mcap   |   lbcs rerun session.mcap --set controller.beta=12 "
+                     "--json diff.json")
     parser.add_argument("--tolerance", type=float, default=TOLERANCE,
                         help=f"largest |difference| counted as identical (default {TOLERANCE:g})")
 

@@ -14,13 +14,33 @@ import threading
 
 import zenoh
 
-from interfaces.session import SessionConfig, add_session_args, open_session
+from interfaces.session import SessionConfig, open_session, validate_endpoint
+
+ROUTER_DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
 LOG = logging.getLogger("lbcs.router")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_session_args(parser)
+    # Only what a router uses: it routes every key (no --prefix), is always a router (no --mode)
+    # and finds its peers by its endpoints (no multicast scouting).
+    parser.add_argument("--zenoh-config", metavar="FILE", default=None,
+                        help="Zenoh json5 router config, e.g. deploy/zenoh/router.json5 (command-line "
+                             "endpoints override it; default: none)")
+    parser.add_argument("--listen", metavar="EP", action="append", type=endpoint_arg, default=[],
+                        help="endpoint to listen on, e.g. tcp/10.0.0.1:7447 (repeatable; default: the "
+                             f"config file's, else {ROUTER_DEFAULT_LISTEN})")
+    parser.add_argument("--connect", metavar="EP", action="append", type=endpoint_arg, default=[],
+                        help="another router to connect to (repeatable; default: none)")
+    parser.epilog = ("examples:  lbcs router --listen tcp/10.0.0.1:7447   |   "
+                     "lbcs router --zenoh-config deploy/zenoh/router.json5")
+
+
+def endpoint_arg(value: str) -> str:
+    try:
+        return validate_endpoint(value)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -32,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
                         config_file=args.zenoh_config)
     with open_session(cfg) as session:
         LOG.info("router %s up (listen: %s)", session.info.zid(),
-                 ", ".join(args.listen) or "from the config file, else tcp/127.0.0.1:7447")
+                 ", ".join(args.listen) or f"from the config file, else {ROUTER_DEFAULT_LISTEN}")
         stop.wait()
     LOG.info("router stopped")
     return 0

@@ -33,23 +33,29 @@ def add_arguments(parser: argparse.ArgumentParser, name: str = "sim") -> None:
 
     parser.add_argument("scenario", metavar="SCENARIO", help="scenario TOML file (docs/scenarios.md)")
     if name == "check":
+        parser.epilog = "example:  lbcs check scenarios/ex8_3_obstacles.toml"
         return
+    parser.epilog = ("examples:  lbcs sim scenarios/ex8_3_obstacles.toml --plot figs   |   "
+                     "lbcs sim scenarios/ex9_1_noise.toml --xi 0.5 --seed 3 --json summary.json")
     parser.add_argument("--form", choices=["paper", "exact"], default=None,
-                        help="controller form: (20)-(21) as printed, or the exact gradient of L_p")
+                        help="controller form: (20)-(21) as printed, or the exact gradient of L_p "
+                             "(default: the scenario's)")
     parser.add_argument("--switching", choices=SWITCHING_RULES, default=None,
                         help="switching rule: paper = (18) as printed, nothing added; distance = (18) "
                              "plus rest capture; arrival = on entering the landmark's disc, plus rest "
                              "and pass capture (default: the scenario's)")
-    parser.add_argument("--xi", type=float, default=None, help="noise level xi in [0, 1] of (31)")
-    parser.add_argument("--seed", type=int, default=None, help="seed of the noise generator")
+    parser.add_argument("--xi", type=float, default=None, help="noise level xi in [0, 1] of (31) (default: the scenario's)")
+    parser.add_argument("--seed", type=int, default=None, help="seed of the noise generator (default: the scenario's)")
     parser.add_argument("--t-end", type=float, default=None, dest="t_end",
-                        help="simulated time to run, s")
+                        help="simulated time to run, s (default: the scenario's simulation.t_end)")
     parser.add_argument("--json", type=Path, default=None, metavar="FILE",
-                        help="write the JSON summary here (NaN/inf as null)")
+                        help="write the JSON summary to this file (NaN/inf as null; default: none)")
     parser.add_argument("--plot", type=Path, default=None, metavar="DIR",
-                        help="write trajectory.png, lyapunov.png and speeds.png here")
+                        help="write trajectory.png, lyapunov.png and speeds.png into this directory "
+                             "(default: none)")
     parser.add_argument("--out", type=Path, default=None, metavar="FILE.mcap",
-                        help="also write the run as an MCAP recording (same layout as a live one)")
+                        help="also write the run to this MCAP file (same layout as a live recording; "
+                             "default: none)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar, no summary text")
 
 

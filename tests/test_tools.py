@@ -281,3 +281,46 @@ def test_a_closed_pipe_ends_an_offline_tool_quietly(exported, command):
     proc.stdout.close()  # the reader is gone before the first line: every write fails
     err = proc.stderr.read().decode()
     assert proc.wait(120) in (0, 1) and "Traceback" not in err and "BrokenPipe" not in err, err
+
+
+# ---------------------------------------------------------------------------------------------
+# --help: a line and the default for every option, and examples (the subcommands owned here)
+HELP_CHECKED = ["sim", "check", "report", "plot", "rerun", "impair", "info", "recover", "router", "topic", "node",
+                "param"]
+
+
+def _help_problems(parser, where: str) -> list[str]:
+    import argparse
+
+    out = []
+    for a in parser._actions:
+        if isinstance(a, argparse._HelpAction):
+            continue
+        if isinstance(a, argparse._SubParsersAction):
+            for name, sub in a.choices.items():
+                out += _help_problems(sub, f"{where} {name}")
+            continue
+        name = "/".join(a.option_strings) or a.dest
+        flag = isinstance(a, (argparse._StoreTrueAction, argparse._StoreConstAction))
+        if not a.help:
+            out.append(f"{where} {name}: no help")
+        elif a.option_strings and not flag and not a.required and "default" not in a.help:
+            out.append(f"{where} {name}: the help does not give the default")
+    return out
+
+
+@pytest.mark.parametrize("command", HELP_CHECKED)
+def test_every_option_has_a_help_line_with_its_default_and_the_help_has_examples(command):
+    from services.cli import build_parser
+
+    _, parser = build_parser(command)
+    assert _help_problems(parser, command) == []
+    assert "example" in (parser.epilog or ""), f"lbcs {command} --help shows no example"
+
+
+def test_router_help_offers_only_what_a_router_uses():
+    r = subprocess.run([sys.executable, "-m", "services.cli", "router", "--help"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0 and "--listen" in r.stdout and "--zenoh-config" in r.stdout
+    for unused in ("--prefix", "--mode", "--multicast-scouting"):
+        assert unused not in r.stdout, unused
