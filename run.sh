@@ -5,4 +5,5 @@ set -eu
 root=$(cd "$(dirname "$0")" && pwd)
 "$root/scripts/ensure-venv.sh"
 if [ "$#" -eq 0 ]; then set -- --speedup 5; fi
+echo "[run] lbcs up $* (mission, plant and controller as processes; Ctrl-C stops them in order)" >&2
 exec "$root/.venv/bin/lbcs" up "$@"
