@@ -4,8 +4,9 @@ A change names a scenario key (``controller.beta``) and a value as a scenario fi
 it. It is checked the way a scenario is, by validating the whole scenario with the change in
 (:func:`interfaces.scenario.scenario_from_dict`), so a rejection names the field and the value
 exactly as ``lbcs check`` would, and a value that would be refused in a file is refused here.
-The controller service queues accepted changes and applies them at the start of a tick
-(:meth:`LiveParams.apply`); ``lbcs rerun`` applies the recorded ones at the same ticks. No clock,
+The controller service checks and prepares a change when it arrives and swaps it in at the
+start of its next tick (:class:`ParamDesk`); ``lbcs rerun`` applies the recorded ones at the
+same ticks (:meth:`LiveParams.apply`). No clock,
 no I/O.
 """
 
@@ -14,11 +15,13 @@ from __future__ import annotations
 import json
 import math
 import threading
+from dataclasses import dataclass
 from typing import Any
 
 from interfaces.codec import try_decode
 from interfaces.messages import ParamChange, ParamValues
 from interfaces.scenario import Scenario, ScenarioError, scenario_from_dict, scenario_to_dict
+from lbcs_control import ControlParams, SwitchConfig
 from lbcs_control.loop import SwitchedController
 from sim_plant.setup import control_params, switch_config
 
@@ -61,6 +64,19 @@ def encode_value(value: Any) -> str:
         raise ParamError(f"value {value!r}: must be finite (no NaN or inf)") from None
 
 
+@dataclass(frozen=True)
+class Prepared:
+    """A checked change with everything the law needs built, so that applying it at a tick is
+    only a swap (validating and building cost 50 ms at n = 1000: not inside a tick)."""
+
+    name: str
+    value: Any
+    scenario: Scenario
+    form: str | None
+    params: ControlParams
+    switching: SwitchConfig
+
+
 class LiveParams:
     """The scenario the controller runs now, and the changes to it.
 
@@ -81,27 +97,36 @@ class LiveParams:
             out["controller.form"] = self.form
         return out
 
-    def check(self, name: str, value: Any) -> Scenario:
-        """The scenario with the change in, validated; ParamError naming the field and value."""
+    def check(self, name: str, value: Any, base: Prepared | None = None) -> Scenario:
+        """The scenario (now, or after ``base``) with the change in, validated; ParamError
+        naming the field and the value."""
         if name not in NAMES:
             raise ParamError(f"unknown parameter {name!r} (known: {', '.join(NAMES)})")
-        data = scenario_to_dict(self.scenario)
+        data = scenario_to_dict(self.scenario if base is None else base.scenario)
         data["controller"][name.split(".", 1)[1]] = value
         try:
             return scenario_from_dict(data)
         except ScenarioError as exc:
             raise ParamError(str(exc)) from None
 
-    def apply(self, ctrl: SwitchedController, name: str, value: Any) -> None:
-        """Check and apply a change to ``ctrl`` (call between ticks). The latched subsystem p,
-        the rest and stall windows and the noise generator carry on; only the law changes."""
-        new = self.check(name, value)
-        form = None if name == "controller.form" else self.form
-        params = control_params(new, form)
-        ctrl.params = params
-        ctrl.switching.config = switch_config(new)
-        self.scenario, self.form = new, form
+    def prepare(self, name: str, value: Any, base: Prepared | None = None) -> Prepared:
+        """Check a change (on top of ``base``, a change not applied yet) and build the law's
+        parameters for it; any thread."""
+        new = self.check(name, value, base)
+        form = None if name == "controller.form" else (self.form if base is None else base.form)
+        return Prepared(name, value, new, form, control_params(new, form), switch_config(new))
+
+    def commit(self, ctrl: SwitchedController, change: Prepared) -> None:
+        """Apply a prepared change to ``ctrl`` (between ticks). The latched subsystem p, the
+        rest and stall windows and the noise generator carry on; only the law changes."""
+        ctrl.params = change.params
+        ctrl.switching.config = change.switching
+        self.scenario, self.form = change.scenario, change.form
         self.changes += 1
+
+    def apply(self, ctrl: SwitchedController, name: str, value: Any) -> None:
+        """Check and apply a change now (``lbcs rerun``)."""
+        self.commit(ctrl, self.prepare(name, value))
 
 
 class ParamDesk:
@@ -113,7 +138,8 @@ class ParamDesk:
         self.live = live
         self.mission_id = mission_id
         self._lock = threading.Lock()
-        self._due: list[tuple[str, Any, str, Any]] = []
+        self._offer_lock = threading.Lock()
+        self._due: list[tuple[Prepared, str, Any]] = []
 
     def offer(self, payload: bytes, token: Any, stamp_ns: int) -> ParamChange | None:
         """Queue a request; the rejection to answer at once, or None when it was queued."""
@@ -126,35 +152,34 @@ class ParamDesk:
                 raise ParamError(f"mission_id {req.mission_id!r}: this controller runs mission "
                                  f"{self.mission_id!r}")
             value = decode_value(req.name, req.value_json)
-            self.live.check(req.name, value)
+            # One request at a time, each on top of those still queued; the tick's lock is held
+            # only to read and append, not while validating (tens of ms at n = 1000).
+            with self._offer_lock:
+                with self._lock:
+                    base = self._due[-1][0] if self._due else None
+                change = self.live.prepare(req.name, value, base)
+                with self._lock:
+                    self._due.append((change, req.value_json, token))
         except ParamError as exc:
             return self._rejection(req.name, req.value_json, stamp_ns, str(exc))
-        with self._lock:
-            self._due.append((req.name, value, req.value_json, token))
         return None
 
     def apply_due(self, ctrl: SwitchedController, tick: int, stamp_ns: int) -> list[tuple[ParamChange, Any]]:
-        """Apply every queued change before tick ``tick`` is computed (in arrival order); returns
-        (acknowledgement, token) per change: applied from this tick, or why not (an earlier
-        change of the same batch can make a later one invalid)."""
+        """Apply every queued change before tick ``tick`` is computed (in arrival order; each was
+        checked on top of the ones before it, so none can fail here); returns (acknowledgement,
+        token) per change."""
         with self._lock:
             due, self._due = self._due, []
-        out = []
-        for name, value, value_json, token in due:
-            try:
-                self.live.apply(ctrl, name, value)
-            except ParamError as exc:
-                out.append((self._rejection(name, value_json, stamp_ns, str(exc)), token))
-                continue
-            out.append((ParamChange(0, stamp_ns, self.mission_id, name, value_json, True, "", tick, stamp_ns),
-                        token))
-        return out
+            for change, _, _ in due:
+                self.live.commit(ctrl, change)
+        return [(ParamChange(0, stamp_ns, self.mission_id, change.name, value_json, True, "", tick, stamp_ns), token)
+                for change, value_json, token in due]
 
     def drain(self) -> list[Any]:
         """The tokens of changes still queued (the controller is stopping)."""
         with self._lock:
             due, self._due = self._due, []
-        return [token for *_, token in due]
+        return [token for _, _, token in due]
 
     def values(self, tick: int, stamp_ns: int) -> ParamValues:
         return ParamValues(0, stamp_ns, self.mission_id, tick, self.live.values(), self.live.changes)
