@@ -23,15 +23,17 @@ key                                     message             meaning
 
 from __future__ import annotations
 
+from typing import Any
+
 from dataclasses import dataclass
 
+from interfaces.ids import ID_CHARS, id_problem
 from interfaces.messages import (
-    ID_CHARS, ID_MAX_LEN, Clock, Command, ControllerStatus, Health, Impairment, LinkHealth,
+    Clock, Command, ControllerStatus, Health, Impairment, LinkHealth,
     Mission, MissionOutcome, MissionStatus, ParamChange, ParamValues, Pose,
 )
 
 DEFAULT_PREFIX = "lbcs/default"
-_FORBIDDEN = "*$#?"
 
 # Key suffixes after the prefix; "*" stands for one identifier chunk.
 _PATTERNS: tuple[tuple[tuple[str, ...], type], ...] = (
@@ -55,14 +57,9 @@ _PATTERNS: tuple[tuple[tuple[str, ...], type], ...] = (
 
 def validate_id(value: str, what: str = "id") -> str:
     """Check one key chunk (vehicle id, service, instance, prefix chunk); returns it unchanged."""
-    if not isinstance(value, str) or not value:
-        raise ValueError(f"{what} {value!r}: must be a non-empty string")
-    bad = sorted(set(value) - ID_CHARS)
-    if bad:
-        hint = " (wildcards *, $, #, ? are not allowed)" if any(c in _FORBIDDEN for c in bad) else ""
-        raise ValueError(f"{what} {value!r}: contains {''.join(bad)!r}; use letters, digits, '_', '.', '-'{hint}")
-    if len(value) > ID_MAX_LEN:
-        raise ValueError(f"{what} {value!r}: longer than {ID_MAX_LEN} characters")
+    problem = id_problem(value)
+    if problem:
+        raise ValueError(f"{what} {value!r}: {problem}")
     return value
 
 
@@ -85,10 +82,6 @@ class Keys:
 
     def __post_init__(self) -> None:
         validate_prefix(self.prefix)
-
-    @classmethod
-    def for_swarm(cls, swarm: str) -> "Keys":
-        return cls(f"lbcs/{validate_id(swarm, 'swarm name')}")
 
     def _vehicle(self, root: str, vid: str, leaf: str) -> str:
         return f"{self.prefix}/{root}/{validate_id(vid, 'vehicle id')}/{leaf}"
@@ -205,7 +198,7 @@ class Keys:
             return validate_id(parts[1], f"vehicle id in key {key!r}")
         raise ValueError(f"key {key!r} is not a per-vehicle key under {self.prefix!r}")
 
-    def message_type_for_key(self, key: str) -> type | None:
+    def message_type_for_key(self, key: str) -> type[Any] | None:
         """The message class carried on ``key``, or None (unknown key, or a liveliness token)."""
         parts = self._suffix(key)
         if parts is None:
@@ -222,6 +215,6 @@ class Keys:
         return tuple((f"{self.prefix}/{'/'.join(p)}", cls) for p, cls in _PATTERNS)
 
 
-def message_type_for_key(key: str, prefix: str = DEFAULT_PREFIX) -> type | None:
+def message_type_for_key(key: str, prefix: str = DEFAULT_PREFIX) -> type[Any] | None:
     """Module-level shortcut of :meth:`Keys.message_type_for_key`."""
     return Keys(prefix).message_type_for_key(key)

@@ -13,6 +13,8 @@ import logging
 import os
 import sys
 
+from .exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
+
 COMMANDS: dict[str, tuple[str, str]] = {
     "up": ("services.launcher", "start the whole live system and run a mission to its end"),
     "sim": ("services.sim_cmd", "offline closed-loop simulation of a scenario (no network)"),
@@ -22,7 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "impair": ("services.impair_cmd", "change noise and impairment levels of a running mission"),
     "param": ("services.param_cmd", "read or change the running controller's parameters (acknowledged)"),
     "bridge": ("services.bridge", "MAVLink rover bridge (same Zenoh interface as the plant)"),
-    "mavsim": ("sim_plant.mavsim", "ArduPilot-Rover-like MAVLink simulator of N rovers"),
+    "mavsim": ("services.mavsim_cmd", "ArduPilot-Rover-like MAVLink simulator of N rovers"),
     "record": ("services.recorder", "record the bus into an MCAP file"),
     "replay": ("services.replayer", "replay an MCAP recording onto the bus"),
     "rerun": ("services.rerun_cmd", "re-run the controller against a recording and compare"),
@@ -32,7 +34,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "recover": ("services.recover_cmd", "rewrite the intact part of a cut or damaged recording"),
     "check": ("services.sim_cmd", "validate a scenario file and print what it defines"),
     "router": ("services.router_cmd", "a Zenoh router (for deployments across machines)"),
-    "sweep": ("services.sweep", "parameter sweeps of scenarios, offline or live, with tables and plots"),
+    "sweep": ("services.sweep.cli", "parameter sweeps of scenarios, offline or live, with tables and plots"),
     "topic": ("services.topic_cmd", "bus keys: list (types, rates), echo KEY (decoded), hz KEY (rate)"),
     "node": ("services.node_cmd", "service instances on the bus: liveliness and latest health"),
 }
@@ -58,22 +60,29 @@ def _usage() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _dispatch(argv)
+    except KeyboardInterrupt:  # Ctrl-C at any point, start-up included: interrupted, quietly
+        return EXIT_INTERRUPTED
+
+
+def _dispatch(argv: list[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())
-        return 0 if argv else 2
+        return EXIT_OK if argv else EXIT_USAGE
     if argv[0] == "--version":
         print(f"lbcs-swarm {version()}")
-        return 0
+        return EXIT_OK
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:
         print(f"lbcs: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     try:
         module, parser = build_parser(name)
     except ModuleNotFoundError as exc:
         print(f"lbcs {name}: not available in this build ({exc.name} missing)", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     args = parser.parse_args(rest)
     args.command = name
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
@@ -82,14 +91,12 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return int(module.run(args) or 0)
-    except KeyboardInterrupt:
-        return 130
     except BrokenPipeError:  # the reader went away (lbcs report F | head): stop quietly
         _quiet_stdout()
-        return 0
+        return EXIT_OK
     except SessionOpenError as exc:  # a refused or unreachable router: the cause, no traceback
         print(f"lbcs {name}: {exc}", file=sys.stderr)
-        return 1
+        return EXIT_FAILED
 
 
 def build_parser(name: str) -> tuple[object, argparse.ArgumentParser]:

@@ -1,7 +1,8 @@
 """``lbcs sim`` and ``lbcs check``: offline closed-loop simulation of a scenario file, no network.
 
     lbcs sim SCENARIO [--form paper|exact] [--switching paper|distance|arrival] [--xi X] [--seed N]
-                      [--t-end S] [--json FILE] [--plot DIR] [--out FILE.mcap] [--quiet]
+                      [--t-end S] [--engine auto|compiled|python] [--json FILE] [--plot DIR]
+                      [--out FILE.mcap] [--quiet]
     lbcs check SCENARIO
 
 Precedence of settings: command line > scenario file > defaults. Command-line overrides are
@@ -21,7 +22,7 @@ import json
 import math
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 ADD_ARGUMENTS_TAKES_NAME = True
 
@@ -48,6 +49,10 @@ def add_arguments(parser: argparse.ArgumentParser, name: str = "sim") -> None:
     parser.add_argument("--seed", type=int, default=None, help="seed of the noise generator (default: the scenario's)")
     parser.add_argument("--t-end", type=float, default=None, dest="t_end",
                         help="simulated time to run, s (default: the scenario's simulation.t_end)")
+    parser.add_argument("--engine", choices=["auto", "compiled", "python"], default="auto",
+                        help="closed loop: compiled (one numba kernel), python (the readable "
+                             "reference, same trajectory to rounding), auto: compiled when it "
+                             "supports the options (default)")
     parser.add_argument("--json", type=Path, default=None, metavar="FILE",
                         help="write the JSON summary to this file (NaN/inf as null; default: none)")
     parser.add_argument("--plot", type=Path, default=None, metavar="DIR",
@@ -106,20 +111,23 @@ def apply_overrides(scenario, *, form=None, switching=None, xi=None, seed=None, 
 
 
 def _simulate_and_report(scenario, args: argparse.Namespace) -> int:
-    from sim_plant.simulate import simulate
+    from sim_plant.simulate import EngineUnsupported, simulate
 
     bar, progress = _progress_bar(scenario.simulation.t_end, disable=args.quiet)
     try:
-        result = simulate(scenario, progress=progress)
+        result = simulate(scenario, progress=progress, engine=getattr(args, "engine", "auto"))
+    except EngineUnsupported as exc:
+        print(f"error: --engine: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     finally:
         if bar is not None:
             bar.close()
     summary = result.summary
     if not args.quiet:
-        print(format_summary(summary, scenario.geometry.v_max))
+        print(format_summary(summary, scenario.geometry.v_max) + f" [{result.engine} loop]")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(json_safe(summary), indent=2, allow_nan=False) + "\n",
+        args.json.write_text(json.dumps(summary.to_json(), indent=2, allow_nan=False) + "\n",
                              encoding="utf-8")
         if not args.quiet:
             print(f"summary written to {args.json}")
@@ -135,7 +143,7 @@ def _simulate_and_report(scenario, args: argparse.Namespace) -> int:
         write_sim_mcap(result, args.out)
         if not args.quiet:
             print(f"recording written to {args.out}")
-    return EXIT_CONVERGED if summary["converged"] and summary["arrived"] else EXIT_NOT_CONVERGED
+    return EXIT_CONVERGED if summary.converged and summary.arrived else EXIT_NOT_CONVERGED
 
 
 def _progress_bar(t_end: float, disable: bool):
@@ -154,26 +162,13 @@ def _progress_bar(t_end: float, disable: bool):
     return bar, progress
 
 
-def json_safe(value: Any) -> Any:
-    """Plain JSON data: numpy scalars and arrays unwrapped, NaN and inf as None."""
-    if isinstance(value, dict):
-        return {str(k): json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [json_safe(v) for v in value]
-    if hasattr(value, "tolist"):  # numpy scalar or array
-        return json_safe(value.tolist())
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
 def _fmt(x: Any, spec: str = ".3f") -> str:
     if x is None or (isinstance(x, float) and not math.isfinite(x)):
         return "-"
     return format(x, spec)
 
 
-def format_summary(s: dict, v_max: float | None = None) -> str:
+def format_summary(s: Mapping[str, Any], v_max: float | None = None) -> str:
     """A short human summary of a run."""
     r_v = s["protective_radius"]
     vmax_text = "" if v_max is None else f" vs v_max = {v_max:.3f} m/s"

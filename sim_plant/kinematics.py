@@ -39,16 +39,32 @@ def limit_steering(v: np.ndarray, w: np.ndarray, eta: float, phi_max: float,
                    v_turn_min: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """What a front-steered car can follow: |w| <= |v| tan(phi_max) / eta (no turning in place).
 
-    ``v_turn_min`` > 0 lets a car that is asked to turn with little speed creep forward at that
-    speed (in the commanded direction, forward when v = 0) so it can still turn.
+    ``v_turn_min`` > 0 lets a car that is asked for a turn it cannot follow at the commanded
+    speed (|w| above the cap at |v|) creep at ``v_turn_min`` (in the commanded direction, forward
+    when v = 0) so it can still turn. A turn it can follow never raises the speed: near rest the
+    law asks for tiny (v, w), and creeping then would keep the car moving at v_turn_min forever.
     """
     v = np.asarray(v, dtype=float)
     w = np.asarray(w, dtype=float)
+    ratio = math.tan(phi_max) / eta
     if v_turn_min > 0.0:
-        creep = (np.abs(v) < v_turn_min) & (w != 0.0)
+        creep = (np.abs(v) < v_turn_min) & (np.abs(w) > np.abs(v) * ratio)
         v = np.where(creep, np.where(v < 0.0, -v_turn_min, v_turn_min), v)
-    w_cap = np.abs(v) * math.tan(phi_max) / eta
+    w_cap = np.abs(v) * ratio
     return v, np.clip(w, -w_cap, w_cap)
+
+
+def vehicle_step(state: np.ndarray, v: np.ndarray, w: np.ndarray, eta: float, dt: float,
+                 phi_max: float | None = None, v_turn_min: float = 0.0
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The vehicles' physics for one step, shared by every simulated plant (the RK4 swarm and
+    ``lbcs mavsim``): front-steered limits when ``phi_max`` is set, then (3) with (v, w) held
+    for ``dt``, headings wrapped to (-pi, pi]. Returns (new state, applied v, applied w)."""
+    if phi_max is not None:
+        v, w = limit_steering(v, w, eta, phi_max, v_turn_min)
+    new = rk4_hold(state, v, w, eta, dt)
+    new[:, 2] = np.arctan2(np.sin(new[:, 2]), np.cos(new[:, 2]))
+    return new, np.asarray(v, dtype=float), np.asarray(w, dtype=float)
 
 
 @njit(cache=True, nogil=True)

@@ -1,9 +1,9 @@
-"""``lbcs mavsim``: N simulated ArduPilot Rovers speaking MAVLink 2, one process, one loop.
+"""The simulated ArduPilot Rover autopilot behind ``lbcs mavsim``: N rovers, messages in,
+messages and state out (no sockets, no clock).
 
 This stands in for ArduPilot SITL (not available here). Each rover has its own system id
-(``sysid_base + i``) and its own link on ``base_port + port_step * i`` (SITL's layout), served
-as ``udpin`` (the rover binds the port and answers whoever sent to it) or ``tcpin`` (any number
-of clients). ``--base-port 0`` lets the OS pick free ports; the chosen URLs are printed.
+(``sysid_base + i``); :mod:`services.mavsim_server` gives each its own link on ``base_port +
+port_step * i`` (SITL's layout) and :mod:`services.mavsim_cmd` is the ``lbcs mavsim`` command.
 
 What is simulated (matching Rover/GCS_MAVLink_Rover.cpp and Rover/mode_guided.cpp)
 ------------------------------------------------------------------------------------
@@ -53,36 +53,30 @@ What is simulated (matching Rover/GCS_MAVLink_Rover.cpp and Rover/mode_guided.cp
 * MAVLink 2 signing with ``--signing-key``: outgoing packets are signed; incoming packets that
   are unsigned (except RADIO_STATUS, as ArduPilot) or carry a wrong signature are dropped.
 
-Vehicle model: the car-like model (3) of :mod:`sim_plant.kinematics`, one ``rk4_hold`` step of
-all rovers at once every 1/physics_hz simulated seconds, (v, w) held over the step; w applied as
-commanded, v rate-limited by ATC_ACCEL_MAX (no other actuator lag). ``--steering-limit`` passes (v, w) through ``limit_steering``
-(eta, phi_max = atan 2, v_turn_min) so the car cannot turn in place. Reported velocities are the
+Vehicle model: the simulated plant's own physics, :func:`sim_plant.kinematics.vehicle_step` (the
+car-like model (3), RK4 with (v, w) held), for all rovers at once every 1/physics_hz simulated
+seconds; w applied as commanded, v rate-limited by ATC_ACCEL_MAX (no other actuator lag).
+``--steering-limit`` applies its front-steered limits (eta, phi_max = atan 2, v_turn_min) so the
+car cannot turn in place. Reported velocities are the
 centre-point velocity of (3). Simulated time runs ``--speedup`` times wall time; every period
 (heartbeat, telemetry, GUID_TIMEOUT) is in simulated time, as with SITL's speedup.
 
 The simulator core (:class:`MavSwarm`) has no sockets and no clock: the caller passes the
-simulated time; :class:`MavSimServer` is the socket layer.
+simulated time; :class:`services.mavsim_server.MavSimServer` is the socket layer (and checks
+signatures).
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
-import selectors
-import signal
-import socket
-import sys
-import time
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Any, Callable, NamedTuple, Sequence
+from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
 from interfaces import mavlink as mv
 from interfaces.mavlink import mavlink
-from sim_plant.kinematics import car_derivative, limit_steering, rk4_hold
+from sim_plant.kinematics import car_derivative, vehicle_step
 
 # ---------------------------------------------------------------------------------------------
 # Core
@@ -147,7 +141,7 @@ DEFAULT_ORIGIN = (-35.363261, 149.165230, 584.0)
 
 
 class Outgoing(NamedTuple):
-    index: int          # rover index
+    rover: int          # rover index
     msg: Any            # pymavlink message object
     reply_only: bool    # True: only to the peer the request came from
 
@@ -291,11 +285,9 @@ class MavSwarm:
         slowing = np.abs(np.asarray(v, dtype=float)) < np.abs(self.v)
         lim = np.where(slowing, self.decel_max, self.accel_max) * self.dt
         v = self.v + np.clip(dv, -lim, lim)
-        if self.steering_limit:
-            v, w = limit_steering(v, w, self.eta, self.phi_max, self.v_turn_min)
-        self.v, self.w = np.asarray(v, dtype=float), np.asarray(w, dtype=float)
-        self.state = rk4_hold(self.state, self.v, self.w, self.eta, self.dt)
-        self.state[:, 2] = mv.wrap_pi(self.state[:, 2])
+        self.state, self.v, self.w = vehicle_step(self.state, v, w, self.eta, self.dt,
+                                                  self.phi_max if self.steering_limit else None,
+                                                  self.v_turn_min)
 
     def _commanded(self) -> tuple[np.ndarray, np.ndarray]:
         kind = self.kind
@@ -314,7 +306,7 @@ class MavSwarm:
             return
         expired = active & (self.t - self.t_time > self.timeout + 1e-9)
         for i in np.flatnonzero(expired):
-            self._stop(i)
+            self._stop(int(i))
             self.outbox.append(Outgoing(int(i), _text(mavlink.MAV_SEVERITY_WARNING,
                                                       mv.guided_timeout_text(self.timeout[i])), False))
 
@@ -408,10 +400,10 @@ class MavSwarm:
             for name in PARAM_NAMES:
                 self.outbox.append(Outgoing(i, self._param_value(i, name), True))
         elif mtype == "PARAM_REQUEST_READ":
-            name = msg.param_id if msg.param_index < 0 else (
+            wanted: str | None = msg.param_id if msg.param_index < 0 else (
                 PARAM_NAMES[msg.param_index] if msg.param_index < len(PARAM_NAMES) else None)
-            if name in r.params:
-                self.outbox.append(Outgoing(i, self._param_value(i, name), True))
+            if wanted in r.params:
+                self.outbox.append(Outgoing(i, self._param_value(i, wanted), True))
         elif mtype == "PARAM_SET":
             name = msg.param_id
             if name in r.params and not math.isfinite(msg.param_value):
@@ -500,7 +492,7 @@ class MavSwarm:
             mid = _as_int(p[0])
             if mid is None:
                 self.bad_values += 1
-            if mid in _COL:
+            if mid is not None and mid in _COL:
                 self.outbox.append(Outgoing(i, self._make(i, mid), True))
                 result = mavlink.MAV_RESULT_ACCEPTED
             else:
@@ -597,399 +589,3 @@ class MavSwarm:
     def drain(self) -> list[Outgoing]:
         out, self.outbox = self.outbox, []
         return out
-
-
-# ---------------------------------------------------------------------------------------------
-# Socket layer
-# ---------------------------------------------------------------------------------------------
-class ScaledClock:
-    """Simulated seconds since start = speedup x monotonic wall seconds."""
-
-    def __init__(self, speedup: float = 1.0, wall: Callable[[], float] = time.monotonic) -> None:
-        if speedup <= 0:
-            raise ValueError("speedup must be > 0")
-        self.speedup = speedup
-        self.wall = wall
-        self.t0 = wall()
-
-    def __call__(self) -> float:
-        return (self.wall() - self.t0) * self.speedup
-
-    def wall_until(self, t_sim: float) -> float:
-        """Wall seconds from now until simulated time t_sim."""
-        return (t_sim - self()) / self.speedup
-
-
-def _new_parser(sysid: int, key: bytes | None) -> Any:
-    p = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
-    p.robust_parsing = True
-    if key is not None:
-        p.signing.secret_key = key
-        p.signing.sign_outgoing = False
-        p.signing.allow_unsigned_callback = mv.unsigned_allowed_default
-        p.signing.timestamp = mv.signing_timestamp_now()
-    return p
-
-
-class _Link:
-    """One rover's socket: UDP server (peers = whoever sent to it) or TCP server (clients)."""
-
-    PEER_TIMEOUT_S = 30.0
-
-    def __init__(self, index: int, sysid: int, transport: str, host: str, port: int,
-                 key: bytes | None, selector: selectors.BaseSelector) -> None:
-        self.index = index
-        self.selector = selector
-        self.sysid = sysid
-        self.transport = transport
-        self.key = key
-        self.enc = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
-        if key is not None:
-            self.enc.signing.secret_key = key
-            self.enc.signing.sign_outgoing = True
-            self.enc.signing.link_id = 0
-            self.enc.signing.timestamp = mv.signing_timestamp_now()
-        kind = socket.SOCK_DGRAM if transport == "udp" else socket.SOCK_STREAM
-        self.sock = socket.socket(socket.AF_INET, kind)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self.sock.bind((host, port))
-        if transport == "tcp":
-            self.sock.listen(8)
-        self.sock.setblocking(False)
-        self.host, self.port = self.sock.getsockname()[:2]
-        self.peers: dict[Any, list] = {}  # udp: addr -> [parser, last_seen]; tcp: socket -> [parser, addr]
-        self.rejected = 0
-        self.received = 0
-
-    @property
-    def url(self) -> str:
-        return f"{self.transport}in:{self.host}:{self.port}"
-
-    def client_url(self) -> str:
-        return f"udpout:{self.host}:{self.port}" if self.transport == "udp" else f"tcp:{self.host}:{self.port}"
-
-    def encode(self, msg: Any) -> bytes:
-        if self.key is not None:
-            mv.refresh_signing_timestamp(self.enc)
-        buf = msg.pack(self.enc)
-        self.enc.seq = (self.enc.seq + 1) % 256
-        return buf
-
-    def parse(self, parser: Any, data: bytes) -> list[Any]:
-        msgs = parser.parse_buffer(data) or []
-        good = []
-        for m in msgs:
-            if m.get_type() == "BAD_DATA":
-                if "signature" in str(getattr(m, "reason", "")).lower():
-                    self.rejected += 1
-                continue
-            good.append(m)
-        self.received += len(good)
-        return good
-
-    def send(self, buf: bytes, only: Any = None) -> None:
-        if self.transport == "udp":
-            now = time.monotonic()
-            targets = [only] if only is not None else list(self.peers)
-            latest = max(self.peers, key=lambda a: self.peers[a][1], default=None)
-            for addr in targets:
-                if addr not in self.peers:
-                    continue
-                if only is None and addr != latest and now - self.peers[addr][1] > self.PEER_TIMEOUT_S:
-                    del self.peers[addr]
-                    continue
-                try:
-                    self.sock.sendto(buf, addr)
-                except OSError:
-                    pass
-        else:
-            targets = [only] if only is not None else list(self.peers)
-            for s in targets:
-                if s not in self.peers:
-                    continue
-                try:
-                    s.sendall(buf)
-                except (BlockingIOError, InterruptedError):
-                    pass  # a client that does not read loses packets, like a full serial buffer
-                except OSError:
-                    self.drop(s)
-
-    def drop(self, s: socket.socket) -> None:
-        self.peers.pop(s, None)
-        self.selector.unregister(s)
-        s.close()
-
-    def close(self) -> None:
-        if self.transport == "tcp":
-            for s in list(self.peers):
-                self.drop(s)
-        self.sock.close()
-
-
-class MavSimServer:
-    """The socket layer around :class:`MavSwarm`: one selector loop for every rover."""
-
-    def __init__(self, swarm: MavSwarm, *, transport: str = "udp", host: str = "127.0.0.1",
-                 base_port: int = 14550, port_step: int = 10, signing_key: bytes | None = None,
-                 speedup: float = 1.0, clock: ScaledClock | None = None) -> None:
-        self.swarm = swarm
-        self.clock = clock or ScaledClock(speedup)
-        self.selector = selectors.DefaultSelector()
-        self.links: list[_Link] = []
-        try:
-            for i, r in enumerate(swarm.rovers):
-                port = 0 if base_port == 0 else base_port + port_step * i
-                link = _Link(i, r.sysid, transport, host, port, signing_key, self.selector)
-                self.links.append(link)
-                self.selector.register(link.sock, selectors.EVENT_READ, ("listen", link))
-        except OSError:
-            self.close()
-            raise
-        self._wake_r, self._wake_w = socket.socketpair()
-        self._wake_r.setblocking(False)
-        self._wake_w.setblocking(False)
-        self.selector.register(self._wake_r, selectors.EVENT_READ, ("wake", None))
-        self.running = False
-        self.loops = 0
-        self.errors = 0          # messages whose handling raised (counted, logged, loop goes on)
-        self._last_error_log = -math.inf
-
-    def stop(self) -> None:
-        self.running = False
-        try:
-            self._wake_w.send(b"\0")
-        except OSError:
-            pass
-
-    def _flush(self, reply_to: dict[int, Any] | None = None) -> None:
-        for out in self.swarm.drain():
-            link = self.links[out.index]
-            only = reply_to.get(out.index) if (out.reply_only and reply_to) else None
-            link.send(link.encode(out.msg), only)
-
-    def _on_readable(self, key: selectors.SelectorKey) -> None:
-        kind, link = key.data
-        if kind == "wake":
-            try:
-                while self._wake_r.recv(64):
-                    pass
-            except (BlockingIOError, InterruptedError):
-                pass
-            return
-        if kind == "listen" and link.transport == "tcp":
-            try:
-                conn, addr = link.sock.accept()
-            except (BlockingIOError, InterruptedError):
-                return
-            conn.setblocking(False)
-            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            link.peers[conn] = [_new_parser(link.sysid, link.key), addr]
-            self.selector.register(conn, selectors.EVENT_READ, ("client", link))
-            return
-        if kind == "listen":  # udp datagrams
-            for _ in range(64):
-                try:
-                    data, addr = link.sock.recvfrom(65535)
-                except (BlockingIOError, InterruptedError):
-                    return
-                except OSError:
-                    return
-                peer = link.peers.get(addr)
-                if peer is None:
-                    peer = link.peers[addr] = [_new_parser(link.sysid, link.key), 0.0]
-                peer[1] = time.monotonic()
-                self._deliver(link, link.parse(peer[0], data), addr)
-            return
-        sock = key.fileobj  # tcp client
-        try:
-            data = sock.recv(65536)
-        except (BlockingIOError, InterruptedError):
-            return
-        except OSError:
-            data = b""
-        if not data:
-            link.drop(sock)
-            return
-        self._deliver(link, link.parse(link.peers[sock][0], data), sock)
-
-    def _deliver(self, link: _Link, msgs: list[Any], peer: Any) -> None:
-        if not msgs:
-            return
-        self.swarm.advance(self.clock())
-        self._flush()
-        for m in msgs:
-            try:
-                self.swarm.handle(link.index, m)
-            except Exception as exc:  # one bad message must never take every rover down
-                self._count_error(f"rover {link.index}: {m.get_type()}: {exc!r}")
-        self._flush({link.index: peer})
-
-    def _count_error(self, what: str) -> None:
-        self.errors += 1
-        now = time.monotonic()
-        if now - self._last_error_log >= 1.0:  # at most one line a second
-            self._last_error_log = now
-            print(f"mavsim: error #{self.errors} handling {what}", file=sys.stderr, flush=True)
-
-    def run(self, ready: Callable[[], None] | None = None) -> None:
-        self.running = True
-        if ready is not None:
-            ready()
-        while self.running:
-            self.loops += 1
-            self.swarm.advance(self.clock())
-            self._flush()
-            wait = self.clock.wall_until(self.swarm.next_event_time())
-            wait = min(max(wait, 0.0), 0.5)
-            for key, _ in self.selector.select(wait):
-                try:
-                    self._on_readable(key)
-                except Exception as exc:
-                    self._count_error(f"socket event: {exc!r}")
-
-    def close(self) -> None:
-        for link in self.links:
-            try:
-                self.selector.unregister(link.sock)
-            except (KeyError, ValueError):
-                pass
-            link.close()
-        self.links = []
-        for s in (getattr(self, "_wake_r", None), getattr(self, "_wake_w", None)):
-            if s is not None:
-                s.close()
-        self.selector.close()
-
-
-# ---------------------------------------------------------------------------------------------
-# CLI
-# ---------------------------------------------------------------------------------------------
-def parse_poses(spec: str | None, n: int) -> np.ndarray | None:
-    """Poses from a file (JSON [[x, y, theta], ...] or one 'x,y,theta' per line) or an inline
-    list 'x,y,theta;x,y,theta' (ENU, m and rad). Fewer poses than vehicles is an error."""
-    if not spec:
-        return None
-    path = Path(spec)
-    text = path.read_text() if path.is_file() else spec
-    text = text.strip()
-    if text.startswith("["):
-        rows = json.loads(text)
-    else:
-        rows = [[float(v) for v in chunk.replace(",", " ").split()]
-                for chunk in text.replace(";", "\n").splitlines() if chunk.strip() and not chunk.strip().startswith("#")]
-    arr = np.asarray(rows, dtype=float)
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise ValueError("poses must be x,y,theta triples")
-    if arr.shape[0] < n:
-        raise ValueError(f"{arr.shape[0]} poses for {n} vehicles")
-    return arr[:n]
-
-
-def _origin(text: str) -> tuple[float, float, float]:
-    parts = [float(p) for p in text.split(",")]
-    if len(parts) not in (2, 3):
-        raise argparse.ArgumentTypeError("origin is LAT,LON[,ALT]")
-    lat, lon = parts[0], parts[1]
-    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
-        raise argparse.ArgumentTypeError("origin out of range")
-    return lat, lon, parts[2] if len(parts) == 3 else 0.0
-
-
-def _param(text: str) -> tuple[str, float]:
-    name, sep, value = text.partition("=")
-    if not sep or name.upper() not in PARAM_NAMES:
-        raise argparse.ArgumentTypeError(f"expected NAME=VALUE with NAME in {', '.join(PARAM_NAMES)}")
-    return name.upper(), float(value)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--vehicles", "-n", type=int, default=1, help="number of rovers (default 1)")
-    parser.add_argument("--base-port", type=int, default=14550,
-                        help="port of rover 0; rover i uses base + port-step*i (0: OS picks free ports)")
-    parser.add_argument("--port-step", type=int, default=10, help="port spacing (default 10, as SITL)")
-    parser.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
-    parser.add_argument("--transport", choices=("udp", "tcp"), default="udp",
-                        help="udp: the rover serves udpin:HOST:PORT; tcp: tcpin:HOST:PORT")
-    parser.add_argument("--sysid-base", type=int, default=1, help="system id of rover 0 (default 1)")
-    parser.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per wall second")
-    parser.add_argument("--steering-limit", action="store_true",
-                        help="front-steered limits (limit_steering): no turning in place")
-    parser.add_argument("--eta", type=float, default=2.0, help="car-like model eta, m (default 2)")
-    parser.add_argument("--phi-max", type=float, default=math.atan(2.0),
-                        help="max steering angle, rad (default atan 2)")
-    parser.add_argument("--v-turn-min", type=float, default=0.05,
-                        help="creep speed when asked to turn with no speed, m/s (steering limit)")
-    parser.add_argument("--physics-hz", type=float, default=100.0, help="physics step rate, simulated Hz")
-    parser.add_argument("--telemetry-hz", type=float, default=10.0,
-                        help="default LOCAL_POSITION_NED/ATTITUDE/GLOBAL_POSITION_INT rate (default 10)")
-    parser.add_argument("--lateral", choices=("ardupilot", "centre"), default="ardupilot",
-                        help="how vy is read with a velocity+yaw-rate target (see module doc)")
-    parser.add_argument("--signing-key", default=None,
-                        help="MAVLink 2 signing key: 64 hex digits (other text is SHA-256 hashed)")
-    parser.add_argument("--origin", type=_origin, default=DEFAULT_ORIGIN,
-                        help="LAT,LON[,ALT] of the world origin (default SITL's CMAC)")
-    parser.add_argument("--poses", default=None,
-                        help="initial ENU poses: FILE or 'x,y,theta;x,y,theta' (default 3 m apart along x)")
-    parser.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
-                        help="initial parameter value, repeatable (e.g. GUID_TIMEOUT=0.5)")
-
-
-def build(args: argparse.Namespace) -> MavSimServer:
-    if args.vehicles < 1:
-        raise ValueError("--vehicles must be >= 1")
-    if not 1 <= args.sysid_base <= 256 - args.vehicles:
-        raise ValueError("system ids must stay within 1..255")
-    swarm = MavSwarm(args.vehicles, sysid_base=args.sysid_base, poses=parse_poses(args.poses, args.vehicles),
-                     eta=args.eta, steering_limit=args.steering_limit, phi_max=args.phi_max,
-                     v_turn_min=args.v_turn_min, physics_hz=args.physics_hz, telemetry_hz=args.telemetry_hz,
-                     origin=args.origin, lateral=args.lateral, params=dict(args.param))
-    return MavSimServer(swarm, transport=args.transport, host=args.host, base_port=args.base_port,
-                        port_step=args.port_step, signing_key=mv.parse_key(args.signing_key),
-                        speedup=args.speedup)
-
-
-def run(args: argparse.Namespace) -> int:
-    """Run until SIGINT/SIGTERM; prints one JSON 'ready' line (the links) on stdout."""
-    try:
-        server = build(args)
-    except (ValueError, OSError) as exc:
-        print(f"mavsim: {exc}", file=sys.stderr)
-        return 2
-
-    def on_signal(signum: int, frame: Any) -> None:
-        server.stop()
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-
-    def ready() -> None:
-        info = {"event": "ready", "transport": args.transport, "speedup": args.speedup,
-                "signing": args.signing_key is not None,
-                "vehicles": [{"index": l.index, "sysid": l.sysid, "url": l.url, "port": l.port,
-                              "client_url": l.client_url()} for l in server.links]}
-        print(json.dumps(info), flush=True)
-
-    cpu0, wall0 = time.process_time(), time.monotonic()
-    try:
-        server.run(ready)
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-        cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
-        rejected = sum(l.rejected for l in server.links)
-        received = sum(l.received for l in server.links)
-        print(f"mavsim: stopped after {wall:.1f} s wall, {server.swarm.t:.1f} s simulated, "
-              f"cpu {100.0 * cpu / max(wall, 1e-9):.1f}%, {received} messages received, "
-              f"{rejected} rejected (signature), {server.swarm.bad_values} with NaN/inf fields, "
-              f"{server.errors} handling errors", file=sys.stderr, flush=True)
-        server.close()
-    return 0
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="lbcs mavsim", description=__doc__.split("\n\n")[0])
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -21,10 +21,10 @@ import numpy as np
 from interfaces.scenario import Scenario
 from lbcs_control import Noise, SwitchEvent
 
-from .arrival import judge_arrival, scenario_arrival_radius_m
 from .kinematics import closed_loop_rk4
 from .metrics import RunningMetrics
 from .setup import control_params, switching_state
+from .summary import RunOutcome, RunSummary, summarize_run
 
 ProgressFn = Callable[[float, float, int], None]  # (t_s, t_end_s, active p)
 
@@ -46,8 +46,9 @@ class SimLog:
 class SimResult:
     scenario: Scenario
     log: SimLog
-    summary: dict
+    summary: RunSummary
     events: list[SwitchEvent] = field(default_factory=list)
+    engine: str = "python"  # the loop that ran: "python" (the reference) or "compiled"
 
 
 class _Recorder:
@@ -73,21 +74,73 @@ class _Recorder:
                       self.w[:k].copy(), self.lyap[:k].copy(), self.p[:k].copy(), self.c[:k].copy())
 
 
+ENGINES = ("auto", "compiled", "python")
+
+
+class EngineUnsupported(ValueError):
+    """``engine="compiled"`` was asked for options only the Python reference runs."""
+
+
 def simulate(scenario: Scenario, *, form: str | None = None, switching: str | None = None,
              xi: float | None = None, seed: int | None = None,
-             progress: ProgressFn | None = None) -> SimResult:
-    """Run the offline closed loop of ``scenario``; CLI-style overrides win over the file."""
+             progress: ProgressFn | None = None, engine: str = "auto") -> SimResult:
+    """Run the offline closed loop of ``scenario``; CLI-style overrides win over the file.
+
+    ``engine``: ``python`` is the readable reference loop below; ``compiled``
+    (:mod:`sim_plant.compiled_loop`) runs the same steps in one numba kernel, the same
+    trajectory to rounding; ``auto`` (the default) is compiled unless the options need the
+    reference (:func:`sim_plant.compiled_loop.unsupported` says why). ``SimResult.engine``
+    names the one that ran.
+    """
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
     wall0 = time.perf_counter()
     params = control_params(scenario, form)
-    sim, geo = scenario.simulation, scenario.geometry
+    sim = scenario.simulation
     xi = scenario.noise.xi if xi is None else float(xi)
     rng = np.random.default_rng(scenario.noise.seed if seed is None else seed)
-    n, q, m1 = scenario.n, scenario.obstacles.shape[0], params.n_subsystems
-    state = scenario.poses.astype(np.float64).copy()
-    switcher = switching_state(scenario, state[:, :2].mean(axis=0), switching)
+    n, m1 = scenario.n, params.n_subsystems
+    switcher = switching_state(scenario, scenario.poses.astype(np.float64)[:, :2].mean(axis=0),
+                               switching)
     metrics = RunningMetrics(n_landmarks=m1 - 1)
     steps = int(round(sim.t_end / sim.dt))
     rec = _Recorder(steps // sim.log_every + 2, n, m1)
+    ran = _choose_engine(engine, scenario, params, switcher.config.rule)
+    if ran == "compiled":
+        from .compiled_loop import run_compiled
+
+        k, t, stop_reason, converged_since = run_compiled(scenario, params, switcher, metrics,
+                                                          rec, xi, rng, progress)
+    else:
+        k, t, stop_reason, converged_since = _python_loop(scenario, params, switcher, metrics,
+                                                          rec, xi, rng, progress)
+    log = rec.log()
+    summary = _summary(scenario, params.form, switcher, metrics, log, converged_since, t,
+                       k, stop_reason, time.perf_counter() - wall0, xi)
+    return SimResult(scenario, log, summary, list(switcher.events), engine=ran)
+
+
+def _choose_engine(engine: str, scenario: Scenario, params, rule: str) -> str:
+    if engine == "python":
+        return "python"
+    from .compiled_loop import unsupported
+
+    reason = unsupported(scenario, params, rule)
+    if reason is None:
+        return "compiled"
+    if engine == "compiled":
+        raise EngineUnsupported(f"engine 'compiled' does not support {reason}; "
+                                "use engine 'python' or 'auto'")
+    return "python"
+
+
+def _python_loop(scenario: Scenario, params, switcher, metrics: RunningMetrics, rec: _Recorder,
+                 xi: float, rng: np.random.Generator, progress: ProgressFn | None):
+    """The reference closed loop; returns (last step, its time, stop reason, converged since)."""
+    sim, geo = scenario.simulation, scenario.geometry
+    n, q, m1 = scenario.n, scenario.obstacles.shape[0], params.n_subsystems
+    state = scenario.poses.astype(np.float64).copy()
+    steps = int(round(sim.t_end / sim.dt))
     fg, v, w, kap = np.empty((n, 2)), np.empty(n), np.empty(n), np.empty(n)
     lyap = np.empty(m1)
     quiet = Noise.none(n, q)
@@ -138,56 +191,14 @@ def simulate(scenario: Scenario, *, form: str | None = None, switching: str | No
         state = new_state
     if k % sim.log_every != 0:
         rec.add(t, state, v, w, lyap, switcher.p, c)
-    log = rec.log()
-    summary = _summary(scenario, params.form, switcher, metrics, log, converged_since, t,
-                       k, stop_reason, time.perf_counter() - wall0, xi)
-    return SimResult(scenario, log, summary, list(switcher.events))
+    return k, t, stop_reason, converged_since
 
 
 def _summary(scenario, form, switcher, metrics, log, converged_since, t_last, steps,
-             stop_reason, wall_s, xi) -> dict:
-    target = scenario.target
-    final_err = float(np.hypot(*(log.centroid[-1] - target[:2])))
-    r_v = scenario.geometry.r_v
-    arrival = judge_arrival(log.poses[-1][:, :2], target, scenario_arrival_radius_m(scenario),
-                            scenario.vehicle_ids)
-    return {
-        "scenario": scenario.name,
-        "form": form,
-        "switching": switcher.config.rule,
-        "xi": xi,
-        "n": scenario.n,
-        "converged": converged_since is not None,
-        "t_converged": converged_since,
-        "stop_reason": stop_reason,
-        "stalled": switcher.stalled,
-        "final_subsystem": switcher.p,
-        "landmarks_visited": switcher.p == scenario.waypoints.shape[0],
-        "final_centroid_error": final_err,
-        "arrived": arrival.arrived,
-        "arrival_reason": arrival.reason,
-        "arrival_radius_m": arrival.arrival_radius_m,
-        "vehicle_distance_to_target_m": dict(zip(scenario.vehicle_ids, arrival.distance_to_target_m)),
-        "min_separation": metrics.min_separation,
-        "protective_radius": r_v,
-        "collision_free": metrics.min_separation >= 2.0 * r_v
-        and metrics.min_obstacle_clearance >= r_v,
-        "min_obstacle_clearance": (None if math.isinf(metrics.min_obstacle_clearance)
-                                   else metrics.min_obstacle_clearance),
-        "landmark_closest_approach": metrics.landmark_closest[:-1],
-        "target_closest_approach": metrics.landmark_closest[-1],
-        "switch_times": switcher.switch_times,
-        "switch_reasons": [e.reason for e in switcher.events],
-        "lyapunov_monotone": metrics.lyapunov_violations == 0,
-        "lyapunov_violations": metrics.lyapunov_violations,
-        "lyapunov_max_rel_increase": metrics.lyapunov_max_rel_increase,
-        "max_speed": metrics.max_speed,
-        "max_turn_rate": metrics.max_turn_rate,
-        "turn_rate_bound": scenario.geometry.w_max,
-        "max_steering_angle": metrics.max_steering_angle,
-        "phi_max": scenario.geometry.phi_max,
-        "steering_limit_exceeded_fraction": metrics.steering_exceeded_fraction,
-        "t_end": t_last,
-        "steps": steps,
-        "wall_time_s": wall_s,
-    }
+             stop_reason, wall_s, xi) -> RunSummary:
+    outcome = RunOutcome(
+        form=form, switching=switcher.config.rule, xi=xi, t_converged=converged_since,
+        stop_reason=stop_reason, stalled=switcher.stalled, final_subsystem=switcher.p,
+        switch_times=switcher.switch_times, switch_reasons=[e.reason for e in switcher.events],
+        t_end=t_last, steps=steps, wall_time_s=wall_s)
+    return summarize_run(scenario, metrics, log.poses[-1], log.centroid[-1], outcome)
