@@ -12,6 +12,7 @@ import importlib
 import logging
 import os
 import sys
+from types import ModuleType
 
 from .exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
 
@@ -99,7 +100,7 @@ def _dispatch(argv: list[str] | None) -> int:
         return EXIT_FAILED
 
 
-def build_parser(name: str) -> tuple[object, argparse.ArgumentParser]:
+def build_parser(name: str) -> tuple[ModuleType, argparse.ArgumentParser]:
     """(module, argument parser) of subcommand ``name``; ModuleNotFoundError if not installed."""
     module_name, text = COMMANDS[name]
     module = importlib.import_module(module_name)

@@ -103,8 +103,8 @@ def _set(session: zenoh.Session, keys, values: ParamValues, deadline: float, arg
     for reply in session.get(keys.param_set, payload=encode(request), timeout=left,
                              consolidation=zenoh.ConsolidationMode.NONE):
         if reply.ok is None:
-            print(f"lbcs param: error: the controller did not apply it: "
-                  f"{reply.err.payload.to_bytes().decode(errors='replace')}", file=sys.stderr)
+            why = reply.err.payload.to_bytes().decode(errors="replace") if reply.err is not None else "no reason given"
+            print(f"lbcs param: error: the controller did not apply it: {why}", file=sys.stderr)
             return EXIT_NO_ANSWER
         ack = try_decode(ParamChange, reply.ok.payload.to_bytes()).msg
         if ack is None:
