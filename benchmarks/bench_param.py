@@ -36,12 +36,12 @@ def bench(n: int, repeats: int) -> tuple[list[float], list[float]]:
     for k in range(repeats):
         payload = encode(ParamChange(0, 1, "", "controller.beta", str(10 + k), False, "", -1, -1))
         t0 = time.perf_counter()
-        rejected = desk.offer(payload, k, 1)
+        answer = desk.offer(payload, k, 1)
         t1 = time.perf_counter()
         acks = desk.apply_due(ctrl, k, 1)
         t2 = time.perf_counter()
-        if rejected is not None or len(acks) != 1:
-            raise SystemExit(f"n = {n}: the change was not applied: {rejected}")
+        if answer.reason or len(acks) != 1:
+            raise SystemExit(f"n = {n}: the change was not applied: {answer.reason}")
         offer_ms.append((t1 - t0) * 1e3)
         tick_ms.append((t2 - t1) * 1e3)
     return offer_ms, tick_ms

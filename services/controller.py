@@ -258,10 +258,11 @@ class ControllerNode:
 
     def _on_param_set(self, query) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
-        rejection = self.params.offer(payload, query, self.svc.clock.now_ns())
-        if rejection is not None:  # else the tick that applies it answers (_apply_params)
-            self.svc.rejects.add("ParamChange: rejected", rejection.reason)
-            query.reply(self.svc.keys.param_set, encode(rejection))
+        answer = self.params.offer(payload, query, self.svc.clock.now_ns())
+        if not answer.applied and answer.reason:
+            self.svc.rejects.add("ParamChange: rejected", answer.reason)
+        # A rejection, or "queued": the tick that applies it answers again (_apply_params).
+        query.reply(self.svc.keys.param_set, encode(answer))
 
     def _on_param_get(self, query) -> None:
         msg = self.params.values(self._tick, self.svc.clock.now_ns())

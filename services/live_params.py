@@ -141,8 +141,9 @@ class ParamDesk:
         self._offer_lock = threading.Lock()
         self._due: list[tuple[Prepared, str, Any]] = []
 
-    def offer(self, payload: bytes, token: Any, stamp_ns: int) -> ParamChange | None:
-        """Queue a request; the rejection to answer at once, or None when it was queued."""
+    def offer(self, payload: bytes, token: Any, stamp_ns: int) -> ParamChange:
+        """Queue a request; the answer to give at once: the rejection (a reason), or "queued"
+        (not applied, no reason; the tick that applies it answers again)."""
         got = try_decode(ParamChange, payload)
         if got.msg is None:
             return self._rejection("unknown", "", stamp_ns, f"not a ParamChange: {got.reason}")
@@ -162,7 +163,7 @@ class ParamDesk:
                     self._due.append((change, req.value_json, token))
         except ParamError as exc:
             return self._rejection(req.name, req.value_json, stamp_ns, str(exc))
-        return None
+        return self._rejection(req.name, req.value_json, stamp_ns, "")
 
     def apply_due(self, ctrl: SwitchedController, tick: int, stamp_ns: int) -> list[tuple[ParamChange, Any]]:
         """Apply every queued change before tick ``tick`` is computed (in arrival order; each was
@@ -185,4 +186,5 @@ class ParamDesk:
         return ParamValues(0, stamp_ns, self.mission_id, tick, self.live.values(), self.live.changes)
 
     def _rejection(self, name: str, value_json: str, stamp_ns: int, reason: str) -> ParamChange:
+        """Not applied: why (a rejection), or an empty reason (queued for the next tick)."""
         return ParamChange(0, stamp_ns, self.mission_id, name, value_json, False, reason[:REASON_MAX_LEN], -1, -1)

@@ -100,14 +100,20 @@ def _set(session: zenoh.Session, keys, values: ParamValues, deadline: float, arg
         return EXIT_BAD
     request = ParamChange(0, time.time_ns(), values.mission_id, args.name, value_json, False, "", -1, -1)
     left = max(deadline - time.monotonic(), 1.0)  # the tick that applies it answers: at most a period
+    queued = False
     for reply in session.get(keys.param_set, payload=encode(request), timeout=left,
                              consolidation=zenoh.ConsolidationMode.NONE):
         if reply.ok is None:
             why = reply.err.payload.to_bytes().decode(errors="replace") if reply.err is not None else "no reason given"
+            if queued:  # Zenoh's own "Timeout", or the controller stopped before its next tick
+                return _not_applied(args, value_json, why)
             print(f"lbcs param: error: the controller did not apply it: {why}", file=sys.stderr)
             return EXIT_NO_ANSWER
         ack = try_decode(ParamChange, reply.ok.payload.to_bytes()).msg
         if ack is None:
+            continue
+        if not ack.applied and not ack.reason:
+            queued = True  # accepted; the tick that applies it answers next
             continue
         if not ack.applied:
             print(f"lbcs param: error: rejected by the controller: {ack.reason}", file=sys.stderr)
@@ -115,7 +121,17 @@ def _set(session: zenoh.Session, keys, values: ParamValues, deadline: float, arg
         print(f"{ack.name} = {ack.value_json} (acknowledged by the controller: from tick {ack.from_tick}, "
               f"t = {ack.from_stamp_ns * 1e-9:.3f} s, mission {ack.mission_id})")
         return EXIT_OK
+    if queued:
+        return _not_applied(args, value_json, "")
     print(f"lbcs param: error: {_why(session, keys, keys.param_set, args)}", file=sys.stderr)
+    return EXIT_NO_ANSWER
+
+
+def _not_applied(args: argparse.Namespace, value_json: str, why: str) -> int:
+    said = f" ({why})" if why and why != "Timeout" else ""
+    print(f"lbcs param: error: {args.name} = {value_json} accepted by the controller but not applied within "
+          f"{args.timeout:g} s{said}: it has not ticked since (simulated clock paused or stopped?); it applies "
+          "at its next tick if it runs one (lbcs param get shows the values in force)", file=sys.stderr)
     return EXIT_NO_ANSWER
 
 

@@ -107,8 +107,9 @@ def test_the_desk_answers_rejections_at_once_and_acknowledges_at_the_tick(scenar
     assert desk.offer(b"\x93garbage", "q1", 5).reason.startswith("not a ParamChange")
     other = desk.offer(request("controller.beta", "12", mission_id="m2"), "q2", 5)
     assert "mission_id 'm2'" in other.reason
-    assert desk.offer(request("controller.beta", "12"), "q3", 5) is None  # queued
-    assert desk.offer(request("controller.zeta", "2.5", mission_id="m1"), "q4", 5) is None
+    queued = desk.offer(request("controller.beta", "12"), "q3", 5)
+    assert not queued.applied and queued.reason == "" and queued.from_tick == -1  # "queued"
+    assert desk.offer(request("controller.zeta", "2.5", mission_id="m1"), "q4", 5).reason == ""
     acks = desk.apply_due(ctrl, tick=40, stamp_ns=2_000_000_000)
     assert [(a.name, a.applied, a.from_tick, a.from_stamp_ns, t) for a, t in acks] == [
         ("controller.beta", True, 40, 2_000_000_000, "q3"), ("controller.zeta", True, 40, 2_000_000_000, "q4")]
@@ -172,3 +173,20 @@ def test_param_set_mid_run_is_acknowledged_recorded_and_rerun_matches(bus, tmp_p
     mission, imps, poses, cmds, _ = load_inputs(rec, bus.keys.prefix)
     plain = compare(mission, imps, poses, cmds, form=None, sets=[], partial_ok=True)
     assert not plain["identical"] and plain["first_divergence"]["tick"] == from_tick
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(120)
+def test_a_change_to_a_controller_that_does_not_tick_is_reported_as_queued(bus):
+    """A controller waiting for a simulated clock (no plant) answers, but applies nothing until it
+    ticks: the command says so (exit 1), never "acknowledged" nor "access control"."""
+    common = [*bus.args(), "--sim-time"]
+    bus.spawn("mission", "mission", str(SHORT), *common)
+    bus.spawn("controller", "controller", *common)
+    wait_for(lambda: lbcs(bus, "param", "get", *bus.args(), "--timeout", "2").returncode == 0, 60,
+             "the controller answering", interval_s=0.5)
+    r = lbcs(bus, "param", "set", "controller.beta", "12", *bus.args(), "--timeout", "3")
+    assert r.returncode == 1 and "accepted by the controller but not applied" in r.stderr, r.stdout + r.stderr
+    assert "acknowledged" not in r.stdout and "access control" not in r.stderr
+    got = lbcs(bus, "param", "get", "controller.beta", *bus.args())
+    assert got.returncode == 0 and got.stdout.strip() == "controller.beta = 10.0", got.stdout + got.stderr
