@@ -23,7 +23,7 @@ import numpy as np
 
 from interfaces.codec import encode
 from interfaces.messages import (
-    Command, ControllerStatus, Impairment, LinkHealth, Mission, MissionStatus, ParamChange, ParamValues, Pose,
+    Command, ControllerStatus, Impairment, LinkHealth, Mission, MissionStatus, ParamChange, Pose,
 )
 from interfaces.scenario import Scenario
 from lbcs_control.loop import SwitchedController, TickResult
