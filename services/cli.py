@@ -10,7 +10,9 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
+from types import ModuleType
 
 from .exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
 
@@ -21,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "plant": ("services.plant", "simulated vehicles service (real time or sped up, lockstep)"),
     "mission": ("services.mission", "mission service: scenario, impairments, progress, outcome"),
     "impair": ("services.impair_cmd", "change noise and impairment levels of a running mission"),
+    "param": ("services.param_cmd", "read or change the running controller's parameters (acknowledged)"),
     "bridge": ("services.bridge", "MAVLink rover bridge (same Zenoh interface as the plant)"),
     "mavsim": ("services.mavsim_cmd", "ArduPilot-Rover-like MAVLink simulator of N rovers"),
     "record": ("services.recorder", "record the bus into an MCAP file"),
@@ -76,15 +79,11 @@ def _dispatch(argv: list[str] | None) -> int:
     if name not in COMMANDS:
         print(f"lbcs: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return EXIT_USAGE
-    module_name, text = COMMANDS[name]
     try:
-        module = importlib.import_module(module_name)
+        module, parser = build_parser(name)
     except ModuleNotFoundError as exc:
         print(f"lbcs {name}: not available in this build ({exc.name} missing)", file=sys.stderr)
         return EXIT_USAGE
-    parser = argparse.ArgumentParser(prog=f"lbcs {name}", description=text)
-    parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
-    module.add_arguments(parser, name) if _takes_name(module) else module.add_arguments(parser)
     args = parser.parse_args(rest)
     args.command = name
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
@@ -93,9 +92,33 @@ def _dispatch(argv: list[str] | None) -> int:
 
     try:
         return int(module.run(args) or 0)
+    except BrokenPipeError:  # the reader went away (lbcs report F | head): stop quietly
+        _quiet_stdout()
+        return EXIT_OK
     except SessionOpenError as exc:  # a refused or unreachable router: the cause, no traceback
         print(f"lbcs {name}: {exc}", file=sys.stderr)
         return EXIT_FAILED
+
+
+def build_parser(name: str) -> tuple[ModuleType, argparse.ArgumentParser]:
+    """(module, argument parser) of subcommand ``name``; ModuleNotFoundError if not installed."""
+    module_name, text = COMMANDS[name]
+    module = importlib.import_module(module_name)
+    parser = argparse.ArgumentParser(prog=f"lbcs {name}", description=text)
+    parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+                        help="least severe log messages shown on stderr (default INFO)")
+    module.add_arguments(parser, name) if _takes_name(module) else module.add_arguments(parser)
+    return module, parser
+
+
+def _quiet_stdout() -> None:
+    """Point stdout at /dev/null so that the interpreter's final flush does not complain."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError) as exc:  # no stdout at all: nothing left to quieten
+        print(f"lbcs: stdout closed ({exc})", file=sys.stderr)
 
 
 def _takes_name(module) -> bool:

@@ -239,3 +239,88 @@ def test_node_rows_join_tokens_and_health():
         {"reason": "y", "count": 5}, {"reason": "z", "count": 5}, {"reason": "w", "count": 2}]
     assert by[("mission", "c")]["alive"] is False and by[("mission", "c")]["state"] == "running"
     assert by[("plant", "b")]["alive"] and by[("plant", "b")]["state"] is None
+
+
+# ---------------------------------------------------------------------------------------------
+# output paths and pipes of the offline tools (sim, report, plot, rerun)
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    path = tmp_path_factory.mktemp("export") / "sim.mcap"
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "sim", SHORT, "--t-end", "5", "--quiet",
+                           "--out", str(path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert path.exists(), proc.stdout + proc.stderr
+    return path
+
+
+UNWRITABLE = [
+    ("sim", "--json", "{blocker}/x.json"), ("sim", "--plot", "{blocker}/figs"), ("sim", "--out", "{dir}"),
+    ("sim", "--json", "/proc/lbcs-none/x.json"), ("report", "--json", "{blocker}/x.json"),
+    ("plot", "--out", "{blocker}"), ("rerun", "--json", "{dir}"),
+]
+
+
+@pytest.mark.parametrize("command,option,where", UNWRITABLE, ids=[f"{c}{o}-{w}" for c, o, w in UNWRITABLE])
+def test_an_unwritable_output_fails_before_the_run_in_one_line(exported, tmp_path, command, option, where):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a directory")
+    path = where.format(blocker=blocker, dir=tmp_path)
+    # ex8_1 runs for seconds: a check after the run would print its summary first
+    first = str(ROOT / "scenarios" / "ex8_1_obstacle_free.toml") if command == "sim" else str(exported)
+    proc = subprocess.run([sys.executable, "-m", "services.cli", command, first, option, path], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert proc.stdout == "" and "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"lbcs {command}: error: {option} ") and path in lines[0], lines
+
+
+@pytest.mark.parametrize("command", ["report", "info"])
+def test_a_closed_pipe_ends_an_offline_tool_quietly(exported, command):
+    proc = subprocess.Popen([sys.executable, "-m", "services.cli", command, str(exported)], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()  # the reader is gone before the first line: every write fails
+    err = proc.stderr.read().decode()
+    assert proc.wait(120) in (0, 1) and "Traceback" not in err and "BrokenPipe" not in err, err
+
+
+# ---------------------------------------------------------------------------------------------
+# --help: a line and the default for every option, and examples (the subcommands owned here)
+HELP_CHECKED = ["sim", "check", "report", "plot", "rerun", "impair", "info", "recover", "router", "topic", "node",
+                "param"]
+
+
+def _help_problems(parser, where: str) -> list[str]:
+    import argparse
+
+    out = []
+    for a in parser._actions:
+        if isinstance(a, argparse._HelpAction):
+            continue
+        if isinstance(a, argparse._SubParsersAction):
+            for name, sub in a.choices.items():
+                out += _help_problems(sub, f"{where} {name}")
+            continue
+        name = "/".join(a.option_strings) or a.dest
+        flag = isinstance(a, (argparse._StoreTrueAction, argparse._StoreConstAction))
+        if not a.help:
+            out.append(f"{where} {name}: no help")
+        elif a.option_strings and not flag and not a.required and "default" not in a.help:
+            out.append(f"{where} {name}: the help does not give the default")
+    return out
+
+
+@pytest.mark.parametrize("command", HELP_CHECKED)
+def test_every_option_has_a_help_line_with_its_default_and_the_help_has_examples(command):
+    from services.cli import build_parser
+
+    _, parser = build_parser(command)
+    assert _help_problems(parser, command) == []
+    assert "example" in (parser.epilog or ""), f"lbcs {command} --help shows no example"
+
+
+def test_router_help_offers_only_what_a_router_uses():
+    r = subprocess.run([sys.executable, "-m", "services.cli", "router", "--help"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0 and "--listen" in r.stdout and "--zenoh-config" in r.stdout
+    for unused in ("--prefix", "--mode", "--multicast-scouting"):
+        assert unused not in r.stdout, unused
