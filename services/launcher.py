@@ -29,7 +29,8 @@ from interfaces.session import LOCAL_UP_ENDPOINT, validate_endpoint
 
 from .launcher_mavlink import add_mavlink_arguments, run_mavlink
 from .runtime import EXIT_USAGE
-from .supervisor import SIM_TIME_STOPPED_S, Launcher, check_writable
+from .out_paths import check_outputs
+from .supervisor import SIM_TIME_STOPPED_S, Launcher
 
 def default_scenario() -> Path:
     return Path(str(resources.files("services") / "default_scenario.toml"))
@@ -112,11 +113,9 @@ def run(args: argparse.Namespace) -> int:
     if args.max_restarts < 0:
         print(f"error: --max-restarts = {args.max_restarts}: must be >= 0", file=sys.stderr)
         return EXIT_USAGE
-    for out, what in ((args.json, "--json"), (args.record, "--record")):
-        problem = check_writable(out, what)
-        if problem:
-            print(f"error: {problem}", file=sys.stderr)
-            return EXIT_USAGE
+    if not check_outputs("up", (args.json, "--json", False), (args.record, "--record", False),
+                         (args.log_dir, "--log-dir", True)):
+        return EXIT_USAGE
     return PLANT_BACKENDS[args.plant](args, path)
 
 

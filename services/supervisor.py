@@ -436,6 +436,7 @@ class Launcher:
     def _write_json(self, state: str, reason: str, st: MissionStatus | None = None) -> None:
         if not self.args.json:
             return
+        Path(self.args.json).parent.mkdir(parents=True, exist_ok=True)  # as --record and --log-dir
         with open(self.args.json, "w", encoding="utf-8") as f:
             json.dump(self.summary(state, reason, st), f, indent=2)
             f.write("\n")
@@ -449,18 +450,3 @@ def last_error_line(log_path: Path) -> str:
         return ""
     errors = [ln for ln in lines if ln.startswith("error:") or " ERROR " in ln]
     return errors[-1].removeprefix("error: ")[:300] if errors else ""
-
-
-def check_writable(path: str | None, what: str) -> str | None:
-    """Why ``path`` cannot be written (None: it can), checked before anything starts."""
-    if not path:
-        return None
-    target = Path(path)
-    parent = target.parent if str(target.parent) else Path(".")
-    if target.is_dir():
-        return f"{what} {path!r}: is a directory"
-    if not parent.is_dir():
-        return f"{what} {path!r}: directory {str(parent)!r} does not exist"
-    if not os.access(parent, os.W_OK) or (target.exists() and not os.access(target, os.W_OK)):
-        return f"{what} {path!r}: not writable"
-    return None

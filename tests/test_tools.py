@@ -256,6 +256,7 @@ UNWRITABLE = [
     ("sim", "--json", "{blocker}/x.json"), ("sim", "--plot", "{blocker}/figs"), ("sim", "--out", "{dir}"),
     ("sim", "--json", "/proc/lbcs-none/x.json"), ("report", "--json", "{blocker}/x.json"),
     ("plot", "--out", "{blocker}"), ("rerun", "--json", "{dir}"),
+    ("up", "--log-dir", "{blocker}/logs"), ("up", "--json", "{blocker}/x.json"), ("up", "--record", "{dir}"),
 ]
 
 
@@ -265,7 +266,7 @@ def test_an_unwritable_output_fails_before_the_run_in_one_line(exported, tmp_pat
     blocker.write_text("not a directory")
     path = where.format(blocker=blocker, dir=tmp_path)
     # ex8_1 runs for seconds: a check after the run would print its summary first
-    first = str(ROOT / "scenarios" / "ex8_1_obstacle_free.toml") if command == "sim" else str(exported)
+    first = str(ROOT / "scenarios" / "ex8_1_obstacle_free.toml") if command in ("sim", "up") else str(exported)
     proc = subprocess.run([sys.executable, "-m", "services.cli", command, first, option, path], cwd=ROOT,
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2, proc.stdout + proc.stderr
