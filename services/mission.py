@@ -35,12 +35,13 @@ import numpy as np
 
 from interfaces.codec import encode, try_decode
 from interfaces.messages import (
-    Command, ControllerStatus, Impairment, LinkHealth, Mission, MissionOutcome, MissionStatus, Pose,
+    Command, ControllerStatus, Impairment, LinkHealth, Mission, MissionOutcome, MissionStatus, ParamChange, Pose,
 )
 from interfaces.scenario import Scenario, ScenarioError, load_scenario, scenario_to_dict
 from sim_plant.arrival import judge_arrival, scenario_arrival_radius_m
 from sim_plant.metrics import min_pair_distance
 
+from .live_params import LiveParams, ParamError, decode_value
 from .runtime import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, add_common_args
 from .vehicle_input import LINK_REPORT_MAX_AGE_S, LinkWatch, not_controlled_reason
 
@@ -306,6 +307,7 @@ class MissionNode:
         self._mission_payload = encode(self.mission)
         self.t_limit_s = args.t_limit or scenario.live.t_limit_s or scenario.simulation.t_end
         self.arrival_radius_m = scenario_arrival_radius_m(scenario)
+        self._law = LiveParams(scenario)  # the law's parameters as the controller changed them
         self.progress = Progress()
         self.state, self.reason, self.note = "running", "", ""
         self._unsettled = ""  # why the swarm does not count as at rest yet (see _why_not_settled)
@@ -332,6 +334,7 @@ class MissionNode:
         svc.subscribe(svc.keys.link_all, LinkHealth, self._on_link)
         svc.subscribe(svc.keys.controller_status, ControllerStatus, self._on_controller_status)
         svc.subscribe(svc.keys.impairment_set, Impairment, self._on_impairment_set)
+        svc.subscribe(svc.keys.param, ParamChange, self._on_param_change)
         svc.on_stop(self._on_stop)
         svc.watch_peers(self._on_peer)
 
@@ -398,6 +401,22 @@ class MissionNode:
             return
         self._apply_impairment(result.msg)
         query.reply(self.svc.keys.impairment_set, encode(self.relay.imp))
+
+    def _on_param_change(self, msg: ParamChange, key: str, rx_ns: int) -> None:
+        """A parameter the controller changed at run time (``lbcs param set``): the formation the
+        law rests in changes with beta, gamma and zeta, so the arrival radius is judged anew."""
+        if not msg.applied or msg.mission_id != self.mission.mission_id:
+            return
+        try:
+            changed = self._law.check(msg.name, decode_value(msg.name, msg.value_json))
+        except ParamError as exc:
+            self.svc.log.warning("controller change of %s not followed: %s", msg.name, exc)
+            return
+        self._law.scenario = changed
+        radius = scenario_arrival_radius_m(changed)
+        self.svc.log.info("%s = %s from tick %d: arrival radius %.2f -> %.2f m", msg.name, msg.value_json,
+                          msg.from_tick, self.arrival_radius_m, radius)
+        self.arrival_radius_m = radius
 
     def _on_peer(self, service: str, instance: str, alive: bool) -> None:
         if service in ("controller", "plant", "bridge"):

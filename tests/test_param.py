@@ -11,10 +11,11 @@ import numpy as np
 import pytest
 
 from interfaces.codec import encode, try_decode
-from interfaces.messages import ControllerStatus, ParamChange
+from interfaces.messages import ControllerStatus, MissionOutcome, ParamChange
 from interfaces.scenario import load_scenario
 from livebus import ROOT, Latest, wait_for
 from services.live_params import NAMES, LiveParams, ParamDesk, ParamError, encode_value, parse_value
+from sim_plant.arrival import scenario_arrival_radius_m
 from sim_plant.sampled import make_controller
 
 SHORT = ROOT / "scenarios" / "short_mission.toml"
@@ -132,9 +133,10 @@ def lbcs(bus, *argv: str, timeout: float = 90) -> subprocess.CompletedProcess:
 @pytest.mark.integration
 @pytest.mark.timeout(240)
 def test_param_set_mid_run_is_acknowledged_recorded_and_rerun_matches(bus, tmp_path):
-    status, applied = Latest(), Latest()
+    status, applied, outcome = Latest(), Latest(), Latest()
     bus.subscribe(bus.keys.controller_status, ControllerStatus, status)
     bus.subscribe(bus.keys.param, ParamChange, applied)
+    bus.subscribe(bus.keys.mission_outcome, MissionOutcome, outcome)
     rec = tmp_path / "param.mcap"
     common = [*bus.args(), "--sim-time"]
     bus.spawn("recorder", "record", "--out", str(rec), *bus.args())
@@ -161,6 +163,14 @@ def test_param_set_mid_run_is_acknowledged_recorded_and_rerun_matches(bus, tmp_p
 
     wait_for(lambda: status.snapshot()[-1][1].tick > from_tick + 40, 60, "40 ticks with the new beta")
     assert bus.stop("recorder") == 0
+    # the mission judges arrival with the formation the changed law rests in
+    bus.stop("mission")
+    wait_for(lambda: outcome.last(bus.keys.mission_outcome) is not None, 20, "the mission's outcome")
+    scenario = load_scenario(SHORT)
+    changed = LiveParams(scenario).check("controller.beta", 12.0)
+    radius = outcome.last(bus.keys.mission_outcome).arrival_radius_m
+    assert radius == pytest.approx(scenario_arrival_radius_m(changed))
+    assert radius != pytest.approx(scenario_arrival_radius_m(scenario))
     out = tmp_path / "rerun.json"
     again = lbcs(bus, "rerun", str(rec), "--prefix", bus.keys.prefix, "--json", str(out), timeout=180)
     report = json.loads(out.read_text())
