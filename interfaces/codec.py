@@ -231,7 +231,7 @@ class _Field:
 class MessageSpec:
     """Precomputed field names, getter and checkers of one message class."""
 
-    def __init__(self, cls: type) -> None:
+    def __init__(self, cls: type[Any]) -> None:
         self.cls = cls
         self.name: str = cls.TYPE_NAME
         self.version: int = cls.SCHEMA_VERSION

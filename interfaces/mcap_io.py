@@ -15,15 +15,10 @@ from interfaces.foxglove import (  # noqa: F401
 )
 from interfaces.keymatch import key_matches  # noqa: F401
 from interfaces.mcap_reader import (  # noqa: F401
-    MCAP_MAGIC, ReadStats, RecordedMessage, RecordingError, channel_list, count_messages, is_bus_channel,
+    MCAP_MAGIC, ReadStats, RecordedMessage, RecordingError, channel_list, is_bus_channel,
     is_finished, iter_records, read_messages, read_metadata,
 )
 from interfaces.mcap_writer import (  # noqa: F401
     DEFAULT_CHUNK_SIZE, DEFAULT_FLUSH_S, ENCODINGS, JSON_ENCODING, MSG_ENCODING, PROFILE, McapRecorder,
-    software_version, write_messages,
+    software_version,
 )
-from interfaces.messages import MESSAGE_TYPES
-
-
-def known_types() -> dict[str, type]:
-    return {cls.TYPE_NAME: cls for cls in MESSAGE_TYPES}

@@ -322,10 +322,6 @@ def is_finished(path: str | Path) -> bool:
         return False
 
 
-def count_messages(path: str | Path, keys: str | Sequence[str] | None = None) -> int:
-    return sum(1 for _ in read_messages(path, keys))
-
-
 def channel_list(path: str | Path) -> list[Any]:
     """The channels of a recording (from the summary, else by reading it)."""
     with open(path, "rb") as f:

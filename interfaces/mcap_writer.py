@@ -30,7 +30,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import IO, Any, Iterable
+from typing import IO, Any
 
 from mcap.writer import CompressionType, Writer
 
@@ -240,13 +240,3 @@ class McapRecorder:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def write_messages(path: str | Path, items: Iterable[tuple[str, bytes, int]], **kwargs: Any) -> int:
-    """Convenience: write ``(key, payload, log_time_ns)`` items into a new recording."""
-    n = 0
-    with McapRecorder(path, **kwargs) as rec:
-        for key, payload, t in items:
-            rec.write(key, payload, t)
-            n += 1
-    return n

@@ -347,8 +347,8 @@ class ParamValues:
     changes: int = spec("Run-time changes applied so far.", lo=0, hi=UINT64_MAX)
 
 
-MESSAGE_TYPES: tuple[type, ...] = (
+MESSAGE_TYPES: tuple[type[Any], ...] = (
     Pose, Command, ControllerStatus, Mission, Impairment, MissionStatus, Clock, Health, LinkHealth,
     MissionOutcome, ParamChange, ParamValues,
 )
-MESSAGE_TYPES_BY_NAME: dict[str, type] = {cls.TYPE_NAME: cls for cls in MESSAGE_TYPES}
+MESSAGE_TYPES_BY_NAME: dict[str, type[Any]] = {cls.TYPE_NAME: cls for cls in MESSAGE_TYPES}

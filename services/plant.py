@@ -311,8 +311,9 @@ class PlantNode:
         self.svc.detail = "paused: waiting for the first command of every vehicle"
         while not self.svc.stop.is_set():
             self._publish_poses(0)
-            self._clock_pub.put(Clock(seq=self._clock_pub.next_seq(), stamp_ns=0,
-                                      speedup=max(self.speedup, 1e-9), paused=True))
+            if self._clock_pub is not None:
+                self._clock_pub.put(Clock(seq=self._clock_pub.next_seq(), stamp_ns=0,
+                                          speedup=max(self.speedup, 1e-9), paused=True))
             with self._cond:
                 if min(self._cmd_stamp) >= 0 or self._cond.wait(0.1) and min(self._cmd_stamp) >= 0:
                     return True
