@@ -7,7 +7,11 @@ field and value (e.g. ``field 'x_m': NaN not allowed``) and a bounded ``key`` fo
 :class:`RejectCounter` counts rejections per key (thread-safe) and logs at most once per second.
 
 Field lists and per-field checkers are built once per class, so the hot path is a ``packb`` of a
-small dict on encode and an ``unpackb`` plus one closure call per field on decode.
+small dict on encode and an ``unpackb`` plus one closure call per field on decode. Array fields
+(``np.ndarray``, swarm-wide messages) travel as msgpack ``bin`` holding one contiguous
+little-endian buffer; they decode to read-only numpy views and are checked with whole-array
+operations, and a tuple of ids is checked with one regular-expression match over all of them,
+so no check does Python work per vehicle.
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ from typing import Any, Callable, Generic, NamedTuple, TypeVar
 import msgpack
 import numpy as np
 
-from interfaces.messages import MAX_STR_LEN, ID_CHARS
+from interfaces.messages import INT64_MAX, INT64_MIN, MAX_STR_LEN, ID_CHARS
 
 M = TypeVar("M")
 Checker = Callable[[Any], Any]
@@ -86,6 +90,9 @@ def _range_text(lo: float | None, hi: float | None, lo_open: bool) -> str:
     if lo is not None:
         return f"must be {'>' if lo_open else '>='} {num(lo)}"
     return f"must be <= {num(hi)}"  # type: ignore[arg-type]
+
+
+_ARRAY_DTYPES = {"float64": np.dtype("<f8"), "int64": np.dtype("<i8"), "bool": np.dtype("u1")}
 
 
 class _Field:
@@ -182,6 +189,77 @@ class _Field:
 
         return check
 
+    def ident_tuple_checker(self) -> Checker:
+        """Ids checked all at once (one join, one regex match); the per-item checker runs only to
+        name the first bad item."""
+        name, max_items, reject, unique = self.name, self.meta["max_items"], self.reject, self.meta["unique"]
+        one = rf"[A-Za-z0-9_.\-]{{1,{int(self.meta['max_len'])}}}"
+        pattern = re.compile(rf"(?:{one}\n)*{one}")
+        slow = self.tuple_checker(str)
+
+        def check(v: Any) -> tuple[str, ...]:
+            if type(v) is not list or len(v) > max_items:
+                return slow(v)
+            try:
+                ok = not v or pattern.fullmatch("\n".join(v)) is not None
+            except TypeError:
+                ok = False
+            if not ok:
+                return slow(v)
+            if unique and len(set(v)) != len(v):
+                seen: set[str] = set()
+                dup = next(x for x in v if x in seen or seen.add(x))  # type: ignore[func-returns-value]
+                raise reject(name, "duplicate", f"{_short(dup)} appears more than once")
+            return tuple(v)
+
+        return check
+
+    def array_checker(self) -> Checker:
+        """A little-endian buffer -> a read-only numpy array, checked with whole-array operations."""
+        name, reject, max_items = self.name, self.reject, self.meta["max_items"]
+        kind = self.meta["dtype"]
+        dt = _ARRAY_DTYPES[kind]
+        lo, hi, lo_open = self.meta["lo"], self.meta["hi"], self.meta["lo_open"]
+        if kind == "int64":  # bounds beyond int64 say nothing about an int64 buffer
+            lo = None if lo is not None and lo <= INT64_MIN else lo
+            hi = None if hi is not None and hi >= INT64_MAX else hi
+        rng = _range_text(lo, hi, lo_open) if lo is not None or hi is not None else ""
+
+        def first(bad: np.ndarray) -> int:
+            return int(np.argmax(bad))
+
+        def check(v: Any) -> np.ndarray:
+            if type(v) is not bytes:
+                raise reject(name, "wrong type", f"expected binary buffer of little-endian {kind}, got "
+                                                 f"{_kind_name(v)} {_short(v)}")
+            if len(v) % dt.itemsize:
+                raise reject(name, "bad length", f"{len(v)} bytes is not a whole number of {kind} items")
+            a = np.frombuffer(v, dtype=dt)
+            if a.size > max_items:
+                raise reject(name, "too long", f"{a.size} items exceeds {max_items}")
+            if kind == "bool":
+                if a.size and int(a.max()) > 1:
+                    i = first(a > 1)
+                    raise reject(f"{name}[{i}]", "wrong type", f"byte {int(a[i])} is not a boolean (0 or 1)")
+                return a.view(np.bool_)
+            if kind == "float64":
+                finite = np.isfinite(a)
+                if not finite.all():
+                    i = first(~finite)
+                    raise reject(f"{name}[{i}]", "not finite", f"{'NaN' if a[i] != a[i] else repr(float(a[i]))} not allowed")
+            if lo is not None or hi is not None:
+                bad = np.zeros(a.shape, dtype=bool)
+                if lo is not None:
+                    bad |= (a <= lo) if lo_open else (a < lo)
+                if hi is not None:
+                    bad |= a > hi
+                if bad.any():
+                    i = first(bad)
+                    raise reject(f"{name}[{i}]", "out of range", f"{a[i].item()!r} {rng}")
+            return a.astype(dt.newbyteorder("="), copy=False)
+
+        return check
+
     def str_int_map_checker(self) -> Checker:
         name, max_items, reject = self.name, self.meta["max_items"], self.reject
 
@@ -212,6 +290,8 @@ class _Field:
 
     def checker(self) -> Checker:
         hint = self.hint
+        if self.meta.get("dtype"):
+            return self.array_checker()
         if hint is bool:
             return self.bool_checker()
         if hint in (int, float):
@@ -220,6 +300,8 @@ class _Field:
             return self.str_checker()
         origin, args = typing.get_origin(hint), typing.get_args(hint)
         if origin is tuple and len(args) == 2 and args[1] is Ellipsis:
+            if args[0] is str and self.meta["ident"] and self.meta["choices"] is None:
+                return self.ident_tuple_checker()
             return self.tuple_checker(args[0])
         if origin is dict and args == (str, int):
             return self.str_int_map_checker()
@@ -245,6 +327,8 @@ class MessageSpec:
             (f.name, _Field(self.name, f.name, hints[f.name], f.metadata).checker()) for f in dfields
         )
         self.getter = operator.attrgetter(*self.names)
+        self.arrays: tuple[tuple[str, np.dtype], ...] = tuple(
+            (f.name, _ARRAY_DTYPES[f.metadata["dtype"]]) for f in dfields if f.metadata.get("dtype"))
         self.allowed = frozenset(self.names) | {"_t", "_v"}
         self.n_keys = len(self.allowed)
         self.has_check = callable(getattr(cls, "check", None))
@@ -285,6 +369,8 @@ def encode(msg: Any, *, check: bool = False) -> bytes:
     spec = _SPECS.get(type(msg)) or message_spec(type(msg))
     data = {"_t": spec.name, "_v": spec.version}
     data.update(zip(spec.names, spec.getter(msg)))
+    for name, dt in spec.arrays:
+        data[name] = np.ascontiguousarray(data[name], dtype=dt).tobytes()
     payload: bytes = _packb(data, use_bin_type=True, default=_default)
     if len(payload) > spec.max_payload:
         raise ValueError(f"{spec.name}: encoded payload of {len(payload)} bytes exceeds {spec.max_payload}")
@@ -342,7 +428,7 @@ def _build(spec: MessageSpec, obj: dict[str, Any]) -> Any:
     if spec.has_check:
         problem = msg.check()
         if problem is not None:
-            match = re.match(r"field '([^']+)'", problem)
+            match = re.match(r"field '([^'\[]+)", problem)  # the field, not the item: a bounded key
             where = f".{match.group(1)}" if match else ""
             raise _Reject(f"{spec.name}{where}: inconsistent", problem)
     return msg

@@ -7,6 +7,9 @@ key                                     message             meaning
 ``{p}/vehicle/{vid}/pose``              Pose                pose as the controller sees it (impaired)
 ``{p}/vehicle/{vid}/cmd``               Command             velocity command to one vehicle
 ``{p}/vehicle/{vid}/link``              LinkHealth          MAVLink link state of one vehicle
+``{p}/plant/poses``                     PoseBatch           raw poses of many vehicles (a plant)
+``{p}/vehicle/poses``                   PoseBatch           poses as the controller sees them (impaired)
+``{p}/vehicle/cmds``                    CommandBatch        one controller tick's commands, many vehicles
 ``{p}/controller/status``               ControllerStatus    per-tick controller summary
 ``{p}/mission``                         Mission             the mission (also a queryable)
 ``{p}/mission/impairment``              Impairment          impairment levels in force
@@ -23,8 +26,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from interfaces.messages import (
-    ID_CHARS, ID_MAX_LEN, Clock, Command, ControllerStatus, Health, Impairment, LinkHealth,
-    Mission, MissionOutcome, MissionStatus, Pose,
+    ID_CHARS, ID_MAX_LEN, Clock, Command, CommandBatch, ControllerStatus, Health, Impairment, LinkHealth,
+    Mission, MissionOutcome, MissionStatus, Pose, PoseBatch,
 )
 
 DEFAULT_PREFIX = "lbcs/default"
@@ -36,6 +39,10 @@ _PATTERNS: tuple[tuple[tuple[str, ...], type], ...] = (
     (("vehicle", "*", "pose"), Pose),
     (("vehicle", "*", "cmd"), Command),
     (("vehicle", "*", "link"), LinkHealth),
+    # Swarm-wide: two chunks, so no vehicle id can make them collide with the per-vehicle keys.
+    (("plant", "poses"), PoseBatch),
+    (("vehicle", "poses"), PoseBatch),
+    (("vehicle", "cmds"), CommandBatch),
     (("controller", "status"), ControllerStatus),
     (("mission",), Mission),
     (("mission", "impairment"), Impairment),
@@ -107,6 +114,21 @@ class Keys:
     @property
     def command_all(self) -> str:
         return f"{self.prefix}/vehicle/*/cmd"
+
+    @property
+    def plant_poses(self) -> str:
+        """Swarm-wide PoseBatch of a plant (beside or instead of ``plant/<id>/pose``)."""
+        return f"{self.prefix}/plant/poses"
+
+    @property
+    def poses(self) -> str:
+        """Swarm-wide PoseBatch as the controller sees it (the mission's impairment relay)."""
+        return f"{self.prefix}/vehicle/poses"
+
+    @property
+    def commands(self) -> str:
+        """Swarm-wide CommandBatch of one controller tick (beside ``vehicle/<id>/cmd``)."""
+        return f"{self.prefix}/vehicle/cmds"
 
     def link(self, vid: str) -> str:
         return self._vehicle("vehicle", vid, "link")

@@ -12,8 +12,10 @@ them into JSON Schemas. Frames: ENU world frame, x east, y north, theta counter-
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar
+
+import numpy as np
 
 from interfaces.scenario import ScenarioError, scenario_from_dict
 
@@ -31,6 +33,9 @@ ID_MAX_LEN = 128
 POSITION_LIMIT_M = 1e6
 HEADING_LIMIT_RAD = 1e4
 MAX_VEHICLES = 100_000
+# A swarm-wide message holds up to MAX_VEHICLES entries: 7 arrays of 8 bytes and an id each.
+BATCH_MAX_PAYLOAD = 32 * 1024 * 1024
+ARRAY_DTYPES = ("float64", "int64", "bool")
 
 MISSION_STATES = ("running", "succeeded", "failed", "aborted")
 HEALTH_STATES = ("starting", "running", "stopping")
@@ -38,15 +43,22 @@ HEALTH_STATES = ("starting", "running", "stopping")
 
 def spec(doc: str, *, lo: float | None = None, hi: float | None = None, lo_open: bool = False,
          max_len: int = MAX_STR_LEN, ident: bool = False, choices: tuple[str, ...] | None = None,
-         max_items: int = MAX_ITEMS) -> Any:
+         max_items: int = MAX_ITEMS, unique: bool = False, dtype: str | None = None) -> Any:
     """A dataclass field (no default) carrying validation metadata.
 
-    ``lo``/``hi`` bound numbers (and the items of number tuples); ``lo_open`` makes ``lo``
-    exclusive. ``ident`` restricts a string to identifier characters (letters, digits, ``_.-``).
+    ``lo``/``hi`` bound numbers (and the items of number tuples and arrays); ``lo_open`` makes
+    ``lo`` exclusive. ``ident`` restricts a string to identifier characters (letters, digits,
+    ``_.-``); ``unique`` forbids repeated items in a tuple. ``dtype`` (one of ``ARRAY_DTYPES``)
+    marks an ``np.ndarray`` field: one contiguous little-endian buffer on the wire.
     """
     meta = {"doc": doc, "lo": lo, "hi": hi, "lo_open": lo_open, "max_len": ID_MAX_LEN if ident else max_len,
-            "ident": ident, "choices": choices, "max_items": max_items}
+            "ident": ident, "choices": choices, "max_items": max_items, "unique": unique, "dtype": dtype}
     return field(metadata=meta)
+
+
+def array_spec(doc: str, dtype: str, *, lo: float | None = None, hi: float | None = None) -> Any:
+    """An ``np.ndarray`` field of a swarm-wide message: one item per entry of ``vehicle_ids``."""
+    return spec(doc, lo=lo, hi=hi, max_items=MAX_VEHICLES, dtype=dtype)
 
 
 def _seq() -> Any:
@@ -111,7 +123,8 @@ class ControllerStatus:
 
     TYPE_NAME: ClassVar[str] = "ControllerStatus"
     SCHEMA_VERSION: ClassVar[int] = 1
-    MAX_PAYLOAD_BYTES: ClassVar[int] = DEFAULT_MAX_PAYLOAD
+    # Per-vehicle tuples for up to MAX_VEHICLES vehicles (about 10 bytes per vehicle each).
+    MAX_PAYLOAD_BYTES: ClassVar[int] = BATCH_MAX_PAYLOAD
 
     seq: int = _seq()
     stamp_ns: int = _stamp()
@@ -126,8 +139,9 @@ class ControllerStatus:
     compute_ns: int = spec("Time spent computing this tick, ns.", lo=0, hi=INT64_MAX)
     missed_ticks: int = spec("Total ticks skipped so far.", lo=0, hi=UINT64_MAX)
     pose_age_ns: tuple[int, ...] = spec("Age of the latest pose per vehicle in mission order, ns, -1 = never seen.",
-                                        lo=-1, hi=INT64_MAX)
-    stale: tuple[str, ...] = spec("Ids of vehicles whose pose is stale or missing.", ident=True)
+                                        lo=-1, hi=INT64_MAX, max_items=MAX_VEHICLES)
+    stale: tuple[str, ...] = spec("Ids of vehicles whose pose is stale or missing.", ident=True,
+                                  max_items=MAX_VEHICLES)
     switch_times_s: tuple[float, ...] = spec("Mission times of the subsystem switches so far, s.", lo=0.0)
     stalled: bool = spec("True when the swarm has made no progress for controller.stall_time_s.")
     converged: bool = spec("True when the swarm is at rest in the target.")
@@ -305,8 +319,111 @@ class MissionOutcome:
         return None
 
 
+def _batch_ids() -> Any:
+    return spec("Vehicles of this message, each once; entry i of every array belongs to vehicle_ids[i].",
+                ident=True, max_items=MAX_VEHICLES, unique=True)
+
+
+def _arrays_eq(self: Any, other: Any) -> bool:
+    """Field-wise equality, arrays compared item by item (dataclass == would be ambiguous)."""
+    if type(other) is not type(self):
+        return NotImplemented
+    for f in fields(self):
+        a, b = getattr(self, f.name), getattr(other, f.name)
+        if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+            if not np.array_equal(np.asarray(a), np.asarray(b)):
+                return False
+        elif a != b:
+            return False
+    return True
+
+
+def _lengths_problem(msg: Any, names: tuple[str, ...]) -> str | None:
+    n = len(msg.vehicle_ids)
+    for name in names:
+        k = len(getattr(msg, name))
+        if k != n:
+            return f"field '{name}': {k} values for {n} vehicle_ids"
+    return None
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class PoseBatch:
+    """Poses of many vehicles (one plant, or a relay) in one message: ids once, then arrays.
+
+    Entry i is the same pose a per-vehicle Pose of vehicle_ids[i] would carry, with its own
+    pose_seq and pose_stamp_ns (what a Command names); seq and stamp_ns are the batch's."""
+
+    TYPE_NAME: ClassVar[str] = "PoseBatch"
+    SCHEMA_VERSION: ClassVar[int] = 1
+    MAX_PAYLOAD_BYTES: ClassVar[int] = BATCH_MAX_PAYLOAD
+    __eq__ = _arrays_eq
+    __hash__ = None  # type: ignore[assignment]
+
+    seq: int = _seq()
+    stamp_ns: int = spec("Time the batch was published, ns, system clock domain; no pose in it is "
+                         "stamped later.", lo=0, hi=INT64_MAX)
+    vehicle_ids: tuple[str, ...] = _batch_ids()
+    pose_seq: np.ndarray = array_spec("Per-vehicle pose sequence number (the seq a per-vehicle Pose "
+                                      "of this vehicle would carry), int64.", "int64", lo=0, hi=INT64_MAX)
+    pose_stamp_ns: np.ndarray = array_spec("Time of each pose, ns, int64.", "int64", lo=0, hi=INT64_MAX)
+    x_m: np.ndarray = array_spec("Position east of the world origin, m, float64.", "float64",
+                                 lo=-POSITION_LIMIT_M, hi=POSITION_LIMIT_M)
+    y_m: np.ndarray = array_spec("Position north of the world origin, m, float64.", "float64",
+                                 lo=-POSITION_LIMIT_M, hi=POSITION_LIMIT_M)
+    theta_rad: np.ndarray = array_spec("Heading, rad, counter-clockwise from +x, float64.", "float64",
+                                       lo=-HEADING_LIMIT_RAD, hi=HEADING_LIMIT_RAD)
+    v_m_s: np.ndarray = array_spec("Forward speed command being applied, m/s, float64.", "float64")
+    w_rad_s: np.ndarray = array_spec("Turn-rate command being applied, rad/s, float64.", "float64")
+
+    ARRAYS: ClassVar[tuple[str, ...]] = ("pose_seq", "pose_stamp_ns", "x_m", "y_m", "theta_rad",
+                                         "v_m_s", "w_rad_s")
+
+    def check(self) -> str | None:
+        problem = _lengths_problem(self, self.ARRAYS)
+        if problem is None and len(self.pose_stamp_ns) and int(self.pose_stamp_ns.max()) > self.stamp_ns:
+            i = int(np.argmax(self.pose_stamp_ns))
+            problem = (f"field 'pose_stamp_ns[{i}]': {int(self.pose_stamp_ns[i])} is after the batch's "
+                       f"stamp_ns {self.stamp_ns}")
+        return problem
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class CommandBatch:
+    """Velocity commands of one controller tick for many vehicles: ids once, then arrays.
+
+    Entry i means what a per-vehicle Command of vehicle_ids[i] at this tick would."""
+
+    TYPE_NAME: ClassVar[str] = "CommandBatch"
+    SCHEMA_VERSION: ClassVar[int] = 1
+    MAX_PAYLOAD_BYTES: ClassVar[int] = BATCH_MAX_PAYLOAD
+    __eq__ = _arrays_eq
+    __hash__ = None  # type: ignore[assignment]
+
+    seq: int = _seq()
+    stamp_ns: int = _stamp()
+    tick: int = spec("Controller tick number (0-based).", lo=0, hi=UINT64_MAX)
+    vehicle_ids: tuple[str, ...] = _batch_ids()
+    v_m_s: np.ndarray = array_spec("Forward speed command, m/s, float64 (as Command.v_m_s).", "float64")
+    w_rad_s: np.ndarray = array_spec("Turn-rate command, rad/s, float64 (as Command.w_rad_s).", "float64")
+    vx_m_s: np.ndarray = array_spec("World-frame velocity of the centre, east, m/s, float64.", "float64")
+    vy_m_s: np.ndarray = array_spec("World-frame velocity of the centre, north, m/s, float64.", "float64")
+    pose_seq: np.ndarray = array_spec("pose seq each command was computed from, -1 if none, int64.",
+                                      "int64", lo=-1, hi=INT64_MAX)
+    pose_stamp_ns: np.ndarray = array_spec("stamp of that pose, ns, -1 if none, int64.", "int64",
+                                           lo=-1, hi=INT64_MAX)
+    hold: np.ndarray = array_spec("True: zero command (stale or missing pose, or stopping); one byte "
+                                  "per vehicle, 0 or 1.", "bool")
+
+    ARRAYS: ClassVar[tuple[str, ...]] = ("v_m_s", "w_rad_s", "vx_m_s", "vy_m_s", "pose_seq",
+                                         "pose_stamp_ns", "hold")
+
+    def check(self) -> str | None:
+        return _lengths_problem(self, self.ARRAYS)
+
+
 MESSAGE_TYPES: tuple[type, ...] = (
     Pose, Command, ControllerStatus, Mission, Impairment, MissionStatus, Clock, Health, LinkHealth,
-    MissionOutcome,
+    MissionOutcome, PoseBatch, CommandBatch,
 )
 MESSAGE_TYPES_BY_NAME: dict[str, type] = {cls.TYPE_NAME: cls for cls in MESSAGE_TYPES}

@@ -3,12 +3,15 @@
 ``python -m interfaces.schemas`` rewrites ``interfaces/schemas/<TypeName>.json``;
 ``python -m interfaces.schemas --check`` exits 1 if any file is missing or out of date.
 The schema describes the decoded msgpack map (the same structure as JSON), including ``_t``
-and ``_v``. NaN and infinities, which JSON cannot express, are rejected by the codec.
+and ``_v``. NaN and infinities, which JSON cannot express, are rejected by the codec. An array
+field of a swarm-wide message is a msgpack ``bin`` buffer, which JSON has no type for: its
+schema has no ``type``, and ``x-lbcs-buffer`` gives the item type, byte order and bounds.
 """
 
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import sys
 import typing
@@ -55,12 +58,26 @@ def _scalar_schema(hint: Any, meta: Any) -> dict[str, Any]:
     raise TypeError(f"unsupported type {hint!r}")
 
 
+def _array_schema(meta: Any) -> dict[str, Any]:
+    """A buffer field: msgpack bin, which JSON has no type for; the item bounds as annotations."""
+    items = {"float64": "number", "int64": "integer", "bool": "boolean"}[meta["dtype"]]
+    item = _number_schema(items, meta) if items != "boolean" else {"type": "boolean"}
+    item.pop("type")
+    size = {"float64": 8, "int64": 8, "bool": 1}[meta["dtype"]]
+    return {"contentMediaType": "application/octet-stream",
+            "x-lbcs-buffer": {"dtype": meta["dtype"], "byteorder": "little", "itemBytes": size,
+                              "maxItems": int(meta["max_items"]), **item}}
+
+
 def field_schema(hint: Any, meta: Any) -> dict[str, Any]:
     """The schema of one field from its type hint and metadata."""
     origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if origin is tuple:
-        out: dict[str, Any] = {"type": "array", "items": _scalar_schema(args[0], meta),
-                               "maxItems": int(meta["max_items"])}
+    if meta.get("dtype"):
+        out: dict[str, Any] = _array_schema(meta)
+    elif origin is tuple:
+        out = {"type": "array", "items": _scalar_schema(args[0], meta), "maxItems": int(meta["max_items"])}
+        if meta.get("unique"):
+            out["uniqueItems"] = True
     elif origin is dict and args == (str, int):
         out = {"type": "object", "additionalProperties": _number_schema("integer", meta),
                "propertyNames": {"maxLength": MAX_STR_LEN}, "maxProperties": int(meta["max_items"])}
@@ -84,7 +101,7 @@ def json_schema(cls: type) -> dict[str, Any]:
         "$schema": DRAFT,
         "$id": f"urn:lbcs-swarm:interfaces:{spec.name}:v{spec.version}",
         "title": spec.name,
-        "description": (cls.__doc__ or "").strip(),
+        "description": inspect.cleandoc(cls.__doc__ or ""),
         "type": "object",
         "properties": props,
         "required": ["_t", "_v", *spec.names],

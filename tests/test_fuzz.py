@@ -13,6 +13,7 @@ import io
 import math
 
 import msgpack
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -47,10 +48,15 @@ def _valid(cls) -> object:
             "drop_prob": 0.0, "xi": 0.0}
     if cls.__name__ == "MissionOutcome":
         base.update(state="succeeded", vehicle_ids=("ugv0",), distance_to_target_m=(1.0,))
+    if cls.__name__.endswith("Batch"):
+        base.update(vehicle_ids=("ugv0", "ugv1"))
     hints = typing.get_type_hints(cls)
     kwargs = {}
     for f in dataclasses.fields(cls):
         kind = hints[f.name]
+        if f.metadata.get("dtype"):  # one item per vehicle of a swarm-wide message
+            kwargs[f.name] = np.ones(2, dtype={"float64": float, "int64": np.int64, "bool": bool}[f.metadata["dtype"]])
+            continue
         kwargs[f.name] = base[f.name] if f.name in base else {float: 0.5, int: 1, bool: False}.get(kind, "x")
     msg = cls(**kwargs)
     assert try_decode(cls, encode(msg)).msg == msg, f"the fuzz seed of {cls.__name__} is not valid"

@@ -9,6 +9,7 @@ import threading
 from typing import Any
 
 import msgpack
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -18,8 +19,8 @@ from interfaces.codec import (
     DecodeError, Decoder, RejectCounter, decode, encode, message_spec, try_decode,
 )
 from interfaces.messages import (
-    MESSAGE_TYPES, Clock, Command, ControllerStatus, Health, Impairment, LinkHealth, Mission, MissionOutcome,
-    MissionStatus, Pose,
+    MESSAGE_TYPES, Clock, Command, CommandBatch, ControllerStatus, Health, Impairment, LinkHealth, Mission,
+    MissionOutcome, MissionStatus, Pose, PoseBatch,
 )
 from interfaces.scenario import scenario_from_dict, scenario_to_dict
 
@@ -43,6 +44,12 @@ def samples() -> dict[type, Any]:
         LinkHealth: LinkHealth(9, 131, "v0", True, 0.3, "GUIDED", True, 1),
         MissionOutcome: MissionOutcome(10, 132, "m1", "succeeded", "at rest", 55.0, ("v0", "v1"),
                                        (2.5, -1.0), 9.0, 0.4, 3.2, 0, 0),
+        PoseBatch: PoseBatch(11, 133, ("v0", "v1", "v2"), np.array([4, 4, 5]), np.array([133, 133, 120]),
+                             np.array([1.5, -3.0, 0.0]), np.array([-2.0, 4.0, 1e5]), np.array([0.25, -7.0, 0.0]),
+                             np.array([0.5, 0.0, -1.0]), np.array([-0.1, 0.0, 0.3])),
+        CommandBatch: CommandBatch(12, 134, 7, ("v0", "v1", "v2"), np.array([0.5, 0.0, -1.0]),
+                                   np.array([0.1, 0.0, 0.2]), np.array([0.4, 0.0, 0.0]), np.array([0.3, 0.0, 1.0]),
+                                   np.array([4, -1, 5]), np.array([133, -1, 120]), np.array([False, True, False])),
     }
 
 
@@ -280,3 +287,79 @@ def test_schema_check_cli(tmp_path: Any) -> None:
     assert schemas.main(["--check", "--dir", str(tmp_path)]) == 1
     assert schemas.main(["--dir", str(tmp_path)]) == 0
     assert schemas.main(["--check", "--dir", str(tmp_path)]) == 0
+
+
+# ----------------------------------------------------------------------------------------------
+# Swarm-wide messages: buffers on the wire, checked as whole arrays
+
+
+def buf(values: Any, dtype: str = "<f8") -> bytes:
+    return np.asarray(values, dtype=dtype).tobytes()
+
+
+def test_batch_arrays_travel_as_little_endian_buffers() -> None:
+    msg = samples()[PoseBatch]
+    data = wire_map(msg)
+    assert data["x_m"] == buf([1.5, -3.0, 0.0]) and data["pose_seq"] == buf([4, 4, 5], "<i8")
+    assert wire_map(samples()[CommandBatch])["hold"] == b"\x00\x01\x00"
+    got = decode(PoseBatch, encode(msg))
+    assert got.x_m.dtype == np.float64 and got.pose_stamp_ns.dtype == np.int64
+    assert not got.x_m.flags.writeable  # a view of the payload: consumers copy before changing it
+    assert decode(CommandBatch, encode(samples()[CommandBatch])).hold.dtype == np.bool_
+
+
+def test_empty_batch_and_lists_encode() -> None:
+    empty = PoseBatch(0, 5, (), *([np.zeros(0)] * 7))
+    assert decode(PoseBatch, encode(empty)) == empty
+    listed = dataclasses.replace(samples()[PoseBatch], x_m=[1.0, 2.0, 3.0])  # any sequence encodes
+    assert decode(PoseBatch, encode(listed)).x_m.tolist() == [1.0, 2.0, 3.0]
+
+
+@pytest.mark.parametrize(("cls", "changes", "reason"), [
+    (PoseBatch, {"x_m": buf([0.0, math.nan, 1.0])}, "field 'x_m[1]': NaN not allowed"),
+    (PoseBatch, {"y_m": buf([0.0, 1.0, math.inf])}, "field 'y_m[2]': inf not allowed"),
+    (PoseBatch, {"x_m": buf([0.0, 2e6, 1.0])}, "field 'x_m[1]': 2000000.0 out of range [-1000000, 1000000]"),
+    (PoseBatch, {"theta_rad": buf([0.0, 0.0, -1e5])}, "field 'theta_rad[2]': -100000.0 out of range [-10000, 10000]"),
+    (PoseBatch, {"pose_seq": buf([1, -1, 2], "<i8")}, "field 'pose_seq[1]': -1 must be >= 0"),
+    (PoseBatch, {"pose_stamp_ns": buf([133, 134, 1], "<i8")},
+     "field 'pose_stamp_ns[1]': 134 is after the batch's stamp_ns 133"),
+    (PoseBatch, {"v_m_s": buf([0.0, 1.0])}, "field 'v_m_s': 2 values for 3 vehicle_ids"),
+    (PoseBatch, {"x_m": b"\x00" * 7}, "field 'x_m': 7 bytes is not a whole number of float64 items"),
+    (PoseBatch, {"x_m": [1.0, 2.0, 3.0]}, "field 'x_m': expected binary buffer of little-endian float64, got list [1.0, 2.0, 3.0]"),
+    (PoseBatch, {"vehicle_ids": ["v0", "v1", "v0"]}, "field 'vehicle_ids': 'v0' appears more than once"),
+    (PoseBatch, {"vehicle_ids": ["v0", "a/b", "v2"]},
+     "field 'vehicle_ids[1]': 'a/b' must be non-empty letters, digits, '_', '.' or '-'"),
+    (PoseBatch, {"vehicle_ids": ["v0", 7, "v2"]}, "field 'vehicle_ids[1]': expected string, got int 7"),
+    (PoseBatch, {"vehicle_ids": ["v0", "", "v2"]},
+     "field 'vehicle_ids[1]': '' must be non-empty letters, digits, '_', '.' or '-'"),
+    (CommandBatch, {"hold": b"\x00\x02\x00"}, "field 'hold[1]': byte 2 is not a boolean (0 or 1)"),
+    (CommandBatch, {"pose_stamp_ns": buf([1, -2, 3], "<i8")}, "field 'pose_stamp_ns[1]': -2 must be >= -1"),
+    (CommandBatch, {"w_rad_s": buf([0.0, 0.0, 0.0, 0.0])}, "field 'w_rad_s': 4 values for 3 vehicle_ids"),
+    (CommandBatch, {"tick": -1}, "field 'tick': -1 out of range [0, 18446744073709551615]"),
+])
+def test_batch_rejections_name_the_field_and_item(cls: type, changes: dict[str, Any], reason: str) -> None:
+    assert reject(cls, mutated(cls, **changes)) == reason
+    key = try_decode(cls, mutated(cls, **changes)).key
+    assert key.startswith(f"{cls.TYPE_NAME}.{next(iter(changes))}:") and "[" not in key  # bounded keys
+
+
+def test_batch_helpers_round_trip_per_vehicle_messages() -> None:
+    from interfaces.batches import command_batch, commands_of, pose_batch, poses_of
+
+    pb = samples()[PoseBatch]
+    poses = poses_of(pb)
+    assert poses[2] == Pose("v2", 5, 120, 0.0, 1e5, 0.0, -1.0, 0.3)
+    assert pose_batch(poses, pb.seq, pb.stamp_ns) == pb
+    cb = samples()[CommandBatch]
+    cmds = commands_of(cb)
+    assert cmds[1] == Command("v1", 12, 134, 0.0, 0.0, 0.0, 0.0, -1, -1, 7, True)
+    assert command_batch(cmds, cb.seq) == cb
+
+
+def test_status_and_batches_carry_ten_thousand_vehicles() -> None:
+    n = 10_000
+    ids = tuple(f"ugv{i}" for i in range(n))
+    status = dataclasses.replace(samples()[ControllerStatus], pose_age_ns=tuple(range(n)), stale=ids)
+    assert decode(ControllerStatus, encode(status)) == status
+    batch = PoseBatch(1, 10, ids, np.arange(n), np.full(n, 10), *([np.linspace(-1, 1, n)] * 5))
+    assert decode(PoseBatch, encode(batch)) == batch
