@@ -2,7 +2,11 @@
 
 Keeps the latest pose per vehicle; on its own fixed-rate timer (never on message arrival)
 computes the commands for all vehicles with :class:`lbcs_control.loop.SwitchedController` and
-publishes them with a status message. A vehicle whose pose is older than the timeout gets a
+publishes them with a status message. Poses come in either form, at the same time for
+different vehicles (a mixed swarm): swarm-wide ``PoseBatch`` (``plant/poses``) or per-vehicle
+``Pose`` (``plant/<id>/pose``, e.g. a MAVLink bridge's rovers). Each tick puts one
+``CommandBatch`` for every vehicle on ``vehicle/cmds`` and a per-vehicle ``Command`` for each
+vehicle whose latest pose came on a per-vehicle key. A vehicle whose pose is older than the timeout gets a
 zero (hold) command and is flagged; overrun ticks are skipped and counted, never burst.
 Poses are checked before use (mission ids, key against payload, stamps from the future); a
 command that comes out non-finite or beyond the vehicle's limits is replaced by a hold and
@@ -22,7 +26,7 @@ from dataclasses import replace
 import numpy as np
 
 from interfaces.messages import (
-    Command, ControllerStatus, Impairment, LinkHealth, Mission, MissionStatus, Pose,
+    Command, CommandBatch, ControllerStatus, Impairment, LinkHealth, Mission, MissionStatus, Pose, PoseBatch,
 )
 from interfaces.scenario import Scenario
 from lbcs_control.loop import SwitchedController, TickResult
@@ -51,6 +55,8 @@ class PoseTable:
         self.theta = np.full(n, math.nan)
         self.stamp_ns = np.full(n, -1, dtype=np.int64)
         self.seq = np.full(n, -1, dtype=np.int64)
+        # Stamp of the latest pose taken from a per-vehicle key (-1: none): who gets a Command.
+        self.vehicle_stamp_ns = np.full(n, -1, dtype=np.int64)
         self._lock = threading.Lock()
         self.changed = threading.Condition(self._lock)
 
@@ -63,8 +69,22 @@ class PoseTable:
                 self.xy[i] = (pose.x_m, pose.y_m)
                 self.theta[i] = pose.theta_rad
                 self.stamp_ns[i], self.seq[i] = pose.stamp_ns, pose.seq
+                self.vehicle_stamp_ns[i] = pose.stamp_ns
                 self.changed.notify_all()
         return True
+
+    def update_batch(self, batch: PoseBatch, entries: np.ndarray, idx: np.ndarray) -> None:
+        """The ``entries`` of ``batch`` (mission indices ``idx``, distinct), where not older."""
+        stamps = batch.pose_stamp_ns[entries]
+        with self._lock:
+            newer = stamps >= self.stamp_ns[idx]
+            if not newer.all():
+                entries, idx, stamps = entries[newer], idx[newer], stamps[newer]
+            self.xy[idx, 0] = batch.x_m[entries]
+            self.xy[idx, 1] = batch.y_m[entries]
+            self.theta[idx] = batch.theta_rad[entries]
+            self.stamp_ns[idx], self.seq[idx] = stamps, batch.pose_seq[entries]
+            self.changed.notify_all()
 
     def snapshot(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         with self._lock:
@@ -188,16 +208,20 @@ class ControllerNode:
         self._xi_seed: tuple[float, int] | None = None
         self._resume_p = threading.Event()
         self._was_fresh = np.zeros(len(self.ids), dtype=bool)
+        self._per_vehicle = np.zeros(len(self.ids), dtype=bool)
         self.stale_waits = 0
         self.links = LinkWatch(LINK_REPORT_MAX_AGE_S)
         self._lock = threading.Lock()
-        self._cmd_pubs = [svc.publisher(svc.keys.command(v), Command) for v in self.ids]
+        self._cmd_pubs: dict[int, object] = {}  # per-vehicle, made when a vehicle first needs one
+        self._batch_pub = svc.publisher(svc.keys.commands, CommandBatch)
         self._status_pub = svc.publisher(svc.keys.controller_status, ControllerStatus)
         # Poses come straight from the plant unless the mission impairs them (then relayed).
         self._relayed = False
         self._impairment_known = threading.Event()
         svc.subscribe(svc.keys.plant_pose_all, Pose, self._on_plant_pose)
         svc.subscribe(svc.keys.pose_all, Pose, self._on_relayed_pose)
+        svc.subscribe(svc.keys.plant_poses, PoseBatch, self._on_plant_batch)
+        svc.subscribe(svc.keys.poses, PoseBatch, self._on_relayed_batch)
         svc.subscribe(svc.keys.impairment, Impairment, self._on_impairment)
         svc.subscribe(svc.keys.mission_status, MissionStatus, self._on_mission_status)
         svc.subscribe(svc.keys.link_all, LinkHealth, self._on_link)
@@ -217,6 +241,18 @@ class ControllerNode:
         if relayed == self._relayed:
             self.poses.update(pose)
             self.lag.add(rx_ns - pose.stamp_ns)
+
+    def _on_plant_batch(self, batch: PoseBatch, key: str, rx_ns: int) -> None:
+        self._take_batch(batch, key, rx_ns, relayed=False)
+
+    def _on_relayed_batch(self, batch: PoseBatch, key: str, rx_ns: int) -> None:
+        self._take_batch(batch, key, rx_ns, relayed=True)
+
+    def _take_batch(self, batch: PoseBatch, key: str, rx_ns: int, relayed: bool) -> None:
+        entries, idx = self.inputs.accept_batch(batch, key, batch.pose_stamp_ns)
+        if idx.size and relayed == self._relayed:
+            self.poses.update_batch(batch, entries, idx)
+            self.lag.add(rx_ns - batch.stamp_ns)
 
     def _on_impairment(self, msg: Impairment, key: str, rx_ns: int) -> None:
         if msg.pose_path_impaired != self._relayed:
@@ -314,6 +350,7 @@ class ControllerNode:
         t_start = time.perf_counter_ns()
         now_ns = tick.scheduled_ns
         xy, theta, stamp, seq = self.poses.snapshot()
+        self._per_vehicle = self.poses.vehicle_stamp_ns >= max(now_ns - self.pose_timeout_ns, 0)
         # A pose stamped after the tick (the plant ran ahead) counts as age 0.
         age = np.where(stamp >= 0, np.maximum(now_ns - stamp, 0), -1)
         fresh = (stamp >= 0) & (age <= self.pose_timeout_ns)
@@ -338,9 +375,20 @@ class ControllerNode:
                                  f"{self.ids[int(np.argmax(bad))]}")
         return res
 
+    def _cmd_pub(self, i: int):
+        pub = self._cmd_pubs.get(i)
+        if pub is None:
+            pub = self._cmd_pubs[i] = self.svc.publisher(self.svc.keys.command(self.ids[i]), Command)
+        return pub
+
     def _publish(self, tick, res: TickResult, stamp, seq, age, compute_ns: int, missed: int) -> None:
         ids, now_ns = self.ids, tick.scheduled_ns
-        for i, pub in enumerate(self._cmd_pubs):
+        self._batch_pub.put(CommandBatch(
+            seq=self._batch_pub.next_seq(), stamp_ns=now_ns, tick=tick.index, vehicle_ids=ids, v_m_s=res.v,
+            w_rad_s=res.w, vx_m_s=res.velocity[:, 0], vy_m_s=res.velocity[:, 1], pose_seq=seq,
+            pose_stamp_ns=stamp, hold=res.hold))
+        for i in np.nonzero(self._per_vehicle)[0].tolist():  # vehicles on per-vehicle keys
+            pub = self._cmd_pub(i)
             pub.put(Command(
                 vehicle_id=ids[i], seq=pub.next_seq(), stamp_ns=now_ns, v_m_s=float(res.v[i]),
                 w_rad_s=float(res.w[i]), vx_m_s=float(res.velocity[i, 0]),
@@ -354,15 +402,21 @@ class ControllerNode:
             n_subsystems=self.ctrl.params.n_subsystems, lyapunov=lyap, centroid_x_m=float(c[0]),
             centroid_y_m=float(c[1]), distance_to_target_m=dist, lateness_ns=int(tick.lateness_ns),
             compute_ns=int(compute_ns), missed_ticks=int(missed),
-            pose_age_ns=tuple(int(a) for a in age),
+            pose_age_ns=tuple(age.tolist()),
             stale=tuple(ids[i] for i in np.nonzero(res.hold)[0]),
             switch_times_s=tuple(self.ctrl.switching.switch_times), stalled=res.stalled,
             converged=res.converged, rejected=self.svc.rejects.total, mission_id=self.mission.mission_id))
 
     def _hold_all(self) -> None:
         """On stop: every vehicle gets a zero command before the session closes."""
-        now_ns = self.svc.clock.now_ns()
-        for i, pub in enumerate(self._cmd_pubs):
+        now_ns = max(self.svc.clock.now_ns(), 0)
+        n, zero = len(self.ids), np.zeros(len(self.ids))
+        none = np.full(n, -1, dtype=np.int64)
+        self._batch_pub.put(CommandBatch(
+            seq=self._batch_pub.next_seq(), stamp_ns=now_ns, tick=max(self._tick, 0), vehicle_ids=self.ids,
+            v_m_s=zero, w_rad_s=zero, vx_m_s=zero, vy_m_s=zero, pose_seq=none, pose_stamp_ns=none,
+            hold=np.ones(n, dtype=bool)))
+        for i, pub in list(self._cmd_pubs.items()):  # every vehicle that ever came per-vehicle
             pub.put(Command(vehicle_id=self.ids[i], seq=pub.next_seq(), stamp_ns=now_ns, v_m_s=0.0,
                             w_rad_s=0.0, vx_m_s=0.0, vy_m_s=0.0, pose_seq=-1, pose_stamp_ns=-1,
                             tick=max(self._tick, 0), hold=True))

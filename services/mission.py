@@ -2,7 +2,8 @@
 
 - Publishes the mission (scenario, parameters) and answers late joiners on its queryable.
 - While any pose impairment is set (Gaussian position and heading noise, delay with jitter,
-  drops), relays poses from ``plant/<id>/pose`` to ``vehicle/<id>/pose`` with them applied and
+  drops), relays poses from ``plant/<id>/pose`` to ``vehicle/<id>/pose`` and batches from
+  ``plant/poses`` to ``vehicle/poses`` (per vehicle inside a batch, :mod:`services.relay`) and
   the controller reads the relayed poses; with none set nothing is relayed and the controller
   reads the plant's poses directly, so the mission is off the control path. The plant is never
   touched. Supplies the paper's xi to the controller (Impairment message).
@@ -22,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import heapq
 import json
 import math
 import sys
@@ -35,12 +35,14 @@ import numpy as np
 
 from interfaces.codec import encode, try_decode
 from interfaces.messages import (
-    Command, ControllerStatus, Impairment, LinkHealth, Mission, MissionOutcome, MissionStatus, Pose,
+    Command, CommandBatch, ControllerStatus, Impairment, LinkHealth, Mission, MissionOutcome, MissionStatus, Pose,
+    PoseBatch,
 )
 from interfaces.scenario import Scenario, ScenarioError, load_scenario, scenario_to_dict
 from sim_plant.arrival import judge_arrival, scenario_arrival_radius_m
 from sim_plant.metrics import min_pair_distance
 
+from .relay import ImpairmentRelay
 from .runtime import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, add_common_args
 from .vehicle_input import LINK_REPORT_MAX_AGE_S, LinkWatch, not_controlled_reason
 
@@ -109,70 +111,6 @@ def mission_id_for(scenario: Scenario) -> str:
     return f"{scenario.name}-{digest[:8]}"
 
 
-class ImpairmentRelay:
-    """Pose path plant -> controller: drop, add noise, delay (with jitter), in the service clock."""
-
-    def __init__(self, svc: Service, ids: tuple[str, ...], impairment: Impairment) -> None:
-        self.svc = svc
-        self.pubs = {v: svc.publisher(svc.keys.pose(v), Pose) for v in ids}
-        self.set(impairment)
-        self._heap: list[tuple[int, int, Pose]] = []
-        self._order = 0
-        self._cond = threading.Condition()
-        self.relayed = self.dropped = 0
-        threading.Thread(target=self._release_loop, name="pose-delay", daemon=True).start()
-
-    def set(self, imp: Impairment) -> None:
-        self.imp = imp
-        self.rng = np.random.default_rng(imp.seed)
-
-    def on_pose(self, pose: Pose) -> None:
-        imp, rng = self.imp, self.rng
-        if not imp.pose_path_impaired:
-            return  # the controller reads the plant's poses directly
-        if imp.drop_prob > 0.0 and rng.random() < imp.drop_prob:
-            self.dropped += 1
-            return
-        if imp.pos_sigma_m > 0.0 or imp.heading_sigma_rad > 0.0:
-            dx, dy = rng.normal(0.0, imp.pos_sigma_m, 2) if imp.pos_sigma_m > 0 else (0.0, 0.0)
-            dth = rng.normal(0.0, imp.heading_sigma_rad) if imp.heading_sigma_rad > 0 else 0.0
-            pose = replace(pose, x_m=pose.x_m + float(dx), y_m=pose.y_m + float(dy),
-                           theta_rad=pose.theta_rad + float(dth))
-        delay_ms = imp.delay_ms + (abs(rng.normal(0.0, imp.jitter_ms)) if imp.jitter_ms > 0 else 0.0)
-        if delay_ms <= 0.0:
-            self._send(pose)
-            return
-        due = self.svc.clock.now_ns() + round(delay_ms * 1e6)
-        with self._cond:
-            heapq.heappush(self._heap, (due, self._order, pose))
-            self._order += 1
-            self._cond.notify()
-
-    def _send(self, pose: Pose) -> None:
-        pub = self.pubs[pose.vehicle_id]
-        pub.put(pose)  # stamp and seq stay the plant's: commands name the pose they used
-        self.relayed += 1
-
-    def _release_loop(self) -> None:
-        stop = self.svc.stop
-        while not stop.is_set():
-            with self._cond:
-                while not self._heap and not stop.is_set():
-                    self._cond.wait(0.1)
-                if stop.is_set():
-                    return
-                due = self._heap[0][0]
-            if not self.svc.clock.wait_until(due, stop):
-                return
-            with self._cond:
-                ready = []
-                now = self.svc.clock.now_ns()
-                while self._heap and self._heap[0][0] <= now:
-                    ready.append(heapq.heappop(self._heap)[2])
-            for pose in ready:
-                self._send(pose)
-
-
 @dataclass
 class Progress:
     landmark_index: int = 1
@@ -212,26 +150,153 @@ class PoseMemory:
         return (stamp_ns, seq) in self.seen
 
 
+class BatchMemory:
+    """The pose seqs of each PoseBatch stamp the plant published, one row over all vehicles
+    (-2 where a vehicle was not in it), for a bounded time: a command batch is judged with
+    array lookups, not per vehicle."""
+
+    MAX_ROWS_PER_STAMP = 64  # a paused plant repeats one stamp
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.rows: dict[int, list[np.ndarray]] = {}
+        self.order: deque[int] = deque()
+
+    def add(self, stamp_ns: int, idx: np.ndarray, seqs: np.ndarray, keep_ns: int) -> None:
+        row = np.full(self.n, -2, dtype=np.int64)
+        row[idx] = seqs
+        rows = self.rows.get(stamp_ns)
+        if rows is None:
+            rows = self.rows[stamp_ns] = []
+            self.order.append(stamp_ns)
+        rows.append(row)
+        del rows[:-self.MAX_ROWS_PER_STAMP]
+        while self.order and self.order[0] < stamp_ns - keep_ns:
+            self.rows.pop(self.order.popleft(), None)
+
+    def covers(self, stamp_ns: int) -> bool:
+        return bool(self.order) and self.order[0] <= stamp_ns <= self.latest_ns
+
+    @property
+    def latest_ns(self) -> int:
+        return max(self.order[-1], self.order[0]) if self.order else -1
+
+    def matches(self, stamp_ns: int, idx: np.ndarray, seqs: np.ndarray) -> np.ndarray | None:
+        """Per entry: published with this stamp and seq; None when no batch had this stamp."""
+        rows = self.rows.get(stamp_ns)
+        if rows is None:
+            return None
+        match = rows[0][idx] == seqs
+        for row in rows[1:]:
+            match |= row[idx] == seqs
+        return match
+
+
 class ViewCheck:
-    """Is the controller's view of each vehicle the plant's? From the commands' pose stamps/seqs."""
+    """Is the controller's view of each vehicle the plant's? From the commands' pose stamps/seqs,
+    per-vehicle Commands and CommandBatch entries alike, against the plant's poses of either form."""
 
     def __init__(self, ids: tuple[str, ...]) -> None:
         self.ids = ids
         self.memory = {vid: PoseMemory() for vid in ids}
+        self.batches = BatchMemory(len(ids))
         self.pending: deque[tuple[float, Command]] = deque()
+        self.pending_batches: deque[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = deque()
         self.bad_since: dict[str, int] = {}
         self.bad_count: dict[str, int] = {}
-        self.last_bad: dict[str, Command] = {}
+        self.last_bad: dict[str, tuple[int, int]] = {}
+        self.index = {vid: i for i, vid in enumerate(ids)}
         self._lock = threading.Lock()
 
     def on_pose(self, pose: Pose) -> None:
         with self._lock:
             self.memory[pose.vehicle_id].add(pose.stamp_ns, pose.seq, round(POSE_MEMORY_S * 1e9))
 
+    def on_pose_batch(self, stamps: np.ndarray, idx: np.ndarray, seqs: np.ndarray) -> None:
+        """Entries (mission indices ``idx``) of a plant PoseBatch."""
+        keep_ns = round(POSE_MEMORY_S * 1e9)
+        with self._lock:
+            if stamps.size and stamps.min() == stamps.max():  # a plant's batch: one instant
+                self.batches.add(int(stamps[0]), idx, seqs, keep_ns)
+                return
+            for s in np.unique(stamps).tolist():
+                sel = stamps == s
+                self.batches.add(s, idx[sel], seqs[sel], keep_ns)
+
     def on_command(self, cmd: Command) -> None:
         if cmd.pose_stamp_ns >= 0 and not cmd.hold:  # a hold moves nothing, whatever it saw
             with self._lock:
                 self.pending.append((time.monotonic(), cmd))
+
+    def on_command_batch(self, batch: CommandBatch, entries: np.ndarray, idx: np.ndarray) -> None:
+        moving = ~batch.hold[entries] & (batch.pose_stamp_ns[entries] >= 0)
+        if moving.any():
+            e = entries[moving]
+            with self._lock:
+                self.pending_batches.append((time.monotonic(), idx[moving], batch.pose_stamp_ns[e],
+                                             batch.pose_seq[e]))
+
+    def _judge_one(self, i: int, stamp_ns: int, seq: int) -> bool | None:
+        """One entry: the per-vehicle poses first, then the batches; None = cannot tell yet."""
+        verdict = self.memory[self.ids[i]].judge(stamp_ns, seq)
+        if verdict is not True:
+            match = self.batches.matches(stamp_ns, np.array([i]), np.array([seq]))
+            if match is not None and match[0]:
+                return True
+            if verdict is None and self.batches.covers(stamp_ns):
+                return False
+        return verdict
+
+    def _in_flight(self, idx: np.ndarray, stamp_ns: int) -> bool:
+        """A stamp later than every pose seen of these vehicles: maybe still on its way."""
+        if stamp_ns <= self.batches.latest_ns:
+            return False
+        return not all(self.memory[self.ids[i]].latest_ns >= stamp_ns for i in idx.tolist())
+
+    def _judge_batch(self, idx: np.ndarray, stamps: np.ndarray, seqs: np.ndarray,
+                     wait: bool) -> np.ndarray | None:
+        """Per entry 1 (published), 0 (never published), -1 (cannot tell); None: wait for poses."""
+        verdict = np.full(idx.size, -1, dtype=np.int8)
+        for s in np.unique(stamps).tolist():
+            sel = np.nonzero(stamps == s)[0]
+            match = self.batches.matches(s, idx[sel], seqs[sel])
+            if match is None and wait and self._in_flight(idx[sel], s):
+                return None
+            if match is not None:
+                verdict[sel[match]] = 1
+                sel = sel[~match]
+            for j in sel.tolist():  # not in a batch: per-vehicle poses (a bridge's rovers)
+                one = self._judge_one(int(idx[j]), s, int(seqs[j]))
+                verdict[j] = -1 if one is None else int(one)
+            if not wait:
+                verdict[sel[verdict[sel] == -1]] = 0 if s > self.batches.latest_ns else -1
+        return verdict
+
+    def _record(self, i: int, verdict: int, stamp_ns: int, seq: int, now_ns: int) -> None:
+        vid = self.ids[i]
+        if verdict == 1:
+            self.bad_since.pop(vid, None)
+            self.bad_count.pop(vid, None)
+        elif verdict == 0:
+            self.bad_since.setdefault(vid, now_ns)
+            self.bad_count[vid] = self.bad_count.get(vid, 0) + 1
+            self.last_bad[vid] = (stamp_ns, seq)
+
+    def _update_batches(self, now: float, now_ns: int) -> None:
+        ready = now - COMMAND_CHECK_DELAY_S
+        later = []
+        while self.pending_batches and self.pending_batches[0][0] <= ready:
+            rx, idx, stamps, seqs = item = self.pending_batches.popleft()
+            verdict = self._judge_batch(idx, stamps, seqs, wait=now - rx < COMMAND_CHECK_MAX_WAIT_S)
+            if verdict is None:
+                later.append(item)
+                continue
+            if self.bad_since:  # the good news matters only to vehicles that were bad
+                for j in np.nonzero(verdict == 1)[0].tolist():
+                    self._record(int(idx[j]), 1, 0, 0, now_ns)
+            for j in np.nonzero(verdict == 0)[0].tolist():
+                self._record(int(idx[j]), 0, int(stamps[j]), int(seqs[j]), now_ns)
+        self.pending_batches.extendleft(reversed(later))
 
     def update(self, now_ns: int) -> tuple[str, str] | None:
         """(vehicle, reason) once a vehicle's commands have come from unknown poses for too long."""
@@ -242,27 +307,24 @@ class ViewCheck:
             while self.pending and self.pending[0][0] <= ready:
                 rx, cmd = self.pending.popleft()
                 memory = self.memory[cmd.vehicle_id]
-                verdict = memory.judge(cmd.pose_stamp_ns, cmd.pose_seq)
-                if verdict is None and memory.order and cmd.pose_stamp_ns > memory.latest_ns:
+                i = self.index[cmd.vehicle_id]
+                verdict = self._judge_one(i, cmd.pose_stamp_ns, cmd.pose_seq)
+                if verdict is None and cmd.pose_stamp_ns > max(memory.latest_ns, self.batches.latest_ns) \
+                        and (memory.order or self.batches.order):
                     if now - rx < COMMAND_CHECK_MAX_WAIT_S:
                         later.append((rx, cmd))
                         continue
                     verdict = False  # a pose from the future the plant never reached
-                if verdict is True:
-                    self.bad_since.pop(cmd.vehicle_id, None)
-                    self.bad_count.pop(cmd.vehicle_id, None)
-                elif verdict is False:
-                    self.bad_since.setdefault(cmd.vehicle_id, now_ns)
-                    self.bad_count[cmd.vehicle_id] = self.bad_count.get(cmd.vehicle_id, 0) + 1
-                    self.last_bad[cmd.vehicle_id] = cmd
+                if verdict is not None:
+                    self._record(i, int(verdict), cmd.pose_stamp_ns, cmd.pose_seq, now_ns)
             self.pending.extendleft(reversed(later))
+            self._update_batches(now, now_ns)
         for vid, since in self.bad_since.items():
             if (now_ns - since) * 1e-9 >= DISAGREEMENT_S and self.bad_count[vid] >= 3:
-                cmd = self.last_bad[vid]
+                stamp_ns, seq = self.last_bad[vid]
                 return vid, (f"the controller's view of {vid} disagrees with the plant: "
                              f"{self.bad_count[vid]} commands in a row computed from poses the plant "
-                             f"never published (last: pose_stamp_ns {cmd.pose_stamp_ns}, pose_seq "
-                             f"{cmd.pose_seq})")
+                             f"never published (last: pose_stamp_ns {stamp_ns}, pose_seq {seq})")
         return None
 
 
@@ -319,7 +381,10 @@ class MissionNode:
         self.relay = ImpairmentRelay(svc, self.ids, impairment)
         self.view = ViewCheck(self.ids)
         self.inputs = svc.vehicle_input(self.ids)
-        self._last_pose: dict[str, Pose] = {}
+        # The latest raw pose of every vehicle, either form (stamp -1: none yet).
+        self._last = {name: np.full(len(self.ids), -1 if name.startswith("pose_") else 0,
+                                    dtype=np.int64 if name.startswith("pose_") else float)
+                      for name in PoseBatch.ARRAYS}
         self.silence = SilenceTracker(len(self.ids))
         self.links = LinkWatch(LINK_REPORT_MAX_AGE_S)
         self._lost_services: set[str] = set()
@@ -328,6 +393,8 @@ class MissionNode:
         svc.queryable(svc.keys.impairment_set, self._on_impairment_query)
         svc.subscribe(svc.keys.plant_pose_all, Pose, self._on_plant_pose)
         svc.subscribe(svc.keys.command_all, Command, self._on_command)
+        svc.subscribe(svc.keys.plant_poses, PoseBatch, self._on_plant_batch)
+        svc.subscribe(svc.keys.commands, CommandBatch, self._on_command_batch)
         svc.subscribe(svc.keys.link_all, LinkHealth, self._on_link)
         svc.subscribe(svc.keys.controller_status, ControllerStatus, self._on_controller_status)
         svc.subscribe(svc.keys.impairment_set, Impairment, self._on_impairment_set)
@@ -341,8 +408,12 @@ class MissionNode:
     def _on_poses_query(self, query) -> None:
         """A restarted plant resumes from the poses last seen (not from the initial ones)."""
         with self._lock:
-            poses = list(self._last_pose.values())
-        for pose in poses:
+            last = {name: a.copy() for name, a in self._last.items()}
+        for i in np.nonzero(last["pose_stamp_ns"] >= 0)[0].tolist():
+            pose = Pose(vehicle_id=self.ids[i], seq=int(last["pose_seq"][i]),
+                        stamp_ns=int(last["pose_stamp_ns"][i]), x_m=float(last["x_m"][i]),
+                        y_m=float(last["y_m"][i]), theta_rad=float(last["theta_rad"][i]),
+                        v_m_s=float(last["v_m_s"][i]), w_rad_s=float(last["w_rad_s"][i]))
             query.reply(self.svc.keys.mission_poses, encode(pose))
 
     def _on_plant_pose(self, pose: Pose, key: str, rx_ns: int) -> None:
@@ -350,12 +421,36 @@ class MissionNode:
         if i is None:
             return
         with self._lock:
-            self._last_pose[pose.vehicle_id] = pose
+            for name, value in (("pose_seq", pose.seq), ("pose_stamp_ns", pose.stamp_ns), ("x_m", pose.x_m),
+                                ("y_m", pose.y_m), ("theta_rad", pose.theta_rad), ("v_m_s", pose.v_m_s),
+                                ("w_rad_s", pose.w_rad_s)):
+                self._last[name][i] = value
             self.silence.last_rx_ns[i] = self.svc.clock.now_ns()
             self.xy[i] = (pose.x_m, pose.y_m)
             self.speed[i] = math.hypot(pose.v_m_s, 0.5 * self.scenario.geometry.eta * pose.w_rad_s)
         self.view.on_pose(pose)
         self.relay.on_pose(pose)
+
+    def _on_plant_batch(self, batch: PoseBatch, key: str, rx_ns: int) -> None:
+        entries, idx = self.inputs.accept_batch(batch, key, batch.pose_stamp_ns)
+        if idx.size == 0:
+            return
+        eta = self.scenario.geometry.eta
+        with self._lock:
+            for name in PoseBatch.ARRAYS:
+                self._last[name][idx] = getattr(batch, name)[entries]
+            self.silence.last_rx_ns[idx] = self.svc.clock.now_ns()
+            self.xy[idx, 0] = batch.x_m[entries]
+            self.xy[idx, 1] = batch.y_m[entries]
+            self.speed[idx] = np.hypot(batch.v_m_s[entries], 0.5 * eta * batch.w_rad_s[entries])
+        self.view.on_pose_batch(batch.pose_stamp_ns[entries], idx, batch.pose_seq[entries])
+        self.relay.on_pose_batch(batch, entries, idx)
+
+    def _on_command_batch(self, batch: CommandBatch, key: str, rx_ns: int) -> None:
+        # As for per-vehicle commands: the view check judges the stamps itself.
+        entries, idx = self.inputs.accept_batch(batch, key, batch.stamp_ns, check_stamp=False)
+        if idx.size:
+            self.view.on_command_batch(batch, entries, idx)
 
     def _on_command(self, cmd: Command, key: str, rx_ns: int) -> None:
         # Commands arrive on the controller's link, the clock on the plant's: under load this

@@ -1,7 +1,10 @@
 """``lbcs plant``: the simulated vehicles as a service, in real time or sped up, or in lockstep.
 
 Physics at ``live.physics_rate_hz`` with the latest command held (zero-order hold), poses
-published at ``live.plant_rate_hz`` on ``plant/<id>/pose``. A vehicle whose command is older
+published at ``live.plant_rate_hz``: by default one swarm-wide ``PoseBatch`` on ``plant/poses``
+(``--pose-form vehicle`` for one ``Pose`` per vehicle on ``plant/<id>/pose``, ``both`` for
+both; an entry and its per-vehicle Pose carry the same seq and stamp). Commands are taken in
+either form, ``CommandBatch`` on ``vehicle/cmds`` or ``Command`` on ``vehicle/<id>/cmd``. A vehicle whose command is older
 than the command timeout is stopped; a command beyond the vehicle's limits is clamped to them
 and counted. With ``--sim-time`` the plant is the clock: it publishes ``Clock`` every physics
 step, stamps everything in simulated ns from 0, and runs at most ``--speedup`` times faster
@@ -21,7 +24,9 @@ import sys
 import threading
 import time
 
-from interfaces.messages import Clock, Command, Pose
+import numpy as np
+
+from interfaces.messages import Clock, Command, CommandBatch, Pose, PoseBatch
 from interfaces.scenario import ScenarioError, load_scenario
 from sim_plant.sampled import make_plant
 
@@ -54,6 +59,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="start from the scenario's initial poses even if the mission knows later ones")
     parser.add_argument("--silence", action="append", default=[], metavar="VID@T",
                         help="fault injection: stop publishing vehicle VID's pose from time T s on")
+    parser.add_argument("--pose-form", choices=["batch", "vehicle", "both"], default="batch",
+                        help="batch (default): one PoseBatch per instant on plant/poses; vehicle: one "
+                             "Pose per vehicle on plant/<id>/pose (the hardware-style interface); both")
     parser.add_argument("--latency-out", default=None, metavar="FILE",
                         help="on exit, write pose-to-command latencies (wall time only) as JSON")
 
@@ -177,10 +185,14 @@ class PlantNode:
         self.dt_ns = round(1e9 / live.physics_rate_hz)
         self.pose_ns = round(1e9 / live.plant_rate_hz)
         self.tick_ns = round(1e9 / live.controller_rate_hz)
-        self._cmd_stamp = [-1] * len(self.ids)
+        self._cmd_stamp = np.full(len(self.ids), -1, dtype=np.int64)
         self._last_cmd_rx = -math.inf  # monotonic s
         self._cond = threading.Condition()
-        self._pose_pubs = [svc.publisher(svc.keys.plant_pose(v), Pose) for v in self.ids]
+        form = getattr(args, "pose_form", "batch")
+        self._pose_pubs = ([svc.publisher(svc.keys.plant_pose(v), Pose) for v in self.ids]
+                           if form in ("vehicle", "both") else [])
+        self._batch_pub = svc.publisher(svc.keys.plant_poses, PoseBatch) if form in ("batch", "both") else None
+        self._pose_seq = np.zeros(len(self.ids), dtype=np.int64)  # per vehicle, either form
         self._clock_pub = svc.publisher(svc.keys.clock, Clock) if sim_time else None
         # Wall time: steps and poses fall on the wall-clock grid of the pose period, so that a
         # controller ticking on the same grid (plus a small offset) samples fresh poses.
@@ -201,6 +213,7 @@ class PlantNode:
         self.inputs = VehicleInput(self.ids, svc.keys, svc.rejects, self._now_for_checks,
                                    args.stamp_tolerance, lambda: self.speedup if self.speedup > 0 else 20.0)
         svc.subscribe(svc.keys.command_all, Command, self._on_command)
+        svc.subscribe(svc.keys.commands, CommandBatch, self._on_command_batch)
 
     def _resume(self, poses: list[Pose]) -> None:
         """Carry on from where the vehicles are (a restart must not teleport them back)."""
@@ -237,6 +250,27 @@ class PlantNode:
         if self.latency is not None and cmd.pose_stamp_ns >= 0:
             self.latency.add(rx_ns - cmd.pose_stamp_ns, rx_ns - cmd.stamp_ns)
 
+    def _on_command_batch(self, batch: CommandBatch, key: str, rx_ns: int) -> None:
+        entries, idx = self.inputs.accept_batch(batch, key, batch.stamp_ns)
+        if idx.size == 0:
+            return
+        with self._cond:
+            stamp_s = (batch.stamp_ns if self.sim_time else batch.stamp_ns - self._t0_wall) * 1e-9
+            v, w = batch.v_m_s[entries], batch.w_rad_s[entries]
+            clamped = self.plant.set_commands(idx, v, w, stamp_s)
+            if clamped:
+                self.svc.rejects.add("CommandBatch: clamped to the vehicle's limits",
+                                     f"{key}: {clamped} command(s) beyond |v| <= {self.plant.v_max:g} m/s, "
+                                     f"|w| <= {self.plant.w_max:g} rad/s")
+            self._cmd_stamp[idx] = np.maximum(self._cmd_stamp[idx], batch.stamp_ns)
+            self._last_cmd_rx = time.monotonic()
+            self._cond.notify_all()
+        if self.latency is not None:
+            used = batch.pose_stamp_ns[entries]
+            used = used[used >= 0]
+            if used.size:  # the oldest pose of the tick: one figure per batch
+                self.latency.add(rx_ns - int(used.min()), rx_ns - batch.stamp_ns)
+
     def _wait_commands(self, tick_ns: int) -> None:
         """Every vehicle's command for the tick at ``tick_ns``: a bounded wait, and only while a
         controller is sending (a dead one must not freeze simulated time)."""
@@ -244,12 +278,12 @@ class PlantNode:
             return
         deadline = time.monotonic() + self.tick_wait_s
         with self._cond:
-            if min(self._cmd_stamp) >= tick_ns:
+            if self._cmd_stamp.min() >= tick_ns:
                 return
             if not self.lockstep and time.monotonic() - self._last_cmd_rx > CONTROLLER_ACTIVE_S:
                 return
             self.tick_waits += 1
-            while min(self._cmd_stamp) < tick_ns and not self.svc.stop.is_set():
+            while self._cmd_stamp.min() < tick_ns and not self.svc.stop.is_set():
                 left = deadline - time.monotonic()
                 if left <= 0:
                     self.tick_wait_timeouts += 1
@@ -314,7 +348,7 @@ class PlantNode:
             self._clock_pub.put(Clock(seq=self._clock_pub.next_seq(), stamp_ns=0,
                                       speedup=max(self.speedup, 1e-9), paused=True))
             with self._cond:
-                if min(self._cmd_stamp) >= 0 or self._cond.wait(0.1) and min(self._cmd_stamp) >= 0:
+                if self._cmd_stamp.min() >= 0 or self._cond.wait(0.1) and self._cmd_stamp.min() >= 0:
                     return True
         return False
 
@@ -340,9 +374,29 @@ class PlantNode:
             state = self.plant.state.copy()
             v, w = self.plant.applied_v.copy(), self.plant.applied_w.copy()
         t_s = (stamp_ns if self.sim_time else stamp_ns - self._t0_wall) * 1e-9
+        silent = [i for i, t in self.silence.items() if t_s >= t]
+        seqs = self._pose_seq.copy()
+        if self._batch_pub is not None:
+            self._publish_batch(stamp_ns, state, v, w, seqs, silent)
         for i, pub in enumerate(self._pose_pubs):
-            if i in self.silence and t_s >= self.silence[i]:
+            if i in silent:
                 continue
-            pub.put(Pose(vehicle_id=self.ids[i], seq=pub.next_seq(), stamp_ns=stamp_ns,
+            pub.put(Pose(vehicle_id=self.ids[i], seq=int(seqs[i]), stamp_ns=stamp_ns,
                          x_m=float(state[i, 0]), y_m=float(state[i, 1]), theta_rad=float(state[i, 2]),
                          v_m_s=float(v[i]), w_rad_s=float(w[i])))
+        self._pose_seq += 1
+        self._pose_seq[silent] -= 1
+
+    def _publish_batch(self, stamp_ns: int, state: np.ndarray, v: np.ndarray, w: np.ndarray,
+                       seqs: np.ndarray, silent: list[int]) -> None:
+        if silent:  # fault injection: the silenced vehicles are left out
+            keep = np.ones(len(self.ids), dtype=bool)
+            keep[silent] = False
+            ids = tuple(vid for vid, k in zip(self.ids, keep) if k)
+            state, v, w, seqs = state[keep], v[keep], w[keep], seqs[keep]
+        else:
+            ids = self.ids
+        pub = self._batch_pub
+        pub.put(PoseBatch(seq=pub.next_seq(), stamp_ns=stamp_ns, vehicle_ids=ids, pose_seq=seqs,
+                          pose_stamp_ns=np.full(len(ids), stamp_ns, dtype=np.int64), x_m=state[:, 0],
+                          y_m=state[:, 1], theta_rad=state[:, 2], v_m_s=v, w_rad_s=w))

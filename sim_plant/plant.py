@@ -52,6 +52,17 @@ class SwarmPlant:
         self.clamped += clamped
         return clamped
 
+    def set_commands(self, idx: np.ndarray, v_m_s: np.ndarray, w_rad_s: np.ndarray, stamp_s: float) -> int:
+        """:meth:`set_command` for the vehicles ``idx`` (distinct) at once; how many were clamped."""
+        newer = stamp_s >= self._cmd_t[idx]
+        idx, v_m_s, w_rad_s = idx[newer], v_m_s[newer], w_rad_s[newer]
+        v = np.clip(v_m_s, -self.v_max, self.v_max)
+        w = np.clip(w_rad_s, -self.w_max, self.w_max)
+        self._v_cmd[idx], self._w_cmd[idx], self._cmd_t[idx] = v, w, stamp_s
+        clamped = int(np.count_nonzero((v != v_m_s) | (w != w_rad_s)))
+        self.clamped += clamped
+        return clamped
+
     def command_age_s(self, t_s: float) -> np.ndarray:
         return t_s - self._cmd_t
 

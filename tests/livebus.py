@@ -19,11 +19,41 @@ from typing import Callable
 
 import zenoh
 
+from interfaces.batches import commands_of, poses_of
 from interfaces.codec import RejectCounter
 from interfaces.keys import Keys
+from interfaces.messages import Command, CommandBatch, Pose, PoseBatch
 from interfaces.session import Publisher, SessionConfig, open_session, subscribe_typed
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def subscribe_vehicles(session: zenoh.Session, keys: Keys, key: str, cls: type, handler,
+                       counter: RejectCounter) -> list:
+    """Subscribe to ``key``; for the per-vehicle pose and command wildcards also to their
+    swarm-wide form, each entry handed on as the per-vehicle message on its per-vehicle key
+    (a vehicle already seen on its own key is not handed on twice)."""
+    subs = [subscribe_typed(session, key, cls, handler, counter)]
+    batch = {(keys.plant_pose_all, Pose): (keys.plant_poses, PoseBatch, poses_of, keys.plant_pose),
+             (keys.pose_all, Pose): (keys.poses, PoseBatch, poses_of, keys.pose),
+             (keys.command_all, Command): (keys.commands, CommandBatch, commands_of, keys.command)}.get((key, cls))
+    if batch is None:
+        return subs
+    bkey, bcls, expand, vkey = batch
+    direct: set[str] = set()
+
+    def on_direct(msg, k, rx_ns):
+        direct.add(msg.vehicle_id)
+        handler(msg, k, rx_ns)
+
+    def on_batch(msg, k, rx_ns):
+        for m in expand(msg):
+            if m.vehicle_id not in direct:
+                handler(m, vkey(m.vehicle_id), rx_ns)
+
+    subs[0].undeclare()
+    return [subscribe_typed(session, key, cls, on_direct, counter),
+            subscribe_typed(session, bkey, bcls, on_batch, counter)]
 
 
 def free_port() -> int:
@@ -101,7 +131,7 @@ class Bus:
 
     def subscribe(self, key: str, cls: type, handler) -> RejectCounter:
         counter = RejectCounter()
-        self._subs.append(subscribe_typed(self.session, key, cls, handler, counter))
+        self._subs.extend(subscribe_vehicles(self.session, self.keys, key, cls, handler, counter))
         return counter
 
     def publisher(self, key: str, cls: type) -> Publisher:

@@ -15,7 +15,7 @@ import pytest
 from interfaces.mcap_io import read_messages
 from interfaces.messages import Command, MissionStatus, Pose
 from interfaces.scenario import load_scenario
-from livebus import ROOT, Latest, free_port, wait_for
+from livebus import ROOT, Latest, free_port, subscribe_vehicles, wait_for
 
 pytestmark = pytest.mark.integration
 
@@ -181,8 +181,8 @@ def test_router_restarted_under_a_running_system(bus, tmp_path):
         tokens = obs.liveliness().declare_subscriber(
             bus.keys.alive_all, lambda s: up.add(str(s.key_expr).split("/")[-2]), history=True)
         subs = [tokens, subscribe_typed(obs, bus.keys.mission_status, MissionStatus, status, RejectCounter()),
-                subscribe_typed(obs, bus.keys.plant_pose_all, Pose, poses, RejectCounter()),
-                subscribe_typed(obs, bus.keys.command_all, Command, cmds, RejectCounter())]
+                *subscribe_vehicles(obs, bus.keys, bus.keys.plant_pose_all, Pose, poses, RejectCounter()),
+                *subscribe_vehicles(obs, bus.keys, bus.keys.command_all, Command, cmds, RejectCounter())]
         start(bus, tmp_path / "r.mcap", client_of=router_ep, speedup="3", alive=lambda n: n in up)
         wait_for(lambda: (s := status.last(bus.keys.mission_status)) is not None and s.elapsed_s > 10, 60,
                  "the mission under way")
