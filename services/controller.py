@@ -55,8 +55,9 @@ class PoseTable:
         self.theta = np.full(n, math.nan)
         self.stamp_ns = np.full(n, -1, dtype=np.int64)
         self.seq = np.full(n, -1, dtype=np.int64)
-        # Stamp of the latest pose taken from a per-vehicle key (-1: none): who gets a Command.
+        # Stamps of the latest pose taken from a per-vehicle key and from a batch (-1: none).
         self.vehicle_stamp_ns = np.full(n, -1, dtype=np.int64)
+        self.batch_stamp_ns = np.full(n, -1, dtype=np.int64)
         self._lock = threading.Lock()
         self.changed = threading.Condition(self._lock)
 
@@ -84,7 +85,14 @@ class PoseTable:
             self.xy[idx, 1] = batch.y_m[entries]
             self.theta[idx] = batch.theta_rad[entries]
             self.stamp_ns[idx], self.seq[idx] = stamps, batch.pose_seq[entries]
+            self.batch_stamp_ns[idx] = stamps
             self.changed.notify_all()
+
+    def per_vehicle(self) -> np.ndarray:
+        """Vehicles whose latest pose, however old, came on a per-vehicle key: they get a Command
+        on their own key (a rover whose poses stopped still gets its hold there)."""
+        with self._lock:
+            return (self.vehicle_stamp_ns >= 0) & (self.vehicle_stamp_ns >= self.batch_stamp_ns)
 
     def snapshot(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         with self._lock:
@@ -350,7 +358,7 @@ class ControllerNode:
         t_start = time.perf_counter_ns()
         now_ns = tick.scheduled_ns
         xy, theta, stamp, seq = self.poses.snapshot()
-        self._per_vehicle = self.poses.vehicle_stamp_ns >= max(now_ns - self.pose_timeout_ns, 0)
+        self._per_vehicle = self.poses.per_vehicle()
         # A pose stamped after the tick (the plant ran ahead) counts as age 0.
         age = np.where(stamp >= 0, np.maximum(now_ns - stamp, 0), -1)
         fresh = (stamp >= 0) & (age <= self.pose_timeout_ns)
