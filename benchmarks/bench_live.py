@@ -1,12 +1,15 @@
 """Live message-path benchmark: pose-to-command latency, tick jitter and missed ticks.
 
 Starts mission, plant and controller as separate processes on loopback Zenoh, in wall time,
-for each configuration (default: n = 10 at 50 Hz and n = 100 at 20 Hz, 60 s each), with an echo
-process beside them for the bare Zenoh round trip measured in the same run. Prints a Markdown
-table. Latencies are measured at the plant: command receipt minus the stamp of the pose it was
-computed from (total), and minus the controller tick it belongs to (tick -> plant).
+for each configuration (default: n = 10 at 50 Hz and n = 100 at 20 Hz, 60 s each) and each pose
+form (default both, one after the other in the same run: ``batch``, the plant's PoseBatch and
+the controller's CommandBatch; ``vehicle``, one Pose and one Command per vehicle, the old path),
+with an echo process beside them for the bare Zenoh round trip measured in the same run. Prints
+a Markdown table. Latencies are measured at the plant: command receipt minus the stamp of the
+pose it was computed from (total), and minus the controller tick it belongs to (tick -> plant);
+on the batched path one figure per CommandBatch, from its oldest pose.
 
-    python benchmarks/bench_live.py [--duration 60] [--configs 10:50,100:20]
+    python benchmarks/bench_live.py [--duration 60] [--configs 10:50,100:20] [--forms batch,vehicle]
 """
 
 from __future__ import annotations
@@ -89,15 +92,16 @@ def pct(values, q) -> float:
     return float(np.percentile(np.asarray(values, dtype=float), q)) if len(values) else float("nan")
 
 
-def run_config(n: int, rate: float, duration: float, workdir: Path, pose_rate: float = 50.0) -> dict:
+def run_config(n: int, rate: float, duration: float, workdir: Path, pose_rate: float = 50.0,
+               form: str = "batch") -> dict:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    prefix = f"lbcs/bench{n}"
+    prefix = f"lbcs/bench{n}{form}"
     keys = Keys(prefix)
     scn = workdir / f"bench_n{n}.toml"
     scn.write_text(SCENARIO.format(n=n, rate=rate, pose_rate=pose_rate,
                                    spread=max(20.0, 4.0 * np.sqrt(n) * 2.2)))
-    lat_file = workdir / f"latency_n{n}.json"
+    lat_file = workdir / f"latency_n{n}_{form}.json"
     statuses: list[tuple[ControllerStatus, int]] = []
     rtts: list[int] = []
     pong_evt = threading.Event()
@@ -115,7 +119,7 @@ def run_config(n: int, rate: float, duration: float, workdir: Path, pose_rate: f
         ping = session.declare_publisher(f"{prefix}/bench/ping", express=True)
         spawn("-m", "services.cli", "mission", str(scn), *common)
         time.sleep(1.0)
-        spawn("-m", "services.cli", "plant", *common, "--latency-out", str(lat_file))
+        spawn("-m", "services.cli", "plant", *common, "--latency-out", str(lat_file), "--pose-form", form)
         spawn("-m", "services.cli", "controller", *common, "--rate-hz", str(rate))
         spawn(__file__, "--echo", endpoint, prefix)
         deadline = time.monotonic() + 60
@@ -141,15 +145,16 @@ def run_config(n: int, rate: float, duration: float, workdir: Path, pose_rate: f
         pong_sub.undeclare()
         ping.undeclare()
     lat = json.loads(lat_file.read_text())
-    total = lat["pose_to_command_ns"][len(lat["pose_to_command_ns"]) // 10:]
-    tick = lat["tick_to_plant_ns"][len(lat["tick_to_plant_ns"]) // 10:]
+    head = "batch_" if form == "batch" else ""
+    total = lat[head + "pose_to_command_ns"][len(lat[head + "pose_to_command_ns"]) // 10:]
+    tick = lat[head + "tick_to_plant_ns"][len(lat[head + "tick_to_plant_ns"]) // 10:]
     starts = np.array([m.stamp_ns + m.lateness_ns for m, _ in window], dtype=float)
     period = 1e9 / rate
     jitter = np.abs(np.diff(starts) - period) if len(starts) > 1 else np.array([np.nan])
     compute = [m.compute_ns for m, _ in window]
     ages = [a for m, _ in window for a in m.pose_age_ns if a >= 0]
     return {
-        "n": n, "rate_hz": rate, "pose_rate_hz": pose_rate, "ticks": len(window),
+        "form": form, "age_p99": pct(ages, 99), "n": n, "rate_hz": rate, "pose_rate_hz": pose_rate, "ticks": len(window),
         "missed": (window[-1][0].missed_ticks - window[0][0].missed_ticks) if window else -1,
         "total_p50": pct(total, 50), "total_p99": pct(total, 99), "total_max": max(total, default=np.nan),
         "tick_p50": pct(tick, 50), "tick_p99": pct(tick, 99), "tick_max": max(tick, default=np.nan),
@@ -169,6 +174,8 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=60.0, help="seconds measured per configuration")
     ap.add_argument("--configs", default="10:50,100:20",
                     help="n:rate_hz[:pose_rate_hz] (pose rate default 50 Hz), comma-separated")
+    ap.add_argument("--forms", default="batch,vehicle",
+                    help="pose/command forms to run each configuration with: batch, vehicle")
     ap.add_argument("--echo", nargs=2, metavar=("ENDPOINT", "PREFIX"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.echo:
@@ -178,17 +185,19 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for item in args.configs.split(","):
             n, rate, *pose = item.split(":")
-            rows.append(run_config(int(n), float(rate), args.duration, Path(tmp),
-                                   float(pose[0]) if pose else 50.0))
+            for form in args.forms.split(","):
+                rows.append(run_config(int(n), float(rate), args.duration, Path(tmp),
+                                       float(pose[0]) if pose else 50.0, form))
     print(f"## Live message path, {args.duration:.0f} s per configuration (ms unless noted)\n")
-    print("| n | rate (poses) | ticks | missed | pose->cmd p50 / p99 / max | tick->plant p50 / p99 / max | "
-          "pose age at tick p50 | compute p50 / p99 | tick jitter p99 / max | bare RTT p50 / p99 | "
+    print("| n | form | rate (poses) | ticks | missed | pose->cmd p50 / p99 / max | tick->plant p50 / p99 / max | "
+          "pose age at tick p50 / p99 | compute p50 / p99 | tick jitter p99 / max | bare RTT p50 / p99 | "
           "RSS controller / plant / mission (MB) |")
-    print("|---:|---:|---:|---:|---|---|---:|---|---|---|---|")
+    print("|---:|---|---:|---:|---:|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['n']} | {r['rate_hz']:.0f} Hz ({r['pose_rate_hz']:.0f} Hz) | {r['ticks']} | {r['missed']} | "
-              f"{ms(r['total_p50'])} / {ms(r['total_p99'])} / {ms(r['total_max'])} | "
-              f"{ms(r['tick_p50'])} / {ms(r['tick_p99'])} / {ms(r['tick_max'])} | {ms(r['age_p50'])} | "
+        print(f"| {r['n']} | {r['form']} | {r['rate_hz']:.0f} Hz ({r['pose_rate_hz']:.0f} Hz) | {r['ticks']} | "
+              f"{r['missed']} | {ms(r['total_p50'])} / {ms(r['total_p99'])} / {ms(r['total_max'])} | "
+              f"{ms(r['tick_p50'])} / {ms(r['tick_p99'])} / {ms(r['tick_max'])} | "
+              f"{ms(r['age_p50'])} / {ms(r['age_p99'])} | "
               f"{ms(r['compute_p50'])} / {ms(r['compute_p99'])} | {ms(r['jitter_p99'])} / {ms(r['jitter_max'])} | "
               f"{ms(r['rtt_p50'])} / {ms(r['rtt_p99'])} | "
               f"{r['rss_controller']:.0f} / {r['rss_plant']:.0f} / {r['rss_mission']:.0f} |")

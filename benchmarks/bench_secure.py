@@ -91,7 +91,7 @@ def run_setup(setup: str, n: int, rate: float, duration: float, workdir: Path) -
                                   lambda m, k, rx: statuses.append(m), RejectCounter())
             spawn("mission", str(scn), *common, *args["mission"])
             time.sleep(1.0)
-            spawn("plant", *common, *args["plant"], "--latency-out", str(lat_file))
+            spawn("plant", *common, *args["plant"], "--latency-out", str(lat_file), "--pose-form", "vehicle")
             spawn("controller", *common, *args["controller"], "--rate-hz", str(rate))
             deadline = time.monotonic() + 60
             while not statuses and time.monotonic() < deadline:

@@ -109,24 +109,26 @@ def parse_silence(items: list[str], index: dict[str, int]) -> dict[int, float]:
 
 class LatencyLog:
     """Pose-to-command latency at the plant: command receipt minus the stamp of the pose it was
-    computed from, and minus the controller tick it belongs to (both wall ns)."""
+    computed from, and minus the controller tick it belongs to (both wall ns); per-vehicle
+    Commands and CommandBatches (one figure per batch, from its oldest pose) kept apart."""
 
     def __init__(self, path: str, capacity: int = 2_000_000) -> None:
         self.path = path
-        self.total: list[int] = []
-        self.from_tick: list[int] = []
+        self.lists: dict[str, list[int]] = {k: [] for k in (
+            "pose_to_command_ns", "tick_to_plant_ns", "batch_pose_to_command_ns", "batch_tick_to_plant_ns")}
         self.capacity = capacity
 
-    def add(self, total_ns: int, from_tick_ns: int) -> None:
-        if len(self.total) < self.capacity:
-            self.total.append(total_ns)
-            self.from_tick.append(from_tick_ns)
+    def add(self, total_ns: int, from_tick_ns: int, batch: bool = False) -> None:
+        head = "batch_" if batch else ""
+        if len(self.lists[head + "pose_to_command_ns"]) < self.capacity:
+            self.lists[head + "pose_to_command_ns"].append(total_ns)
+            self.lists[head + "tick_to_plant_ns"].append(from_tick_ns)
 
     def write(self) -> None:
         import json
 
         with open(self.path, "w", encoding="utf-8") as f:
-            json.dump({"pose_to_command_ns": self.total, "tick_to_plant_ns": self.from_tick}, f)
+            json.dump(self.lists, f)
 
 
 # A controller counts as sending while its last command is this recent (wall s): the plant waits
@@ -269,7 +271,7 @@ class PlantNode:
             used = batch.pose_stamp_ns[entries]
             used = used[used >= 0]
             if used.size:  # the oldest pose of the tick: one figure per batch
-                self.latency.add(rx_ns - int(used.min()), rx_ns - batch.stamp_ns)
+                self.latency.add(rx_ns - int(used.min()), rx_ns - batch.stamp_ns, batch=True)
 
     def _wait_commands(self, tick_ns: int) -> None:
         """Every vehicle's command for the tick at ``tick_ns``: a bounded wait, and only while a
