@@ -20,6 +20,8 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from interfaces.keys import Keys
 
 SCENE_TOPIC = "/scene"
@@ -133,10 +135,13 @@ class FoxgloveDerived:
         self._vehicle_prefix = keys.prefix + "/vehicle/"
         self._dirty = False
         self._last_ns = 0
+        # Swarm-wide messages since the last scene, expanded per vehicle only when a scene is made.
+        self._batches: list[tuple[dict[str, dict], dict]] = []
+        self._batch_keys = {keys.plant_poses: self.plant, keys.poses: self.seen, keys.commands: self.commanded}
 
     def finish(self) -> list[tuple[str, int, bytes]]:
         """The last scene (poses received since the last one emitted), at the end of the recording."""
-        if not self._dirty or not (self.plant or self.seen):
+        if not self._dirty or not (self.plant or self.seen or self._batches):
             return []
         self._dirty = False
         return self._scene_and_speeds(self._last_ns)
@@ -146,12 +151,17 @@ class FoxgloveDerived:
         out: list[tuple[str, int, bytes]] = []
         if self.next_ns is None:
             self.next_ns = log_time_ns
-        if log_time_ns >= self.next_ns and (self.plant or self.seen):
+        if log_time_ns >= self.next_ns and (self.plant or self.seen or self._dirty):
             out.extend(self._scene_and_speeds(log_time_ns))  # the state before this message
             self.next_ns = log_time_ns + self.period_ns
             self._dirty = False
         self._last_ns = log_time_ns
         if not isinstance(obj, dict):
+            return out
+        table = self._batch_keys.get(key)
+        if table is not None:
+            self._batches.append((table, obj))
+            self._dirty = self._dirty or table is not self.commanded
             return out
         if key.startswith(self._plant_prefix) or key.startswith(self._vehicle_prefix):
             vid = obj.get("vehicle_id")
@@ -189,7 +199,33 @@ class FoxgloveDerived:
         msg["distance_to_target_m"] = float(dist) if _finite(dist) else 0.0
         return json.dumps(msg, allow_nan=False).encode()
 
+    def _expand_batches(self) -> None:
+        """The latest entry of each vehicle from the batches since the last scene, as the
+        per-vehicle dicts the scene reads (newest batch first; a malformed batch is skipped)."""
+        done: set[tuple[int, str]] = set()
+        for table, obj in reversed(self._batches):
+            ids = obj.get("vehicle_ids")
+            try:
+                cols = {f: np.frombuffer(obj[f], dtype="<f8") for f in ("x_m", "y_m", "theta_rad", "v_m_s", "w_rad_s")
+                        if isinstance(obj.get(f), bytes) and len(obj[f]) % 8 == 0}
+                if not isinstance(ids, list) or any(len(c) != len(ids) for c in cols.values()):
+                    continue
+                stamps = obj.get("pose_stamp_ns")
+                stamp = np.frombuffer(stamps, dtype="<i8") if isinstance(stamps, bytes) else None
+            except (ValueError, TypeError):
+                continue
+            for i, vid in enumerate(ids):
+                if not isinstance(vid, str) or (id(table), vid) in done:
+                    continue
+                done.add((id(table), vid))
+                entry = {f: float(c[i]) for f, c in cols.items()}
+                entry["stamp_ns"] = int(stamp[i]) if stamp is not None and len(stamp) == len(ids) else obj.get("stamp_ns")
+                table[vid] = entry
+        self._batches.clear()
+
     def _scene_and_speeds(self, log_time_ns: int) -> list[tuple[str, int, bytes]]:
+        if self._batches:
+            self._expand_batches()
         poses = self.plant or self.seen
         vids = sorted(poses)
         stamp = max((int(p["stamp_ns"]) for p in poses.values() if _finite(p.get("stamp_ns"))),

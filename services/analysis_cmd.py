@@ -76,7 +76,10 @@ def load_recording(path: str | Path, prefix: str | None = None) -> Loaded:
     from interfaces.codec import try_decode
     from interfaces.keys import DEFAULT_PREFIX, Keys
     from interfaces.mcap_io import read_messages, read_metadata
-    from interfaces.messages import Command, ControllerStatus, Impairment, Mission, MissionStatus, Pose
+    from interfaces.batches import commands_of, poses_of
+    from interfaces.messages import (
+        Command, CommandBatch, ControllerStatus, Impairment, Mission, MissionStatus, Pose, PoseBatch,
+    )
     from interfaces.scenario import ScenarioError, scenario_from_dict
     from sim_plant.simulate import SimLog
 
@@ -98,12 +101,20 @@ def load_recording(path: str | Path, prefix: str | None = None) -> Loaded:
             t_first = m.log_time_ns if t_first is None else t_first
             t_last = m.log_time_ns
             cls = keys.message_type_for_key(m.key)
-            if cls not in (Mission, Pose, Command, ControllerStatus, Impairment, MissionStatus):
+            if cls not in (Mission, Pose, Command, ControllerStatus, Impairment, MissionStatus, PoseBatch,
+                           CommandBatch):
                 continue
             msg = try_decode(cls, m.payload).msg
             if msg is None:
                 continue
-            if cls is Mission and mission is None:
+            if cls is PoseBatch:  # swarm-wide: the same poses, one message per instant
+                table = plant if m.key.startswith(keys.prefix + "/plant/") else seen
+                for pose in poses_of(msg):
+                    table.setdefault(pose.vehicle_id, []).append(pose)
+            elif cls is CommandBatch:
+                for c in commands_of(msg):
+                    cmds.setdefault(c.tick, {}).setdefault(c.vehicle_id, c)
+            elif cls is Mission and mission is None:
                 mission = msg
             elif cls is Pose:
                 table = plant if m.key.startswith(keys.prefix + "/plant/") else seen

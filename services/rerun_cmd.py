@@ -102,7 +102,8 @@ def load_inputs(path: str | Path, prefix: str | None, stats=None):
     from interfaces.codec import try_decode
     from interfaces.keys import DEFAULT_PREFIX, Keys
     from interfaces.mcap_io import read_messages, read_metadata
-    from interfaces.messages import Command, Impairment, Mission, Pose
+    from interfaces.batches import commands_of, poses_of
+    from interfaces.messages import Command, CommandBatch, Impairment, Mission, Pose, PoseBatch
 
     meta = read_metadata(path)
     if is_offline_export(meta):
@@ -111,9 +112,10 @@ def load_inputs(path: str | Path, prefix: str | None, stats=None):
     if prefix is None:
         prefix = meta.get("lbcs.recording", {}).get("prefix") or DEFAULT_PREFIX
     keys = Keys(prefix)
-    exprs = [keys.mission, keys.impairment, keys.pose_all, keys.plant_pose_all, keys.command_all]
+    exprs = [keys.mission, keys.impairment, keys.pose_all, keys.plant_pose_all, keys.command_all,
+             keys.poses, keys.plant_poses, keys.commands]
     mission = None
-    impairments, commands = [], []
+    impairments, commands, batch_commands = [], [], []
     poses: dict[tuple[str, int], list] = {}
     rejected = 0
     with warnings.catch_warnings(record=True) as caught:
@@ -135,13 +137,20 @@ def load_inputs(path: str | Path, prefix: str | None, stats=None):
                           file=sys.stderr)
             elif cls is Impairment:
                 impairments.append((m.log_time_ns, msg))
-            elif cls is Pose:  # the controller reads plant poses, or relayed ones while impaired
+            elif cls in (Pose, PoseBatch):  # the controller reads plant poses, or relayed ones while impaired
                 source = "relayed" if m.key.startswith(keys.prefix + "/vehicle/") else "plant"
-                poses.setdefault((msg.vehicle_id, msg.seq), []).append((source, msg))
+                for pose in (poses_of(msg) if cls is PoseBatch else (msg,)):
+                    poses.setdefault((pose.vehicle_id, pose.seq), []).append((source, pose))
             elif cls is Command:
                 commands.append((m.log_time_ns, msg))
+            elif cls is CommandBatch:
+                batch_commands.extend((m.log_time_ns, c) for c in commands_of(msg))
     for w in caught[-1:]:
         print(f"warning: {w.message}", file=sys.stderr)
+    # A vehicle on per-vehicle keys gets its tick's command in both forms: one is a duplicate.
+    direct = {(c.tick, c.vehicle_id) for _, c in commands}
+    commands = sorted(commands + [(t, c) for t, c in batch_commands if (c.tick, c.vehicle_id) not in direct],
+                      key=lambda item: item[0])
     if mission is None:
         raise InputError(f"{path}: no Mission message on {keys.mission} in the recording")
     if not commands:

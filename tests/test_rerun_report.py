@@ -340,3 +340,64 @@ def test_sim_export_says_not_measured_and_scenes_are_one_sample(sim_recording, t
         ks = [set(np.nonzero((log.poses[:, i, 0] == xy[i, 0]) & (log.poses[:, i, 1] == xy[i, 1]))[0])
               for i in range(len(arrows))]
         assert all(ks) and set.intersection(*ks), [sorted(k)[:3] for k in ks]
+
+
+# ----------------------------------------------------------------------------------------------
+# Swarm-wide messages in a recording
+
+
+def _batched_copy(src: Path, dst: Path) -> None:
+    """The same recording with every instant's poses as one PoseBatch and every tick's commands
+    as one CommandBatch (what the batched plant and controller put on the bus)."""
+    from interfaces.batches import command_batch, pose_batch
+    from interfaces.codec import decode, encode
+    from interfaces.keys import Keys
+    from interfaces.mcap_io import McapRecorder, read_messages, read_metadata
+    from interfaces.messages import Command, Pose
+
+    k = Keys(PREFIX)
+    groups: dict[tuple[str, int], tuple[int, list]] = {}
+    others = []
+    for m in read_messages(src):
+        cls = k.message_type_for_key(m.key)
+        if cls in (Pose, Command):
+            msg = decode(cls, m.payload)
+            bkey = (k.commands if cls is Command else k.plant_poses if "/plant/" in m.key else k.poses)
+            when = msg.tick if cls is Command and msg.pose_seq >= 0 else msg.stamp_ns
+            log, items = groups.setdefault((bkey, when), (m.log_time_ns, []))
+            items.append(msg)
+        else:
+            others.append((m.log_time_ns, m.key, m.payload))
+    for (bkey, _), (log, items) in groups.items():
+        batch = command_batch(items, 0) if bkey == k.commands else pose_batch(items, 0)
+        others.append((log, bkey, encode(batch)))
+    scenario = json.loads(read_metadata(src)["lbcs.recording"]["scenario"])
+    with McapRecorder(dst, scenario=scenario) as out:
+        for t, key, payload in sorted(others, key=lambda item: item[0]):
+            out.write(key, payload, t)
+
+
+def test_rerun_report_and_scene_read_batched_recordings(live_recording: Path, tmp_path: Path) -> None:
+    from interfaces.foxglove import SCENE_TOPIC
+    from interfaces.mcap_io import read_messages
+
+    batched = tmp_path / "batched.mcap"
+    _batched_copy(live_recording, batched)
+    topics = {m.key for m in read_messages(batched)}
+    assert f"{PREFIX}/plant/poses" in topics and f"{PREFIX}/vehicle/cmds" in topics
+    assert not any(t.endswith("/pose") or t.endswith("/cmd") for t in topics)
+    r = subprocess.run(lbcs("rerun", str(batched)), cwd=ROOT, capture_output=True, text=True, timeout=90)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "IDENTICAL" in r.stdout and "160 ticks x 4 vehicles" in r.stdout
+    reports = []
+    for path in (live_recording, batched):
+        out = tmp_path / f"{path.stem}.json"
+        subprocess.run(lbcs("report", str(path), "--json", str(out), "--quiet"), cwd=ROOT, capture_output=True,
+                       text=True, timeout=90)
+        reports.append(json.loads(out.read_text()))
+    for key in ("n", "steps", "xi", "collision_free", "min_separation", "final_centroid_error",
+                "vehicle_distance_to_target_m", "applied_speeds", "max_speed"):
+        assert key in reports[0] and reports[1][key] == reports[0][key], key
+    scenes = [json.loads(m.payload) for m in read_messages(batched, include_derived=True) if m.key == SCENE_TOPIC]
+    texts = {t["text"] for e in scenes[-1]["entities"] if e["id"] == "vehicles" for t in e["texts"]}
+    assert texts == {"ugv0", "ugv1", "ugv2", "ugv3"}
