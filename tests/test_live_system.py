@@ -27,10 +27,10 @@ SHORT = str(ROOT / "scenarios" / "short_mission.toml")
 
 
 def start_system(bus, *, lockstep: bool = False, speedup: float = 10.0, scenario: str = SHORT,
-                 mission_args: tuple[str, ...] = ()) -> None:
+                 mission_args: tuple[str, ...] = (), plant_args: tuple[str, ...] = ()) -> None:
     common = [*bus.args(), "--sim-time"]
     bus.spawn("mission", "mission", scenario, *common, *mission_args)
-    plant = ["plant", *common, "--speedup", str(speedup), "--start-paused"]
+    plant = ["plant", *common, "--speedup", str(speedup), "--start-paused", *plant_args]
     bus.spawn("plant", *plant, *(["--lockstep"] if lockstep else []))
     bus.spawn("controller", "controller", *common, *(["--lockstep"] if lockstep else []))
 

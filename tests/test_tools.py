@@ -61,7 +61,8 @@ def system(bus):
     """mission + plant + controller in real time (the short mission lasts ~70 s of it)."""
     poses = Latest()
     bus.subscribe(bus.keys.plant_pose_all, Pose, poses)
-    start_system(bus, speedup=1.0)
+    # per-vehicle keys beside the batches: the tools are shown on the hardware-style keys
+    start_system(bus, speedup=1.0, plant_args=("--pose-form", "both"))
     wait_for(lambda: len(poses.snapshot()) > 10, 60, "poses from the plant")
     return bus
 
