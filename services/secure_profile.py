@@ -53,7 +53,8 @@ MARKER = ".lbcs-secure-profile"
 SYSTEMD_CREDENTIALS = "/run/credentials"  # + /<unit>/: where LoadCredential= puts a unit's files (%d)
 
 # Every key a recording may hold (a replay republishes them on their original keys).
-_TYPED_KEYS = ("plant/*/pose", "vehicle/*/pose", "vehicle/*/cmd", "vehicle/*/link", "controller/status",
+_TYPED_KEYS = ("plant/*/pose", "vehicle/*/pose", "vehicle/*/cmd", "vehicle/*/link", "plant/poses", "vehicle/poses",
+               "vehicle/cmds", "controller/status",
                "mission", "mission/impairment", "mission/impairment/set", "mission/status", "clock",
                "health/*")
 _ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
@@ -102,25 +103,32 @@ def _rule(rule_id: str, messages: Sequence[str], keys: Iterable[str], flow: str 
             "key_exprs": list(keys)}
 
 
-def _role_rules(cred: Credential, p: str) -> list[dict[str, Any]]:
-    """The ingress rules one credential needs beyond reading (``p``: the prefix pattern)."""
+def _role_rules(cred: Credential, p: str, batches: bool = True) -> list[dict[str, Any]]:
+    """The ingress rules one credential needs beyond reading (``p``: the prefix pattern).
+
+    ``batches``: a plant may put swarm-wide PoseBatches on ``plant/poses``. The router cannot see
+    which vehicles a batch carries, so this is granted only to a plant that owns the poses of every
+    vehicle any credential owns; where poses are owned per vehicle by several credentials it is
+    not, and such a plant runs ``--pose-form vehicle``."""
     n, role = cred.name, cred.role
     vids = ["*"] if cred.vehicles is None else list(cred.vehicles)
     alive = [_rule(f"{n}-alive", ["liveliness_token"], [f"{p}/alive/{role}/*"])]
     if role == "controller":
-        return [_rule(f"{n}-put", ["put"], [f"{p}/vehicle/*/cmd", f"{p}/controller/status",
+        return [_rule(f"{n}-put", ["put"], [f"{p}/vehicle/*/cmd", f"{p}/vehicle/cmds", f"{p}/controller/status",
                                             f"{p}/health/controller"]),
                 # acknowledged parameter changes: the controller answers them
                 _rule(f"{n}-serve", ["declare_queryable", "reply"], [f"{p}/controller/param/set"]), *alive]
     if role == "plant":
-        return [_rule(f"{n}-put", ["put"], [*(f"{p}/plant/{v}/pose" for v in vids), f"{p}/clock",
+        batch = [f"{p}/plant/poses"] if batches else []
+        return [_rule(f"{n}-put", ["put"], [*(f"{p}/plant/{v}/pose" for v in vids), *batch, f"{p}/clock",
                                             f"{p}/health/plant"]), *alive]
     if role == "bridge":
         return [_rule(f"{n}-put", ["put"], [*(f"{p}/plant/{v}/pose" for v in vids),
                                             *(f"{p}/vehicle/{v}/link" for v in vids),
                                             f"{p}/health/bridge"]), *alive]
     if role == "mission":
-        return [_rule(f"{n}-put", ["put"], [f"{p}/vehicle/*/pose", f"{p}/mission", f"{p}/mission/status",
+        return [_rule(f"{n}-put", ["put"], [f"{p}/vehicle/*/pose", f"{p}/vehicle/poses", f"{p}/mission",
+                                            f"{p}/mission/status",
                                             f"{p}/mission/impairment", f"{p}/health/mission"]),
                 # the only one answering mission, restart (poses) and impairment-change queries
                 _rule(f"{n}-serve", ["declare_queryable", "reply"],
@@ -133,6 +141,14 @@ def _role_rules(cred: Credential, p: str) -> list[dict[str, Any]]:
                 _rule(f"{n}-replay", ["put"], [f"{p}/{k}" for k in _TYPED_KEYS]),
                 _rule(f"{n}-alive", ["liveliness_token"], [f"{p}/alive/replay/*", f"{p}/alive/impair/*"])]
     return []  # observer: reads only
+
+
+def _owns_every_vehicle(cred: Credential, credentials: Sequence[Credential]) -> bool:
+    """True when ``cred`` owns the poses of every vehicle any credential owns."""
+    if cred.vehicles is None:
+        return True
+    others = [c.vehicles for c in credentials if c.role in ("plant", "bridge") and c is not cred]
+    return all(o is not None and set(o) <= set(cred.vehicles) for o in others)
 
 
 def access_control(credentials: Sequence[Credential], prefix_pattern: str = "lbcs/*") -> dict[str, Any]:
@@ -154,7 +170,7 @@ def access_control(credentials: Sequence[Credential], prefix_pattern: str = "lbc
     policies: list[dict[str, Any]] = [
         {"id": "everyone-reads", "rules": ["deliver", "subscribe", "ask-mission"], "subjects": names}]
     for cred in credentials:
-        own = _role_rules(cred, p)
+        own = _role_rules(cred, p, batches=_owns_every_vehicle(cred, credentials))
         rules += own
         if own:
             policies.append({"id": cred.name, "rules": [r["id"] for r in own], "subjects": [cred.name]})

@@ -616,7 +616,7 @@ class SecureSystem:
 
     def __init__(self, log_dir: Path, prefix: str, vehicles: Sequence[str] | None = None) -> None:
         from test_faults import SCN
-        from livebus import Latest
+        from livebus import Latest, subscribe_vehicles
 
         self.log_dir, self.keys = log_dir, Keys(prefix)
         self.prof = sp.create_secure_profile(vehicles or SCN.vehicle_ids, port=free_port())
@@ -627,9 +627,8 @@ class SecureSystem:
         self.up: dict[str, int] = {}
         self._subs = [
             self.obs.liveliness().declare_subscriber(self.keys.alive_all, self._on_alive, history=True),
-            subscribe_typed(self.obs, self.keys.plant_pose_all, Pose, self.poses, RejectCounter()),
-            subscribe_typed(self.obs, self.keys.command_all, Command,
-                            self.cmds, RejectCounter()),
+            *subscribe_vehicles(self.obs, self.keys, self.keys.plant_pose_all, Pose, self.poses, RejectCounter()),
+            *subscribe_vehicles(self.obs, self.keys, self.keys.command_all, Command, self.cmds, RejectCounter()),
             subscribe_typed(self.obs, self.keys.mission_status, MissionStatus, self.status, RejectCounter()),
         ]
 
