@@ -89,7 +89,9 @@ def test_a_throwaway_profile_is_private_and_removed_at_cleanup():
         assert argv[1:4] == ["-m", "services.cli", "router"] and argv[-1] == str(d / "router.json5")
         rules = json.loads((d / "router.json5").read_text())["access_control"]["rules"]
         plant_keys = next(r["key_exprs"] for r in rules if r["id"] == "plant-put")
-        assert [k for k in plant_keys if "/plant/" in k] == [f"lbcs/*/plant/{v}/pose" for v in VEHICLES]
+        # the scenario's vehicles, and their swarm-wide batches (this plant owns every vehicle)
+        assert [k for k in plant_keys if "/plant/" in k] == [*(f"lbcs/*/plant/{v}/pose" for v in VEHICLES),
+                                                              "lbcs/*/plant/poses"]
     finally:
         prof.cleanup()
     assert not d.exists()
