@@ -119,7 +119,7 @@ def test_silence_tracker_forgives_the_late_vehicles_after_an_outage():
 
 
 def test_view_check_names_a_vehicle_commanded_from_poses_the_plant_never_published(monkeypatch):
-    import services.mission as mission
+    import services.view_check as mission
 
     monkeypatch.setattr(mission, "COMMAND_CHECK_DELAY_S", 0.0)
     monkeypatch.setattr(mission, "COMMAND_CHECK_MAX_WAIT_S", 0.0)
@@ -142,7 +142,7 @@ def test_view_check_names_a_vehicle_commanded_from_poses_the_plant_never_publish
 def test_view_check_waits_for_poses_still_in_flight(monkeypatch):
     """A command that names a pose the mission has not received yet (another link, a busy
     machine) is judged once that pose arrives, not failed."""
-    import services.mission as mission
+    import services.view_check as mission
 
     monkeypatch.setattr(mission, "COMMAND_CHECK_DELAY_S", 0.0)
     view = ViewCheck(("a",))
@@ -200,3 +200,60 @@ def test_link_watch_names_vehicles_not_under_control_while_their_reports_are_rec
     assert watch.current(2 * S) == [("a", "in MANUAL")]
     assert watch.current(5 * S) == []  # an old report says nothing (a dead bridge is silent)
     assert watch.update("a", "", 5 * S) is True and watch.current(5 * S) == []
+
+
+def test_view_check_judges_command_batches_against_pose_batches_and_per_vehicle_poses(monkeypatch):
+    """A mixed swarm: a, b in the plant's batches, c on its own key. Commands in one CommandBatch:
+    a and c name poses that were published, b a pose never published: b is named; poses still
+    in flight are waited for, not failed."""
+    import numpy as np
+
+    import services.view_check as view_check
+    from interfaces.messages import CommandBatch
+
+    monkeypatch.setattr(view_check, "COMMAND_CHECK_DELAY_S", 0.0)
+    view = ViewCheck(("a", "b", "c"))
+    ab = np.array([0, 1])
+
+    def publish(k: int) -> None:
+        view.on_pose_batch(np.full(2, k * S // 10), ab, np.array([k, k]))
+        view.on_pose(Pose(vehicle_id="c", seq=k, stamp_ns=k * S // 10 + 3, x_m=0, y_m=0, theta_rad=0, v_m_s=0,
+                          w_rad_s=0))
+
+    def batch(k: int, b_seq: int) -> CommandBatch:
+        z = np.zeros(3)
+        return CommandBatch(seq=k, stamp_ns=k * S // 10, tick=k, vehicle_ids=("a", "b", "c"), v_m_s=z, w_rad_s=z,
+                            vx_m_s=z, vy_m_s=z, pose_seq=np.array([k, b_seq, k]),
+                            pose_stamp_ns=np.array([k * S // 10, k * S // 10, k * S // 10 + 3]),
+                            hold=np.zeros(3, dtype=bool))
+
+    publish(0)
+    cmd = batch(1, 1)
+    view.on_command_batch(cmd, np.arange(3), np.arange(3))
+    assert view.update(S // 10) is None and len(view.pending_batches) == 1  # poses of k = 1 in flight
+    publish(1)
+    assert view.update(S // 10) is None and not view.pending_batches and not view.bad_since
+    got = None
+    for k in range(2, 30):
+        publish(k)
+        view.on_command_batch(batch(k, 10**6), np.arange(3), np.arange(3))  # b: a seq never published
+        got = view.update(k * S // 10) or got
+    assert got is not None and got[0] == "b" and "b disagrees with the plant" in got[1]
+    assert set(view.bad_since) == {"b"}
+
+
+def test_vehicle_input_checks_batch_entries_and_keeps_the_rest():
+    """In a batch an unknown vehicle or a stamp from the future drops that entry (counted), not
+    the batch; the others come back with their mission indices."""
+    import numpy as np
+
+    from interfaces.batches import pose_batch
+
+    inputs, rejects = gate()
+    batch = pose_batch([pose("b", 10 * S), pose("zz", 10 * S), pose("a", 20 * S)], seq=0)
+    entries, idx = inputs.accept_batch(batch, KEYS.plant_poses, batch.pose_stamp_ns)
+    assert entries.tolist() == [0] and idx.tolist() == [1]
+    assert rejects.snapshot() == {"PoseBatch: unknown vehicle": 1, "PoseBatch: stamp from the future": 1}
+    again = pose_batch([pose("b", 10 * S), pose("a", 10 * S)], seq=1)
+    entries, idx = inputs.accept_batch(again, KEYS.plant_poses, np.int64(10 * S), check_stamp=False)
+    assert idx.tolist() == [1, 0] and rejects.total == 2
