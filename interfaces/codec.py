@@ -180,14 +180,45 @@ class _Field:
                 c = checks[i] = self.item_checker(item, f"{name}[{i}]")
             return c
 
+        fast = self.number_tuple_fast(item)
+
         def check(v: Any) -> tuple[Any, ...]:
             if type(v) is not list:
                 raise reject(name, "wrong type", f"expected array, got {_kind_name(v)} {_short(v)}")
             if len(v) > max_items:
                 raise reject(name, "too long", f"{len(v)} items exceeds {max_items}")
+            if fast is not None:
+                good = fast(v)
+                if good is not None:
+                    return good
             return tuple([item_check(i)(x) for i, x in enumerate(v)])
 
         return check
+
+    def number_tuple_fast(self, item: Any) -> Callable[[list], tuple | None] | None:
+        """Numbers checked with C-level loops (types, finiteness, min, max); None when any item
+        fails, and the per-item checker then names it. A per-vehicle tuple is 10,000 items."""
+        if item not in (int, float):
+            return None
+        lo, hi, lo_open = self.meta["lo"], self.meta["hi"], self.meta["lo_open"]
+
+        def in_range(v: list) -> bool:
+            if lo is not None and (min(v) <= lo if lo_open else min(v) < lo):
+                return False
+            return hi is None or max(v) <= hi
+
+        def ints(v: list) -> tuple | None:
+            return tuple(v) if not v or (set(map(type, v)) == {int} and in_range(v)) else None
+
+        def floats(v: list) -> tuple | None:
+            if not v:
+                return ()
+            kinds = set(map(type, v))
+            if not kinds <= {float, int} or not all(map(_isfinite, v)) or not in_range(v):
+                return None
+            return tuple(v) if kinds == {float} else tuple(map(float, v))
+
+        return ints if item is int else floats
 
     def ident_tuple_checker(self) -> Checker:
         """Ids checked all at once (one join, one regex match); the per-item checker runs only to
