@@ -92,7 +92,7 @@ def _range_text(lo: float | None, hi: float | None, lo_open: bool) -> str:
     return f"must be <= {num(hi)}"  # type: ignore[arg-type]
 
 
-_ARRAY_DTYPES = {"float64": np.dtype("<f8"), "int64": np.dtype("<i8"), "bool": np.dtype("u1")}
+_ARRAY_DTYPES: dict[str, np.dtype[Any]] = {"float64": np.dtype("<f8"), "int64": np.dtype("<i8"), "bool": np.dtype("u1")}
 
 
 class _Field:

@@ -29,6 +29,7 @@ from interfaces.messages import (
     Command, CommandBatch, ControllerStatus, Impairment, LinkHealth, Mission, MissionStatus, Pose, PoseBatch,
 )
 from interfaces.scenario import Scenario
+from interfaces.session import Publisher
 from lbcs_control.loop import SwitchedController, TickResult
 from sim_plant.sampled import make_controller
 
@@ -220,7 +221,7 @@ class ControllerNode:
         self.stale_waits = 0
         self.links = LinkWatch(LINK_REPORT_MAX_AGE_S)
         self._lock = threading.Lock()
-        self._cmd_pubs: dict[int, object] = {}  # per-vehicle, made when a vehicle first needs one
+        self._cmd_pubs: dict[int, Publisher[Command]] = {}  # per-vehicle, made when a vehicle first needs one
         self._batch_pub = svc.publisher(svc.keys.commands, CommandBatch)
         self._status_pub = svc.publisher(svc.keys.controller_status, ControllerStatus)
         # Poses come straight from the plant unless the mission impairs them (then relayed).
@@ -383,7 +384,7 @@ class ControllerNode:
                                  f"{self.ids[int(np.argmax(bad))]}")
         return res
 
-    def _cmd_pub(self, i: int):
+    def _cmd_pub(self, i: int) -> Publisher[Command]:
         pub = self._cmd_pubs.get(i)
         if pub is None:
             pub = self._cmd_pubs[i] = self.svc.publisher(self.svc.keys.command(self.ids[i]), Command)

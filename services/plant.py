@@ -399,6 +399,8 @@ class PlantNode:
         else:
             ids = self.ids
         pub = self._batch_pub
+        if pub is None:
+            return
         pub.put(PoseBatch(seq=pub.next_seq(), stamp_ns=stamp_ns, vehicle_ids=ids, pose_seq=seqs,
                           pose_stamp_ns=np.full(len(ids), stamp_ns, dtype=np.int64), x_m=state[:, 0],
                           y_m=state[:, 1], theta_rad=state[:, 2], v_m_s=v, w_rad_s=w))

@@ -16,6 +16,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from interfaces.messages import Impairment, Pose, PoseBatch
+from interfaces.session import Publisher
 
 
 @dataclass
@@ -33,7 +34,7 @@ class ImpairmentRelay:
     def __init__(self, svc, ids: tuple[str, ...], impairment: Impairment) -> None:
         self.svc = svc
         self.ids = np.array(ids, dtype=object)
-        self._pubs: dict[str, object] = {}  # per-vehicle, made on first use
+        self._pubs: dict[str, Publisher[Pose]] = {}  # per-vehicle, made on first use
         self._batch_pub = svc.publisher(svc.keys.poses, PoseBatch)
         self.set(impairment)
         self._heap: list[tuple[int, int, Pose]] = []

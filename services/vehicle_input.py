@@ -37,8 +37,8 @@ class VehicleMessage(Protocol):
 
 
 class BatchMessage(Protocol):
-    vehicle_ids: tuple[str, ...]
-    stamp_ns: int
+    @property
+    def vehicle_ids(self) -> tuple[str, ...]: ...
 
 
 class VehicleInput:
