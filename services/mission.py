@@ -2,7 +2,8 @@
 
 - Publishes the mission (scenario, parameters) and answers late joiners on its queryable.
 - While any pose impairment is set (Gaussian position and heading noise, delay with jitter,
-  drops), relays poses from ``plant/<id>/pose`` to ``vehicle/<id>/pose`` with them applied and
+  drops), relays poses from ``plant/<id>/pose`` to ``vehicle/<id>/pose`` and batches from
+  ``plant/poses`` to ``vehicle/poses`` (per vehicle inside a batch, :mod:`services.relay`) and
   the controller reads the relayed poses; with none set nothing is relayed and the controller
   reads the plant's poses directly, so the mission is off the control path. The plant is never
   touched. Supplies the paper's xi to the controller (Impairment message).
@@ -22,41 +23,33 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import heapq
 import json
 import math
 import sys
 import threading
 import time
-from collections import deque
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from interfaces.codec import encode, try_decode
 from interfaces.messages import (
-    Command, ControllerStatus, Impairment, LinkHealth, Mission, MissionOutcome, MissionStatus, ParamChange, Pose,
+    Command, CommandBatch, ControllerStatus, Impairment, LinkHealth, Mission, MissionOutcome, MissionStatus,
+    ParamChange, Pose, PoseBatch,
 )
 from interfaces.scenario import Scenario, ScenarioError, load_scenario, scenario_to_dict
 from sim_plant.arrival import judge_arrival, scenario_arrival_radius_m
 from sim_plant.metrics import min_pair_distance
 
 from .live_params import LiveParams, ParamError, decode_value
+from .relay import ImpairmentRelay
 from .runtime import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, add_common_args
 from .vehicle_input import LINK_REPORT_MAX_AGE_S, LinkWatch, not_controlled_reason
+from .view_check import ViewCheck
 
 
 VEHICLE_LOST_S = 5.0
-# Commands are checked against the plant's poses this long (wall s) after they arrive, and once
-# the mission has seen the plant's poses up to the one the command names (they come over another
-# link, which a busy machine can delay): a pose still in flight is not one never published.
-COMMAND_CHECK_DELAY_S = 0.3
-# A command naming a pose later than any the plant published, this long (wall s): never published.
-COMMAND_CHECK_MAX_WAIT_S = 5.0
-# Poses of the plant kept per vehicle for that check (mission clock s).
-POSE_MEMORY_S = 10.0
-# Commands from poses the plant never published, for this long (mission clock s): a failure.
-DISAGREEMENT_S = 1.0
+
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -110,70 +103,6 @@ def mission_id_for(scenario: Scenario) -> str:
     return f"{scenario.name}-{digest[:8]}"
 
 
-class ImpairmentRelay:
-    """Pose path plant -> controller: drop, add noise, delay (with jitter), in the service clock."""
-
-    def __init__(self, svc: Service, ids: tuple[str, ...], impairment: Impairment) -> None:
-        self.svc = svc
-        self.pubs = {v: svc.publisher(svc.keys.pose(v), Pose) for v in ids}
-        self.set(impairment)
-        self._heap: list[tuple[int, int, Pose]] = []
-        self._order = 0
-        self._cond = threading.Condition()
-        self.relayed = self.dropped = 0
-        threading.Thread(target=self._release_loop, name="pose-delay", daemon=True).start()
-
-    def set(self, imp: Impairment) -> None:
-        self.imp = imp
-        self.rng = np.random.default_rng(imp.seed)
-
-    def on_pose(self, pose: Pose) -> None:
-        imp, rng = self.imp, self.rng
-        if not imp.pose_path_impaired:
-            return  # the controller reads the plant's poses directly
-        if imp.drop_prob > 0.0 and rng.random() < imp.drop_prob:
-            self.dropped += 1
-            return
-        if imp.pos_sigma_m > 0.0 or imp.heading_sigma_rad > 0.0:
-            dx, dy = rng.normal(0.0, imp.pos_sigma_m, 2) if imp.pos_sigma_m > 0 else (0.0, 0.0)
-            dth = rng.normal(0.0, imp.heading_sigma_rad) if imp.heading_sigma_rad > 0 else 0.0
-            pose = replace(pose, x_m=pose.x_m + float(dx), y_m=pose.y_m + float(dy),
-                           theta_rad=pose.theta_rad + float(dth))
-        delay_ms = imp.delay_ms + (abs(rng.normal(0.0, imp.jitter_ms)) if imp.jitter_ms > 0 else 0.0)
-        if delay_ms <= 0.0:
-            self._send(pose)
-            return
-        due = self.svc.clock.now_ns() + round(delay_ms * 1e6)
-        with self._cond:
-            heapq.heappush(self._heap, (due, self._order, pose))
-            self._order += 1
-            self._cond.notify()
-
-    def _send(self, pose: Pose) -> None:
-        pub = self.pubs[pose.vehicle_id]
-        pub.put(pose)  # stamp and seq stay the plant's: commands name the pose they used
-        self.relayed += 1
-
-    def _release_loop(self) -> None:
-        stop = self.svc.stop
-        while not stop.is_set():
-            with self._cond:
-                while not self._heap and not stop.is_set():
-                    self._cond.wait(0.1)
-                if stop.is_set():
-                    return
-                due = self._heap[0][0]
-            if not self.svc.clock.wait_until(due, stop):
-                return
-            with self._cond:
-                ready = []
-                now = self.svc.clock.now_ns()
-                while self._heap and self._heap[0][0] <= now:
-                    ready.append(heapq.heappop(self._heap)[2])
-            for pose in ready:
-                self._send(pose)
-
-
 @dataclass
 class Progress:
     landmark_index: int = 1
@@ -185,86 +114,6 @@ class Progress:
     held: tuple[str, ...] = ()  # vehicles the controller holds (stale poses, not under control)
     settled_since_ns: int | None = None
     last_status_ns: int = -1
-
-
-@dataclass
-class PoseMemory:
-    """The (stamp, seq) of each pose the plant published for one vehicle, for a bounded time.
-    (A paused plant publishes many poses with one stamp: the pair identifies a pose.)"""
-
-    order: deque = field(default_factory=deque)
-    seen: set = field(default_factory=set)
-
-    def add(self, stamp_ns: int, seq: int, keep_ns: int) -> None:
-        self.order.append((stamp_ns, seq))
-        self.seen.add((stamp_ns, seq))
-        while self.order and self.order[0][0] < stamp_ns - keep_ns:
-            self.seen.discard(self.order.popleft())
-
-    @property
-    def latest_ns(self) -> int:
-        return self.order[-1][0] if self.order else -1
-
-    def judge(self, stamp_ns: int, seq: int) -> bool | None:
-        """True: published; False: never published; None: cannot tell (too old, or later than
-        every pose seen so far: maybe still in flight)."""
-        if not self.order or stamp_ns < self.order[0][0] or stamp_ns > self.order[-1][0]:
-            return None
-        return (stamp_ns, seq) in self.seen
-
-
-class ViewCheck:
-    """Is the controller's view of each vehicle the plant's? From the commands' pose stamps/seqs."""
-
-    def __init__(self, ids: tuple[str, ...]) -> None:
-        self.ids = ids
-        self.memory = {vid: PoseMemory() for vid in ids}
-        self.pending: deque[tuple[float, Command]] = deque()
-        self.bad_since: dict[str, int] = {}
-        self.bad_count: dict[str, int] = {}
-        self.last_bad: dict[str, Command] = {}
-        self._lock = threading.Lock()
-
-    def on_pose(self, pose: Pose) -> None:
-        with self._lock:
-            self.memory[pose.vehicle_id].add(pose.stamp_ns, pose.seq, round(POSE_MEMORY_S * 1e9))
-
-    def on_command(self, cmd: Command) -> None:
-        if cmd.pose_stamp_ns >= 0 and not cmd.hold:  # a hold moves nothing, whatever it saw
-            with self._lock:
-                self.pending.append((time.monotonic(), cmd))
-
-    def update(self, now_ns: int) -> tuple[str, str] | None:
-        """(vehicle, reason) once a vehicle's commands have come from unknown poses for too long."""
-        now = time.monotonic()
-        ready = now - COMMAND_CHECK_DELAY_S
-        later: list[tuple[float, Command]] = []
-        with self._lock:
-            while self.pending and self.pending[0][0] <= ready:
-                rx, cmd = self.pending.popleft()
-                memory = self.memory[cmd.vehicle_id]
-                verdict = memory.judge(cmd.pose_stamp_ns, cmd.pose_seq)
-                if verdict is None and memory.order and cmd.pose_stamp_ns > memory.latest_ns:
-                    if now - rx < COMMAND_CHECK_MAX_WAIT_S:
-                        later.append((rx, cmd))
-                        continue
-                    verdict = False  # a pose from the future the plant never reached
-                if verdict is True:
-                    self.bad_since.pop(cmd.vehicle_id, None)
-                    self.bad_count.pop(cmd.vehicle_id, None)
-                elif verdict is False:
-                    self.bad_since.setdefault(cmd.vehicle_id, now_ns)
-                    self.bad_count[cmd.vehicle_id] = self.bad_count.get(cmd.vehicle_id, 0) + 1
-                    self.last_bad[cmd.vehicle_id] = cmd
-            self.pending.extendleft(reversed(later))
-        for vid, since in self.bad_since.items():
-            if (now_ns - since) * 1e-9 >= DISAGREEMENT_S and self.bad_count[vid] >= 3:
-                cmd = self.last_bad[vid]
-                return vid, (f"the controller's view of {vid} disagrees with the plant: "
-                             f"{self.bad_count[vid]} commands in a row computed from poses the plant "
-                             f"never published (last: pose_stamp_ns {cmd.pose_stamp_ns}, pose_seq "
-                             f"{cmd.pose_seq})")
-        return None
 
 
 class SilenceTracker:
@@ -322,7 +171,10 @@ class MissionNode:
         self.relay = ImpairmentRelay(svc, self.ids, impairment)
         self.view = ViewCheck(self.ids)
         self.inputs = svc.vehicle_input(self.ids)
-        self._last_pose: dict[str, Pose] = {}
+        # The latest raw pose of every vehicle, either form (stamp -1: none yet).
+        self._last = {name: np.full(len(self.ids), -1 if name.startswith("pose_") else 0,
+                                    dtype=np.int64 if name.startswith("pose_") else float)
+                      for name in PoseBatch.ARRAYS}
         self.silence = SilenceTracker(len(self.ids))
         self.links = LinkWatch(LINK_REPORT_MAX_AGE_S)
         self._lost_services: set[str] = set()
@@ -331,6 +183,8 @@ class MissionNode:
         svc.queryable(svc.keys.impairment_set, self._on_impairment_query)
         svc.subscribe(svc.keys.plant_pose_all, Pose, self._on_plant_pose)
         svc.subscribe(svc.keys.command_all, Command, self._on_command)
+        svc.subscribe(svc.keys.plant_poses, PoseBatch, self._on_plant_batch)
+        svc.subscribe(svc.keys.commands, CommandBatch, self._on_command_batch)
         svc.subscribe(svc.keys.link_all, LinkHealth, self._on_link)
         svc.subscribe(svc.keys.controller_status, ControllerStatus, self._on_controller_status)
         svc.subscribe(svc.keys.impairment_set, Impairment, self._on_impairment_set)
@@ -345,8 +199,12 @@ class MissionNode:
     def _on_poses_query(self, query) -> None:
         """A restarted plant resumes from the poses last seen (not from the initial ones)."""
         with self._lock:
-            poses = list(self._last_pose.values())
-        for pose in poses:
+            last = {name: a.copy() for name, a in self._last.items()}
+        for i in np.nonzero(last["pose_stamp_ns"] >= 0)[0].tolist():
+            pose = Pose(vehicle_id=self.ids[i], seq=int(last["pose_seq"][i]),
+                        stamp_ns=int(last["pose_stamp_ns"][i]), x_m=float(last["x_m"][i]),
+                        y_m=float(last["y_m"][i]), theta_rad=float(last["theta_rad"][i]),
+                        v_m_s=float(last["v_m_s"][i]), w_rad_s=float(last["w_rad_s"][i]))
             query.reply(self.svc.keys.mission_poses, encode(pose))
 
     def _on_plant_pose(self, pose: Pose, key: str, rx_ns: int) -> None:
@@ -354,12 +212,36 @@ class MissionNode:
         if i is None:
             return
         with self._lock:
-            self._last_pose[pose.vehicle_id] = pose
+            for name, value in (("pose_seq", pose.seq), ("pose_stamp_ns", pose.stamp_ns), ("x_m", pose.x_m),
+                                ("y_m", pose.y_m), ("theta_rad", pose.theta_rad), ("v_m_s", pose.v_m_s),
+                                ("w_rad_s", pose.w_rad_s)):
+                self._last[name][i] = value
             self.silence.last_rx_ns[i] = self.svc.clock.now_ns()
             self.xy[i] = (pose.x_m, pose.y_m)
             self.speed[i] = math.hypot(pose.v_m_s, 0.5 * self.scenario.geometry.eta * pose.w_rad_s)
         self.view.on_pose(pose)
         self.relay.on_pose(pose)
+
+    def _on_plant_batch(self, batch: PoseBatch, key: str, rx_ns: int) -> None:
+        entries, idx = self.inputs.accept_batch(batch, key, batch.pose_stamp_ns)
+        if idx.size == 0:
+            return
+        eta = self.scenario.geometry.eta
+        with self._lock:
+            for name in PoseBatch.ARRAYS:
+                self._last[name][idx] = getattr(batch, name)[entries]
+            self.silence.last_rx_ns[idx] = self.svc.clock.now_ns()
+            self.xy[idx, 0] = batch.x_m[entries]
+            self.xy[idx, 1] = batch.y_m[entries]
+            self.speed[idx] = np.hypot(batch.v_m_s[entries], 0.5 * eta * batch.w_rad_s[entries])
+        self.view.on_pose_batch(batch.pose_stamp_ns[entries], idx, batch.pose_seq[entries])
+        self.relay.on_pose_batch(batch, entries, idx)
+
+    def _on_command_batch(self, batch: CommandBatch, key: str, rx_ns: int) -> None:
+        # As for per-vehicle commands: the view check judges the stamps itself.
+        entries, idx = self.inputs.accept_batch(batch, key, batch.stamp_ns, check_stamp=False)
+        if idx.size:
+            self.view.on_command_batch(batch, entries, idx)
 
     def _on_command(self, cmd: Command, key: str, rx_ns: int) -> None:
         # Commands arrive on the controller's link, the clock on the plant's: under load this
