@@ -9,6 +9,7 @@ about each other through a common peer or router).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import re
@@ -213,7 +214,17 @@ class Publisher(Generic[M]):
             seq, self._seq = self._seq, self._seq + 1
         return seq
 
+    def publish(self, msg: M | None = None, /, **fields: Any) -> M:
+        """Put a message carrying this publisher's next ``seq``: built from ``fields``, or a copy
+        of ``msg`` with ``fields`` replaced. Returns what was put."""
+        seq = self.next_seq()
+        build: Any = self.cls  # a message dataclass: seq and the given fields are its own
+        out: M = build(seq=seq, **fields) if msg is None else dataclasses.replace(msg, seq=seq, **fields)  # type: ignore[type-var]
+        self.put(out)
+        return out
+
     def put(self, msg: M) -> None:
+        """Put ``msg`` as it is (its ``seq`` included: :meth:`publish` fills it)."""
         if type(msg) is not self.cls:
             raise TypeError(f"publisher on {self.key!r} carries {self.cls.__name__}, got {type(msg).__name__}")
         self._pub.put(encode(msg))

@@ -318,8 +318,7 @@ class ControllerNode:
         """Before ``tick`` is computed (caller holds self._lock): queued changes, acknowledged."""
         for ack, query in self.params.apply_due(self.ctrl, tick.index, tick.scheduled_ns):
             if ack.applied:
-                ack = replace(ack, seq=self._param_pub.next_seq())
-                self._param_pub.put(ack)
+                ack = self._param_pub.publish(ack)
                 self.svc.log.info("%s = %s from tick %d", ack.name, ack.value_json, ack.from_tick)
             self._reply(query, ack)
 
@@ -433,40 +432,39 @@ class ControllerNode:
 
     def _publish(self, tick, res: TickResult, stamp, seq, age, compute_ns: int, missed: int) -> None:
         ids, now_ns = self.ids, tick.scheduled_ns
-        self._batch_pub.put(CommandBatch(
-            seq=self._batch_pub.next_seq(), stamp_ns=now_ns, tick=tick.index, vehicle_ids=ids, v_m_s=res.v,
+        self._batch_pub.publish(
+            stamp_ns=now_ns, tick=tick.index, vehicle_ids=ids, v_m_s=res.v,
             w_rad_s=res.w, vx_m_s=res.velocity[:, 0], vy_m_s=res.velocity[:, 1], pose_seq=seq,
-            pose_stamp_ns=stamp, hold=res.hold))
+            pose_stamp_ns=stamp, hold=res.hold)
         for i in np.nonzero(self._per_vehicle)[0].tolist():  # vehicles on per-vehicle keys
             pub = self._cmd_pub(i)
-            pub.put(Command(
-                vehicle_id=ids[i], seq=pub.next_seq(), stamp_ns=now_ns, v_m_s=float(res.v[i]),
+            pub.publish(
+                vehicle_id=ids[i], stamp_ns=now_ns, v_m_s=float(res.v[i]),
                 w_rad_s=float(res.w[i]), vx_m_s=float(res.velocity[i, 0]),
                 vy_m_s=float(res.velocity[i, 1]), pose_seq=int(seq[i]), pose_stamp_ns=int(stamp[i]),
-                tick=tick.index, hold=bool(res.hold[i])))
+                tick=tick.index, hold=bool(res.hold[i]))
         lyap = tuple(float(x) for x in res.lyapunov) if np.all(np.isfinite(res.lyapunov)) else ()
         c = res.centroid if np.all(np.isfinite(res.centroid)) else np.zeros(2)
         dist = res.distance_to_target_m if math.isfinite(res.distance_to_target_m) else 0.0
-        self._status_pub.put(ControllerStatus(
-            seq=self._status_pub.next_seq(), stamp_ns=now_ns, tick=tick.index, subsystem=res.p,
+        self._status_pub.publish(
+            stamp_ns=now_ns, tick=tick.index, subsystem=res.p,
             n_subsystems=self.ctrl.params.n_subsystems, lyapunov=lyap, centroid_x_m=float(c[0]),
             centroid_y_m=float(c[1]), distance_to_target_m=dist, lateness_ns=int(tick.lateness_ns),
             compute_ns=int(compute_ns), missed_ticks=int(missed),
             pose_age_ns=tuple(age.tolist()),
             stale=tuple(ids[i] for i in np.nonzero(res.hold)[0]),
             switch_times_s=tuple(self.ctrl.switching.switch_times), stalled=res.stalled,
-            converged=res.converged, rejected=self.svc.rejects.total, mission_id=self.mission.mission_id))
+            converged=res.converged, rejected=self.svc.rejects.total, mission_id=self.mission.mission_id)
 
     def _hold_all(self) -> None:
         """On stop: every vehicle gets a zero command before the session closes."""
         now_ns = max(self.svc.clock.now_ns(), 0)
         n, zero = len(self.ids), np.zeros(len(self.ids))
         none = np.full(n, -1, dtype=np.int64)
-        self._batch_pub.put(CommandBatch(
-            seq=self._batch_pub.next_seq(), stamp_ns=now_ns, tick=max(self._tick, 0), vehicle_ids=self.ids,
+        self._batch_pub.publish(
+            stamp_ns=now_ns, tick=max(self._tick, 0), vehicle_ids=self.ids,
             v_m_s=zero, w_rad_s=zero, vx_m_s=zero, vy_m_s=zero, pose_seq=none, pose_stamp_ns=none,
-            hold=np.ones(n, dtype=bool)))
+            hold=np.ones(n, dtype=bool))
         for i, pub in list(self._cmd_pubs.items()):  # every vehicle that ever came per-vehicle
-            pub.put(Command(vehicle_id=self.ids[i], seq=pub.next_seq(), stamp_ns=now_ns, v_m_s=0.0,
-                            w_rad_s=0.0, vx_m_s=0.0, vy_m_s=0.0, pose_seq=-1, pose_stamp_ns=-1,
-                            tick=max(self._tick, 0), hold=True))
+            pub.publish(vehicle_id=self.ids[i], stamp_ns=now_ns, v_m_s=0.0, w_rad_s=0.0, vx_m_s=0.0,
+                        vy_m_s=0.0, pose_seq=-1, pose_stamp_ns=-1, tick=max(self._tick, 0), hold=True)

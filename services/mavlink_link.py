@@ -355,9 +355,9 @@ class VehicleLink:
             return
         x_e, y_n, _ = mv.ned_to_enu(x_n, y_e, 0.0)
         pub = self.pose_pub
-        pub.put(Pose(vehicle_id=self.vid, seq=pub.next_seq(), stamp_ns=time.time_ns(),
-                     x_m=float(x_e), y_m=float(y_n), theta_rad=float(mv.yaw_to_theta(yaw)),
-                     v_m_s=float(v), w_rad_s=float(w)))
+        pub.publish(vehicle_id=self.vid, stamp_ns=time.time_ns(),
+                    x_m=float(x_e), y_m=float(y_n), theta_rad=float(mv.yaw_to_theta(yaw)),
+                    v_m_s=float(v), w_rad_s=float(w))
 
     def _on_link_up(self) -> None:
         st = self.st
@@ -541,10 +541,10 @@ class VehicleLink:
                 return
             self._last_link_state, self._last_link_pub = state, now
         pub = self.link_pub
-        pub.put(LinkHealth(seq=pub.next_seq(), stamp_ns=time.time_ns(), vehicle_id=self.vid,
-                           connected=state[0], heartbeat_age_s=float(age),
-                           mode=mv.mode_name(state[1]) if state[1] >= 0 else "UNKNOWN",
-                           armed=state[2], system_id=int(state[3] or 0)))
+        pub.publish(stamp_ns=time.time_ns(), vehicle_id=self.vid,
+                    connected=state[0], heartbeat_age_s=float(age),
+                    mode=mv.mode_name(state[1]) if state[1] >= 0 else "UNKNOWN",
+                    armed=state[2], system_id=int(state[3] or 0))
 
     def detail(self) -> str:
         st = self.st

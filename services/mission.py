@@ -28,7 +28,7 @@ import math
 import sys
 import threading
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -319,10 +319,10 @@ class MissionNode:
             self._publish_status()
             now = time.monotonic()
             if now >= next_slow:
-                self._mission_pub.put(replace(self.mission, seq=self._mission_pub.next_seq()))
+                self._mission_pub.publish(self.mission)
                 self._publish_impairment()
                 if self.outcome is not None:
-                    self._outcome_pub.put(replace(self.outcome, seq=self._outcome_pub.next_seq()))
+                    self._outcome_pub.publish(self.outcome)
                 next_slow = now + 1.0
             if self.state != "running":
                 ended_at = ended_at or now
@@ -421,7 +421,7 @@ class MissionNode:
             centroid_distance_m=verdict.centroid_distance_m if math.isfinite(verdict.centroid_distance_m) else -1.0,
             min_separation_m=p.min_separation_m if math.isfinite(p.min_separation_m) else -1.0,
             collisions=p.collisions, restarts=0)
-        self._outcome_pub.put(replace(self.outcome, seq=self._outcome_pub.next_seq()))
+        self._outcome_pub.publish(self.outcome)
         self.svc.log.info("mission %s %s: %s", self.mission.mission_id, state, reason)
 
     def _on_stop(self) -> None:
@@ -436,13 +436,13 @@ class MissionNode:
         sep = p.min_separation_m if math.isfinite(p.min_separation_m) else -1.0
         dist = p.distance_to_target_m if math.isfinite(p.distance_to_target_m) else 0.0
         reason = self.reason if self.state != "running" else self.note
-        self._status_pub.put(MissionStatus(
-            seq=self._status_pub.next_seq(), stamp_ns=self.svc.clock.now_ns(),
+        self._status_pub.publish(
+            stamp_ns=self.svc.clock.now_ns(),
             mission_id=self.mission.mission_id, state=self.state, reason=reason[:256],
             landmark_index=min(p.landmark_index, m + 1), n_landmarks=m, distance_to_target_m=dist,
             min_separation_m=sep, collisions=p.collisions, stalled=p.stalled,
-            elapsed_s=self._elapsed_s()))
+            elapsed_s=self._elapsed_s())
 
     def _publish_impairment(self) -> None:
         imp = self.relay.imp
-        self._imp_pub.put(replace(imp, seq=self._imp_pub.next_seq(), stamp_ns=self.svc.clock.now_ns()))
+        self._imp_pub.publish(imp, stamp_ns=self.svc.clock.now_ns())

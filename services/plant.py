@@ -318,8 +318,7 @@ class PlantNode:
             if sim_ns % self.pose_ns == 0:
                 self._publish_poses(stamp)
             if self._clock_pub is not None:
-                self._clock_pub.put(Clock(seq=self._clock_pub.next_seq(), stamp_ns=sim_ns,
-                                          speedup=max(self.speedup, 1e-9), paused=False))
+                self._clock_pub.publish(stamp_ns=sim_ns, speedup=max(self.speedup, 1e-9), paused=False)
             if self.sim_time and sim_ns % self.tick_ns < self.dt_ns:
                 self._wait_commands(stamp - stamp % self.tick_ns)
             with self._cond:
@@ -348,8 +347,7 @@ class PlantNode:
         while not self.svc.stop.is_set():
             self._publish_poses(0)
             if self._clock_pub is not None:
-                self._clock_pub.put(Clock(seq=self._clock_pub.next_seq(), stamp_ns=0,
-                                          speedup=max(self.speedup, 1e-9), paused=True))
+                self._clock_pub.publish(stamp_ns=0, speedup=max(self.speedup, 1e-9), paused=True)
             with self._cond:
                 if self._cmd_stamp.min() >= 0 or self._cond.wait(0.1) and self._cmd_stamp.min() >= 0:
                     return True
@@ -402,6 +400,6 @@ class PlantNode:
         pub = self._batch_pub
         if pub is None:
             return
-        pub.put(PoseBatch(seq=pub.next_seq(), stamp_ns=stamp_ns, vehicle_ids=ids, pose_seq=seqs,
-                          pose_stamp_ns=np.full(len(ids), stamp_ns, dtype=np.int64), x_m=state[:, 0],
-                          y_m=state[:, 1], theta_rad=state[:, 2], v_m_s=v, w_rad_s=w))
+        pub.publish(stamp_ns=stamp_ns, vehicle_ids=ids, pose_seq=seqs,
+                    pose_stamp_ns=np.full(len(ids), stamp_ns, dtype=np.int64), x_m=state[:, 0],
+                    y_m=state[:, 1], theta_rad=state[:, 2], v_m_s=v, w_rad_s=w)

@@ -110,7 +110,7 @@ class ImpairmentRelay:
             return
         pub = self._batch_pub
         stamp = max(int(a["pose_stamp_ns"].max()), self.svc.clock.now_ns())
-        pub.put(PoseBatch(seq=pub.next_seq(), stamp_ns=stamp, vehicle_ids=tuple(part.ids[due]), **a))
+        pub.publish(stamp_ns=stamp, vehicle_ids=tuple(part.ids[due]), **a)
         self.relayed += int(a["pose_seq"].size)
 
     def _next_due(self) -> int | None:

@@ -332,10 +332,10 @@ class Service:
     def _publish_health(self) -> None:
         try:
             snap = self.rejects.snapshot()
-            self._health_pub.put(Health(
-                seq=self._health_pub.next_seq(), stamp_ns=self.clock.now_ns(), service=self.name,
+            self._health_pub.publish(
+                stamp_ns=self.clock.now_ns(), service=self.name,
                 instance=self.instance, state=self.state, received=self.received,
                 rejected=self.rejects.total, rejected_by_reason={k[:256]: v for k, v in snap.items()},
-                rate_hz=float(self.rate_hz), detail=self.detail[:256]))
+                rate_hz=float(self.rate_hz), detail=self.detail[:256])
         except Exception:
             self.log.exception("cannot publish health")

@@ -174,3 +174,17 @@ def test_loopback_pub_sub_typed() -> None:
     assert snap["Pose: invalid msgpack"] == 1
     assert snap["Pose._t: wrong type"] == 1
     assert snap["handler_error: RuntimeError"] == 1
+
+
+def test_publish_fills_seq_from_fields_or_a_copy():
+    """Publisher.publish numbers what it puts (0, 1, ...): built from fields, or a copy of a
+    message with fields replaced; put() sends a message as it is."""
+    cfg = SessionConfig(listen=(f"tcp/127.0.0.1:{free_port()}",))
+    with open_session(cfg) as session, Publisher(session, "lbcs/pubseq/x", Pose) as pub:
+        first = pub.publish(vehicle_id="v1", stamp_ns=5, x_m=1.0, y_m=2.0, theta_rad=0.0, v_m_s=0.0,
+                            w_rad_s=0.0)
+        second = pub.publish(first, x_m=3.0)
+        assert (first.seq, second.seq) == (0, 1)
+        assert (second.vehicle_id, second.x_m, second.y_m) == ("v1", 3.0, 2.0)
+        with pytest.raises(TypeError):
+            pub.publish(vehicle_id="v1", no_such_field=1.0)
