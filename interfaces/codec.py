@@ -315,6 +315,9 @@ class _Field:
         def check(v: Any) -> dict[str, Any]:
             if type(v) is not dict:
                 raise reject(name, "wrong type", f"expected map, got {_kind_name(v)} {_short(v)}")
+            where = _non_finite_at(v, name)
+            if where is not None:  # JSON-like data: NaN and inf have no meaning in a parameter
+                raise reject(where, "not finite", "a NaN or infinite number")
             return v
 
         return check
@@ -339,6 +342,23 @@ class _Field:
         if origin is dict:
             return self.any_map_checker()
         raise TypeError(f"{self.tname}.{self.name}: unsupported field type {hint!r}")
+
+
+def _non_finite_at(value: Any, path: str) -> str | None:
+    """The path of the first NaN or infinite float inside nested maps and lists, or None."""
+    if type(value) is float:
+        return None if math.isfinite(value) else path
+    if type(value) is dict:
+        items: Any = value.items()
+    elif type(value) in (list, tuple):
+        items = enumerate(value)
+    else:
+        return None
+    for k, item in items:
+        found = _non_finite_at(item, f"{path}.{k}" if type(value) is dict else f"{path}[{k}]")
+        if found is not None:
+            return found
+    return None
 
 
 class MessageSpec:
