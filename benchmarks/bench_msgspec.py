@@ -20,7 +20,7 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Annotated, Any, Callable
+from typing import Annotated, Any
 
 import numpy as np
 
@@ -31,20 +31,12 @@ if str(ROOT) not in sys.path:
 from interfaces.codec import encode, try_decode  # noqa: E402
 from interfaces.messages import Command, CommandBatch, Pose, PoseBatch  # noqa: E402
 
+from bench_codec import per_call_us  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+
 try:
     import msgspec
 except ImportError:  # reported, not a traceback
     msgspec = None
-
-
-def per_call_us(fn: Callable[[], Any], n: int, repeats: int = 5) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _ in range(n):
-            fn()
-        best = min(best, time.perf_counter() - t0)
-    return best / n * 1e6
 
 
 def msgspec_types() -> dict[str, Any]:
