@@ -566,21 +566,3 @@ class RejectCounter:
             self._since_log, self._last_log = 0, now
         logger.warning("rejected %d payload(s) since last report (total %d); last: %s", since, total, last)
         return True
-
-
-class Decoder(Generic[M]):
-    """A decoder for one message class that counts its rejections and never raises on bad input."""
-
-    def __init__(self, cls: type[M], counter: RejectCounter | None = None) -> None:
-        self.cls = cls
-        self.counter = counter if counter is not None else RejectCounter()
-        message_spec(cls)
-
-    def try_decode(self, payload: Any) -> Result[M]:
-        result = try_decode(self.cls, payload)
-        if result.msg is None:
-            self.counter.add(result.key or "rejected", result.reason)
-        return result
-
-    def __call__(self, payload: Any) -> M | None:
-        return self.try_decode(payload).msg

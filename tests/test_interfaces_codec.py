@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 
 from interfaces import schemas
 from interfaces.codec import (
-    DecodeError, Decoder, RejectCounter, decode, encode, message_spec, try_decode,
+    DecodeError, RejectCounter, decode, encode, message_spec, try_decode,
 )
 from interfaces.messages import (
     MESSAGE_TYPES, Clock, Command, CommandBatch, ControllerStatus, Health, Impairment, LinkHealth, Mission,
@@ -200,7 +200,12 @@ def test_reject_ext_types_and_non_string_keys() -> None:
 
 def test_reject_counter_counts_and_logs_throttled(caplog: pytest.LogCaptureFixture) -> None:
     counter = RejectCounter()
-    decoder = Decoder(Pose, counter)
+
+    def decoder(payload: bytes) -> Pose | None:  # how the services decode: try, count rejections
+        result = try_decode(Pose, payload)
+        counter.count(result)
+        return result.msg
+
     assert decoder(encode(samples()[Pose])) == samples()[Pose]
     threads = [threading.Thread(target=lambda: [decoder(b"\xc1") for _ in range(100)]) for _ in range(4)]
     for t in threads:
