@@ -1,5 +1,13 @@
-"""``lbcs bridge``: MAVLink rovers (ArduPilot Rover, or ``lbcs mavsim``) behind the plant's
-Zenoh interface.
+"""``lbcs bridge``: MAVLink rovers (ArduPilot Rover, or ``lbcs mavsim``) as a plant backend.
+
+The vehicles are the mission's (``--scenario FILE``, or asked of the mission service): each
+``--vehicle ID=URL`` (or ``[[vehicles]]`` of ``--config``) says where one of them is reached; a
+mission vehicle without a URL is left to another plant (a mixed swarm), a URL for a vehicle
+the mission does not have is an error. Poses and commands go through the same
+:class:`services.plant_port.PlantPort` as the simulated plant's: per-vehicle ``Pose`` by default
+(``--pose-form``), commands in either form, the clamp to the mission's limits, and the command
+timeout counted from receipt on the wall clock (``--command-timeout``, default the mission's
+``live.command_timeout_s``).
 
 Per vehicle: one MAVLink connection (any pymavlink URL: ``udpout:HOST:PORT`` for a rover or
 SITL serving UDP, ``tcp:HOST:PORT``, a serial device...). The bridge
@@ -10,15 +18,16 @@ SITL serving UDP, ``tcp:HOST:PORT``, a serial device...). The bridge
   ``--telemetry-hz`` with MAV_CMD_SET_MESSAGE_INTERVAL;
 * sets GUIDED (``--guided``) and also arms (``--arm``) only when told, once, at the first
   heartbeat; it never re-arms by itself after a link loss;
-* subscribes ``Command`` on ``keys.command(id)`` and, at ``--rate-hz``, sends
+* at ``--rate-hz``, sends
   SET_POSITION_TARGET_LOCAL_NED, frame BODY_OFFSET_NED, type_mask 0x05E7 (velocity + yaw rate):
   vx = v, vy = 0, yaw_rate = -w. vy stays 0 because ArduPilot Rover adds a lateral velocity to
   the speed magnitude (speed = sign(vx) |(vx, vy)|) instead of turning; the turn is carried by
   the yaw rate alone. No command for ``--command-timeout`` s (or ``hold``) -> zero velocity and
-  zero yaw rate are sent instead (the rover stops and stays in GUIDED);
-* publishes ``Pose`` on ``keys.plant_pose(id)`` in the ENU world frame at each position message
-  (x = east = NED y, y = north = NED x, theta = pi/2 - yaw), stamped with the wall time of
-  receipt; v_m_s / w_rad_s are the command being sent. ``--position local`` (default) takes
+  zero yaw rate are sent instead (the rover stops and stays in GUIDED); so they are if the
+  bridge's own loop stops applying commands for that long;
+* publishes each position message as a pose in the ENU world frame (x = east = NED y,
+  y = north = NED x, theta = pi/2 - yaw), stamped with the wall time of receipt (the plant
+  clock); v_m_s / w_rad_s are the command being sent. ``--position local`` (default) takes
   LOCAL_POSITION_NED as is: every rover must share one EKF origin (SITL/mavsim do; real rovers
   after SET_GPS_GLOBAL_ORIGIN). ``--position global`` converts GLOBAL_POSITION_INT around
   ``--origin LAT,LON``, which puts rovers with different EKF origins into one frame;
@@ -53,16 +62,23 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+import threading
+
+import numpy as np
+
 from interfaces.keys import validate_id
+from interfaces.scenario import Scenario, ScenarioError, load_scenario
 
 from .mavlink_link import VehicleLink, VehicleSpec
+from .mission_client import fetch_mission
+from .plant_port import POSE_FORMS, CommandSet, PlantPort, PoseSample, run_backend
 from .runtime import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, add_common_args
 from .timing import RateMeter
 
 DEFAULTS: dict[str, Any] = {
-    "arm": False, "guided": False, "rate_hz": 20.0, "telemetry_hz": 20.0, "command_timeout_s": 0.5,
+    "arm": False, "guided": False, "rate_hz": 20.0, "telemetry_hz": 20.0, "command_timeout_s": None,
     "link_timeout_s": 3.0, "signing_key": None, "source_system": 255, "source_component": 191,
-    "position": "local", "origin": None, "on_exit": "stop", "guid_timeout_s": None,
+    "position": "local", "origin": None, "on_exit": "stop", "guid_timeout_s": None, "pose_form": "vehicle",
 }
 
 def parse_vehicle(text: str) -> VehicleSpec:
@@ -102,6 +118,10 @@ def _vehicle_arg(text: str) -> VehicleSpec:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_common_args(parser)
+    parser.add_argument("--scenario", default=None, metavar="FILE",
+                        help="the mission's vehicles and limits from this scenario (default: ask the "
+                             "mission service)")
+    parser.add_argument("--mission-timeout", type=float, default=60.0, metavar="S")
     g = parser.add_argument_group("MAVLink bridge")
     g.add_argument("--vehicle", action="append", type=_vehicle_arg, default=[], metavar="ID=URL[@SYSID]",
                    help="a vehicle and its MAVLink URL, e.g. ugv0=udpout:127.0.0.1:14550 (repeatable)")
@@ -115,7 +135,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--telemetry-hz", type=float, default=None,
                    help="position/attitude rate asked of the vehicle (default 20; 0: do not ask)")
     g.add_argument("--command-timeout", dest="command_timeout_s", type=float, default=None, metavar="S",
-                   help="no Command for S seconds -> send zero velocity (default 0.5)")
+                   help="no Command for S seconds -> send zero velocity (default: the mission's "
+                        "live.command_timeout_s)")
+    g.add_argument("--pose-form", choices=POSE_FORMS, default=None,
+                   help="vehicle (default): one Pose per vehicle on plant/<id>/pose; batch: one "
+                        "PoseBatch per sample on plant/poses; both")
     g.add_argument("--link-timeout", dest="link_timeout_s", type=float, default=None, metavar="S",
                    help="no heartbeat for S seconds -> link lost (default 3)")
     g.add_argument("--signing-key", default=None, help="MAVLink 2 signing key (64 hex digits)")
@@ -148,7 +172,8 @@ def resolve(args: argparse.Namespace) -> tuple[dict[str, Any], list[VehicleSpec]
         vehicles[spec.vid] = spec
     if not vehicles:
         raise ValueError("no vehicles: give --vehicle ID=URL or a --config with [[vehicles]]")
-    if not all(math.isfinite(opts[k]) and opts[k] > 0 for k in ("rate_hz", "command_timeout_s", "link_timeout_s")):
+    if not all(opts[k] is None or math.isfinite(opts[k]) and opts[k] > 0
+               for k in ("rate_hz", "command_timeout_s", "link_timeout_s")):
         raise ValueError("--rate-hz, --command-timeout and --link-timeout must be > 0")
     gt = opts["guid_timeout_s"]
     if gt is not None and not (math.isfinite(gt) and 0.1 <= gt <= 60.0):
@@ -158,60 +183,119 @@ def resolve(args: argparse.Namespace) -> tuple[dict[str, Any], list[VehicleSpec]
             raise ValueError("--position global needs --origin LAT,LON")
         lat, lon = (float(x) for x in str(opts["origin"]).split(",")[:2])
         opts["origin"] = (lat, lon)
+    if opts["pose_form"] not in POSE_FORMS:
+        raise ValueError(f"pose_form = {opts['pose_form']!r}: one of {', '.join(POSE_FORMS)}")
     opts["arm"] = bool(opts["arm"])
     opts["guided"] = bool(opts["guided"]) or opts["arm"]
     return opts, list(vehicles.values())
 
 
-# A position farther than this from the origin (m, in |x| or |y|) is absurd for a swarm that
-# shares one local frame: rejected and counted, never published (NaN and inf are rejected too).
+class MavlinkBackend:
+    """MAVLink rovers as a plant backend: one :class:`VehicleLink` each; ``sample`` takes the
+    positions received since the last call (and does the links' housekeeping every 0.1 s),
+    ``apply`` hands each link what to drive at (its sender thread sends it at ``--rate-hz``)."""
+
+    HOUSEKEEPING_S = 0.1  # heartbeats, link health, telemetry re-requests
+
+    def __init__(self, specs: list[VehicleSpec], opts: dict[str, Any], svc: Service) -> None:
+        self.svc = svc
+        self._new = threading.Event()
+        self.links = [VehicleLink(spec, opts, svc, on_pose=self._new) for spec in specs]
+        self.ids = tuple(spec.vid for spec in specs)
+        self._next_housekeeping = time.monotonic()
+        self._poses_rate = RateMeter()
+
+    def start(self) -> None:
+        for link in self.links:
+            link.start()
+
+    def apply(self, commands: CommandSet) -> None:
+        for i, link in enumerate(self.links):
+            link.set_command(float(commands.v_m_s[i]), float(commands.w_rad_s[i]), commands.reason(i))
+
+    def sample(self, timeout_s: float) -> PoseSample | None:
+        self._housekeeping()
+        if self._new.wait(timeout_s):
+            self._new.clear()
+        got = [(i, p) for i, link in enumerate(self.links) if (p := link.take_pose()) is not None]
+        if not got:
+            return None
+        index = np.array([i for i, _ in got], dtype=np.int64)
+        rows = np.array([p[1:] for _, p in got], dtype=np.float64)
+        stamps = np.array([p[0] for _, p in got], dtype=np.int64)
+        return PoseSample(index, stamps, rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3], rows[:, 4])
+
+    def _housekeeping(self) -> None:
+        now = time.monotonic()
+        if now < self._next_housekeeping:
+            return
+        self._next_housekeeping = max(self._next_housekeeping + self.HOUSEKEEPING_S, now)
+        for link in self.links:
+            try:
+                link.tick(now)
+            except Exception:  # never let one vehicle's bookkeeping stop the others
+                self.svc.log.exception("%s: tick", link.vid)
+        rate = self._poses_rate.update(sum(link.st.poses for link in self.links))
+        if rate is not None:
+            self.svc.rate_hz = rate
+            self.svc.detail = " ".join(link.detail() for link in self.links)[:256]
+
+    def close(self) -> None:
+        """Zero targets (and HOLD / disarm as asked) to every vehicle, then close the links."""
+        for link in self.links:
+            link.thread.join(timeout=1.0)
+            link.sender.join(timeout=1.0)
+        for link in self.links:
+            link.stop_vehicle()
+            link._close(publish=False)  # the bridge going away is not a vehicle's link loss
+            self.svc.log.info("%s: %s; %d positions rejected", link.vid, link.send_stats.summary(),
+                              link.st.rejected_positions)
+
+
+def _mission(svc: Service, args: argparse.Namespace) -> Scenario | None:
+    if args.scenario:
+        return load_scenario(args.scenario)
+    got = fetch_mission(svc.session, svc.keys, svc.stop, args.mission_timeout)
+    return None if got is None else got[1]
+
+
 def run(args: argparse.Namespace) -> int:
     if getattr(args, "sim_time", False):
         print("error: the bridge runs on wall time (vehicles are real); drop --sim-time", file=sys.stderr)
         return EXIT_USAGE
     try:
         opts, specs = resolve(args)
-    except (ValueError, OSError, tomllib.TOMLDecodeError) as exc:
+        if args.scenario:
+            load_scenario(args.scenario)  # a bad file is a usage error, before any connection
+    except (ValueError, OSError, tomllib.TOMLDecodeError, ScenarioError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     # pymavlink logs every badly signed packet at INFO (tens a second with a wrong key).
     logging.getLogger("pymavlink").setLevel(logging.WARNING)
     with Service("bridge", args) as svc:
-        links = [VehicleLink(spec, opts, svc) for spec in specs]
-
-        def on_stop() -> None:
-            for link in links:
-                link.thread.join(timeout=1.0)
-                link.sender.join(timeout=1.0)
-            for link in links:
-                link.stop_vehicle()
-                link._close(publish=False)  # the bridge going away is not a vehicle's link loss
-                svc.log.info("%s: %s; %d positions rejected", link.vid, link.send_stats.summary(),
-                             link.st.rejected_positions)
-
-        svc.on_stop(on_stop)
-        for link in links:
-            link.start()
+        scenario = _mission(svc, args)
+        if scenario is None:
+            return EXIT_OK if svc.stop.is_set() else EXIT_FAILED
+        if opts["command_timeout_s"] is None:
+            opts["command_timeout_s"] = scenario.live.command_timeout_s
+        backend = MavlinkBackend(specs, opts, svc)
+        g = scenario.geometry
+        try:
+            port = PlantPort(svc, scenario.vehicle_ids, backend.ids, now_ns=time.time_ns,
+                             command_timeout_s=opts["command_timeout_s"], v_max_m_s=g.v_max,
+                             w_max_rad_s=g.w_max, pose_form=opts["pose_form"],
+                             stamp_tolerance_s=args.stamp_tolerance)
+        except ValueError as exc:
+            svc.log.error("--vehicle: %s", exc)
+            return EXIT_USAGE
+        elsewhere = [v for v in scenario.vehicle_ids if v not in backend.ids]
+        if elsewhere:
+            svc.log.info("mission vehicles not bridged here (another plant serves them): %s", ", ".join(elsewhere))
+        svc.on_stop(backend.close)
+        backend.start()
         svc.running()
-        svc.log.info("bridging %d vehicles at %.0f Hz: %s", len(links), opts["rate_hz"],
+        svc.log.info("bridging %d vehicles at %.0f Hz: %s", len(specs), opts["rate_hz"],
                      ", ".join(f"{s.vid}={s.url}" for s in specs))
-        period = 0.1  # heartbeats, link health, re-requests: the targets have their own threads
-        next_t = time.monotonic()
-        poses_rate = RateMeter()
-        while not svc.stop.is_set():
-            now = time.monotonic()
-            for link in links:
-                try:
-                    link.tick(now)
-                except Exception:  # never let one vehicle's bookkeeping stop the others
-                    svc.log.exception("%s: tick", link.vid)
-            rate = poses_rate.update(sum(link.st.poses for link in links))
-            if rate is not None:
-                svc.rate_hz = rate
-                svc.detail = " ".join(link.detail() for link in links)[:256]
-            next_t += period
-            if next_t < now:  # overrun: skip, never burst
-                next_t = now + period
-            svc.stop.wait(max(next_t - time.monotonic(), 0.0))
+        run_backend(svc, port, backend)
         return EXIT_OK
     return EXIT_FAILED

@@ -37,6 +37,7 @@ from sim_plant.sampled import make_controller
 
 from .live_params import LiveParams, ParamDesk
 from .mission_client import fetch_mission
+from .plant_port import PLANT_SERVICES
 from .runtime import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, TickTimer, add_common_args
 from .vehicle_input import LINK_REPORT_MAX_AGE_S, LinkWatch, not_controlled_reason
 
@@ -333,7 +334,7 @@ class ControllerNode:
             query.reply_err(b"the controller stopped before applying the change")
 
     def _on_peer(self, service: str, instance: str, alive: bool) -> None:
-        if service in ("plant", "bridge", "mission") and not self.svc.peers.get(service):
+        if (service in PLANT_SERVICES or service == "mission") and not self.svc.peers.get(service):
             self.svc.log.warning("%s lost: vehicles without fresh poses are held", service)
         self.svc.detail = "peers: " + ", ".join(sorted(k for k, v in self.svc.peers.items() if v))
 

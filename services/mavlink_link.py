@@ -2,8 +2,10 @@
 
 A :class:`VehicleLink` owns one pymavlink connection: a receive thread (heartbeats, telemetry,
 STATUSTEXT; the only thread that opens and closes the connection, reconnecting with backoff), a
-sender thread that only sends targets, and the bus side: the Pose and LinkHealth it publishes and
-the Command it takes. What it does on the wire is described in :mod:`services.bridge`.
+sender thread that only sends targets, and the LinkHealth it publishes. Its poses and commands
+go through the plant port (:class:`services.bridge.MavlinkBackend`): the link keeps the latest
+position it received and drives at what the port last applied. What it does on the wire is
+described in :mod:`services.bridge`.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from typing import Any
 
 from interfaces import mavlink as mv
 from interfaces.mavlink import mavlink
-from interfaces.messages import Command, LinkHealth, Pose
+from interfaces.messages import LinkHealth
 
 from .runtime import Service
 
@@ -58,14 +60,15 @@ class _State:
     att_rate: float = 0.0
     cmd_v: float = 0.0
     cmd_w: float = 0.0
-    cmd_rx: float | None = None        # monotonic time of the last Command
-    cmd_hold: bool = False
+    cmd_applied: float | None = None   # monotonic time the plant loop last applied a command
+    cmd_why: str = "no command"        # why the port says not to drive ('' = drive)
     sent_v: float = 0.0
     sent_w: float = 0.0
     holding: str = ""                  # why zero targets are sent ("" = the controller's command)
     poses: int = 0
+    pose: tuple[int, float, float, float, float, float] | None = None  # stamp_ns, x, y, theta, v, w
+    pose_new: bool = False
     rejected_positions: int = 0
-    bad_commands: int = 0
     acks: dict[int, int] = field(default_factory=dict)
     params: dict[str, float] = field(default_factory=dict)
     guid_timeout_ok: bool | None = None
@@ -105,8 +108,11 @@ class VehicleLink:
     connection), a sender thread (targets at --rate-hz, nothing else), and the service loop's
     heartbeat / link-health / telemetry duties (:meth:`tick`)."""
 
-    def __init__(self, spec: VehicleSpec, opts: dict[str, Any], svc: Service) -> None:
+    def __init__(self, spec: VehicleSpec, opts: dict[str, Any], svc: Service,
+                 on_pose: threading.Event | None = None) -> None:
+        """``on_pose`` is set at every new pose (the backend's loop waits on it)."""
         self.spec, self.opts, self.svc = spec, opts, svc
+        self.on_pose = on_pose
         self.vid = spec.vid
         self.key = spec.signing_key or opts["signing_key"]
         self.tcp = spec.url.startswith("tcp:")
@@ -115,11 +121,7 @@ class VehicleLink:
         self.st = _State(sysid=spec.sysid)
         self.conn: Any = None
         self.setup_done = False
-        self.pose_pub = svc.publisher(svc.keys.plant_pose(self.vid), Pose)
         self.link_pub = svc.publisher(svc.keys.link(self.vid), LinkHealth)
-        # The same meaning checks as every consumer: the key's vehicle, no stamp from the future.
-        self.inputs = svc.vehicle_input((self.vid,))
-        svc.subscribe(svc.keys.command(self.vid), Command, self._on_command)
         self._last_link_pub = 0.0
         self._last_link_state: tuple | None = None
         self._last_gcs_hb = 0.0
@@ -346,18 +348,27 @@ class VehicleLink:
         self._text_window = (start, logged, suppressed)
 
     def _publish_pose(self, x_n: float, y_e: float) -> None:
+        """Keep the position (ENU, stamped with the wall time of receipt) for the next sample."""
+        stamp_ns = time.time_ns()
+        x_e, y_n, _ = mv.ned_to_enu(x_n, y_e, 0.0)
         with self.lock:
             yaw = self.st.att_yaw
-            v, w = self.st.sent_v, self.st.sent_w
-            if yaw is not None:
-                self.st.poses += 1
-        if yaw is None:  # no heading yet
-            return
-        x_e, y_n, _ = mv.ned_to_enu(x_n, y_e, 0.0)
-        pub = self.pose_pub
-        pub.publish(vehicle_id=self.vid, stamp_ns=time.time_ns(),
-                    x_m=float(x_e), y_m=float(y_n), theta_rad=float(mv.yaw_to_theta(yaw)),
-                    v_m_s=float(v), w_rad_s=float(w))
+            if yaw is None:  # no heading yet
+                return
+            self.st.poses += 1
+            self.st.pose = (stamp_ns, float(x_e), float(y_n), float(mv.yaw_to_theta(yaw)),
+                            self.st.sent_v, self.st.sent_w)
+            self.st.pose_new = True
+        if self.on_pose is not None:
+            self.on_pose.set()
+
+    def take_pose(self) -> tuple[int, float, float, float, float, float] | None:
+        """The position received since the last call (None if none)."""
+        with self.lock:
+            if not self.st.pose_new:
+                return None
+            self.st.pose_new = False
+            return self.st.pose
 
     def _on_link_up(self) -> None:
         st = self.st
@@ -457,36 +468,30 @@ class VehicleLink:
                                 lambda: self.st.armed, "armed")
 
     # ---- commands ----------------------------------------------------------------------------
-    def _on_command(self, cmd: Command, key: str, rx_ns: int) -> None:
-        if self.inputs.accept(cmd, key) is None:
-            return
-        if not (math.isfinite(cmd.v_m_s) and math.isfinite(cmd.w_rad_s)):
-            with self.lock:
-                self.st.bad_commands += 1
-            return
+    def set_command(self, v_m_s: float, w_rad_s: float, why: str) -> None:
+        """What the plant port says this vehicle should drive at now (``why`` non-empty: not at
+        all, and why: no command, command timeout, hold)."""
         with self.lock:
-            self.st.cmd_v, self.st.cmd_w = cmd.v_m_s, cmd.w_rad_s
-            self.st.cmd_hold = cmd.hold
-            self.st.cmd_rx = time.monotonic()
+            self.st.cmd_v, self.st.cmd_w, self.st.cmd_why = v_m_s, w_rad_s, why
+            self.st.cmd_applied = time.monotonic()
 
     def target(self, now: float) -> tuple[int | None, float, float]:
-        """(sysid, v, w) to send now: the controller's command, or zero while it is silent or
-        holds, or while the vehicle is not connected, not in GUIDED, or disarmed."""
+        """(sysid, v, w) to send now: the command the port applied, or zero while the port says
+        not to drive, while the bridge's loop has stopped applying (a stalled process must not
+        leave a rover driving), or while the vehicle is not connected, not in GUIDED, or disarmed."""
         st = self.st
         with self.lock:
-            fresh = st.cmd_rx is not None and now - st.cmd_rx <= self.opts["command_timeout_s"]
+            stalled = st.cmd_applied is not None and now - st.cmd_applied > self.opts["command_timeout_s"]
             if not st.connected:
                 why = "no link"
             elif st.mode != mv.GUIDED:
                 why = f"mode {mv.mode_name(st.mode)}"
             elif not st.armed:
                 why = "disarmed"
-            elif not fresh:
-                why = "no command" if st.cmd_rx is None else "command timeout"
-            elif st.cmd_hold:
-                why = "hold"
+            elif stalled:
+                why = "bridge loop stalled"
             else:
-                why = ""
+                why = st.cmd_why
             v, w = (st.cmd_v, st.cmd_w) if not why else (0.0, 0.0)
             if why != st.holding and why not in ("no command", "hold", "no link"):
                 if why:

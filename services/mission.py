@@ -42,6 +42,7 @@ from sim_plant.arrival import judge_arrival, scenario_arrival_radius_m
 from sim_plant.metrics import min_pair_distance
 
 from .live_params import LiveParams, ParamError, decode_value
+from .plant_port import PLANT_SERVICES
 from .relay import ImpairmentRelay
 from .runtime import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, add_common_args
 from .vehicle_input import LINK_REPORT_MAX_AGE_S, LinkWatch, not_controlled_reason
@@ -301,7 +302,7 @@ class MissionNode:
         self.arrival_radius_m = radius
 
     def _on_peer(self, service: str, instance: str, alive: bool) -> None:
-        if service in ("controller", "plant", "bridge"):
+        if service in PLANT_SERVICES or service == "controller":
             (self._lost_services.discard if self.svc.peers.get(service) else self._lost_services.add)(service)
 
     # -- the loop ------------------------------------------------------------------------------

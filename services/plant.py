@@ -26,13 +26,13 @@ import time
 
 import numpy as np
 
-from interfaces.messages import Clock, Command, CommandBatch, Pose, PoseBatch
+from interfaces.messages import Clock, Pose
 from interfaces.scenario import ScenarioError, load_scenario
-from sim_plant.sampled import make_plant
+from sim_plant.plant import SwarmPlant
 
 from .mission_client import fetch_last_poses, fetch_mission
+from .plant_port import POSE_FORMS, CommandSet, LatencyLog, PlantPort, PoseSample, run_backend
 from .runtime import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, add_common_args
-from .vehicle_input import VehicleInput
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -59,7 +59,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="start from the scenario's initial poses even if the mission knows later ones")
     parser.add_argument("--silence", action="append", default=[], metavar="VID@T",
                         help="fault injection: stop publishing vehicle VID's pose from time T s on")
-    parser.add_argument("--pose-form", choices=["batch", "vehicle", "both"], default="batch",
+    parser.add_argument("--vehicles", default=None, metavar="ID,ID,...",
+                        help="serve only these mission vehicles (a mixed swarm: the others are driven "
+                             "by another plant or a bridge; default: all)")
+    parser.add_argument("--backend", default=None, metavar="MODULE:FACTORY",
+                        help="drive your own vehicles: FACTORY(scenario, ids) returns a plant backend "
+                             "(docs/plant_backends.md); wall time only")
+    parser.add_argument("--pose-form", choices=POSE_FORMS, default="batch",
                         help="batch (default): one PoseBatch per instant on plant/poses; vehicle: one "
                              "Pose per vehicle on plant/<id>/pose (the hardware-style interface); both")
     parser.add_argument("--latency-out", default=None, metavar="FILE",
@@ -72,8 +78,22 @@ def run(args: argparse.Namespace) -> int:
         if not (math.isfinite(value) and value >= 0):
             print(f"error: --{name.replace('_', '-')} = {value}: must be a finite number >= 0", file=sys.stderr)
             return EXIT_USAGE
+    if args.command_timeout is not None and not (math.isfinite(args.command_timeout) and args.command_timeout > 0):
+        print(f"error: --command-timeout = {args.command_timeout}: must be a finite number > 0", file=sys.stderr)
+        return EXIT_USAGE
     if args.lockstep:
         args.sim_time = True
+    factory = None
+    if args.backend is not None:
+        if args.sim_time:
+            print("error: --backend runs on wall time (its vehicles keep their own); drop --sim-time "
+                  "and --lockstep", file=sys.stderr)
+            return EXIT_USAGE
+        try:
+            factory = load_backend_factory(args.backend)
+        except ValueError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return EXIT_USAGE
     scenario = None
     if args.scenario:
         try:
@@ -89,9 +109,80 @@ def run(args: argparse.Namespace) -> int:
             if got is None:
                 return EXIT_OK if svc.stop.is_set() else EXIT_FAILED
             scenario = got[1]
-        node = PlantNode(svc, scenario, args, sim_time=follow)
-        return node.run()
+        try:
+            ids = served_ids(scenario.vehicle_ids, args.vehicles)
+        except ValueError as exc:
+            svc.log.error("--vehicles: %s", exc)
+            return EXIT_USAGE
+        if factory is not None:
+            return run_user_backend(svc, scenario, ids, factory, args)
+        return PlantNode(svc, scenario, args, sim_time=follow, ids=ids).run()
     return EXIT_FAILED
+
+
+def served_ids(mission_ids: tuple[str, ...], text: str | None) -> tuple[str, ...]:
+    """The vehicles ``--vehicles`` names (all the mission's when None), each in the mission."""
+    if text is None:
+        return tuple(mission_ids)
+    ids = tuple(v.strip() for v in text.split(",") if v.strip())
+    if not ids:
+        raise ValueError(f"{text!r} names no vehicle")
+    for vid in ids:
+        if vid not in mission_ids:
+            raise ValueError(f"vehicle {vid!r} is not in the mission (its vehicles: {', '.join(mission_ids)})")
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"{text!r} names a vehicle twice")
+    return ids
+
+
+def load_backend_factory(spec: str):
+    """``MODULE:NAME`` -> the callable ``NAME`` of module ``MODULE`` (ValueError saying why not)."""
+    import importlib
+
+    module_name, sep, name = spec.partition(":")
+    if not sep or not module_name or not name:
+        raise ValueError(f"--backend {spec!r}: expected MODULE:FACTORY, e.g. my_rovers:make_backend")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise ValueError(f"--backend {spec!r}: cannot import {module_name!r}: {exc}") from None
+    factory = getattr(module, name, None)
+    if not callable(factory):
+        raise ValueError(f"--backend {spec!r}: module {module_name!r} has no callable {name!r}")
+    return factory
+
+
+def run_user_backend(svc: Service, scenario, ids: tuple[str, ...], factory, args: argparse.Namespace) -> int:
+    """A backend of the user's behind the same port, in its own real time."""
+    try:
+        backend = factory(scenario, ids)
+        served = tuple(backend.ids)
+    except Exception as exc:  # the user's code: say what failed, without a traceback
+        svc.log.error("--backend %s: could not start: %s: %s", args.backend, type(exc).__name__, exc)
+        return EXIT_FAILED
+    if served != ids:
+        svc.log.error("--backend: the backend serves %s, not the vehicles asked for (%s)",
+                      ", ".join(backend.ids), ", ".join(ids))
+        backend.close()
+        return EXIT_FAILED
+    g = scenario.geometry
+    timeout = args.command_timeout if args.command_timeout is not None else scenario.live.command_timeout_s
+    latency = LatencyLog(args.latency_out) if args.latency_out else None
+    port = PlantPort(svc, scenario.vehicle_ids, ids, now_ns=time.time_ns, command_timeout_s=timeout,
+                     v_max_m_s=g.v_max, w_max_rad_s=g.w_max, pose_form=args.pose_form, latency=latency,
+                     stamp_tolerance_s=args.stamp_tolerance)
+
+    def stop_vehicles() -> None:  # zero velocity first, then the backend goes
+        backend.apply(CommandSet(np.zeros(len(ids)), np.zeros(len(ids)), np.ones(len(ids), dtype=np.int8)))
+        backend.close()
+        if latency is not None:
+            latency.write()
+
+    svc.on_stop(stop_vehicles)
+    svc.running()
+    svc.log.info("%d vehicles on backend %s", len(ids), args.backend)
+    run_backend(svc, port, backend)
+    return EXIT_OK
 
 
 def parse_silence(items: list[str], index: dict[str, int]) -> dict[int, float]:
@@ -105,30 +196,6 @@ def parse_silence(items: list[str], index: dict[str, int]) -> dict[int, float]:
         except ValueError:
             raise SystemExit(f"error: --silence {item!r}: time {t!r} is not a number") from None
     return out
-
-
-class LatencyLog:
-    """Pose-to-command latency at the plant: command receipt minus the stamp of the pose it was
-    computed from, and minus the controller tick it belongs to (both wall ns); per-vehicle
-    Commands and CommandBatches (one figure per batch, from its oldest pose) kept apart."""
-
-    def __init__(self, path: str, capacity: int = 2_000_000) -> None:
-        self.path = path
-        self.lists: dict[str, list[int]] = {k: [] for k in (
-            "pose_to_command_ns", "tick_to_plant_ns", "batch_pose_to_command_ns", "batch_tick_to_plant_ns")}
-        self.capacity = capacity
-
-    def add(self, total_ns: int, from_tick_ns: int, batch: bool = False) -> None:
-        head = "batch_" if batch else ""
-        if len(self.lists[head + "pose_to_command_ns"]) < self.capacity:
-            self.lists[head + "pose_to_command_ns"].append(total_ns)
-            self.lists[head + "tick_to_plant_ns"].append(from_tick_ns)
-
-    def write(self) -> None:
-        import json
-
-        with open(self.path, "w", encoding="utf-8") as f:
-            json.dump(self.lists, f)
 
 
 # A controller counts as sending while its last command is this recent (wall s): the plant waits
@@ -169,32 +236,57 @@ class SpeedMeter:
         return (s1 - s0) * 1e-9 / (w1 - w0) if w1 > w0 else 0.0
 
 
+class SwarmBackend:
+    """The simulated swarm as a plant backend: RK4 physics that the plant's driver steps."""
+
+    def __init__(self, scenario, ids: tuple[str, ...], steering_limit: bool) -> None:
+        self.ids = ids
+        rows = [scenario.vehicle_ids.index(v) for v in ids]
+        g = scenario.geometry
+        # The port times commands out; the swarm holds whatever it is given.
+        self.plant = SwarmPlant(scenario.poses[rows], g.eta, math.inf,
+                                phi_max=g.phi_max if steering_limit else None, v_max=g.v_max, w_max=g.w_max)
+        self._all = np.arange(len(ids))
+        self._t_s = 0.0
+        self._stamp_ns = 0
+
+    def apply(self, commands: CommandSet) -> None:
+        self.plant.set_commands(self._all, commands.v_m_s, commands.w_rad_s, self._t_s)
+
+    def step(self, t_s: float, dt_s: float) -> None:
+        self._t_s = t_s
+        self.plant.step(t_s, dt_s)
+
+    def sample_at(self, stamp_ns: int) -> PoseSample:
+        p = self.plant
+        return PoseSample.of_all(stamp_ns, p.state.copy(), p.applied_v.copy(), p.applied_w.copy())
+
+    def sample(self, timeout_s: float) -> PoseSample | None:  # the driver samples on its grid instead
+        return None
+
+    def close(self) -> None:
+        pass
+
+
 class PlantNode:
-    def __init__(self, svc: Service, scenario, args: argparse.Namespace, sim_time: bool) -> None:
+    """The simulated plant's driver: it owns the clock (wall or simulated), steps the swarm at
+    the physics rate and publishes through the port on the pose grid."""
+
+    def __init__(self, svc: Service, scenario, args: argparse.Namespace, sim_time: bool,
+                 ids: tuple[str, ...]) -> None:
         self.svc, self.scenario = svc, scenario
         live = scenario.live
         self.sim_time = sim_time
         self.speedup = args.speedup if sim_time else 1.0
         self.lockstep = args.lockstep
         self.start_paused = sim_time and (args.start_paused or args.lockstep)
-        self.lockstep_timeout_s = args.lockstep_timeout
         self.tick_wait_s = args.lockstep_timeout if args.lockstep else args.tick_wait
-        self.plant = make_plant(scenario, steering_limit=args.steering_limit)
-        if args.command_timeout is not None:
-            self.plant.command_timeout_s = args.command_timeout
-        self.ids = scenario.vehicle_ids
-        self.index = {v: i for i, v in enumerate(self.ids)}
+        self.backend = SwarmBackend(scenario, ids, args.steering_limit)
+        self.ids = ids
+        self.index = {v: i for i, v in enumerate(ids)}
         self.dt_ns = round(1e9 / live.physics_rate_hz)
         self.pose_ns = round(1e9 / live.plant_rate_hz)
         self.tick_ns = round(1e9 / live.controller_rate_hz)
-        self._cmd_stamp = np.full(len(self.ids), -1, dtype=np.int64)
-        self._last_cmd_rx = -math.inf  # monotonic s
-        self._cond = threading.Condition()
-        form = getattr(args, "pose_form", "batch")
-        self._pose_pubs = ([svc.publisher(svc.keys.plant_pose(v), Pose) for v in self.ids]
-                           if form in ("vehicle", "both") else [])
-        self._batch_pub = svc.publisher(svc.keys.plant_poses, PoseBatch) if form in ("batch", "both") else None
-        self._pose_seq = np.zeros(len(self.ids), dtype=np.int64)  # per vehicle, either form
         self._clock_pub = svc.publisher(svc.keys.clock, Clock) if sim_time else None
         # Wall time: steps and poses fall on the wall-clock grid of the pose period, so that a
         # controller ticking on the same grid (plus a small offset) samples fresh poses.
@@ -205,17 +297,18 @@ class PlantNode:
         self.start_ns = 0
         if not args.no_resume:
             self._resume(fetch_last_poses(svc.session, svc.keys))
-        self.latency = LatencyLog(args.latency_out) if args.latency_out and not sim_time else None
-        if self.latency is not None:
-            svc.on_stop(self.latency.write)
-        # The clock the commands are checked against is this plant's own (it is the clock source).
         self._sim_ns_now = self.start_ns
         if sim_time:  # its health is stamped in the simulated time it publishes, as everyone's
             svc.clock = _OwnSimTime(self)
-        self.inputs = VehicleInput(self.ids, svc.keys, svc.rejects, self._now_for_checks,
-                                   args.stamp_tolerance, lambda: self.speedup if self.speedup > 0 else 20.0)
-        svc.subscribe(svc.keys.command_all, Command, self._on_command)
-        svc.subscribe(svc.keys.commands, CommandBatch, self._on_command_batch)
+        latency = LatencyLog(args.latency_out) if args.latency_out and not sim_time else None
+        if latency is not None:
+            svc.on_stop(latency.write)
+        g = scenario.geometry
+        timeout = args.command_timeout if args.command_timeout is not None else live.command_timeout_s
+        self.port = PlantPort(svc, scenario.vehicle_ids, ids, now_ns=self._now_ns, command_timeout_s=timeout,
+                              v_max_m_s=g.v_max, w_max_rad_s=g.w_max, pose_form=args.pose_form, latency=latency,
+                              clock_rate=lambda: self.speedup if self.speedup > 0 else 20.0,
+                              stamp_tolerance_s=args.stamp_tolerance)
 
     def _resume(self, poses: list[Pose]) -> None:
         """Carry on from where the vehicles are (a restart must not teleport them back)."""
@@ -223,78 +316,35 @@ class PlantNode:
         if len(latest) != len(self.ids):
             return
         for vid, p in latest.items():
-            self.plant.state[self.index[vid]] = (p.x_m, p.y_m, p.theta_rad)
+            self.backend.plant.state[self.index[vid]] = (p.x_m, p.y_m, p.theta_rad)
         if self.sim_time:
             last = max(p.stamp_ns for p in latest.values())
             self.start_ns = -(-last // self.pose_ns) * self.pose_ns
             self.start_paused = False
         self.svc.log.info("resuming from the mission's last poses (t = %.2f s)", self.start_ns * 1e-9)
 
-    def now_ns(self, sim_ns: int) -> int:
+    def stamp(self, sim_ns: int) -> int:
         return sim_ns if self.sim_time else self._t0_wall + sim_ns
 
-    def _now_for_checks(self) -> int:
+    def _now_ns(self) -> int:
+        """The plant's clock: the simulated time it publishes, or wall time."""
         return self._sim_ns_now if self.sim_time else time.time_ns()
-
-    def _on_command(self, cmd: Command, key: str, rx_ns: int) -> None:
-        i = self.inputs.accept(cmd, key)
-        if i is None:
-            return
-        with self._cond:
-            stamp_s = (cmd.stamp_ns if self.sim_time else cmd.stamp_ns - self._t0_wall) * 1e-9
-            if self.plant.set_command(i, cmd.v_m_s, cmd.w_rad_s, stamp_s):
-                self.svc.rejects.add("Command: clamped to the vehicle's limits",
-                                     f"{key}: v_m_s = {cmd.v_m_s!r}, w_rad_s = {cmd.w_rad_s!r} beyond "
-                                     f"|v| <= {self.plant.v_max:g} m/s, |w| <= {self.plant.w_max:g} rad/s")
-            self._cmd_stamp[i] = max(self._cmd_stamp[i], cmd.stamp_ns)
-            self._last_cmd_rx = time.monotonic()
-            self._cond.notify_all()
-        if self.latency is not None and cmd.pose_stamp_ns >= 0:
-            self.latency.add(rx_ns - cmd.pose_stamp_ns, rx_ns - cmd.stamp_ns)
-
-    def _on_command_batch(self, batch: CommandBatch, key: str, rx_ns: int) -> None:
-        entries, idx = self.inputs.accept_batch(batch, key, batch.stamp_ns)
-        if idx.size == 0:
-            return
-        with self._cond:
-            stamp_s = (batch.stamp_ns if self.sim_time else batch.stamp_ns - self._t0_wall) * 1e-9
-            v, w = batch.v_m_s[entries], batch.w_rad_s[entries]
-            clamped = self.plant.set_commands(idx, v, w, stamp_s)
-            if clamped:
-                self.svc.rejects.add("CommandBatch: clamped to the vehicle's limits",
-                                     f"{key}: {clamped} command(s) beyond |v| <= {self.plant.v_max:g} m/s, "
-                                     f"|w| <= {self.plant.w_max:g} rad/s")
-            self._cmd_stamp[idx] = np.maximum(self._cmd_stamp[idx], batch.stamp_ns)
-            self._last_cmd_rx = time.monotonic()
-            self._cond.notify_all()
-        if self.latency is not None:
-            used = batch.pose_stamp_ns[entries]
-            used = used[used >= 0]
-            if used.size:  # the oldest pose of the tick: one figure per batch
-                self.latency.add(rx_ns - int(used.min()), rx_ns - batch.stamp_ns, batch=True)
 
     def _wait_commands(self, tick_ns: int) -> None:
         """Every vehicle's command for the tick at ``tick_ns``: a bounded wait, and only while a
         controller is sending (a dead one must not freeze simulated time)."""
-        if self.tick_wait_s <= 0.0:
+        port = self.port
+        if self.tick_wait_s <= 0.0 or port.cmd_stamp_ns.min(initial=tick_ns) >= tick_ns:
             return
-        deadline = time.monotonic() + self.tick_wait_s
-        with self._cond:
-            if self._cmd_stamp.min() >= tick_ns:
-                return
-            if not self.lockstep and time.monotonic() - self._last_cmd_rx > CONTROLLER_ACTIVE_S:
-                return
-            self.tick_waits += 1
-            while self._cmd_stamp.min() < tick_ns and not self.svc.stop.is_set():
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    self.tick_wait_timeouts += 1
-                    if self.lockstep:
-                        self.svc.log.warning("lockstep: no commands for the tick at %.3f s within %.1f s; "
-                                             "advancing (%d so far)", tick_ns * 1e-9, self.tick_wait_s,
-                                             self.tick_wait_timeouts)
-                    return
-                self._cond.wait(min(left, 0.05))
+        if not self.lockstep and time.monotonic() - port.last_rx_monotonic > CONTROLLER_ACTIVE_S:
+            return
+        self.tick_waits += 1
+        if not port.wait_commands(tick_ns, self.tick_wait_s, self.svc.stop) and not self.svc.stop.is_set():
+            self.tick_wait_timeouts += 1
+            if self.lockstep:
+                self.svc.log.warning("lockstep: no commands for the tick at %.3f s within %.1f s; "
+                                     "advancing (%d so far)", tick_ns * 1e-9, self.tick_wait_s,
+                                     self.tick_wait_timeouts)
 
     def run(self) -> int:
         svc = self.svc
@@ -313,16 +363,17 @@ class PlantNode:
         else:
             wall0 = self._t0_wall
         meter, last_report = SpeedMeter(), time.monotonic()
+        backend = self.backend
         while not svc.stop.is_set():
-            stamp = self.now_ns(sim_ns)
+            stamp = self.stamp(sim_ns)
             if sim_ns % self.pose_ns == 0:
-                self._publish_poses(stamp)
+                self._publish_poses(stamp, sim_ns)
             if self._clock_pub is not None:
                 self._clock_pub.publish(stamp_ns=sim_ns, speedup=max(self.speedup, 1e-9), paused=False)
             if self.sim_time and sim_ns % self.tick_ns < self.dt_ns:
                 self._wait_commands(stamp - stamp % self.tick_ns)
-            with self._cond:
-                self.plant.step(sim_ns * 1e-9, self.dt_ns * 1e-9)
+            backend.apply(self.port.commands(self._now_ns()))
+            backend.step(sim_ns * 1e-9, self.dt_ns * 1e-9)
             sim_ns += self.dt_ns
             self._sim_ns_now = sim_ns
             steps += 1
@@ -338,19 +389,18 @@ class PlantNode:
         self.svc.rate_hz = steps / dt_s
         self.svc.detail = (f"sim_t={sim_ns * 1e-9:.2f}s speedup achieved {achieved:.2f}x "
                            f"(asked {self.speedup:g}x) tick_waits={self.tick_waits} "
-                           f"tick_wait_timeouts={self.tick_wait_timeouts} clamped={self.plant.clamped}"
-                           if self.sim_time else f"clamped={self.plant.clamped}")
+                           f"tick_wait_timeouts={self.tick_wait_timeouts} clamped={self.port.clamped}"
+                           if self.sim_time else f"clamped={self.port.clamped}")
 
     def _wait_first_commands(self) -> bool:
         """Publish the initial poses and a paused clock at t = 0 until the controller answers."""
         self.svc.detail = "paused: waiting for the first command of every vehicle"
         while not self.svc.stop.is_set():
-            self._publish_poses(0)
+            self._publish_poses(0, 0)
             if self._clock_pub is not None:
                 self._clock_pub.publish(stamp_ns=0, speedup=max(self.speedup, 1e-9), paused=True)
-            with self._cond:
-                if self._cmd_stamp.min() >= 0 or self._cond.wait(0.1) and self._cmd_stamp.min() >= 0:
-                    return True
+            if self.port.wait_commands(0, 0.1, self.svc.stop):
+                return True
         return False
 
     def _pace(self, wall0: int, sim_ns: int) -> int:
@@ -370,36 +420,8 @@ class PlantNode:
             return time.time_ns() - round(sim_ns / self.speedup)
         return wall0
 
-    def _publish_poses(self, stamp_ns: int) -> None:
-        with self._cond:
-            state = self.plant.state.copy()
-            v, w = self.plant.applied_v.copy(), self.plant.applied_w.copy()
-        t_s = (stamp_ns if self.sim_time else stamp_ns - self._t0_wall) * 1e-9
+    def _publish_poses(self, stamp_ns: int, sim_ns: int) -> None:
+        sample = self.backend.sample_at(stamp_ns)
+        t_s = sim_ns * 1e-9
         silent = [i for i, t in self.silence.items() if t_s >= t]
-        seqs = self._pose_seq.copy()
-        if self._batch_pub is not None:
-            self._publish_batch(stamp_ns, state, v, w, seqs, silent)
-        for i, pub in enumerate(self._pose_pubs):
-            if i in silent:
-                continue
-            pub.put(Pose(vehicle_id=self.ids[i], seq=int(seqs[i]), stamp_ns=stamp_ns,
-                         x_m=float(state[i, 0]), y_m=float(state[i, 1]), theta_rad=float(state[i, 2]),
-                         v_m_s=float(v[i]), w_rad_s=float(w[i])))
-        self._pose_seq += 1
-        self._pose_seq[silent] -= 1
-
-    def _publish_batch(self, stamp_ns: int, state: np.ndarray, v: np.ndarray, w: np.ndarray,
-                       seqs: np.ndarray, silent: list[int]) -> None:
-        if silent:  # fault injection: the silenced vehicles are left out
-            keep = np.ones(len(self.ids), dtype=bool)
-            keep[silent] = False
-            ids = tuple(vid for vid, k in zip(self.ids, keep) if k)
-            state, v, w, seqs = state[keep], v[keep], w[keep], seqs[keep]
-        else:
-            ids = self.ids
-        pub = self._batch_pub
-        if pub is None:
-            return
-        pub.publish(stamp_ns=stamp_ns, vehicle_ids=ids, pose_seq=seqs,
-                    pose_stamp_ns=np.full(len(ids), stamp_ns, dtype=np.int64), x_m=state[:, 0],
-                    y_m=state[:, 1], theta_rad=state[:, 2], v_m_s=v, w_rad_s=w)
+        self.port.publish(sample.without(np.array(silent, dtype=np.int64)) if silent else sample)

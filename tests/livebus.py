@@ -176,3 +176,18 @@ class Latest:
     def last(self, key: str):
         with self._lock:
             return self.by_key.get(key)
+
+
+def vehicles_scenario(directory: Path, ids: list[str]) -> str:
+    """The default scenario with the vehicles ``ids`` (5 m apart on a line): a mission for a
+    bridge or plant started by hand, path as text."""
+    import tomllib
+
+    import tomli_w
+
+    root = Path(__file__).resolve().parents[1]
+    data = tomllib.loads((root / "services" / "default_scenario.toml").read_text(encoding="utf-8"))
+    data["vehicles"] = {"ids": list(ids), "poses": [[5.0 * i, -30.0, 0.0] for i in range(len(ids))]}
+    path = directory / f"scenario-{'-'.join(ids)}.toml"
+    path.write_text(tomli_w.dumps(data), encoding="utf-8")
+    return str(path)

@@ -11,7 +11,7 @@ import time
 import pytest
 
 from interfaces.messages import Command, LinkHealth, Pose
-from livebus import Latest, wait_for
+from livebus import Latest, vehicles_scenario, wait_for
 from test_mavsim import mavsim_process
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(90)]
@@ -70,7 +70,8 @@ def test_bridge_poses_commands_silence_link_loss(bus, transport):
     with mavsim_process("--vehicles", "2", "--transport", transport,
                         "--poses", f"0,0,{math.pi / 2};5,-2,0") as sim:
         u0, u1 = (v["client_url"] for v in sim["vehicles"])
-        bus.spawn("bridge", "bridge", *bus.args(), "--vehicle", f"ugv0={u0}", "--vehicle", f"ugv1={u1}",
+        bus.spawn("bridge", "bridge", *bus.args(), "--scenario", vehicles_scenario(bus.log_dir, ["ugv0", "ugv1"]),
+                  "--vehicle", f"ugv0={u0}", "--vehicle", f"ugv1={u1}",
                   "--arm", "--command-timeout", "0.5", "--link-timeout", "1.5", "--rate-hz", "20")
 
         # poses in ENU: ugv0 at the origin facing north, ugv1 at (5, -2) facing east

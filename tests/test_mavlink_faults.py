@@ -24,7 +24,7 @@ import pytest
 from interfaces import mavlink as mv
 from interfaces.mavlink import mavlink
 from interfaces.messages import LinkHealth, Pose
-from livebus import Latest, free_port, wait_for
+from livebus import Latest, free_port, vehicles_scenario, wait_for
 from test_bridge import CommandStream
 from test_mavsim import ack_for, connect, guided_armed, heartbeat_where, latest, mavsim_process, wait_msg
 
@@ -96,7 +96,8 @@ def test_tcp_vehicle_that_starts_late_and_restarts(bus):
     bus.subscribe(bus.keys.link_all, LinkHealth, links)
     bus.subscribe(bus.keys.plant_pose_all, Pose, poses)
     key = bus.keys.link("ugv0")
-    bus.spawn("bridge", "bridge", *bus.args(), "--vehicle", f"ugv0=tcp:127.0.0.1:{port}@1", "--arm",
+    bus.spawn("bridge", "bridge", *bus.args(), "--scenario", vehicles_scenario(bus.log_dir, ["ugv0"]),
+              "--vehicle", f"ugv0=tcp:127.0.0.1:{port}@1", "--arm",
               "--link-timeout", "1.5")
     # nobody listens yet: the bridge keeps trying, and says it is not connected
     wait_for(lambda: "cannot open" in bus.log("bridge"), 10, "the bridge to try and fail")
@@ -201,7 +202,8 @@ def test_vehicle_state_reaches_link_health_and_the_bridge_holds(bus):
     bus.subscribe(bus.keys.plant_pose_all, Pose, poses)
     lk, pk = bus.keys.link("ugv0"), bus.keys.plant_pose("ugv0")
     try:
-        bus.spawn("bridge", "bridge", *bus.args(), "--vehicle", f"ugv0={rover.url()}@1",
+        bus.spawn("bridge", "bridge", *bus.args(), "--scenario", vehicles_scenario(bus.log_dir, ["ugv0"]),
+                  "--vehicle", f"ugv0={rover.url()}@1",
                   "--link-timeout", "1.5", "--guid-timeout", "0.5")
 
         def health(connected: bool, mode: str, armed: bool) -> bool:
@@ -283,7 +285,8 @@ def test_bridge_re_requests_rates_a_relay_lowered(bus):
     the bridge asks for its 20 Hz again within its re-request period (5 s)."""
     with mavsim_process("--transport", "udp") as sim:
         url = sim["vehicles"][0]["client_url"]
-        bus.spawn("bridge", "bridge", *bus.args(), "--vehicle", f"ugv0={url}@1", "--telemetry-hz", "20")
+        bus.spawn("bridge", "bridge", *bus.args(), "--scenario", vehicles_scenario(bus.log_dir, ["ugv0"]),
+                  "--vehicle", f"ugv0={url}@1", "--telemetry-hz", "20")
         relay = connect(url, 1, heartbeat_hz=None)
 
         def interval_us(mid: int) -> int | None:

@@ -15,7 +15,7 @@ import pytest
 
 from interfaces import mavlink as mv
 from interfaces.messages import LinkHealth, Pose
-from livebus import Latest, wait_for
+from livebus import Latest, vehicles_scenario, wait_for
 from test_bridge import CommandStream
 from test_mavsim import KEY, WRONG_KEY, connect, current_heartbeat, latest, mavsim_process
 
@@ -28,7 +28,8 @@ def rejected_count(stderr: str) -> int:
 
 
 def start_bridge(bus, url: str, key: str) -> None:
-    bus.spawn("bridge", "bridge", *bus.args(), "--vehicle", f"ugv0={url}", "--arm",
+    bus.spawn("bridge", "bridge", *bus.args(), "--scenario", vehicles_scenario(bus.log_dir, ["ugv0"]),
+              "--vehicle", f"ugv0={url}", "--arm",
               "--signing-key", key, "--command-timeout", "0.5", "--link-timeout", "1.5", "--rate-hz", "20")
 
 
