@@ -88,12 +88,38 @@ def rss_of(pid: int) -> float:
     return float("nan")
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process and all its threads so far, s (Linux /proc)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    # After the command name: state is field 3 of stat(5), utime and stime are fields 14 and 15.
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def tick_counts(window: list[ControllerStatus], period_ns: float) -> dict:
+    """What happened to the ticks due between the first and the last status of the window.
+
+    ``skipped``: the controller's own count (its timer skipped them, never burst); ``gaps``: the
+    tick indices missing from the statuses received here, i.e. skipped plus statuses lost on the
+    way (equal to ``skipped`` when no status was lost); ``late``: ticks that ran but published
+    after the next tick was due (start lateness + compute > one period). Missed = gaps + late.
+    """
+    if not window:
+        return {"due": 0, "skipped": -1, "gaps": -1, "late": -1}
+    due = window[-1].tick - window[0].tick + 1
+    late = sum(1 for m in window if m.lateness_ns + m.compute_ns > period_ns)
+    return {"due": due, "skipped": window[-1].missed_ticks - window[0].missed_ticks,
+            "gaps": due - len(window), "late": late}
+
+
 def pct(values, q) -> float:
     return float(np.percentile(np.asarray(values, dtype=float), q)) if len(values) else float("nan")
 
 
 def run_config(n: int, rate: float, duration: float, workdir: Path, pose_rate: float = 50.0,
-               form: str = "batch") -> dict:
+               form: str = "batch", dump: Path | None = None, controller_args: tuple[str, ...] = ()) -> dict:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     prefix = f"lbcs/bench{n}{form}"
@@ -120,13 +146,14 @@ def run_config(n: int, rate: float, duration: float, workdir: Path, pose_rate: f
         spawn("-m", "services.cli", "mission", str(scn), *common)
         time.sleep(1.0)
         spawn("-m", "services.cli", "plant", *common, "--latency-out", str(lat_file), "--pose-form", form)
-        spawn("-m", "services.cli", "controller", *common, "--rate-hz", str(rate))
+        spawn("-m", "services.cli", "controller", *common, "--rate-hz", str(rate), *controller_args)
         spawn(__file__, "--echo", endpoint, prefix)
         deadline = time.monotonic() + 60
         while not statuses and time.monotonic() < deadline:
             time.sleep(0.05)
         time.sleep(2.0)  # warm-up: first ticks, JIT, connections
         n0 = len(statuses)
+        cpu0, wall0 = [cpu_seconds(p.pid) for p in procs[1:3]], time.monotonic()  # plant, controller
         t_end = time.monotonic() + duration
         while time.monotonic() < t_end:
             pong_evt.clear()
@@ -135,6 +162,7 @@ def run_config(n: int, rate: float, duration: float, workdir: Path, pose_rate: f
             if pong_evt.wait(1.0):
                 rtts.append(time.perf_counter_ns() - t0)
             time.sleep(0.1)
+        cpu = [(cpu_seconds(p.pid) - c0) / (time.monotonic() - wall0) for p, c0 in zip(procs[1:3], cpu0)]
         window = statuses[n0:]
         rss_mb = [rss_of(p.pid) for p in procs[:3]]  # mission, plant, controller
         for p in reversed(procs):
@@ -153,9 +181,16 @@ def run_config(n: int, rate: float, duration: float, workdir: Path, pose_rate: f
     jitter = np.abs(np.diff(starts) - period) if len(starts) > 1 else np.array([np.nan])
     compute = [m.compute_ns for m, _ in window]
     ages = [a for m, _ in window for a in m.pose_age_ns if a >= 0]
+    counts = tick_counts([m for m, _ in window], period)
+    if dump is not None:  # per tick, for a closer look at what made ticks miss
+        dump.parent.mkdir(parents=True, exist_ok=True)
+        dump.write_text(json.dumps({k: [getattr(m, k) for m, _ in window] for k in
+                                    ("tick", "stamp_ns", "lateness_ns", "compute_ns", "missed_ticks")}
+                                   | {"rx_ns": [rx for _, rx in window]}))
     return {
+        **counts, "missed": counts["gaps"] + counts["late"],
+        "cpu_plant": 100.0 * cpu[0], "cpu_controller": 100.0 * cpu[1],
         "form": form, "age_p99": pct(ages, 99), "n": n, "rate_hz": rate, "pose_rate_hz": pose_rate, "ticks": len(window),
-        "missed": (window[-1][0].missed_ticks - window[0][0].missed_ticks) if window else -1,
         "total_p50": pct(total, 50), "total_p99": pct(total, 99), "total_max": max(total, default=np.nan),
         "tick_p50": pct(tick, 50), "tick_p99": pct(tick, 99), "tick_max": max(tick, default=np.nan),
         "age_p50": pct(ages, 50), "compute_p50": pct(compute, 50), "compute_p99": pct(compute, 99),
@@ -176,26 +211,38 @@ def main() -> None:
                     help="n:rate_hz[:pose_rate_hz] (pose rate default 50 Hz), comma-separated")
     ap.add_argument("--forms", default="batch,vehicle",
                     help="pose/command forms to run each configuration with: batch, vehicle")
+    ap.add_argument("--dump-dir", type=Path, default=None,
+                    help="write each row's per-tick statuses (tick, stamp, lateness, compute) here as JSON")
+    ap.add_argument("--controller-args", default="",
+                    help="extra arguments for the controller, e.g. \"--spin-us 300 --rt-priority 10\"")
     ap.add_argument("--echo", nargs=2, metavar=("ENDPOINT", "PREFIX"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.echo:
         echo(*args.echo)
         return
     rows = []
+    load0 = Path("/proc/loadavg").read_text().split()[0]
     with tempfile.TemporaryDirectory() as tmp:
         for item in args.configs.split(","):
             n, rate, *pose = item.split(":")
             for form in args.forms.split(","):
+                dump = args.dump_dir / f"ticks_n{n}_{rate}hz_{form}.json" if args.dump_dir else None
                 rows.append(run_config(int(n), float(rate), args.duration, Path(tmp),
-                                       float(pose[0]) if pose else 50.0, form))
-    print(f"## Live message path, {args.duration:.0f} s per configuration (ms unless noted)\n")
-    print("| n | form | rate (poses) | ticks | missed | pose->cmd p50 / p99 / max | tick->plant p50 / p99 / max | "
+                                       float(pose[0]) if pose else 50.0, form, dump,
+                                       tuple(args.controller_args.split())))
+    print(f"## Live message path, {args.duration:.0f} s per configuration (ms unless noted), "
+          f"load average {load0} -> {Path('/proc/loadavg').read_text().split()[0]}"
+          f"{', controller ' + args.controller_args if args.controller_args else ''}\n")
+    print("Missed = ticks skipped by the controller or whose status never arrived (gaps) + ticks "
+          "that published after the next tick was due (late). CPU: user + system time over the "
+          "measured window, % of one core.\n")
+    print("| n | form | rate (poses) | ticks due | missed (gaps + late) | CPU % controller / plant | pose->cmd p50 / p99 / max | tick->plant p50 / p99 / max | "
           "pose age at tick p50 / p99 | compute p50 / p99 | tick jitter p99 / max | bare RTT p50 / p99 | "
           "RSS controller / plant / mission (MB) |")
-    print("|---:|---|---:|---:|---:|---|---|---|---|---|---|---|")
+    print("|---:|---|---:|---:|---:|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['n']} | {r['form']} | {r['rate_hz']:.0f} Hz ({r['pose_rate_hz']:.0f} Hz) | {r['ticks']} | "
-              f"{r['missed']} | {ms(r['total_p50'])} / {ms(r['total_p99'])} / {ms(r['total_max'])} | "
+        print(f"| {r['n']} | {r['form']} | {r['rate_hz']:.0f} Hz ({r['pose_rate_hz']:.0f} Hz) | {r['due']} | "
+              f"{r['missed']} ({r['gaps']} + {r['late']}) | {r['cpu_controller']:.0f} / {r['cpu_plant']:.0f} | {ms(r['total_p50'])} / {ms(r['total_p99'])} / {ms(r['total_max'])} | "
               f"{ms(r['tick_p50'])} / {ms(r['tick_p99'])} / {ms(r['tick_max'])} | "
               f"{ms(r['age_p50'])} / {ms(r['age_p99'])} | "
               f"{ms(r['compute_p50'])} / {ms(r['compute_p99'])} | {ms(r['jitter_p99'])} / {ms(r['jitter_max'])} | "

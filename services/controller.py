@@ -37,7 +37,8 @@ from sim_plant.sampled import make_controller
 
 from .live_params import LiveParams, ParamDesk
 from .mission_client import fetch_mission
-from .runtime import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, TickTimer, add_common_args
+from .runtime import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, TickTimer, WallClock, add_common_args
+from .timing import SlackCollector, raise_thread_priority
 from .vehicle_input import LINK_REPORT_MAX_AGE_S, LinkWatch, not_controlled_reason
 
 # How long a starting controller waits for the mission's status to learn the subsystem reached.
@@ -47,6 +48,9 @@ RESUME_WAIT_S = 2.0
 # callback thread); the plant waits for this tick's commands meanwhile, so waiting costs wall
 # time only. A vehicle that stays stale (drops, a dead plant) is held without waiting again.
 STALE_GRACE_S = 0.25
+# Python's GIL hand-over interval while the tick loop runs (default 5 ms): a tick that wakes while
+# a Zenoh callback thread runs Python waits at most this long for the GIL, not a 500 Hz period.
+TICK_SWITCH_INTERVAL_S = 0.0005
 
 
 class PoseTable:
@@ -132,6 +136,13 @@ def _offset_arg(text: str) -> float:
     return value
 
 
+def _spin_arg(text: str) -> float:
+    value = float(text)
+    if not (math.isfinite(value) and 0.0 <= value <= 1000.0):  # the final sub-millisecond only
+        raise argparse.ArgumentTypeError(f"--spin-us = {text}: must be within 0..1000")
+    return value
+
+
 class ArrivalLag:
     """Recent pose arrival lags (receipt minus stamp, wall ns) -> the tick offset to use."""
 
@@ -166,12 +177,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "the plant published on the same grid have arrived (default: adaptive, "
                              "the 95th percentile of pose arrival lags + 0.5 ms, within 0.5 ms and "
                              "half a period)")
+    parser.add_argument("--spin-us", type=_spin_arg, default=0.0, metavar="US",
+                        help="wall time only: busy-wait the last US microseconds before each tick "
+                             "(a wake-up on time, at a CPU cost of US per tick; at most 1000)")
+    parser.add_argument("--rt-priority", type=int, default=0, metavar="P",
+                        help="run the tick thread under SCHED_FIFO at priority P (1-99, needs the "
+                             "privilege): other processes no longer delay its ticks (default 0: off)")
     parser.add_argument("--mission-timeout", type=float, default=60.0, metavar="S")
 
 
 def run(args: argparse.Namespace) -> int:
     if args.rate_hz is not None and not 0.1 <= args.rate_hz <= 1000.0:
         print(f"error: --rate-hz = {args.rate_hz}: must be within 0.1..1000", file=sys.stderr)
+        return EXIT_USAGE
+    if not 0 <= args.rt_priority <= 99:
+        print(f"error: --rt-priority = {args.rt_priority}: must be within 0..99", file=sys.stderr)
         return EXIT_USAGE
     with Service("controller", args) as svc:
         got = fetch_mission(svc.session, svc.keys, svc.stop, args.mission_timeout)
@@ -350,10 +370,28 @@ class ControllerNode:
         # Simulated time: ticks exactly on the grid (what the offline sampled simulator does).
         adaptive = not svc.args.sim_time and self.tick_offset_ms is None
         offset_ns = 0 if svc.args.sim_time else round((self.tick_offset_ms or 3.0) * 1e6)
-        timer = TickTimer(svc.clock, round(1e9 / self.rate_hz), offset_ns)
+        clock = svc.clock if svc.args.sim_time else WallClock(round(svc.args.spin_us * 1e3))
+        timer = TickTimer(clock, round(1e9 / self.rate_hz), offset_ns)
+        if svc.args.rt_priority:
+            why = raise_thread_priority(svc.args.rt_priority)
+            if why is not None:
+                svc.log.warning("%s: the tick thread keeps the normal priority", why)
         svc.running()
         svc.log.info("mission %s: %d vehicles at %.1f Hz%s", self.mission.mission_id, len(self.ids),
                      self.rate_hz, " (lockstep)" if self.lockstep else "")
+        switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(TICK_SWITCH_INTERVAL_S)
+        collector = SlackCollector()
+        collector.start()
+        try:
+            self._tick_loop(timer, collector, adaptive)
+        finally:
+            collector.stop()
+            sys.setswitchinterval(switch_interval)
+        return EXIT_OK
+
+    def _tick_loop(self, timer: TickTimer, collector: SlackCollector, adaptive: bool) -> None:
+        svc = self.svc
         last_rate_t, last_rate_k = time.monotonic(), 0
         while True:
             tick = timer.wait(svc.stop)
@@ -369,13 +407,13 @@ class ControllerNode:
             elif svc.args.sim_time and self._was_fresh.any():
                 self._grace(tick.scheduled_ns)
             self._do_tick(tick, timer.missed)
+            collector.collect_due()  # the tick has published: its slack is the time to collect
             now = time.monotonic()
             if now - last_rate_t >= 1.0:
                 svc.rate_hz = (self._tick - last_rate_k) / (now - last_rate_t)
                 last_rate_t, last_rate_k = now, self._tick
                 if adaptive:
                     self._adapt_offset(timer)
-        return EXIT_OK
 
     def _grace(self, now_ns: int) -> None:
         """Give a pose that just went stale a short (wall) chance to arrive; see STALE_GRACE_S."""

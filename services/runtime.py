@@ -52,10 +52,17 @@ class ClockSource(Protocol):
 
 
 class WallClock:
+    def __init__(self, spin_ns: int = 0) -> None:
+        """``spin_ns`` > 0: the last ``spin_ns`` of every wait are a busy wait (a bounded spin
+        for a wake-up on time; it costs that much CPU per wait)."""
+        self.spin_ns = int(spin_ns)
+
     def now_ns(self) -> int:
         return time.time_ns()
 
     def wait_until(self, t_ns: int, stop: threading.Event) -> bool:
+        if self.spin_ns > 0:
+            return sleep_until(t_ns, stop, time.time_ns, fine_ns=self.spin_ns, spin=True)
         return sleep_until(t_ns, stop, time.time_ns)
 
 

@@ -1,7 +1,15 @@
-"""Waiting for a moment and measuring a rate: the two timing helpers every service loop uses."""
+"""Waiting for a moment and measuring a rate: the timing helpers the service loops use.
+
+Also what a fixed-rate loop uses to keep its ticks on time in a Python process shared with
+Zenoh's callback threads: :class:`SlackCollector` (the cyclic garbage collector run between
+ticks, not inside one) and :func:`raise_thread_priority` (a real-time priority for the tick
+thread, opt-in).
+"""
 
 from __future__ import annotations
 
+import gc
+import os
 import threading
 import time
 from typing import Callable
@@ -15,7 +23,8 @@ def sleep_until(due_ns: int, stop: threading.Event, now_ns: Callable[[], int] = 
 
     Waits on ``stop`` (at most ``COARSE_WAIT_S`` at a time) until ``fine_ns`` before the moment,
     then finishes with ``time.sleep`` or, with ``spin``, a busy wait (sub-millisecond accuracy
-    for the replayer's schedule, at the cost of a core for that last stretch).
+    for the replayer's schedule, at the cost of a core for that last stretch: keep ``fine_ns``
+    small with ``spin``).
     """
     while True:
         left = due_ns - now_ns()
@@ -45,3 +54,55 @@ class RateMeter:
         rate = (count - self._n0) / (t - self._t0)
         self._t0, self._n0 = t, count
         return rate
+
+
+class SlackCollector:
+    """The cyclic garbage collector, run by a loop between its ticks instead of automatically.
+
+    Automatic collection starts wherever an allocation crosses the gen-0 threshold, often in
+    the middle of a tick (and on whichever thread allocated). :meth:`start` turns it off;
+    :meth:`collect_due` then runs, at a moment the loop chooses (just after a tick published),
+    the oldest generation whose count is over its threshold, as the collector itself would; it
+    is cheap because start-up's objects were frozen (``gc.freeze``). :meth:`stop` restores the
+    automatic collector. Every thread's allocations count, so garbage never piles up beyond one
+    tick's worth while the loop runs.
+    """
+
+    def __init__(self, get_count: Callable[[], tuple[int, int, int]] = gc.get_count,
+                 collect: Callable[[int], int] = gc.collect,
+                 thresholds: tuple[int, int, int] | None = None) -> None:
+        self._get_count, self._collect = get_count, collect
+        self.thresholds = thresholds or gc.get_threshold()
+        self.collections = [0, 0, 0]
+        self._was_enabled = False
+
+    def start(self) -> None:
+        self._was_enabled = gc.isenabled()
+        gc.disable()
+
+    def stop(self) -> None:
+        if self._was_enabled:
+            gc.enable()
+
+    def collect_due(self) -> int | None:
+        """Collect the generation that is due, if any; returns it (None: nothing due)."""
+        counts = self._get_count()
+        for gen in (2, 1, 0):
+            if counts[gen] >= self.thresholds[gen]:
+                self._collect(gen)
+                self.collections[gen] += 1
+                return gen
+        return None
+
+
+def raise_thread_priority(priority: int) -> str | None:
+    """Run the calling thread (only it: Linux schedules threads) under ``SCHED_FIFO`` at
+    ``priority`` (1-99), so that other processes' work does not delay its wake-ups. Returns
+    why it could not (no such policy here, no permission), None once done."""
+    if not hasattr(os, "sched_setscheduler"):
+        return "SCHED_FIFO is not available on this platform"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, ValueError) as exc:
+        return f"SCHED_FIFO priority {priority} refused: {exc}"
+    return None
