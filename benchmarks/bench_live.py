@@ -7,9 +7,14 @@ the controller's CommandBatch; ``vehicle``, one Pose and one Command per vehicle
 with an echo process beside them for the bare Zenoh round trip measured in the same run. Prints
 a Markdown table. Latencies are measured at the plant: command receipt minus the stamp of the
 pose it was computed from (total), and minus the controller tick it belongs to (tick -> plant);
-on the batched path one figure per CommandBatch, from its oldest pose.
+on the batched path one figure per CommandBatch, from its oldest pose. Missed ticks are counted
+from the statuses received here, not taken on the controller's word: tick indices missing in the
+window (skipped, or their status lost) plus ticks that published after the next tick was due.
+CPU is user + system time of the controller and plant processes (/proc/<pid>/stat, all their
+threads) over the measured window, in % of one core.
 
     python benchmarks/bench_live.py [--duration 60] [--configs 10:50,100:20] [--forms batch,vehicle]
+        [--controller-args "--rt-priority 10"] [--dump-dir DIR]
 """
 
 from __future__ import annotations
