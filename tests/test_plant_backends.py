@@ -16,7 +16,7 @@ import tomli_w
 
 from interfaces.codec import RejectCounter
 from interfaces.keys import Keys
-from interfaces.messages import Command, CommandBatch, MissionStatus, Pose, PoseBatch
+from interfaces.messages import Command, CommandBatch, LinkHealth, MissionStatus, Pose, PoseBatch
 from interfaces.scenario import load_scenario
 from livebus import ROOT, Latest, wait_for
 from services.plant_port import (
@@ -184,3 +184,35 @@ def test_example_backend_drives_one_vehicle_of_a_mixed_swarm(bus, tmp_path, monk
     assert abs(final.v_m_s) < scenario.live.settle_speed_m_s
     assert all(mine not in m.vehicle_ids for _, m, _ in batches.snapshot())
     assert bus.stop("rovers") == 0 and bus.stop("plant") == 0
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(180)
+def test_mixed_swarm_of_simulated_vehicles_and_a_mavlink_rover(bus, tmp_path):
+    """The issue's mixed swarm in small: the simulated plant serves three vehicles of the mission,
+    the bridge (taking its vehicle from the mission) one mavsim rover; the mission succeeds."""
+    from test_mavsim import mavsim_process
+
+    scenario_path = near_mission(tmp_path)
+    scenario = load_scenario(scenario_path)
+    ids, rover = scenario.vehicle_ids, scenario.vehicle_ids[-1]
+    x, y, th = scenario.poses[-1].tolist()
+    status, links, poses = Latest(), Latest(), Latest()
+    bus.subscribe(bus.keys.mission_status, MissionStatus, status)
+    bus.subscribe(bus.keys.link(rover), LinkHealth, links)
+    bus.subscribe(bus.keys.plant_pose(rover), Pose, poses)
+    bus.spawn("mission", "mission", scenario_path, *bus.args())
+    with mavsim_process("--vehicles", "1", f"--poses={x!r},{y!r},{th!r}") as sim:
+        bus.spawn("bridge", "bridge", *bus.args(), "--arm", "--vehicle", f"{rover}={sim['vehicles'][0]['client_url']}@1")
+        wait_for(lambda: (h := links.last(bus.keys.link(rover))) is not None and h.armed and h.mode == "GUIDED",
+                 30, "the rover GUIDED and armed")
+        bus.spawn("plant", "plant", *bus.args(), "--vehicles", ",".join(ids[:-1]))
+        bus.spawn("controller", "controller", *bus.args())
+        key = bus.keys.mission_status
+        wait_for(lambda: (s := status.last(key)) is not None and s.state != "running", 150, "the outcome")
+        outcome = status.last(key)
+        assert outcome.state == "succeeded", outcome.reason + "\n" + bus.log("bridge")
+        final = poses.last(bus.keys.plant_pose(rover))
+        assert math.hypot(final.x_m - x, final.y_m - y) > 8.0  # the rover drove the mission
+        assert "not bridged here" in bus.log("bridge") and all(v in bus.log("bridge") for v in ids[:-1])
+        assert bus.stop("bridge") == 0
