@@ -255,7 +255,8 @@ class MavlinkBackend:
 def _mission(svc: Service, args: argparse.Namespace) -> Scenario | None:
     if args.scenario:
         return load_scenario(args.scenario)
-    got = fetch_mission(svc.session, svc.keys, svc.stop, args.mission_timeout)
+    got = fetch_mission(svc.session, svc.keys, svc.stop, args.mission_timeout,
+                            hint=", or give --scenario FILE")
     return None if got is None else got[1]
 
 

@@ -17,8 +17,9 @@ LOG = logging.getLogger("lbcs.mission_client")
 
 
 def fetch_mission(session: zenoh.Session, keys: Keys, stop: threading.Event,
-                  timeout_s: float = 30.0) -> tuple[Mission, Scenario] | None:
-    """Ask ``keys.mission`` until a valid mission answers; None on timeout or stop."""
+                  timeout_s: float = 30.0, hint: str = "") -> tuple[Mission, Scenario] | None:
+    """Ask ``keys.mission`` until a valid mission answers; None on timeout (logged as an error,
+    with ``hint`` appended) or stop."""
     start = time.monotonic()
     deadline, warned = start + timeout_s, False
     while not stop.is_set() and time.monotonic() < deadline:
@@ -39,6 +40,9 @@ def fetch_mission(session: zenoh.Session, keys: Keys, stop: threading.Event,
             except ScenarioError as exc:  # decode validated it; a newer schema could still differ
                 LOG.warning("mission %s rejected: %s", result.msg.mission_id, exc)
         stop.wait(0.2)
+    if not stop.is_set():
+        LOG.error("no mission answered on %s within %.0f s (--mission-timeout): start `lbcs mission` "
+                  "or `lbcs up` first, check --connect and --prefix%s", keys.mission, timeout_s, hint)
     return None
 
 

@@ -105,7 +105,8 @@ def run(args: argparse.Namespace) -> int:
     follow, args.sim_time = args.sim_time, False
     with Service("plant", args) as svc:
         if scenario is None:
-            got = fetch_mission(svc.session, svc.keys, svc.stop, args.mission_timeout)
+            got = fetch_mission(svc.session, svc.keys, svc.stop, args.mission_timeout,
+                                hint=", or give --scenario FILE")
             if got is None:
                 return EXIT_OK if svc.stop.is_set() else EXIT_FAILED
             scenario = got[1]
