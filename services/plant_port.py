@@ -200,12 +200,30 @@ class PlantPort:
                                  f"{clamped} command(s) beyond |v| <= {self.v_max:g} m/s, |w| <= {self.w_max:g} "
                                  f"rad/s, e.g. v_m_s = {v[0]!r}, w_rad_s = {w[0]!r}")
 
+    def _take_one(self, j: int, cmd: Command) -> None:
+        """:meth:`_take` for one Command, in scalars (the per-vehicle path: n messages a tick)."""
+        v = min(max(cmd.v_m_s, -self.v_max), self.v_max)
+        w = min(max(cmd.w_rad_s, -self.w_max), self.w_max)
+        rx = self.now_ns()
+        with self.cond:
+            if cmd.stamp_ns < self.cmd_stamp_ns[j]:
+                return
+            self._v[j], self._w[j], self._hold[j] = v, w, cmd.hold
+            self._rx_ns[j] = rx
+            self.cmd_stamp_ns[j] = cmd.stamp_ns
+            self.last_rx_monotonic = time.monotonic()
+            self.cond.notify_all()
+        if v != cmd.v_m_s or w != cmd.w_rad_s:
+            self.clamped += 1
+            self.svc.rejects.add("Command: clamped to the vehicle's limits",
+                                 f"{self.ids[j]}: v_m_s = {cmd.v_m_s!r}, w_rad_s = {cmd.w_rad_s!r} beyond "
+                                 f"|v| <= {self.v_max:g} m/s, |w| <= {self.w_max:g} rad/s")
+
     def _on_command(self, cmd: Command, key: str, rx_ns: int) -> None:
         i = self.inputs.accept(cmd, key)
         if i is None or self._ours[i] < 0:
             return
-        self._take(np.array([self._ours[i]]), np.array([cmd.v_m_s]), np.array([cmd.w_rad_s]),
-                   np.array([cmd.hold]), cmd.stamp_ns, "Command")
+        self._take_one(int(self._ours[i]), cmd)
         if self.latency is not None and cmd.pose_stamp_ns >= 0:
             self.latency.add(rx_ns - cmd.pose_stamp_ns, rx_ns - cmd.stamp_ns)
 
