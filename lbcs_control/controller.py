@@ -15,11 +15,21 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numba import njit
 
-from .kernels import field_kernel, steering_kernel
+from .kernels import field_kernel, field_kernel_large, steering_kernel
 from .params import ControlParams, Noise
+
+# From LARGE_MIN_N vehicles on, evaluate takes the large-n kernel (field_kernel_large: with a
+# scalar beta, each vehicle's pair sums in SIMD lanes, ~3.5x faster at n = 1000); below it, the
+# kernel it always had, bit for bit (n = 10 is a ~4.5 us call). From PARALLEL_MIN_N on, that
+# kernel also runs on all of numba's threads. Not sooner: on 2 cores shared with the bus and
+# other processes, a thread that is not scheduled holds the whole evaluation up (seen: p90
+# 18 ms against 3 ms at n = 1000 under load 4), which only a long evaluation can absorb.
+LARGE_MIN_N = 100
+PARALLEL_MIN_N = 4000
 
 @dataclass(frozen=True)
 class ControlOutput:
@@ -37,8 +47,15 @@ class ControlOutput:
 
 
 def evaluate(positions: np.ndarray, headings: np.ndarray, p: int, params: ControlParams,
-             noise: Noise | None = None, form: str | None = None) -> ControlOutput:
-    """f, g (20)-(21) or the exact gradient, kappa (27), v, w (24), and every L_p (17)/(31)."""
+             noise: Noise | None = None, form: str | None = None, *,
+             large_min_n: int = LARGE_MIN_N, parallel_min_n: int = PARALLEL_MIN_N
+             ) -> ControlOutput:
+    """f, g (20)-(21) or the exact gradient, kappa (27), v, w (24), and every L_p (17)/(31).
+
+    From ``large_min_n`` vehicles on, the large-n kernel (equal to the small-n one to
+    rounding); from ``parallel_min_n`` on, on all of numba's threads (``NUMBA_NUM_THREADS``
+    caps them).
+    """
     xy = np.ascontiguousarray(positions, dtype=np.float64)
     theta = np.ascontiguousarray(headings, dtype=np.float64)
     n = params.gamma.shape[0]
@@ -51,20 +68,25 @@ def evaluate(positions: np.ndarray, headings: np.ndarray, p: int, params: Contro
     out = np.empty((5, n))
     lyap = np.empty(m1)
     exact = (form or params.form) == "exact"
-    if noise is None or noise.xi == 0.0:  # the common case: two arguments fewer to dispatch
+    large = n >= large_min_n
+    if (noise is None or noise.xi == 0.0) and not large:  # the common case: fewer arguments
         _evaluate_quiet_kernel(xy, theta, p - 1, params.waypoints, params.obstacles, params.alpha,
                                params.delta, params.gamma, params.beta, params.lam, params.zeta,
                                params.r_v, exact, params.eta, params.v_max, params.chi, out, lyap)
-    else:
-        varpi, rho = noise.varpi, noise.rho
-        q = params.obstacles.shape[0]
-        if varpi.shape != (n, n) or rho.shape != (n, q):  # the kernel does not bounds-check
-            raise ValueError(f"noise.varpi must be ({n}, {n}) and noise.rho ({n}, {q}), "
-                             f"got {varpi.shape} and {rho.shape}")
+    elif not large:
+        xi, varpi, rho = _noise_arrays(noise, n, params.obstacles.shape[0])
         _evaluate_kernel(xy, theta, p - 1, params.waypoints, params.obstacles, params.alpha,
                          params.delta, params.gamma, params.beta, params.lam, params.zeta,
-                         params.r_v, exact, noise.xi, varpi, rho, params.eta, params.v_max,
+                         params.r_v, exact, xi, varpi, rho, params.eta, params.v_max,
                          params.chi, out, lyap)
+    else:
+        xi, varpi, rho = _noise_arrays(noise, n, params.obstacles.shape[0])
+        fg = np.empty((n, 2))
+        field_kernel_large(xy, p - 1, params.waypoints, params.obstacles, params.alpha,
+                           params.delta, params.gamma, params.beta, params.lam, params.zeta,
+                           params.r_v, exact, xi, varpi, rho, fg, lyap,
+                           numba.get_num_threads() if n >= parallel_min_n else 1)
+        _steer_into(fg, theta, params.eta, params.v_max, params.chi, out)
     # Filled directly: the frozen dataclass __init__ (one object.__setattr__ per field) costs
     # ~1.3 us of a ~5 us call at n = 10. Same object, same fields.
     result = object.__new__(ControlOutput)
@@ -72,6 +94,17 @@ def evaluate(positions: np.ndarray, headings: np.ndarray, p: int, params: Contro
     fields["f"], fields["g"], fields["v"], fields["w"] = out[0], out[1], out[2], out[3]
     fields["kappa"], fields["lyapunov"] = out[4], lyap
     return result
+
+
+def _noise_arrays(noise: Noise | None, n: int, q: int) -> tuple[float, np.ndarray, np.ndarray]:
+    """xi, varpi, rho for the kernel; without noise, 1 x 1 stand-ins it never reads."""
+    if noise is None or noise.xi == 0.0:
+        unused = np.zeros((1, 1))
+        return 0.0, unused, unused
+    if noise.varpi.shape != (n, n) or noise.rho.shape != (n, q):  # the kernel does not bounds-check
+        raise ValueError(f"noise.varpi must be ({n}, {n}) and noise.rho ({n}, {q}), "
+                         f"got {noise.varpi.shape} and {noise.rho.shape}")
+    return noise.xi, noise.varpi, noise.rho
 
 
 @njit(cache=True, nogil=True)
@@ -102,3 +135,13 @@ def _evaluate_quiet_kernel(xy: np.ndarray, theta: np.ndarray, p_idx: int, waypoi
     unused = np.zeros((1, 1))
     _evaluate_kernel(xy, theta, p_idx, waypoints, obstacles, alpha, delta, gamma, beta, lam, zeta,
                      r_v, exact, 0.0, unused, unused, eta, v_max, chi, out, lyap)
+
+
+@njit(cache=True, nogil=True)
+def _steer_into(fg: np.ndarray, theta: np.ndarray, eta: float, v_max: float, chi: float,
+                out: np.ndarray) -> None:
+    """f, g from ``fg`` and the steering laws into the rows of ``out`` (5, n)."""
+    for i in range(fg.shape[0]):
+        out[0, i] = fg[i, 0]
+        out[1, i] = fg[i, 1]
+    steering_kernel(fg, theta, eta, v_max, chi, out[2], out[3], out[4])
