@@ -329,6 +329,24 @@ def _pair_rows(xy, beta, four_r2, exact, noisy, xi, varpi, i0, i1, own, push):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
+def mirror_upper(a):
+    """Make ``a`` (n, n) symmetric from its upper triangle, zero on the diagonal (varpi of
+    :meth:`lbcs_control.params.Noise.draw`). In 16 x 16 tiles, so that writing the transpose
+    does not miss the cache on every element (~2x faster than 64 at n = 10,000)."""
+    n = a.shape[0]
+    tile = 16
+    for ib in range(0, n, tile):
+        i_end = min(ib + tile, n)
+        for jb in range(ib, n, tile):
+            j_end = min(jb + tile, n)
+            for i in range(ib, i_end):
+                for j in range(max(jb, i + 1), j_end):
+                    a[j, i] = a[i, j]
+    for i in range(n):
+        a[i, i] = 0.0
+
+
+@njit(cache=True, fastmath=False, nogil=True)
 def steering_kernel(fg, theta, eta, v_max, chi, v, w, kappa):
     """(27) kappa_i and the steering laws (24): fill v, w, kappa (n,)."""
     for i in range(fg.shape[0]):

@@ -37,6 +37,12 @@ class TickResult:
     held: bool = False  # any vehicle held: switching, stall and convergence are suspended
 
 
+# From this many vehicles on, the noise is drawn into one varpi buffer kept across ticks
+# (Noise.draw(out=...): the same numbers, no n x n temporaries; at n = 10,000 ~2.3 s and
+# 1.7 GB at peak a tick without). Below it, row by row costs more than the temporaries.
+NOISE_BUFFER_MIN_N = 500
+
+
 class SwitchedController:
     """Latched switching + the control law + the paper's noise, one call per tick."""
 
@@ -48,6 +54,7 @@ class SwitchedController:
         self._quiet = Noise.none(params.n, params.obstacles.shape[0])
         self._xi = 0.0
         self._rng = np.random.default_rng(seed)
+        self._varpi: np.ndarray | None = None  # the buffer, while xi > 0 at large n
         self.set_noise(xi, seed)
 
     @property
@@ -58,8 +65,19 @@ class SwitchedController:
         if not 0.0 <= xi <= 1.0:
             raise ValueError(f"xi must be in [0, 1], got {xi}")
         self._xi = float(xi)
+        if xi == 0.0:
+            self._varpi = None  # 800 MB at n = 10,000: not kept while unused
         if seed is not None:
             self._rng = np.random.default_rng(seed)
+
+    def _draw_noise(self) -> Noise:
+        """This tick's noise; at large n into the kept buffer (the previous tick's is done)."""
+        n, q = self.params.n, self.params.obstacles.shape[0]
+        if n < NOISE_BUFFER_MIN_N:
+            return Noise.draw(self._rng, self._xi, n, q)
+        if self._varpi is None or self._varpi.shape != (n, n):
+            self._varpi = np.empty((n, n))
+        return Noise.draw(self._rng, self._xi, n, q, out=self._varpi)
 
     def tick(self, t_s: float, xy: np.ndarray, theta: np.ndarray, fresh: np.ndarray) -> TickResult:
         """Commands for every vehicle from the latest poses; NaN rows mean never seen."""
@@ -73,8 +91,7 @@ class SwitchedController:
             return TickResult(zero, zero.copy(), np.zeros((n, 2)), np.ones(n, bool),
                               np.full(self.params.n_subsystems, math.nan), self.switching.p, c,
                               float(np.hypot(*(c - target))), None, False, False, True)
-        noise = (Noise.draw(self._rng, self._xi, n, self.params.obstacles.shape[0])
-                 if self._xi > 0.0 else self._quiet)
+        noise = self._draw_noise() if self._xi > 0.0 else self._quiet
         hold = ~np.asarray(fresh, dtype=bool)
         if hold.shape != (n,):
             raise ValueError(f"fresh must have shape ({n},), got {hold.shape}")

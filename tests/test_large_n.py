@@ -1,9 +1,10 @@
-"""The large-n kernel (SIMD rows, threads) against the small-n kernel and the reference.
+"""Large n: the large-n kernel (SIMD rows, threads) and the noise drawn into a kept buffer.
 
-``evaluate`` takes it from ``LARGE_MIN_N`` vehicles on, on all threads from ``PARALLEL_MIN_N``;
-``large_min_n=1`` and ``parallel_min_n=1`` force both at a size where the numpy reference is
-cheap. It sums the same terms in another order, so it agrees with the small-n kernel to
-rounding, not bit for bit.
+``evaluate`` takes the kernel from ``LARGE_MIN_N`` vehicles on, on all threads from
+``PARALLEL_MIN_N``; ``large_min_n=1`` and ``parallel_min_n=1`` force both at a size where the
+numpy reference is cheap. It sums the same terms in another order, so it agrees with the small-n
+kernel to rounding, not bit for bit. The noise drawn into a buffer is the same numbers, bit for
+bit, as without one: a seed gives the run it always gave.
 """
 
 from __future__ import annotations
@@ -13,9 +14,12 @@ import math
 import numpy as np
 import pytest
 
-from lbcs_control import ControlParams, Noise, evaluate, gradient_reference, lyapunov_all
+from lbcs_control import (
+    ControlParams, Noise, SwitchConfig, SwitchingState, evaluate, gradient_reference, lyapunov_all,
+)
 from lbcs_control.controller import LARGE_MIN_N
 from lbcs_control.kernels import field_kernel, field_kernel_large
+from lbcs_control.loop import NOISE_BUFFER_MIN_N, SwitchedController
 
 R_V = 1.2530
 FIELDS = ("f", "g", "v", "w", "kappa", "lyapunov")
@@ -107,3 +111,50 @@ def test_small_n_keeps_the_one_thread_kernel_bit_for_bit():
                  quiet.varpi, quiet.rho, fg, lyap)
     assert np.array_equal(out.f, fg[:, 0]) and np.array_equal(out.g, fg[:, 1])
     assert np.array_equal(out.lyapunov, lyap)
+
+
+@pytest.mark.parametrize("bit_generator", [np.random.PCG64, np.random.MT19937])
+@pytest.mark.parametrize(("n", "q"), [(1, 2), (2, 0), (7, 3), (120, 5)])
+def test_noise_drawn_into_a_buffer_is_the_same_noise(bit_generator, n, q):
+    """PCG64 skips the lower triangle (advance), MT19937 cannot and draws it; both give the
+    numbers of the plain draw and leave the generator where the plain draw does, draw after draw."""
+    plain, buffered = np.random.Generator(bit_generator(5)), np.random.Generator(bit_generator(5))
+    out = np.full((n, n), np.nan)
+    for _ in range(3):
+        want = Noise.draw(plain, 0.4, n, q)
+        got = Noise.draw(buffered, 0.4, n, q, out=out)
+        assert got.varpi is out
+        assert np.array_equal(got.varpi, want.varpi) and np.array_equal(got.rho, want.rho)
+        assert got.xi == want.xi == 0.4
+        assert str(buffered.bit_generator.state) == str(plain.bit_generator.state)
+    Noise(got.xi, got.varpi, got.rho)  # passes the checks: symmetric, in [-1, 1]
+
+
+def test_noise_buffer_must_fit():
+    rng = np.random.default_rng(0)
+    for bad in (np.empty((4, 5)), np.empty((5, 5), dtype=np.float32), np.empty((5, 5)).T[:, :],
+                np.empty((10, 10))[::2, ::2]):
+        with pytest.raises(ValueError, match="out must be"):
+            Noise.draw(rng, 0.5, 5, 1, out=bad)
+
+
+def test_controller_noise_at_large_n_is_the_seeded_noise():
+    """From NOISE_BUFFER_MIN_N vehicles the controller draws into its buffer: the commands are
+    those of evaluate with Noise.draw from the same seed, tick after tick, bit for bit."""
+    n = NOISE_BUFFER_MIN_N
+    rng = np.random.default_rng(2)
+    xy = grid(rng, n, 3.0)
+    theta = rng.uniform(-np.pi, np.pi, n)
+    params = params_for(rng, n, xy, per_pair=False, form="exact")
+    waypoints = np.column_stack([params.waypoints, np.full(params.n_subsystems, 4.0)])
+    sw = SwitchingState(waypoints=waypoints, c0=xy.mean(axis=0), config=SwitchConfig())
+    ctrl = SwitchedController(params, sw, xi=0.7, seed=9)
+    reference = np.random.default_rng(9)
+    for k in range(3):
+        res = ctrl.tick(0.5 * k, xy, theta, np.ones(n, bool))
+        noise = Noise.draw(reference, 0.7, n, params.obstacles.shape[0])
+        want = evaluate(xy, theta, res.p, params, noise)
+        assert np.array_equal(res.v, want.v) and np.array_equal(res.w, want.w)
+        assert np.array_equal(res.lyapunov, want.lyapunov)
+    ctrl.set_noise(0.0)
+    assert ctrl._varpi is None  # the n x n buffer is let go once the noise is off
