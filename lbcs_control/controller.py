@@ -25,11 +25,14 @@ from .params import ControlParams, Noise
 # From LARGE_MIN_N vehicles on, evaluate takes the large-n kernel (field_kernel_large: with a
 # scalar beta, each vehicle's pair sums in SIMD lanes, ~3.5x faster at n = 1000); below it, the
 # kernel it always had, bit for bit (n = 10 is a ~4.5 us call). From PARALLEL_MIN_N on, that
-# kernel also runs on all of numba's threads. Not sooner: on 2 cores shared with the bus and
-# other processes, a thread that is not scheduled holds the whole evaluation up (seen: p90
-# 18 ms against 3 ms at n = 1000 under load 4), which only a long evaluation can absorb.
+# kernel also runs on all of numba's threads: 2x on two idle cores, but the live controller
+# shares its cores with the plant. Measured live at n = 10,000, 2 Hz (bench_live.py, 30 s, two
+# runs each): 2 threads, compute p99 757 / 448 ms and pose age p99 2.3 / 1.9 s (the plant
+# starved); 1 thread, compute p99 397 / 358 ms, pose age p99 0.42 / 0.03 s. So threads only
+# where one thread would take most of a 2 Hz tick (~0.27 s at n = 20,000).
 LARGE_MIN_N = 100
-PARALLEL_MIN_N = 4000
+PARALLEL_MIN_N = 20_000
+
 
 @dataclass(frozen=True)
 class ControlOutput:
