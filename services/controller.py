@@ -138,9 +138,13 @@ def _offset_arg(text: str) -> float:
 
 
 class ArrivalLag:
-    """Recent pose arrival lags (receipt minus stamp, wall ns) -> the tick offset to use."""
+    """Recent pose arrival lags (receipt minus stamp, wall ns) -> the tick offset to use.
+
+    The 99th percentile, not a median: a tick that comes before its batch samples the previous
+    one (a whole pose period older), so the share of ticks that do is what the quantile leaves."""
 
     MARGIN_NS = 500_000
+    QUANTILE = 99.0
 
     def __init__(self, size: int = 1024) -> None:
         self._lags = np.zeros(size, dtype=np.int64)
@@ -153,8 +157,8 @@ class ArrivalLag:
     def offset_ns(self, period_ns: int) -> int | None:
         if self._k < 32:
             return None
-        p95 = float(np.percentile(self._lags[: min(self._k, self._lags.size)], 95))
-        return int(min(max(p95 + self.MARGIN_NS, self.MARGIN_NS), period_ns // 2))
+        lag = float(np.percentile(self._lags[: min(self._k, self._lags.size)], self.QUANTILE))
+        return int(min(max(lag + self.MARGIN_NS, self.MARGIN_NS), period_ns // 2))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -169,7 +173,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tick-offset-ms", type=_offset_arg, default=None, metavar="MS",
                         help="wall time only: tick this long after each grid instant, when the poses "
                              "the plant published on the same grid have arrived (default: adaptive, "
-                             "the 95th percentile of pose arrival lags + 0.5 ms, within 0.5 ms and "
+                             "the 99th percentile of pose arrival lags + 0.5 ms, within 0.5 ms and "
                              "half a period)")
     parser.add_argument("--rt-priority", type=int, default=0, metavar="P",
                         help="run the tick thread under SCHED_FIFO at priority P (1-99, needs the "
@@ -418,7 +422,7 @@ class ControllerNode:
         """Tick just after the poses of a batch have arrived (their lag grows with n)."""
         new = self.lag.offset_ns(timer.period_ns)
         if new is not None and abs(new - timer.offset_ns) > 250_000:
-            self.svc.log.info("tick offset %.2f -> %.2f ms (pose arrival lag p95 + 0.5 ms)",
+            self.svc.log.info("tick offset %.2f -> %.2f ms (pose arrival lag p99 + 0.5 ms)",
                               timer.offset_ns * 1e-6, new * 1e-6)
             timer.offset_ns = new
 

@@ -52,7 +52,7 @@ def test_adaptive_offset_follows_the_arrival_lag_within_bounds():
     for k in range(100):
         lag.add(1_000_000 + 10_000 * k)  # 1.00 .. 1.99 ms
     off = lag.offset_ns(20_000_000)
-    assert 2_400_000 < off < 2_500_000  # p95 (~1.94 ms) + 0.5 ms
+    assert 2_450_000 < off < 2_500_000  # p99 (~1.98 ms) + 0.5 ms
     for _ in range(100):
         lag.add(50_000_000)  # a backlog: capped at half a period
     assert lag.offset_ns(20_000_000) == 10_000_000
