@@ -134,7 +134,8 @@ def test_loopback_pub_sub_typed() -> None:
     with open_session(listen_cfg) as sub_session, open_session(connect_cfg) as pub_session:
         sub = subscribe_typed(sub_session, keys.pose_all, Pose, handler, counter)
         bad_sub = subscribe_typed(sub_session, keys.impairment_set, Impairment, raising, counter)
-        with Publisher(pub_session, keys.pose("v1"), Pose) as pub:
+        # BLOCK, as the services publish: with Zenoh's default (DROP) a starved receiver loses poses
+        with Publisher(pub_session, keys.pose("v1"), Pose, congestion_control=zenoh.CongestionControl.BLOCK) as pub:
             probe = Pose("v1", pub.next_seq(), time.time_ns(), 0.0, 0.0, 0.0, 0.0, 0.0)
 
             def probe_arrived() -> bool:
@@ -142,9 +143,6 @@ def test_loopback_pub_sub_typed() -> None:
                 with lock:
                     return bool(got)
             assert wait_for(probe_arrived), "subscription never matched"
-            time.sleep(0.1)
-            with lock:
-                got.clear()
             sent = [Pose("v1", pub.next_seq(), time.time_ns(), float(i), 2.0 * i, 0.1, 0.5, 0.0) for i in range(5)]
             for msg in sent:
                 pub.put(msg)
@@ -163,10 +161,11 @@ def test_loopback_pub_sub_typed() -> None:
         time.sleep(0.1)
         sub.undeclare()
         bad_sub.undeclare()
-    with lock:
-        received = [m for m, _, _ in got]
-        keys_seen = {k for _, k, _ in got}
-        rx = [r for _, _, r in got]
+    with lock:  # probes still in flight when the subscription matched may come in any time
+        rows = [(m, k, r) for m, k, r in got if m != probe]
+    received = [m for m, _, _ in rows]
+    keys_seen = {k for _, k, _ in rows}
+    rx = [r for _, _, r in rows]
     assert received == sent
     assert keys_seen == {keys.pose("v1")}
     assert all(r >= m.stamp_ns for r, m in zip(rx, received))
