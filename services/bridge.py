@@ -252,9 +252,9 @@ class MavlinkBackend:
                               link.st.rejected_positions)
 
 
-def _mission(svc: Service, args: argparse.Namespace) -> Scenario | None:
-    if args.scenario:
-        return load_scenario(args.scenario)
+def _mission(svc: Service, args: argparse.Namespace, given: Scenario | None) -> Scenario | None:
+    if given is not None:
+        return given
     got = fetch_mission(svc.session, svc.keys, svc.stop, args.mission_timeout,
                             hint=", or give --scenario FILE")
     return None if got is None else got[1]
@@ -266,15 +266,15 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     try:
         opts, specs = resolve(args)
-        if args.scenario:
-            load_scenario(args.scenario)  # a bad file is a usage error, before any connection
+        # a bad file is a usage error, before any connection
+        given = load_scenario(args.scenario) if args.scenario else None
     except (ValueError, OSError, tomllib.TOMLDecodeError, ScenarioError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     # pymavlink logs every badly signed packet at INFO (tens a second with a wrong key).
     logging.getLogger("pymavlink").setLevel(logging.WARNING)
     with Service("bridge", args) as svc:
-        scenario = _mission(svc, args)
+        scenario = _mission(svc, args, given)
         if scenario is None:
             return EXIT_OK if svc.stop.is_set() else EXIT_FAILED
         if opts["command_timeout_s"] is None:

@@ -28,10 +28,12 @@ import numpy as np
 
 from interfaces.messages import Clock, Pose
 from interfaces.scenario import ScenarioError, load_scenario
-from sim_plant.plant import SwarmPlant
+from sim_plant.sampled import make_plant
 
 from .mission_client import fetch_last_poses, fetch_mission
-from .plant_port import POSE_FORMS, CommandSet, LatencyLog, PlantPort, PoseSample, run_backend
+from .plant_port import (
+    NO_COMMAND, POSE_FORMS, CommandSet, LatencyLog, PlantPort, PoseSample, run_backend, served_indices,
+)
 from .runtime import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, add_common_args
 
 
@@ -128,11 +130,7 @@ def served_ids(mission_ids: tuple[str, ...], text: str | None) -> tuple[str, ...
     ids = tuple(v.strip() for v in text.split(",") if v.strip())
     if not ids:
         raise ValueError(f"{text!r} names no vehicle")
-    for vid in ids:
-        if vid not in mission_ids:
-            raise ValueError(f"vehicle {vid!r} is not in the mission (its vehicles: {', '.join(mission_ids)})")
-    if len(set(ids)) != len(ids):
-        raise ValueError(f"{text!r} names a vehicle twice")
+    served_indices(mission_ids, ids)  # each a mission vehicle, none twice
     return ids
 
 
@@ -174,7 +172,7 @@ def run_user_backend(svc: Service, scenario, ids: tuple[str, ...], factory, args
                      stamp_tolerance_s=args.stamp_tolerance)
 
     def stop_vehicles() -> None:  # zero velocity first, then the backend goes
-        backend.apply(CommandSet(np.zeros(len(ids)), np.zeros(len(ids)), np.ones(len(ids), dtype=np.int8)))
+        backend.apply(CommandSet(np.zeros(len(ids)), np.zeros(len(ids)), np.full(len(ids), NO_COMMAND, dtype=np.int8)))
         backend.close()
         if latency is not None:
             latency.write()
@@ -243,10 +241,8 @@ class SwarmBackend:
     def __init__(self, scenario, ids: tuple[str, ...], steering_limit: bool) -> None:
         self.ids = ids
         rows = [scenario.vehicle_ids.index(v) for v in ids]
-        g = scenario.geometry
         # The port times commands out; the swarm holds whatever it is given.
-        self.plant = SwarmPlant(scenario.poses[rows], g.eta, math.inf,
-                                phi_max=g.phi_max if steering_limit else None, v_max=g.v_max, w_max=g.w_max)
+        self.plant = make_plant(scenario, steering_limit, rows=rows, command_timeout_s=math.inf)
         self._all = np.arange(len(ids))
         self._t_s = 0.0
         self._stamp_ns = 0

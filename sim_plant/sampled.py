@@ -48,9 +48,14 @@ def make_controller(scenario: Scenario, xi: float | None = None, seed: int | Non
                               seed=scenario.noise.seed if seed is None else seed)
 
 
-def make_plant(scenario: Scenario, steering_limit: bool = False) -> SwarmPlant:
+def make_plant(scenario: Scenario, steering_limit: bool = False, rows: list[int] | None = None,
+               command_timeout_s: float | None = None) -> SwarmPlant:
+    """The scenario's vehicles (or those at ``rows``) as a plant; the timeout defaults to the
+    scenario's ``live.command_timeout_s``."""
     g = scenario.geometry
-    return SwarmPlant(scenario.poses, g.eta, scenario.live.command_timeout_s,
+    poses = scenario.poses if rows is None else scenario.poses[rows]
+    timeout = scenario.live.command_timeout_s if command_timeout_s is None else command_timeout_s
+    return SwarmPlant(poses, g.eta, timeout,
                       phi_max=g.phi_max if steering_limit else None, v_max=g.v_max, w_max=g.w_max)
 
 
