@@ -90,7 +90,9 @@ class ImpairmentRelay:
         if imp.jitter_ms > 0:
             delay_ms += np.abs(rng.normal(0.0, imp.jitter_ms, k))
         part = _Delayed(self.svc.clock.now_ns() + np.round(delay_ms * 1e6).astype(np.int64), self.ids[idx], arrays)
-        if k and delay_ms.max() <= 0.0:
+        if k == 0:  # every entry dropped: nothing to hold (an empty part would have no due time)
+            return
+        if delay_ms.max() <= 0.0:
             self._send_part(part, np.ones(k, dtype=bool))
             return
         with self._cond:
