@@ -1,7 +1,7 @@
 """The short mission through MAVLink (``lbcs mavsim`` + ``lbcs bridge``, wall time, 1x), with
 and without the simulator's front-steered limits, against the offline sampled-data ideal.
 
-For each configuration: ``services.launcher_mavlink.run_mavlink`` (what ``lbcs up --plant
+For each configuration: ``services.mavlink.launch.run_mavlink`` (what ``lbcs up --plant
 mavlink`` runs: mission, mavsim, bridge --arm, controller as separate processes, MAVLink 2 over
 UDP on loopback) with a subscription on the launcher's Zenoh session to poses and commands.
 Prints a Markdown table:
@@ -42,9 +42,9 @@ from interfaces.keys import Keys  # noqa: E402
 from interfaces.messages import Command, MissionStatus, Pose  # noqa: E402
 from interfaces.scenario import Scenario, load_scenario  # noqa: E402
 from interfaces.session import subscribe_typed  # noqa: E402
-from services.launcher import add_arguments  # noqa: E402
-from services.launcher_mavlink import run_mavlink  # noqa: E402
-from sim_plant.metrics import min_separation_from_poses, path_deviation, paths_from_poses  # noqa: E402
+from services.launch.up import add_arguments  # noqa: E402
+from services.mavlink.launch import run_mavlink  # noqa: E402
+from sim_plant.analysis.metrics import min_separation_from_poses, path_deviation, paths_from_poses  # noqa: E402
 from sim_plant.sampled import simulate_sampled  # noqa: E402
 
 MOVING_M_S = 1e-3  # a command moves the vehicle when its centre speed exceeds this (as simulate)

@@ -17,7 +17,7 @@ import numpy as np
 from interfaces.codec import encode
 from interfaces.messages import ParamChange
 from interfaces.scenario import Scenario, scenario_from_dict
-from services.live_params import LiveParams, ParamDesk
+from services.core.live_params import LiveParams, ParamDesk
 from sim_plant.sampled import make_controller
 
 

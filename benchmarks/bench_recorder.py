@@ -39,7 +39,7 @@ def writer_capacity(encoding: str, n: int, tmp: Path) -> dict:
 
     from interfaces.codec import encode
     from interfaces.keys import Keys
-    from interfaces.mcap_io import McapRecorder
+    from interfaces.recording import McapRecorder
     from interfaces.messages import Command, Pose
 
     k = Keys()

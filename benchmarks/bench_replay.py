@@ -33,7 +33,7 @@ from test_recorder import PREFIX, T0, free_port  # noqa: E402
 def timing_recording(path: Path, count: int) -> np.ndarray:
     from interfaces.codec import encode
     from interfaces.keys import Keys
-    from interfaces.mcap_io import McapRecorder
+    from interfaces.recording import McapRecorder
     from interfaces.messages import Pose
 
     k = Keys(PREFIX)

@@ -5,7 +5,7 @@ ways, in one run:
 - ``peer``: as ``lbcs up`` by default (an open loopback peer; services link directly by gossip);
 - ``router``: every service a client of a plain ``lbcs router`` (tcp, no authentication);
 - ``secure``: every service a client of ``lbcs router`` on a throwaway secure profile
-  (services/secure_profile.py: mutual TLS, user/password, access control), each with its role.
+  (services/launch/secure_profile.py: mutual TLS, user/password, access control), each with its role.
 
 Latency is measured at the plant (command receipt minus the stamp of the pose it was computed
 from); missed ticks from the controller's status. Prints a Markdown table.
@@ -36,7 +36,7 @@ from interfaces.keys import Keys  # noqa: E402
 from interfaces.messages import ControllerStatus  # noqa: E402
 from interfaces.scenario import load_scenario  # noqa: E402
 from interfaces.session import SessionConfig, open_session, subscribe_typed  # noqa: E402
-from services.secure_profile import create_secure_profile  # noqa: E402
+from services.launch.secure_profile import create_secure_profile  # noqa: E402
 
 SETUPS = ("peer", "router", "secure")
 

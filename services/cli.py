@@ -14,30 +14,30 @@ import os
 import sys
 from types import ModuleType
 
-from .exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
+from services.core.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "up": ("services.launcher", "start the whole live system and run a mission to its end"),
-    "sim": ("services.sim_cmd", "offline closed-loop simulation of a scenario (no network)"),
-    "controller": ("services.controller", "the switched controller service (fixed-rate tick)"),
-    "plant": ("services.plant", "simulated vehicles service (real time or sped up, lockstep)"),
-    "mission": ("services.mission", "mission service: scenario, impairments, progress, outcome"),
-    "impair": ("services.impair_cmd", "change noise and impairment levels of a running mission"),
-    "param": ("services.param_cmd", "read or change the running controller's parameters (acknowledged)"),
-    "bridge": ("services.bridge", "MAVLink rover bridge (same Zenoh interface as the plant)"),
-    "mavsim": ("services.mavsim_cmd", "ArduPilot-Rover-like MAVLink simulator of N rovers"),
-    "record": ("services.recorder", "record the bus into an MCAP file"),
-    "replay": ("services.replayer", "replay an MCAP recording onto the bus"),
-    "rerun": ("services.rerun_cmd", "re-run the controller against a recording and compare"),
-    "plot": ("services.analysis_cmd", "the paper's figures from a recording"),
-    "report": ("services.analysis_cmd", "the JSON summary from a recording"),
-    "info": ("services.info_cmd", "what a recording holds: channels, types, counts, rates, time range"),
-    "recover": ("services.recover_cmd", "rewrite the intact part of a cut or damaged recording"),
-    "check": ("services.sim_cmd", "validate a scenario file and print what it defines"),
-    "router": ("services.router_cmd", "a Zenoh router (for deployments across machines)"),
+    "up": ("services.launch.up", "start the whole live system and run a mission to its end"),
+    "sim": ("services.tools.sim", "offline closed-loop simulation of a scenario (no network)"),
+    "controller": ("services.nodes.controller", "the switched controller service (fixed-rate tick)"),
+    "plant": ("services.plant.swarm", "simulated vehicles service (real time or sped up, lockstep)"),
+    "mission": ("services.nodes.mission", "mission service: scenario, impairments, progress, outcome"),
+    "impair": ("services.tools.impair", "change noise and impairment levels of a running mission"),
+    "param": ("services.tools.param", "read or change the running controller's parameters (acknowledged)"),
+    "bridge": ("services.mavlink.bridge", "MAVLink rover bridge (same Zenoh interface as the plant)"),
+    "mavsim": ("services.mavlink.mavsim", "ArduPilot-Rover-like MAVLink simulator of N rovers"),
+    "record": ("services.nodes.record", "record the bus into an MCAP file"),
+    "replay": ("services.nodes.replay", "replay an MCAP recording onto the bus"),
+    "rerun": ("services.tools.rerun", "re-run the controller against a recording and compare"),
+    "plot": ("services.tools.analysis", "the paper's figures from a recording"),
+    "report": ("services.tools.analysis", "the JSON summary from a recording"),
+    "info": ("services.tools.info", "what a recording holds: channels, types, counts, rates, time range"),
+    "recover": ("services.tools.recover", "rewrite the intact part of a cut or damaged recording"),
+    "check": ("services.tools.sim", "validate a scenario file and print what it defines"),
+    "router": ("services.nodes.router", "a Zenoh router (for deployments across machines)"),
     "sweep": ("services.sweep.cli", "parameter sweeps of scenarios, offline or live, with tables and plots"),
-    "topic": ("services.topic_cmd", "bus keys: list (types, rates), echo KEY (decoded), hz KEY (rate)"),
-    "node": ("services.node_cmd", "service instances on the bus: liveliness and latest health"),
+    "topic": ("services.tools.topic", "bus keys: list (types, rates), echo KEY (decoded), hz KEY (rate)"),
+    "node": ("services.tools.node", "service instances on the bus: liveliness and latest health"),
 }
 
 

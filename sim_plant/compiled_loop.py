@@ -20,7 +20,7 @@ What is replicated, and how exactly:
   ``SwitchingState`` measures gaps with Python's ``math.hypot``, which differs from the C
   library's ``hypot`` (what numba and ``np.hypot`` call) by one ulp in about 0.5 % of calls;
   a decision can differ only if a distance lands within one ulp of its threshold;
-- the metrics of :class:`sim_plant.metrics.RunningMetrics`, with its compiled helpers.
+- the metrics of :class:`sim_plant.analysis.metrics.RunningMetrics`, with its compiled helpers.
 
 The kernel is pure (no I/O, no clock): Python keeps the generator and the progress callback and
 calls it once per chunk (chunks are aligned so that every ``k % 1000 == 0`` starts one).
@@ -38,7 +38,7 @@ from lbcs_control import ControlParams, SwitchEvent, SwitchingState, landmark_di
 from lbcs_control import switching as reference_switching
 
 from .kinematics import closed_loop_rk4
-from .metrics import RunningMetrics, min_obstacle_clearance, min_pair_distance, steering_stats
+from sim_plant.analysis.metrics import RunningMetrics, min_obstacle_clearance, min_pair_distance, steering_stats
 
 SUPPORTED_RULES = ("paper", "distance", "arrival")
 RULE_CODES = {"paper": 0, "distance": 1, "arrival": 2}

@@ -2,8 +2,8 @@
 messages and state out (no sockets, no clock).
 
 This stands in for ArduPilot SITL (not available here). Each rover has its own system id
-(``sysid_base + i``); :mod:`services.mavsim_server` gives each its own link on ``base_port +
-port_step * i`` (SITL's layout) and :mod:`services.mavsim_cmd` is the ``lbcs mavsim`` command.
+(``sysid_base + i``); :mod:`services.mavlink.mavsim_server` gives each its own link on ``base_port +
+port_step * i`` (SITL's layout) and :mod:`services.mavlink.mavsim` is the ``lbcs mavsim`` command.
 
 What is simulated (matching Rover/GCS_MAVLink_Rover.cpp and Rover/mode_guided.cpp)
 ------------------------------------------------------------------------------------
@@ -29,7 +29,7 @@ What is simulated (matching Rover/GCS_MAVLink_Rover.cpp and Rover/mode_guided.cp
     ``--lateral centre`` (the car-like centre model (3), where the centre's body-left velocity
     is (eta/2) w): the velocity is taken into the body frame (forward vx_b, right vy_b),
     v = clamp(vx_b, +-WP_SPEED), w = -yaw_rate + 2 * (-vy_b) / eta.
-    Both agree when vy = 0, which is what ``services.bridge`` sends.
+    Both agree when vy = 0, which is what ``services.mavlink.bridge`` sends.
   - velocity + yaw: heading-and-speed with the given yaw, speed signed by vx; yaw only /
     yaw rate only: heading / turn rate with zero speed.
 
@@ -62,7 +62,7 @@ centre-point velocity of (3). Simulated time runs ``--speedup`` times wall time;
 (heartbeat, telemetry, GUID_TIMEOUT) is in simulated time, as with SITL's speedup.
 
 The simulator core (:class:`MavSwarm`) has no sockets and no clock: the caller passes the
-simulated time; :class:`services.mavsim_server.MavSimServer` is the socket layer (and checks
+simulated time; :class:`services.mavlink.mavsim_server.MavSimServer` is the socket layer (and checks
 signatures).
 """
 

@@ -22,9 +22,9 @@ from interfaces.scenario import Scenario
 from lbcs_control import Noise, SwitchEvent
 
 from .kinematics import closed_loop_rk4
-from .metrics import RunningMetrics
+from sim_plant.analysis.metrics import RunningMetrics
 from .setup import control_params, switching_state
-from .summary import RunOutcome, RunSummary, summarize_run
+from sim_plant.analysis.summary import RunOutcome, RunSummary, summarize_run
 
 ProgressFn = Callable[[float, float, int], None]  # (t_s, t_end_s, active p)
 

@@ -1,4 +1,4 @@
-"""services.bridge between lbcs mavsim (its own process, MAVLink on loopback) and Zenoh
+"""services.mavlink.bridge between lbcs mavsim (its own process, MAVLink on loopback) and Zenoh
 (loopback peer, explicit tcp/127.0.0.1 endpoint, multicast scouting off)."""
 
 from __future__ import annotations

@@ -20,7 +20,7 @@ import pytest
 
 from interfaces.scenario import load_scenario
 from lbcs_control import Noise
-from services.sim_cmd import apply_overrides
+from services.tools.sim import apply_overrides
 from sim_plant import compiled_loop
 from sim_plant.simulate import EngineUnsupported, simulate
 

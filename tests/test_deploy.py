@@ -167,10 +167,9 @@ def test_unit_runs_as_its_own_user_sandboxed_with_absolute_paths_from_one_place(
 
 
 def test_the_generated_systemd_configs_match_the_units(tmp_path):
-    """python -m services.secure_profile DIR --systemd writes what the units load, with paths
+    """python -m services.launch.secure_profile DIR --systemd writes what the units load, with paths
     into each unit's credentials directory."""
-    from services import secure_profile as sp
-
+    from services.launch import secure_profile as sp
     prof = sp.write_profile(tmp_path / "secure", systemd=True)
     for unit in UNITS:
         name = unit.stem[5:]

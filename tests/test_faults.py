@@ -12,7 +12,7 @@ import zlib
 
 import pytest
 
-from interfaces.mcap_io import read_messages
+from interfaces.recording import read_messages
 from interfaces.messages import Command, MissionStatus, Pose
 from interfaces.scenario import load_scenario
 from livebus import ROOT, Latest, free_port, subscribe_vehicles, wait_for

@@ -15,10 +15,10 @@ from interfaces.messages import Command, LinkHealth, Pose
 from interfaces.scenario import load_scenario
 from lbcs_control.loop import TickResult
 from livebus import ROOT
-from services.controller import sanitise
-from services.mission import VEHICLE_LOST_S, SilenceTracker, ViewCheck
-from services.vehicle_input import VehicleInput
-from sim_plant.arrival import judge_arrival, rest_spread_m, scenario_arrival_radius_m
+from services.nodes.controller import sanitise
+from services.nodes.mission import VEHICLE_LOST_S, SilenceTracker, ViewCheck
+from services.core.vehicle_input import VehicleInput
+from sim_plant.analysis.arrival import judge_arrival, rest_spread_m, scenario_arrival_radius_m
 from sim_plant.plant import SwarmPlant
 from sim_plant.setup import control_params
 from sim_plant.simulate import simulate
@@ -119,7 +119,7 @@ def test_silence_tracker_forgives_the_late_vehicles_after_an_outage():
 
 
 def test_view_check_names_a_vehicle_commanded_from_poses_the_plant_never_published(monkeypatch):
-    import services.view_check as mission
+    import services.nodes.view_check as mission
 
     monkeypatch.setattr(mission, "COMMAND_CHECK_DELAY_S", 0.0)
     monkeypatch.setattr(mission, "COMMAND_CHECK_MAX_WAIT_S", 0.0)
@@ -142,7 +142,7 @@ def test_view_check_names_a_vehicle_commanded_from_poses_the_plant_never_publish
 def test_view_check_waits_for_poses_still_in_flight(monkeypatch):
     """A command that names a pose the mission has not received yet (another link, a busy
     machine) is judged once that pose arrives, not failed."""
-    import services.view_check as mission
+    import services.nodes.view_check as mission
 
     monkeypatch.setattr(mission, "COMMAND_CHECK_DELAY_S", 0.0)
     view = ViewCheck(("a",))
@@ -188,7 +188,7 @@ def test_judge_arrival_names_the_vehicle_outside():
 
 
 def test_link_watch_names_vehicles_not_under_control_while_their_reports_are_recent():
-    from services.vehicle_input import LinkWatch, not_controlled_reason
+    from services.core.vehicle_input import LinkWatch, not_controlled_reason
 
     assert not_controlled_reason(True, "GUIDED", True) == ""
     assert not_controlled_reason(False, "GUIDED", True) == "link lost"
@@ -208,7 +208,7 @@ def test_view_check_judges_command_batches_against_pose_batches_and_per_vehicle_
     in flight are waited for, not failed."""
     import numpy as np
 
-    import services.view_check as view_check
+    import services.nodes.view_check as view_check
     from interfaces.messages import CommandBatch
 
     monkeypatch.setattr(view_check, "COMMAND_CHECK_DELAY_S", 0.0)

@@ -19,7 +19,7 @@ from interfaces.messages import (
 )
 from interfaces.scenario import load_scenario
 from livebus import ROOT, Latest, wait_for
-from sim_plant.metrics import one_sided_distance
+from sim_plant.analysis.metrics import one_sided_distance
 from sim_plant.sampled import simulate_sampled
 
 pytestmark = pytest.mark.integration

@@ -17,11 +17,11 @@ import pytest
 
 from interfaces.codec import try_decode
 from interfaces.keys import Keys
-from interfaces.mcap_io import read_messages
+from interfaces.recording import read_messages
 from interfaces.messages import Command, ControllerStatus, LinkHealth, MissionStatus, Pose
 from interfaces.scenario import Scenario, load_scenario
 from livebus import ROOT, Latest, wait_for
-from sim_plant.metrics import min_separation_from_poses, path_deviation, paths_from_poses
+from sim_plant.analysis.metrics import min_separation_from_poses, path_deviation, paths_from_poses
 from sim_plant.sampled import simulate_sampled
 from interfaces import mavlink as mv
 from interfaces.mavlink import mavlink

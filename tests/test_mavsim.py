@@ -1,5 +1,5 @@
-"""sim_plant.mavsim: the core without sockets, and ``lbcs mavsim`` (services.mavsim_cmd,
-services.mavsim_server) in its own process against plain pymavlink clients on loopback (UDP
+"""sim_plant.mavsim: the core without sockets, and ``lbcs mavsim`` (services.mavlink.mavsim,
+services.mavlink.mavsim_server) in its own process against plain pymavlink clients on loopback (UDP
 and TCP)."""
 
 from __future__ import annotations
@@ -32,9 +32,9 @@ WRONG_KEY = "ff" * 32
 # ---------------------------------------------------------------------------------------------
 @contextlib.contextmanager
 def mavsim_process(*args: str, timeout: float = 40.0) -> Iterator[dict[str, Any]]:
-    """Start ``python -m services.mavsim_cmd --base-port 0 ARGS``; yield its ready info (with
+    """Start ``python -m services.mavlink.mavsim --base-port 0 ARGS``; yield its ready info (with
     'proc'); always stop it (SIGTERM, then SIGKILL) and check it exited 0."""
-    cmd = [sys.executable, "-m", "services.mavsim_cmd", "--base-port", "0", *args]
+    cmd = [sys.executable, "-m", "services.mavlink.mavsim", "--base-port", "0", *args]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     clean_exit = None
     try:
@@ -563,7 +563,7 @@ def test_sigint_exits_zero():
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("after_import", [
     "numpy",                    # pymavlink and the simulator still to import
-    "services.mavsim_server",   # the last import: options, binding the links and the ready line to come
+    "services.mavlink.mavsim_server",   # the last import: options, binding the links and the ready line to come
 ])
 def test_sigint_during_startup_exits_interrupted_quietly(after_import):
     """Ctrl-C before the ready line: exit 130, no traceback, no ready line. ``-X importtime``

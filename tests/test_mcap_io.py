@@ -11,7 +11,7 @@ from mcap.reader import make_reader
 
 from interfaces.codec import decode, encode
 from interfaces.keys import Keys
-from interfaces.mcap_io import (
+from interfaces.recording import (
     LYAPUNOV_TOPIC, SCENE_TOPIC, SPEEDS_TOPIC, McapRecorder, RecordingError, is_finished,
     key_matches, read_messages, read_metadata,
 )
@@ -288,7 +288,7 @@ def test_msgpack_encoding_option_stores_raw_bytes(tmp_path: Path) -> None:
 def test_scene_schema_is_the_official_file_and_messages_validate(tmp_path: Path) -> None:
     import jsonschema
 
-    from interfaces.foxglove import FOXGLOVE_SCHEMA_DIR, LYAPUNOV_SCHEMA, SPEEDS_SCHEMA
+    from interfaces.recording.foxglove import FOXGLOVE_SCHEMA_DIR, LYAPUNOV_SCHEMA, SPEEDS_SCHEMA
 
     official = (FOXGLOVE_SCHEMA_DIR / "SceneUpdate.json").read_bytes()
     props = json.loads(official)["properties"]["entities"]["items"]["properties"]

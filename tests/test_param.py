@@ -1,4 +1,4 @@
-"""Run-time parameter changes: the pure logic (services/live_params.py) and, with real processes,
+"""Run-time parameter changes: the pure logic (services/core/live_params.py) and, with real processes,
 ``lbcs param set/get`` against a running controller, recorded and re-run with a match."""
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ from interfaces.codec import encode, try_decode
 from interfaces.messages import ControllerStatus, MissionOutcome, ParamChange
 from interfaces.scenario import load_scenario
 from livebus import ROOT, Latest, wait_for
-from services.live_params import NAMES, LiveParams, ParamDesk, ParamError, encode_value, parse_value
-from sim_plant.arrival import scenario_arrival_radius_m
+from services.core.live_params import NAMES, LiveParams, ParamDesk, ParamError, encode_value, parse_value
+from sim_plant.analysis.arrival import scenario_arrival_radius_m
 from sim_plant.sampled import make_controller
 
 SHORT = ROOT / "scenarios" / "short_mission.toml"
@@ -179,7 +179,7 @@ def test_param_set_mid_run_is_acknowledged_recorded_and_rerun_matches(bus, tmp_p
     assert report["ticks"] > 40
 
     # without the recorded change the re-run must diverge from the tick it took effect
-    from services.rerun_cmd import compare, load_inputs
+    from services.tools.rerun import compare, load_inputs
     mission, imps, poses, cmds, _ = load_inputs(rec, bus.keys.prefix)
     plain = compare(mission, imps, poses, cmds, form=None, sets=[], partial_ok=True)
     assert not plain["identical"] and plain["first_divergence"]["tick"] == from_tick

@@ -1,4 +1,4 @@
-"""The one plant interface (services/plant_port.py): the port's rules with an injected transport
+"""The one plant interface (services/plant/port.py): the port's rules with an injected transport
 and clock, and a live mixed swarm in which the example backend of docs/plant_backends.md, run as
 written there, drives one vehicle while the simulated plant drives the others."""
 
@@ -19,7 +19,7 @@ from interfaces.keys import Keys
 from interfaces.messages import Command, CommandBatch, LinkHealth, MissionStatus, Pose, PoseBatch
 from interfaces.scenario import load_scenario
 from livebus import ROOT, Latest, wait_for
-from services.plant_port import (
+from services.plant.port import (
     DRIVING, HOLDING, NO_COMMAND, TIMED_OUT, PlantPort, PoseSample, served_indices,
 )
 

@@ -163,7 +163,7 @@ def _start_recorder(procs: Procs, port: int, out: Path, *extra: str) -> subproce
 def test_records_every_message_at_full_rate_and_sigterm_finishes_file(procs: Procs, tmp_path: Path) -> None:
     from mcap.reader import make_reader
 
-    from interfaces.mcap_io import is_finished, read_messages
+    from interfaces.recording import is_finished, read_messages
 
     port, out = free_port(), tmp_path / "rec.mcap"
     rec = _start_recorder(procs, port, out)
@@ -197,7 +197,7 @@ def test_records_every_message_at_full_rate_and_sigterm_finishes_file(procs: Pro
 
 def test_kill9_leaves_readable_complete_chunks(procs: Procs, tmp_path: Path) -> None:
     from interfaces.codec import decode
-    from interfaces.mcap_io import is_finished, read_messages
+    from interfaces.recording import is_finished, read_messages
     from interfaces.messages import Pose
 
     port, out = free_port(), tmp_path / "killed.mcap"
@@ -229,7 +229,7 @@ def test_kill9_leaves_readable_complete_chunks(procs: Procs, tmp_path: Path) -> 
 def _derived_count(path: Path) -> int:
     import warnings
 
-    from interfaces.mcap_io import read_messages
+    from interfaces.recording import read_messages
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -244,7 +244,7 @@ def _burst_recording(path: Path, n: int, span_ns: int = 1_000_000_000) -> None:
     """``n`` poses of 4 vehicles spread evenly over ``span_ns`` (20,000 msg/s for n = 20,000)."""
     from interfaces.codec import encode
     from interfaces.keys import Keys
-    from interfaces.mcap_io import McapRecorder
+    from interfaces.recording import McapRecorder
     from interfaces.messages import Pose
 
     k = Keys(PREFIX)
@@ -263,7 +263,7 @@ def test_replay_delivers_every_message_to_a_slow_subscriber(procs: Procs, tmp_pa
     from interfaces.codec import decode
     from interfaces.messages import Pose
     from interfaces.session import SessionConfig, open_session
-    from services.replayer import declare_sync_queryable
+    from services.nodes.replay import declare_sync_queryable
 
     n = 30_000
     path = tmp_path / "burst.mcap"
@@ -299,7 +299,7 @@ def test_replay_delivers_every_message_to_a_slow_subscriber(procs: Procs, tmp_pa
 
 @pytest.mark.timeout(400)
 def test_replay_into_recorder_loses_nothing(procs: Procs, tmp_path: Path) -> None:
-    from interfaces.mcap_io import read_messages
+    from interfaces.recording import read_messages
 
     n = 20_000
     src, out = tmp_path / "src.mcap", tmp_path / "again.mcap"

@@ -13,7 +13,7 @@ from mcap.reader import make_reader
 
 from interfaces.codec import decode, encode
 from interfaces.keys import Keys
-from interfaces.mcap_io import McapRecorder, is_finished, read_messages, read_metadata
+from interfaces.recording import McapRecorder, is_finished, read_messages, read_metadata
 from interfaces.messages import Command, Pose
 
 ROOT = Path(__file__).resolve().parents[1]

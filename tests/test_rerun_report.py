@@ -32,7 +32,7 @@ def synthetic_live_recording(path: Path, ticks: int = 160, xi: float = 0.3, xi_s
     v = w = 0 (a plant that applies nothing) while the commands move."""
     from interfaces.codec import encode
     from interfaces.keys import Keys
-    from interfaces.mcap_io import McapRecorder
+    from interfaces.recording import McapRecorder
     from interfaces.messages import Command, ControllerStatus, Impairment, Mission, Pose
     from interfaces.scenario import load_scenario, scenario_to_dict
     from sim_plant.sampled import make_controller, make_plant
@@ -125,7 +125,7 @@ def test_rerun_detects_changed_parameter(live_recording: Path, tmp_path: Path) -
 
 
 def test_rerun_noise_seed_matters(live_recording: Path) -> None:
-    from services.rerun_cmd import compare, load_inputs
+    from services.tools.rerun import compare, load_inputs
 
     mission, imps, poses, cmds, _ = load_inputs(live_recording, None)
     assert compare(mission, imps, poses, cmds, form=None, sets=[])["identical"]
@@ -137,7 +137,7 @@ def test_rerun_bad_input(tmp_path: Path) -> None:
     bad.write_bytes(b"garbage")
     r = subprocess.run(lbcs("rerun", str(bad)), cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "Traceback" not in r.stderr
-    from interfaces.mcap_io import McapRecorder
+    from interfaces.recording import McapRecorder
 
     empty = tmp_path / "empty.mcap"
     McapRecorder(empty).close()
@@ -165,7 +165,7 @@ RECORDING_KEYS = {"applied_speeds", "controller_timing"}  # what only a recordin
 @pytest.fixture(scope="module")
 def sim_recording(tmp_path_factory):
     from interfaces.scenario import load_scenario
-    from services.sim_export import write_sim_mcap
+    from services.tools.sim_export import write_sim_mcap
     from sim_plant.simulate import simulate
 
     result = simulate(load_scenario(ROOT / "scenarios" / "short_mission.toml"))
@@ -239,7 +239,7 @@ def test_rerun_refuses_an_offline_export_at_once(sim_recording) -> None:
 
 
 def test_rerun_on_a_cut_file_checks_the_ticks_whose_poses_are_present(tmp_path: Path) -> None:
-    from interfaces.mcap_io import is_finished, read_messages
+    from interfaces.recording import is_finished, read_messages
 
     full = tmp_path / "late.mcap"
     # poses reach the recorder 120 ms late: the last commands of a cut file lack their poses
@@ -293,8 +293,8 @@ def test_damaged_recording_is_read_by_report_plot_replay_rerun(tmp_path: Path) -
 
 
 def test_report_and_speeds_show_applied_beside_commanded(live_recording: Path, tmp_path: Path) -> None:
-    from services.analysis_cmd import load_recording
-    from sim_plant.plots import plot_speeds
+    from services.tools.analysis import load_recording
+    from sim_plant.analysis.plots import plot_speeds
 
     out = tmp_path / "live.json"
     r = subprocess.run(lbcs("report", str(live_recording), "--json", str(out)), cwd=ROOT, capture_output=True,
@@ -316,7 +316,7 @@ def test_report_and_speeds_show_applied_beside_commanded(live_recording: Path, t
 
 def test_sim_export_says_not_measured_and_scenes_are_one_sample(sim_recording, tmp_path: Path) -> None:
     from interfaces.codec import decode
-    from interfaces.mcap_io import SCENE_TOPIC, read_messages
+    from interfaces.recording import SCENE_TOPIC, read_messages
     from interfaces.messages import ControllerStatus
 
     path, result = sim_recording
@@ -352,7 +352,7 @@ def _batched_copy(src: Path, dst: Path) -> None:
     from interfaces.batches import command_batch, pose_batch
     from interfaces.codec import decode, encode
     from interfaces.keys import Keys
-    from interfaces.mcap_io import McapRecorder, read_messages, read_metadata
+    from interfaces.recording import McapRecorder, read_messages, read_metadata
     from interfaces.messages import Command, Pose
 
     k = Keys(PREFIX)
@@ -378,8 +378,8 @@ def _batched_copy(src: Path, dst: Path) -> None:
 
 
 def test_rerun_report_and_scene_read_batched_recordings(live_recording: Path, tmp_path: Path) -> None:
-    from interfaces.foxglove import SCENE_TOPIC
-    from interfaces.mcap_io import read_messages
+    from interfaces.recording.foxglove import SCENE_TOPIC
+    from interfaces.recording import read_messages
 
     batched = tmp_path / "batched.mcap"
     _batched_copy(live_recording, batched)

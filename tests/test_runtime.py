@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import threading
 
-from services.controller import ArrivalLag
-from services.runtime import TickTimer
+from services.nodes.controller import ArrivalLag
+from services.core.service import TickTimer
 
 
 class FakeClock:

@@ -1,4 +1,4 @@
-"""services/secure_profile.py: the throwaway profile of ``lbcs up --secure`` (private files, gone
+"""services/launch/secure_profile.py: the throwaway profile of ``lbcs up --secure`` (private files, gone
 at cleanup unless kept), a real router started with it (a controller commands, an anonymous
 client cannot connect, a plant cannot command), and the one-line reasons for a refused
 connection and for an unacknowledged request."""
@@ -20,8 +20,7 @@ from interfaces.codec import encode
 from interfaces.messages import Command
 from interfaces.session import SessionConfig, open_session
 from livebus import ROOT, free_port, wait_for
-from services import secure_profile as sp
-
+from services.launch import secure_profile as sp
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
 
 VEHICLES = ("ugv0", "ugv1")

@@ -2,7 +2,7 @@
 
 Every test works on profiles generated in tmp_path, never on the repository's files: fresh
 certificates (deploy/secure/make-certs.sh) and passwords (deploy/secure/set-passwords.sh, from
-the templates), or a whole profile from services/secure_profile.py, on our own port.
+the templates), or a whole profile from services/launch/secure_profile.py, on our own port.
 Checked: who can connect at all (certificate, user, password) and why not, what each role may
 do (the table in docs/deploy.md, one test per cell; a denied put is dropped silently by the
 router, so "not delivered" is what we observe, proven against a later message on the same
@@ -35,8 +35,7 @@ from interfaces.keys import Keys
 from interfaces.messages import Command, MissionStatus, Pose
 from interfaces.session import SessionConfig, build_zenoh_config, config_value, open_session, subscribe_typed
 from livebus import ROOT, free_port, wait_for
-from services import secure_profile as sp
-
+from services.launch import secure_profile as sp
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 
 SECURE = ROOT / "deploy" / "secure"
@@ -174,10 +173,10 @@ def test_shipped_secure_templates_load_and_hold_no_secrets(name):
 
 
 def test_shipped_templates_are_what_the_generator_makes():
-    """deploy/secure/*.json5 and services/secure_profile.py cannot drift apart."""
+    """deploy/secure/*.json5 and services/launch/secure_profile.py cannot drift apart."""
     router = json5.loads((SECURE / "router.json5").read_text())
     assert router == sp.router_config(Path("@SECURE_DIR@"), sp.default_credentials(), ["tls/127.0.0.1:7448"]), \
-        "regenerate: python -c 'from services.secure_profile import router_template as t; print(t(), end=\"\")' " \
+        "regenerate: python -c 'from services.launch.secure_profile import router_template as t; print(t(), end=\"\")' " \
         "> deploy/secure/router.json5"
     for role in ROLES:
         data = json5.loads((SECURE / f"{role}.json5").read_text())
@@ -445,7 +444,7 @@ def canary(s: zenoh.Session, listener: Listener, tag: str) -> None:
 
 @pytest.fixture(scope="module")
 def acl(tmp_path_factory):
-    """A profile from services/secure_profile.py with per-vehicle ownership, its router, one open
+    """A profile from services/launch/secure_profile.py with per-vehicle ownership, its router, one open
     session per role and the listener."""
     out = tmp_path_factory.mktemp("acl") / "profile"
     creds = [c for c in sp.default_credentials() if c.role not in OWNERS]
@@ -614,7 +613,7 @@ def test_short_mission_through_the_secure_router(secure, tmp_path):
 # faults under the secure profile: kill -9 and restart of plant, controller, mission; the router
 # ---------------------------------------------------------------------------------------------
 class SecureSystem:
-    """A router on a fresh profile from services/secure_profile.py (the plant owning the short
+    """A router on a fresh profile from services/launch/secure_profile.py (the plant owning the short
     mission's vehicles, as ``lbcs up --secure`` makes it), an observer session, and services
     started each with its own role's config."""
 

@@ -76,7 +76,7 @@ def test_sim_stall_exits_1_and_says_so(tmp_path):
 
 
 def test_json_safe_nan_inf_as_null():
-    from sim_plant.summary import json_safe
+    from sim_plant.analysis.summary import json_safe
     import numpy as np
 
     assert json_safe({"a": float("nan"), "b": [float("inf"), np.float64(2.0)], "c": np.int64(3)}) \

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from interfaces.mcap_io import read_messages
+from interfaces.recording import read_messages
 from livebus import ROOT, wait_for
 
 pytestmark = pytest.mark.integration

@@ -1,4 +1,4 @@
-"""services/timing.py on a fake clock: what the service loops wait with and measure with."""
+"""services/core/timing.py on a fake clock: what the service loops wait with and measure with."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import threading
 
 import pytest
 
-from services.timing import RateMeter, SlackCollector, raise_thread_priority, sleep_until
+from services.core.timing import RateMeter, SlackCollector, raise_thread_priority, sleep_until
 
 
 class FakeClock:

@@ -20,7 +20,7 @@ from interfaces.codec import encode
 from interfaces.messages import Pose
 from interfaces.scenario import load_scenario
 from livebus import ROOT, Latest, wait_for
-from services.topic_cmd import period_stats, resolve_key
+from services.tools.topic import period_stats, resolve_key
 from test_live_system import SHORT, start_system
 
 VIDS = load_scenario(SHORT).vehicle_ids
@@ -224,7 +224,7 @@ def test_period_statistics():
 
 def test_node_rows_join_tokens_and_health():
     from interfaces.messages import Health
-    from services.node_cmd import node_rows
+    from services.tools.node import node_rows
 
     def health(service: str, instance: str, reasons: dict[str, int]) -> Health:
         return Health(seq=0, stamp_ns=0, service=service, instance=instance, state="running", received=9,

@@ -6,7 +6,7 @@
 # Usage: deploy/secure/set-passwords.sh [OUT]   (default deploy/secure/out, ignored by git)
 # Then give each host only what it needs: the router host router.json5, credentials.txt, ca.pem,
 # router.pem, router-key.pem; a service host its <role>.json5, ca.pem, <role>.pem, <role>-key.pem.
-# Per-vehicle pose ownership for your own vehicle list: python -m services.secure_profile OUT --owner ...
+# Per-vehicle pose ownership for your own vehicle list: python -m services.launch.secure_profile OUT --owner ...
 set -eu
 here=$(cd "$(dirname "$0")" && pwd)
 out=${1:-$here/out}

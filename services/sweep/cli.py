@@ -63,7 +63,7 @@ from .report import aggregate, limits_text, write_tables
 from .runs import run_live, run_offline
 from .spec import SpecError, SweepSpec
 
-from ..exit_codes import EXIT_FAILED as EXIT_RUN_ERRORS, EXIT_OK, EXIT_USAGE as EXIT_BAD_INPUT
+from services.core.exit_codes import EXIT_FAILED as EXIT_RUN_ERRORS, EXIT_OK, EXIT_USAGE as EXIT_BAD_INPUT
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -128,7 +128,7 @@ def execute(spec: SweepSpec, tasks: list[RunTask], out: Path, *, workers: int | 
     """Run every task, appending each record to ``out/runs.jsonl`` as it finishes."""
     from tqdm import tqdm
 
-    from sim_plant.summary import json_safe
+    from sim_plant.analysis.summary import json_safe
 
     jsonl = out / "runs.jsonl"
     records: list[dict] = []

@@ -11,7 +11,7 @@ from typing import Any, Mapping
 
 import tomli_w
 
-from sim_plant.summary import LiveRunSummary, RunSummary
+from sim_plant.analysis.summary import LiveRunSummary, RunSummary
 
 from .build import RunTask
 from .spec import SweepSpec, flatten
@@ -25,7 +25,7 @@ LIVE_FLAGS = {
 
 def classify_offline(summary: RunSummary) -> tuple[bool, str]:
     """(success, reason) of an offline run, judged as a live one is: a collision fails a run even
-    if it converged, and so does a vehicle outside the arrival radius (sim_plant.arrival)."""
+    if it converged, and so does a vehicle outside the arrival radius (sim_plant.analysis.arrival)."""
     if not summary.collision_free:
         return False, "collision"
     if summary.converged and summary.arrived:

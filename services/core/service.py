@@ -1,0 +1,341 @@
+"""What every service shares: lifecycle, clocks, the fixed-rate tick timer, liveliness, health.
+
+A service is a thin adapter: it builds its pure core, then runs inside :class:`Service`, which
+opens the Zenoh session, declares the liveliness token, publishes health once a second, turns
+SIGINT/SIGTERM into an orderly stop (the service's own stop hooks first, e.g. zero velocity,
+then the session closed) and yields the exit code.
+
+Clock domain: with ``--sim-time`` a service follows the plant's ``Clock`` messages (like ROS's
+``use_sim_time``): rates and timeouts are in simulated time and stamps are simulated ns.
+Otherwise stamps are wall ``time.time_ns()``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import logging
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable, Protocol, TypeVar
+
+import zenoh
+
+from interfaces.codec import RejectCounter
+from interfaces.keys import Keys
+from interfaces.messages import Clock, Health
+from interfaces.session import (
+    Publisher, add_session_args, keys_from_args, open_session, session_config_from_args,
+    subscribe_typed,
+)
+
+from services.core.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE  # noqa: F401 (re-exported)
+from services.core.timing import sleep_until
+from services.core.vehicle_input import DEFAULT_FUTURE_TOLERANCE_S, VehicleInput
+
+LOG = logging.getLogger("lbcs")
+
+M = TypeVar("M")
+
+
+class ClockSource(Protocol):
+    def now_ns(self) -> int: ...
+
+    def wait_until(self, t_ns: int, stop: threading.Event) -> bool:
+        """Block until now_ns() >= t_ns; False if ``stop`` was set first."""
+        ...
+
+
+class WallClock:
+    def now_ns(self) -> int:
+        return time.time_ns()
+
+    def wait_until(self, t_ns: int, stop: threading.Event) -> bool:
+        return sleep_until(t_ns, stop, time.time_ns)
+
+
+class SimClock:
+    """Simulated time from the plant's Clock messages; it stands still when they stop."""
+
+    def __init__(self) -> None:
+        self._t_ns = -1
+        self._speedup = 1.0
+        self._cond = threading.Condition()
+
+    @property
+    def started(self) -> bool:
+        return self._t_ns >= 0
+
+    @property
+    def speedup(self) -> float:
+        return self._speedup
+
+    def now_ns(self) -> int:
+        return max(self._t_ns, 0)
+
+    def on_clock(self, msg: Clock, key: str = "", rx_ns: int = 0) -> None:
+        with self._cond:
+            if msg.stamp_ns < self._t_ns:
+                LOG.warning("simulated clock went back from %d to %d ns (plant restarted?)",
+                            self._t_ns, msg.stamp_ns)
+            self._t_ns, self._speedup = msg.stamp_ns, msg.speedup
+            self._cond.notify_all()
+
+    def wait_until(self, t_ns: int, stop: threading.Event) -> bool:
+        with self._cond:
+            while self._t_ns < t_ns:
+                if stop.is_set():
+                    return False
+                self._cond.wait(0.05)
+        return not stop.is_set()
+
+    def wait_started(self, stop: threading.Event, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self._t_ns < 0 and not stop.is_set() and time.monotonic() < deadline:
+                self._cond.wait(0.05)
+        return self._t_ns >= 0
+
+
+@dataclass
+class Tick:
+    index: int
+    scheduled_ns: int
+    lateness_ns: int
+    skipped: int  # ticks skipped just before this one
+
+
+class TickTimer:
+    """Fixed-rate ticks on a clock. On overrun the missed ticks are skipped, never burst."""
+
+    def __init__(self, clock: ClockSource, period_ns: int, offset_ns: int = 0) -> None:
+        """Ticks at k * period + offset of the clock: on the same grid in every process."""
+        self.clock = clock
+        self.period_ns = int(period_ns)
+        self.offset_ns = int(offset_ns)
+        self._next_index = -(-(clock.now_ns() - self.offset_ns) // self.period_ns)
+        self.missed = 0
+
+    def _at(self, index: int) -> int:
+        return index * self.period_ns + self.offset_ns
+
+    def wait(self, stop: threading.Event) -> Tick | None:
+        index = self._next_index
+        if not self.clock.wait_until(self._at(index), stop):
+            return None
+        now = self.clock.now_ns()
+        behind = (now - self._at(index)) // self.period_ns
+        skipped = 0
+        if behind >= 1:  # a whole period late: drop the ticks we cannot make up
+            skipped = int(behind)
+            index += skipped
+            self.missed += skipped
+        self._next_index = index + 1
+        return Tick(index, self._at(index), now - self._at(index), skipped)
+
+
+def add_common_args(parser: argparse.ArgumentParser) -> None:
+    add_session_args(parser)
+    parser.add_argument("--sim-time", action="store_true",
+                        help="follow the plant's simulated clock (rates and timeouts in sim time)")
+    parser.add_argument("--instance", default=None, help="instance name (default host-pid)")
+    parser.add_argument("--stamp-tolerance", type=_tolerance_arg, default=DEFAULT_FUTURE_TOLERANCE_S,
+                        metavar="S", help="reject a pose or command stamped more than S seconds ahead "
+                        f"of this service's clock (default {DEFAULT_FUTURE_TOLERANCE_S})")
+
+
+def _tolerance_arg(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--stamp-tolerance = {text!r}: not a number") from None
+    if not value > 0.0:  # also rejects NaN
+        raise argparse.ArgumentTypeError(f"--stamp-tolerance = {text}: must be > 0")
+    return value
+
+
+class Service:
+    """Scoped lifecycle of one service process. Use as ``with Service(...) as svc: ...``."""
+
+    def __init__(self, name: str, args: argparse.Namespace) -> None:
+        self.name = name
+        self.args = args
+        self.instance = args.instance or f"{socket.gethostname()}-{os.getpid()}"
+        self.keys: Keys = keys_from_args(args)
+        self.stop = threading.Event()
+        self.rejects = RejectCounter(logging.getLogger(f"lbcs.{name}"))
+        self.received = 0
+        self.rate_hz = 0.0
+        self.detail = ""
+        self.state = "starting"
+        self.log = logging.getLogger(f"lbcs.{name}")
+        self._stop_hooks: list[Callable[[], None]] = []
+        self._cleanup: list[Callable[[], None]] = []
+        self._session: zenoh.Session | None = None
+        self.clock: ClockSource = WallClock()
+        self._signal = 0
+
+    # -- lifecycle -----------------------------------------------------------------------------
+    @property
+    def session(self) -> zenoh.Session:
+        """The open session (from ``with Service(...)`` on)."""
+        if self._session is None:
+            raise RuntimeError(f"{self.name}: the session is used before the service started")
+        return self._session
+
+    def __enter__(self) -> "Service":
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._on_signal)
+        self._session = open_session(session_config_from_args(self.args))
+        self._cleanup.append(self._session.close)
+        token = self.session.liveliness().declare_token(self.keys.alive(self.name, self.instance))
+        self._cleanup.append(token.undeclare)
+        if self.args.sim_time:
+            sim = SimClock()
+            self.subscribe(self.keys.clock, Clock, sim.on_clock)
+            self.clock = sim
+        self._health_pub = Publisher(self.session, self.keys.health(self.name), Health)
+        threading.Thread(target=self._health_loop, name=f"{self.name}-health", daemon=True).start()
+        self.log.info("%s %s started (prefix %s)", self.name, self.instance, self.keys.prefix)
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        self.state = "stopping"
+        self.stop.set()
+        if isinstance(exc, SystemExit) and isinstance(exc.code, str):
+            print(exc.code, file=sys.stderr)  # a usage error found once the mission was known
+        elif exc is not None and not isinstance(exc, (KeyboardInterrupt, SystemExit)):
+            self.log.error("%s failed: %s", self.name, exc, exc_info=(exc_type, exc, tb))
+        for hook in self._stop_hooks:  # e.g. zero velocity, flush recordings
+            self._run_quietly(hook)
+        self._publish_health()
+        for fn in reversed(self._cleanup):
+            self._run_quietly(fn)
+        self.log.info("%s %s stopped", self.name, self.instance)
+        return isinstance(exc, KeyboardInterrupt)
+
+    def _run_quietly(self, fn: Callable[[], None]) -> None:
+        try:
+            fn()
+        except Exception:
+            self.log.exception("during shutdown of %s", self.name)
+
+    def _on_signal(self, signum: int, frame) -> None:
+        self._signal = signum
+        self.stop.set()
+
+    @property
+    def interrupted(self) -> bool:
+        return self._signal != 0
+
+    def on_stop(self, hook: Callable[[], None]) -> None:
+        """Run ``hook`` first thing when stopping (before the session closes)."""
+        self._stop_hooks.append(hook)
+
+    def on_close(self, fn: Callable[[], None]) -> None:
+        """Run ``fn`` while closing, before what was opened earlier (undeclare a queryable...)."""
+        self._cleanup.append(fn)
+
+    def queryable(self, key: str, handler: Callable[[zenoh.Query], None]) -> None:
+        """Answer queries on ``key``; an exception in ``handler`` is logged, never raised."""
+        def guarded(query: zenoh.Query) -> None:
+            try:
+                handler(query)
+            except Exception:
+                self.log.exception("answering a query on %s", key)
+
+        self.on_close(self.session.declare_queryable(key, guarded).undeclare)
+
+    def running(self) -> None:
+        """Start-up is over: move what it allocated out of the collector's way, so that a
+        full collection (tens of ms with a big heap) does not stall a tick."""
+        gc.collect()
+        gc.freeze()
+        self.state = "running"
+
+    # -- messaging -----------------------------------------------------------------------------
+    def publisher(self, key: str, cls: type[M]) -> Publisher[M]:
+        # BLOCK, not Zenoh's default DROP: under a burst (lockstep, speed-up) a dropped pose or
+        # command is a lost control input; a full queue should slow the sender instead.
+        pub: Publisher[M] = Publisher(self.session, key, cls, congestion_control=zenoh.CongestionControl.BLOCK)
+        self._cleanup.append(pub.close)
+        return pub
+
+    def subscribe(self, key: str, cls: type, handler) -> zenoh.Subscriber:
+        def counted(msg, k, rx_ns):
+            if self.stop.is_set():  # shutting down: publishers may be gone already
+                return
+            self.received += 1
+            handler(msg, k, rx_ns)
+
+        sub = subscribe_typed(self.session, key, cls, counted, self.rejects, logger=self.log)
+        self._cleanup.append(sub.undeclare)
+        return sub
+
+    def watch_peers(self, on_change: Callable[[str, str, bool], None] | None = None) -> None:
+        """Follow every service's liveliness token: log joins and leaves (a killed peer's token
+        goes within milliseconds, a hung one's at lease expiry) and call
+        ``on_change(service, instance, alive)``. ``self.peers`` holds who is alive now."""
+        self.peers: dict[str, set[str]] = {}
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            parts = str(sample.key_expr).split("/")
+            service, instance = (parts[-2], parts[-1]) if len(parts) >= 2 else ("?", "?")
+            alive = sample.kind == zenoh.SampleKind.PUT
+            group = self.peers.setdefault(service, set())
+            was = bool(group)
+            (group.add if alive else group.discard)(instance)
+            if (service, instance) != (self.name, self.instance):
+                restarted = alive and was
+                self.log.info("peer %s/%s %s", service, instance,
+                              "joined (another instance is up)" if restarted else ("joined" if alive else "left"))
+                if on_change is not None:
+                    on_change(service, instance, alive)
+
+        sub = self.session.liveliness().declare_subscriber(self.keys.alive_all, on_sample, history=True)
+        self._cleanup.append(sub.undeclare)
+
+    def vehicle_input(self, ids: tuple[str, ...]) -> VehicleInput:
+        """The per-vehicle message checks (mission ids, key, clock) counted in ``rejects``."""
+        clock = self.clock
+
+        def now_ns() -> int:
+            return clock.now_ns() if getattr(clock, "started", True) else -1
+
+        def rate() -> float:
+            # A run "as fast as possible" publishes a tiny speed-up: its rate is unknown, allow 20x.
+            speedup = getattr(clock, "speedup", 1.0)
+            return 20.0 if speedup < 1e-6 else speedup
+
+        return VehicleInput(ids, self.keys, self.rejects, now_ns,
+                            getattr(self.args, "stamp_tolerance", DEFAULT_FUTURE_TOLERANCE_S), rate)
+
+    def wait_clock(self, timeout_s: float = 30.0) -> bool:
+        """With --sim-time, wait for the first Clock message; True at once on wall time."""
+        if isinstance(self.clock, SimClock):
+            ok = self.clock.wait_started(self.stop, timeout_s)
+            if not ok and not self.stop.is_set():
+                self.log.error("no simulated clock on %s within %.0f s", self.keys.clock, timeout_s)
+            return ok
+        return True
+
+    # -- health --------------------------------------------------------------------------------
+    def _health_loop(self) -> None:
+        while not self.stop.wait(1.0):
+            self._publish_health()
+
+    def _publish_health(self) -> None:
+        try:
+            snap = self.rejects.snapshot()
+            self._health_pub.publish(
+                stamp_ns=self.clock.now_ns(), service=self.name,
+                instance=self.instance, state=self.state, received=self.received,
+                rejected=self.rejects.total, rejected_by_reason={k[:256]: v for k, v in snap.items()},
+                rate_hz=float(self.rate_hz), detail=self.detail[:256])
+        except Exception:
+            self.log.exception("cannot publish health")

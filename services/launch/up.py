@@ -1,0 +1,135 @@
+"""``lbcs up [SCENARIO]``: the whole live system, each service its own OS process.
+
+The launcher opens one Zenoh peer on loopback that every service connects to (gossip scouting
+then links the services to each other directly; no router to install), starts the services in
+dependency order, waits for each one's liveliness token, shows progress, waits for the
+mission's outcome and stops everything in order: controller first (it sends zero commands),
+then the plant or bridge, the mission, and the recorder last (it finalises the file).
+Exit code 0 only when the mission succeeded.
+
+It supervises (like systemd's ``Restart=on-failure`` or a ROS 2 launch ``respawn``): a service
+that dies is restarted with backoff while the swarm holds (the plant stops vehicles without
+fresh commands), a recorder into a new file; ``--no-respawn`` ends the run instead. Progress lines
+show the speed-up achieved, missed ticks, held vehicles and restarts; ``--json FILE`` writes the
+final summary.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+from importlib import resources
+from pathlib import Path
+from typing import Callable
+
+from interfaces.scenario import ScenarioError, load_scenario
+from interfaces.keys import DEFAULT_PREFIX
+from interfaces.session import LOCAL_UP_ENDPOINT, validate_endpoint
+
+from services.mavlink.launch import add_mavlink_arguments, run_mavlink
+from services.core.service import EXIT_USAGE
+from services.core.out_paths import check_outputs
+from services.launch.supervisor import SIM_TIME_STOPPED_S, Launcher
+
+def default_scenario() -> Path:
+    return Path(str(resources.files("services") / "default_scenario.toml"))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("scenario", nargs="?", default=None,
+                        help="scenario TOML (default: the embedded short mission)")
+    parser.add_argument("--speedup", type=float, default=1.0,
+                        help="simulated seconds per wall second, at most (simulated plant; default 1): "
+                             "a busy machine slows the run down, and the speed-up achieved is reported")
+    parser.add_argument("--lockstep", action="store_true",
+                        help="plant and controller in strict lockstep: reproducible, as the offline sampled "
+                             "simulation (with --speedup 0: as fast as the loop allows)")
+    parser.add_argument("--record", metavar="FILE", default=None, help="record the session to MCAP (default: none)")
+    parser.add_argument("--plant", choices=["sim", "mavlink"], default="sim",
+                        help="simulated vehicles, or MAVLink rovers (mavsim, or --vehicle ID=URL) (default sim)")
+    parser.add_argument("--form", choices=["paper", "exact"], default=None,
+                        help="control law: (20)-(21) as printed, or the exact gradient (default: the scenario's)")
+    parser.add_argument("--xi", type=float, default=None,
+                        help="the paper's noise level xi in [0, 1] (default: the scenario's noise.xi)")
+    parser.add_argument("--pos-sigma", type=float, default=None, metavar="M",
+                        help="Gaussian position noise on the poses, m (default: the scenario's, 0)")
+    parser.add_argument("--delay-ms", type=float, default=None,
+                        help="fixed pose delay, ms (default: the scenario's, 0)")
+    parser.add_argument("--jitter-ms", type=float, default=None,
+                        help="random extra pose delay (std-dev), ms (default: the scenario's, 0)")
+    parser.add_argument("--drop", type=float, default=None, metavar="P",
+                        help="pose drop probability in [0, 1] (default: the scenario's, 0)")
+    parser.add_argument("--prefix", default=DEFAULT_PREFIX,
+                        help=f"key prefix lbcs/<swarm> of every message (default {DEFAULT_PREFIX})")
+    parser.epilog = ("examples:  lbcs up --speedup 5   |   lbcs up scenarios/ex8_3_obstacles.toml --speedup 20 "
+                     "--record s.mcap --json summary.json   |   lbcs up --drop 0.1 --delay-ms 50")
+    parser.add_argument("--listen", metavar="EP", default=LOCAL_UP_ENDPOINT,
+                        help=f"where the system listens (default {LOCAL_UP_ENDPOINT}, where every other "
+                             "lbcs command looks when given no --connect; if it is taken, a free port is "
+                             "used and printed)")
+    parser.add_argument("--log-dir", default=None, help="service logs (default out/logs/<time>)")
+    parser.add_argument("--timeout", type=float, default=None, metavar="S",
+                        help="wall seconds before giving up (default: none beyond the mission's own "
+                             "time limit in mission time, and simulated time standing still for "
+                             f"{SIM_TIME_STOPPED_S:.0f} s)")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    parser.add_argument("--no-respawn", action="store_true",
+                        help="end the run when a service dies (default: restart it with backoff)")
+    parser.add_argument("--max-restarts", type=int, default=5, metavar="N",
+                        help="restarts per service before the run fails (default 5)")
+    parser.add_argument("--json", metavar="FILE", default=None, help="write the final summary as JSON")
+    parser.add_argument("--secure", action="store_true",
+                        help="run on the secure profile: a throwaway CA, a certificate and password per "
+                             "service and a router with access control, removed at the end (default: an "
+                             "open loopback peer that any local process can join and command vehicles on)")
+    parser.add_argument("--keep-credentials", metavar="DIR", default=None,
+                        help="with --secure: generate the credentials in DIR and keep them, for other "
+                             "tools during the run (lbcs impair --zenoh-config DIR/operator.json5, ...)")
+    add_mavlink_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    path = Path(args.scenario) if args.scenario else default_scenario()
+    try:
+        load_scenario(path)
+    except ScenarioError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if getattr(args, "keep_credentials", None) is not None and not getattr(args, "secure", False):
+        print("error: --keep-credentials DIR needs --secure", file=sys.stderr)
+        return EXIT_USAGE
+    if args.speedup < 0 or not math.isfinite(args.speedup):
+        print(f"error: --speedup = {args.speedup}: must be a finite number >= 0", file=sys.stderr)
+        return EXIT_USAGE
+    if not str(args.listen).startswith("tcp/"):
+        print(f"error: --listen {args.listen!r}: lbcs up listens on a tcp/HOST:PORT endpoint", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        validate_endpoint(args.listen)
+    except ValueError as exc:
+        print(f"error: --listen: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.max_restarts < 0:
+        print(f"error: --max-restarts = {args.max_restarts}: must be >= 0", file=sys.stderr)
+        return EXIT_USAGE
+    if not check_outputs("up", (args.json, "--json", False), (args.record, "--record", False),
+                         (args.log_dir, "--log-dir", True)):
+        return EXIT_USAGE
+    return PLANT_BACKENDS[args.plant](args, path)
+
+
+def run_sim(args: argparse.Namespace, path: Path) -> int:
+    """``lbcs up --plant sim``: the simulated plant (RK4 swarm) on simulated time."""
+    launcher = Launcher(args, path)
+
+    def on_signal(signum, frame):
+        launcher.stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_signal)
+    return launcher.run()
+
+
+# What ``--plant`` chooses: each entry starts its plant side and runs the mission to its end.
+PLANT_BACKENDS: dict[str, Callable[[argparse.Namespace, Path], int]] = {"sim": run_sim, "mavlink": run_mavlink}

@@ -1,0 +1,302 @@
+"""``lbcs bridge``: MAVLink rovers (ArduPilot Rover, or ``lbcs mavsim``) as a plant backend.
+
+The vehicles are the mission's (``--scenario FILE``, or asked of the mission service): each
+``--vehicle ID=URL`` (or ``[[vehicles]]`` of ``--config``) says where one of them is reached; a
+mission vehicle without a URL is left to another plant (a mixed swarm), a URL for a vehicle
+the mission does not have is an error. Poses and commands go through the same
+:class:`services.plant.port.PlantPort` as the simulated plant's: per-vehicle ``Pose`` by default
+(``--pose-form``), commands in either form, the clamp to the mission's limits, and the command
+timeout counted from receipt on the wall clock (``--command-timeout``, default the mission's
+``live.command_timeout_s``).
+
+Per vehicle: one MAVLink connection (any pymavlink URL: ``udpout:HOST:PORT`` for a rover or
+SITL serving UDP, ``tcp:HOST:PORT``, a serial device...). The bridge
+
+* sends a GCS heartbeat at 1 Hz and waits for the vehicle's heartbeat (autopilot != INVALID,
+  type != GCS); the vehicle's system id is learned from it unless pinned (``ID=URL@SYSID``);
+* asks for LOCAL_POSITION_NED and ATTITUDE (GLOBAL_POSITION_INT with ``--position global``) at
+  ``--telemetry-hz`` with MAV_CMD_SET_MESSAGE_INTERVAL;
+* sets GUIDED (``--guided``) and also arms (``--arm``) only when told, once, at the first
+  heartbeat; it never re-arms by itself after a link loss;
+* at ``--rate-hz``, sends
+  SET_POSITION_TARGET_LOCAL_NED, frame BODY_OFFSET_NED, type_mask 0x05E7 (velocity + yaw rate):
+  vx = v, vy = 0, yaw_rate = -w. vy stays 0 because ArduPilot Rover adds a lateral velocity to
+  the speed magnitude (speed = sign(vx) |(vx, vy)|) instead of turning; the turn is carried by
+  the yaw rate alone. No command for ``--command-timeout`` s (or ``hold``) -> zero velocity and
+  zero yaw rate are sent instead (the rover stops and stays in GUIDED); so they are if the
+  bridge's own loop stops applying commands for that long;
+* publishes each position message as a pose in the ENU world frame (x = east = NED y,
+  y = north = NED x, theta = pi/2 - yaw), stamped with the wall time of receipt (the plant
+  clock); v_m_s / w_rad_s are the command being sent. ``--position local`` (default) takes
+  LOCAL_POSITION_NED as is: every rover must share one EKF origin (SITL/mavsim do; real rovers
+  after SET_GPS_GLOBAL_ORIGIN). ``--position global`` converts GLOBAL_POSITION_INT around
+  ``--origin LAT,LON``, which puts rovers with different EKF origins into one frame;
+* publishes ``LinkHealth`` on ``keys.link(id)`` at 1 Hz and on every change of connected / mode /
+  armed / system id: connected = heartbeats within ``--link-timeout`` on an open connection;
+  mode and armed as the last heartbeat says. A TCP link that is lost (or not listening yet) is
+  retried forever with backoff (0.5 s doubling to 5 s); only the receive thread opens and
+  closes a connection, so nothing closes a socket under a reader;
+* sends zero targets while the vehicle is not connected, not in GUIDED (a pilot chose MANUAL or
+  HOLD) or disarmed, whatever the controller says; targets go out from one sender thread per
+  vehicle that does nothing else (non-blocking sockets, no bus I/O), so nothing delays them;
+* rejects and counts NaN/inf positions and positions beyond ``POSITION_BOUND_M`` (1e6 m) in x or
+  y, never publishing them; logs STATUSTEXT at most 5 lines per vehicle per 10 s;
+* re-sends its SET_MESSAGE_INTERVAL requests every 5 s (a relay such as MAVProxy lowers the
+  rates about 10 s after it starts, unless run with ``--streamrate -1``);
+* with ``--guid-timeout S`` sets the vehicle's GUID_TIMEOUT by PARAM_SET at each link-up and
+  checks the PARAM_VALUE answer.
+
+On SIGINT/SIGTERM the bridge sends zero targets to every vehicle (and with ``--on-exit hold``
+or ``disarm`` also switches to HOLD or disarms) before it closes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+import time
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import threading
+
+import numpy as np
+
+from interfaces.keys import validate_id
+from interfaces.scenario import Scenario, ScenarioError, load_scenario
+
+from services.mavlink.link import VehicleLink, VehicleSpec
+from services.core.mission_client import fetch_mission
+from services.plant.port import POSE_FORMS, CommandSet, PlantPort, PoseSample, run_backend
+from services.core.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, add_common_args
+from services.core.timing import RateMeter
+
+DEFAULTS: dict[str, Any] = {
+    "arm": False, "guided": False, "rate_hz": 20.0, "telemetry_hz": 20.0, "command_timeout_s": None,
+    "link_timeout_s": 3.0, "signing_key": None, "source_system": 255, "source_component": 191,
+    "position": "local", "origin": None, "on_exit": "stop", "guid_timeout_s": None, "pose_form": "vehicle",
+}
+
+def parse_vehicle(text: str) -> VehicleSpec:
+    """``ID=URL`` or ``ID=URL@SYSID``."""
+    vid, sep, url = text.partition("=")
+    if not sep or not url:
+        raise ValueError(f"--vehicle {text!r}: expected ID=URL[@SYSID], e.g. ugv0=udpout:127.0.0.1:14550")
+    validate_id(vid, "vehicle id")
+    sysid = None
+    if "@" in url:
+        url, _, s = url.rpartition("@")
+        sysid = int(s)
+        if not 1 <= sysid <= 255:
+            raise ValueError(f"--vehicle {text!r}: system id must be 1..255")
+    return VehicleSpec(vid, url, sysid)
+
+
+def load_config(path: str) -> dict[str, Any]:
+    """TOML (``.toml``) or JSON config: the option names with '_' (``rate_hz``, ``arm``...) and
+    ``[[vehicles]]`` tables with ``id``, ``url`` and optionally ``sysid``, ``signing_key``."""
+    text = Path(path).read_text(encoding="utf-8")
+    data = tomllib.loads(text) if path.endswith(".toml") else json.loads(text)
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: top level must be a table/object")
+    unknown = set(data) - set(DEFAULTS) - {"vehicles"}
+    if unknown:
+        raise ValueError(f"{path}: unknown keys {sorted(unknown)}")
+    return data
+
+
+def _vehicle_arg(text: str) -> VehicleSpec:
+    try:
+        return parse_vehicle(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_common_args(parser)
+    parser.add_argument("--scenario", default=None, metavar="FILE",
+                        help="the mission's vehicles and limits from this scenario (default: ask the "
+                             "mission service)")
+    parser.add_argument("--mission-timeout", type=float, default=60.0, metavar="S")
+    g = parser.add_argument_group("MAVLink bridge")
+    g.add_argument("--vehicle", action="append", type=_vehicle_arg, default=[], metavar="ID=URL[@SYSID]",
+                   help="a vehicle and its MAVLink URL, e.g. ugv0=udpout:127.0.0.1:14550 (repeatable)")
+    g.add_argument("--config", metavar="FILE", default=None,
+                   help="TOML/JSON file with the options and [[vehicles]] (command line wins)")
+    g.add_argument("--arm", action="store_const", const=True, default=None,
+                   help="set GUIDED and arm each vehicle at its first heartbeat")
+    g.add_argument("--guided", action="store_const", const=True, default=None,
+                   help="set GUIDED (without arming) at the first heartbeat")
+    g.add_argument("--rate-hz", type=float, default=None, help="target renewal rate (default 20)")
+    g.add_argument("--telemetry-hz", type=float, default=None,
+                   help="position/attitude rate asked of the vehicle (default 20; 0: do not ask)")
+    g.add_argument("--command-timeout", dest="command_timeout_s", type=float, default=None, metavar="S",
+                   help="no Command for S seconds -> send zero velocity (default: the mission's "
+                        "live.command_timeout_s)")
+    g.add_argument("--pose-form", choices=POSE_FORMS, default=None,
+                   help="vehicle (default): one Pose per vehicle on plant/<id>/pose; batch: one "
+                        "PoseBatch per sample on plant/poses; both")
+    g.add_argument("--link-timeout", dest="link_timeout_s", type=float, default=None, metavar="S",
+                   help="no heartbeat for S seconds -> link lost (default 3)")
+    g.add_argument("--signing-key", default=None, help="MAVLink 2 signing key (64 hex digits)")
+    g.add_argument("--source-system", type=int, default=None, help="our MAVLink system id (default 255)")
+    g.add_argument("--source-component", type=int, default=None,
+                   help="our MAVLink component id (default 191, onboard computer)")
+    g.add_argument("--position", choices=("local", "global"), default=None,
+                   help="pose from LOCAL_POSITION_NED (default) or GLOBAL_POSITION_INT around --origin")
+    g.add_argument("--origin", default=None, metavar="LAT,LON", help="world origin for --position global")
+    g.add_argument("--on-exit", choices=("stop", "hold", "disarm"), default=None,
+                   help="on exit: zero velocity (default), also HOLD mode, or also disarm")
+    g.add_argument("--guid-timeout", dest="guid_timeout_s", type=float, default=None, metavar="S",
+                   help="set the vehicle's GUID_TIMEOUT to S seconds (PARAM_SET, checked with "
+                        "PARAM_VALUE) at every link-up, so a dead bridge stops the rover quickly")
+
+
+def resolve(args: argparse.Namespace) -> tuple[dict[str, Any], list[VehicleSpec]]:
+    """Options (command line > config file > defaults) and the vehicle list."""
+    cfg = load_config(args.config) if args.config else {}
+    opts = {k: (getattr(args, k) if getattr(args, k, None) is not None else cfg.get(k, d))
+            for k, d in DEFAULTS.items()}
+    vehicles: dict[str, VehicleSpec] = {}
+    for row in cfg.get("vehicles", []):
+        if not isinstance(row, dict) or "id" not in row or "url" not in row:
+            raise ValueError(f"{args.config}: each [[vehicles]] needs id and url")
+        spec = VehicleSpec(validate_id(str(row["id"]), "vehicle id"), str(row["url"]),
+                           int(row["sysid"]) if "sysid" in row else None, row.get("signing_key"))
+        vehicles[spec.vid] = spec
+    for spec in args.vehicle:
+        vehicles[spec.vid] = spec
+    if not vehicles:
+        raise ValueError("no vehicles: give --vehicle ID=URL or a --config with [[vehicles]]")
+    if not all(opts[k] is None or math.isfinite(opts[k]) and opts[k] > 0
+               for k in ("rate_hz", "command_timeout_s", "link_timeout_s")):
+        raise ValueError("--rate-hz, --command-timeout and --link-timeout must be > 0")
+    gt = opts["guid_timeout_s"]
+    if gt is not None and not (math.isfinite(gt) and 0.1 <= gt <= 60.0):
+        raise ValueError("--guid-timeout must be within 0.1..60 s")
+    if opts["position"] == "global":
+        if not opts["origin"]:
+            raise ValueError("--position global needs --origin LAT,LON")
+        lat, lon = (float(x) for x in str(opts["origin"]).split(",")[:2])
+        opts["origin"] = (lat, lon)
+    if opts["pose_form"] not in POSE_FORMS:
+        raise ValueError(f"pose_form = {opts['pose_form']!r}: one of {', '.join(POSE_FORMS)}")
+    opts["arm"] = bool(opts["arm"])
+    opts["guided"] = bool(opts["guided"]) or opts["arm"]
+    return opts, list(vehicles.values())
+
+
+class MavlinkBackend:
+    """MAVLink rovers as a plant backend: one :class:`VehicleLink` each; ``sample`` takes the
+    positions received since the last call (and does the links' housekeeping every 0.1 s),
+    ``apply`` hands each link what to drive at (its sender thread sends it at ``--rate-hz``)."""
+
+    HOUSEKEEPING_S = 0.1  # heartbeats, link health, telemetry re-requests
+
+    def __init__(self, specs: list[VehicleSpec], opts: dict[str, Any], svc: Service) -> None:
+        self.svc = svc
+        self._new = threading.Event()
+        self.links = [VehicleLink(spec, opts, svc, on_pose=self._new) for spec in specs]
+        self.ids = tuple(spec.vid for spec in specs)
+        self._next_housekeeping = time.monotonic()
+        self._poses_rate = RateMeter()
+
+    def start(self) -> None:
+        for link in self.links:
+            link.start()
+
+    def apply(self, commands: CommandSet) -> None:
+        for i, link in enumerate(self.links):
+            link.set_command(float(commands.v_m_s[i]), float(commands.w_rad_s[i]), commands.reason(i))
+
+    def sample(self, timeout_s: float) -> PoseSample | None:
+        self._housekeeping()
+        if self._new.wait(timeout_s):
+            self._new.clear()
+        got = [(i, p) for i, link in enumerate(self.links) if (p := link.take_pose()) is not None]
+        if not got:
+            return None
+        index = np.array([i for i, _ in got], dtype=np.int64)
+        rows = np.array([p[1:] for _, p in got], dtype=np.float64)
+        stamps = np.array([p[0] for _, p in got], dtype=np.int64)
+        return PoseSample(index, stamps, rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3], rows[:, 4])
+
+    def _housekeeping(self) -> None:
+        now = time.monotonic()
+        if now < self._next_housekeeping:
+            return
+        self._next_housekeeping = max(self._next_housekeeping + self.HOUSEKEEPING_S, now)
+        for link in self.links:
+            try:
+                link.tick(now)
+            except Exception:  # never let one vehicle's bookkeeping stop the others
+                self.svc.log.exception("%s: tick", link.vid)
+        rate = self._poses_rate.update(sum(link.st.poses for link in self.links))
+        if rate is not None:
+            self.svc.rate_hz = rate
+            self.svc.detail = " ".join(link.detail() for link in self.links)[:256]
+
+    def close(self) -> None:
+        """Zero targets (and HOLD / disarm as asked) to every vehicle, then close the links."""
+        for link in self.links:
+            link.thread.join(timeout=1.0)
+            link.sender.join(timeout=1.0)
+        for link in self.links:
+            link.stop_vehicle()
+            link._close(publish=False)  # the bridge going away is not a vehicle's link loss
+            self.svc.log.info("%s: %s; %d positions rejected", link.vid, link.send_stats.summary(),
+                              link.st.rejected_positions)
+
+
+def _mission(svc: Service, args: argparse.Namespace, given: Scenario | None) -> Scenario | None:
+    if given is not None:
+        return given
+    got = fetch_mission(svc.session, svc.keys, svc.stop, args.mission_timeout,
+                            hint=", or give --scenario FILE")
+    return None if got is None else got[1]
+
+
+def run(args: argparse.Namespace) -> int:
+    if getattr(args, "sim_time", False):
+        print("error: the bridge runs on wall time (vehicles are real); drop --sim-time", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        opts, specs = resolve(args)
+        # a bad file is a usage error, before any connection
+        given = load_scenario(args.scenario) if args.scenario else None
+    except (ValueError, OSError, tomllib.TOMLDecodeError, ScenarioError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    # pymavlink logs every badly signed packet at INFO (tens a second with a wrong key).
+    logging.getLogger("pymavlink").setLevel(logging.WARNING)
+    with Service("bridge", args) as svc:
+        scenario = _mission(svc, args, given)
+        if scenario is None:
+            return EXIT_OK if svc.stop.is_set() else EXIT_FAILED
+        if opts["command_timeout_s"] is None:
+            opts["command_timeout_s"] = scenario.live.command_timeout_s
+        backend = MavlinkBackend(specs, opts, svc)
+        g = scenario.geometry
+        try:
+            port = PlantPort(svc, scenario.vehicle_ids, backend.ids, now_ns=time.time_ns,
+                             command_timeout_s=opts["command_timeout_s"], v_max_m_s=g.v_max,
+                             w_max_rad_s=g.w_max, pose_form=opts["pose_form"],
+                             stamp_tolerance_s=args.stamp_tolerance)
+        except ValueError as exc:
+            svc.log.error("--vehicle: %s", exc)
+            return EXIT_USAGE
+        elsewhere = [v for v in scenario.vehicle_ids if v not in backend.ids]
+        if elsewhere:
+            svc.log.info("mission vehicles not bridged here (another plant serves them): %s", ", ".join(elsewhere))
+        svc.on_stop(backend.close)
+        backend.start()
+        svc.running()
+        svc.log.info("bridging %d vehicles at %.0f Hz: %s", len(specs), opts["rate_hz"],
+                     ", ".join(f"{s.vid}={s.url}" for s in specs))
+        run_backend(svc, port, backend)
+        return EXIT_OK
+    return EXIT_FAILED

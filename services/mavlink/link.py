@@ -1,0 +1,571 @@
+"""One MAVLink rover as seen by ``lbcs bridge``: its connection, its threads and its state.
+
+A :class:`VehicleLink` owns one pymavlink connection: a receive thread (heartbeats, telemetry,
+STATUSTEXT; the only thread that opens and closes the connection, reconnecting with backoff), a
+sender thread that only sends targets, and the LinkHealth it publishes. Its poses and commands
+go through the plant port (:class:`services.mavlink.bridge.MavlinkBackend`): the link keeps the latest
+position it received and drives at what the port last applied. What it does on the wire is
+described in :mod:`services.mavlink.bridge`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import select
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from interfaces import mavlink as mv
+from interfaces.mavlink import mavlink
+from interfaces.messages import LinkHealth
+
+from services.core.service import Service
+
+_AUTOPILOT_INVALID = mavlink.MAV_AUTOPILOT_INVALID
+_TYPE_GCS = mavlink.MAV_TYPE_GCS
+
+
+@dataclass
+class VehicleSpec:
+    """One rover on the command line: ``ID=URL[@SYSID]`` (and its signing key, if any)."""
+
+    vid: str
+    url: str
+    sysid: int | None = None
+    signing_key: str | None = None
+
+
+POSITION_BOUND_M = 1e6
+RECONNECT_MIN_S = 0.5            # first retry after a failed open / lost TCP link
+RECONNECT_MAX_S = 5.0            # backoff doubles up to this, and retries go on forever
+TELEMETRY_REREQUEST_S = 5.0      # a relay (MAVProxy) lowers our rates after ~10 s: ask again
+STATUSTEXT_BURST = 5             # STATUSTEXT lines logged per vehicle per window...
+STATUSTEXT_WINDOW_S = 10.0       # ...the rest are counted and summarised
+PARAM_TRIES = 5                  # PARAM_SET GUID_TIMEOUT attempts, 1 s each
+
+
+@dataclass
+class _State:
+    """What the bridge knows about one vehicle (guarded by VehicleLink.lock)."""
+
+    sysid: int | None = None
+    last_hb: float | None = None       # monotonic time of the last vehicle heartbeat
+    mode: int = -1
+    armed: bool = False
+    connected: bool = False            # heartbeats within --link-timeout on an open connection
+    att_yaw: float | None = None
+    att_rate: float = 0.0
+    cmd_v: float = 0.0
+    cmd_w: float = 0.0
+    cmd_applied: float | None = None   # monotonic time the plant loop last applied a command
+    cmd_why: str = "no command"        # why the port says not to drive ('' = drive)
+    sent_v: float = 0.0
+    sent_w: float = 0.0
+    holding: str = ""                  # why zero targets are sent ("" = the controller's command)
+    poses: int = 0
+    pose: tuple[int, float, float, float, float, float] | None = None  # stamp_ns, x, y, theta, v, w
+    pose_new: bool = False
+    rejected_positions: int = 0
+    acks: dict[int, int] = field(default_factory=dict)
+    params: dict[str, float] = field(default_factory=dict)
+    guid_timeout_ok: bool | None = None
+
+
+class _SendStats:
+    """Gaps between consecutive targets sent (the figure that matters for GUID_TIMEOUT)."""
+
+    def __init__(self) -> None:
+        self.last: float | None = None
+        self.n = 0
+        self.max_gap = 0.0
+        self.over_100ms = 0
+        self.over_250ms = 0
+
+    def sent(self, now: float) -> None:
+        if self.last is not None:
+            gap = now - self.last
+            self.max_gap = max(self.max_gap, gap)
+            self.over_100ms += gap > 0.1
+            self.over_250ms += gap > 0.25
+        self.last = now
+        self.n += 1
+
+    def summary(self) -> str:
+        return (f"{self.n} targets, max gap {1000 * self.max_gap:.0f} ms, "
+                f"{self.over_100ms} gaps > 100 ms, {self.over_250ms} > 250 ms")
+
+
+def position_ok(x: float, y: float) -> bool:
+    """A vehicle position worth publishing: finite and within POSITION_BOUND_M."""
+    return math.isfinite(x) and math.isfinite(y) and abs(x) <= POSITION_BOUND_M and abs(y) <= POSITION_BOUND_M
+
+
+class VehicleLink:
+    """One vehicle: its MAVLink connection, a receive thread (which alone opens and closes the
+    connection), a sender thread (targets at --rate-hz, nothing else), and the service loop's
+    heartbeat / link-health / telemetry duties (:meth:`tick`)."""
+
+    def __init__(self, spec: VehicleSpec, opts: dict[str, Any], svc: Service,
+                 on_pose: threading.Event | None = None) -> None:
+        """``on_pose`` is set at every new pose (the backend's loop waits on it)."""
+        self.spec, self.opts, self.svc = spec, opts, svc
+        self.on_pose = on_pose
+        self.vid = spec.vid
+        self.key = spec.signing_key or opts["signing_key"]
+        self.tcp = spec.url.startswith("tcp:")
+        self.lock = threading.RLock()      # state
+        self.send_lock = threading.Lock()  # the connection's writes (and its close)
+        self.st = _State(sysid=spec.sysid)
+        self.conn: Any = None
+        self.setup_done = False
+        self.link_pub = svc.publisher(svc.keys.link(self.vid), LinkHealth)
+        self._last_link_pub = 0.0
+        self._last_link_state: tuple | None = None
+        self._last_gcs_hb = 0.0
+        self._last_telemetry_req = 0.0
+        self._next_open = 0.0
+        self._backoff = RECONNECT_MIN_S
+        self._open_failures = 0
+        self._reopen = threading.Event()   # set by tick on a TCP link timeout; the rx thread acts
+        self._last_reject_log = -math.inf
+        self._text_window = (-math.inf, 0, 0)  # (window start, logged, suppressed)
+        self.send_stats = _SendStats()
+        self.thread = threading.Thread(target=self._rx_loop, name=f"bridge-{self.vid}-rx", daemon=True)
+        self.sender = threading.Thread(target=self._tx_loop, name=f"bridge-{self.vid}-tx", daemon=True)
+
+    def start(self) -> None:
+        self.thread.start()
+        self.sender.start()
+
+    # ---- connection (receive thread only) ----------------------------------------------------
+    def _open(self) -> bool:
+        try:
+            kw: dict[str, Any] = {"retries": 0} if self.tcp else {}
+            conn = mv.mavlink_connection(self.spec.url, source_system=self.opts["source_system"],
+                                         source_component=self.opts["source_component"],
+                                         signing_key=self.key, **kw)
+        except (OSError, ValueError) as exc:
+            self._open_failures += 1
+            # first failure and then every 10th: a vehicle that is not up yet is not an error
+            if self._open_failures == 1 or self._open_failures % 10 == 0:
+                self.svc.log.warning("%s: cannot open %s (%s); retry %d, every <= %.0f s", self.vid,
+                                     self.spec.url, exc, self._open_failures, RECONNECT_MAX_S)
+            return False
+        with self.lock:
+            self.conn = conn
+        self.svc.log.info("%s: opened %s", self.vid, self.spec.url)
+        self._send_gcs_heartbeat(force=True)
+        return True
+
+    def _close(self, publish: bool = True) -> None:
+        with self.send_lock:  # never under a write in progress
+            with self.lock:
+                conn, self.conn = self.conn, None
+            if conn is not None:
+                try:
+                    conn.close()
+                except OSError:
+                    pass
+        if publish:
+            self._mark_down("connection closed")
+
+    def _mark_down(self, why: str) -> None:
+        with self.lock:
+            was = self.st.connected
+            self.st.connected = False
+        if was:
+            self.svc.log.warning("%s: link down (%s)", self.vid, why)
+            self.publish_link(force=True)
+
+    def _send(self, fn, *a, **kw) -> bool:
+        with self.send_lock:
+            conn = self.conn
+            if conn is None:
+                return False
+            try:
+                fn(conn, *a, **kw)
+                return True
+            except (OSError, ValueError) as exc:  # non-blocking sockets: a full buffer drops
+                self.svc.log.debug("%s: send failed: %s", self.vid, exc)
+                return False
+
+    def _send_gcs_heartbeat(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if force or now - self._last_gcs_hb >= 1.0:
+            self._last_gcs_hb = now
+            self._send(mv.send_gcs_heartbeat)
+
+    # ---- receive -----------------------------------------------------------------------------
+    def _rx_loop(self) -> None:
+        stop = self.svc.stop
+        while not stop.is_set():
+            if self._reopen.is_set():
+                self._reopen.clear()
+                if self.conn is not None:
+                    self._close()
+                    self._schedule_reopen()
+            if self.conn is None:
+                # the retry time is set only by a failed attempt (an idle loop must not push it on)
+                if time.monotonic() < self._next_open:
+                    stop.wait(min(0.1, max(self._next_open - time.monotonic(), 0.0)))
+                    continue
+                if not self._open():
+                    self._schedule_reopen()
+                    continue
+            conn = self.conn
+            try:
+                ready, _, _ = select.select([conn.fd], [], [], 0.1)
+                if not ready:
+                    continue
+                # TCP: read the socket ourselves, pymavlink would print on EOF and retry
+                data = conn.port.recv(65536) if self.tcp else conn.recv()
+            except (BlockingIOError, InterruptedError):
+                continue
+            except (OSError, ValueError) as exc:
+                self.svc.log.warning("%s: link error: %s", self.vid, exc)
+                self._close()
+                self._schedule_reopen()
+                continue
+            if not data:
+                if self.tcp:  # EOF: the vehicle closed the connection
+                    self.svc.log.warning("%s: TCP connection closed by the vehicle", self.vid)
+                    self._close()
+                    self._schedule_reopen()
+                continue
+            try:
+                msgs = conn.mav.parse_buffer(data) or []
+            except Exception as exc:  # a parser error must not end the receive thread
+                self.svc.log.warning("%s: unparsable data: %r", self.vid, exc)
+                continue
+            for msg in msgs:
+                try:
+                    self._handle(msg)
+                except Exception:
+                    self.svc.log.exception("%s: handling %s", self.vid, msg.get_type())
+
+    def _schedule_reopen(self) -> None:
+        self._next_open = time.monotonic() + self._backoff
+        self._backoff = min(self._backoff * 2.0, RECONNECT_MAX_S)
+
+    def _reject(self, what: str) -> None:
+        with self.lock:
+            self.st.rejected_positions += 1
+            n = self.st.rejected_positions
+        now = time.monotonic()
+        if now - self._last_reject_log >= 5.0:
+            self._last_reject_log = now
+            self.svc.log.warning("%s: rejected %s (%d rejected so far; bound |x|,|y| <= %.0e m)",
+                                 self.vid, what, n, POSITION_BOUND_M)
+
+    def _handle(self, msg: Any) -> None:
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            return
+        src = msg.get_srcSystem()
+        st = self.st
+        if mtype == "HEARTBEAT":
+            if msg.autopilot == _AUTOPILOT_INVALID or msg.type == _TYPE_GCS or msg.get_srcComponent() != 1:
+                return
+            with self.lock:
+                if st.sysid is None:
+                    st.sysid = src
+                    self.svc.log.info("%s: vehicle system id %d (%s)", self.vid, src,
+                                      mv.mode_name(msg.custom_mode))
+                if src != st.sysid:
+                    return
+                st.last_hb = time.monotonic()
+                old = (st.mode, st.armed)
+                st.mode, st.armed = int(msg.custom_mode), mv.is_armed(msg.base_mode)
+                up = not st.connected
+            self._backoff = RECONNECT_MIN_S
+            self._open_failures = 0
+            if up:
+                self._on_link_up()
+            elif old != (st.mode, st.armed):
+                drivable = st.mode == mv.GUIDED and st.armed
+                if not drivable:  # the autopilot ignores guided targets now: poses say v = w = 0 at once
+                    with self.lock:
+                        st.sent_v = st.sent_w = 0.0
+                self.svc.log.log(logging.INFO if drivable else logging.WARNING, "%s: vehicle now %s, %s",
+                                 self.vid, mv.mode_name(st.mode), "armed" if st.armed else "disarmed")
+                self.publish_link(force=True)
+            return
+        if st.sysid is None or src != st.sysid:
+            return
+        if mtype == "ATTITUDE":
+            if not math.isfinite(msg.yaw):
+                self._reject(f"ATTITUDE yaw {msg.yaw}")
+                return
+            with self.lock:
+                st.att_yaw, st.att_rate = msg.yaw, msg.yawspeed
+        elif mtype == "LOCAL_POSITION_NED" and self.opts["position"] == "local":
+            if not position_ok(msg.x, msg.y):
+                self._reject(f"LOCAL_POSITION_NED ({msg.x}, {msg.y})")
+                return
+            self._publish_pose(msg.x, msg.y)
+        elif mtype == "GLOBAL_POSITION_INT" and self.opts["position"] == "global":
+            lat, lon = msg.lat * 1e-7, msg.lon * 1e-7
+            if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+                self._reject(f"GLOBAL_POSITION_INT ({lat}, {lon})")
+                return
+            lat0, lon0 = self.opts["origin"]
+            x_n, y_e = mv.latlon_to_ned(lat, lon, lat0, lon0)
+            if not position_ok(x_n, y_e):
+                self._reject(f"GLOBAL_POSITION_INT {x_n:.0f} m N, {y_e:.0f} m E of the origin")
+                return
+            if st.att_yaw is None and msg.hdg != 65535:
+                with self.lock:
+                    st.att_yaw = mv.wrap_pi(math.radians(msg.hdg * 0.01))
+            self._publish_pose(x_n, y_e)
+        elif mtype == "COMMAND_ACK":
+            with self.lock:
+                st.acks[msg.command] = msg.result
+        elif mtype == "PARAM_VALUE":
+            with self.lock:
+                st.params[str(msg.param_id)] = float(msg.param_value)
+        elif mtype == "STATUSTEXT":
+            self._log_statustext(msg.severity, msg.text)
+
+    def _log_statustext(self, severity: int, text: str) -> None:
+        """At most STATUSTEXT_BURST lines per STATUSTEXT_WINDOW_S; the rest counted."""
+        text = "".join(c if c.isprintable() else "?" for c in str(text))[:64]
+        now = time.monotonic()
+        start, logged, suppressed = self._text_window
+        if now - start >= STATUSTEXT_WINDOW_S:
+            if suppressed:
+                self.svc.log.warning("%s: %d more STATUSTEXT not logged in the last %.0f s", self.vid,
+                                     suppressed, STATUSTEXT_WINDOW_S)
+            start, logged, suppressed = now, 0, 0
+        if logged < STATUSTEXT_BURST:
+            level = logging.WARNING if severity <= mavlink.MAV_SEVERITY_WARNING else logging.INFO
+            self.svc.log.log(level, "%s: vehicle says: %s", self.vid, text)
+            logged += 1
+        else:
+            suppressed += 1
+        self._text_window = (start, logged, suppressed)
+
+    def _publish_pose(self, x_n: float, y_e: float) -> None:
+        """Keep the position (ENU, stamped with the wall time of receipt) for the next sample."""
+        stamp_ns = time.time_ns()
+        x_e, y_n, _ = mv.ned_to_enu(x_n, y_e, 0.0)
+        with self.lock:
+            yaw = self.st.att_yaw
+            if yaw is None:  # no heading yet
+                return
+            self.st.poses += 1
+            self.st.pose = (stamp_ns, float(x_e), float(y_n), float(mv.yaw_to_theta(yaw)),
+                            self.st.sent_v, self.st.sent_w)
+            self.st.pose_new = True
+        if self.on_pose is not None:
+            self.on_pose.set()
+
+    def take_pose(self) -> tuple[int, float, float, float, float, float] | None:
+        """The position received since the last call (None if none)."""
+        with self.lock:
+            if not self.st.pose_new:
+                return None
+            self.st.pose_new = False
+            return self.st.pose
+
+    def _on_link_up(self) -> None:
+        st = self.st
+        with self.lock:
+            was_lost = self.setup_done
+            st.connected = True
+        if was_lost:
+            self.svc.log.warning("%s: link back (mode %s, %s)", self.vid, mv.mode_name(st.mode),
+                                 "armed" if st.armed else "disarmed")
+        self._request_telemetry()
+        self.publish_link(force=True)
+        first = not self.setup_done
+        self.setup_done = True
+        if (first and (self.opts["guided"] or self.opts["arm"])) or self.opts["guid_timeout_s"] is not None:
+            # off the receive thread: these wait for acks that this thread delivers
+            threading.Thread(target=self._setup, args=(first,), name=f"bridge-{self.vid}-setup",
+                             daemon=True).start()
+
+    def _setup(self, first: bool) -> None:
+        if self.opts["guid_timeout_s"] is not None:
+            self._set_guid_timeout(float(self.opts["guid_timeout_s"]))
+        if first and (self.opts["guided"] or self.opts["arm"]):
+            self._guided_and_arm()
+
+    def _set_guid_timeout(self, value: float) -> bool:
+        """PARAM_SET GUID_TIMEOUT, confirmed by the PARAM_VALUE the vehicle answers with."""
+        sysid = self.st.sysid
+        for _ in range(PARAM_TRIES):
+            with self.lock:
+                self.st.params.pop("GUID_TIMEOUT", None)
+            self._send(mv.param_set, sysid, "GUID_TIMEOUT", value)
+            deadline = time.monotonic() + 1.0
+            while time.monotonic() < deadline and not self.svc.stop.is_set():
+                with self.lock:
+                    got = self.st.params.get("GUID_TIMEOUT")
+                if got is not None:
+                    ok = abs(got - value) < 1e-3
+                    with self.lock:
+                        self.st.guid_timeout_ok = ok
+                    if ok:
+                        self.svc.log.info("%s: GUID_TIMEOUT = %g s (confirmed by PARAM_VALUE)", self.vid, got)
+                    else:
+                        self.svc.log.error("%s: GUID_TIMEOUT is %g s, not %g s", self.vid, got, value)
+                    return ok
+                self.svc.stop.wait(0.02)
+            if self.svc.stop.is_set():
+                return False
+        with self.lock:
+            self.st.guid_timeout_ok = False
+        self.svc.log.error("%s: GUID_TIMEOUT not confirmed (no PARAM_VALUE; firmware without the "
+                           "parameter stops after a fixed 3 s)", self.vid)
+        return False
+
+    def _request_telemetry(self) -> None:
+        self._last_telemetry_req = time.monotonic()
+        hz = self.opts["telemetry_hz"]
+        if hz <= 0:
+            return
+        sysid = self.st.sysid
+        ids = [mavlink.MAVLINK_MSG_ID_ATTITUDE,
+               mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED if self.opts["position"] == "local"
+               else mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT]
+        for mid in ids:
+            self._send(mv.set_message_interval, sysid, mid, hz)
+
+    def _command_until(self, command: int, send, done, what: str, tries: int = 5) -> bool:
+        """Send a command until it is acked ACCEPTED or ``done()`` holds (seen in a heartbeat);
+        a few tries, 1.5 s each."""
+        for _ in range(tries):
+            if self.svc.stop.is_set():
+                return False
+            with self.lock:
+                self.st.acks.pop(command, None)
+            send()
+            deadline = time.monotonic() + 1.5
+            while time.monotonic() < deadline and not self.svc.stop.is_set():
+                with self.lock:
+                    result = self.st.acks.get(command)
+                if done() or result == mavlink.MAV_RESULT_ACCEPTED:
+                    self.svc.log.info("%s: %s", self.vid, what)
+                    return True
+                if result not in (None, mavlink.MAV_RESULT_IN_PROGRESS):
+                    self.svc.log.error("%s: %s refused (MAV_RESULT %d)", self.vid, what, result)
+                    return False
+                self.svc.stop.wait(0.02)
+        self.svc.log.error("%s: %s: no confirmation", self.vid, what)
+        return False
+
+    def _guided_and_arm(self) -> None:
+        sysid = self.st.sysid
+        ok = self._command_until(mavlink.MAV_CMD_DO_SET_MODE,
+                                 lambda: self._send(mv.set_mode_command, sysid, mv.GUIDED),
+                                 lambda: self.st.mode == mv.GUIDED, "mode GUIDED")
+        if ok and self.opts["arm"]:
+            self._command_until(mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
+                                lambda: self._send(mv.arm_command, sysid, True),
+                                lambda: self.st.armed, "armed")
+
+    # ---- commands ----------------------------------------------------------------------------
+    def set_command(self, v_m_s: float, w_rad_s: float, why: str) -> None:
+        """What the plant port says this vehicle should drive at now (``why`` non-empty: not at
+        all, and why: no command, command timeout, hold)."""
+        with self.lock:
+            self.st.cmd_v, self.st.cmd_w, self.st.cmd_why = v_m_s, w_rad_s, why
+            self.st.cmd_applied = time.monotonic()
+
+    def target(self, now: float) -> tuple[int | None, float, float]:
+        """(sysid, v, w) to send now: the command the port applied, or zero while the port says
+        not to drive, while the bridge's loop has stopped applying (a stalled process must not
+        leave a rover driving), or while the vehicle is not connected, not in GUIDED, or disarmed."""
+        st = self.st
+        with self.lock:
+            stalled = st.cmd_applied is not None and now - st.cmd_applied > self.opts["command_timeout_s"]
+            if not st.connected:
+                why = "no link"
+            elif st.mode != mv.GUIDED:
+                why = f"mode {mv.mode_name(st.mode)}"
+            elif not st.armed:
+                why = "disarmed"
+            elif stalled:
+                why = "bridge loop stalled"
+            else:
+                why = st.cmd_why
+            v, w = (st.cmd_v, st.cmd_w) if not why else (0.0, 0.0)
+            if why != st.holding and why not in ("no command", "hold", "no link"):
+                if why:
+                    self.svc.log.warning("%s: sending zero targets (%s)", self.vid, why)
+                elif st.holding:
+                    self.svc.log.info("%s: sending the controller's targets again", self.vid)
+            st.holding = why
+            st.sent_v, st.sent_w = v, w
+            return st.sysid, v, w
+
+    def _tx_loop(self) -> None:
+        """Targets at --rate-hz. Nothing else runs here: no bus I/O, no waiting on acks, and the
+        sockets are non-blocking, so a slow consumer or a busy service loop cannot delay it."""
+        stop = self.svc.stop
+        period = 1.0 / self.opts["rate_hz"]
+        next_t = time.monotonic()
+        while not stop.is_set():
+            now = time.monotonic()
+            sysid, v, w = self.target(now)
+            if sysid is not None and self._send(mv.send_velocity_target, sysid, v, 0.0,
+                                                float(mv.w_to_yaw_rate(w)),
+                                                frame=mavlink.MAV_FRAME_BODY_OFFSET_NED):
+                self.send_stats.sent(now)
+            next_t += period
+            if next_t < now:  # overrun: skip, never burst
+                next_t = now + period
+            stop.wait(max(next_t - time.monotonic(), 0.0))
+
+    def tick(self, now: float) -> None:
+        """Service loop: GCS heartbeat, link timeout, telemetry re-requests, link health."""
+        self._send_gcs_heartbeat()
+        st = self.st
+        with self.lock:
+            lost = st.connected and st.last_hb is not None and now - st.last_hb > self.opts["link_timeout_s"]
+            age = now - st.last_hb if st.last_hb is not None else -1.0
+            connected = st.connected
+        if lost:
+            self._mark_down(f"no heartbeat for {age:.1f} s")
+            if self.tcp:
+                self._reopen.set()  # the receive thread closes and reopens: it owns the socket
+        elif connected and now - self._last_telemetry_req >= TELEMETRY_REREQUEST_S:
+            self._request_telemetry()
+        self.publish_link()
+
+    def publish_link(self, force: bool = False) -> None:
+        now = time.monotonic()
+        st = self.st
+        with self.lock:
+            age = -1.0 if st.last_hb is None else now - st.last_hb
+            state = (st.connected, st.mode, st.armed, st.sysid)
+            if not force and state == self._last_link_state and now - self._last_link_pub < 1.0:
+                return
+            self._last_link_state, self._last_link_pub = state, now
+        pub = self.link_pub
+        pub.publish(stamp_ns=time.time_ns(), vehicle_id=self.vid,
+                    connected=state[0], heartbeat_age_s=float(age),
+                    mode=mv.mode_name(state[1]) if state[1] >= 0 else "UNKNOWN",
+                    armed=state[2], system_id=int(state[3] or 0))
+
+    def detail(self) -> str:
+        st = self.st
+        link = "up" if st.connected else "down"
+        extra = f",hold={st.holding.replace(' ', '_')}" if st.holding else ""
+        bad = f",rejected={st.rejected_positions}" if st.rejected_positions else ""
+        return f"{self.vid}:{link}{extra}{bad}"
+
+    def stop_vehicle(self) -> None:
+        """Zero targets (and HOLD / disarm as asked) on the way out."""
+        sysid = self.st.sysid
+        if sysid is None or self.conn is None:
+            return
+        for _ in range(3):
+            self._send(mv.send_velocity_target, sysid, 0.0, 0.0, 0.0, frame=mavlink.MAV_FRAME_BODY_OFFSET_NED)
+        if self.opts["on_exit"] == "hold":
+            self._send(mv.set_mode_command, sysid, mv.HOLD)
+        elif self.opts["on_exit"] == "disarm":
+            self._send(mv.arm_command, sysid, False)

@@ -1,0 +1,502 @@
+"""``lbcs controller``: the switched controller as a service.
+
+Keeps the latest pose per vehicle; on its own fixed-rate timer (never on message arrival)
+computes the commands for all vehicles with :class:`lbcs_control.loop.SwitchedController` and
+publishes them with a status message. Poses come in either form, at the same time for
+different vehicles (a mixed swarm): swarm-wide ``PoseBatch`` (``plant/poses``) or per-vehicle
+``Pose`` (``plant/<id>/pose``, e.g. a MAVLink bridge's rovers). Each tick puts one
+``CommandBatch`` for every vehicle on ``vehicle/cmds`` and a per-vehicle ``Command`` for each
+vehicle whose latest pose came on a per-vehicle key. A vehicle whose pose is older than the timeout gets a
+zero (hold) command and is flagged; overrun ticks are skipped and counted, never burst.
+Poses are checked before use (mission ids, key against payload, stamps from the future); a
+command that comes out non-finite or beyond the vehicle's limits is replaced by a hold and
+counted. While any vehicle reports (``LinkHealth``) that it is not under our control (link lost,
+not GUIDED, disarmed), the whole swarm holds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import threading
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from interfaces.codec import encode
+from interfaces.messages import (
+    Command, CommandBatch, ControllerStatus, Impairment, LinkHealth, Mission, MissionStatus, ParamChange, Pose,
+    PoseBatch,
+)
+from interfaces.scenario import Scenario
+from interfaces.session import Publisher
+from lbcs_control.loop import SwitchedController, TickResult
+from sim_plant.sampled import make_controller
+
+from services.core.live_params import LiveParams, ParamDesk
+from services.core.mission_client import fetch_mission
+from services.plant.port import PLANT_SERVICES
+from services.core.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, TickTimer, add_common_args
+from services.core.timing import SlackCollector, raise_thread_priority
+from services.core.vehicle_input import LINK_REPORT_MAX_AGE_S, LinkWatch, not_controlled_reason
+
+# How long a starting controller waits for the mission's status to learn the subsystem reached.
+RESUME_WAIT_S = 2.0
+# Simulated time: how long (wall s) a tick waits for a vehicle whose pose was fresh at the last
+# tick and is stale now. On a busy machine the pose is usually in flight (a relay hop, a slow
+# callback thread); the plant waits for this tick's commands meanwhile, so waiting costs wall
+# time only. A vehicle that stays stale (drops, a dead plant) is held without waiting again.
+STALE_GRACE_S = 0.25
+# Python's GIL hand-over interval while the tick loop runs (default 5 ms): a tick that wakes while
+# a Zenoh callback thread runs Python waits at most this long for the GIL, not a 500 Hz period.
+TICK_SWITCH_INTERVAL_S = 0.0005
+
+
+class PoseTable:
+    """Latest pose per vehicle, written by the subscriber thread, read by the tick."""
+
+    def __init__(self, ids: tuple[str, ...]) -> None:
+        self.index = {vid: i for i, vid in enumerate(ids)}
+        n = len(ids)
+        self.xy = np.full((n, 2), math.nan)
+        self.theta = np.full(n, math.nan)
+        self.stamp_ns = np.full(n, -1, dtype=np.int64)
+        self.seq = np.full(n, -1, dtype=np.int64)
+        # Stamps of the latest pose taken from a per-vehicle key and from a batch (-1: none).
+        self.vehicle_stamp_ns = np.full(n, -1, dtype=np.int64)
+        self.batch_stamp_ns = np.full(n, -1, dtype=np.int64)
+        self._lock = threading.Lock()
+        self.changed = threading.Condition(self._lock)
+
+    def update(self, pose: Pose) -> bool:
+        i = self.index.get(pose.vehicle_id)
+        if i is None:
+            return False
+        with self._lock:
+            if pose.stamp_ns >= self.stamp_ns[i]:
+                self.xy[i] = (pose.x_m, pose.y_m)
+                self.theta[i] = pose.theta_rad
+                self.stamp_ns[i], self.seq[i] = pose.stamp_ns, pose.seq
+                self.vehicle_stamp_ns[i] = pose.stamp_ns
+                self.changed.notify_all()
+        return True
+
+    def update_batch(self, batch: PoseBatch, entries: np.ndarray, idx: np.ndarray) -> None:
+        """The ``entries`` of ``batch`` (mission indices ``idx``, distinct), where not older."""
+        stamps = batch.pose_stamp_ns[entries]
+        with self._lock:
+            newer = stamps >= self.stamp_ns[idx]
+            if not newer.all():
+                entries, idx, stamps = entries[newer], idx[newer], stamps[newer]
+            self.xy[idx, 0] = batch.x_m[entries]
+            self.xy[idx, 1] = batch.y_m[entries]
+            self.theta[idx] = batch.theta_rad[entries]
+            self.stamp_ns[idx], self.seq[idx] = stamps, batch.pose_seq[entries]
+            self.batch_stamp_ns[idx] = stamps
+            self.changed.notify_all()
+
+    def per_vehicle(self) -> np.ndarray:
+        """Vehicles whose latest pose, however old, came on a per-vehicle key: they get a Command
+        on their own key (a rover whose poses stopped still gets its hold there)."""
+        with self._lock:
+            return (self.vehicle_stamp_ns >= 0) & (self.vehicle_stamp_ns >= self.batch_stamp_ns)
+
+    def snapshot(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        with self._lock:
+            return self.xy.copy(), self.theta.copy(), self.stamp_ns.copy(), self.seq.copy()
+
+    def wait_fresh(self, mask: np.ndarray, t_ns: int, timeout_s: float) -> bool:
+        """Wait until every vehicle in ``mask`` has a pose stamped at or after ``t_ns``."""
+        deadline = time.monotonic() + timeout_s
+        with self._lock:
+            while np.any(mask & (self.stamp_ns < t_ns)):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self.changed.wait(min(left, 0.02))
+        return True
+
+    def wait_all_since(self, t_ns: int, timeout_s: float) -> bool:
+        """Lockstep: wait until every vehicle has a pose stamped at or after t_ns."""
+        deadline = time.monotonic() + timeout_s
+        with self._lock:
+            while np.any(self.stamp_ns < t_ns):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self.changed.wait(min(left, 0.05))
+        return True
+
+
+def _offset_arg(text: str) -> float:
+    value = float(text)
+    if not (math.isfinite(value) and value >= 0.0):
+        raise argparse.ArgumentTypeError(f"--tick-offset-ms = {text}: must be a finite number >= 0")
+    return value
+
+
+class ArrivalLag:
+    """Recent pose arrival lags (receipt minus stamp, wall ns) -> the tick offset to use.
+
+    The 99th percentile, not a median: a tick that comes before its batch samples the previous
+    one (a whole pose period older), so the share of ticks that do is what the quantile leaves."""
+
+    MARGIN_NS = 500_000
+    QUANTILE = 99.0
+
+    def __init__(self, size: int = 1024) -> None:
+        self._lags = np.zeros(size, dtype=np.int64)
+        self._k = 0
+
+    def add(self, lag_ns: int) -> None:
+        self._lags[self._k % self._lags.size] = lag_ns
+        self._k += 1
+
+    def offset_ns(self, period_ns: int) -> int | None:
+        if self._k < 32:
+            return None
+        lag = float(np.percentile(self._lags[: min(self._k, self._lags.size)], self.QUANTILE))
+        return int(min(max(lag + self.MARGIN_NS, self.MARGIN_NS), period_ns // 2))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_common_args(parser)
+    parser.add_argument("--rate-hz", type=float, default=None,
+                        help="tick rate (default: the mission's live.controller_rate_hz)")
+    parser.add_argument("--pose-timeout", type=float, default=None, metavar="S",
+                        help="pose age beyond which a vehicle is held (default: the mission's)")
+    parser.add_argument("--form", choices=["paper", "exact"], default=None)
+    parser.add_argument("--lockstep", action="store_true",
+                        help="wait (bounded) for every pose due at each tick: reproducible runs")
+    parser.add_argument("--tick-offset-ms", type=_offset_arg, default=None, metavar="MS",
+                        help="wall time only: tick this long after each grid instant, when the poses "
+                             "the plant published on the same grid have arrived (default: adaptive, "
+                             "the 99th percentile of pose arrival lags + 0.5 ms, within 0.5 ms and "
+                             "half a period)")
+    parser.add_argument("--rt-priority", type=int, default=0, metavar="P",
+                        help="run the tick thread under SCHED_FIFO at priority P (1-99, needs the "
+                             "privilege): other processes no longer delay its ticks (default 0: off)")
+    parser.add_argument("--mission-timeout", type=float, default=60.0, metavar="S")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.rate_hz is not None and not 0.1 <= args.rate_hz <= 1000.0:
+        print(f"error: --rate-hz = {args.rate_hz}: must be within 0.1..1000", file=sys.stderr)
+        return EXIT_USAGE
+    if not 0 <= args.rt_priority <= 99:
+        print(f"error: --rt-priority = {args.rt_priority}: must be within 0..99", file=sys.stderr)
+        return EXIT_USAGE
+    with Service("controller", args) as svc:
+        got = fetch_mission(svc.session, svc.keys, svc.stop, args.mission_timeout)
+        if got is None:
+            if svc.stop.is_set():
+                return EXIT_OK
+            svc.log.error("no mission answered on %s within %.0f s", svc.keys.mission, args.mission_timeout)
+            return EXIT_FAILED
+        node = ControllerNode(svc, *got, args)
+        return node.run()
+    return EXIT_FAILED
+
+
+def sanitise(res: TickResult, v_max: float, w_max: float) -> tuple[TickResult, np.ndarray]:
+    """Hold every vehicle whose command is not finite or beyond the limits (|v| <= v_max,
+    |w| <= w_max): such a command is never sent. Returns the result and the (n,) mask held."""
+    slack = 1.0 + 1e-9
+    bad = ~(np.isfinite(res.v) & np.isfinite(res.w) & np.all(np.isfinite(res.velocity), axis=1)
+            & (np.abs(res.v) <= v_max * slack) & (np.abs(res.w) <= w_max * slack))
+    if not bad.any():
+        return res, bad
+    return replace(res, v=np.where(bad, 0.0, res.v), w=np.where(bad, 0.0, res.w),
+                   velocity=np.where(bad[:, None], 0.0, res.velocity), hold=res.hold | bad), bad
+
+
+class ControllerNode:
+    def __init__(self, svc: Service, mission: Mission, scenario: Scenario, args: argparse.Namespace) -> None:
+        self.svc, self.mission, self.scenario = svc, mission, scenario
+        live = scenario.live
+        self.rate_hz = args.rate_hz or live.controller_rate_hz
+        self.pose_timeout_ns = round(1e9 * (args.pose_timeout or live.pose_timeout_s))
+        self.pose_ns = round(1e9 / live.plant_rate_hz)
+        self.lockstep = args.lockstep
+        self.tick_offset_ms = args.tick_offset_ms  # None: adaptive
+        self.lag = ArrivalLag()
+        self.lockstep_timeout_s = 5.0
+        self.lockstep_timeouts = 0
+        self.ids = scenario.vehicle_ids
+        self.ctrl: SwitchedController = make_controller(scenario, form=args.form)
+        self.v_max, self.w_max = scenario.geometry.v_max, scenario.geometry.w_max
+        self.poses = PoseTable(self.ids)
+        self.inputs = svc.vehicle_input(self.ids)
+        self.invalid_outputs = 0
+        self._tick = 0
+        self._t0_ns = mission.stamp_ns
+        self._xi_seed: tuple[float, int] | None = None
+        self._resume_p = threading.Event()
+        self._was_fresh = np.zeros(len(self.ids), dtype=bool)
+        self._per_vehicle = np.zeros(len(self.ids), dtype=bool)
+        self.stale_waits = 0
+        self.links = LinkWatch(LINK_REPORT_MAX_AGE_S)
+        self._lock = threading.Lock()
+        self._cmd_pubs: dict[int, Publisher[Command]] = {}  # per-vehicle, made when a vehicle first needs one
+        self._batch_pub = svc.publisher(svc.keys.commands, CommandBatch)
+        self._status_pub = svc.publisher(svc.keys.controller_status, ControllerStatus)
+        # Poses come straight from the plant unless the mission impairs them (then relayed).
+        self._relayed = False
+        self._impairment_known = threading.Event()
+        svc.subscribe(svc.keys.plant_pose_all, Pose, self._on_plant_pose)
+        svc.subscribe(svc.keys.pose_all, Pose, self._on_relayed_pose)
+        svc.subscribe(svc.keys.plant_poses, PoseBatch, self._on_plant_batch)
+        svc.subscribe(svc.keys.poses, PoseBatch, self._on_relayed_batch)
+        svc.subscribe(svc.keys.impairment, Impairment, self._on_impairment)
+        svc.subscribe(svc.keys.mission_status, MissionStatus, self._on_mission_status)
+        svc.subscribe(svc.keys.link_all, LinkHealth, self._on_link)
+        svc.on_stop(self._hold_all)
+        svc.watch_peers(self._on_peer)
+        # lbcs param: changes checked on arrival, applied at the next tick boundary, recorded.
+        self.params = ParamDesk(LiveParams(scenario, args.form), mission.mission_id)
+        self._param_pub = svc.publisher(svc.keys.param, ParamChange)
+        svc.queryable(svc.keys.param_set, self._on_param_set)
+        svc.queryable(svc.keys.param_get, self._on_param_get)
+        svc.on_stop(self._refuse_queued_params)
+
+    # -- inputs (subscriber threads) -----------------------------------------------------------
+    def _on_plant_pose(self, pose: Pose, key: str, rx_ns: int) -> None:
+        self._take(pose, key, rx_ns, relayed=False)
+
+    def _on_relayed_pose(self, pose: Pose, key: str, rx_ns: int) -> None:
+        self._take(pose, key, rx_ns, relayed=True)
+
+    def _take(self, pose: Pose, key: str, rx_ns: int, relayed: bool) -> None:
+        if self.inputs.accept(pose, key) is None:
+            return
+        if relayed == self._relayed:
+            self.poses.update(pose)
+            self.lag.add(rx_ns - pose.stamp_ns)
+
+    def _on_plant_batch(self, batch: PoseBatch, key: str, rx_ns: int) -> None:
+        self._take_batch(batch, key, rx_ns, relayed=False)
+
+    def _on_relayed_batch(self, batch: PoseBatch, key: str, rx_ns: int) -> None:
+        self._take_batch(batch, key, rx_ns, relayed=True)
+
+    def _take_batch(self, batch: PoseBatch, key: str, rx_ns: int, relayed: bool) -> None:
+        entries, idx = self.inputs.accept_batch(batch, key, batch.pose_stamp_ns)
+        if idx.size and relayed == self._relayed:
+            self.poses.update_batch(batch, entries, idx)
+            self.lag.add(rx_ns - batch.stamp_ns)
+
+    def _on_impairment(self, msg: Impairment, key: str, rx_ns: int) -> None:
+        if msg.pose_path_impaired != self._relayed:
+            self._relayed = msg.pose_path_impaired
+            self.svc.log.info("poses from %s", "the mission's impairment relay" if self._relayed else "the plant")
+        self._impairment_known.set()
+        if self._xi_seed != (msg.xi, msg.xi_seed):
+            with self._lock:
+                self.ctrl.set_noise(msg.xi, msg.xi_seed)
+            self._xi_seed = (msg.xi, msg.xi_seed)
+            self.svc.log.info("noise level xi = %.3f (seed %d)", msg.xi, msg.xi_seed)
+
+    def _on_mission_status(self, msg: MissionStatus, key: str, rx_ns: int) -> None:
+        # A restarted controller resumes the subsystem the mission saw last (p is latched).
+        if msg.mission_id != self.mission.mission_id:
+            return
+        if msg.landmark_index > self.ctrl.switching.p:
+            with self._lock:
+                if msg.landmark_index <= self.ctrl.switching.n_subsystems:
+                    self.svc.log.info("resuming at subsystem %d", msg.landmark_index)
+                    self.ctrl.switching.p = msg.landmark_index
+        self._resume_p.set()
+
+    def _on_link(self, msg: LinkHealth, key: str, rx_ns: int) -> None:
+        if self.inputs.accept(msg, key) is None:
+            return
+        why = not_controlled_reason(msg.connected, msg.mode, msg.armed)
+        if self.links.update(msg.vehicle_id, why, self.svc.clock.now_ns()):
+            self.svc.log.warning("%s %s: the swarm holds", msg.vehicle_id, why) if why else \
+                self.svc.log.info("%s under control again", msg.vehicle_id)
+
+    def _on_param_set(self, query) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        answer = self.params.offer(payload, query, self.svc.clock.now_ns())
+        if not answer.applied and answer.reason:
+            self.svc.rejects.add("ParamChange: rejected", answer.reason)
+        # A rejection, or "queued": the tick that applies it answers again (_apply_params).
+        query.reply(self.svc.keys.param_set, encode(answer))
+
+    def _on_param_get(self, query) -> None:
+        msg = self.params.values(self._tick, self.svc.clock.now_ns())
+        query.reply(self.svc.keys.param_get, encode(msg))
+
+    def _apply_params(self, tick) -> None:
+        """Before ``tick`` is computed (caller holds self._lock): queued changes, acknowledged."""
+        for ack, query in self.params.apply_due(self.ctrl, tick.index, tick.scheduled_ns):
+            if ack.applied:
+                ack = self._param_pub.publish(ack)
+                self.svc.log.info("%s = %s from tick %d", ack.name, ack.value_json, ack.from_tick)
+            self._reply(query, ack)
+
+    def _reply(self, query, ack: ParamChange) -> None:
+        try:  # the asker may have given up; the change is applied and recorded all the same
+            query.reply(self.svc.keys.param_set, encode(ack))
+        except Exception as exc:
+            self.svc.log.warning("could not acknowledge %s: %s", ack.name, exc)
+
+    def _refuse_queued_params(self) -> None:
+        for query in self.params.drain():
+            query.reply_err(b"the controller stopped before applying the change")
+
+    def _on_peer(self, service: str, instance: str, alive: bool) -> None:
+        if (service in PLANT_SERVICES or service == "mission") and not self.svc.peers.get(service):
+            self.svc.log.warning("%s lost: vehicles without fresh poses are held", service)
+        self.svc.detail = "peers: " + ", ".join(sorted(k for k, v in self.svc.peers.items() if v))
+
+    # -- the tick ------------------------------------------------------------------------------
+    def run(self) -> int:
+        svc = self.svc
+        if not svc.wait_clock():
+            return EXIT_OK if svc.stop.is_set() else EXIT_FAILED
+        if not self._impairment_known.wait(3.0):  # published at start and once a second
+            svc.log.warning("no impairment message from the mission: taking the plant's poses")
+        if not self._resume_p.wait(RESUME_WAIT_S):  # status comes at ~10 Hz from a live mission
+            svc.log.warning("no mission status within %.0f s: starting at subsystem %d",
+                            RESUME_WAIT_S, self.ctrl.switching.p)
+        # Simulated time: ticks exactly on the grid (what the offline sampled simulator does).
+        adaptive = not svc.args.sim_time and self.tick_offset_ms is None
+        offset_ns = 0 if svc.args.sim_time else round((self.tick_offset_ms or 3.0) * 1e6)
+        timer = TickTimer(svc.clock, round(1e9 / self.rate_hz), offset_ns)
+        if svc.args.rt_priority:
+            why = raise_thread_priority(svc.args.rt_priority)
+            if why is not None:
+                svc.log.warning("%s: the tick thread keeps the normal priority", why)
+        svc.running()
+        svc.log.info("mission %s: %d vehicles at %.1f Hz%s", self.mission.mission_id, len(self.ids),
+                     self.rate_hz, " (lockstep)" if self.lockstep else "")
+        switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(TICK_SWITCH_INTERVAL_S)
+        collector = SlackCollector()
+        collector.start()
+        try:
+            self._tick_loop(timer, collector, adaptive)
+        finally:
+            collector.stop()
+            sys.setswitchinterval(switch_interval)
+        return EXIT_OK
+
+    def _tick_loop(self, timer: TickTimer, collector: SlackCollector, adaptive: bool) -> None:
+        svc = self.svc
+        last_rate_t, last_rate_k = time.monotonic(), 0
+        while True:
+            tick = timer.wait(svc.stop)
+            if tick is None:
+                break
+            if self.lockstep:
+                due = (tick.scheduled_ns // self.pose_ns) * self.pose_ns
+                if not self.poses.wait_all_since(due, self.lockstep_timeout_s):
+                    self.lockstep_timeouts += 1
+                    svc.log.warning("lockstep: poses due at %.3f s missing after %.1f s; ticking "
+                                    "with older ones (%d so far)", due * 1e-9,
+                                    self.lockstep_timeout_s, self.lockstep_timeouts)
+            elif svc.args.sim_time and self._was_fresh.any():
+                self._grace(tick.scheduled_ns)
+            self._do_tick(tick, timer.missed)
+            collector.collect_due()  # the tick has published: its slack is the time to collect
+            now = time.monotonic()
+            if now - last_rate_t >= 1.0:
+                svc.rate_hz = (self._tick - last_rate_k) / (now - last_rate_t)
+                last_rate_t, last_rate_k = now, self._tick
+                if adaptive:
+                    self._adapt_offset(timer)
+
+    def _grace(self, now_ns: int) -> None:
+        """Give a pose that just went stale a short (wall) chance to arrive; see STALE_GRACE_S."""
+        oldest_fresh = now_ns - self.pose_timeout_ns
+        with self.poses._lock:
+            late = self._was_fresh & (self.poses.stamp_ns < oldest_fresh)
+        if late.any():
+            self.stale_waits += 1
+            self.poses.wait_fresh(late, oldest_fresh, STALE_GRACE_S)
+
+    def _adapt_offset(self, timer: TickTimer) -> None:
+        """Tick just after the poses of a batch have arrived (their lag grows with n)."""
+        new = self.lag.offset_ns(timer.period_ns)
+        if new is not None and abs(new - timer.offset_ns) > 250_000:
+            self.svc.log.info("tick offset %.2f -> %.2f ms (pose arrival lag p99 + 0.5 ms)",
+                              timer.offset_ns * 1e-6, new * 1e-6)
+            timer.offset_ns = new
+
+    def _do_tick(self, tick, missed: int) -> None:
+        t_start = time.perf_counter_ns()
+        now_ns = tick.scheduled_ns
+        xy, theta, stamp, seq = self.poses.snapshot()
+        self._per_vehicle = self.poses.per_vehicle()
+        # A pose stamped after the tick (the plant ran ahead) counts as age 0.
+        age = np.where(stamp >= 0, np.maximum(now_ns - stamp, 0), -1)
+        fresh = (stamp >= 0) & (age <= self.pose_timeout_ns)
+        self._was_fresh = fresh.copy()
+        if self.links.current(now_ns):
+            fresh = np.zeros_like(fresh)
+        t_s = max(now_ns - self._t0_ns, 0) * 1e-9
+        with self._lock:
+            self._apply_params(tick)
+            res = self.ctrl.tick(t_s, xy, theta, fresh)
+        res = self._sanitised(res)
+        compute_ns = time.perf_counter_ns() - t_start
+        self._publish(tick, res, stamp, seq, age, compute_ns, missed)
+        self._tick += 1
+
+    def _sanitised(self, res: TickResult) -> TickResult:
+        res, bad = sanitise(res, self.v_max, self.w_max)
+        if bad.any():
+            k = int(np.count_nonzero(bad))
+            self.invalid_outputs += k
+            self.svc.rejects.add("output: invalid command held",
+                                 f"{k} command(s) non-finite or beyond the limits, first "
+                                 f"{self.ids[int(np.argmax(bad))]}")
+        return res
+
+    def _cmd_pub(self, i: int) -> Publisher[Command]:
+        pub = self._cmd_pubs.get(i)
+        if pub is None:
+            pub = self._cmd_pubs[i] = self.svc.publisher(self.svc.keys.command(self.ids[i]), Command)
+        return pub
+
+    def _publish(self, tick, res: TickResult, stamp, seq, age, compute_ns: int, missed: int) -> None:
+        ids, now_ns = self.ids, tick.scheduled_ns
+        self._batch_pub.publish(
+            stamp_ns=now_ns, tick=tick.index, vehicle_ids=ids, v_m_s=res.v,
+            w_rad_s=res.w, vx_m_s=res.velocity[:, 0], vy_m_s=res.velocity[:, 1], pose_seq=seq,
+            pose_stamp_ns=stamp, hold=res.hold)
+        for i in np.nonzero(self._per_vehicle)[0].tolist():  # vehicles on per-vehicle keys
+            pub = self._cmd_pub(i)
+            pub.publish(
+                vehicle_id=ids[i], stamp_ns=now_ns, v_m_s=float(res.v[i]),
+                w_rad_s=float(res.w[i]), vx_m_s=float(res.velocity[i, 0]),
+                vy_m_s=float(res.velocity[i, 1]), pose_seq=int(seq[i]), pose_stamp_ns=int(stamp[i]),
+                tick=tick.index, hold=bool(res.hold[i]))
+        lyap = tuple(float(x) for x in res.lyapunov) if np.all(np.isfinite(res.lyapunov)) else ()
+        c = res.centroid if np.all(np.isfinite(res.centroid)) else np.zeros(2)
+        dist = res.distance_to_target_m if math.isfinite(res.distance_to_target_m) else 0.0
+        self._status_pub.publish(
+            stamp_ns=now_ns, tick=tick.index, subsystem=res.p,
+            n_subsystems=self.ctrl.params.n_subsystems, lyapunov=lyap, centroid_x_m=float(c[0]),
+            centroid_y_m=float(c[1]), distance_to_target_m=dist, lateness_ns=int(tick.lateness_ns),
+            compute_ns=int(compute_ns), missed_ticks=int(missed),
+            pose_age_ns=tuple(age.tolist()),
+            stale=tuple(ids[i] for i in np.nonzero(res.hold)[0]),
+            switch_times_s=tuple(self.ctrl.switching.switch_times), stalled=res.stalled,
+            converged=res.converged, rejected=self.svc.rejects.total, mission_id=self.mission.mission_id)
+
+    def _hold_all(self) -> None:
+        """On stop: every vehicle gets a zero command before the session closes."""
+        now_ns = max(self.svc.clock.now_ns(), 0)
+        n, zero = len(self.ids), np.zeros(len(self.ids))
+        none = np.full(n, -1, dtype=np.int64)
+        self._batch_pub.publish(
+            stamp_ns=now_ns, tick=max(self._tick, 0), vehicle_ids=self.ids,
+            v_m_s=zero, w_rad_s=zero, vx_m_s=zero, vy_m_s=zero, pose_seq=none, pose_stamp_ns=none,
+            hold=np.ones(n, dtype=bool))
+        for i, pub in list(self._cmd_pubs.items()):  # every vehicle that ever came per-vehicle
+            pub.publish(vehicle_id=self.ids[i], stamp_ns=now_ns, v_m_s=0.0, w_rad_s=0.0, vx_m_s=0.0,
+                        vy_m_s=0.0, pose_seq=-1, pose_stamp_ns=-1, tick=max(self._tick, 0), hold=True)

@@ -1,0 +1,449 @@
+"""``lbcs mission SCENARIO``: the mission, the pose-path impairments, progress and the outcome.
+
+- Publishes the mission (scenario, parameters) and answers late joiners on its queryable.
+- While any pose impairment is set (Gaussian position and heading noise, delay with jitter,
+  drops), relays poses from ``plant/<id>/pose`` to ``vehicle/<id>/pose`` and batches from
+  ``plant/poses`` to ``vehicle/poses`` (per vehicle inside a batch, :mod:`services.nodes.relay`) and
+  the controller reads the relayed poses; with none set nothing is relayed and the controller
+  reads the plant's poses directly, so the mission is off the control path. The plant is never
+  touched. Supplies the paper's xi to the controller (Impairment message).
+  Levels change at run time through ``mission/impairment/set`` (``lbcs impair``).
+- Follows progress (landmark k of m, distance, separation, collisions, stalls, held vehicles)
+  and ends the mission with success or a reason, on ``mission/status``; the outcome, once
+  reached, never changes, and is also put on ``mission/outcome`` with every vehicle's final
+  distance to the target.
+- Success is judged from what the vehicles report, not from what the controller believed
+  (:mod:`sim_plant.analysis.arrival`): the centroid in the target disc, every vehicle within the arrival
+  radius, every speed settled, and every command computed from a pose the plant really
+  published. A controller whose commands for a vehicle come from poses the plant never published
+  fails the mission with a reason naming the vehicle.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import sys
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from interfaces.codec import encode, try_decode
+from interfaces.messages import (
+    Command, CommandBatch, ControllerStatus, Impairment, LinkHealth, Mission, MissionOutcome, MissionStatus,
+    ParamChange, Pose, PoseBatch,
+)
+from interfaces.scenario import Scenario, ScenarioError, load_scenario, scenario_to_dict
+from sim_plant.analysis.arrival import judge_arrival, scenario_arrival_radius_m
+from sim_plant.analysis.metrics import min_pair_distance
+
+from services.core.live_params import LiveParams, ParamError, decode_value
+from services.plant.port import PLANT_SERVICES
+from services.nodes.relay import ImpairmentRelay
+from services.core.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, add_common_args
+from services.core.vehicle_input import LINK_REPORT_MAX_AGE_S, LinkWatch, not_controlled_reason
+from services.nodes.view_check import ViewCheck
+
+
+VEHICLE_LOST_S = 5.0
+
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("scenario", help="scenario TOML file")
+    add_common_args(parser)
+    parser.add_argument("--mission-id", default=None)
+    parser.add_argument("--xi", type=float, default=None, help="paper noise level (overrides the file)")
+    parser.add_argument("--pos-sigma", type=float, default=None, metavar="M")
+    parser.add_argument("--heading-sigma", type=float, default=None, metavar="RAD")
+    parser.add_argument("--delay-ms", type=float, default=None)
+    parser.add_argument("--jitter-ms", type=float, default=None)
+    parser.add_argument("--drop", type=float, default=None, metavar="P", help="pose drop probability")
+    parser.add_argument("--t-limit", type=float, default=None, metavar="S",
+                        help="fail the mission after this much mission time (default live.t_limit_s "
+                             "or simulation.t_end)")
+    parser.add_argument("--exit-on-end", action="store_true", help="exit once the mission has ended")
+
+
+def impairment_from_args(scenario: Scenario, args: argparse.Namespace) -> Impairment:
+    imp, noise = scenario.impairment, scenario.noise
+
+    def pick(cli, default):
+        return default if cli is None else cli
+
+    return Impairment(
+        seq=0, stamp_ns=0, xi=pick(args.xi, noise.xi), xi_seed=noise.seed,
+        pos_sigma_m=pick(args.pos_sigma, imp.pos_sigma_m),
+        heading_sigma_rad=pick(args.heading_sigma, imp.heading_sigma_rad),
+        delay_ms=pick(args.delay_ms, imp.delay_ms), jitter_ms=pick(args.jitter_ms, imp.jitter_ms),
+        drop_prob=pick(args.drop, imp.drop_prob), seed=imp.seed)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        scenario = load_scenario(args.scenario)
+    except ScenarioError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    impairment = impairment_from_args(scenario, args)
+    check = try_decode(Impairment, encode(impairment))  # the same validation as on the wire
+    if check.msg is None:
+        print(f"error: impairment {check.reason}", file=sys.stderr)
+        return EXIT_USAGE
+    with Service("mission", args) as svc:
+        return MissionNode(svc, scenario, impairment, args).run()
+    return EXIT_FAILED
+
+
+def mission_id_for(scenario: Scenario) -> str:
+    digest = hashlib.sha256(json.dumps(scenario_to_dict(scenario), sort_keys=True).encode()).hexdigest()
+    return f"{scenario.name}-{digest[:8]}"
+
+
+@dataclass
+class Progress:
+    landmark_index: int = 1
+    distance_to_target_m: float = math.inf
+    min_separation_m: float = math.inf
+    collisions: int = 0
+    in_collision: bool = False
+    stalled: bool = False
+    held: tuple[str, ...] = ()  # vehicles the controller holds (stale poses, not under control)
+    settled_since_ns: int | None = None
+    last_status_ns: int = -1
+
+
+class SilenceTracker:
+    """Which vehicles stopped reporting: silent for VEHICLE_LOST_S while the others report.
+
+    When every vehicle is silent at once, the plant or bridge is down (not one vehicle); after
+    such an outage every vehicle gets VEHICLE_LOST_S again to report, so a bridge restart that
+    brings the vehicles back one by one is not mistaken for the loss of the late ones.
+    """
+
+    def __init__(self, n: int) -> None:
+        self.last_rx_ns = np.full(n, -1, dtype=np.int64)
+        self.outage_end_ns = -1
+
+    def silent(self, now_ns: int) -> np.ndarray:
+        """Indices of the vehicles lost at ``now_ns`` (empty while any was never seen)."""
+        rx = self.last_rx_ns
+        if np.any(rx < 0):
+            return np.zeros(0, dtype=np.int64)
+        age_s = (now_ns - rx) * 1e-9
+        if age_s.min() > 1.0:
+            self.outage_end_ns = now_ns
+            return np.zeros(0, dtype=np.int64)
+        if self.outage_end_ns >= 0 and (now_ns - self.outage_end_ns) * 1e-9 <= VEHICLE_LOST_S:
+            return np.zeros(0, dtype=np.int64)
+        return np.nonzero(age_s > VEHICLE_LOST_S)[0]
+
+
+class MissionNode:
+    def __init__(self, svc: Service, scenario: Scenario, impairment: Impairment,
+                 args: argparse.Namespace) -> None:
+        self.svc, self.scenario, self.args = svc, scenario, args
+        self.ids = scenario.vehicle_ids
+        self.index = {v: i for i, v in enumerate(self.ids)}
+        self.start_ns = 0 if args.sim_time else time.time_ns()
+        # Deterministic: a restarted mission service carries on the same mission.
+        mission_id = args.mission_id or mission_id_for(scenario)
+        self.mission = Mission(seq=0, stamp_ns=self.start_ns, mission_id=mission_id,
+                               scenario=scenario_to_dict(scenario))
+        self._mission_payload = encode(self.mission)
+        self.t_limit_s = args.t_limit or scenario.live.t_limit_s or scenario.simulation.t_end
+        self.arrival_radius_m = scenario_arrival_radius_m(scenario)
+        self._law = LiveParams(scenario)  # the law's parameters as the controller changed them
+        self.progress = Progress()
+        self.state, self.reason, self.note = "running", "", ""
+        self._unsettled = ""  # why the swarm does not count as at rest yet (see _why_not_settled)
+        self.outcome: MissionOutcome | None = None
+        self.xy = np.full((len(self.ids), 2), math.nan)
+        self.speed = np.full(len(self.ids), math.inf)
+        self._lock = threading.Lock()
+        self._mission_pub = svc.publisher(svc.keys.mission, Mission)
+        self._imp_pub = svc.publisher(svc.keys.impairment, Impairment)
+        self._status_pub = svc.publisher(svc.keys.mission_status, MissionStatus)
+        self._outcome_pub = svc.publisher(svc.keys.mission_outcome, MissionOutcome)
+        self.relay = ImpairmentRelay(svc, self.ids, impairment)
+        self.view = ViewCheck(self.ids)
+        self.inputs = svc.vehicle_input(self.ids)
+        # The latest raw pose of every vehicle, either form (stamp -1: none yet).
+        self._last = {name: np.full(len(self.ids), -1 if name.startswith("pose_") else 0,
+                                    dtype=np.int64 if name.startswith("pose_") else float)
+                      for name in PoseBatch.ARRAYS}
+        self.silence = SilenceTracker(len(self.ids))
+        self.links = LinkWatch(LINK_REPORT_MAX_AGE_S)
+        self._lost_services: set[str] = set()
+        svc.queryable(svc.keys.mission, self._on_query)
+        svc.queryable(svc.keys.mission_poses, self._on_poses_query)
+        svc.queryable(svc.keys.impairment_set, self._on_impairment_query)
+        svc.subscribe(svc.keys.plant_pose_all, Pose, self._on_plant_pose)
+        svc.subscribe(svc.keys.command_all, Command, self._on_command)
+        svc.subscribe(svc.keys.plant_poses, PoseBatch, self._on_plant_batch)
+        svc.subscribe(svc.keys.commands, CommandBatch, self._on_command_batch)
+        svc.subscribe(svc.keys.link_all, LinkHealth, self._on_link)
+        svc.subscribe(svc.keys.controller_status, ControllerStatus, self._on_controller_status)
+        svc.subscribe(svc.keys.impairment_set, Impairment, self._on_impairment_set)
+        svc.subscribe(svc.keys.param, ParamChange, self._on_param_change)
+        svc.on_stop(self._on_stop)
+        svc.watch_peers(self._on_peer)
+
+    # -- inputs --------------------------------------------------------------------------------
+    def _on_query(self, query) -> None:
+        query.reply(self.svc.keys.mission, self._mission_payload)
+
+    def _on_poses_query(self, query) -> None:
+        """A restarted plant resumes from the poses last seen (not from the initial ones)."""
+        with self._lock:
+            last = {name: a.copy() for name, a in self._last.items()}
+        for i in np.nonzero(last["pose_stamp_ns"] >= 0)[0].tolist():
+            pose = Pose(vehicle_id=self.ids[i], seq=int(last["pose_seq"][i]),
+                        stamp_ns=int(last["pose_stamp_ns"][i]), x_m=float(last["x_m"][i]),
+                        y_m=float(last["y_m"][i]), theta_rad=float(last["theta_rad"][i]),
+                        v_m_s=float(last["v_m_s"][i]), w_rad_s=float(last["w_rad_s"][i]))
+            query.reply(self.svc.keys.mission_poses, encode(pose))
+
+    def _on_plant_pose(self, pose: Pose, key: str, rx_ns: int) -> None:
+        i = self.inputs.accept(pose, key)
+        if i is None:
+            return
+        with self._lock:
+            for name, value in (("pose_seq", pose.seq), ("pose_stamp_ns", pose.stamp_ns), ("x_m", pose.x_m),
+                                ("y_m", pose.y_m), ("theta_rad", pose.theta_rad), ("v_m_s", pose.v_m_s),
+                                ("w_rad_s", pose.w_rad_s)):
+                self._last[name][i] = value
+            self.silence.last_rx_ns[i] = self.svc.clock.now_ns()
+            self.xy[i] = (pose.x_m, pose.y_m)
+            self.speed[i] = math.hypot(pose.v_m_s, 0.5 * self.scenario.geometry.eta * pose.w_rad_s)
+        self.view.on_pose(pose)
+        self.relay.on_pose(pose)
+
+    def _on_plant_batch(self, batch: PoseBatch, key: str, rx_ns: int) -> None:
+        entries, idx = self.inputs.accept_batch(batch, key, batch.pose_stamp_ns)
+        if idx.size == 0:
+            return
+        eta = self.scenario.geometry.eta
+        with self._lock:
+            for name in PoseBatch.ARRAYS:
+                self._last[name][idx] = getattr(batch, name)[entries]
+            self.silence.last_rx_ns[idx] = self.svc.clock.now_ns()
+            self.xy[idx, 0] = batch.x_m[entries]
+            self.xy[idx, 1] = batch.y_m[entries]
+            self.speed[idx] = np.hypot(batch.v_m_s[entries], 0.5 * eta * batch.w_rad_s[entries])
+        self.view.on_pose_batch(batch.pose_stamp_ns[entries], idx, batch.pose_seq[entries])
+        self.relay.on_pose_batch(batch, entries, idx)
+
+    def _on_command_batch(self, batch: CommandBatch, key: str, rx_ns: int) -> None:
+        # As for per-vehicle commands: the view check judges the stamps itself.
+        entries, idx = self.inputs.accept_batch(batch, key, batch.stamp_ns, check_stamp=False)
+        if idx.size:
+            self.view.on_command_batch(batch, entries, idx)
+
+    def _on_command(self, cmd: Command, key: str, rx_ns: int) -> None:
+        # Commands arrive on the controller's link, the clock on the plant's: under load this
+        # process may see a command before the clock it was stamped by. The view check judges
+        # the stamps itself, against the plant's poses.
+        if self.inputs.accept(cmd, key, check_stamp=False) is not None:
+            self.view.on_command(cmd)
+
+    def _on_link(self, msg: LinkHealth, key: str, rx_ns: int) -> None:
+        if self.inputs.accept(msg, key) is not None:
+            self.links.update(msg.vehicle_id, not_controlled_reason(msg.connected, msg.mode, msg.armed),
+                              self.svc.clock.now_ns())
+
+    def _on_controller_status(self, st: ControllerStatus, key: str, rx_ns: int) -> None:
+        if st.mission_id != self.mission.mission_id:
+            return
+        p = self.progress
+        p.landmark_index = max(p.landmark_index, st.subsystem)
+        p.stalled, p.held = st.stalled, st.stale
+        p.last_status_ns = self.svc.clock.now_ns()
+
+    def _apply_impairment(self, imp: Impairment) -> None:
+        self.relay.set(imp)
+        self.svc.log.info("impairment changed: xi=%.3f pos_sigma=%.3f m heading_sigma=%.3f rad "
+                          "delay=%.1f ms jitter=%.1f ms drop=%.3f", imp.xi, imp.pos_sigma_m,
+                          imp.heading_sigma_rad, imp.delay_ms, imp.jitter_ms, imp.drop_prob)
+        self._publish_impairment()
+
+    def _on_impairment_set(self, imp: Impairment, key: str, rx_ns: int) -> None:
+        self._apply_impairment(imp)
+
+    def _on_impairment_query(self, query) -> None:
+        """An acknowledged change: the reply is the impairment now in force, or why not."""
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        result = try_decode(Impairment, payload)
+        if result.msg is None:
+            self.svc.rejects.add(result.key or "Impairment: rejected", result.reason)
+            query.reply_err(f"rejected: {result.reason}".encode())
+            return
+        self._apply_impairment(result.msg)
+        query.reply(self.svc.keys.impairment_set, encode(self.relay.imp))
+
+    def _on_param_change(self, msg: ParamChange, key: str, rx_ns: int) -> None:
+        """A parameter the controller changed at run time (``lbcs param set``): the formation the
+        law rests in changes with beta, gamma and zeta, so the arrival radius is judged anew."""
+        if not msg.applied or msg.mission_id != self.mission.mission_id:
+            return
+        try:
+            changed = self._law.check(msg.name, decode_value(msg.name, msg.value_json))
+        except ParamError as exc:
+            self.svc.log.warning("controller change of %s not followed: %s", msg.name, exc)
+            return
+        self._law.scenario = changed
+        radius = scenario_arrival_radius_m(changed)
+        self.svc.log.info("%s = %s from tick %d: arrival radius %.2f -> %.2f m", msg.name, msg.value_json,
+                          msg.from_tick, self.arrival_radius_m, radius)
+        self.arrival_radius_m = radius
+
+    def _on_peer(self, service: str, instance: str, alive: bool) -> None:
+        if service in PLANT_SERVICES or service == "controller":
+            (self._lost_services.discard if self.svc.peers.get(service) else self._lost_services.add)(service)
+
+    # -- the loop ------------------------------------------------------------------------------
+    def run(self) -> int:
+        svc = self.svc
+        svc.running()
+        svc.log.info("mission %s: %d vehicles, %d landmarks, arrival radius %.2f m", self.mission.mission_id,
+                     len(self.ids), self.scenario.landmarks.shape[0], self.arrival_radius_m)
+        self._mission_pub.put(self.mission)
+        self._publish_impairment()
+        next_slow = 0.0
+        ended_at = None
+        while not svc.stop.wait(0.1):
+            self._evaluate()
+            self._publish_status()
+            now = time.monotonic()
+            if now >= next_slow:
+                self._mission_pub.publish(self.mission)
+                self._publish_impairment()
+                if self.outcome is not None:
+                    self._outcome_pub.publish(self.outcome)
+                next_slow = now + 1.0
+            if self.state != "running":
+                ended_at = ended_at or now
+                if self.args.exit_on_end and now - ended_at > 0.5:
+                    break
+        return EXIT_OK if self.state in ("running", "succeeded", "aborted") else EXIT_FAILED
+
+    def _elapsed_s(self) -> float:
+        return max(self.svc.clock.now_ns() - self.start_ns, 0) * 1e-9
+
+    def _evaluate(self) -> None:
+        if self.state != "running":
+            return
+        p, scn = self.progress, self.scenario
+        now = self.svc.clock.now_ns()
+        with self._lock:
+            xy, speed = self.xy.copy(), self.speed.copy()
+        self.note = self._running_note(now)
+        disagreement = self.view.update(now)
+        if disagreement is not None:
+            self._end("failed", disagreement[1])
+            return
+        if np.all(np.isfinite(xy)):
+            sep = min_pair_distance(xy) if len(self.ids) > 1 else math.inf
+            p.min_separation_m = min(p.min_separation_m, sep)
+            colliding = sep < 2.0 * scn.geometry.r_v
+            if colliding and not p.in_collision:
+                p.collisions += 1
+            p.in_collision = colliding
+            verdict = judge_arrival(xy, scn.target, self.arrival_radius_m, self.ids)
+            p.distance_to_target_m = verdict.centroid_distance_m
+            self._unsettled = self._why_not_settled(verdict, speed)
+            settled = not self._unsettled
+            p.settled_since_ns = (p.settled_since_ns if p.settled_since_ns is not None else now) if settled else None
+            if p.settled_since_ns is not None and (now - p.settled_since_ns) * 1e-9 >= scn.live.settle_time_s:
+                self._end("succeeded", f"at rest in the target: {verdict.reason}")
+                return
+        silent = self._silent_vehicles(now)
+        if silent:
+            self._end("failed", f"vehicle {', '.join(silent)} stopped reporting (no pose for "
+                                f"{VEHICLE_LOST_S:.0f} s while the others report)")
+        elif p.collisions and scn.live.fail_on_collision:
+            self._end("failed", f"collision: separation {p.min_separation_m:.3f} m < 2 r_V = "
+                                f"{2 * scn.geometry.r_v:.3f} m")
+        elif p.stalled and not p.held:
+            self._end("failed", f"stalled at landmark {p.landmark_index}, "
+                                f"{p.distance_to_target_m:.1f} m from the target")
+        elif self._elapsed_s() > self.t_limit_s:
+            why = "".join(f"; {w}" for w in (self._unsettled, self.note) if w)
+            self._end("failed", f"time limit {self.t_limit_s:.0f} s reached, "
+                                f"{p.distance_to_target_m:.1f} m from the target{why}")
+
+    def _why_not_settled(self, verdict, speed: np.ndarray) -> str:
+        """What keeps the mission from succeeding now ("" when the swarm counts as at rest)."""
+        p, scn = self.progress, self.scenario
+        if p.landmark_index < scn.waypoints.shape[0]:
+            return f"still heading for landmark {p.landmark_index} of {scn.landmarks.shape[0]}"
+        if not verdict.arrived:
+            return f"not arrived: {verdict.reason}"
+        if p.held:
+            return "vehicles held"
+        fastest = int(np.argmax(speed))
+        if float(speed[fastest]) >= scn.live.settle_speed_m_s:
+            return (f"not at rest: {self.ids[fastest]} at {float(speed[fastest]):.3f} m/s "
+                    f">= live.settle_speed_m_s {scn.live.settle_speed_m_s:g}")
+        return ""
+
+    def _running_note(self, now_ns: int) -> str:
+        """What holds the swarm right now (lost services, vehicles not under control, held ones)."""
+        parts = [f"{s} lost" for s in sorted(self._lost_services)]
+        parts += [f"{vid} {why}" for vid, why in self.links.current(now_ns)[:4]]
+        held = self.progress.held
+        if held:
+            shown = ", ".join(held[:4]) + (f" +{len(held) - 4}" if len(held) > 4 else "")
+            parts.append(f"held: {shown}")
+        return "; ".join(parts)
+
+    def _silent_vehicles(self, now_ns: int) -> list[str]:
+        with self._lock:
+            return [self.ids[i] for i in self.silence.silent(now_ns)]
+
+    def _end(self, state: str, reason: str) -> None:
+        """The outcome is final: nothing after this (a peer leaving at shutdown) changes it."""
+        if self.state != "running":
+            return
+        self.state, self.reason = state, reason
+        with self._lock:
+            xy = self.xy.copy()
+        verdict = judge_arrival(xy, self.scenario.target, self.arrival_radius_m, self.ids)
+        p = self.progress
+        self.outcome = MissionOutcome(
+            seq=0, stamp_ns=self.svc.clock.now_ns(), mission_id=self.mission.mission_id, state=state,
+            reason=reason[:256], elapsed_s=self._elapsed_s(), vehicle_ids=self.ids,
+            distance_to_target_m=tuple(d if math.isfinite(d) else -1.0 for d in verdict.distance_to_target_m),
+            arrival_radius_m=self.arrival_radius_m,
+            centroid_distance_m=verdict.centroid_distance_m if math.isfinite(verdict.centroid_distance_m) else -1.0,
+            min_separation_m=p.min_separation_m if math.isfinite(p.min_separation_m) else -1.0,
+            collisions=p.collisions, restarts=0)
+        self._outcome_pub.publish(self.outcome)
+        self.svc.log.info("mission %s %s: %s", self.mission.mission_id, state, reason)
+
+    def _on_stop(self) -> None:
+        """Stopped while running: the mission was aborted, and says so before the session closes."""
+        if self.state == "running":
+            self._end("aborted", "stopped by signal before the mission ended")
+            self._publish_status()
+
+    def _publish_status(self) -> None:
+        p = self.progress
+        m = int(self.scenario.landmarks.shape[0])
+        sep = p.min_separation_m if math.isfinite(p.min_separation_m) else -1.0
+        dist = p.distance_to_target_m if math.isfinite(p.distance_to_target_m) else 0.0
+        reason = self.reason if self.state != "running" else self.note
+        self._status_pub.publish(
+            stamp_ns=self.svc.clock.now_ns(),
+            mission_id=self.mission.mission_id, state=self.state, reason=reason[:256],
+            landmark_index=min(p.landmark_index, m + 1), n_landmarks=m, distance_to_target_m=dist,
+            min_separation_m=sep, collisions=p.collisions, stalled=p.stalled,
+            elapsed_s=self._elapsed_s())
+
+    def _publish_impairment(self) -> None:
+        imp = self.relay.imp
+        self._imp_pub.publish(imp, stamp_ns=self.svc.clock.now_ns())

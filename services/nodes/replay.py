@@ -1,0 +1,198 @@
+"""``lbcs replay FILE``: republish a recording's raw payloads on their original keys.
+
+    lbcs replay FILE [--rate X] [--keys EXPR] [--start S] [--end S] [--loop] [Zenoh options]
+
+Timing follows the recording's log times (receive times): message i goes out at
+``wall0 + (log_i - log_0) / rate`` on a wall-clock schedule computed from the start, so errors
+never accumulate (a late message does not delay the ones after it). ``--start``/``--end`` are
+seconds from the first message of the recording. The last replayed Mission is also answered on
+the mission queryable, so a controller started against the replay finds its mission.
+Only the bus channels are replayed (as their exact msgpack wire bytes, whether the recording
+stored them as JSON or as msgpack), never the derived Foxglove ones. A damaged or cut file is
+replayed from its intact part, with a warning saying how much was lost.
+
+End of replay: Zenoh's session close drains the transmit queue for a bounded time only, so a
+subscriber that is behind (a loaded machine, ``--rate 5``) lost the last messages. Before it
+closes, the replayer sends a query on ``{prefix}/@sync/**`` and waits (``--sync-timeout``) for
+every answer: a query travels behind the data on the same link and priority, so an answer
+means that subscriber has received everything (its subscriber callbacks must be direct,
+``zenoh.handlers.Callback(fn, indirect=False)``, as the recorder's are, so that they run in
+order with the query's). ``lbcs record`` answers it (see :func:`declare_sync_queryable`); a
+subscriber that does not answer gets no such guarantee.
+
+Exit codes: 0 done (or interrupted), 2 bad file or option (one clear line, no traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+import time
+import warnings
+
+from services.core.exit_codes import EXIT_OK, EXIT_USAGE
+from services.core.timing import sleep_until
+LOG = logging.getLogger("lbcs.replay")
+SYNC_CHUNK = "@sync"
+
+
+def sync_key(prefix: str, name: str = "**") -> str:
+    """The key expression of the end-of-replay sync queryables (``name``: one subscriber's)."""
+    return f"{prefix}/{SYNC_CHUNK}/{name}"
+
+
+def declare_sync_queryable(session, prefix: str, name: str, info=None):
+    """Answer the replayer's end-of-replay sync query (``info()``: optional reply text); returns it."""
+    import zenoh
+
+    key = sync_key(prefix, f"{name}/{session.info.zid}")
+
+    def answer(query: zenoh.Query) -> None:
+        query.reply(key, (info() if info is not None else name).encode())
+
+    # Direct (not indirect) callback: it runs on the receiving thread, in order with the direct
+    # subscriber callbacks of the data that came before the query.
+    return session.declare_queryable(key, zenoh.handlers.Callback(answer, indirect=False))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from services.core.service import add_common_args
+
+    parser.add_argument("file", metavar="FILE", help="MCAP recording (lbcs record)")
+    parser.add_argument("--rate", type=float, default=1.0, help="speed factor (2 = twice as fast; default 1)")
+    parser.add_argument("--keys", action="append", default=None, metavar="EXPR",
+                        help="key expression(s) to replay, e.g. 'lbcs/default/plant/**' (repeatable; default all)")
+    parser.add_argument("--start", type=float, default=None, metavar="S",
+                        help="start at S seconds from the first recorded message")
+    parser.add_argument("--end", type=float, default=None, metavar="S",
+                        help="stop at S seconds from the first recorded message")
+    parser.add_argument("--loop", action="store_true", help="start over at the end until interrupted")
+    parser.add_argument("--spin-us", type=float, default=500.0,
+                        help="busy-wait this long before each send for accuracy (default 500 us)")
+    parser.add_argument("--wait-subscribers", type=float, default=0.0, metavar="S",
+                        help="wait up to S seconds for a subscriber to match before starting (default 0)")
+    parser.add_argument("--sync-timeout", type=float, default=60.0, metavar="S",
+                        help="at the end, wait up to S seconds for the subscribers that answer the sync query "
+                             "to have received everything (default 60; 0 = do not wait)")
+    add_common_args(parser)
+
+
+def _error(msg: str) -> int:
+    print(f"lbcs replay: error: {msg}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+def run(args: argparse.Namespace) -> int:
+    from interfaces.recording import RecordingError, read_messages
+
+    if not args.rate > 0 or args.rate != args.rate or args.rate == float("inf"):
+        return _error(f"--rate = {args.rate}: must be a finite number > 0")
+    if args.start is not None and args.end is not None and args.end <= args.start:
+        return _error(f"--end = {args.end} must be after --start = {args.start}")
+    if not args.sync_timeout >= 0 or args.sync_timeout == float("inf"):
+        return _error(f"--sync-timeout = {args.sync_timeout}: must be a finite number >= 0")
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            first = next(iter(read_messages(args.file)), None)
+            if first is None:
+                return _error(f"{args.file}: the recording holds no bus messages")
+            t_first = first.log_time_ns
+            start_ns = None if args.start is None else t_first + round(args.start * 1e9)
+            end_ns = None if args.end is None else t_first + round(args.end * 1e9)
+            messages = list(read_messages(args.file, args.keys, start_ns, end_ns))
+        for w in caught[-1:]:
+            LOG.warning("%s", w.message)
+            print(f"lbcs replay: warning: {w.message}", file=sys.stderr)
+    except RecordingError as exc:
+        return _error(str(exc))
+    except OSError as exc:
+        return _error(f"{args.file}: {exc.strerror or exc}")
+    if not messages:
+        return _error("no messages match the selected keys and time range")
+    return _replay(args, messages)
+
+
+def _replay(args: argparse.Namespace, messages) -> int:
+    import zenoh
+
+    from interfaces.session import MSGPACK_ENCODING
+
+    from services.core.service import Service
+
+    with Service("replay", args) as svc:
+        pubs: dict[str, zenoh.Publisher] = {}
+        enc = zenoh.Encoding(MSGPACK_ENCODING)
+        for m in messages:
+            if m.key not in pubs:
+                pubs[m.key] = svc.session.declare_publisher(
+                    m.key, encoding=enc, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
+        def undeclare_all() -> None:
+            for p in pubs.values():
+                p.undeclare()
+
+        svc.on_close(undeclare_all)
+        last_mission: list[bytes] = []
+        lock = threading.Lock()
+
+        def answer(query: zenoh.Query) -> None:
+            with lock:
+                payload = last_mission[-1] if last_mission else None
+            if payload is not None:
+                query.reply(svc.keys.mission, payload, encoding=enc)
+
+        if any(m.key == svc.keys.mission for m in messages):
+            svc.queryable(svc.keys.mission, answer)
+        if args.wait_subscribers > 0:
+            deadline = time.monotonic() + args.wait_subscribers
+            # zenoh's stub types matching_status as bool; at run time it is a MatchingStatus
+            while not any(p.matching_status.matching for p in pubs.values()):  # type: ignore[attr-defined]
+                if time.monotonic() > deadline or svc.stop.wait(0.01):
+                    svc.log.warning("no subscriber after %.1f s: replaying anyway", args.wait_subscribers)
+                    break
+            else:
+                svc.stop.wait(0.2)  # let the new route settle before the first put
+        svc.running()
+        spin_ns = round(args.spin_us * 1e3)
+        t0 = messages[0].log_time_ns
+        span_s = (messages[-1].log_time_ns - t0) * 1e-9
+        svc.log.info("replaying %d messages on %d keys, %.2f s of recording at rate %g",
+                     len(messages), len(pubs), span_s, args.rate)
+        sent, rounds = 0, 0
+        scale = 1.0 / args.rate
+        while not svc.stop.is_set():
+            wall0 = time.perf_counter_ns()
+            for m in messages:
+                due = wall0 + round((m.log_time_ns - t0) * scale)
+                if not sleep_until(due, svc.stop, time.perf_counter_ns, spin_ns, spin=True):
+                    break
+                pubs[m.key].put(m.payload)
+                if m.key == svc.keys.mission:
+                    with lock:
+                        last_mission[:] = [m.payload]
+                sent += 1
+            rounds += 1
+            svc.rate_hz = sent / max((time.perf_counter_ns() - wall0) * 1e-9, 1e-9)
+            if not args.loop:
+                break
+        synced = _final_sync(svc, args.sync_timeout) if args.sync_timeout > 0 and not svc.stop.is_set() else None
+        svc.log.info("replay done: %d messages sent in %d round(s)", sent, rounds)
+        tail = "" if synced is None else (f", received by every one of {len(synced)} sync-aware subscriber(s)"
+                                          if synced else ", no subscriber answered the sync query "
+                                          "(delivery of the last messages not confirmed)")
+        print(f"replayed {sent} messages{tail}", file=sys.stderr)
+    return EXIT_OK
+
+
+def _final_sync(svc, timeout_s: float) -> list[str]:
+    """Query every sync queryable behind the data just sent; the names of those that answered."""
+    names = []
+    try:
+        for reply in svc.session.get(sync_key(svc.keys.prefix), timeout=timeout_s):
+            if reply.ok is not None:
+                names.append(str(reply.ok.key_expr))
+    except Exception as exc:  # a failed sync must not turn a finished replay into an error
+        svc.log.warning("end-of-replay sync failed: %s", exc)
+    return names

@@ -1,0 +1,1 @@
+"""Analysis of runs, live or offline: metrics, the run summary, the arrival judgement, the figures."""
