@@ -1,6 +1,6 @@
 """Recorder throughput: messages/s sustained with no loss, and file size per minute.
 
-A real publisher process (``tests/test_recorder.py publish``: N vehicles, a Pose and a Command
+A real publisher process (``tests/integration/recording/test_recorder.py publish``: N vehicles, a Pose and a Command
 per vehicle per round, BLOCK congestion control so the publisher itself never drops) sends to a
 real ``lbcs record`` process over loopback Zenoh (explicit tcp/127.0.0.1 endpoints). The goal:
 >= 20,000 msg/s (100 vehicles at 50 Hz poses + commands) with zero loss.

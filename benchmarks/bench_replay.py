@@ -5,7 +5,7 @@ subscriber in this process over loopback Zenoh; printed per rate: the median and
 percentile of the inter-arrival error against the recording (scaled by 1/rate), the median
 absolute schedule error, and the drift at the end. Goals (a quiet machine): median error
 < 1 ms, 90th percentile < 5 ms, end drift < 1 % of the span + 5 ms. This was a test; timing
-on a shared machine is a figure to watch, not a pass/fail (see tests/test_recorder.py).
+on a shared machine is a figure to watch, not a pass/fail (see tests/integration/recording/test_recorder.py).
 
     python benchmarks/bench_replay.py [--rates 1,2] [--count 300]
 """

@@ -2,7 +2,7 @@
 access control and one Zenoh client config per credential (mutual TLS + user/password + ACL).
 
 One source of truth for deploy/secure (the shipped templates are checked against it in
-tests/test_security.py), for ``lbcs up --secure`` (a throwaway profile in a private temporary
+tests/integration/security/test_security.py), for ``lbcs up --secure`` (a throwaway profile in a private temporary
 directory) and for operators who need per-vehicle pose ownership::
 
     python -m services.launch.secure_profile OUT --owner plant=ugv0,ugv1 --owner plant-b=ugv2,ugv3 \\

@@ -13,7 +13,7 @@ import pytest
 from interfaces.scenario import load_scenario, scenario_to_dict, scenario_from_dict
 from sim_plant.simulate import simulate
 
-SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
+SCENARIOS = Path(__file__).resolve().parents[3] / "scenarios"
 SHIPPED = sorted(p.stem for p in SCENARIOS.glob("*.toml"))
 PAPER_EXAMPLES = ["ex8_1_obstacle_free", "ex8_2_linear_formation", "ex8_3_obstacles", "ex9_1_noise"]
 

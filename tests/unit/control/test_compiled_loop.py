@@ -24,7 +24,7 @@ from services.tools.sim import apply_overrides
 from sim_plant import compiled_loop
 from sim_plant.simulate import EngineUnsupported, simulate
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[3]
 SCENARIOS = ROOT / "scenarios"
 POS_TOL_M = 1e-9  # "to rounding": both engines run the same compiled RK4 step
 LOG_FIELDS = ("t", "poses", "v", "w", "lyapunov", "p", "centroid")

@@ -14,7 +14,7 @@ import pytest
 
 from interfaces.scenario import ScenarioError, load_scenario, scenario_from_dict
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[3]
 BASE = tomllib.loads((ROOT / "scenarios" / "short_mission.toml").read_text())
 
 

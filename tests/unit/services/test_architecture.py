@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 OURS = {"lbcs_control", "sim_plant", "interfaces", "services"}
 ALLOWED = {
     "lbcs_control": set(),

@@ -12,7 +12,7 @@ import pytest
 from interfaces.scenario import load_scenario
 from sim_plant.simulate import simulate
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[3]
 SHORT = ROOT / "scenarios" / "short_mission.toml"
 
 

@@ -1,9 +1,9 @@
 """lbcs record / replay / recover with real processes on loopback Zenoh (rerun, plot and
-report: tests/test_rerun_report.py).
+report: tests/integration/recording/test_rerun_report.py).
 
 Every process gets explicit ``tcp/127.0.0.1:<free port>`` endpoints (multicast scouting is off
 by default in interfaces.session). Waits are on conditions with deadlines; every subprocess is
-killed at the end. Run as ``python tests/test_recorder.py publish PORT N_VEH RATE_HZ SECONDS``
+killed at the end. Run as ``python tests/integration/recording/test_recorder.py publish PORT N_VEH RATE_HZ SECONDS``
 this file is also the high-rate publisher process.
 """
 
@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 PY = sys.executable
 PREFIX = "lbcs/default"
 T0 = 1_700_000_000_000_000_000

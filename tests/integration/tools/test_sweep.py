@@ -17,7 +17,7 @@ from services.sweep.runs import to_toml
 from services.sweep.spec import SpecError
 from sim_plant.simulate import simulate
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[3]
 SHORT = ROOT / "scenarios" / "short_mission.toml"
 
 

@@ -1,7 +1,7 @@
 """MAVSDK (the native ``mavsdk`` >= 4 Python binding, a widely used outside client) drives
 ``lbcs mavsim`` over UDP: see an ArduPilot rover, GUIDED (MAVSDK's offboard), arm, move on
 velocity targets, stop on the guided timeout when the targets stop, disarm. MAVSDK runs in its
-own process (tests/mavsdk_drive.py); a pymavlink observer on the same rover link checks what the
+own process (tests/integration/mavlink/mavsdk_drive.py); a pymavlink observer on the same rover link checks what the
 rover did."""
 
 from __future__ import annotations

@@ -263,7 +263,7 @@ def test_lbcs_up_secure_runs_the_mission_and_leaves_no_credentials(tmp_path):
     tmp.mkdir()
     log = tmp_path / "up.log"
     with open(log, "wb") as out:
-        # (speedup 5 as in tests/test_faults.py: at 10 the 0.5 s simulated pose timeout is 50 ms of wall
+        # (speedup 5 as in tests/integration/live/test_faults.py: at 10 the 0.5 s simulated pose timeout is 50 ms of wall
         # time, which the extra router hop misses on a loaded machine and the swarm is held)
         proc = subprocess.Popen([sys.executable, "-m", "services.cli", "up", str(ROOT / "scenarios" / "short_mission.toml"),
                                  "--secure", "--speedup", "5",

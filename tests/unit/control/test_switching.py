@@ -22,7 +22,7 @@ from lbcs_control.loop import SwitchedController
 from sim_plant.sampled import make_controller, make_plant
 from sim_plant.simulate import simulate
 
-SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
+SCENARIOS = Path(__file__).resolve().parents[3] / "scenarios"
 WAYPOINTS = np.array([[10.0, 0.0, 1.0], [20.0, 0.0, 1.0], [30.0, 0.0, 2.0]])
 DT = 0.1
 

@@ -16,7 +16,7 @@ from interfaces.keys import Keys
 from interfaces.recording import McapRecorder, is_finished, read_messages, read_metadata
 from interfaces.messages import Command, Pose
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 K = Keys()
 T0 = 1_700_000_000_000_000_000
 pytestmark = pytest.mark.timeout(120)

@@ -21,7 +21,7 @@ from interfaces.messages import (
 from interfaces.scenario import load_scenario, scenario_to_dict
 from interfaces.schemas import json_schema
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 K = Keys()
 T0 = 1_700_000_000_000_000_000
 pytestmark = pytest.mark.timeout(60)

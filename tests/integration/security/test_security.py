@@ -44,7 +44,7 @@ SHORT = str(ROOT / "scenarios" / "short_mission.toml")
 
 
 # ---------------------------------------------------------------------------------------------
-# helpers (also used by tests/test_netns.py)
+# helpers (also used by tests/integration/security/test_netns.py)
 # ---------------------------------------------------------------------------------------------
 def secure_profile(out: Path, *, host: str = "127.0.0.1", port: int | None = None,
                    router_listen: Sequence[str] = (), router_sans: Sequence[str] = ()) -> dict[str, Path]:
@@ -691,7 +691,7 @@ def system(tmp_path, request):
 
 @pytest.mark.parametrize("fault", ["plant", "controller", "mission", "router"])
 def test_kill9_and_restart_under_the_secure_profile(system, fault):
-    """As tests/test_faults.py on the open profile: the system carries on and the mission
+    """As tests/integration/live/test_faults.py on the open profile: the system carries on and the mission
     succeeds. The plant case is the one that deadlocked: the restarted plant must resume from the
     mission's last poses (query on mission/poses), not from the start poses."""
     import math
@@ -737,7 +737,7 @@ def test_kill9_and_restart_under_the_secure_profile(system, fault):
 
 @pytest.mark.timeout(200)
 def test_bridge_killed_and_restarted_under_the_secure_profile(tmp_path):
-    """tests/test_mavlink_mission.py's bridge fault on the secure profile: lbcs mavsim (MAVLink
+    """tests/integration/mavlink/test_mavlink_mission.py's bridge fault on the secure profile: lbcs mavsim (MAVLink
     on loopback UDP), the bridge on its role's credential owning the rovers' poses, kill -9,
     a restarted bridge reconnects and the mission completes (wall time)."""
     from interfaces.messages import LinkHealth

@@ -22,13 +22,13 @@ from interfaces import mavlink as mv
 from interfaces.mavlink import mavlink
 from sim_plant.mavsim import MavSwarm
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 KEY = "00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff"
 WRONG_KEY = "ff" * 32
 
 
 # ---------------------------------------------------------------------------------------------
-# helpers (also used by tests/test_bridge.py)
+# helpers (also used by tests/integration/mavlink/test_bridge.py)
 # ---------------------------------------------------------------------------------------------
 @contextlib.contextmanager
 def mavsim_process(*args: str, timeout: float = 40.0) -> Iterator[dict[str, Any]]:

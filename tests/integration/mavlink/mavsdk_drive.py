@@ -1,6 +1,6 @@
 """Drive one rover with MAVSDK (the native ``mavsdk`` >= 4 binding), as an outside client would:
-``python tests/mavsdk_drive.py URL``. Prints one JSON line per step on stdout; exit 0 when every
-step MAVSDK reports succeeded. Used by tests/test_mavsdk.py, which checks the rover itself.
+``python tests/integration/mavlink/mavsdk_drive.py URL``. Prints one JSON line per step on stdout; exit 0 when every
+step MAVSDK reports succeeded. Used by tests/integration/mavlink/test_mavsdk.py, which checks the rover itself.
 
 Steps: connect, the autopilot must be an ArduPilot rover; offboard (-> GUIDED) with a 1 m/s body
 velocity; arm; drive 3 s; drop the connection (the targets stop: the rover's guided timeout
