@@ -122,6 +122,19 @@ class LiveConfig:
 
 
 @dataclass(frozen=True)
+class SafetyConfig:
+    """What the safety layer (lbcs_control.safety) assumes of the vehicles; the blind time is
+    ``live.command_timeout_s``. Defaults: ArduPilot Rover's (ATC_ACCEL_MAX 1 m/s/s,
+    ATC_DECEL_MAX = ATC_ACCEL_MAX, ATC_STR_ACC_MAX 120 deg/s/s) and 0.1 s of lag."""
+
+    margin_m: float = 0.1  # added to 2 r_V (pairs) and r_V (obstacles)
+    accel_m_s2: float = 1.0  # the fastest a vehicle speeds up
+    decel_m_s2: float = 1.0  # the deceleration a braking vehicle is sure to achieve
+    turn_accel_rad_s2: float = math.radians(120.0)  # how fast the turn rate changes
+    lag_s: float = 0.1  # tick to actuator: link latency + actuator dead time
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str
     poses: np.ndarray  # (n, 3): x_m, y_m, theta_rad
@@ -136,6 +149,7 @@ class Scenario:
     live: LiveConfig = field(default_factory=LiveConfig)
     description: str = ""
     vehicle_ids: tuple[str, ...] = ()
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
 
     @property
     def n(self) -> int:
@@ -174,6 +188,7 @@ SECTION_KEYS: dict[str, set[str]] = {
     "simulation": {"dt", "t_end", "log_every", "stop_on_convergence"},
     "live": {"controller_rate_hz", "plant_rate_hz", "pose_timeout_s", "command_timeout_s",
              "physics_rate_hz", "settle_speed_m_s", "settle_time_s", "fail_on_collision", "t_limit_s"},
+    "safety": {"margin_m", "accel_m_s2", "decel_m_s2", "turn_accel_rad_s2", "lag_s"},
 }
 _RANDOM_KEYS = {"seed", "center", "spread_m", "min_gap_m"}
 _DISC_KEYS = {"x", "y", "r"}
@@ -206,7 +221,8 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
     for key in data:
         if key not in SECTION_KEYS:
             raise ScenarioError(str(key), data[key], f"unknown section (known: {', '.join(sorted(SECTION_KEYS))})")
-    for section in ("meta", "vehicles", "vehicle", "controller", "target", "noise", "impairment", "simulation", "live"):
+    for section in ("meta", "vehicles", "vehicle", "controller", "target", "noise", "impairment", "simulation",
+                    "live", "safety"):
         value = data.get(section, {})
         if not isinstance(value, Mapping):
             raise ScenarioError(section, value, "must be a table")
@@ -236,10 +252,11 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
     impairment = _impairment(data.get("impairment", {}))
     simulation = _simulation(data.get("simulation", {}))
     live = _live(data.get("live", {}))
+    safety = _safety(data.get("safety", {}))
     scenario = Scenario(
         name=name, poses=poses, geometry=geometry, controller=controller, landmarks=landmarks,
         target=target, obstacles=obstacles, noise=noise, impairment=impairment,
-        simulation=simulation, live=live, description=description, vehicle_ids=ids,
+        simulation=simulation, live=live, description=description, vehicle_ids=ids, safety=safety,
     )
     _check_feasible(scenario)
     return scenario
@@ -569,6 +586,24 @@ def _live(section: Mapping[str, Any]) -> LiveConfig:
     )
 
 
+SAFETY_RATE_MAX = 1e6  # m/s/s or rad/s/s: "instantaneous" (an ideal plant), still a number
+
+
+def _safety(section: Mapping[str, Any]) -> SafetyConfig:
+    d = SafetyConfig()
+
+    def rate(key: str, default: float) -> float:
+        return _number(section.get(key, default), f"safety.{key}", lo=0.0, lo_open=True, hi=SAFETY_RATE_MAX)
+
+    return SafetyConfig(
+        margin_m=_number(section.get("margin_m", d.margin_m), "safety.margin_m", lo=0.0, hi=100.0),
+        accel_m_s2=rate("accel_m_s2", d.accel_m_s2),
+        decel_m_s2=rate("decel_m_s2", d.decel_m_s2),
+        turn_accel_rad_s2=rate("turn_accel_rad_s2", d.turn_accel_rad_s2),
+        lag_s=_number(section.get("lag_s", d.lag_s), "safety.lag_s", lo=0.0, hi=10.0),
+    )
+
+
 def _check_feasible(s: Scenario) -> None:
     """Initial state inside the domain D(L_p) of (17), landmarks ordered as (11) asks."""
     r_v, xy = s.geometry.r_v, s.poses[:, :2]
@@ -694,4 +729,5 @@ def scenario_to_dict(s: Scenario) -> dict[str, Any]:
         "impairment": dict(vars(s.impairment)),
         "simulation": dict(vars(s.simulation)),
         "live": dict(vars(s.live)),
+        "safety": dict(vars(s.safety)),
     }

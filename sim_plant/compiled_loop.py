@@ -20,7 +20,10 @@ What is replicated, and how exactly:
   ``SwitchingState`` measures gaps with Python's ``math.hypot``, which differs from the C
   library's ``hypot`` (what numba and ``np.hypot`` call) by one ulp in about 0.5 % of calls;
   a decision can differ only if a distance lands within one ulp of its threshold;
-- the metrics of :class:`sim_plant.analysis.metrics.RunningMetrics`, with its compiled helpers.
+- the metrics of :class:`sim_plant.analysis.metrics.RunningMetrics`, with its compiled helpers;
+- the safety layer (``safety_filter=True``): the same kernel
+  :func:`lbcs_control.safety_kernels.filter_commands` with the memory
+  :class:`lbcs_control.safety.SafetyFilter` keeps, in the same arithmetic. Off, none of it runs.
 
 The kernel is pure (no I/O, no clock): Python keeps the generator and the progress callback and
 calls it once per chunk (chunks are aligned so that every ``k % 1000 == 0`` starts one).
@@ -37,7 +40,9 @@ from interfaces.scenario import Scenario
 from lbcs_control import ControlParams, SwitchEvent, SwitchingState, landmark_distances
 from lbcs_control import switching as reference_switching
 
-from .kinematics import closed_loop_rk4
+from lbcs_control.safety_kernels import BRAKING, MODIFIED, RATE_CAP, filter_commands
+
+from .kinematics import closed_loop_rk4, closed_loop_rk4_held
 from sim_plant.analysis.metrics import RunningMetrics, min_obstacle_clearance, min_pair_distance, steering_stats
 
 SUPPORTED_RULES = ("paper", "distance", "arrival")
@@ -239,10 +244,62 @@ def _settled(v, w, half_eta, speed_eps):
     return top < speed_eps
 
 
+# The safety layer's configuration (floats in `sf`) and memory (rows of `sm`).
+S_ON, S_SEP, S_OBS, S_BLIND, S_LAG, S_VMAX, S_WMAX, S_AUP, S_ADN, S_WRATE = range(10)
+N_SF = 10
+M_PREV_V, M_PREV_W, M_LAST, M_APP_V, M_APP_W = range(5)
+N_SM = 5
+
+
+@njit(cache=True, nogil=True)
+def _safety_step(t, state, v, w, sf, sm, eta, obstacles, counts, scratch, status):
+    """:meth:`lbcs_control.safety.SafetyFilter.apply` on the step's law commands (poses exact,
+    age 0, no lag: what may still act is the previous step's command): fills scratch[0],
+    scratch[1] with the commands and returns True if any changed."""
+    n = state.shape[0]
+    xy = np.ascontiguousarray(state[:, :2])
+    theta = np.ascontiguousarray(state[:, 2])
+    valid = np.empty(n, dtype=np.bool_)
+    held = np.zeros(n, dtype=np.bool_)
+    rng = np.empty((4, n))
+    tau1 = np.empty(n)
+    cap = np.empty(n)
+    for i in range(n):
+        valid[i] = (math.isfinite(xy[i, 0]) and math.isfinite(xy[i, 1])
+                    and math.isfinite(theta[i]))
+        va, wa = sm[M_APP_V, i], sm[M_APP_W, i]
+        rng[0, i] = rng[1, i] = va
+        rng[2, i] = rng[3, i] = wa
+        if math.isfinite(sm[M_PREV_V, i]):
+            rng[0, i], rng[1, i] = min(va, sm[M_PREV_V, i]), max(va, sm[M_PREV_V, i])
+            rng[2, i], rng[3, i] = min(wa, sm[M_PREV_W, i]), max(wa, sm[M_PREV_W, i])
+        last = sm[M_LAST, i] if math.isfinite(sm[M_LAST, i]) else t
+        tau1[i] = 0.0 + sf[S_LAG]
+        cap[i] = max(last - (t - 0.0) + sf[S_LAG] + sf[S_BLIND], 0.0)
+    v_out = scratch[0]
+    w_out = scratch[1]
+    filter_commands(xy, theta, valid, v, w, held, rng[0], rng[1], rng[2], rng[3], tau1, cap,
+                    obstacles, sf[S_SEP], sf[S_OBS], sf[S_BLIND], eta, sf[S_VMAX], sf[S_WMAX],
+                    sf[S_AUP], sf[S_ADN], sf[S_WRATE], v_out, w_out, status)
+    changed = False
+    for i in range(n):
+        sm[M_PREV_V, i] = v_out[i]
+        sm[M_PREV_W, i] = w_out[i]
+        if v_out[i] != 0.0 or w_out[i] != 0.0:
+            sm[M_LAST, i] = t
+        if status[i] == MODIFIED or status[i] == BRAKING:
+            changed = True
+            counts[0, i] += 1
+            if status[i] == BRAKING:
+                counts[1, i] += 1
+    return changed
+
+
 @njit(cache=True, nogil=True)
 def run_steps(k_end, state, cf, ci, fs, ist, wp3, c0, d_lm, wins, events, closest,
               waypoints, obstacles, alpha, delta, gamma, beta, lam, zeta, r_v, xi, varpi_u, rho_u,
-              v_max, chi, rec_t, rec_poses, rec_v, rec_w, rec_lyap, rec_p, rec_c):
+              v_max, chi, rec_t, rec_poses, rec_v, rec_w, rec_lyap, rec_p, rec_c,
+              sf, sm, counts):
     """Advance the closed loop from step ``ist[I_K]`` up to (not including) ``k_end``.
 
     ``state`` (n, 3) is updated in place; ``varpi_u[j]``, ``rho_u[j]`` are the uniforms of
@@ -254,6 +311,10 @@ def run_steps(k_end, state, cf, ci, fs, ist, wp3, c0, d_lm, wins, events, closes
     dt, eta, speed_eps = cf[C_DT], cf[C_ETA], cf[C_SPEED_EPS]
     steps, log_every, exact = ci[K_STEPS], ci[K_LOG_EVERY], ci[K_EXACT] != 0
     fg, v, w, kap, lyap = np.empty((n, 2)), np.empty(n), np.empty(n), np.empty(n), np.empty(m1)
+    safety = sf[S_ON] != 0.0
+    scratch = np.empty((2, n))
+    status = np.empty(n, dtype=np.int8)
+    changed = np.empty(n, dtype=np.bool_)
     k0 = ist[I_K]
     k = k0
     t = 0.0
@@ -277,6 +338,17 @@ def run_steps(k_end, state, cf, ci, fs, ist, wp3, c0, d_lm, wins, events, closes
                                            delta, gamma, beta, lam, zeta, r_v, exact, xi, varpi,
                                            rho, eta, v_max, chi, fg, v, w, kap, lyap)
             cnx, cny = _centroid(new_state)
+        if safety and _safety_step(t, state, v, w, sf, sm, eta, obstacles, counts, scratch, status):
+            for i in range(n):
+                changed[i] = status[i] == MODIFIED or status[i] == BRAKING
+            new_state = closed_loop_rk4_held(state, dt, ist[I_P] - 1, waypoints, obstacles, alpha,
+                                             delta, gamma, beta, lam, zeta, r_v, exact, xi, varpi,
+                                             rho, eta, v_max, chi, changed, scratch[0], scratch[1],
+                                             fg, v, w, kap, lyap)
+            cnx, cny = _centroid(new_state)
+        if safety:
+            sm[M_APP_V, :] = v
+            sm[M_APP_W, :] = w
         fs[F_CNX], fs[F_CNY] = cnx, cny
         ist[I_HAS_CNEXT] = 1
         p = ist[I_P]
@@ -344,13 +416,30 @@ def _chunk_steps(per_step_doubles: int, noisy: bool, with_progress: bool, total:
     return max(d for d in range(1, PROGRESS_EVERY + 1) if PROGRESS_EVERY % d == 0 and d <= fit)
 
 
+def _safety_config(scenario: Scenario, dt: float, on: bool) -> tuple[np.ndarray, np.ndarray]:
+    from .setup import safety_limits
+
+    n = scenario.n
+    sf = np.zeros(N_SF)
+    sm = np.full((N_SM, n), math.nan)
+    sm[M_APP_V], sm[M_APP_W] = 0.0, 0.0
+    if on:
+        lim = safety_limits(scenario, ideal_step_s=dt)
+        sf[S_ON], sf[S_SEP], sf[S_OBS] = 1.0, lim.separation_m, lim.obstacle_clearance_m
+        sf[S_BLIND], sf[S_LAG], sf[S_VMAX], sf[S_WMAX] = lim.blind_s, lim.lag_s, lim.v_max, lim.w_max
+        sf[S_AUP], sf[S_ADN] = min(lim.accel_m_s2, RATE_CAP), min(lim.decel_m_s2, RATE_CAP)
+        sf[S_WRATE] = min(lim.turn_accel_rad_s2, RATE_CAP)
+    return sf, sm
+
+
 def run_compiled(scenario: Scenario, params: ControlParams, switcher: SwitchingState,
                  metrics: RunningMetrics, rec, xi: float, rng: np.random.Generator,
-                 progress=None) -> tuple[int, float, str, float | None]:
+                 progress=None, counts=None) -> tuple[int, float, str, float | None]:
     """Run the closed loop of :func:`sim_plant.simulate.simulate` compiled.
 
     Fills ``rec`` (the simulator's recorder), ``metrics`` and ``switcher`` (p, events, stalled)
-    as the Python loop would; returns (last step, its time, stop reason, converged since).
+    as the Python loop would, and ``counts`` (a :class:`sim_plant.simulate.SafetyCounts`: the
+    safety layer runs) ; returns (last step, its time, stop reason, converged since).
     """
     sim, geo = scenario.simulation, scenario.geometry
     cfg = switcher.config
@@ -383,6 +472,8 @@ def run_compiled(scenario: Scenario, params: ControlParams, switcher: SwitchingS
     noisy = xi > 0.0
     chunk = _chunk_steps(n * n + n * q, noisy, progress is not None, steps + 1)
     quiet_varpi, quiet_rho = np.zeros((1, n, n)), np.zeros((1, n, q))
+    sf, sm = _safety_config(scenario, sim.dt, counts is not None)
+    tallies = np.zeros((2, n), dtype=np.int64)
     while ist[I_STOP] == STOP_RUNNING:
         k0 = int(ist[I_K])
         k_end = min(k0 + chunk, steps + 1)
@@ -391,10 +482,13 @@ def run_compiled(scenario: Scenario, params: ControlParams, switcher: SwitchingS
                   params.waypoints, params.obstacles, params.alpha, params.delta, params.gamma,
                   params.beta, params.lam, params.zeta, params.r_v, float(xi), varpi_u, rho_u,
                   params.v_max, params.chi, rec.t, rec.poses, rec.v, rec.w, rec.lyap, rec.p,
-                  rec.c)
+                  rec.c, sf, sm, tallies)
         if progress is not None and k0 % PROGRESS_EVERY == 0:
             progress(k0 * sim.dt, sim.t_end, int(ist[I_P_FIRST]))
     rec.k = int(ist[I_REC])
+    if counts is not None:
+        counts.interventions[:] = tallies[0]
+        counts.braking[:] = tallies[1]
     _fill_metrics(metrics, fs, ist, closest)
     switcher.p, switcher.stalled = int(ist[I_P]), bool(ist[I_STALLED])
     switcher.events.extend(SwitchEvent(float(t), int(a), int(b), REASONS[int(r)])

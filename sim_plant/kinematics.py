@@ -119,3 +119,51 @@ def closed_loop_rk4(state, dt, p_idx, waypoints, obstacles, alpha, delta, gamma,
             new[i, d] = state[i, d] + (dt / 6.0) * (ks[0, i, d] + 2.0 * ks[1, i, d]
                                                    + 2.0 * ks[2, i, d] + ks[3, i, d])
     return new, sums
+
+
+@njit(cache=True, nogil=True)
+def closed_loop_rk4_held(state, dt, p_idx, waypoints, obstacles, alpha, delta, gamma, beta, lam,
+                         zeta, r_v, exact, xi, varpi, rho, eta, v_max, chi, held, v_held, w_held,
+                         fg0, v0, w0, kappa0, lyap0):
+    """:func:`closed_loop_rk4` with the vehicles where ``held`` is set driven by (v_held, w_held)
+    over the whole step (a command the safety layer changed) while the others follow the law at
+    every stage. v0, w0 are what each vehicle applies at the start of the step."""
+    n = state.shape[0]
+    ks = np.empty((4, n, 3))
+    stage = state.copy()
+    fg = np.empty((n, 2))
+    v = np.empty(n)
+    w = np.empty(n)
+    kap = np.empty(n)
+    lyap = np.empty(waypoints.shape[0])
+    weights = (0.5, 0.5, 1.0)
+    for s in range(4):
+        if s > 0:
+            for i in range(n):
+                for d in range(3):
+                    stage[i, d] = state[i, d] + weights[s - 1] * dt * ks[s - 1, i, d]
+        xy = np.ascontiguousarray(stage[:, :2])
+        if s == 0:
+            field_kernel(xy, p_idx, waypoints, obstacles, alpha, delta, gamma, beta, lam, zeta,
+                         r_v, exact, xi, varpi, rho, fg0, lyap0)
+            steering_kernel(fg0, stage[:, 2].copy(), eta, v_max, chi, v0, w0, kappa0)
+            for i in range(n):
+                if held[i]:
+                    v0[i] = v_held[i]
+                    w0[i] = w_held[i]
+            _derivative_into(stage, v0, w0, eta, ks[0])
+        else:
+            field_kernel(xy, p_idx, waypoints, obstacles, alpha, delta, gamma, beta, lam, zeta,
+                         r_v, exact, xi, varpi, rho, fg, lyap)
+            steering_kernel(fg, stage[:, 2].copy(), eta, v_max, chi, v, w, kap)
+            for i in range(n):
+                if held[i]:
+                    v[i] = v_held[i]
+                    w[i] = w_held[i]
+            _derivative_into(stage, v, w, eta, ks[s])
+    new = np.empty_like(state)
+    for i in range(n):
+        for d in range(3):
+            new[i, d] = state[i, d] + (dt / 6.0) * (ks[0, i, d] + 2.0 * ks[1, i, d]
+                                                   + 2.0 * ks[2, i, d] + ks[3, i, d])
+    return new

@@ -6,6 +6,7 @@ import numpy as np
 
 from interfaces.scenario import Scenario
 from lbcs_control import ControlParams, SwitchConfig, SwitchingState
+from lbcs_control.safety import SafetyLimits
 
 
 def control_params(scenario: Scenario, form: str | None = None) -> ControlParams:
@@ -28,3 +29,21 @@ def switch_config(scenario: Scenario, rule: str | None = None) -> SwitchConfig:
 def switching_state(scenario: Scenario, c0: np.ndarray, rule: str | None = None) -> SwitchingState:
     return SwitchingState(waypoints=scenario.waypoints.copy(), c0=np.asarray(c0, dtype=float).copy(),
                           config=switch_config(scenario, rule))
+
+
+def safety_limits(scenario: Scenario, *, ideal_step_s: float | None = None,
+                  blind_s: float | None = None) -> SafetyLimits:
+    """What the safety layer assumes: the scenario's ``[safety]`` section with the blind time
+    ``live.command_timeout_s`` (or ``blind_s``: the timeout the plant or bridge really applies,
+    e.g. a rover's GUID_TIMEOUT); with ``ideal_step_s``, an ideal plant re-commanded every step
+    (the offline RK4 loop) with the scenario's margin."""
+    g, s = scenario.geometry, scenario.safety
+    if ideal_step_s is not None:
+        return SafetyLimits.ideal(r_v=g.r_v, eta=g.eta, v_max=g.v_max, w_max=g.w_max,
+                                  step_s=ideal_step_s, margin_m=s.margin_m,
+                                  obstacles=scenario.obstacles)
+    return SafetyLimits(r_v=g.r_v, eta=g.eta, v_max=g.v_max, w_max=g.w_max, margin_m=s.margin_m,
+                        accel_m_s2=s.accel_m_s2, decel_m_s2=s.decel_m_s2,
+                        turn_accel_rad_s2=s.turn_accel_rad_s2, lag_s=s.lag_s,
+                        blind_s=scenario.live.command_timeout_s if blind_s is None else blind_s,
+                        obstacles=scenario.obstacles)

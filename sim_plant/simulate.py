@@ -7,6 +7,13 @@ The switching is advanced before each step, from the law's commanded centroid ve
 taken with the new L_p.
 Everything the paper plots is logged every ``log_every`` steps; safety figures are taken at
 every step.
+
+With ``safety_filter=True`` the safety layer (:mod:`lbcs_control.safety`) filters the law's
+command of every vehicle at the start of each step, assuming the plant this loop integrates:
+ideal actuation re-commanded every step (no lag, instantaneous speed changes, exact poses) and
+the scenario's ``safety.margin_m``. A vehicle whose command it changes holds the changed
+(v, w) over the step; the others follow the law at every RK4 stage as without the layer, so a
+run in which it never intervenes is the pure law's, to the bit.
 """
 
 from __future__ import annotations
@@ -21,9 +28,9 @@ import numpy as np
 from interfaces.scenario import Scenario
 from lbcs_control import Noise, SwitchEvent
 
-from .kinematics import closed_loop_rk4
+from .kinematics import closed_loop_rk4, closed_loop_rk4_held
 from sim_plant.analysis.metrics import RunningMetrics
-from .setup import control_params, switching_state
+from .setup import control_params, safety_limits, switching_state
 from sim_plant.analysis.summary import RunOutcome, RunSummary, summarize_run
 
 ProgressFn = Callable[[float, float, int], None]  # (t_s, t_end_s, active p)
@@ -40,6 +47,19 @@ class SimLog:
     lyapunov: np.ndarray  # (K, m + 1)
     p: np.ndarray  # (K,) active subsystem, 1-based
     centroid: np.ndarray  # (K, 2)
+    safety_status: np.ndarray | None = None  # (K, n) int8 per tick (sampled runs with the layer)
+
+
+@dataclass
+class SafetyCounts:
+    """What the safety layer did over a run, per vehicle in mission order."""
+
+    interventions: np.ndarray  # (n,) steps (ticks) at which it changed the vehicle's command
+    braking: np.ndarray  # (n,) of which: no safe command, braking
+
+    @classmethod
+    def zeros(cls, n: int) -> "SafetyCounts":
+        return cls(np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64))
 
 
 @dataclass
@@ -49,6 +69,7 @@ class SimResult:
     summary: RunSummary
     events: list[SwitchEvent] = field(default_factory=list)
     engine: str = "python"  # the loop that ran: "python" (the reference) or "compiled"
+    safety: SafetyCounts | None = None  # None: the pure law ran (no safety layer)
 
 
 class _Recorder:
@@ -83,14 +104,16 @@ class EngineUnsupported(ValueError):
 
 def simulate(scenario: Scenario, *, form: str | None = None, switching: str | None = None,
              xi: float | None = None, seed: int | None = None,
-             progress: ProgressFn | None = None, engine: str = "auto") -> SimResult:
+             progress: ProgressFn | None = None, engine: str = "auto",
+             safety_filter: bool = False) -> SimResult:
     """Run the offline closed loop of ``scenario``; CLI-style overrides win over the file.
 
     ``engine``: ``python`` is the readable reference loop below; ``compiled``
     (:mod:`sim_plant.compiled_loop`) runs the same steps in one numba kernel, the same
     trajectory to rounding; ``auto`` (the default) is compiled unless the options need the
     reference (:func:`sim_plant.compiled_loop.unsupported` says why). ``SimResult.engine``
-    names the one that ran.
+    names the one that ran. ``safety_filter``: run the safety layer on every step's commands
+    (default: the pure law, as the paper's results and the robustness studies measure it).
     """
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
@@ -106,18 +129,19 @@ def simulate(scenario: Scenario, *, form: str | None = None, switching: str | No
     steps = int(round(sim.t_end / sim.dt))
     rec = _Recorder(steps // sim.log_every + 2, n, m1)
     ran = _choose_engine(engine, scenario, params, switcher.config.rule)
+    counts = SafetyCounts.zeros(n) if safety_filter else None
     if ran == "compiled":
         from .compiled_loop import run_compiled
 
         k, t, stop_reason, converged_since = run_compiled(scenario, params, switcher, metrics,
-                                                          rec, xi, rng, progress)
+                                                          rec, xi, rng, progress, counts)
     else:
         k, t, stop_reason, converged_since = _python_loop(scenario, params, switcher, metrics,
-                                                          rec, xi, rng, progress)
+                                                          rec, xi, rng, progress, counts)
     log = rec.log()
     summary = _summary(scenario, params.form, switcher, metrics, log, converged_since, t,
-                       k, stop_reason, time.perf_counter() - wall0, xi)
-    return SimResult(scenario, log, summary, list(switcher.events), engine=ran)
+                       k, stop_reason, time.perf_counter() - wall0, xi, counts)
+    return SimResult(scenario, log, summary, list(switcher.events), engine=ran, safety=counts)
 
 
 def _choose_engine(engine: str, scenario: Scenario, params, rule: str) -> str:
@@ -135,8 +159,10 @@ def _choose_engine(engine: str, scenario: Scenario, params, rule: str) -> str:
 
 
 def _python_loop(scenario: Scenario, params, switcher, metrics: RunningMetrics, rec: _Recorder,
-                 xi: float, rng: np.random.Generator, progress: ProgressFn | None):
-    """The reference closed loop; returns (last step, its time, stop reason, converged since)."""
+                 xi: float, rng: np.random.Generator, progress: ProgressFn | None,
+                 counts: SafetyCounts | None = None):
+    """The reference closed loop; returns (last step, its time, stop reason, converged since).
+    With ``counts``, the safety layer runs and counts what it does there."""
     sim, geo = scenario.simulation, scenario.geometry
     n, q, m1 = scenario.n, scenario.obstacles.shape[0], params.n_subsystems
     state = scenario.poses.astype(np.float64).copy()
@@ -150,6 +176,13 @@ def _python_loop(scenario: Scenario, params, switcher, metrics: RunningMetrics, 
     prev_lyap, prev_p = math.nan, 0
     stop_reason, k, t = "t_end", 0, 0.0
     c_next: np.ndarray | None = None  # centroid of new_state, the next step's c
+    filt = None
+    if counts is not None:
+        from lbcs_control.safety import SafetyFilter
+
+        filt = SafetyFilter(safety_limits(scenario, ideal_step_s=sim.dt), n)
+        no_hold, zero_age = np.zeros(n, dtype=bool), np.zeros(n)
+        applied_v, applied_w = np.zeros(n), np.zeros(n)
     for k in range(steps + 1):
         t = k * sim.dt
         noise = Noise.draw(rng, xi, n, q) if xi > 0.0 else quiet
@@ -169,6 +202,16 @@ def _python_loop(scenario: Scenario, params, switcher, metrics: RunningMetrics, 
         if switcher.update(t, c, vel_c) is not None:
             new_state, sums = closed_loop_rk4(state, sim.dt, switcher.p - 1, *step_args)
             c_next = new_state[:, :2].mean(axis=0)
+        if filt is not None:  # the layer on the law's command at the start of the step
+            res = filt.apply(t, xy, state[:, 2], v, w, no_hold, applied_v, applied_w, zero_age)
+            changed = res.intervened
+            if changed.any():
+                new_state = closed_loop_rk4_held(state, sim.dt, switcher.p - 1, *step_args[:16],
+                                                 changed, res.v, res.w, *step_args[16:])
+                c_next = new_state[:, :2].mean(axis=0)
+                counts.interventions += changed
+                counts.braking += res.braking
+            applied_v, applied_w = v.copy(), w.copy()
         if switcher.p == prev_p:
             metrics.add_lyapunov_step(prev_lyap, lyap[switcher.p - 1])
         prev_lyap, prev_p = lyap[switcher.p - 1], switcher.p
@@ -195,10 +238,12 @@ def _python_loop(scenario: Scenario, params, switcher, metrics: RunningMetrics, 
 
 
 def _summary(scenario, form, switcher, metrics, log, converged_since, t_last, steps,
-             stop_reason, wall_s, xi) -> RunSummary:
+             stop_reason, wall_s, xi, counts: SafetyCounts | None = None) -> RunSummary:
     outcome = RunOutcome(
         form=form, switching=switcher.config.rule, xi=xi, t_converged=converged_since,
         stop_reason=stop_reason, stalled=switcher.stalled, final_subsystem=switcher.p,
         switch_times=switcher.switch_times, switch_reasons=[e.reason for e in switcher.events],
-        t_end=t_last, steps=steps, wall_time_s=wall_s)
+        t_end=t_last, steps=steps, wall_time_s=wall_s, safety_filter=counts is not None,
+        interventions=None if counts is None else counts.interventions.tolist(),
+        braking=None if counts is None else counts.braking.tolist())
     return summarize_run(scenario, metrics, log.poses[-1], log.centroid[-1], outcome)

@@ -72,6 +72,9 @@ class RunSummary(Mapping[str, Any]):
     t_end: float
     steps: int
     wall_time_s: float
+    safety_filter: bool | None  # the safety layer ran (None: not known, e.g. an old recording)
+    safety_interventions: dict[str, int] | None  # per vehicle: steps/ticks it changed the command
+    safety_braking: dict[str, int] | None  # per vehicle: of which braking, no safe command
 
     def __getitem__(self, key: str) -> Any:
         if key not in self._names():
@@ -117,6 +120,9 @@ class RunOutcome:
     t_end: float
     steps: int
     wall_time_s: float
+    safety_filter: bool | None = False  # None: not known
+    interventions: list[int] | None = None  # per vehicle in mission order; None: layer off/unknown
+    braking: list[int] | None = None
 
 
 def summarize_run(scenario: Any, metrics: "RunningMetrics", final_poses: np.ndarray, final_centroid: np.ndarray,
@@ -157,7 +163,16 @@ def run_summary_fields(scenario: Any, metrics: "RunningMetrics", final_poses: np
         max_steering_angle=metrics.max_steering_angle, phi_max=geo.phi_max,
         steering_limit_exceeded_fraction=metrics.steering_exceeded_fraction,
         t_end=float(outcome.t_end), steps=int(outcome.steps), wall_time_s=float(outcome.wall_time_s),
+        safety_filter=outcome.safety_filter,
+        safety_interventions=_per_vehicle(scenario.vehicle_ids, outcome.interventions),
+        safety_braking=_per_vehicle(scenario.vehicle_ids, outcome.braking),
     )
+
+
+def _per_vehicle(ids: tuple[str, ...], counts: list[int] | None) -> dict[str, int] | None:
+    if counts is None or len(counts) != len(ids):
+        return None
+    return {vid: int(c) for vid, c in zip(ids, counts)}
 
 
 @dataclass(frozen=True)
@@ -183,6 +198,8 @@ class LiveRunSummary:
     restarts: list[dict[str, Any]]
     recordings: list[str]
     log_dir: str
+    safety_filter: bool | None = None  # the controller ran the safety layer (None: no status seen)
+    safety_interventions: dict[str, int] | None = None  # per vehicle: ticks it changed the command
 
     def to_json(self) -> dict[str, Any]:
         """The documented JSON form: plain data, NaN and inf as null."""

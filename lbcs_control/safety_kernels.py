@@ -1,0 +1,641 @@
+"""Compiled kernels of the safety layer (:mod:`lbcs_control.safety` explains the model).
+
+A vehicle's worst-case future is summarised by a *family* record (``F_*`` offsets below): for
+each phase (1: from the pose until the new command acts; BC: hold the command, then brake) and
+each actuator axis (forward speed v, lateral centre speed l = (eta / 2) w) and sign, the largest
+integral of that axis's positive part, plus the range of headings the phase can have. The
+advance of the vehicle along any unit direction m, sup over all future times of m . (x(t) - x0),
+is then bounded by :func:`advance` with a handful of dot products: m . u = v (m . e(theta)) +
+l (m . n(theta)) and each factor is at most its maximum over the phase's heading interval.
+
+Every kernel is pure (no I/O, no clock) and allocation-light; ``cache=True`` keeps them on disk.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+# Family record layout.
+F_I1 = 0  # 4: phase 1 integrals: v+, v-, l+, l-
+F_J = 4  # 4: phase BC integrals (hold, then brake): v+, v-, l+, l-
+F_A1 = 8  # 5: phase 1 heading arc: e_lo (x, y), e_hi (x, y), width (rad)
+F_ABC = 13  # 5: phase BC heading arc
+F_REACH = 18  # sum of all integrals: an upper bound of the distance travelled
+F_OFF = 19  # 4: heading offsets from theta0: phase 1 lo, hi; phase BC lo, hi (rad)
+NF = 23
+
+# Filter status per vehicle.
+INACTIVE, MODIFIED, BRAKING, HELD = 0, 1, 2, 3
+
+RATE_CAP = 1e9  # an "instantaneous" rate, kept finite so that 0 * rate never makes NaN
+LIN_ITERATIONS = 4  # linearise-and-project rounds before the exact check
+BISECT_STEPS = 12
+FD_STEP = 1e-6  # m/s: finite-difference step of the advance's gradient
+RELEVANT_M = 0.05  # a constraint within this of its budget joins the projection
+TOL = 1e-9
+
+
+@njit(cache=True, nogil=True)
+def _ramp_integral(q0, q1, t_hold, up, down):
+    """A 1-D actuator axis, signed so that positive is the direction of interest, starts at q0
+    and moves toward q1 at exactly the bounds (|q| rising at ``up``, falling at ``down``); q1 is
+    held until ``t_hold``, then the axis brakes to 0 at ``down``. Returns (integral of the
+    positive part over the hold, positive part at the end of the hold): the worst case over
+    every hold duration in [0, t_hold] is their combination, see :func:`_axis_bound`."""
+    if q1 >= q0:
+        if q1 <= 0.0:
+            return 0.0, 0.0
+        t0 = (-q0) / down if q0 < 0.0 else 0.0
+        if t_hold <= t0:
+            return 0.0, 0.0
+        tau = t_hold - t0
+        p0 = q0 if q0 > 0.0 else 0.0
+        t_r = (q1 - p0) / up
+        if tau <= t_r:
+            return p0 * tau + 0.5 * up * tau * tau, p0 + up * tau
+        return p0 * t_r + 0.5 * up * t_r * t_r + q1 * (tau - t_r), q1
+    # q1 < q0: falling
+    if q0 <= 0.0:
+        return 0.0, 0.0
+    floor = q1 if q1 > 0.0 else 0.0
+    t_d = (q0 - floor) / down
+    if t_hold <= t_d:
+        q_end = q0 - down * t_hold
+        return q0 * t_hold - 0.5 * down * t_hold * t_hold, q_end if q_end > 0.0 else 0.0
+    return q0 * t_d - 0.5 * down * t_d * t_d + floor * (t_hold - t_d), floor
+
+
+@njit(cache=True, nogil=True)
+def _axis_bound(q0, q1, t_hold, up, down):
+    """Sup over hold durations h in [0, t_hold] of the positive-part integral of the axis,
+    hold then brake: the integral up to h plus the braking tail from q(h). It grows with h
+    (a falling ramp followed by braking at the same rate is the braking curve itself), so
+    the sup is at h = t_hold."""
+    i_hold, q_end = _ramp_integral(q0, q1, t_hold, up, down)
+    return i_hold + q_end * q_end / (2.0 * down)
+
+
+@njit(cache=True, nogil=True)
+def _unit(c0, s0, off):
+    """e(theta0 + off) from cos, sin of theta0 (no trig when off = 0)."""
+    if off == 0.0:
+        return c0, s0
+    c, s = math.cos(off), math.sin(off)
+    return c0 * c - s0 * s, s0 * c + c0 * s
+
+
+@njit(cache=True, nogil=True)
+def family_arcs(out, c0, s0):
+    """The heading arcs of a family whose offsets :func:`family_integrals` filled; c0, s0 are
+    cos and sin of the pose heading."""
+    for k, off in ((F_A1, F_OFF), (F_ABC, F_OFF + 2)):
+        lo, hi = out[off], out[off + 1]
+        out[k], out[k + 1] = _unit(c0, s0, lo)
+        out[k + 2], out[k + 3] = _unit(c0, s0, hi)
+        out[k + 4] = hi - lo
+
+
+@njit(cache=True, nogil=True)
+def family(out, theta0, v_lo, v_hi, w_lo, w_hi, vc, wc, tau1, cap, t_hold, half_eta,
+           a_up, a_dn, w_rate):
+    """:func:`family_integrals` and :func:`family_arcs`: the whole record."""
+    family_integrals(out, v_lo, v_hi, w_lo, w_hi, vc, wc, tau1, cap, t_hold, half_eta, a_up,
+                     a_dn, w_rate)
+    family_arcs(out, math.cos(theta0), math.sin(theta0))
+
+
+@njit(cache=True, nogil=True)
+def family_integrals(out, v_lo, v_hi, w_lo, w_hi, vc, wc, tau1, cap, t_hold, half_eta,
+                     a_up, a_dn, w_rate):
+    """Fill ``out`` (NF,) with the worst-case family of one vehicle, all but the heading arcs.
+
+    Phase 1, ``tau1`` s from the pose (its age + the lag): the actuator's forward speed stays
+    within [v_lo, v_hi] and its turn rate within [w_lo, w_hi] (the hull of what the pose says is
+    applied and every command that may still act); it can keep moving no longer than ``cap`` s
+    after the pose (then it brakes: the last moving command's hold has run out). Then it moves
+    toward the command (vc, wc) at the bounds, holds it for up to ``t_hold`` s and brakes to a
+    stop: the speed falls at ``a_dn`` and rises at most at ``a_up``, the turn rate changes at
+    ``w_rate``. The lateral centre speed is l = half_eta * w.
+    """
+    capped = tau1 > cap
+    t1 = cap if capped else tau1
+    if t1 < 0.0:
+        t1 = 0.0
+    extra = tau1 - t1  # braking time inside phase 1 once the hold has run out
+    l_rate = half_eta * w_rate
+    reach = 0.0
+    for s in range(2):
+        # signed ranges: the largest value of s * axis over phase 1
+        top_v = v_hi if s == 0 else -v_lo
+        top_l = half_eta * (w_hi if s == 0 else -w_lo)
+        sg = 1.0 if s == 0 else -1.0
+        qv = max(top_v, 0.0)
+        ql = max(top_l, 0.0)
+        iv = qv * t1
+        il = ql * t1
+        if capped:
+            iv += min(qv * qv / (2.0 * a_dn), qv * extra)
+            il += min(ql * ql / (2.0 * l_rate), ql * extra)
+        out[F_I1 + s] = iv
+        out[F_I1 + 2 + s] = il
+        reach += iv + il
+        # Phase BC: from the largest start phase 1 can leave, toward the command.
+        q0v = qv if capped else top_v
+        q0l = ql if capped else top_l
+        jv = _axis_bound(q0v, sg * vc, t_hold, a_up, a_dn)
+        jl = _axis_bound(q0l, sg * half_eta * wc, t_hold, l_rate, l_rate)
+        out[F_J + s] = jv
+        out[F_J + 2 + s] = jl
+        reach += jv + jl
+    out[F_REACH] = reach
+    # Heading ranges (relative to theta0): phase 1, then hold, then the turn-rate brake.
+    w_lo1 = min(w_lo, 0.0) if capped else w_lo
+    w_hi1 = max(w_hi, 0.0) if capped else w_hi
+    lo1 = min(0.0, tau1 * w_lo1)
+    hi1 = max(0.0, tau1 * w_hi1)
+    w_lo2 = min(w_lo1, wc)
+    w_hi2 = max(w_hi1, wc)
+    lo = lo1 + min(0.0, t_hold * w_lo2)
+    hi = hi1 + max(0.0, t_hold * w_hi2)
+    if w_lo2 < 0.0:
+        lo -= w_lo2 * w_lo2 / (2.0 * w_rate)
+    if w_hi2 > 0.0:
+        hi += w_hi2 * w_hi2 / (2.0 * w_rate)
+    out[F_OFF], out[F_OFF + 1], out[F_OFF + 2], out[F_OFF + 3] = lo1, hi1, lo, hi
+
+
+@njit(cache=True, nogil=True)
+def _arc_max(ux, uy, fam, k):
+    """max over the heading arc k of (u . e(theta))_+, u a unit vector."""
+    if fam[k + 4] >= math.pi:
+        return 1.0
+    ax, ay, bx, by = fam[k], fam[k + 1], fam[k + 2], fam[k + 3]
+    if ax * uy - ay * ux >= 0.0 and ux * by - uy * bx >= 0.0:
+        return 1.0
+    best = ux * ax + uy * ay
+    other = ux * bx + uy * by
+    if other > best:
+        best = other
+    return best if best > 0.0 else 0.0
+
+
+@njit(cache=True, nogil=True)
+def _phase_advance(fam, base, arc, mx, my):
+    total = 0.0
+    # v axis: factor m . e(theta); lateral axis: m . n(theta) = (R(-90) m) . e(theta)
+    if fam[base] > 0.0:
+        total += fam[base] * _arc_max(mx, my, fam, arc)
+    if fam[base + 1] > 0.0:
+        total += fam[base + 1] * _arc_max(-mx, -my, fam, arc)
+    if fam[base + 2] > 0.0:
+        total += fam[base + 2] * _arc_max(my, -mx, fam, arc)
+    if fam[base + 3] > 0.0:
+        total += fam[base + 3] * _arc_max(-my, mx, fam, arc)
+    return total
+
+
+@njit(cache=True, nogil=True)
+def advance(fam, mx, my):
+    """Upper bound of sup_t m . (x(t) - x_pose) over the family, m = (mx, my) a unit vector."""
+    return _phase_advance(fam, F_I1, F_A1, mx, my) + _phase_advance(fam, F_J, F_ABC, mx, my)
+
+
+# ----------------------------------------------------------------------------------------------
+# Neighbours: a grid of square cells, vehicles sorted by cell.
+
+
+@njit(cache=True, nogil=True)
+def _push(pi, pj, k, i, j):
+    if k == pi.shape[0]:
+        pi2 = np.empty(2 * k, dtype=np.int64)
+        pj2 = np.empty(2 * k, dtype=np.int64)
+        pi2[:k] = pi
+        pj2[:k] = pj
+        pi, pj = pi2, pj2
+    pi[k] = i
+    pj[k] = j
+    return pi, pj, k + 1
+
+
+BRUTE_MAX_N = 48  # up to here every pair is looked at (cheaper than sorting into cells)
+MAX_CELLS_PER_VEHICLE = 8  # a denser grid than this falls back to one cell row per vehicle
+
+
+@njit(cache=True, nogil=True)
+def _all_pairs(xy, valid, reach, sep):
+    n = xy.shape[0]
+    k = 0
+    pi = np.empty(max(n * (n - 1) // 2, 1), dtype=np.int64)
+    pj = np.empty(max(n * (n - 1) // 2, 1), dtype=np.int64)
+    for i in range(n):
+        if not valid[i]:
+            continue
+        for j in range(i + 1, n):
+            if not valid[j]:
+                continue
+            ex = xy[j, 0] - xy[i, 0]
+            ey = xy[j, 1] - xy[i, 1]
+            lim = sep + reach[i] + reach[j]
+            if ex * ex + ey * ey < lim * lim:
+                pi[k] = i
+                pj[k] = j
+                k += 1
+    return pi[:k], pj[:k]
+
+
+@njit(cache=True, nogil=True)
+def candidate_pairs(xy, valid, reach, sep):
+    """Every pair (i < j) of valid vehicles closer than sep + reach_i + reach_j. Beyond
+    BRUTE_MAX_N vehicles, a grid of cells sep + 2 max(reach) wide, filled by counting sort:
+    O(n) for a bounded density, no n x n. Returns (pi, pj)."""
+    n = xy.shape[0]
+    if n <= BRUTE_MAX_N:
+        return _all_pairs(xy, valid, reach, sep)
+    rmax = 0.0
+    x0 = y0 = math.inf
+    x1 = y1 = -math.inf
+    for i in range(n):
+        if valid[i]:
+            rmax = max(rmax, reach[i])
+            x0, x1 = min(x0, xy[i, 0]), max(x1, xy[i, 0])
+            y0, y1 = min(y0, xy[i, 1]), max(y1, xy[i, 1])
+    if not x0 <= x1:
+        return _all_pairs(xy, valid, reach, sep)
+    size = sep + 2.0 * rmax
+    if not size > 0.0:
+        size = 1.0
+    # Cells (gx, gy); when the box would need too many, coarser cells (still correct: the
+    # 3 x 3 block around a vehicle's cell covers every partner closer than a cell).
+    span = max(x1 - x0, y1 - y0)
+    if (span / size + 1.0) ** 2 > MAX_CELLS_PER_VEHICLE * n:
+        size = span / (math.sqrt(MAX_CELLS_PER_VEHICLE * n) - 1.0)
+    nx = int((x1 - x0) / size) + 1
+    ny = int((y1 - y0) / size) + 1
+    cell = np.full(n, -1, dtype=np.int64)
+    start = np.zeros(nx * ny + 1, dtype=np.int64)
+    for i in range(n):
+        if valid[i]:
+            c = int((xy[i, 0] - x0) / size) * ny + int((xy[i, 1] - y0) / size)
+            cell[i] = c
+            start[c + 1] += 1
+    for c in range(nx * ny):
+        start[c + 1] += start[c]
+    members = np.empty(n, dtype=np.int64)
+    fill = start[:-1].copy()
+    for i in range(n):
+        if cell[i] >= 0:
+            members[fill[cell[i]]] = i
+            fill[cell[i]] += 1
+    pi = np.empty(8 * n, dtype=np.int64)
+    pj = np.empty(8 * n, dtype=np.int64)
+    k = 0
+    for i in range(n):
+        if cell[i] < 0:
+            continue
+        gx, gy = cell[i] // ny, cell[i] % ny
+        for dx in range(-1, 2):
+            ax = gx + dx
+            if ax < 0 or ax >= nx:
+                continue
+            for dy in range(-1, 2):
+                ay = gy + dy
+                if ay < 0 or ay >= ny:
+                    continue
+                c = ax * ny + ay
+                for b in range(start[c], start[c + 1]):
+                    j = members[b]
+                    if j <= i:
+                        continue
+                    ex = xy[j, 0] - xy[i, 0]
+                    ey = xy[j, 1] - xy[i, 1]
+                    lim = sep + reach[i] + reach[j]
+                    if ex * ex + ey * ey < lim * lim:
+                        pi, pj, k = _push(pi, pj, k, i, j)
+    return pi[:k], pj[:k]
+
+
+# ----------------------------------------------------------------------------------------------
+# Budgets: each pair's gap shared so that the two shares never add up to more than the gap.
+
+
+@njit(cache=True, nogil=True)
+def pair_budgets(gap, law_i, brk_i, bl_i, law_j, brk_j, bl_j):
+    """Shares (B_i, B_j) of ``gap`` (the distance beyond the separation bound) for the advances
+    of i and j toward each other. Each vehicle first gets what braking now needs, the rest in
+    proportion to how much more the law's command needs, so B_i + B_j <= gap and both cover
+    the law when its commands fit together. A share also leaves room for the other vehicle to
+    go on blind (it may never receive this tick's command), but never drops below what the
+    vehicle is already committed to (its own blind advance, which the previous tick certified
+    against the other's): the layer never makes a vehicle's worst case worse than it is. A pair
+    already inside the bound gets each vehicle's braking advance: no closer than braking."""
+    if gap <= 0.0:
+        return brk_i, brk_j
+    free = gap - brk_i - brk_j
+    if free >= 0.0:
+        e_i = max(law_i - brk_i, 0.0)
+        e_j = max(law_j - brk_j, 0.0)
+        tot = e_i + e_j
+        share = 0.5 if tot <= 0.0 else e_i / tot
+        b_i = brk_i + free * share
+        b_j = brk_j + free * (1.0 - share)
+    else:  # even braking cannot be certified: shares in proportion to the braking needs
+        tot = brk_i + brk_j
+        b_i = gap * brk_i / tot
+        b_j = gap - b_i
+    r_i = max(min(b_i, gap - bl_j), min(b_i, bl_i))
+    r_j = max(min(b_j, gap - bl_i), min(b_j, bl_j))
+    return max(r_i, 0.0), max(r_j, 0.0)
+
+
+# ----------------------------------------------------------------------------------------------
+# One vehicle's projection.
+
+
+@njit(cache=True, nogil=True)
+def _feasible(z0, z1, a0, a1, b, k):
+    for c in range(k):
+        if a0[c] * z0 + a1[c] * z1 > b[c] + 1e-12 * (1.0 + abs(b[c])):
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def project_halfplanes(h0, h1, a0, a1, b, k):
+    """argmin |z - h| over {z : a_c . z <= b_c, c < k} in 2-D, exactly (the optimum is h, or on
+    one line, or at the meeting of two). Returns (ok, z0, z1)."""
+    if _feasible(h0, h1, a0, a1, b, k):
+        return True, h0, h1
+    best = math.inf
+    bz0 = 0.0
+    bz1 = 0.0
+    for c in range(k):
+        nn = a0[c] * a0[c] + a1[c] * a1[c]
+        if nn <= 0.0:
+            continue
+        t = (a0[c] * h0 + a1[c] * h1 - b[c]) / nn
+        z0 = h0 - t * a0[c]
+        z1 = h1 - t * a1[c]
+        if _feasible(z0, z1, a0, a1, b, k):
+            d = (z0 - h0) ** 2 + (z1 - h1) ** 2
+            if d < best:
+                best, bz0, bz1 = d, z0, z1
+    for c in range(k):
+        for e in range(c + 1, k):
+            det = a0[c] * a1[e] - a1[c] * a0[e]
+            if abs(det) < 1e-14:
+                continue
+            z0 = (b[c] * a1[e] - a1[c] * b[e]) / det
+            z1 = (a0[c] * b[e] - b[c] * a0[e]) / det
+            if _feasible(z0, z1, a0, a1, b, k):
+                d = (z0 - h0) ** 2 + (z1 - h1) ** 2
+                if d < best:
+                    best, bz0, bz1 = d, z0, z1
+    if best == math.inf:
+        return False, 0.0, 0.0
+    return True, bz0, bz1
+
+
+@njit(cache=True, nogil=True)
+def _family_for(out, i, z0, z1, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap, t_hold, half_eta,
+                a_up, a_dn, w_rate):
+    family(out, theta[i], v_lo[i], v_hi[i], w_lo[i], w_hi[i], z0, z1 / half_eta, tau1[i],
+           cap[i], t_hold, half_eta, a_up, a_dn, w_rate)
+
+
+@njit(cache=True, nogil=True)
+def _max_excess(fam, cm0, cm1, cb, lo, hi):
+    """max over constraints lo..hi of advance - budget."""
+    worst = -math.inf
+    for c in range(lo, hi):
+        x = advance(fam, cm0[c], cm1[c]) - cb[c]
+        if x > worst:
+            worst = x
+    return worst
+
+
+@njit(cache=True, nogil=True)
+def solve_vehicle(i, h0, h1, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap, t_hold, half_eta,
+                  a_up, a_dn, w_rate, v_max, l_max, cm0, cm1, cb, lo, hi):
+    """The command z = (v, l) closest to the law's h = (h0, h1) whose advance along every
+    constraint direction of vehicle i (cm0/cm1, budgets cb, rows lo..hi) is within budget.
+    Linearised projections first, then the exact check; failing that, the largest safe
+    fraction of the way from braking (0, 0) to the projection. Returns (status, z0, z1)."""
+    fam = np.empty(NF)
+    fam_d = np.empty(NF)
+    kmax = hi - lo + 4
+    a0 = np.empty(kmax)
+    a1 = np.empty(kmax)
+    bb = np.empty(kmax)
+    z0, z1 = h0, h1
+    for _ in range(LIN_ITERATIONS):
+        _family_for(fam, i, z0, z1, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap, t_hold,
+                    half_eta, a_up, a_dn, w_rate)
+        k = 0
+        for c in range(lo, hi):
+            adv = advance(fam, cm0[c], cm1[c])
+            if adv < cb[c] - RELEVANT_M:
+                continue
+            _family_for(fam_d, i, z0 + FD_STEP, z1, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap,
+                        t_hold, half_eta, a_up, a_dn, w_rate)
+            g0 = (advance(fam_d, cm0[c], cm1[c]) - adv) / FD_STEP
+            _family_for(fam_d, i, z0, z1 + FD_STEP, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap,
+                        t_hold, half_eta, a_up, a_dn, w_rate)
+            g1 = (advance(fam_d, cm0[c], cm1[c]) - adv) / FD_STEP
+            a0[k], a1[k], bb[k] = g0, g1, cb[c] - adv + g0 * z0 + g1 * z1
+            k += 1
+        for sgn in range(2):  # the vehicle's limits
+            s = 1.0 if sgn == 0 else -1.0
+            a0[k], a1[k], bb[k] = s, 0.0, v_max
+            k += 1
+            a0[k], a1[k], bb[k] = 0.0, s, l_max
+            k += 1
+        ok, n0, n1 = project_halfplanes(h0, h1, a0, a1, bb, k)
+        if not ok:
+            break
+        if abs(n0 - z0) + abs(n1 - z1) < 1e-9:
+            z0, z1 = n0, n1
+            break
+        z0, z1 = n0, n1
+    _family_for(fam, i, z0, z1, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap, t_hold, half_eta,
+                a_up, a_dn, w_rate)
+    if _max_excess(fam, cm0, cm1, cb, lo, hi) <= TOL:
+        return MODIFIED, z0, z1
+    _family_for(fam, i, 0.0, 0.0, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap, t_hold, half_eta,
+                a_up, a_dn, w_rate)
+    if _max_excess(fam, cm0, cm1, cb, lo, hi) > TOL:
+        return BRAKING, 0.0, 0.0
+    good, bad = 0.0, 1.0  # fraction of the way to (z0, z1): good is safe
+    for _ in range(BISECT_STEPS):
+        mid = 0.5 * (good + bad)
+        _family_for(fam, i, mid * z0, mid * z1, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap,
+                    t_hold, half_eta, a_up, a_dn, w_rate)
+        if _max_excess(fam, cm0, cm1, cb, lo, hi) <= TOL:
+            good = mid
+        else:
+            bad = mid
+    if good == 0.0:
+        return MODIFIED, 0.0, 0.0  # braking is the safe command found
+    return MODIFIED, good * z0, good * z1
+
+
+# ----------------------------------------------------------------------------------------------
+# The whole swarm.
+
+
+@njit(cache=True, nogil=True)
+def filter_commands(xy, theta, valid, v_law, w_law, held, v_lo, v_hi, w_lo, w_hi,
+                    tau1, cap, obstacles, sep, obs_extra, t_hold, eta, v_max, w_max,
+                    a_up, a_dn, w_rate, v_out, w_out, status):
+    """Filter the law's commands of every vehicle (see :class:`lbcs_control.safety.SafetyFilter`).
+
+    Per vehicle: the pose (xy, theta, valid), the law's command (v_law, w_law; held: the law
+    holds it), the ranges of v and w the actuator can have until this tick's command acts
+    (v_lo..v_hi, w_lo..w_hi), that time (tau1, from the pose) and how long after the pose it can
+    keep moving without a new command (cap). Writes v_out, w_out (the commands to send) and
+    status (INACTIVE, MODIFIED, BRAKING, HELD)."""
+    n = xy.shape[0]
+    half_eta = 0.5 * eta
+    l_max = half_eta * w_max
+    fam_law = np.empty((n, NF))
+    fam_brk = np.empty((n, NF))
+    fam_bl = np.empty((n, NF))
+    reach = np.zeros(n)
+    for i in range(n):
+        v_out[i] = v_law[i]
+        w_out[i] = w_law[i]
+        status[i] = HELD if held[i] else INACTIVE
+        if not valid[i]:
+            continue
+        vc = 0.0 if held[i] else v_law[i]
+        wc = 0.0 if held[i] else w_law[i]
+        family_integrals(fam_law[i], v_lo[i], v_hi[i], w_lo[i], w_hi[i], vc, wc, tau1[i], cap[i],
+                         t_hold, half_eta, a_up, a_dn, w_rate)
+        family_integrals(fam_brk[i], v_lo[i], v_hi[i], w_lo[i], w_hi[i], 0.0, 0.0, tau1[i],
+                         cap[i], t_hold, half_eta, a_up, a_dn, w_rate)
+        # Blind: no command from now on; it goes on with what it executes until its hold runs out.
+        family_integrals(fam_bl[i], v_lo[i], v_hi[i], w_lo[i], w_hi[i], 0.0, 0.0, cap[i], cap[i],
+                         0.0, half_eta, a_up, a_dn, w_rate)
+        reach[i] = max(fam_law[i, F_REACH], fam_brk[i, F_REACH], fam_bl[i, F_REACH])
+    pi, pj = candidate_pairs(xy, valid, reach, sep)
+    q = obstacles.shape[0]
+    near = np.zeros(n, dtype=np.bool_)  # has a neighbour or an obstacle within reach
+    for k in range(pi.shape[0]):
+        near[pi[k]] = True
+        near[pj[k]] = True
+    # Constraint rows per vehicle (CSR): direction of approach and budget.
+    count = np.zeros(n + 1, dtype=np.int64)
+    for k in range(pi.shape[0]):
+        count[pi[k] + 1] += 1
+        count[pj[k] + 1] += 1
+    for i in range(n):
+        if valid[i]:
+            for o in range(q):
+                dx = obstacles[o, 0] - xy[i, 0]
+                dy = obstacles[o, 1] - xy[i, 1]
+                lim = obstacles[o, 2] + obs_extra + reach[i]
+                if dx * dx + dy * dy < lim * lim:
+                    count[i + 1] += 1
+                    near[i] = True
+    for i in range(n):
+        count[i + 1] += count[i]
+        if near[i]:
+            c0, s0 = math.cos(theta[i]), math.sin(theta[i])
+            family_arcs(fam_law[i], c0, s0)
+            family_arcs(fam_brk[i], c0, s0)
+            family_arcs(fam_bl[i], c0, s0)
+    rows = count[n]
+    cm0 = np.empty(rows)
+    cm1 = np.empty(rows)
+    cb = np.empty(rows)
+    fill = count[:n].copy()
+    bad = np.zeros(n, dtype=np.bool_)
+    for k in range(pi.shape[0]):
+        i, j = pi[k], pj[k]
+        dx = xy[j, 0] - xy[i, 0]
+        dy = xy[j, 1] - xy[i, 1]
+        d = math.sqrt(dx * dx + dy * dy)
+        if d > 0.0:
+            mx, my = dx / d, dy / d
+        else:
+            mx, my = 1.0, 0.0
+        gap = d - sep
+        law_i = advance(fam_law[i], mx, my)
+        law_j = advance(fam_law[j], -mx, -my)
+        brk_i = advance(fam_brk[i], mx, my)
+        brk_j = advance(fam_brk[j], -mx, -my)
+        bl_i = advance(fam_bl[i], mx, my)
+        bl_j = advance(fam_bl[j], -mx, -my)
+        b_i, b_j = pair_budgets(gap, law_i, brk_i, bl_i, law_j, brk_j, bl_j)
+        r = fill[i]
+        cm0[r], cm1[r], cb[r] = mx, my, b_i
+        fill[i] += 1
+        r = fill[j]
+        cm0[r], cm1[r], cb[r] = -mx, -my, b_j
+        fill[j] += 1
+        if law_i > b_i + TOL:
+            bad[i] = True
+        if law_j > b_j + TOL:
+            bad[j] = True
+    for i in range(n):
+        if not valid[i]:
+            continue
+        for o in range(q):
+            dx = obstacles[o, 0] - xy[i, 0]
+            dy = obstacles[o, 1] - xy[i, 1]
+            lim = obstacles[o, 2] + obs_extra + reach[i]
+            d2 = dx * dx + dy * dy
+            if d2 >= lim * lim:
+                continue
+            d = math.sqrt(d2)
+            mx, my = (dx / d, dy / d) if d > 0.0 else (1.0, 0.0)
+            b = max(d - obstacles[o, 2] - obs_extra, 0.0)
+            r = fill[i]
+            cm0[r], cm1[r], cb[r] = mx, my, b
+            fill[i] += 1
+            if advance(fam_law[i], mx, my) > b + TOL:
+                bad[i] = True
+    for i in range(n):
+        if not bad[i] or held[i] or not valid[i]:
+            continue
+        st, z0, z1 = solve_vehicle(i, v_law[i], half_eta * w_law[i], theta, v_lo, v_hi, w_lo,
+                                   w_hi, tau1, cap, t_hold, half_eta, a_up, a_dn, w_rate, v_max,
+                                   l_max, cm0, cm1, cb, count[i], count[i + 1])
+        status[i] = st
+        v_out[i] = min(max(z0, -v_max), v_max)
+        w_out[i] = min(max(z1 / half_eta, -w_max), w_max)
+
+
+@njit(cache=True, nogil=True)
+def command_ranges(hist_t, hist_v, hist_w, count, t_from, v_app, w_app, v_max, w_max,
+                   v_lo, v_hi, w_lo, w_hi):
+    """Per vehicle, the hull of the applied (v, w) and every command sent that may still act
+    after ``t_from[i]`` (the pose time minus the lag): those sent since, and the last one sent
+    before (the one acting at t_from). ``hist_*`` is a ring of the last ``count`` ticks' outputs
+    (times hist_t, rows of hist_v, hist_w). When the ring does not reach back to t_from, the
+    vehicle's whole range of commands."""
+    k_max = hist_t.shape[0]
+    m = min(count, k_max)
+    n = v_app.shape[0]
+    for i in range(n):
+        lo_v = hi_v = v_app[i]
+        lo_w = hi_w = w_app[i]
+        before = -1
+        t_before = -math.inf
+        oldest = math.inf
+        for k in range(m):
+            t = hist_t[k]
+            oldest = min(oldest, t)
+            if t >= t_from[i]:
+                lo_v, hi_v = min(lo_v, hist_v[k, i]), max(hi_v, hist_v[k, i])
+                lo_w, hi_w = min(lo_w, hist_w[k, i]), max(hi_w, hist_w[k, i])
+            elif t > t_before:
+                before, t_before = k, t
+        if before >= 0:
+            lo_v, hi_v = min(lo_v, hist_v[before, i]), max(hi_v, hist_v[before, i])
+            lo_w, hi_w = min(lo_w, hist_w[before, i]), max(hi_w, hist_w[before, i])
+        elif count > k_max and oldest >= t_from[i]:  # the ring forgot what acted then
+            lo_v, hi_v, lo_w, hi_w = -v_max, v_max, -w_max, w_max
+        v_lo[i], v_hi[i], w_lo[i], w_hi[i] = lo_v, hi_v, lo_w, hi_w
