@@ -124,6 +124,8 @@ class SafetyResult:
     v: np.ndarray  # (n,) m/s: the commands to send
     w: np.ndarray  # (n,) rad/s
     status: np.ndarray  # (n,) int8: INACTIVE, MODIFIED, BRAKING, HELD
+    # (n,) partners against whose blind future (a partial link loss) the command is not certified
+    exposed: np.ndarray
 
     @property
     def modified(self) -> np.ndarray:
@@ -207,14 +209,15 @@ class SafetyFilter:
         cap = np.maximum(last - t_pose + lim.lag_s + lim.blind_s, 0.0)
         v_out, w_out = np.empty(n), np.empty(n)
         status = np.empty(n, dtype=np.int8)
+        exposed = np.empty(n, dtype=np.int64)
         filter_commands(xy, theta, valid, np.ascontiguousarray(v, dtype=np.float64),
                         np.ascontiguousarray(w, dtype=np.float64),
                         np.ascontiguousarray(hold, dtype=np.bool_), v_lo, v_hi, w_lo, w_hi,
                         tau1, cap, lim.obstacles, lim.separation_m, lim.obstacle_clearance_m,
                         lim.blind_s, lim.eta, lim.v_max, lim.w_max, min(lim.accel_m_s2, RATE_CAP),
                         min(lim.decel_m_s2, RATE_CAP), min(lim.turn_accel_rad_s2, RATE_CAP),
-                        v_out, w_out, status)
-        return SafetyResult(v_out, w_out, status)
+                        v_out, w_out, status, exposed)
+        return SafetyResult(v_out, w_out, status, exposed)
 
 
 def _finite_or_zero(values: np.ndarray, n: int) -> np.ndarray:

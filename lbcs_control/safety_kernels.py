@@ -173,7 +173,9 @@ def _arc_max(ux, uy, fam, k):
     if fam[k + 4] >= math.pi:
         return 1.0
     ax, ay, bx, by = fam[k], fam[k + 1], fam[k + 2], fam[k + 3]
-    if ax * uy - ay * ux >= 0.0 and ux * by - uy * bx >= 0.0:
+    # u on the arc (narrower than pi): between its ends, on the side of its middle
+    if (ax * uy - ay * ux >= 0.0 and ux * by - uy * bx >= 0.0
+            and ux * (ax + bx) + uy * (ay + by) > 0.0):
         return 1.0
     best = ux * ax + uy * ay
     other = ux * bx + uy * by
@@ -324,9 +326,10 @@ def candidate_pairs(xy, valid, reach, sep):
 @njit(cache=True, nogil=True)
 def pair_budgets(gap, law_i, brk_i, bl_i, law_j, brk_j, bl_j):
     """Shares (B_i, B_j) of ``gap`` (the distance beyond the separation bound) for the advances
-    of i and j toward each other. Each vehicle first gets what braking now needs, the rest in
-    proportion to how much more the law's command needs, so B_i + B_j <= gap and both cover
-    the law when its commands fit together. A share also leaves room for the other vehicle to
+    of i and j toward each other. Each vehicle first gets what braking now needs, then what the
+    law's command needs beyond that and half of what is left, or, when the law's commands do
+    not fit together, the rest in proportion to those needs: B_i + B_j <= gap, and both cover
+    the law when its commands fit. A share also leaves room for the other vehicle to
     go on blind (it may never receive this tick's command), but never drops below what the
     vehicle is already committed to (its own blind advance, which the previous tick certified
     against the other's): the layer never makes a vehicle's worst case worse than it is. A pair
@@ -338,9 +341,12 @@ def pair_budgets(gap, law_i, brk_i, bl_i, law_j, brk_j, bl_j):
         e_i = max(law_i - brk_i, 0.0)
         e_j = max(law_j - brk_j, 0.0)
         tot = e_i + e_j
-        share = 0.5 if tot <= 0.0 else e_i / tot
-        b_i = brk_i + free * share
-        b_j = brk_j + free * (1.0 - share)
+        if tot <= free:  # the law's commands fit: each its need, the slack halved
+            b_i = brk_i + e_i + 0.5 * (free - tot)
+            b_j = brk_j + e_j + 0.5 * (free - tot)
+        else:
+            b_i = brk_i + free * (e_i / tot)
+            b_j = brk_j + free * (e_j / tot)
     else:  # even braking cannot be certified: shares in proportion to the braking needs
         tot = brk_i + brk_j
         b_i = gap * brk_i / tot
@@ -488,24 +494,28 @@ def solve_vehicle(i, h0, h1, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap, t_hold, h
 @njit(cache=True, nogil=True)
 def filter_commands(xy, theta, valid, v_law, w_law, held, v_lo, v_hi, w_lo, w_hi,
                     tau1, cap, obstacles, sep, obs_extra, t_hold, eta, v_max, w_max,
-                    a_up, a_dn, w_rate, v_out, w_out, status):
+                    a_up, a_dn, w_rate, v_out, w_out, status, exposed):
     """Filter the law's commands of every vehicle (see :class:`lbcs_control.safety.SafetyFilter`).
 
     Per vehicle: the pose (xy, theta, valid), the law's command (v_law, w_law; held: the law
     holds it), the ranges of v and w the actuator can have until this tick's command acts
     (v_lo..v_hi, w_lo..w_hi), that time (tau1, from the pose) and how long after the pose it can
-    keep moving without a new command (cap). Writes v_out, w_out (the commands to send) and
-    status (INACTIVE, MODIFIED, BRAKING, HELD)."""
+    keep moving without a new command (cap). Writes v_out, w_out (the commands to send),
+    status (INACTIVE, MODIFIED, BRAKING, HELD) and exposed: per vehicle, the partners against
+    whose blind future (they miss this tick's command) its command is not certified, because
+    its share was floored at what it is already committed to."""
     n = xy.shape[0]
     half_eta = 0.5 * eta
     l_max = half_eta * w_max
     fam_law = np.empty((n, NF))
     fam_brk = np.empty((n, NF))
     fam_bl = np.empty((n, NF))
+    tmp = np.empty(NF)
     reach = np.zeros(n)
     for i in range(n):
         v_out[i] = v_law[i]
         w_out[i] = w_law[i]
+        exposed[i] = 0
         status[i] = HELD if held[i] else INACTIVE
         if not valid[i]:
             continue
@@ -518,7 +528,14 @@ def filter_commands(xy, theta, valid, v_law, w_law, held, v_lo, v_hi, w_lo, w_hi
         # Blind: no command from now on; it goes on with what it executes until its hold runs out.
         family_integrals(fam_bl[i], v_lo[i], v_hi[i], w_lo[i], w_hi[i], 0.0, 0.0, cap[i], cap[i],
                          0.0, half_eta, a_up, a_dn, w_rate)
-        reach[i] = max(fam_law[i, F_REACH], fam_brk[i, F_REACH], fam_bl[i, F_REACH])
+        # Any command the solver may choose: each signed axis at most its limit.
+        family_integrals(tmp, v_lo[i], v_hi[i], w_lo[i], w_hi[i], v_max, w_max, tau1[i], cap[i],
+                         t_hold, half_eta, a_up, a_dn, w_rate)
+        box = tmp[F_REACH] - tmp[F_J + 1] - tmp[F_J + 3]
+        family_integrals(tmp, v_lo[i], v_hi[i], w_lo[i], w_hi[i], -v_max, -w_max, tau1[i],
+                         cap[i], t_hold, half_eta, a_up, a_dn, w_rate)
+        box += tmp[F_J + 1] + tmp[F_J + 3]
+        reach[i] = max(fam_law[i, F_REACH], fam_brk[i, F_REACH], fam_bl[i, F_REACH], box)
     pi, pj = candidate_pairs(xy, valid, reach, sep)
     q = obstacles.shape[0]
     near = np.zeros(n, dtype=np.bool_)  # has a neighbour or an obstacle within reach
@@ -550,6 +567,8 @@ def filter_commands(xy, theta, valid, v_law, w_law, held, v_lo, v_hi, w_lo, w_hi
     cm0 = np.empty(rows)
     cm1 = np.empty(rows)
     cb = np.empty(rows)
+    cc = np.full(rows, math.inf)  # the advance certified against the partner going on blind
+    cl = np.empty(rows)  # the law's advance
     fill = count[:n].copy()
     bad = np.zeros(n, dtype=np.bool_)
     for k in range(pi.shape[0]):
@@ -570,10 +589,10 @@ def filter_commands(xy, theta, valid, v_law, w_law, held, v_lo, v_hi, w_lo, w_hi
         bl_j = advance(fam_bl[j], -mx, -my)
         b_i, b_j = pair_budgets(gap, law_i, brk_i, bl_i, law_j, brk_j, bl_j)
         r = fill[i]
-        cm0[r], cm1[r], cb[r] = mx, my, b_i
+        cm0[r], cm1[r], cb[r], cc[r], cl[r] = mx, my, b_i, gap - bl_j, law_i
         fill[i] += 1
         r = fill[j]
-        cm0[r], cm1[r], cb[r] = -mx, -my, b_j
+        cm0[r], cm1[r], cb[r], cc[r], cl[r] = -mx, -my, b_j, gap - bl_i, law_j
         fill[j] += 1
         if law_i > b_i + TOL:
             bad[i] = True
@@ -593,9 +612,10 @@ def filter_commands(xy, theta, valid, v_law, w_law, held, v_lo, v_hi, w_lo, w_hi
             mx, my = (dx / d, dy / d) if d > 0.0 else (1.0, 0.0)
             b = max(d - obstacles[o, 2] - obs_extra, 0.0)
             r = fill[i]
+            cl[r] = advance(fam_law[i], mx, my)
             cm0[r], cm1[r], cb[r] = mx, my, b
             fill[i] += 1
-            if advance(fam_law[i], mx, my) > b + TOL:
+            if cl[r] > b + TOL:
                 bad[i] = True
     for i in range(n):
         if not bad[i] or held[i] or not valid[i]:
@@ -606,6 +626,19 @@ def filter_commands(xy, theta, valid, v_law, w_law, held, v_lo, v_hi, w_lo, w_hi
         status[i] = st
         v_out[i] = min(max(z0, -v_max), v_max)
         w_out[i] = min(max(z1 / half_eta, -w_max), w_max)
+    fam = np.empty(NF)
+    for i in range(n):
+        if not valid[i]:
+            continue
+        if status[i] == MODIFIED or status[i] == BRAKING:
+            family(fam, theta[i], v_lo[i], v_hi[i], w_lo[i], w_hi[i], v_out[i], w_out[i], tau1[i],
+                   cap[i], t_hold, half_eta, a_up, a_dn, w_rate)
+        for r in range(count[i], count[i + 1]):
+            if cc[r] == math.inf:
+                continue
+            adv = cl[r] if status[i] == INACTIVE or status[i] == HELD else advance(fam, cm0[r], cm1[r])
+            if adv > cc[r] + TOL:
+                exposed[i] += 1
 
 
 @njit(cache=True, nogil=True)

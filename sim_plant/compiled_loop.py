@@ -280,7 +280,8 @@ def _safety_step(t, state, v, w, sf, sm, eta, obstacles, counts, scratch, status
     w_out = scratch[1]
     filter_commands(xy, theta, valid, v, w, held, rng[0], rng[1], rng[2], rng[3], tau1, cap,
                     obstacles, sf[S_SEP], sf[S_OBS], sf[S_BLIND], eta, sf[S_VMAX], sf[S_WMAX],
-                    sf[S_AUP], sf[S_ADN], sf[S_WRATE], v_out, w_out, status)
+                    sf[S_AUP], sf[S_ADN], sf[S_WRATE], v_out, w_out, status,
+                    np.empty(n, dtype=np.int64))
     changed = False
     for i in range(n):
         sm[M_PREV_V, i] = v_out[i]
