@@ -39,10 +39,15 @@ MISSION_STATES = ("running", "succeeded", "failed", "aborted")
 HEALTH_STATES = ("starting", "running", "stopping")
 
 
+_REQUIRED = object()
+
+
 def spec(doc: str, *, lo: float | None = None, hi: float | None = None, lo_open: bool = False,
          max_len: int = MAX_STR_LEN, ident: bool = False, choices: tuple[str, ...] | None = None,
-         max_items: int = MAX_ITEMS, unique: bool = False, dtype: str | None = None) -> Any:
-    """A dataclass field (no default) carrying validation metadata.
+         max_items: int = MAX_ITEMS, unique: bool = False, dtype: str | None = None,
+         default: Any = _REQUIRED) -> Any:
+    """A dataclass field carrying validation metadata; ``default`` only spares Python callers
+    (fields added at the end of a message): on the wire every field is required.
 
     ``lo``/``hi`` bound numbers (and the items of number tuples and arrays); ``lo_open`` makes
     ``lo`` exclusive. ``ident`` restricts a string to identifier characters (letters, digits,
@@ -51,7 +56,9 @@ def spec(doc: str, *, lo: float | None = None, hi: float | None = None, lo_open:
     """
     meta = {"doc": doc, "lo": lo, "hi": hi, "lo_open": lo_open, "max_len": ID_MAX_LEN if ident else max_len,
             "ident": ident, "choices": choices, "max_items": max_items, "unique": unique, "dtype": dtype}
-    return field(metadata=meta)
+    if default is _REQUIRED:
+        return field(metadata=meta)
+    return field(default=default, metadata=meta)
 
 
 def array_spec(doc: str, dtype: str, *, lo: float | None = None, hi: float | None = None) -> Any:
@@ -120,7 +127,7 @@ class ControllerStatus:
     """Per-tick summary published by the controller."""
 
     TYPE_NAME: ClassVar[str] = "ControllerStatus"
-    SCHEMA_VERSION: ClassVar[int] = 1
+    SCHEMA_VERSION: ClassVar[int] = 2  # 2: the safety layer's fields
     # Per-vehicle tuples for up to MAX_VEHICLES vehicles (about 10 bytes per vehicle each).
     MAX_PAYLOAD_BYTES: ClassVar[int] = BATCH_MAX_PAYLOAD
 
@@ -145,6 +152,23 @@ class ControllerStatus:
     converged: bool = spec("True when the swarm is at rest in the target.")
     rejected: int = spec("Total payloads rejected by the controller's decoders.", lo=0, hi=UINT64_MAX)
     mission_id: str = spec("Mission this status belongs to.")
+    safety_filter: bool = spec("True: the safety layer filtered this tick's commands; False: the "
+                               "controller runs without it (--no-safety-filter, set at start).",
+                               default=False)
+    safety_modified: tuple[str, ...] = spec(
+        "Ids of vehicles whose command the safety layer changed at this tick (the law's near-miss).",
+        ident=True, max_items=MAX_VEHICLES, default=())
+    safety_braking: tuple[str, ...] = spec(
+        "Ids of vehicles braking because the safety layer found no safe command at this tick.",
+        ident=True, max_items=MAX_VEHICLES, default=())
+    safety_exposed: tuple[str, ...] = spec(
+        "Ids of vehicles whose command is not certified against a neighbour that misses this "
+        "tick's command (a partial link loss) at this tick.", ident=True, max_items=MAX_VEHICLES,
+        default=())
+    interventions: tuple[int, ...] = spec(
+        "Ticks at which the safety layer changed each vehicle's command so far (modified or "
+        "braking), in mission order; empty without the layer.", lo=0, hi=UINT64_MAX,
+        max_items=MAX_VEHICLES, default=())
 
     def check(self) -> str | None:
         if self.subsystem > self.n_subsystems:
@@ -288,7 +312,7 @@ class MissionOutcome:
     """How the mission ended, judged from what the vehicles reported (published once it has)."""
 
     TYPE_NAME: ClassVar[str] = "MissionOutcome"
-    SCHEMA_VERSION: ClassVar[int] = 1
+    SCHEMA_VERSION: ClassVar[int] = 2  # 2: the safety layer's fields
     MAX_PAYLOAD_BYTES: ClassVar[int] = 8 * 1024 * 1024
 
     seq: int = _seq()
@@ -309,10 +333,21 @@ class MissionOutcome:
     collisions: int = spec("Number of collisions.", lo=0, hi=UINT64_MAX)
     restarts: int = spec("Restarts of this mission service seen (0 for the first instance).",
                          lo=0, hi=UINT64_MAX)
+    safety_filter: str = spec("Whether the controller ran the safety layer, as its statuses said: "
+                              "'on', 'off' (--no-safety-filter), 'mixed' (a restarted controller "
+                              "changed it) or 'unknown' (no status seen).",
+                              choices=("on", "off", "mixed", "unknown"), default="unknown")
+    interventions: tuple[int, ...] = spec(
+        "Ticks at which the safety layer changed each vehicle's command, in mission order (summed "
+        "over controller restarts); empty if the layer never ran.", lo=0, hi=UINT64_MAX,
+        max_items=MAX_VEHICLES, default=())
 
     def check(self) -> str | None:
         if len(self.distance_to_target_m) != len(self.vehicle_ids):
             return (f"field 'distance_to_target_m': {len(self.distance_to_target_m)} values for "
+                    f"{len(self.vehicle_ids)} vehicle_ids")
+        if self.interventions and len(self.interventions) != len(self.vehicle_ids):
+            return (f"field 'interventions': {len(self.interventions)} values for "
                     f"{len(self.vehicle_ids)} vehicle_ids")
         return None
 

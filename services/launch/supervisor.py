@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 import zenoh
 
 from interfaces.messages import ControllerStatus, MissionOutcome, MissionStatus
-from interfaces.scenario import load_scenario
+from interfaces.scenario import ScenarioError, load_scenario
 from interfaces.session import SessionConfig, SessionOpenError, open_session, subscribe_typed
 from interfaces.codec import RejectCounter
 from interfaces.keys import Keys
@@ -269,6 +269,9 @@ class Launcher:
             return failed
         ctrl = ["controller", *common] + (["--lockstep"] if a.lockstep else [])
         ctrl += ["--form", a.form] if a.form else []
+        ctrl += ["--no-safety-filter"] if getattr(a, "no_safety_filter", False) else []
+        if getattr(a, "guid_timeout", None):  # rovers keep a target this long on a radio cut
+            ctrl += ["--command-timeout", str(a.guid_timeout)]
         if not self._start_and_wait("controller", ctrl):
             return self._failed_start("controller")
         if not a.quiet:
@@ -354,6 +357,7 @@ class Launcher:
                 line += f"  pose age max {max(ages) * 1e-6:.0f} ms"
             if cs.stale:
                 line += f"  held {len(cs.stale)}"
+            line += _safety_note(cs)
         if self.restarts:
             line += f"  restarts {len(self.restarts)}"
         return line + (f"  [{st.reason}]" if st.reason else "")
@@ -431,7 +435,14 @@ class Launcher:
             restarts=[r.__dict__ for r in self.restarts],
             recordings=self.recordings,
             log_dir=str(self.log_dir),
+            **_safety_summary(out, cs, self._vehicle_ids()),
         ).to_json()
+
+    def _vehicle_ids(self) -> tuple[str, ...]:
+        try:
+            return load_scenario(self.scenario_path).vehicle_ids
+        except ScenarioError:  # checked at start: only if the file changed since
+            return ()
 
     def _write_json(self, state: str, reason: str, st: MissionStatus | None = None) -> None:
         if not self.args.json:
@@ -440,6 +451,31 @@ class Launcher:
         with open(self.args.json, "w", encoding="utf-8") as f:
             json.dump(self.summary(state, reason, st), f, indent=2)
             f.write("\n")
+
+
+def _safety_note(cs) -> str:
+    """The progress line's word on the safety layer: always there when it is off."""
+    if not cs.safety_filter:
+        return "  SAFETY LAYER OFF"
+    note = f"  interventions {sum(cs.interventions)}"
+    if cs.safety_braking:
+        note += f" (braking: {', '.join(cs.safety_braking[:3])}{' ...' if len(cs.safety_braking) > 3 else ''})"
+    return note
+
+
+def _safety_summary(out, cs, ids: tuple[str, ...]) -> dict:
+    """safety_filter and safety_interventions of the summary: the mission's outcome (summed over
+    controller restarts) when there is one, else the last controller status."""
+    if out is not None and out.safety_filter != "unknown":
+        ids = out.vehicle_ids
+        counts = dict(zip(ids, out.interventions)) if out.interventions else None
+        return dict(safety_filter={"on": True, "off": False}.get(out.safety_filter),
+                    safety_interventions=counts)
+    if cs is not None:
+        counts = list(cs.interventions) if len(cs.interventions) == len(ids) and ids else None
+        return dict(safety_filter=cs.safety_filter,
+                    safety_interventions=None if counts is None else dict(zip(ids, counts)))
+    return dict(safety_filter=None, safety_interventions=None)
 
 
 def last_error_line(log_path: Path) -> str:

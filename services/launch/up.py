@@ -79,6 +79,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-restarts", type=int, default=5, metavar="N",
                         help="restarts per service before the run fails (default 5)")
     parser.add_argument("--json", metavar="FILE", default=None, help="write the final summary as JSON")
+    parser.add_argument("--no-safety-filter", action="store_true",
+                        help="run the controller without the safety layer (the law's commands as they "
+                             "are; every progress line and the summary say so): for studies of the law")
     parser.add_argument("--secure", action="store_true",
                         help="run on the secure profile: a throwaway CA, a certificate and password per "
                              "service and a router with access control, removed at the end (default: an "

@@ -12,6 +12,14 @@ Poses are checked before use (mission ids, key against payload, stamps from the 
 command that comes out non-finite or beyond the vehicle's limits is replaced by a hold and
 counted. While any vehicle reports (``LinkHealth``) that it is not under our control (link lost,
 not GUIDED, disarmed), the whole swarm holds.
+
+Every tick, after the law and that check, the safety layer (:mod:`lbcs_control.safety`) changes
+the commands as little as needed so that no two vehicles come within 2 r_V + margin (and none
+within r_V + margin of an obstacle) under the worst case it covers: each pose's true age and the
+(v, w) it says is applied, the scenario's ``[safety]`` limits, the command timeout the plant or
+bridge applies (``--command-timeout``, default ``live.command_timeout_s``). No run-time parameter
+turns it off; ``--no-safety-filter`` does, at start only, and then every status says so. What it
+changed is counted per vehicle and published in every ControllerStatus.
 """
 
 from __future__ import annotations
@@ -33,7 +41,9 @@ from interfaces.messages import (
 from interfaces.scenario import Scenario
 from interfaces.session import Publisher
 from lbcs_control.loop import SwitchedController, TickResult
+from lbcs_control.safety import SafetyFilter, SafetyResult
 from sim_plant.sampled import make_controller
+from sim_plant.setup import safety_limits
 
 from services.core.live_params import LiveParams, ParamDesk
 from services.core.mission_client import fetch_mission
@@ -64,6 +74,8 @@ class PoseTable:
         self.theta = np.full(n, math.nan)
         self.stamp_ns = np.full(n, -1, dtype=np.int64)
         self.seq = np.full(n, -1, dtype=np.int64)
+        self.v_m_s = np.zeros(n)  # what each pose says is being applied
+        self.w_rad_s = np.zeros(n)
         # Stamps of the latest pose taken from a per-vehicle key and from a batch (-1: none).
         self.vehicle_stamp_ns = np.full(n, -1, dtype=np.int64)
         self.batch_stamp_ns = np.full(n, -1, dtype=np.int64)
@@ -78,6 +90,7 @@ class PoseTable:
             if pose.stamp_ns >= self.stamp_ns[i]:
                 self.xy[i] = (pose.x_m, pose.y_m)
                 self.theta[i] = pose.theta_rad
+                self.v_m_s[i], self.w_rad_s[i] = pose.v_m_s, pose.w_rad_s
                 self.stamp_ns[i], self.seq[i] = pose.stamp_ns, pose.seq
                 self.vehicle_stamp_ns[i] = pose.stamp_ns
                 self.changed.notify_all()
@@ -93,6 +106,8 @@ class PoseTable:
             self.xy[idx, 0] = batch.x_m[entries]
             self.xy[idx, 1] = batch.y_m[entries]
             self.theta[idx] = batch.theta_rad[entries]
+            self.v_m_s[idx] = batch.v_m_s[entries]
+            self.w_rad_s[idx] = batch.w_rad_s[entries]
             self.stamp_ns[idx], self.seq[idx] = stamps, batch.pose_seq[entries]
             self.batch_stamp_ns[idx] = stamps
             self.changed.notify_all()
@@ -106,6 +121,11 @@ class PoseTable:
     def snapshot(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         with self._lock:
             return self.xy.copy(), self.theta.copy(), self.stamp_ns.copy(), self.seq.copy()
+
+    def applied(self) -> tuple[np.ndarray, np.ndarray]:
+        """(v, w) each latest pose says is being applied (0 before the first pose)."""
+        with self._lock:
+            return self.v_m_s.copy(), self.w_rad_s.copy()
 
     def wait_fresh(self, mask: np.ndarray, t_ns: int, timeout_s: float) -> bool:
         """Wait until every vehicle in ``mask`` has a pose stamped at or after ``t_ns``."""
@@ -179,6 +199,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="run the tick thread under SCHED_FIFO at priority P (1-99, needs the "
                              "privilege): other processes no longer delay its ticks (default 0: off)")
     parser.add_argument("--mission-timeout", type=float, default=60.0, metavar="S")
+    parser.add_argument("--command-timeout", type=_timeout_arg, default=None, metavar="S",
+                        help="safety layer: the longest a vehicle keeps a command without a new one "
+                             "(a rover's GUID_TIMEOUT); the layer assumes the larger of this and the "
+                             "mission's live.command_timeout_s (the plant's and bridge's own timeout)")
+    parser.add_argument("--no-safety-filter", action="store_true",
+                        help="send the law's commands without the safety layer (only at start; every "
+                             "status and summary then says so): for studies of the law itself")
+
+
+def _timeout_arg(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and 0.0 < value <= 3600.0):
+        raise argparse.ArgumentTypeError(f"--command-timeout = {text}: must be a number of seconds in (0, 3600]")
+    return value
 
 
 def run(args: argparse.Namespace) -> int:
@@ -227,6 +264,7 @@ class ControllerNode:
         self.ids = scenario.vehicle_ids
         self.ctrl: SwitchedController = make_controller(scenario, form=args.form)
         self.v_max, self.w_max = scenario.geometry.v_max, scenario.geometry.w_max
+        self.safety = None if args.no_safety_filter else self._make_safety(scenario, args)
         self.poses = PoseTable(self.ids)
         self.inputs = svc.vehicle_input(self.ids)
         self.invalid_outputs = 0
@@ -260,6 +298,15 @@ class ControllerNode:
         svc.queryable(svc.keys.param_set, self._on_param_set)
         svc.queryable(svc.keys.param_get, self._on_param_get)
         svc.on_stop(self._refuse_queued_params)
+
+    def _make_safety(self, scenario: Scenario, args: argparse.Namespace) -> SafetyFilter:
+        # a vehicle stops on whichever timeout comes later: the plant's or bridge's own
+        # (live.command_timeout_s, the controller silent) or the vehicle's (GUID_TIMEOUT: a radio cut)
+        blind = max(args.command_timeout or 0.0, scenario.live.command_timeout_s)
+        limits = safety_limits(scenario, blind_s=blind)
+        # the ring of commands sent must reach back over the lag and the oldest pose still used
+        history = math.ceil((limits.lag_s + self.pose_timeout_ns * 1e-9) * self.rate_hz) + 4
+        return SafetyFilter(limits, len(scenario.vehicle_ids), history=min(max(history, 8), 4096))
 
     # -- inputs (subscriber threads) -----------------------------------------------------------
     def _on_plant_pose(self, pose: Pose, key: str, rx_ns: int) -> None:
@@ -373,6 +420,14 @@ class ControllerNode:
         svc.running()
         svc.log.info("mission %s: %d vehicles at %.1f Hz%s", self.mission.mission_id, len(self.ids),
                      self.rate_hz, " (lockstep)" if self.lockstep else "")
+        if self.safety is None:
+            svc.log.warning("safety layer OFF (--no-safety-filter): the law's commands are sent as "
+                            "they are; every status says so")
+        else:
+            lim = self.safety.limits
+            svc.log.info("safety layer on: %.3f m apart (2 r_V + %.2f), decel %.2f m/s/s, lag %.2f s, "
+                         "blind %.2f s", lim.separation_m, lim.margin_m, lim.decel_m_s2, lim.lag_s,
+                         lim.blind_s)
         switch_interval = sys.getswitchinterval()
         sys.setswitchinterval(TICK_SWITCH_INTERVAL_S)
         collector = SlackCollector()
@@ -442,9 +497,36 @@ class ControllerNode:
             self._apply_params(tick)
             res = self.ctrl.tick(t_s, xy, theta, fresh)
         res = self._sanitised(res)
+        safe = self._filtered(res, now_ns, xy, theta, age) if self.safety is not None else None
+        if safe is not None:
+            res = self._with_commands(res, safe, theta)
         compute_ns = time.perf_counter_ns() - t_start
-        self._publish(tick, res, stamp, seq, age, compute_ns, missed)
+        self._publish(tick, res, stamp, seq, age, compute_ns, missed, safe)
         self._tick += 1
+
+    def _filtered(self, res: TickResult, now_ns: int, xy: np.ndarray, theta: np.ndarray,
+                  age_ns: np.ndarray) -> SafetyResult:
+        v_app, w_app = self.poses.applied()
+        age_s = np.where(age_ns >= 0, age_ns * 1e-9, 0.0)
+        with self._lock:  # a parameter check (query thread) reads the layer's memory
+            out = self.safety.apply(now_ns * 1e-9, xy, theta, res.v, res.w, res.hold, v_app, w_app,
+                                    age_s)
+        if out.braking.any():
+            self.svc.rejects.add("safety: no safe command, braking",
+                                 f"{int(out.braking.sum())} vehicle(s), first "
+                                 f"{self.ids[int(np.argmax(out.braking))]}")
+        return out
+
+    def _with_commands(self, res: TickResult, safe: SafetyResult, theta: np.ndarray) -> TickResult:
+        """The tick's result with the layer's commands (and the centre velocity they give)."""
+        changed = safe.intervened
+        if not changed.any():
+            return res
+        half = 0.5 * self.ctrl.params.eta * safe.w
+        c, s = np.cos(theta), np.sin(theta)
+        vel = np.where(changed[:, None], np.column_stack([safe.v * c - half * s, safe.v * s + half * c]),
+                       res.velocity)
+        return replace(res, v=safe.v, w=safe.w, velocity=np.where(np.isfinite(vel), vel, 0.0))
 
     def _sanitised(self, res: TickResult) -> TickResult:
         res, bad = sanitise(res, self.v_max, self.w_max)
@@ -462,7 +544,8 @@ class ControllerNode:
             pub = self._cmd_pubs[i] = self.svc.publisher(self.svc.keys.command(self.ids[i]), Command)
         return pub
 
-    def _publish(self, tick, res: TickResult, stamp, seq, age, compute_ns: int, missed: int) -> None:
+    def _publish(self, tick, res: TickResult, stamp, seq, age, compute_ns: int, missed: int,
+                 safe: SafetyResult | None = None) -> None:
         ids, now_ns = self.ids, tick.scheduled_ns
         self._batch_pub.publish(
             stamp_ns=now_ns, tick=tick.index, vehicle_ids=ids, v_m_s=res.v,
@@ -486,7 +569,19 @@ class ControllerNode:
             pose_age_ns=tuple(age.tolist()),
             stale=tuple(ids[i] for i in np.nonzero(res.hold)[0]),
             switch_times_s=tuple(self.ctrl.switching.switch_times), stalled=res.stalled,
-            converged=res.converged, rejected=self.svc.rejects.total, mission_id=self.mission.mission_id)
+            converged=res.converged, rejected=self.svc.rejects.total, mission_id=self.mission.mission_id,
+            **self._safety_fields(safe))
+
+    def _safety_fields(self, safe: SafetyResult | None) -> dict:
+        if safe is None:
+            return dict(safety_filter=False, safety_modified=(), safety_braking=(), safety_exposed=(),
+                        interventions=())
+        ids = self.ids
+        return dict(safety_filter=True,
+                    safety_modified=tuple(ids[i] for i in np.nonzero(safe.modified)[0]),
+                    safety_braking=tuple(ids[i] for i in np.nonzero(safe.braking)[0]),
+                    safety_exposed=tuple(ids[i] for i in np.nonzero(safe.exposed > 0)[0]),
+                    interventions=tuple(self.safety.interventions.tolist()))
 
     def _hold_all(self) -> None:
         """On stop: every vehicle gets a zero command before the session closes."""

@@ -105,6 +105,37 @@ def mission_id_for(scenario: Scenario) -> str:
 
 
 @dataclass
+class SafetyTally:
+    """The safety layer's interventions per vehicle over the mission, as the controller's
+    statuses report them (cumulative per controller instance: a restarted controller starts
+    again from 0, so what the previous one had counted is kept), and whether it ran."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.before = np.zeros(n, dtype=np.int64)  # counted by controllers that have gone
+        self.last = np.zeros(n, dtype=np.int64)
+        self.modes: set[bool] = set()
+
+    def update(self, st: ControllerStatus) -> None:
+        self.modes.add(st.safety_filter)
+        if len(st.interventions) != self.n:
+            return
+        now = np.asarray(st.interventions, dtype=np.int64)
+        if (now < self.last).any():  # a new controller instance
+            self.before += self.last
+        self.last = now
+
+    @property
+    def mode(self) -> str:
+        if not self.modes:
+            return "unknown"
+        return "mixed" if len(self.modes) > 1 else ("on" if True in self.modes else "off")
+
+    @property
+    def interventions(self) -> tuple[int, ...]:
+        return tuple((self.before + self.last).tolist()) if True in self.modes else ()
+
+
 class Progress:
     landmark_index: int = 1
     distance_to_target_m: float = math.inf
@@ -159,6 +190,7 @@ class MissionNode:
         self.arrival_radius_m = scenario_arrival_radius_m(scenario)
         self._law = LiveParams(scenario)  # the law's parameters as the controller changed them
         self.progress = Progress()
+        self.safety = SafetyTally(len(self.ids))
         self.state, self.reason, self.note = "running", "", ""
         self._unsettled = ""  # why the swarm does not count as at rest yet (see _why_not_settled)
         self.outcome: MissionOutcome | None = None
@@ -263,6 +295,7 @@ class MissionNode:
         p.landmark_index = max(p.landmark_index, st.subsystem)
         p.stalled, p.held = st.stalled, st.stale
         p.last_status_ns = self.svc.clock.now_ns()
+        self.safety.update(st)
 
     def _apply_impairment(self, imp: Impairment) -> None:
         self.relay.set(imp)
@@ -421,7 +454,8 @@ class MissionNode:
             arrival_radius_m=self.arrival_radius_m,
             centroid_distance_m=verdict.centroid_distance_m if math.isfinite(verdict.centroid_distance_m) else -1.0,
             min_separation_m=p.min_separation_m if math.isfinite(p.min_separation_m) else -1.0,
-            collisions=p.collisions, restarts=0)
+            collisions=p.collisions, restarts=0, safety_filter=self.safety.mode,
+            interventions=self.safety.interventions)
         self._outcome_pub.publish(self.outcome)
         self.svc.log.info("mission %s %s: %s", self.mission.mission_id, state, reason)
 

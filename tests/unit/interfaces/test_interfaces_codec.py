@@ -35,7 +35,8 @@ def samples() -> dict[type, Any]:
         Pose: Pose("v0", 1, 123, 1.5, -2.0, 0.25, 0.5, -0.1),
         Command: Command("v0", 2, 124, 0.5, 0.1, 0.4, 0.3, 1, 123, 7, False),
         ControllerStatus: ControllerStatus(3, 125, 7, 2, 3, (1.0, 2.5, 0.0), 1.0, 2.0, 10.0, 1500, 80_000, 0,
-                                           (100, -1), ("v1",), (12.5,), False, False, 4, "m1"),
+                                           (100, -1), ("v1",), (12.5,), False, False, 4, "m1",
+                                           True, ("v0",), (), ("v1",), (3, 0)),
         Mission: Mission(4, 126, "m1", scenario_dict()),
         Impairment: Impairment(5, 127, 0.2, 9, 0.05, 0.01, 20.0, 5.0, 0.1, 3),
         MissionStatus: MissionStatus(6, 128, "m1", "running", "", 1, 2, 30.0, 1.2, 0, False, 12.0),
@@ -43,7 +44,7 @@ def samples() -> dict[type, Any]:
         Health: Health(8, 130, "controller", "host-1", "running", 100, 2, {"Pose.x_m: not finite": 2}, 20.0, "ok"),
         LinkHealth: LinkHealth(9, 131, "v0", True, 0.3, "GUIDED", True, 1),
         MissionOutcome: MissionOutcome(10, 132, "m1", "succeeded", "at rest", 55.0, ("v0", "v1"),
-                                       (2.5, -1.0), 9.0, 0.4, 3.2, 0, 0),
+                                       (2.5, -1.0), 9.0, 0.4, 3.2, 0, 0, "on", (3, 0)),
         ParamChange: ParamChange(11, 133, "m1", "controller.beta", "12", True, "", 40, 2_000_000_000),
         ParamValues: ParamValues(12, 134, "m1", 41, {"controller.beta": 12.0, "controller.form": "exact"}, 1),
         PoseBatch: PoseBatch(11, 133, ("v0", "v1", "v2"), np.array([4, 4, 5]), np.array([133, 133, 120]),
@@ -73,7 +74,9 @@ def test_round_trip(cls: type) -> None:
     payload = encode(msg)
     assert decode(cls, payload) == msg
     data = msgpack.unpackb(payload, raw=False)
-    assert data["_t"] == cls.TYPE_NAME and data["_v"] == cls.SCHEMA_VERSION == 1
+    # version 2: ControllerStatus and MissionOutcome carry the safety layer's fields
+    expected = 2 if cls in (ControllerStatus, MissionOutcome) else 1
+    assert data["_t"] == cls.TYPE_NAME and data["_v"] == cls.SCHEMA_VERSION == expected
     assert set(data) == {f.name for f in dataclasses.fields(cls)} | {"_t", "_v"}
 
 
