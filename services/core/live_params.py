@@ -8,6 +8,11 @@ The controller service checks and prepares a change when it arrives and swaps it
 start of its next tick (:class:`ParamDesk`); ``lbcs rerun`` applies the recorded ones at the
 same ticks (:meth:`LiveParams.apply`). No clock,
 no I/O.
+
+A change is also tried on the swarm as it is now (:func:`law_problem`, through the
+controller): one with which the law gives non-finite commands there is refused with the reason.
+A change that only makes the law worse at avoidance (``controller.beta = 0``) is not refused:
+the safety layer then costs progress, never a collision. ``safety.*`` cannot change at run time.
 """
 
 from __future__ import annotations
@@ -16,12 +21,14 @@ import json
 import math
 import threading
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
+
+import numpy as np
 
 from interfaces.codec import try_decode
 from interfaces.messages import ParamChange, ParamValues
 from interfaces.scenario import Scenario, ScenarioError, scenario_from_dict, scenario_to_dict
-from lbcs_control import ControlParams, SwitchConfig
+from lbcs_control import ControlParams, SwitchConfig, evaluate
 from lbcs_control.loop import SwitchedController
 from sim_plant.setup import control_params, switch_config
 
@@ -36,6 +43,16 @@ REASON_MAX_LEN = 4096  # ParamChange.reason
 
 class ParamError(ValueError):
     """A change that cannot be applied; the message names the parameter and the value."""
+
+
+def name_problem(name: str) -> str | None:
+    """Why ``name`` cannot change at run time, or None."""
+    if name.startswith("safety."):
+        return (f"{name}: the safety layer's limits are fixed at start (the scenario's [safety] "
+                "section); no run-time parameter changes or turns off the layer")
+    if name not in NAMES:
+        return f"unknown parameter {name!r} (known: {', '.join(NAMES)})"
+    return None
 
 
 def parse_value(text: str) -> Any:
@@ -100,8 +117,9 @@ class LiveParams:
     def check(self, name: str, value: Any, base: Prepared | None = None) -> Scenario:
         """The scenario (now, or after ``base``) with the change in, validated; ParamError
         naming the field and the value."""
-        if name not in NAMES:
-            raise ParamError(f"unknown parameter {name!r} (known: {', '.join(NAMES)})")
+        problem = name_problem(name)
+        if problem is not None:
+            raise ParamError(problem)
         data = scenario_to_dict(self.scenario if base is None else base.scenario)
         data["controller"][name.split(".", 1)[1]] = value
         try:
@@ -129,14 +147,43 @@ class LiveParams:
         self.commit(ctrl, self.prepare(name, value))
 
 
+@dataclass(frozen=True)
+class SwarmNow:
+    """What the controller knows of the swarm at the time of a check (mission order)."""
+
+    xy: np.ndarray  # (n, 2), NaN where never seen
+    theta: np.ndarray
+    p: int  # the active subsystem
+
+
+def law_problem(params: ControlParams, now: SwarmNow, ids: tuple[str, ...]) -> str | None:
+    """Why the law with ``params`` is unusable on the swarm as it is now, or None: its commands
+    there are not finite (e.g. a gain so large that the sums overflow). Nothing known yet:
+    nothing to check. (Leaving a vehicle no safe command is not a matter of the law: the safety
+    layer always keeps braking within each vehicle's share, so only the state can do that.)"""
+    if not (np.all(np.isfinite(now.xy)) and np.all(np.isfinite(now.theta))):
+        return None
+    out = evaluate(now.xy, now.theta, now.p, params)
+    bad = ~(np.isfinite(out.v) & np.isfinite(out.w))
+    if bad.any():
+        return (f"the law gives non-finite commands on the swarm as it is now ({int(bad.sum())} "
+                f"vehicle(s), first {ids[int(np.argmax(bad))]})")
+    return None
+
+
+LawCheck = Callable[[Prepared], "str | None"]
+
+
 class ParamDesk:
     """The controller's side of ``lbcs param``: requests checked as they come (any thread),
     accepted ones queued until the next tick boundary, where :meth:`apply_due` applies them and
-    returns the acknowledgements. ``token`` is whatever the caller answers through (a query)."""
+    returns the acknowledgements. ``token`` is whatever the caller answers through (a query).
+    ``law_check`` tries a prepared change on the swarm as it is now (a reason refuses it)."""
 
-    def __init__(self, live: LiveParams, mission_id: str) -> None:
+    def __init__(self, live: LiveParams, mission_id: str, law_check: LawCheck | None = None) -> None:
         self.live = live
         self.mission_id = mission_id
+        self.law_check = law_check
         self._lock = threading.Lock()
         self._offer_lock = threading.Lock()
         self._due: list[tuple[Prepared, str, Any]] = []
@@ -159,6 +206,9 @@ class ParamDesk:
                 with self._lock:
                     base = self._due[-1][0] if self._due else None
                 change = self.live.prepare(req.name, value, base)
+                why = self.law_check(change) if self.law_check is not None else None
+                if why is not None:
+                    raise ParamError(f"{req.name} = {req.value_json[:80]}: refused: {why}")
                 with self._lock:
                     self._due.append((change, req.value_json, token))
         except ParamError as exc:

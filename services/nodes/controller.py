@@ -45,7 +45,7 @@ from lbcs_control.safety import SafetyFilter, SafetyResult
 from sim_plant.sampled import make_controller
 from sim_plant.setup import safety_limits
 
-from services.core.live_params import LiveParams, ParamDesk
+from services.core.live_params import LiveParams, ParamDesk, Prepared, SwarmNow, law_problem
 from services.core.mission_client import fetch_mission
 from services.plant.port import PLANT_SERVICES
 from services.core.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, TickTimer, add_common_args
@@ -293,7 +293,7 @@ class ControllerNode:
         svc.on_stop(self._hold_all)
         svc.watch_peers(self._on_peer)
         # lbcs param: changes checked on arrival, applied at the next tick boundary, recorded.
-        self.params = ParamDesk(LiveParams(scenario, args.form), mission.mission_id)
+        self.params = ParamDesk(LiveParams(scenario, args.form), mission.mission_id, self._law_check)
         self._param_pub = svc.publisher(svc.keys.param, ParamChange)
         svc.queryable(svc.keys.param_set, self._on_param_set)
         svc.queryable(svc.keys.param_get, self._on_param_get)
@@ -371,6 +371,13 @@ class ControllerNode:
             self.svc.rejects.add("ParamChange: rejected", answer.reason)
         # A rejection, or "queued": the tick that applies it answers again (_apply_params).
         query.reply(self.svc.keys.param_set, encode(answer))
+
+    def _law_check(self, change: Prepared) -> str | None:
+        """A change tried on the swarm as it is now (query thread): see live_params.law_problem."""
+        xy, theta, _, _ = self.poses.snapshot()
+        with self._lock:
+            p = self.ctrl.switching.p
+        return law_problem(change.params, SwarmNow(xy, theta, p), self.ids)
 
     def _on_param_get(self, query) -> None:
         msg = self.params.values(self._tick, self.svc.clock.now_ns())

@@ -24,7 +24,7 @@ from interfaces.messages import ParamChange, ParamValues
 from interfaces.session import add_session_args, keys_from_args, open_session, session_config_from_args
 from interfaces.session_errors import explain_no_ack
 
-from services.core.live_params import NAMES, ParamError, encode_value, parse_value
+from services.core.live_params import NAMES, ParamError, encode_value, name_problem, parse_value
 
 EXIT_OK, EXIT_NO_ANSWER, EXIT_BAD = 0, 1, 2
 DEFAULT_TIMEOUT_S = 10.0
@@ -57,8 +57,8 @@ def run(args: argparse.Namespace) -> int:
     if not args.timeout > 0:
         print(f"lbcs param: error: --timeout = {args.timeout}: must be > 0", file=sys.stderr)
         return EXIT_BAD
-    if args.name is not None and args.name not in NAMES:
-        print(f"lbcs param: error: unknown parameter {args.name!r} (known: {', '.join(NAMES)})", file=sys.stderr)
+    if args.name is not None and (problem := name_problem(args.name)) is not None:
+        print(f"lbcs param: error: {problem}", file=sys.stderr)
         return EXIT_BAD
     keys = keys_from_args(args)
     with open_session(session_config_from_args(args)) as session:
