@@ -383,6 +383,8 @@ class MessageSpec:
         self.allowed = frozenset(self.names) | {"_t", "_v"}
         self.n_keys = len(self.allowed)
         self.has_check = callable(getattr(cls, "check", None))
+        # older schema versions still read (recordings): version -> the map upgraded in place
+        self.upgrades: dict[int, Any] = dict(getattr(cls, "UPGRADES", {}))
         self.unpack_limits = {
             "max_str_len": self.max_payload, "max_bin_len": self.max_payload,
             "max_array_len": self.max_payload, "max_map_len": self.max_payload // 2, "max_ext_len": 0,
@@ -467,6 +469,10 @@ def _check_header(spec: MessageSpec, obj: dict[str, Any]) -> None:
 
 
 def _build(spec: MessageSpec, obj: dict[str, Any]) -> Any:
+    v = obj.get("_v")
+    if spec.upgrades and type(v) is int and v in spec.upgrades and obj.get("_t") == spec.name:
+        spec.upgrades[v](obj)
+        obj["_v"] = spec.version
     _check_header(spec, obj)
     values = []
     for name, check in spec.checks:

@@ -128,6 +128,8 @@ class ControllerStatus:
 
     TYPE_NAME: ClassVar[str] = "ControllerStatus"
     SCHEMA_VERSION: ClassVar[int] = 2  # 2: the safety layer's fields
+    UPGRADES: ClassVar[dict[int, Any]] = {1: lambda m: m.update(  # recorded before the layer
+        safety_filter=False, safety_modified=[], safety_braking=[], safety_exposed=[], interventions=[])}
     # Per-vehicle tuples for up to MAX_VEHICLES vehicles (about 10 bytes per vehicle each).
     MAX_PAYLOAD_BYTES: ClassVar[int] = BATCH_MAX_PAYLOAD
 
@@ -313,6 +315,7 @@ class MissionOutcome:
 
     TYPE_NAME: ClassVar[str] = "MissionOutcome"
     SCHEMA_VERSION: ClassVar[int] = 2  # 2: the safety layer's fields
+    UPGRADES: ClassVar[dict[int, Any]] = {1: lambda m: m.update(safety_filter="unknown", interventions=[])}
     MAX_PAYLOAD_BYTES: ClassVar[int] = 8 * 1024 * 1024
 
     seq: int = _seq()

@@ -202,7 +202,7 @@ def _python_loop(scenario: Scenario, params, switcher, metrics: RunningMetrics, 
         if switcher.update(t, c, vel_c) is not None:
             new_state, sums = closed_loop_rk4(state, sim.dt, switcher.p - 1, *step_args)
             c_next = new_state[:, :2].mean(axis=0)
-        if filt is not None:  # the layer on the law's command at the start of the step
+        if filt is not None and counts is not None:  # the layer on the law's command at the step's start
             res = filt.apply(t, xy, state[:, 2], v, w, no_hold, applied_v, applied_w, zero_age)
             changed = res.intervened
             if changed.any():

@@ -472,9 +472,9 @@ def _safety_summary(out, cs, ids: tuple[str, ...]) -> dict:
         return dict(safety_filter={"on": True, "off": False}.get(out.safety_filter),
                     safety_interventions=counts)
     if cs is not None:
-        counts = list(cs.interventions) if len(cs.interventions) == len(ids) and ids else None
+        known = bool(ids) and len(cs.interventions) == len(ids)
         return dict(safety_filter=cs.safety_filter,
-                    safety_interventions=None if counts is None else dict(zip(ids, counts)))
+                    safety_interventions=dict(zip(ids, cs.interventions)) if known else None)
     return dict(safety_filter=None, safety_interventions=None)
 
 

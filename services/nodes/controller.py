@@ -504,19 +504,19 @@ class ControllerNode:
             self._apply_params(tick)
             res = self.ctrl.tick(t_s, xy, theta, fresh)
         res = self._sanitised(res)
-        safe = self._filtered(res, now_ns, xy, theta, age) if self.safety is not None else None
+        safe = self._filtered(self.safety, res, now_ns, xy, theta, age) if self.safety else None
         if safe is not None:
             res = self._with_commands(res, safe, theta)
         compute_ns = time.perf_counter_ns() - t_start
         self._publish(tick, res, stamp, seq, age, compute_ns, missed, safe)
         self._tick += 1
 
-    def _filtered(self, res: TickResult, now_ns: int, xy: np.ndarray, theta: np.ndarray,
-                  age_ns: np.ndarray) -> SafetyResult:
+    def _filtered(self, layer: SafetyFilter, res: TickResult, now_ns: int, xy: np.ndarray,
+                  theta: np.ndarray, age_ns: np.ndarray) -> SafetyResult:
         v_app, w_app = self.poses.applied()
         age_s = np.where(age_ns >= 0, age_ns * 1e-9, 0.0)
-        with self._lock:  # a parameter check (query thread) reads the layer's memory
-            out = self.safety.apply(now_ns * 1e-9, xy, theta, res.v, res.w, res.hold, v_app, w_app,
+        with self._lock:
+            out = layer.apply(now_ns * 1e-9, xy, theta, res.v, res.w, res.hold, v_app, w_app,
                                     age_s)
         if out.braking.any():
             self.svc.rejects.add("safety: no safe command, braking",
@@ -580,7 +580,7 @@ class ControllerNode:
             **self._safety_fields(safe))
 
     def _safety_fields(self, safe: SafetyResult | None) -> dict:
-        if safe is None:
+        if safe is None or self.safety is None:
             return dict(safety_filter=False, safety_modified=(), safety_braking=(), safety_exposed=(),
                         interventions=())
         ids = self.ids

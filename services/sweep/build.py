@@ -145,6 +145,7 @@ class RunTask:
     cell: dict
     seed: int
     scenario: dict  # scenario_to_dict of the built scenario (picklable, exact poses)
+    safety_filter: bool = False  # the run has the safety layer
 
 
 def make_tasks(spec: SweepSpec) -> list[RunTask]:
@@ -154,7 +155,8 @@ def make_tasks(spec: SweepSpec) -> list[RunTask]:
     for ci, cell in enumerate(spec.cells()):
         for seed in spec.seeds:
             scn = build_scenario(spec, cell, seed)
-            tasks.append(RunTask(f"c{ci:03d}-s{seed:03d}", ci, dict(cell), seed, scenario_to_dict(scn)))
+            tasks.append(RunTask(f"c{ci:03d}-s{seed:03d}", ci, dict(cell), seed, scenario_to_dict(scn),
+                                 spec.runs_safety_filter))
     return tasks
 
 

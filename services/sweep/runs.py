@@ -47,7 +47,8 @@ def run_offline(task: RunTask) -> dict:
         from sim_plant.simulate import simulate
 
         scenario = scenario_from_dict(task.scenario)
-        record.update(offline_record(simulate(scenario).summary), noise_seed=scenario.noise.seed)
+        summary = simulate(scenario, safety_filter=task.safety_filter).summary
+        record.update(offline_record(summary), noise_seed=scenario.noise.seed)
     except Exception as exc:  # a broken run is a result, not a crash of the sweep
         record.update(success=False, reason="error", error=f"{type(exc).__name__}: {exc}")
     record["wall_s"] = time.perf_counter() - wall0
@@ -69,6 +70,9 @@ def offline_record(s: RunSummary) -> dict[str, Any]:
         max_steering_angle_rad=s.max_steering_angle,
         steering_limit_exceeded_fraction=s.steering_limit_exceeded_fraction,
         lyapunov_violations=s.lyapunov_violations, n=s.n, xi=s.xi,
+        safety_filter=s.safety_filter,
+        safety_interventions=sum(s.safety_interventions.values()) if s.safety_interventions else 0,
+        safety_braking=sum(s.safety_braking.values()) if s.safety_braking else 0,
     )
 
 
@@ -98,6 +102,8 @@ def run_live(task: RunTask, spec: SweepSpec, runs_dir: Path, prefix_stem: str) -
            "--prefix", prefix, "--log-dir", str(run_dir / "logs"), "--json", str(summary_path)]
     if spec.live.lockstep:
         cmd.append("--lockstep")
+    if not task.safety_filter:
+        cmd.append("--no-safety-filter")
     flat = dict(flatten(task.scenario))
     for path, flag in LIVE_FLAGS.items():
         value = flat.get(path)
@@ -140,6 +146,8 @@ def live_record(summary: LiveRunSummary | None, rc: int, task: RunTask, spec: Sw
         min_obstacle_clearance_m=None, landmark_closest_max_m=None, n=len(task.scenario["vehicles"]["poses"]),
         speedup=spec.live.speedup, speedup_achieved=summary.speedup_achieved if summary else None,
         restarts=len(summary.restarts) if summary else 0,
+        safety_filter=summary.safety_filter if summary else None,
+        safety_interventions=sum((summary.safety_interventions or {}).values()) if summary else None,
     )
 
 

@@ -13,7 +13,7 @@ from typing import Any, Mapping
 
 MODES = ("offline", "live")
 _SPEC_SECTIONS = {"sweep", "grid", "set", "placement", "live"}
-_SWEEP_KEYS = {"name", "scenario", "mode", "seeds", "description"}
+_SWEEP_KEYS = {"name", "scenario", "mode", "seeds", "description", "safety_filter"}
 _PLACEMENT_KEYS = {"rule", "jitter_m", "jitter_heading_rad", "spread_per_sqrt_n_m", "center",
                    "min_gap_m", "max_tries"}
 _PLACEMENT_RULES = ("auto", "fixed")
@@ -60,6 +60,12 @@ class SweepSpec:
     placement: Placement = Placement()
     live: LiveOptions = LiveOptions()
     description: str = ""
+    safety_filter: bool | None = None  # None: the default of the mode (offline off, live on)
+
+    @property
+    def runs_safety_filter(self) -> bool:
+        """Whether each run has the safety layer: as asked, else lbcs sim's / lbcs up's default."""
+        return self.mode == "live" if self.safety_filter is None else self.safety_filter
 
     @property
     def keys(self) -> list[str]:
@@ -129,11 +135,16 @@ def read_spec(path: str | Path, seeds_override: int | None = None) -> SweepSpec:
     if mode not in MODES:
         raise SpecError("sweep.mode", f"{mode!r} must be one of {', '.join(MODES)}")
     seeds = _read_seeds(sweep.get("seeds", 1) if seeds_override is None else seeds_override)
+    safety_filter = sweep.get("safety_filter")
+    if safety_filter is not None and not isinstance(safety_filter, bool):
+        raise SpecError("sweep.safety_filter", f"{safety_filter!r} must be true or false (default: "
+                        "offline runs the pure law, live runs the controller's safety layer)")
     grid = _read_grid(data.get("grid", {}))
     fixed = _read_set(data.get("set", {}), dict(grid))
     return SweepSpec(name=name, path=path.resolve(), scenario_path=scenario_path, base=base, mode=mode,
                      seeds=seeds, grid=grid, fixed=fixed, placement=_read_placement(data.get("placement", {})),
-                     live=_read_live(data.get("live", {})), description=str(sweep.get("description", "")))
+                     live=_read_live(data.get("live", {})), description=str(sweep.get("description", "")),
+                     safety_filter=safety_filter)
 
 
 def _check_keys(table: Mapping[str, Any], section: str, known: set[str]) -> None:

@@ -263,7 +263,24 @@ def _outcome(log, scenario, extras: dict[str, Any]):
         form=scenario.controller.form, switching=scenario.controller.switching, xi=float(xi),
         t_converged=t_conv, stop_reason=stop_reason, stalled=bool(last.stalled),
         final_subsystem=int(last.subsystem), switch_times=switch_times, switch_reasons=reasons,
-        t_end=float(log.t[-1]), steps=int(len(log.t)), wall_time_s=float(extras["span_s"]))
+        t_end=float(log.t[-1]), steps=int(len(log.t)), wall_time_s=float(extras["span_s"]),
+        **_recorded_safety(status, scenario.n))
+
+
+def _recorded_safety(status: list, n: int) -> dict[str, Any]:
+    """Whether the controller ran the safety layer and its interventions per vehicle, from the
+    recorded statuses (counts per controller instance: a restart starts again from 0)."""
+    modes = {s.safety_filter for s in status}
+    if modes != {True}:
+        return {"safety_filter": None if len(modes) > 1 else False, "interventions": None}
+    total = [0] * n
+    last = [0] * n
+    for s in status:
+        now = list(s.interventions) if len(s.interventions) == n else last
+        if any(a < b for a, b in zip(now, last)):  # a restarted controller
+            total = [t + b for t, b in zip(total, last)]
+        last = now
+    return {"safety_filter": True, "interventions": [t + b for t, b in zip(total, last)]}
 
 
 def _recorded_switch_reasons(meta: dict[str, Any]) -> Any:

@@ -1,8 +1,13 @@
 """``lbcs sim`` and ``lbcs check``: offline closed-loop simulation of a scenario file, no network.
 
     lbcs sim SCENARIO [--form paper|exact] [--switching paper|distance|arrival] [--xi X] [--seed N]
-                      [--t-end S] [--engine auto|compiled|python] [--json FILE] [--plot DIR]
-                      [--out FILE.mcap] [--quiet]
+                      [--t-end S] [--engine auto|compiled|python] [--safety-filter] [--json FILE]
+                      [--plot DIR] [--out FILE.mcap] [--quiet]
+
+The pure law runs by default (the paper's results measure it); ``--safety-filter`` adds the
+safety layer (lbcs_control.safety) as this loop's plant needs it: ideal actuation re-commanded
+every step, the scenario's ``safety.margin_m``. The summary says which ran and how often the
+layer changed each vehicle's command.
     lbcs check SCENARIO
 
 Precedence of settings: command line > scenario file > defaults. Command-line overrides are
@@ -53,6 +58,9 @@ def add_arguments(parser: argparse.ArgumentParser, name: str = "sim") -> None:
                         help="closed loop: compiled (one numba kernel), python (the readable "
                              "reference, same trajectory to rounding), auto: compiled when it "
                              "supports the options (default)")
+    parser.add_argument("--safety-filter", action="store_true",
+                        help="run the safety layer on every step's commands (default: the pure law); "
+                             "the summary counts its interventions per vehicle")
     parser.add_argument("--json", type=Path, default=None, metavar="FILE",
                         help="write the JSON summary to this file (NaN/inf as null; default: none)")
     parser.add_argument("--plot", type=Path, default=None, metavar="DIR",
@@ -115,7 +123,8 @@ def _simulate_and_report(scenario, args: argparse.Namespace) -> int:
 
     bar, progress = _progress_bar(scenario.simulation.t_end, disable=args.quiet)
     try:
-        result = simulate(scenario, progress=progress, engine=getattr(args, "engine", "auto"))
+        result = simulate(scenario, progress=progress, engine=getattr(args, "engine", "auto"),
+                          safety_filter=getattr(args, "safety_filter", False))
     except EngineUnsupported as exc:
         print(f"error: --engine: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -205,10 +214,27 @@ def format_summary(s: Mapping[str, Any], v_max: float | None = None) -> str:
         f"  max steering angle needed {math.degrees(s['max_steering_angle']):.1f} deg vs phi_max = "
         f"{math.degrees(s['phi_max']):.1f} deg, exceeded in "
         f"{100 * s['steering_limit_exceeded_fraction']:.2f}% of moving samples",
+        f"  safety layer              {_safety_line(s)}",
         f"  wall time                 {s['wall_time_s']:.2f} s ({s['steps']} steps to t = {s['t_end']:.2f} s, "
         f"stop: {s['stop_reason']})",
     ]
     return "\n".join(lines)
+
+
+def _safety_line(s: Mapping[str, Any]) -> str:
+    """Whether the safety layer ran, and what it did."""
+    if s.get("safety_filter") is None:
+        return "unknown (not recorded)"
+    if not s["safety_filter"]:
+        return "off (the pure law)"
+    counts = s.get("safety_interventions") or {}
+    braking = s.get("safety_braking") or {}
+    total = sum(counts.values())
+    if not total:
+        return "on, 0 interventions"
+    top = ", ".join(f"{k} {v}" for k, v in sorted(counts.items(), key=lambda kv: -kv[1])[:4] if v)
+    stops = sum(braking.values())
+    return f"on, {total} interventions ({top}){f'; {stops} with no safe command, braking' if stops else ''}"
 
 
 def describe(scenario) -> str:

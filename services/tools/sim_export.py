@@ -59,6 +59,7 @@ def write_sim_mcap(result: "SimResult", path: str | Path, *, prefix: str = DEFAU
             pos_sigma_m=0.0, heading_sigma_rad=0.0, delay_ms=0.0, jitter_ms=0.0, drop_prob=0.0,
             seed=int(im.seed))), t0)
         lyap_ok = np.all(np.isfinite(log.lyapunov), axis=1)
+        last_counts = () if result.safety is None else tuple(result.safety.interventions.tolist())
         for k in range(len(log.t)):
             st = t0 + round(float(log.t[k]) * 1e9)
             for i, vid in enumerate(ids):
@@ -83,7 +84,9 @@ def write_sim_mcap(result: "SimResult", path: str | Path, *, prefix: str = DEFAU
                 switch_times_s=tuple(s for s in switch_times if s <= t + 1e-9),
                 stalled=summary.stalled and k == len(log.t) - 1,
                 converged=t_conv is not None and t >= float(t_conv) - 1e-9,
-                rejected=0, mission_id=mid)), st)
+                rejected=0, mission_id=mid, safety_filter=result.safety is not None,
+                # the run's totals, known at its end
+                interventions=last_counts if k == len(log.t) - 1 else ())), st)
         st_end = t0 + round(float(log.t[-1]) * 1e9)
         state = "succeeded" if summary.converged else ("failed" if summary.stalled else "aborted")
         sep = summary.min_separation

@@ -15,7 +15,7 @@ from lbcs_control.safety_kernels import (
 )
 from sim_plant.actuators import ActuatorLimits, Actuators
 
-from tests.unit.control.safety_worst_case import (
+from safety_worst_case import (
     Schedule, min_obstacle_gap, min_pair_distance, simulate,
 )
 
