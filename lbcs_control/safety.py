@@ -48,7 +48,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .safety_kernels import BRAKING, HELD, INACTIVE, MODIFIED, RATE_CAP, command_ranges, filter_commands
+from .safety_kernels import BRAKING, HELD, INACTIVE, MODIFIED, RATE_CAP, filter_tick
 
 STATUS_NAMES = {INACTIVE: "inactive", MODIFIED: "modified", BRAKING: "braking", HELD: "held"}
 
@@ -193,33 +193,20 @@ class SafetyFilter:
               pose_age_s: np.ndarray) -> SafetyResult:
         """:meth:`apply` without remembering anything (what the layer would do)."""
         lim, n = self.limits, self.n
-        xy = np.ascontiguousarray(xy, dtype=np.float64).reshape(n, 2)
-        theta = np.ascontiguousarray(theta, dtype=np.float64).reshape(n)
-        v_app = _finite_or_zero(v_applied, n)
-        w_app = _finite_or_zero(w_applied, n)
-        age = np.maximum(_finite_or_zero(pose_age_s, n), 0.0)
-        valid = np.isfinite(xy).all(axis=1) & np.isfinite(theta)
-        t_pose = t_s - age
-        v_lo, v_hi, w_lo, w_hi = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
-        command_ranges(self._hist_t, self._hist_v, self._hist_w, self._count, t_pose - lim.lag_s,
-                       v_app, w_app, lim.v_max, lim.w_max, v_lo, v_hi, w_lo, w_hi)
-        # Moving commands may have been sent up to now (unknown: assume just now).
-        last = np.where(np.isfinite(self.last_moving_s), self.last_moving_s, t_s)
-        tau1 = age + lim.lag_s
-        cap = np.maximum(last - t_pose + lim.lag_s + lim.blind_s, 0.0)
         v_out, w_out = np.empty(n), np.empty(n)
         status = np.empty(n, dtype=np.int8)
         exposed = np.empty(n, dtype=np.int64)
-        filter_commands(xy, theta, valid, np.ascontiguousarray(v, dtype=np.float64),
-                        np.ascontiguousarray(w, dtype=np.float64),
-                        np.ascontiguousarray(hold, dtype=np.bool_), v_lo, v_hi, w_lo, w_hi,
-                        tau1, cap, lim.obstacles, lim.separation_m, lim.obstacle_clearance_m,
-                        lim.blind_s, lim.eta, lim.v_max, lim.w_max, min(lim.accel_m_s2, RATE_CAP),
-                        min(lim.decel_m_s2, RATE_CAP), min(lim.turn_accel_rad_s2, RATE_CAP),
-                        v_out, w_out, status, exposed)
+        f64 = np.float64
+        filter_tick(float(t_s), _vec(xy, (n, 2)), _vec(theta, (n,)), _vec(v, (n,)), _vec(w, (n,)),
+                    np.ascontiguousarray(hold, dtype=np.bool_).reshape(n), _vec(v_applied, (n,)),
+                    _vec(w_applied, (n,)), _vec(pose_age_s, (n,)), self._hist_t, self._hist_v,
+                    self._hist_w, self._count, self.last_moving_s, lim.obstacles,
+                    f64(lim.separation_m), f64(lim.obstacle_clearance_m), f64(lim.lag_s),
+                    f64(lim.blind_s), f64(lim.eta), f64(lim.v_max), f64(lim.w_max),
+                    f64(min(lim.accel_m_s2, RATE_CAP)), f64(min(lim.decel_m_s2, RATE_CAP)),
+                    f64(min(lim.turn_accel_rad_s2, RATE_CAP)), v_out, w_out, status, exposed)
         return SafetyResult(v_out, w_out, status, exposed)
 
 
-def _finite_or_zero(values: np.ndarray, n: int) -> np.ndarray:
-    arr = np.asarray(values, dtype=np.float64).reshape(n)
-    return np.ascontiguousarray(np.where(np.isfinite(arr), arr, 0.0))
+def _vec(values: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    return np.ascontiguousarray(values, dtype=np.float64).reshape(shape)

@@ -25,16 +25,18 @@ F_A1 = 8  # 5: phase 1 heading arc: e_lo (x, y), e_hi (x, y), width (rad)
 F_ABC = 13  # 5: phase BC heading arc
 F_REACH = 18  # sum of all integrals: an upper bound of the distance travelled
 F_OFF = 19  # 4: heading offsets from theta0: phase 1 lo, hi; phase BC lo, hi (rad)
-NF = 23
+F_Q0 = 23  # 4: where phase BC starts, per signed axis: v+, v-, l+, l- (for the gradient)
+NF = 27
 
 # Filter status per vehicle.
 INACTIVE, MODIFIED, BRAKING, HELD = 0, 1, 2, 3
 
 RATE_CAP = 1e9  # an "instantaneous" rate, kept finite so that 0 * rate never makes NaN
 LIN_ITERATIONS = 4  # linearise-and-project rounds before the exact check
-BISECT_STEPS = 12
+BISECT_STEPS = 10
 FD_STEP = 1e-6  # m/s: finite-difference step of the advance's gradient
 RELEVANT_M = 0.05  # a constraint within this of its budget joins the projection
+AIM_INSIDE_M = 1e-4  # projections aim this far inside the budgets, then the exact check
 TOL = 1e-9
 
 
@@ -147,6 +149,8 @@ def family_integrals(out, v_lo, v_hi, w_lo, w_hi, vc, wc, tau1, cap, t_hold, hal
         q0l = ql if capped else top_l
         jv = _axis_bound(q0v, sg * vc, t_hold, a_up, a_dn)
         jl = _axis_bound(q0l, sg * half_eta * wc, t_hold, l_rate, l_rate)
+        out[F_Q0 + s] = q0v
+        out[F_Q0 + 2 + s] = q0l
         out[F_J + s] = jv
         out[F_J + 2 + s] = jl
         reach += jv + jl
@@ -370,38 +374,38 @@ def _feasible(z0, z1, a0, a1, b, k):
 
 @njit(cache=True, nogil=True)
 def project_halfplanes(h0, h1, a0, a1, b, k):
-    """argmin |z - h| over {z : a_c . z <= b_c, c < k} in 2-D, exactly (the optimum is h, or on
-    one line, or at the meeting of two). Returns (ok, z0, z1)."""
-    if _feasible(h0, h1, a0, a1, b, k):
-        return True, h0, h1
-    best = math.inf
-    bz0 = 0.0
-    bz1 = 0.0
+    """argmin |z - h| over {z : a_c . z <= b_c, c < k} in 2-D, exactly, incrementally (as RVO2's
+    linearProgram2 for ORCA): when constraint c cuts off the optimum so far, the new optimum is
+    on its line, the point closest to h there within the constraints before c. O(k^2) at worst.
+    Returns (ok, z0, z1); not ok: the constraints have no common point."""
+    z0, z1 = h0, h1
     for c in range(k):
         nn = a0[c] * a0[c] + a1[c] * a1[c]
-        if nn <= 0.0:
+        if a0[c] * z0 + a1[c] * z1 <= b[c] + 1e-12 * (1.0 + abs(b[c])):
             continue
+        if nn <= 0.0:
+            return False, 0.0, 0.0  # 0 . z <= b < 0
         t = (a0[c] * h0 + a1[c] * h1 - b[c]) / nn
-        z0 = h0 - t * a0[c]
-        z1 = h1 - t * a1[c]
-        if _feasible(z0, z1, a0, a1, b, k):
-            d = (z0 - h0) ** 2 + (z1 - h1) ** 2
-            if d < best:
-                best, bz0, bz1 = d, z0, z1
-    for c in range(k):
-        for e in range(c + 1, k):
-            det = a0[c] * a1[e] - a1[c] * a0[e]
-            if abs(det) < 1e-14:
+        p0, p1 = h0 - t * a0[c], h1 - t * a1[c]  # on the line, closest to h
+        norm = math.sqrt(nn)
+        d0, d1 = -a1[c] / norm, a0[c] / norm  # along the line
+        t_lo, t_hi = -math.inf, math.inf
+        for e in range(c):
+            den = a0[e] * d0 + a1[e] * d1
+            num = b[e] - (a0[e] * p0 + a1[e] * p1)
+            if abs(den) < 1e-14:
+                if num < -1e-12 * (1.0 + abs(b[e])):
+                    return False, 0.0, 0.0  # parallel and cut off
                 continue
-            z0 = (b[c] * a1[e] - a1[c] * b[e]) / det
-            z1 = (a0[c] * b[e] - b[c] * a0[e]) / det
-            if _feasible(z0, z1, a0, a1, b, k):
-                d = (z0 - h0) ** 2 + (z1 - h1) ** 2
-                if d < best:
-                    best, bz0, bz1 = d, z0, z1
-    if best == math.inf:
-        return False, 0.0, 0.0
-    return True, bz0, bz1
+            if den > 0.0:
+                t_hi = min(t_hi, num / den)
+            else:
+                t_lo = max(t_lo, num / den)
+        if t_lo > t_hi + 1e-12:
+            return False, 0.0, 0.0
+        u = min(max(0.0, t_lo), t_hi)
+        z0, z1 = p0 + u * d0, p1 + u * d1
+    return True, z0, z1
 
 
 @njit(cache=True, nogil=True)
@@ -412,14 +416,34 @@ def _family_for(out, i, z0, z1, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap, t_hold
 
 
 @njit(cache=True, nogil=True)
-def _max_excess(fam, cm0, cm1, cb, lo, hi):
-    """max over constraints lo..hi of advance - budget."""
-    worst = -math.inf
+def _fits(fam, cm0, cm1, cb, lo, hi):
+    """Every constraint lo..hi within its budget (stops at the first that is not)."""
     for c in range(lo, hi):
-        x = advance(fam, cm0[c], cm1[c]) - cb[c]
-        if x > worst:
-            worst = x
-    return worst
+        if advance(fam, cm0[c], cm1[c]) > cb[c] + TOL:
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _gradient(fam, mx, my, z0, z1, t_hold, a_up, a_dn, l_rate):
+    """d advance / d (v, l) of the command, the heading arcs held: only the hold-and-brake
+    integrals depend on the command; each one's slope by a difference of the scalar bound."""
+    g = np.zeros(2)
+    for axis in range(2):
+        z = z0 if axis == 0 else z1
+        up, dn = (a_up, a_dn) if axis == 0 else (l_rate, l_rate)
+        for s in range(2):
+            sg = 1.0 if s == 0 else -1.0
+            k = 2 * axis + s
+            ux, uy = (sg * mx, sg * my) if axis == 0 else (sg * my, -sg * mx)
+            f = _arc_max(ux, uy, fam, F_ABC)
+            if f <= 0.0:
+                continue
+            q0 = fam[F_Q0 + k]
+            d = (_axis_bound(q0, sg * z + FD_STEP, t_hold, up, dn)
+                 - _axis_bound(q0, sg * z, t_hold, up, dn)) / FD_STEP
+            g[axis] += sg * f * d
+    return g[0], g[1]
 
 
 @njit(cache=True, nogil=True)
@@ -427,30 +451,27 @@ def solve_vehicle(i, h0, h1, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap, t_hold, h
                   a_up, a_dn, w_rate, v_max, l_max, cm0, cm1, cb, lo, hi):
     """The command z = (v, l) closest to the law's h = (h0, h1) whose advance along every
     constraint direction of vehicle i (cm0/cm1, budgets cb, rows lo..hi) is within budget.
-    Linearised projections first, then the exact check; failing that, the largest safe
-    fraction of the way from braking (0, 0) to the projection. Returns (status, z0, z1)."""
+    Linearised projections (exact 2-D QPs), each checked against the exact bound; failing
+    that, the largest safe fraction of the way from braking (0, 0) to the last projection.
+    Returns (status, z0, z1)."""
     fam = np.empty(NF)
-    fam_d = np.empty(NF)
     kmax = hi - lo + 4
     a0 = np.empty(kmax)
     a1 = np.empty(kmax)
     bb = np.empty(kmax)
+    l_rate = half_eta * w_rate
     z0, z1 = h0, h1
+    _family_for(fam, i, z0, z1, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap, t_hold, half_eta,
+                a_up, a_dn, w_rate)
     for _ in range(LIN_ITERATIONS):
-        _family_for(fam, i, z0, z1, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap, t_hold,
-                    half_eta, a_up, a_dn, w_rate)
         k = 0
         for c in range(lo, hi):
             adv = advance(fam, cm0[c], cm1[c])
             if adv < cb[c] - RELEVANT_M:
                 continue
-            _family_for(fam_d, i, z0 + FD_STEP, z1, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap,
-                        t_hold, half_eta, a_up, a_dn, w_rate)
-            g0 = (advance(fam_d, cm0[c], cm1[c]) - adv) / FD_STEP
-            _family_for(fam_d, i, z0, z1 + FD_STEP, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap,
-                        t_hold, half_eta, a_up, a_dn, w_rate)
-            g1 = (advance(fam_d, cm0[c], cm1[c]) - adv) / FD_STEP
-            a0[k], a1[k], bb[k] = g0, g1, cb[c] - adv + g0 * z0 + g1 * z1
+            g0, g1 = _gradient(fam, cm0[c], cm1[c], z0, z1, t_hold, a_up, a_dn, l_rate)
+            # aimed a little inside: the bound is convex-like, its tangent lies below it
+            a0[k], a1[k], bb[k] = g0, g1, cb[c] - AIM_INSIDE_M - adv + g0 * z0 + g1 * z1
             k += 1
         for sgn in range(2):  # the vehicle's limits
             s = 1.0 if sgn == 0 else -1.0
@@ -461,29 +482,27 @@ def solve_vehicle(i, h0, h1, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap, t_hold, h
         ok, n0, n1 = project_halfplanes(h0, h1, a0, a1, bb, k)
         if not ok:
             break
-        if abs(n0 - z0) + abs(n1 - z1) < 1e-9:
-            z0, z1 = n0, n1
-            break
+        moved = abs(n0 - z0) + abs(n1 - z1)
         z0, z1 = n0, n1
-    _family_for(fam, i, z0, z1, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap, t_hold, half_eta,
-                a_up, a_dn, w_rate)
-    if _max_excess(fam, cm0, cm1, cb, lo, hi) <= TOL:
-        return MODIFIED, z0, z1
+        _family_for(fam, i, z0, z1, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap, t_hold, half_eta,
+                    a_up, a_dn, w_rate)
+        if _fits(fam, cm0, cm1, cb, lo, hi):
+            return MODIFIED, z0, z1
+        if moved < 1e-9:
+            break
     _family_for(fam, i, 0.0, 0.0, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap, t_hold, half_eta,
                 a_up, a_dn, w_rate)
-    if _max_excess(fam, cm0, cm1, cb, lo, hi) > TOL:
+    if not _fits(fam, cm0, cm1, cb, lo, hi):
         return BRAKING, 0.0, 0.0
     good, bad = 0.0, 1.0  # fraction of the way to (z0, z1): good is safe
     for _ in range(BISECT_STEPS):
         mid = 0.5 * (good + bad)
         _family_for(fam, i, mid * z0, mid * z1, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap,
                     t_hold, half_eta, a_up, a_dn, w_rate)
-        if _max_excess(fam, cm0, cm1, cb, lo, hi) <= TOL:
+        if _fits(fam, cm0, cm1, cb, lo, hi):
             good = mid
         else:
             bad = mid
-    if good == 0.0:
-        return MODIFIED, 0.0, 0.0  # braking is the safe command found
     return MODIFIED, good * z0, good * z1
 
 
@@ -672,3 +691,40 @@ def command_ranges(hist_t, hist_v, hist_w, count, t_from, v_app, w_app, v_max, w
         elif count > k_max and oldest >= t_from[i]:  # the ring forgot what acted then
             lo_v, hi_v, lo_w, hi_w = -v_max, v_max, -w_max, w_max
         v_lo[i], v_hi[i], w_lo[i], w_hi[i] = lo_v, hi_v, lo_w, hi_w
+
+
+@njit(cache=True, nogil=True)
+def filter_tick(t_s, xy, theta, v, w, hold, v_applied, w_applied, pose_age_s, hist_t, hist_v,
+                hist_w, count, last_moving_s, obstacles, sep, obs_extra, lag, blind, eta, v_max,
+                w_max, a_up, a_dn, w_rate, v_out, w_out, status, exposed):
+    """One tick of :class:`lbcs_control.safety.SafetyFilter` from its inputs and memory: the
+    applied (v, w) and ages taken as 0 where not finite (never seen), the ranges of what may
+    still act, when each vehicle may stop moving without a new command; then
+    :func:`filter_commands`."""
+    n = xy.shape[0]
+    valid = np.empty(n, dtype=np.bool_)
+    va = np.empty(n)
+    wa = np.empty(n)
+    t_from = np.empty(n)
+    tau1 = np.empty(n)
+    cap = np.empty(n)
+    for i in range(n):
+        valid[i] = math.isfinite(xy[i, 0]) and math.isfinite(xy[i, 1]) and math.isfinite(theta[i])
+        va[i] = v_applied[i] if math.isfinite(v_applied[i]) else 0.0
+        wa[i] = w_applied[i] if math.isfinite(w_applied[i]) else 0.0
+        age = pose_age_s[i] if math.isfinite(pose_age_s[i]) and pose_age_s[i] > 0.0 else 0.0
+        t_pose = t_s - age
+        t_from[i] = t_pose - lag
+        tau1[i] = age + lag
+        # moving commands may have been sent up to now (unknown: assume just now)
+        last = last_moving_s[i] if math.isfinite(last_moving_s[i]) else t_s
+        cap[i] = max(last - t_pose + lag + blind, 0.0)
+    v_lo = np.empty(n)
+    v_hi = np.empty(n)
+    w_lo = np.empty(n)
+    w_hi = np.empty(n)
+    command_ranges(hist_t, hist_v, hist_w, count, t_from, va, wa, v_max, w_max, v_lo, v_hi, w_lo,
+                   w_hi)
+    filter_commands(xy, theta, valid, v, w, hold, v_lo, v_hi, w_lo, w_hi, tau1, cap, obstacles,
+                    sep, obs_extra, blind, eta, v_max, w_max, a_up, a_dn, w_rate, v_out, w_out,
+                    status, exposed)
