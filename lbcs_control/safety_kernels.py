@@ -511,6 +511,30 @@ def solve_vehicle(i, h0, h1, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap, t_hold, h
 
 
 @njit(cache=True, nogil=True)
+def _arcs(fam_law, fam_brk, fam_bl, theta, i):
+    c0, s0 = math.cos(theta[i]), math.sin(theta[i])
+    family_arcs(fam_law[i], c0, s0)
+    family_arcs(fam_brk[i], c0, s0)
+    family_arcs(fam_bl[i], c0, s0)
+
+
+@njit(cache=True, nogil=True)
+def _pair_rows(fam_law, fam_brk, fam_bl, i, j, mx, my, gap, ri, rj, cb, cc, cl):
+    """The shares of pair (i, j) (m from i toward j) into rows ri, rj (-1: not wanted)."""
+    law_i = advance(fam_law[i], mx, my)
+    law_j = advance(fam_law[j], -mx, -my)
+    brk_i = advance(fam_brk[i], mx, my)
+    brk_j = advance(fam_brk[j], -mx, -my)
+    bl_i = advance(fam_bl[i], mx, my)
+    bl_j = advance(fam_bl[j], -mx, -my)
+    b_i, b_j = pair_budgets(gap, law_i, brk_i, bl_i, law_j, brk_j, bl_j)
+    if ri >= 0:
+        cb[ri], cc[ri], cl[ri] = b_i, gap - bl_j, law_i
+    if rj >= 0:
+        cb[rj], cc[rj], cl[rj] = b_j, gap - bl_i, law_j
+
+
+@njit(cache=True, nogil=True)
 def filter_commands(xy, theta, valid, v_law, w_law, held, v_lo, v_hi, w_lo, w_hi,
                     tau1, cap, obstacles, sep, obs_extra, t_hold, eta, v_max, w_max,
                     a_up, a_dn, w_rate, v_out, w_out, status, exposed):
@@ -529,7 +553,7 @@ def filter_commands(xy, theta, valid, v_law, w_law, held, v_lo, v_hi, w_lo, w_hi
     fam_law = np.empty((n, NF))
     fam_brk = np.empty((n, NF))
     fam_bl = np.empty((n, NF))
-    tmp = np.empty(NF)
+    l_rate = half_eta * w_rate
     reach = np.zeros(n)
     for i in range(n):
         v_out[i] = v_law[i]
@@ -547,23 +571,38 @@ def filter_commands(xy, theta, valid, v_law, w_law, held, v_lo, v_hi, w_lo, w_hi
         # Blind: no command from now on; it goes on with what it executes until its hold runs out.
         family_integrals(fam_bl[i], v_lo[i], v_hi[i], w_lo[i], w_hi[i], 0.0, 0.0, cap[i], cap[i],
                          0.0, half_eta, a_up, a_dn, w_rate)
-        # Any command the solver may choose: each signed axis at most its limit.
-        family_integrals(tmp, v_lo[i], v_hi[i], w_lo[i], w_hi[i], v_max, w_max, tau1[i], cap[i],
-                         t_hold, half_eta, a_up, a_dn, w_rate)
-        box = tmp[F_REACH] - tmp[F_J + 1] - tmp[F_J + 3]
-        family_integrals(tmp, v_lo[i], v_hi[i], w_lo[i], w_hi[i], -v_max, -w_max, tau1[i],
-                         cap[i], t_hold, half_eta, a_up, a_dn, w_rate)
-        box += tmp[F_J + 1] + tmp[F_J + 3]
-        reach[i] = max(fam_law[i, F_REACH], fam_brk[i, F_REACH], fam_bl[i, F_REACH], box)
+        # Any command the solver may choose: each signed axis at most its limit (the bound
+        # grows with the command), from the same start.
+        f = fam_law[i]
+        box = f[F_I1] + f[F_I1 + 1] + f[F_I1 + 2] + f[F_I1 + 3]
+        for s in range(2):
+            box += _axis_bound(f[F_Q0 + s], v_max, t_hold, a_up, a_dn)
+            box += _axis_bound(f[F_Q0 + 2 + s], l_max, t_hold, l_rate, l_rate)
+        reach[i] = max(f[F_REACH], fam_brk[i, F_REACH], fam_bl[i, F_REACH], box)
     pi, pj = candidate_pairs(xy, valid, reach, sep)
     q = obstacles.shape[0]
-    near = np.zeros(n, dtype=np.bool_)  # has a neighbour or an obstacle within reach
-    for k in range(pi.shape[0]):
-        near[pi[k]] = True
-        near[pj[k]] = True
-    # Constraint rows per vehicle (CSR): direction of approach and budget.
+    npairs = pi.shape[0]
+    # A pair whose direction-free reaches already fit (laws together, each against the other
+    # blind) is slack: its directions and shares are worked out only if one of its vehicles
+    # turns out to need a new command (most pairs of a spread-out swarm).
+    lazy = np.zeros(npairs, dtype=np.bool_)
+    pd = np.empty(npairs)
+    near = np.zeros(n, dtype=np.bool_)  # needs its heading arcs now
+    for k in range(npairs):
+        i, j = pi[k], pj[k]
+        pd[k] = math.sqrt((xy[j, 0] - xy[i, 0]) ** 2 + (xy[j, 1] - xy[i, 1]) ** 2)
+        gap = pd[k] - sep
+        rl_i, rb_i, rx_i = fam_law[i, F_REACH], fam_brk[i, F_REACH], fam_bl[i, F_REACH]
+        rl_j, rb_j, rx_j = fam_law[j, F_REACH], fam_brk[j, F_REACH], fam_bl[j, F_REACH]
+        if (max(rl_i, rb_i) + max(rl_j, rb_j) <= gap and rl_i + rx_j <= gap
+                and rl_j + rx_i <= gap):
+            lazy[k] = True
+        else:
+            near[i] = True
+            near[j] = True
+    # Constraint rows per vehicle (CSR): direction of approach, budget, the partner.
     count = np.zeros(n + 1, dtype=np.int64)
-    for k in range(pi.shape[0]):
+    for k in range(npairs):
         count[pi[k] + 1] += 1
         count[pj[k] + 1] += 1
     for i in range(n):
@@ -575,47 +614,41 @@ def filter_commands(xy, theta, valid, v_law, w_law, held, v_lo, v_hi, w_lo, w_hi
                 if dx * dx + dy * dy < lim * lim:
                     count[i + 1] += 1
                     near[i] = True
+    arcs = np.zeros(n, dtype=np.bool_)
     for i in range(n):
         count[i + 1] += count[i]
         if near[i]:
-            c0, s0 = math.cos(theta[i]), math.sin(theta[i])
-            family_arcs(fam_law[i], c0, s0)
-            family_arcs(fam_brk[i], c0, s0)
-            family_arcs(fam_bl[i], c0, s0)
+            _arcs(fam_law, fam_brk, fam_bl, theta, i)
+            arcs[i] = True
     rows = count[n]
     cm0 = np.empty(rows)
     cm1 = np.empty(rows)
     cb = np.empty(rows)
     cc = np.full(rows, math.inf)  # the advance certified against the partner going on blind
     cl = np.empty(rows)  # the law's advance
+    cpair = np.full(rows, -1, dtype=np.int64)  # the pair of a lazy row (-1: worked out)
     fill = count[:n].copy()
     bad = np.zeros(n, dtype=np.bool_)
-    for k in range(pi.shape[0]):
+    for k in range(npairs):
         i, j = pi[k], pj[k]
-        dx = xy[j, 0] - xy[i, 0]
-        dy = xy[j, 1] - xy[i, 1]
-        d = math.sqrt(dx * dx + dy * dy)
+        d = pd[k]
         if d > 0.0:
-            mx, my = dx / d, dy / d
+            mx, my = (xy[j, 0] - xy[i, 0]) / d, (xy[j, 1] - xy[i, 1]) / d
         else:
             mx, my = 1.0, 0.0
-        gap = d - sep
-        law_i = advance(fam_law[i], mx, my)
-        law_j = advance(fam_law[j], -mx, -my)
-        brk_i = advance(fam_brk[i], mx, my)
-        brk_j = advance(fam_brk[j], -mx, -my)
-        bl_i = advance(fam_bl[i], mx, my)
-        bl_j = advance(fam_bl[j], -mx, -my)
-        b_i, b_j = pair_budgets(gap, law_i, brk_i, bl_i, law_j, brk_j, bl_j)
-        r = fill[i]
-        cm0[r], cm1[r], cb[r], cc[r], cl[r] = mx, my, b_i, gap - bl_j, law_i
+        ri, rj = fill[i], fill[j]
         fill[i] += 1
-        r = fill[j]
-        cm0[r], cm1[r], cb[r], cc[r], cl[r] = -mx, -my, b_j, gap - bl_i, law_j
         fill[j] += 1
-        if law_i > b_i + TOL:
+        cm0[ri], cm1[ri], cm0[rj], cm1[rj] = mx, my, -mx, -my
+        if lazy[k]:
+            cpair[ri] = cpair[rj] = k
+            cb[ri] = cb[rj] = math.inf  # the law fits: worked out if a vehicle changes
+            cl[ri], cl[rj] = fam_law[i, F_REACH], fam_law[j, F_REACH]
+            continue
+        _pair_rows(fam_law, fam_brk, fam_bl, i, j, mx, my, d - sep, ri, rj, cb, cc, cl)
+        if cl[ri] > cb[ri] + TOL:
             bad[i] = True
-        if law_j > b_j + TOL:
+        if cl[rj] > cb[rj] + TOL:
             bad[j] = True
     for i in range(n):
         if not valid[i]:
@@ -636,6 +669,23 @@ def filter_commands(xy, theta, valid, v_law, w_law, held, v_lo, v_hi, w_lo, w_hi
             fill[i] += 1
             if cl[r] > b + TOL:
                 bad[i] = True
+    # The slack rows of every vehicle that needs a new command, worked out now.
+    for i in range(n):
+        if not bad[i] or held[i] or not valid[i]:
+            continue
+        for r in range(count[i], count[i + 1]):
+            k = cpair[r]
+            if k < 0:
+                continue
+            a, b = pi[k], pj[k]
+            for x in (a, b):
+                if not arcs[x]:
+                    _arcs(fam_law, fam_brk, fam_bl, theta, x)
+                    arcs[x] = True
+            mx, my = (cm0[r], cm1[r]) if a == i else (-cm0[r], -cm1[r])
+            ra, rb = (r, -1) if a == i else (-1, r)
+            _pair_rows(fam_law, fam_brk, fam_bl, a, b, mx, my, pd[k] - sep, ra, rb, cb, cc, cl)
+            cpair[r] = -1
     for i in range(n):
         if not bad[i] or held[i] or not valid[i]:
             continue
