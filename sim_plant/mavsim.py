@@ -77,6 +77,7 @@ import numpy as np
 from interfaces import mavlink as mv
 from interfaces.mavlink import mavlink
 from sim_plant.kinematics import car_derivative, vehicle_step
+from sim_plant.rover_limits import GRAVITY_M_S2, heading_turn_rate, speed_accel_limited, turn_rate_limited
 
 # ---------------------------------------------------------------------------------------------
 # Core
@@ -126,6 +127,8 @@ PARAM_TABLE: tuple[tuple[str, int, float], ...] = (
     ("ATC_STR_RAT_MAX", R32, 120.0),
     ("ATC_ACCEL_MAX", R32, 1.0),     # AR_ATTCONTROL_THR_ACCEL_MAX (AR_AttitudeControl.cpp)
     ("ATC_DECEL_MAX", R32, 0.0),     # 0: use ATC_ACCEL_MAX, as Rover does
+    ("ATC_STR_ACC_MAX", R32, 120.0),  # AR_ATTCONTROL_STEER_ACCEL_MAX, deg/s/s (0: off)
+    ("TURN_MAX_G", R32, 0.6),        # lateral acceleration limit, g (0: off)
 )
 PARAM_NAMES = tuple(p[0] for p in PARAM_TABLE)
 
@@ -135,6 +138,9 @@ ACCEPTED_MODES = frozenset({mv.MANUAL, mv.ACRO, mv.STEERING, mv.HOLD, mv.LOITER,
 T_NONE, T_TURN_RATE, T_HEADING = 0, 1, 2
 
 ACC_TEXT = "Ignoring SET_POSITION_TARGET_LOCAL_NED; set ACC_IGNORE in mask"
+
+# Simulated seconds a rebooting rover is silent (bootloader, sensor start) before its first heartbeat.
+REBOOT_S = 1.5
 
 # Mission Planner / SITL default location (CMAC, Canberra)
 DEFAULT_ORIGIN = (-35.363261, 149.165230, 584.0)
@@ -213,6 +219,9 @@ class MavSwarm:
         self.state = poses.copy()
         self.v = np.zeros(n)       # applied forward speed, m/s
         self.w = np.zeros(n)       # applied turn rate, rad/s CCW
+        # the attitude controller's own outputs, which its limiters ramp from (rover_limits)
+        self.v_des = np.zeros(n)
+        self.w_des = np.zeros(n)
         # GUIDED targets (ENU): speed, turn rate, heading
         self.kind = np.zeros(n, dtype=np.int8)
         self.t_speed = np.zeros(n)
@@ -221,9 +230,16 @@ class MavSwarm:
         self.t_time = np.zeros(n)
         self.timeout = np.zeros(n)
         self.hdg_p = np.zeros(n)
-        self.rate_max = np.zeros(n)
-        self.accel_max = np.zeros(n)  # m/s/s, inf: no limit
-        self.decel_max = np.zeros(n)
+        self.rate_max = np.zeros(n)   # rad/s, inf: no limit
+        self.accel_max = np.zeros(n)  # m/s/s, 0: no limit (ATC_ACCEL_MAX)
+        self.decel_max = np.zeros(n)  # m/s/s, 0: accel_max (ATC_DECEL_MAX)
+        self.str_acc = np.zeros(n)    # rad/s/s, 0: no limit (ATC_STR_ACC_MAX)
+        self.lat_acc = np.zeros(n)    # m/s/s, 0: no limit (TURN_MAX_G)
+        # boot clock: time_boot_ms counts from boot_t0; a rebooting rover is silent until down_until
+        self.boot_t0 = np.zeros(n)
+        self.down_until = np.zeros(n)
+        self.reboots = np.zeros(n, dtype=np.int64)
+        self._reboot_at: list[tuple[float, int]] = []  # scheduled power glitches (t, rover)
         self.bad_values = 0  # targets/commands with NaN/inf fields (sanitised as Rover does)
         table_defaults = {name: val for name, _, val in PARAM_TABLE}
         for key in (params or {}):
@@ -251,8 +267,27 @@ class MavSwarm:
     def t(self) -> float:
         return self.k * self.dt
 
-    def time_boot_ms(self) -> int:
-        return int(self.t * 1000.0) & 0xFFFFFFFF
+    def time_boot_ms(self, i: int = 0, t: float | None = None) -> int:
+        """Rover i's AP_HAL::millis(): simulated ms since it booted (uint32, wraps)."""
+        now = self.t if t is None else t
+        return int((now - self.boot_t0[i]) * 1000.0) & 0xFFFFFFFF
+
+    def boot_time_ns(self, i: int, t: float | None = None) -> int:
+        """Rover i's AP_HAL::micros64() * 1000: simulated ns since it booted (TIMESYNC's clock)."""
+        now = self.t if t is None else t
+        return max(int(round((now - self.boot_t0[i]) * 1e9)), 0)
+
+    def is_down(self, i: int) -> bool:
+        """True while rover i is rebooting (it neither sends nor hears anything)."""
+        return bool(self.t < self.down_until[i] - 1e-9)
+
+    def schedule_reboot(self, i: int, t: float) -> None:
+        """A power glitch: rover i reboots at simulated time t, armed or not (a test hook; the
+        MAVLink way, MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, is refused while armed, as by Rover)."""
+        if not 0 <= i < self.n:
+            raise ValueError(f"no rover {i} (0..{self.n - 1})")
+        self._reboot_at.append((float(t), int(i)))
+        self._reboot_at.sort()
 
     def next_event_time(self) -> float:
         """Earliest simulated time at which something is sent (telemetry or a timeout text)."""
@@ -260,13 +295,16 @@ class MavSwarm:
         active = self.kind != T_NONE
         if active.any():
             t = min(t, float((self.t_time[active] + self.timeout[active]).min()) + self.dt)
+        if self._reboot_at:
+            t = min(t, self._reboot_at[0][0])
         return t
 
     def advance(self, t_end: float) -> None:
         """Run physics in fixed steps up to t_end (simulated s), emitting what falls due."""
         k_end = int(math.floor(t_end / self.dt + 1e-9))
         while self.k < k_end:
-            if not (self.kind != T_NONE).any() and not self.v.any() and not self.w.any():
+            if not (self.kind != T_NONE).any() and not self.v_des.any() and not self.w_des.any() \
+                    and not self.v.any() and not self.w.any() and not self._reboot_at:
                 # nothing moves: jump to the next emission (or the end) in whole steps
                 t_due = float(self.due.min())
                 k_due = int(math.ceil(t_due / self.dt - 1e-9)) if math.isfinite(t_due) else k_end
@@ -274,18 +312,18 @@ class MavSwarm:
             else:
                 self._physics_step()
                 self.k += 1
+            self._check_reboots()
             self._check_timeouts()
             self._emit_due()
 
     def _physics_step(self) -> None:
         v, w = self._commanded()
-        # ATC_ACCEL_MAX / ATC_DECEL_MAX: speed changes are rate-limited (AR_AttitudeControl::
-        # get_desired_speed_accel_limited, used by calc_throttle and by stop_vehicle's stop)
-        dv = np.asarray(v, dtype=float) - self.v
-        slowing = np.abs(np.asarray(v, dtype=float)) < np.abs(self.v)
-        lim = np.where(slowing, self.decel_max, self.accel_max) * self.dt
-        v = self.v + np.clip(dv, -lim, lim)
-        self.state, self.v, self.w = vehicle_step(self.state, v, w, self.eta, self.dt,
+        # Rover's attitude controller ramps speed (ATC_ACCEL_MAX / ATC_DECEL_MAX) and turn rate
+        # (ATC_STR_ACC_MAX, ATC_STR_RAT_MAX, TURN_MAX_G) from its own last outputs (rover_limits);
+        # the front-steered limits act on the vehicle afterwards and never feed back into them
+        self.v_des = speed_accel_limited(self.v_des, v, self.accel_max, self.decel_max, self.dt)
+        self.w_des = turn_rate_limited(self.w_des, w, self.str_acc, self.rate_max, self.v, self.lat_acc, self.dt)
+        self.state, self.v, self.w = vehicle_step(self.state, self.v_des, self.w_des, self.eta, self.dt,
                                                   self.phi_max if self.steering_limit else None,
                                                   self.v_turn_min)
 
@@ -293,7 +331,7 @@ class MavSwarm:
         kind = self.kind
         v = np.where(kind != T_NONE, self.t_speed, 0.0)
         err = mv.wrap_pi(self.t_theta - self.state[:, 2])
-        w_hdg = np.clip(self.hdg_p * err, -self.rate_max, self.rate_max)
+        w_hdg = heading_turn_rate(err, self.hdg_p, self.rate_max, self.str_acc)
         w = np.where(kind == T_TURN_RATE, self.t_w, np.where(kind == T_HEADING, w_hdg, 0.0))
         # disarmed: AP_MotorsUGV::output() zeroes the throttle (no motion) while the GUIDED
         # target is still taken and timed (the mode does not check arming)
@@ -311,11 +349,35 @@ class MavSwarm:
                                                       mv.guided_timeout_text(self.timeout[i])), False))
 
     def _stop(self, i: int) -> None:
-        """Drop the GUIDED target: the rover decelerates (ATC_DECEL_MAX) to a stop."""
+        """Drop the GUIDED target: the rover decelerates (ATC_DECEL_MAX) to a stop and stops
+        turning (Mode::stop_vehicle)."""
         self.kind[i] = T_NONE
-        if not np.isfinite(self.decel_max[i]):
-            self.v[i] = 0.0
-        self.w[i] = 0.0
+        if self.accel_max[i] <= 0.0:
+            self.v[i] = self.v_des[i] = 0.0
+        self.w[i] = self.w_des[i] = 0.0
+
+    def _check_reboots(self) -> None:
+        while self._reboot_at and self._reboot_at[0][0] <= self.t + 1e-9:
+            _, i = self._reboot_at.pop(0)
+            self.reboot(i)
+
+    def reboot(self, i: int) -> None:
+        """Rover i restarts now: silent for REBOOT_S, then it boots as from power-on: its boot
+        clock (time_boot_ms, TIMESYNC) from zero, disarmed in INITIAL_MODE, no target, default
+        stream rates; parameters are kept (ArduPilot stores them in EEPROM)."""
+        r = self.rovers[i]
+        r.armed = False
+        mode = int(r.params["INITIAL_MODE"])
+        r.mode = mode if mode in ACCEPTED_MODES else mv.MANUAL
+        r.pos_text_sent = False
+        self.kind[i] = T_NONE
+        self.v[i] = self.w[i] = self.v_des[i] = self.w_des[i] = 0.0
+        self.boot_t0[i] = self.t
+        self.down_until[i] = self.t + REBOOT_S
+        self.reboots[i] += 1
+        self.interval[i] = self.default_interval
+        self.other_interval[i] = {}
+        self.due[i] = self.down_until[i]
 
     def _emit_due(self) -> None:
         t = self.t + 1e-9
@@ -343,16 +405,16 @@ class MavSwarm:
         vn, ve = float(d[1]), float(d[0])
         yaw = float(mv.theta_to_yaw(theta))
         if msg_id == MSG_LOCAL_POSITION_NED:
-            return mavlink.MAVLink_local_position_ned_message(self.time_boot_ms(), y_n, x_e, 0.0, vn, ve, 0.0)
+            return mavlink.MAVLink_local_position_ned_message(self.time_boot_ms(i), y_n, x_e, 0.0, vn, ve, 0.0)
         if msg_id == MSG_ATTITUDE:
-            return mavlink.MAVLink_attitude_message(self.time_boot_ms(), 0.0, 0.0, yaw, 0.0, 0.0,
+            return mavlink.MAVLink_attitude_message(self.time_boot_ms(i), 0.0, 0.0, yaw, 0.0, 0.0,
                                                     float(mv.w_to_yaw_rate(self.w[i])))
         if msg_id == MSG_GLOBAL_POSITION_INT:
             lat0, lon0, alt0 = self.origin
             lat, lon = mv.ned_to_latlon(y_n, x_e, lat0, lon0)
             hdg = int(round(math.degrees(yaw) * 100.0)) % 36000
             return mavlink.MAVLink_global_position_int_message(
-                self.time_boot_ms(), int(round(lat * 1e7)), int(round(lon * 1e7)),
+                self.time_boot_ms(i), int(round(lat * 1e7)), int(round(lon * 1e7)),
                 int(round(alt0 * 1000.0)), 0, int(round(vn * 100)), int(round(ve * 100)), 0, hdg)
         raise ValueError(f"cannot make message {msg_id}")
 
@@ -366,16 +428,21 @@ class MavSwarm:
         self.timeout[i] = max(p["GUID_TIMEOUT"], 0.1)
         self.hdg_p[i] = p["ATC_STR_ANG_P"]
         self.rate_max[i] = math.radians(p["ATC_STR_RAT_MAX"]) if p["ATC_STR_RAT_MAX"] > 0 else np.inf
-        self.accel_max[i] = p["ATC_ACCEL_MAX"] if p["ATC_ACCEL_MAX"] > 0 else np.inf
-        self.decel_max[i] = p["ATC_DECEL_MAX"] if p["ATC_DECEL_MAX"] > 0 else self.accel_max[i]
+        self.accel_max[i] = max(p["ATC_ACCEL_MAX"], 0.0)
+        self.decel_max[i] = max(p["ATC_DECEL_MAX"], 0.0)
+        self.str_acc[i] = math.radians(max(p["ATC_STR_ACC_MAX"], 0.0))
+        self.lat_acc[i] = max(p["TURN_MAX_G"], 0.0) * GRAVITY_M_S2
 
     def speed_max(self, i: int) -> float:
         p = self.rovers[i].params
         return p["WP_SPEED"] if p["WP_SPEED"] > 0 else p["CRUISE_SPEED"]
 
     # ---- messages the rover receives ---------------------------------------------------------
-    def handle(self, i: int, msg: Any) -> None:
-        """Process one decoded message received on rover i's link at the current time."""
+    def handle(self, i: int, msg: Any, t_rx: float | None = None) -> None:
+        """Process one decoded message received on rover i's link at the current time (``t_rx``:
+        the exact simulated receive time, within the current physics step, for TIMESYNC)."""
+        if self.is_down(i):
+            return  # rebooting: nobody is listening
         r = self.rovers[i]
         target = getattr(msg, "target_system", None)
         if target is not None and target not in (0, r.sysid):
@@ -421,6 +488,13 @@ class MavSwarm:
             rate = msg.req_message_rate if msg.start_stop == 1 else 0
             for mid in ids:
                 self._set_interval(i, mid, 1.0 / rate if rate > 0 else np.inf)
+        elif mtype == "TIMESYNC":
+            # GCS_MAVLINK::handle_timesync: a request (tc1 == 0) is answered with tc1 = the time
+            # it was received, ns since boot, and ts1 as sent; a reply to a request we never
+            # made (mavsim makes none) is ignored
+            if msg.tc1 == 0:
+                self.outbox.append(Outgoing(i, mavlink.MAVLink_timesync_message(
+                    self.boot_time_ns(i, t_rx), msg.ts1), True))
         elif mtype == "SET_POSITION_TARGET_GLOBAL_INT":
             pass  # not simulated (Rover handles it in GUIDED); dropped like an unsupported frame
         # anything else (HEARTBEAT from a GCS, SYSTEM_TIME, RADIO_STATUS...) is ignored
@@ -452,11 +526,22 @@ class MavSwarm:
             elif p[0] == 0.0:
                 if r.armed:
                     r.armed = False  # the throttle goes to zero; a GUIDED target stays (and times out)
-                    self.v[i] = self.w[i] = 0.0
+                    self.v[i] = self.w[i] = self.v_des[i] = self.w_des[i] = 0.0
                     self.outbox.append(Outgoing(i, _text(mavlink.MAV_SEVERITY_INFO, "Throttle disarmed"), False))
                 result = mavlink.MAV_RESULT_ACCEPTED
             else:
                 result = mavlink.MAV_RESULT_UNSUPPORTED  # neither 1 nor 0 (GCS_Common.cpp)
+        elif cmd == mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN:
+            # GCS_MAVLINK::handle_preflight_reboot: refused while armed; param1 1 reboots (3,
+            # reboot to the bootloader, is not simulated: UNSUPPORTED); the ack goes out first
+            if r.armed:
+                result = mavlink.MAV_RESULT_FAILED
+            elif p[0] == 1.0:
+                self.outbox.append(Outgoing(i, _ack(cmd, mavlink.MAV_RESULT_ACCEPTED, msg), True))
+                self.reboot(i)
+                return
+            else:
+                result = mavlink.MAV_RESULT_UNSUPPORTED
         elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             mid, us = _as_int(p[0]), _as_int(p[1])
             if mid is None or us is None:

@@ -142,8 +142,9 @@ def _target(vx: float, vy: float, yaw_rate: float | None, frame: int = mavlink.M
 
 
 def _core(**kw: Any) -> MavSwarm:
-    """One rover, GUIDED and armed; instant speed changes (ATC_ACCEL_MAX=0) unless params say."""
-    kw["params"] = {"ATC_ACCEL_MAX": 0.0, **kw.get("params", {})}
+    """One rover, GUIDED and armed; instant speed and turn-rate changes (ATC_ACCEL_MAX=0,
+    ATC_STR_ACC_MAX=0) unless params say."""
+    kw["params"] = {"ATC_ACCEL_MAX": 0.0, "ATC_STR_ACC_MAX": 0.0, **kw.get("params", {})}
     sim = MavSwarm(1, **kw)
     sim.handle(0, _cmd(None, mavlink.MAV_CMD_DO_SET_MODE, 1, mv.GUIDED))
     sim.handle(0, _cmd(None, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1))
