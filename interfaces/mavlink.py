@@ -365,6 +365,12 @@ def param_set(conn: Any, target_system: int, name: str, value: float, *, target_
     conn.mav.param_set_send(target_system, target_component, name.encode()[:16], float(value), param_type)
 
 
+def param_request_read(conn: Any, target_system: int, name: str, *, target_component: int = 1) -> None:
+    """PARAM_REQUEST_READ by name (param_index -1); the vehicle answers with PARAM_VALUE."""
+    refresh_signing_timestamp(conn.mav)
+    conn.mav.param_request_read_send(target_system, target_component, name.encode()[:16], -1)
+
+
 def send_gcs_heartbeat(conn: Any) -> None:
     """A GCS/companion heartbeat (type GCS, autopilot INVALID)."""
     refresh_signing_timestamp(conn.mav)

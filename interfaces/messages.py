@@ -39,19 +39,26 @@ MISSION_STATES = ("running", "succeeded", "failed", "aborted")
 HEALTH_STATES = ("starting", "running", "stopping")
 
 
+_NO_DEFAULT: Any = object()
+
+
 def spec(doc: str, *, lo: float | None = None, hi: float | None = None, lo_open: bool = False,
          max_len: int = MAX_STR_LEN, ident: bool = False, choices: tuple[str, ...] | None = None,
-         max_items: int = MAX_ITEMS, unique: bool = False, dtype: str | None = None) -> Any:
+         max_items: int = MAX_ITEMS, unique: bool = False, dtype: str | None = None,
+         default: Any = _NO_DEFAULT) -> Any:
     """A dataclass field (no default) carrying validation metadata.
 
     ``lo``/``hi`` bound numbers (and the items of number tuples and arrays); ``lo_open`` makes
     ``lo`` exclusive. ``ident`` restricts a string to identifier characters (letters, digits,
     ``_.-``); ``unique`` forbids repeated items in a tuple. ``dtype`` (one of ``ARRAY_DTYPES``)
-    marks an ``np.ndarray`` field: one contiguous little-endian buffer on the wire.
+    marks an ``np.ndarray`` field: one contiguous little-endian buffer on the wire. ``default``
+    (scalars only) is for constructors; on the wire every field is still required.
     """
     meta = {"doc": doc, "lo": lo, "hi": hi, "lo_open": lo_open, "max_len": ID_MAX_LEN if ident else max_len,
             "ident": ident, "choices": choices, "max_items": max_items, "unique": unique, "dtype": dtype}
-    return field(metadata=meta)
+    if default is _NO_DEFAULT:
+        return field(metadata=meta)
+    return field(default=default, metadata=meta)
 
 
 def array_spec(doc: str, dtype: str, *, lo: float | None = None, hi: float | None = None) -> Any:
@@ -270,8 +277,9 @@ class LinkHealth:
     """State of the MAVLink link to one vehicle (published by the MAVLink bridge)."""
 
     TYPE_NAME: ClassVar[str] = "LinkHealth"
-    SCHEMA_VERSION: ClassVar[int] = 1
+    SCHEMA_VERSION: ClassVar[int] = 2
     MAX_PAYLOAD_BYTES: ClassVar[int] = DEFAULT_MAX_PAYLOAD
+    POSE_TIMES: ClassVar[tuple[str, ...]] = ("timesync", "receipt")
 
     seq: int = _seq()
     stamp_ns: int = _stamp()
@@ -281,6 +289,20 @@ class LinkHealth:
     mode: str = spec("Flight mode name reported by the autopilot (e.g. GUIDED).")
     armed: bool = spec("True when the vehicle is armed.")
     system_id: int = spec("MAVLink system id of the vehicle.", lo=0, hi=255)
+    # (defaults: what a link that knows nothing yet reports)
+    guid_timeout_s: float = spec("GUID_TIMEOUT the vehicle confirmed (PARAM_VALUE), s: the longest it "
+                                 "drives on its last target without a new one (its blind time); -1 "
+                                 "unknown.", lo=-1.0, default=-1.0)
+    pose_time: str = spec("How the bridge stamps this vehicle's poses: 'timesync' (the autopilot's "
+                          "time_boot_ms mapped by TIMESYNC: the true age) or 'receipt' (time of "
+                          "receipt: the link delay is missing from the age).",
+                          choices=POSE_TIMES, default="receipt")
+    timesync_rtt_s: float = spec("Round trip of the TIMESYNC exchange the mapping rests on, s (stamps "
+                                 "are within half of it); -1 when not synchronised.", lo=-1.0, default=-1.0)
+    reboots: int = spec("Autopilot reboots seen since the bridge started (time_boot_ms went back).",
+                        lo=0, hi=UINT64_MAX, default=0)
+    rearm_after_reboot: bool = spec("True when the bridge re-enters GUIDED and re-arms this vehicle "
+                                    "after a reboot (lbcs bridge --rearm-after-reboot).", default=False)
 
 
 @dataclass(frozen=True, slots=True)

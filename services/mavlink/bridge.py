@@ -26,8 +26,11 @@ SITL serving UDP, ``tcp:HOST:PORT``, a serial device...). The bridge
   zero yaw rate are sent instead (the rover stops and stays in GUIDED); so they are if the
   bridge's own loop stops applying commands for that long;
 * publishes each position message as a pose in the ENU world frame (x = east = NED y,
-  y = north = NED x, theta = pi/2 - yaw), stamped with the wall time of receipt (the plant
-  clock); v_m_s / w_rad_s are the command being sent. ``--position local`` (default) takes
+  y = north = NED x, theta = pi/2 - yaw), stamped when the autopilot sent it: its
+  ``time_boot_ms`` mapped to the system clock by TIMESYNC (:mod:`interfaces.mavlink_time`;
+  requests every 0.2 s until synchronised, then every 1 s), so a pose's age includes the link's
+  delay; at receipt while there is no mapping (``LinkHealth.pose_time`` says which);
+  v_m_s / w_rad_s are the command being sent. ``--position local`` (default) takes
   LOCAL_POSITION_NED as is: every rover must share one EKF origin (SITL/mavsim do; real rovers
   after SET_GPS_GLOBAL_ORIGIN). ``--position global`` converts GLOBAL_POSITION_INT around
   ``--origin LAT,LON``, which puts rovers with different EKF origins into one frame;
@@ -43,11 +46,19 @@ SITL serving UDP, ``tcp:HOST:PORT``, a serial device...). The bridge
   y, never publishing them; logs STATUSTEXT at most 5 lines per vehicle per 10 s;
 * re-sends its SET_MESSAGE_INTERVAL requests every 5 s (a relay such as MAVProxy lowers the
   rates about 10 s after it starts, unless run with ``--streamrate -1``);
-* with ``--guid-timeout S`` sets the vehicle's GUID_TIMEOUT by PARAM_SET at each link-up and
-  checks the PARAM_VALUE answer.
+* bounds the blind time: at each link-up (and after a reboot) sets the vehicle's GUID_TIMEOUT
+  (how long Rover drives on its last target without a new one) by PARAM_SET to the command
+  timeout (default the mission's ``live.command_timeout_s``; ``--guid-timeout S`` another value)
+  and checks the PARAM_VALUE answer; a vehicle that does not confirm it is held (zero targets)
+  and the error says so. ``--guid-timeout keep`` leaves the vehicle's value (read and reported).
+  The confirmed value is ``LinkHealth.guid_timeout_s``; the value found first is restored on exit;
+* names a reboot at once: ``time_boot_ms`` going back means the autopilot restarted (disarmed,
+  in its initial mode): a warning, ``LinkHealth.reboots`` + 1; it is re-entered in GUIDED and
+  re-armed only with ``--rearm-after-reboot``.
 
 On SIGINT/SIGTERM the bridge sends zero targets to every vehicle (and with ``--on-exit hold``
-or ``disarm`` also switches to HOLD or disarms) before it closes.
+or ``disarm`` also switches to HOLD or disarms), restores GUID_TIMEOUT where it changed it, and
+closes.
 """
 
 from __future__ import annotations
@@ -69,7 +80,7 @@ import numpy as np
 from interfaces.keys import validate_id
 from interfaces.scenario import Scenario, ScenarioError, load_scenario
 
-from services.mavlink.link import VehicleLink, VehicleSpec
+from services.mavlink.link import KEEP, VehicleLink, VehicleSpec
 from services.core.mission_client import fetch_mission
 from services.plant.port import POSE_FORMS, CommandSet, PlantPort, PoseSample, run_backend
 from services.core.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, add_common_args
@@ -79,7 +90,28 @@ DEFAULTS: dict[str, Any] = {
     "arm": False, "guided": False, "rate_hz": 20.0, "telemetry_hz": 20.0, "command_timeout_s": None,
     "link_timeout_s": 3.0, "signing_key": None, "source_system": 255, "source_component": 191,
     "position": "local", "origin": None, "on_exit": "stop", "guid_timeout_s": None, "pose_form": "vehicle",
+    "rearm_after_reboot": False,
 }
+
+
+def guid_timeout_arg(text: str) -> float | str:
+    """``--guid-timeout``: seconds within 0.1..60, or ``keep``."""
+    if str(text).strip().lower() == KEEP:
+        return KEEP
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and 0.1 <= value <= 60.0):
+        raise ValueError(f"--guid-timeout {text!r}: seconds within 0.1..60, or 'keep'")
+    return value
+
+
+def _guid_timeout_type(text: str) -> float | str:
+    try:
+        return guid_timeout_arg(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 def parse_vehicle(text: str) -> VehicleSpec:
     """``ID=URL`` or ``ID=URL@SYSID``."""
@@ -151,9 +183,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--origin", default=None, metavar="LAT,LON", help="world origin for --position global")
     g.add_argument("--on-exit", choices=("stop", "hold", "disarm"), default=None,
                    help="on exit: zero velocity (default), also HOLD mode, or also disarm")
-    g.add_argument("--guid-timeout", dest="guid_timeout_s", type=float, default=None, metavar="S",
-                   help="set the vehicle's GUID_TIMEOUT to S seconds (PARAM_SET, checked with "
-                        "PARAM_VALUE) at every link-up, so a dead bridge stops the rover quickly")
+    g.add_argument("--guid-timeout", dest="guid_timeout_s", type=_guid_timeout_type, default=None,
+                   metavar="S|keep",
+                   help="GUID_TIMEOUT set on every vehicle (PARAM_SET, confirmed by PARAM_VALUE, at "
+                        "every link-up; restored on exit): how long a rover drives blind on its last "
+                        "target (default: the command timeout, i.e. the mission's "
+                        "live.command_timeout_s); keep: leave the vehicle's own value")
+    g.add_argument("--rearm-after-reboot", action="store_const", const=True, default=None,
+                   help="after an autopilot reboot (it comes back disarmed in its initial mode), "
+                        "re-enter GUIDED and re-arm it (needs --arm); default: hold it and say so")
 
 
 def resolve(args: argparse.Namespace) -> tuple[dict[str, Any], list[VehicleSpec]]:
@@ -175,9 +213,8 @@ def resolve(args: argparse.Namespace) -> tuple[dict[str, Any], list[VehicleSpec]
     if not all(opts[k] is None or math.isfinite(opts[k]) and opts[k] > 0
                for k in ("rate_hz", "command_timeout_s", "link_timeout_s")):
         raise ValueError("--rate-hz, --command-timeout and --link-timeout must be > 0")
-    gt = opts["guid_timeout_s"]
-    if gt is not None and not (math.isfinite(gt) and 0.1 <= gt <= 60.0):
-        raise ValueError("--guid-timeout must be within 0.1..60 s")
+    if opts["guid_timeout_s"] is not None:
+        opts["guid_timeout_s"] = guid_timeout_arg(opts["guid_timeout_s"])
     if opts["position"] == "global":
         if not opts["origin"]:
             raise ValueError("--position global needs --origin LAT,LON")
@@ -187,6 +224,9 @@ def resolve(args: argparse.Namespace) -> tuple[dict[str, Any], list[VehicleSpec]
         raise ValueError(f"pose_form = {opts['pose_form']!r}: one of {', '.join(POSE_FORMS)}")
     opts["arm"] = bool(opts["arm"])
     opts["guided"] = bool(opts["guided"]) or opts["arm"]
+    opts["rearm_after_reboot"] = bool(opts["rearm_after_reboot"])
+    if opts["rearm_after_reboot"] and not opts["arm"]:
+        raise ValueError("--rearm-after-reboot re-arms a rebooted vehicle: it needs --arm")
     return opts, list(vehicles.values())
 
 
@@ -248,8 +288,11 @@ class MavlinkBackend:
         for link in self.links:
             link.stop_vehicle()
             link._close(publish=False)  # the bridge going away is not a vehicle's link loss
-            self.svc.log.info("%s: %s; %d positions rejected", link.vid, link.send_stats.summary(),
-                              link.st.rejected_positions)
+            c = link.timesync.counts
+            self.svc.log.info("%s: %s; %d positions rejected; TIMESYNC %d samples taken, %d rejected "
+                              "(%d outliers, %d not ours, %d bad round trips), %d clock jumps, %d reboots",
+                              link.vid, link.send_stats.summary(), link.st.rejected_positions, c.accepted,
+                              c.rejected(), c.outliers, c.not_ours, c.bad_rtt, c.resyncs, link.st.reboots)
 
 
 def _mission(svc: Service, args: argparse.Namespace, given: Scenario | None) -> Scenario | None:
@@ -279,6 +322,9 @@ def run(args: argparse.Namespace) -> int:
             return EXIT_OK if svc.stop.is_set() else EXIT_FAILED
         if opts["command_timeout_s"] is None:
             opts["command_timeout_s"] = scenario.live.command_timeout_s
+        if opts["guid_timeout_s"] is None:
+            # the blind time bounded by default: the autopilot stops as soon as the bridge would
+            opts["guid_timeout_s"] = max(float(opts["command_timeout_s"]), 0.1)
         backend = MavlinkBackend(specs, opts, svc)
         g = scenario.geometry
         try:
@@ -295,8 +341,10 @@ def run(args: argparse.Namespace) -> int:
         svc.on_stop(backend.close)
         backend.start()
         svc.running()
-        svc.log.info("bridging %d vehicles at %.0f Hz: %s", len(specs), opts["rate_hz"],
-                     ", ".join(f"{s.vid}={s.url}" for s in specs))
+        gt = opts["guid_timeout_s"]
+        svc.log.info("bridging %d vehicles at %.0f Hz: %s; GUID_TIMEOUT %s", len(specs), opts["rate_hz"],
+                     ", ".join(f"{s.vid}={s.url}" for s in specs),
+                     "left as each vehicle has it" if gt == KEEP else f"set to {gt:g} s")
         run_backend(svc, port, backend)
         return EXIT_OK
     return EXIT_FAILED

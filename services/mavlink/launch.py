@@ -18,9 +18,12 @@ the system under test, so ``--speedup`` other than 1 is refused here, as is ``--
 Extra options of the MAVLink plant (declared here by :func:`add_mavlink_arguments`, which
 ``lbcs up`` adds to its own): ``--steering-limit`` (front-steered limits in the
 simulator: no turning in place), ``--transport udp|tcp``, ``--signing-key``,
-``--sim-param NAME=VALUE`` (a ``mavsim --param``), ``--link-timeout S`` and ``--guid-timeout S``
-(bridge), and ``--vehicle ID=URL[@SYSID]`` once per scenario vehicle: vehicles already running
-elsewhere (SITL or real rovers), driven through the bridge without starting ``lbcs mavsim``.
+``--sim-param NAME=VALUE`` (a ``mavsim --param``), ``--link-timeout S``, ``--guid-timeout S|keep``
+and ``--rearm-after-reboot`` (bridge), and ``--vehicle ID=URL[@SYSID]`` once per scenario
+vehicle: vehicles already running elsewhere (SITL or real rovers), driven through the bridge
+without starting ``lbcs mavsim``. The bridge sets every rover's GUID_TIMEOUT to the mission's
+``live.command_timeout_s`` unless told otherwise; the controller starts only once every vehicle
+is GUIDED, armed and has confirmed it.
 """
 
 from __future__ import annotations
@@ -60,8 +63,12 @@ def add_mavlink_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--vehicle", dest="mav_vehicles", action="append", default=[], metavar="ID=URL[@SYSID]",
                    help="drive a vehicle already running elsewhere (SITL or real) instead of starting "
                         "lbcs mavsim; one per scenario vehicle, e.g. ugv0=tcp:127.0.0.1:5762@1")
-    g.add_argument("--guid-timeout", type=float, default=None, metavar="S",
-                   help="bridge: set each vehicle's GUID_TIMEOUT to S seconds at link-up")
+    g.add_argument("--guid-timeout", default=None, metavar="S|keep",
+                   help="bridge: GUID_TIMEOUT for every vehicle (default: the mission's "
+                        "live.command_timeout_s); keep: leave each vehicle's own")
+    g.add_argument("--rearm-after-reboot", action="store_true",
+                   help="bridge: re-enter GUIDED and re-arm a vehicle whose autopilot rebooted "
+                        "(default: the mission ends naming it)")
 
 
 class MavlinkLauncher(Launcher):
@@ -117,8 +124,10 @@ class MavlinkLauncher(Launcher):
             argv += ["--signing-key", a.signing_key]
         if a.link_timeout:
             argv += ["--link-timeout", str(a.link_timeout)]
-        if a.guid_timeout:
+        if a.guid_timeout is not None:
             argv += ["--guid-timeout", str(a.guid_timeout)]
+        if a.rearm_after_reboot:
+            argv.append("--rearm-after-reboot")
         return argv
 
     def wait_ready_line(self, name: str, timeout_s: float = READY_TIMEOUT_S) -> dict[str, Any] | None:
@@ -143,13 +152,17 @@ class MavlinkLauncher(Launcher):
             time.sleep(0.05)
         return None
 
+    def ready(self, h: LinkHealth | None) -> bool:
+        """Connected, GUIDED, armed, and (unless --guid-timeout keep) GUID_TIMEOUT confirmed."""
+        keep = str(self.args.guid_timeout).lower() == "keep"
+        return (h is not None and h.connected and h.armed and h.mode == "GUIDED"
+                and (keep or h.guid_timeout_s > 0))
+
     def wait_armed(self, timeout_s: float = ARM_TIMEOUT_S) -> list[str]:
-        """Vehicle ids not yet GUIDED and armed after timeout_s (empty: all are)."""
+        """Vehicle ids not yet ready (:meth:`ready`) after timeout_s (empty: all are)."""
         deadline = time.monotonic() + timeout_s
         while True:
-            missing = [vid for vid in self.scenario.vehicle_ids
-                       if not ((h := self.links.get(vid)) is not None and h.connected and h.armed
-                               and h.mode == "GUIDED")]
+            missing = [vid for vid in self.scenario.vehicle_ids if not self.ready(self.links.get(vid))]
             if not missing or time.monotonic() > deadline or self.stop.is_set() \
                     or self._dead_child() is not None:
                 return missing
@@ -168,6 +181,11 @@ class MavlinkLauncher(Launcher):
             self.lost.discard(msg.vehicle_id)
             print(f"lbcs up: {msg.vehicle_id}: MAVLink link back (mode {msg.mode}, "
                   f"{'armed' if msg.armed else 'disarmed'})", file=sys.stderr, flush=True)
+        if old is not None and msg.reboots > old.reboots:
+            then = ("the bridge re-enters GUIDED and re-arms it" if msg.rearm_after_reboot
+                    else "not re-armed (--rearm-after-reboot would)")
+            print(f"lbcs up: {msg.vehicle_id}: autopilot REBOOTED, back {msg.mode}, "
+                  f"{'armed' if msg.armed else 'disarmed'}; {then}", file=sys.stderr, flush=True)
 
     # -- main ----------------------------------------------------------------------------------
     def _subscriptions(self, session) -> list:
@@ -206,11 +224,12 @@ class MavlinkLauncher(Launcher):
         if self._dead_child() is not None:
             return self._failed_start("bridge")
         state = ", ".join(f"{vid}: " + (f"{h.mode}, {'armed' if h.armed else 'disarmed'}, "
-                                         f"{'connected' if h.connected else 'no link'}"
+                                         f"{'connected' if h.connected else 'no link'}, GUID_TIMEOUT "
+                                         + (f"{h.guid_timeout_s:g} s" if h.guid_timeout_s > 0 else "not confirmed")
                                          if (h := self.links.get(vid)) else "no LinkHealth")
                           for vid in missing)
-        print(f"lbcs up: vehicles not GUIDED and armed within {ARM_TIMEOUT_S:.0f} s ({state}); "
-              f"see {self.log_dir / 'bridge.log'}", file=sys.stderr)
+        print(f"lbcs up: vehicles not GUIDED, armed and with GUID_TIMEOUT confirmed within "
+              f"{ARM_TIMEOUT_S:.0f} s ({state}); see {self.log_dir / 'bridge.log'}", file=sys.stderr)
         return EXIT_FAILED
 
     def _running_note(self) -> str:
@@ -252,9 +271,12 @@ def check_args(args: argparse.Namespace) -> str | None:
         return "--lockstep needs the simulated plant's clock; it is not available with --plant mavlink"
     if args.mav_vehicles and (args.sim_param or args.steering_limit):
         return "--sim-param / --steering-limit configure lbcs mavsim, which --vehicle does not start"
-    gt = args.guid_timeout
-    if gt is not None and not (math.isfinite(gt) and 0.1 <= gt <= 60.0):
-        return f"--guid-timeout = {gt}: must be within 0.1..60 s"
+    if args.guid_timeout is not None:
+        from services.mavlink.bridge import guid_timeout_arg
+        try:
+            guid_timeout_arg(args.guid_timeout)
+        except ValueError as exc:
+            return str(exc)
     link_timeout = args.link_timeout
     if link_timeout is not None and not (math.isfinite(link_timeout) and link_timeout > 0):
         return f"--link-timeout = {link_timeout}: must be > 0"

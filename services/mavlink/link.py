@@ -20,6 +20,7 @@ from typing import Any
 
 from interfaces import mavlink as mv
 from interfaces.mavlink import mavlink
+from interfaces.mavlink_time import TimeSync
 from interfaces.messages import LinkHealth
 
 from services.core.service import Service
@@ -44,7 +45,12 @@ RECONNECT_MAX_S = 5.0            # backoff doubles up to this, and retries go on
 TELEMETRY_REREQUEST_S = 5.0      # a relay (MAVProxy) lowers our rates after ~10 s: ask again
 STATUSTEXT_BURST = 5             # STATUSTEXT lines logged per vehicle per window...
 STATUSTEXT_WINDOW_S = 10.0       # ...the rest are counted and summarised
-PARAM_TRIES = 5                  # PARAM_SET GUID_TIMEOUT attempts, 1 s each
+PARAM_TRIES = 5                  # PARAM_SET / PARAM_REQUEST_READ attempts, PARAM_WAIT_S each
+PARAM_WAIT_S = 2.0               # a PARAM_VALUE answer within this (a slow link's round trip)
+TIMESYNC_SYNCED_S = 1.0          # TIMESYNC request period once synchronised (MAVROS: 10 Hz max)
+TIMESYNC_UNSYNCED_S = 0.2        # ... and while not (at link-up, after a reboot or a jump)
+GUID_TIMEOUT = "GUID_TIMEOUT"
+KEEP = "keep"                    # --guid-timeout keep: leave the vehicle's value alone
 
 
 @dataclass
@@ -71,7 +77,11 @@ class _State:
     rejected_positions: int = 0
     acks: dict[int, int] = field(default_factory=dict)
     params: dict[str, float] = field(default_factory=dict)
-    guid_timeout_ok: bool | None = None
+    guid_timeout_ok: bool | None = None   # the value asked for is confirmed (None: not yet asked)
+    guid_timeout_s: float = -1.0          # what the vehicle confirmed it has (-1: unknown)
+    guid_original_s: float | None = None  # what it had before this bridge changed it
+    boot_ms: int | None = None            # the latest telemetry time_boot_ms
+    reboots: int = 0
 
 
 class _SendStats:
@@ -133,6 +143,12 @@ class VehicleLink:
         self._last_reject_log = -math.inf
         self._text_window = (-math.inf, 0, 0)  # (window start, logged, suppressed)
         self.send_stats = _SendStats()
+        self.now_ns = svc.clock.now_ns     # the system clock poses are stamped in
+        self.timesync = TimeSync()         # the autopilot's boot clock -> now_ns (guarded by lock)
+        self._last_timesync_req = -math.inf
+        self._pose_time = "receipt"
+        self._last_telemetry_rx = -math.inf   # monotonic receipt of the last telemetry message
+        self._reboot_pending: tuple[int, int] | None = None  # (before, after) ms, until a heartbeat
         self.thread = threading.Thread(target=self._rx_loop, name=f"bridge-{self.vid}-rx", daemon=True)
         self.sender = threading.Thread(target=self._tx_loop, name=f"bridge-{self.vid}-tx", daemon=True)
 
@@ -235,16 +251,19 @@ class VehicleLink:
                     self._close()
                     self._schedule_reopen()
                 continue
+            self._parse_and_handle(conn, data, self.now_ns())
+
+    def _parse_and_handle(self, conn: Any, data: bytes, rx_ns: int) -> None:
+        try:
+            msgs = conn.mav.parse_buffer(data) or []
+        except Exception as exc:  # a parser error must not end the receive thread
+            self.svc.log.warning("%s: unparsable data: %r", self.vid, exc)
+            return
+        for msg in msgs:
             try:
-                msgs = conn.mav.parse_buffer(data) or []
-            except Exception as exc:  # a parser error must not end the receive thread
-                self.svc.log.warning("%s: unparsable data: %r", self.vid, exc)
-                continue
-            for msg in msgs:
-                try:
-                    self._handle(msg)
-                except Exception:
-                    self.svc.log.exception("%s: handling %s", self.vid, msg.get_type())
+                self._handle(msg, rx_ns)
+            except Exception:
+                self.svc.log.exception("%s: handling %s", self.vid, msg.get_type())
 
     def _schedule_reopen(self) -> None:
         self._next_open = time.monotonic() + self._backoff
@@ -260,7 +279,9 @@ class VehicleLink:
             self.svc.log.warning("%s: rejected %s (%d rejected so far; bound |x|,|y| <= %.0e m)",
                                  self.vid, what, n, POSITION_BOUND_M)
 
-    def _handle(self, msg: Any) -> None:
+    def _handle(self, msg: Any, rx_ns: int | None = None) -> None:
+        """One message from the link, received at ``rx_ns`` (system clock; default now)."""
+        rx_ns = self.now_ns() if rx_ns is None else rx_ns
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
             return
@@ -280,8 +301,11 @@ class VehicleLink:
                 old = (st.mode, st.armed)
                 st.mode, st.armed = int(msg.custom_mode), mv.is_armed(msg.base_mode)
                 up = not st.connected
+                reboot, self._reboot_pending = self._reboot_pending, None
             self._backoff = RECONNECT_MIN_S
             self._open_failures = 0
+            if reboot is not None:
+                self._on_reboot(*reboot)
             if up:
                 self._on_link_up()
             elif old != (st.mode, st.armed):
@@ -295,6 +319,9 @@ class VehicleLink:
             return
         if st.sysid is None or src != st.sysid:
             return
+        boot_ms = getattr(msg, "time_boot_ms", None)
+        if boot_ms is not None and mtype in ("ATTITUDE", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT"):
+            self._note_boot_ms(int(boot_ms))
         if mtype == "ATTITUDE":
             if not math.isfinite(msg.yaw):
                 self._reject(f"ATTITUDE yaw {msg.yaw}")
@@ -305,7 +332,7 @@ class VehicleLink:
             if not position_ok(msg.x, msg.y):
                 self._reject(f"LOCAL_POSITION_NED ({msg.x}, {msg.y})")
                 return
-            self._publish_pose(msg.x, msg.y)
+            self._publish_pose(msg.x, msg.y, msg.time_boot_ms, rx_ns)
         elif mtype == "GLOBAL_POSITION_INT" and self.opts["position"] == "global":
             lat, lon = msg.lat * 1e-7, msg.lon * 1e-7
             if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
@@ -319,7 +346,9 @@ class VehicleLink:
             if st.att_yaw is None and msg.hdg != 65535:
                 with self.lock:
                     st.att_yaw = mv.wrap_pi(math.radians(msg.hdg * 0.01))
-            self._publish_pose(x_n, y_e)
+            self._publish_pose(x_n, y_e, msg.time_boot_ms, rx_ns)
+        elif mtype == "TIMESYNC":
+            self._on_timesync(int(msg.tc1), int(msg.ts1), rx_ns)
         elif mtype == "COMMAND_ACK":
             with self.lock:
                 st.acks[msg.command] = msg.result
@@ -347,9 +376,86 @@ class VehicleLink:
             suppressed += 1
         self._text_window = (start, logged, suppressed)
 
-    def _publish_pose(self, x_n: float, y_e: float) -> None:
-        """Keep the position (ENU, stamped with the wall time of receipt) for the next sample."""
-        stamp_ns = time.time_ns()
+    # ---- time: TIMESYNC and time_boot_ms (interfaces.mavlink_time) -------------------------
+    def _on_timesync(self, tc1: int, ts1: int, rx_ns: int) -> None:
+        if tc1 == 0:  # the autopilot asks (GCS_MAVLINK::send_timesync): answer as MAVROS does
+            self._send(lambda c: c.mav.timesync_send(self.now_ns(), ts1))
+            return
+        with self.lock:
+            verdict = self.timesync.on_reply(tc1, ts1, rx_ns)
+            rtt = self.timesync.rtt_ns
+        if verdict == "synced":
+            self.svc.log.info("%s: autopilot clock mapped by TIMESYNC (round trip %.1f ms)", self.vid,
+                              (rtt or 0) * 1e-6)
+        elif verdict == "resynced":
+            self.svc.log.warning("%s: the autopilot's clock jumped: TIMESYNC mapping rebuilt", self.vid)
+        if verdict in ("synced", "resynced"):
+            self.publish_link(force=True)
+
+    def _request_timesync(self, now: float) -> None:
+        with self.lock:
+            synced = self.timesync.synced
+        period = TIMESYNC_SYNCED_S if synced else TIMESYNC_UNSYNCED_S
+        if now - self._last_timesync_req < period:
+            return
+        self._last_timesync_req = now
+        with self.lock:
+            ts1 = self.timesync.request(self.now_ns())
+        self._send(lambda c: c.mav.timesync_send(0, ts1))
+
+    def _note_boot_ms(self, boot_ms: int) -> None:
+        """A reboot shows as time_boot_ms going back. The vehicle is disarmed from then on (zero
+        targets at once); it is named with the mode of the first heartbeat after the reboot
+        (the one that came before this message if it is newer than the last telemetry)."""
+        now = time.monotonic()
+        with self.lock:
+            rebooted = self.timesync.on_boot_ms(boot_ms)
+            before, self.st.boot_ms = self.st.boot_ms, boot_ms
+            heard_since = self.st.last_hb is not None and self.st.last_hb > self._last_telemetry_rx
+            self._last_telemetry_rx = now
+            if not rebooted:
+                return
+            self.st.armed = False
+            self.st.sent_v = self.st.sent_w = 0.0
+            if not heard_since:
+                self._reboot_pending = (before or 0, boot_ms)
+                return
+        self._on_reboot(before or 0, boot_ms)
+
+    def _on_reboot(self, before_ms: int, after_ms: int) -> None:
+        """The autopilot restarted: it is disarmed, in its initial mode, with default stream
+        rates. Name it at once (log, LinkHealth.reboots); set it up again."""
+        st = self.st
+        with self.lock:
+            st.reboots += 1
+        rearm = self.opts["rearm_after_reboot"]
+        self.svc.log.warning("%s: autopilot REBOOTED (time_boot_ms %.1f s -> %.1f s; reboot %d): back in "
+                             "%s, %s; %s", self.vid, before_ms * 1e-3, after_ms * 1e-3, st.reboots,
+                             mv.mode_name(st.mode), "armed" if st.armed else "disarmed",
+                             "re-entering GUIDED and re-arming (--rearm-after-reboot)" if rearm
+                             else "not re-armed (only with --rearm-after-reboot)")
+        with self.lock:
+            st.sent_v = st.sent_w = 0.0
+            st.guid_timeout_ok = None if self._guid_wanted() is not None else st.guid_timeout_ok
+        self._last_timesync_req = -math.inf
+        self._request_telemetry()
+        self.publish_link(force=True)
+        threading.Thread(target=self._setup, args=(rearm,), name=f"bridge-{self.vid}-reboot",
+                         daemon=True).start()
+
+    def _publish_pose(self, x_n: float, y_e: float, boot_ms: int, rx_ns: int) -> None:
+        """Keep the position (ENU) for the next sample, stamped when the autopilot sent it (its
+        time_boot_ms mapped by TIMESYNC), or at receipt while the mapping is not there."""
+        with self.lock:
+            mapped = self.timesync.stamp_ns(boot_ms, rx_ns)
+        stamp_ns = rx_ns if mapped is None else mapped
+        pose_time = "receipt" if mapped is None else "timesync"
+        if pose_time != self._pose_time:
+            self._pose_time = pose_time
+            if pose_time == "receipt":
+                self.svc.log.warning("%s: poses stamped at receipt (no TIMESYNC mapping): their age "
+                                     "leaves out the link delay", self.vid)
+            self.publish_link(force=True)
         x_e, y_n, _ = mv.ned_to_enu(x_n, y_e, 0.0)
         with self.lock:
             yaw = self.st.att_yaw
@@ -379,48 +485,129 @@ class VehicleLink:
             self.svc.log.warning("%s: link back (mode %s, %s)", self.vid, mv.mode_name(st.mode),
                                  "armed" if st.armed else "disarmed")
         self._request_telemetry()
+        self._last_timesync_req = -math.inf
         self.publish_link(force=True)
         first = not self.setup_done
         self.setup_done = True
-        if (first and (self.opts["guided"] or self.opts["arm"])) or self.opts["guid_timeout_s"] is not None:
-            # off the receive thread: these wait for acks that this thread delivers
-            threading.Thread(target=self._setup, args=(first,), name=f"bridge-{self.vid}-setup",
-                             daemon=True).start()
+        # off the receive thread: these wait for answers that this thread delivers
+        threading.Thread(target=self._setup, args=(first,), name=f"bridge-{self.vid}-setup",
+                         daemon=True).start()
 
-    def _setup(self, first: bool) -> None:
-        if self.opts["guid_timeout_s"] is not None:
-            self._set_guid_timeout(float(self.opts["guid_timeout_s"]))
-        if first and (self.opts["guided"] or self.opts["arm"]):
+    def _setup(self, arm: bool) -> None:
+        """GUID_TIMEOUT (every link-up and reboot), then GUIDED and arming when asked."""
+        wanted = self._guid_wanted()
+        if wanted is None:
+            self._read_guid_timeout()
+        else:
+            self._set_guid_timeout(wanted)
+        if arm and (self.opts["guided"] or self.opts["arm"]):
             self._guided_and_arm()
 
-    def _set_guid_timeout(self, value: float) -> bool:
-        """PARAM_SET GUID_TIMEOUT, confirmed by the PARAM_VALUE the vehicle answers with."""
-        sysid = self.st.sysid
-        for _ in range(PARAM_TRIES):
+    def _guid_wanted(self) -> float | None:
+        """The GUID_TIMEOUT this bridge sets (None: --guid-timeout keep)."""
+        value = self.opts["guid_timeout_s"]
+        return None if value == KEEP or value is None else float(value)
+
+    def _param_exchange(self, send, tries: int = PARAM_TRIES) -> float | None:
+        """Send (PARAM_SET or PARAM_REQUEST_READ) until a PARAM_VALUE for GUID_TIMEOUT comes."""
+        for _ in range(tries):
             with self.lock:
-                self.st.params.pop("GUID_TIMEOUT", None)
-            self._send(mv.param_set, sysid, "GUID_TIMEOUT", value)
-            deadline = time.monotonic() + 1.0
+                self.st.params.pop(GUID_TIMEOUT, None)
+            send()
+            deadline = time.monotonic() + PARAM_WAIT_S
             while time.monotonic() < deadline and not self.svc.stop.is_set():
                 with self.lock:
-                    got = self.st.params.get("GUID_TIMEOUT")
+                    got = self.st.params.get(GUID_TIMEOUT)
                 if got is not None:
-                    ok = abs(got - value) < 1e-3
-                    with self.lock:
-                        self.st.guid_timeout_ok = ok
-                    if ok:
-                        self.svc.log.info("%s: GUID_TIMEOUT = %g s (confirmed by PARAM_VALUE)", self.vid, got)
-                    else:
-                        self.svc.log.error("%s: GUID_TIMEOUT is %g s, not %g s", self.vid, got, value)
-                    return ok
+                    return got
                 self.svc.stop.wait(0.02)
             if self.svc.stop.is_set():
-                return False
+                return None
+        return None
+
+    def _read_guid_timeout(self, tries: int = PARAM_TRIES, report: bool = True) -> float | None:
+        """PARAM_REQUEST_READ GUID_TIMEOUT; with ``report`` it is what LinkHealth says (keep)."""
+        sysid = self.st.sysid
+        got = self._param_exchange(lambda: self._send(mv.param_request_read, sysid, GUID_TIMEOUT), tries)
+        if not report:
+            return got
         with self.lock:
-            self.st.guid_timeout_ok = False
-        self.svc.log.error("%s: GUID_TIMEOUT not confirmed (no PARAM_VALUE; firmware without the "
-                           "parameter stops after a fixed 3 s)", self.vid)
-        return False
+            self.st.guid_timeout_s = -1.0 if got is None else got
+        if got is None:
+            self.svc.log.warning("%s: GUID_TIMEOUT unknown (no PARAM_VALUE; firmware without the "
+                                 "parameter stops after a fixed 3 s)", self.vid)
+        else:
+            self.svc.log.info("%s: GUID_TIMEOUT = %g s (the vehicle's own, --guid-timeout keep)", self.vid, got)
+        self.publish_link(force=True)
+        return got
+
+    def _set_guid_timeout(self, value: float) -> bool:
+        """PARAM_SET GUID_TIMEOUT, confirmed by the PARAM_VALUE the vehicle answers with; the value
+        it had first is kept to restore on exit. Unconfirmed, the vehicle is held (zero targets)."""
+        if self.st.guid_original_s is None:
+            original = self._read_guid_timeout(tries=2, report=False)
+            with self.lock:
+                self.st.guid_original_s = original
+        sysid = self.st.sysid
+        got = self._param_exchange(lambda: self._send(mv.param_set, sysid, GUID_TIMEOUT, value))
+        ok = got is not None and abs(got - value) < 1e-3
+        with self.lock:
+            self.st.guid_timeout_ok = ok
+            self.st.guid_timeout_s = -1.0 if got is None else got
+        if self.svc.stop.is_set():
+            return False
+        if ok:
+            self.svc.log.info("%s: GUID_TIMEOUT = %g s (confirmed by PARAM_VALUE): the vehicle stops "
+                              "within %g s of its last target", self.vid, got, got)
+        elif got is not None:
+            self.svc.log.error("%s: GUID_TIMEOUT is %g s, not the %g s asked: HOLDING this vehicle "
+                               "(zero targets)", self.vid, got, value)
+        else:
+            self.svc.log.error("%s: GUID_TIMEOUT not confirmed (no PARAM_VALUE; firmware without the "
+                               "parameter stops after a fixed 3 s): HOLDING this vehicle (zero targets); "
+                               "--guid-timeout keep drives it on its own timeout", self.vid)
+        self.publish_link(force=True)
+        return ok
+
+    def restore_guid_timeout(self) -> None:
+        """On exit: put back the GUID_TIMEOUT the vehicle had, where this bridge changed it
+        (the receive thread has stopped: answers are read here)."""
+        st = self.st
+        original, wanted = st.guid_original_s, self._guid_wanted()
+        if original is None or wanted is None or not st.guid_timeout_ok or abs(original - wanted) < 1e-6:
+            return
+        conn = self.conn
+        if conn is None or st.sysid is None:
+            self.svc.log.warning("%s: GUID_TIMEOUT left at %g s (was %g s): no link to restore it",
+                                 self.vid, wanted, original)
+            return
+        with self.lock:
+            st.params.pop(GUID_TIMEOUT, None)
+        for _ in range(3):
+            self._send(mv.param_set, st.sysid, GUID_TIMEOUT, original)
+            deadline = time.monotonic() + 0.5
+            while time.monotonic() < deadline and st.params.get(GUID_TIMEOUT) is None:
+                self._read_once(conn, 0.05)
+            got = st.params.get(GUID_TIMEOUT)
+            if got is not None:
+                level = logging.INFO if abs(got - original) < 1e-3 else logging.ERROR
+                self.svc.log.log(level, "%s: GUID_TIMEOUT restored to %g s (confirmed %g s)", self.vid,
+                                 original, got)
+                return
+        self.svc.log.error("%s: GUID_TIMEOUT not restored to %g s (no PARAM_VALUE); it stays %g s",
+                           self.vid, original, wanted)
+
+    def _read_once(self, conn: Any, timeout_s: float) -> None:
+        """Read and handle what the link has within timeout_s (only with the receive thread stopped)."""
+        try:
+            ready, _, _ = select.select([conn.fd], [], [], timeout_s)
+            if not ready:
+                return
+            data = conn.port.recv(65536) if self.tcp else conn.recv()
+        except (OSError, ValueError, BlockingIOError):
+            return
+        if data:
+            self._parse_and_handle(conn, data, self.now_ns())
 
     def _request_telemetry(self) -> None:
         self._last_telemetry_req = time.monotonic()
@@ -488,12 +675,14 @@ class VehicleLink:
                 why = f"mode {mv.mode_name(st.mode)}"
             elif not st.armed:
                 why = "disarmed"
+            elif self._guid_wanted() is not None and not st.guid_timeout_ok:
+                why = "GUID_TIMEOUT not confirmed"
             elif stalled:
                 why = "bridge loop stalled"
             else:
                 why = st.cmd_why
             v, w = (st.cmd_v, st.cmd_w) if not why else (0.0, 0.0)
-            if why != st.holding and why not in ("no command", "hold", "no link"):
+            if why != st.holding and why not in ("no command", "hold", "no link", "GUID_TIMEOUT not confirmed"):
                 if why:
                     self.svc.log.warning("%s: sending zero targets (%s)", self.vid, why)
                 elif st.holding:
@@ -532,8 +721,10 @@ class VehicleLink:
             self._mark_down(f"no heartbeat for {age:.1f} s")
             if self.tcp:
                 self._reopen.set()  # the receive thread closes and reopens: it owns the socket
-        elif connected and now - self._last_telemetry_req >= TELEMETRY_REREQUEST_S:
-            self._request_telemetry()
+        elif connected:
+            if now - self._last_telemetry_req >= TELEMETRY_REREQUEST_S:
+                self._request_telemetry()
+            self._request_timesync(now)
         self.publish_link()
 
     def publish_link(self, force: bool = False) -> None:
@@ -541,30 +732,39 @@ class VehicleLink:
         st = self.st
         with self.lock:
             age = -1.0 if st.last_hb is None else now - st.last_hb
-            state = (st.connected, st.mode, st.armed, st.sysid)
+            rtt = self.timesync.rtt_ns
+            state = (st.connected, st.mode, st.armed, st.sysid, st.guid_timeout_s, self._pose_time,
+                     st.reboots)
             if not force and state == self._last_link_state and now - self._last_link_pub < 1.0:
                 return
             self._last_link_state, self._last_link_pub = state, now
         pub = self.link_pub
-        pub.publish(stamp_ns=time.time_ns(), vehicle_id=self.vid,
+        pub.publish(stamp_ns=self.now_ns(), vehicle_id=self.vid,
                     connected=state[0], heartbeat_age_s=float(age),
                     mode=mv.mode_name(state[1]) if state[1] >= 0 else "UNKNOWN",
-                    armed=state[2], system_id=int(state[3] or 0))
+                    armed=state[2], system_id=int(state[3] or 0), guid_timeout_s=float(state[4]),
+                    pose_time=state[5], timesync_rtt_s=-1.0 if rtt is None else rtt * 1e-9,
+                    reboots=int(state[6]), rearm_after_reboot=bool(self.opts["rearm_after_reboot"]))
 
     def detail(self) -> str:
         st = self.st
         link = "up" if st.connected else "down"
         extra = f",hold={st.holding.replace(' ', '_')}" if st.holding else ""
         bad = f",rejected={st.rejected_positions}" if st.rejected_positions else ""
-        return f"{self.vid}:{link}{extra}{bad}"
+        c = self.timesync.counts
+        sync = "" if self._pose_time == "timesync" else ",t=receipt"
+        sync += f",timesync_rejected={c.rejected()}" if c.rejected() else ""
+        sync += f",reboots={st.reboots}" if st.reboots else ""
+        return f"{self.vid}:{link}{extra}{bad}{sync}"
 
     def stop_vehicle(self) -> None:
-        """Zero targets (and HOLD / disarm as asked) on the way out."""
+        """Zero targets (and HOLD / disarm as asked) on the way out; then GUID_TIMEOUT restored."""
         sysid = self.st.sysid
         if sysid is None or self.conn is None:
             return
         for _ in range(3):
             self._send(mv.send_velocity_target, sysid, 0.0, 0.0, 0.0, frame=mavlink.MAV_FRAME_BODY_OFFSET_NED)
+        self.restore_guid_timeout()
         if self.opts["on_exit"] == "hold":
             self._send(mv.set_mode_command, sysid, mv.HOLD)
         elif self.opts["on_exit"] == "disarm":

@@ -68,6 +68,17 @@ def _param(text: str) -> tuple[str, float]:
     return name.upper(), float(value)
 
 
+def _reboot(text: str) -> tuple[int, float]:
+    index, sep, at = text.partition("@")
+    try:
+        i, t = int(index), float(at)
+    except ValueError:
+        i, t = -1, math.nan
+    if not sep or i < 0 or not (math.isfinite(t) and t >= 0):
+        raise argparse.ArgumentTypeError(f"--reboot-at {text!r}: expected INDEX@SECONDS, e.g. 1@12.5")
+    return i, t
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vehicles", "-n", type=int, default=1, help="number of rovers (default 1)")
     parser.add_argument("--base-port", type=int, default=14550,
@@ -98,6 +109,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="initial ENU poses: FILE or 'x,y,theta;x,y,theta' (default 3 m apart along x)")
     parser.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
                         help="initial parameter value, repeatable (e.g. GUID_TIMEOUT=0.5)")
+    parser.add_argument("--link-delay-ms", type=float, default=0.0, metavar="MS",
+                        help="delay every packet by MS wall milliseconds each way (a slow radio; "
+                             "TIMESYNC then measures a round trip of 2 MS)")
+    parser.add_argument("--reboot-at", type=_reboot, action="append", default=[], metavar="INDEX@SECONDS",
+                        help="test hook, repeatable: rover INDEX reboots at simulated time SECONDS, "
+                             "armed or not (a power glitch); it comes back disarmed in INITIAL_MODE")
 
 
 def build(args: argparse.Namespace) -> MavSimServer:
@@ -109,9 +126,11 @@ def build(args: argparse.Namespace) -> MavSimServer:
                      eta=args.eta, steering_limit=args.steering_limit, phi_max=args.phi_max,
                      v_turn_min=args.v_turn_min, physics_hz=args.physics_hz, telemetry_hz=args.telemetry_hz,
                      origin=args.origin, lateral=args.lateral, params=dict(args.param))
+    for i, t in args.reboot_at:
+        swarm.schedule_reboot(i, t)
     return MavSimServer(swarm, transport=args.transport, host=args.host, base_port=args.base_port,
                         port_step=args.port_step, signing_key=mv.parse_key(args.signing_key),
-                        speedup=args.speedup)
+                        speedup=args.speedup, link_delay_s=args.link_delay_ms * 1e-3)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -144,7 +163,7 @@ def run(args: argparse.Namespace) -> int:
 def ready_info(args: argparse.Namespace, server: MavSimServer) -> dict[str, Any]:
     """The 'ready' line: transport, speed-up, signing and every rover's link."""
     return {"event": "ready", "transport": args.transport, "speedup": args.speedup,
-            "signing": args.signing_key is not None,
+            "signing": args.signing_key is not None, "link_delay_ms": args.link_delay_ms,
             "vehicles": [{"index": l.index, "sysid": l.sysid, "url": l.url, "port": l.port,
                           "client_url": l.client_url()} for l in server.links]}
 
@@ -155,7 +174,7 @@ def stopped_line(server: MavSimServer, cpu_s: float, wall_s: float) -> str:
     return (f"mavsim: stopped after {wall_s:.1f} s wall, {server.swarm.t:.1f} s simulated, "
             f"cpu {100.0 * cpu_s / max(wall_s, 1e-9):.1f}%, {received} messages received, "
             f"{rejected} rejected (signature), {server.swarm.bad_values} with NaN/inf fields, "
-            f"{server.errors} handling errors")
+            f"{server.errors} handling errors, {int(server.swarm.reboots.sum())} reboots")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -5,10 +5,16 @@ Each rover of a :class:`sim_plant.mavsim.MavSwarm` gets its own link on ``base_p
 to it) or ``tcpin`` (any number of clients); port 0 lets the OS pick. With a signing key,
 outgoing packets are signed and incoming ones unsigned (except RADIO_STATUS) or wrongly signed
 are dropped and counted. Simulated time is ``speedup`` x wall time (:class:`ScaledClock`).
+
+``link_delay_s`` (``lbcs mavsim --link-delay-ms``) delays every packet by that much wall time in
+each direction, as a slow radio would: what a rover sends leaves that much later, and what it
+is sent is handled that much later (a TIMESYNC round trip is twice the delay). Order is kept.
 """
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import math
 import selectors
 import socket
@@ -150,8 +156,14 @@ class MavSimServer:
 
     def __init__(self, swarm: MavSwarm, *, transport: str = "udp", host: str = "127.0.0.1",
                  base_port: int = 14550, port_step: int = 10, signing_key: bytes | None = None,
-                 speedup: float = 1.0, clock: ScaledClock | None = None) -> None:
+                 speedup: float = 1.0, clock: ScaledClock | None = None, link_delay_s: float = 0.0) -> None:
+        if not (math.isfinite(link_delay_s) and 0.0 <= link_delay_s <= 10.0):
+            raise ValueError(f"link delay {link_delay_s} s: must be within 0..10 s")
         self.swarm = swarm
+        self.link_delay_s = float(link_delay_s)
+        # delayed packets, by wall (monotonic) due time: (due, order, what, link, payload, peer)
+        self._delayed: list[tuple[float, int, str, _Link, Any, Any]] = []
+        self._order = itertools.count()
         self.clock = clock or ScaledClock(speedup)
         self.selector = selectors.DefaultSelector()
         self.links: list[_Link] = []
@@ -187,7 +199,24 @@ class MavSimServer:
         for out in self.swarm.drain():
             link = self.links[out.rover]
             only = reply_to.get(out.rover) if (out.reply_only and reply_to) else None
-            link.send(link.encode(out.msg), only)
+            if self.link_delay_s > 0.0:
+                self._delay("send", link, link.encode(out.msg), only)
+            else:
+                link.send(link.encode(out.msg), only)
+
+    def _delay(self, what: str, link: _Link, payload: Any, peer: Any) -> None:
+        heapq.heappush(self._delayed, (time.monotonic() + self.link_delay_s, next(self._order),
+                                       what, link, payload, peer))
+
+    def _release_delayed(self) -> None:
+        """Send / handle the delayed packets that are due."""
+        now = time.monotonic()
+        while self._delayed and self._delayed[0][0] <= now:
+            _, _, what, link, payload, peer = heapq.heappop(self._delayed)
+            if what == "send":
+                link.send(payload, peer)
+            else:
+                self._handle(link, payload, peer)
 
     def _on_readable(self, key: selectors.SelectorKey) -> None:
         kind, link = key.data
@@ -239,11 +268,18 @@ class MavSimServer:
     def _deliver(self, link: _Link, msgs: list[Any], peer: Any) -> None:
         if not msgs:
             return
-        self.swarm.advance(self.clock())
+        if self.link_delay_s > 0.0:
+            self._delay("handle", link, msgs, peer)
+        else:
+            self._handle(link, msgs, peer)
+
+    def _handle(self, link: _Link, msgs: list[Any], peer: Any) -> None:
+        t_rx = self.clock()
+        self.swarm.advance(t_rx)
         self._flush()
         for m in msgs:
             try:
-                self.swarm.handle(link.index, m)
+                self.swarm.handle(link.index, m, t_rx)
             except Exception as exc:  # one bad message must never take every rover down
                 self._count_error(f"rover {link.index}: {m.get_type()}: {exc!r}")
         self._flush({link.index: peer})
@@ -264,9 +300,12 @@ class MavSimServer:
             ready()
         while self.running:
             self.loops += 1
+            self._release_delayed()
             self.swarm.advance(self.clock())
             self._flush()
             wait = self.clock.wall_until(self.swarm.next_event_time())
+            if self._delayed:
+                wait = min(wait, self._delayed[0][0] - time.monotonic())
             wait = min(max(wait, 0.0), 0.5)
             for key, _ in self.selector.select(wait):
                 try:

@@ -42,6 +42,7 @@ from sim_plant.analysis.arrival import judge_arrival, scenario_arrival_radius_m
 from sim_plant.analysis.metrics import min_pair_distance
 
 from services.core.live_params import LiveParams, ParamError, decode_value
+from services.mavlink.reboot_watch import RebootWatch
 from services.plant.port import PLANT_SERVICES
 from services.nodes.relay import ImpairmentRelay
 from services.core.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, add_common_args
@@ -178,6 +179,7 @@ class MissionNode:
                       for name in PoseBatch.ARRAYS}
         self.silence = SilenceTracker(len(self.ids))
         self.links = LinkWatch(LINK_REPORT_MAX_AGE_S)
+        self.reboots = RebootWatch()  # an autopilot that rebooted ends the mission (issue 19)
         self._lost_services: set[str] = set()
         svc.queryable(svc.keys.mission, self._on_query)
         svc.queryable(svc.keys.mission_poses, self._on_poses_query)
@@ -255,6 +257,9 @@ class MissionNode:
         if self.inputs.accept(msg, key) is not None:
             self.links.update(msg.vehicle_id, not_controlled_reason(msg.connected, msg.mode, msg.armed),
                               self.svc.clock.now_ns())
+            n_notes = len(self.reboots.notes)
+            if self.reboots.update(msg) is None and len(self.reboots.notes) > n_notes:
+                self.svc.log.warning("%s", self.reboots.notes[-1])
 
     def _on_controller_status(self, st: ControllerStatus, key: str, rx_ns: int) -> None:
         if st.mission_id != self.mission.mission_id:
@@ -362,7 +367,9 @@ class MissionNode:
                 self._end("succeeded", f"at rest in the target: {verdict.reason}")
                 return
         silent = self._silent_vehicles(now)
-        if silent:
+        if self.reboots.reason is not None:
+            self._end("failed", self.reboots.reason)
+        elif silent:
             self._end("failed", f"vehicle {', '.join(silent)} stopped reporting (no pose for "
                                 f"{VEHICLE_LOST_S:.0f} s while the others report)")
         elif p.collisions and scn.live.fail_on_collision:

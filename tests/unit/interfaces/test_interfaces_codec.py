@@ -73,7 +73,7 @@ def test_round_trip(cls: type) -> None:
     payload = encode(msg)
     assert decode(cls, payload) == msg
     data = msgpack.unpackb(payload, raw=False)
-    assert data["_t"] == cls.TYPE_NAME and data["_v"] == cls.SCHEMA_VERSION == 1
+    assert data["_t"] == cls.TYPE_NAME and data["_v"] == cls.SCHEMA_VERSION >= 1
     assert set(data) == {f.name for f in dataclasses.fields(cls)} | {"_t", "_v"}
 
 
