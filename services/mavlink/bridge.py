@@ -287,12 +287,34 @@ class MavlinkBackend:
             link.sender.join(timeout=1.0)
         for link in self.links:
             link.stop_vehicle()
+        self._restore_guid_timeouts()
+        for link in self.links:
             link._close(publish=False)  # the bridge going away is not a vehicle's link loss
             c = link.timesync.counts
             self.svc.log.info("%s: %s; %d positions rejected; TIMESYNC %d samples taken, %d rejected "
                               "(%d outliers, %d not ours, %d bad round trips), %d clock jumps, %d reboots",
                               link.vid, link.send_stats.summary(), link.st.rejected_positions, c.accepted,
                               c.rejected(), c.outliers, c.not_ours, c.bad_rtt, c.resyncs, link.st.reboots)
+
+
+    RESTORE_TRIES = 3
+    RESTORE_WAIT_S = 2.0  # per try: a slow link's round trip
+
+    def _restore_guid_timeouts(self) -> None:
+        """GUID_TIMEOUT back to what each vehicle had, all vehicles at once (a few tries)."""
+        waiting = [link for link in self.links if link.begin_restore()]
+        for attempt in range(self.RESTORE_TRIES):
+            left = []
+            for link in waiting:
+                if link.finish_restore(self.RESTORE_WAIT_S / max(len(waiting), 1)) is None:
+                    left.append(link)
+            waiting = left
+            if not waiting or attempt == self.RESTORE_TRIES - 1:
+                break
+            waiting = [link for link in waiting if link.begin_restore()]
+        for link in waiting:
+            self.svc.log.error("%s: GUID_TIMEOUT not restored to %g s (no PARAM_VALUE); it stays %g s",
+                               link.vid, link.st.guid_original_s, link._guid_wanted())
 
 
 def _mission(svc: Service, args: argparse.Namespace, given: Scenario | None) -> Scenario | None:

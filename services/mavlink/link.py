@@ -569,33 +569,36 @@ class VehicleLink:
         self.publish_link(force=True)
         return ok
 
-    def restore_guid_timeout(self) -> None:
-        """On exit: put back the GUID_TIMEOUT the vehicle had, where this bridge changed it
-        (the receive thread has stopped: answers are read here)."""
+    def begin_restore(self) -> bool:
+        """On exit: ask to put back the GUID_TIMEOUT the vehicle had, where this bridge changed
+        it; True when an answer is awaited (:meth:`finish_restore`)."""
         st = self.st
         original, wanted = st.guid_original_s, self._guid_wanted()
         if original is None or wanted is None or not st.guid_timeout_ok or abs(original - wanted) < 1e-6:
-            return
-        conn = self.conn
-        if conn is None or st.sysid is None:
+            return False
+        if self.conn is None or st.sysid is None:
             self.svc.log.warning("%s: GUID_TIMEOUT left at %g s (was %g s): no link to restore it",
                                  self.vid, wanted, original)
-            return
+            return False
         with self.lock:
             st.params.pop(GUID_TIMEOUT, None)
-        for _ in range(3):
-            self._send(mv.param_set, st.sysid, GUID_TIMEOUT, original)
-            deadline = time.monotonic() + 0.5
-            while time.monotonic() < deadline and st.params.get(GUID_TIMEOUT) is None:
-                self._read_once(conn, 0.05)
-            got = st.params.get(GUID_TIMEOUT)
-            if got is not None:
-                level = logging.INFO if abs(got - original) < 1e-3 else logging.ERROR
-                self.svc.log.log(level, "%s: GUID_TIMEOUT restored to %g s (confirmed %g s)", self.vid,
-                                 original, got)
-                return
-        self.svc.log.error("%s: GUID_TIMEOUT not restored to %g s (no PARAM_VALUE); it stays %g s",
-                           self.vid, original, wanted)
+        self._send(mv.param_set, st.sysid, GUID_TIMEOUT, original)
+        return True
+
+    def finish_restore(self, timeout_s: float) -> bool | None:
+        """Read answers for up to timeout_s (the receive thread has stopped: they are read
+        here); True restored, False the vehicle has another value, None no answer yet."""
+        conn, st = self.conn, self.st
+        deadline = time.monotonic() + timeout_s
+        while conn is not None and st.params.get(GUID_TIMEOUT) is None and time.monotonic() < deadline:
+            self._read_once(conn, 0.05)
+        got, original = st.params.get(GUID_TIMEOUT), st.guid_original_s
+        if got is None or original is None:
+            return None
+        ok = abs(got - original) < 1e-3
+        self.svc.log.log(logging.INFO if ok else logging.ERROR, "%s: GUID_TIMEOUT restored to %g s "
+                         "(confirmed %g s)", self.vid, original, got)
+        return ok
 
     def _read_once(self, conn: Any, timeout_s: float) -> None:
         """Read and handle what the link has within timeout_s (only with the receive thread stopped)."""
@@ -758,13 +761,12 @@ class VehicleLink:
         return f"{self.vid}:{link}{extra}{bad}{sync}"
 
     def stop_vehicle(self) -> None:
-        """Zero targets (and HOLD / disarm as asked) on the way out; then GUID_TIMEOUT restored."""
+        """Zero targets (and HOLD / disarm as asked) on the way out."""
         sysid = self.st.sysid
         if sysid is None or self.conn is None:
             return
         for _ in range(3):
             self._send(mv.send_velocity_target, sysid, 0.0, 0.0, 0.0, frame=mavlink.MAV_FRAME_BODY_OFFSET_NED)
-        self.restore_guid_timeout()
         if self.opts["on_exit"] == "hold":
             self._send(mv.set_mode_command, sysid, mv.HOLD)
         elif self.opts["on_exit"] == "disarm":
