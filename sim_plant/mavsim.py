@@ -34,9 +34,18 @@ What is simulated (matching Rover/GCS_MAVLink_Rover.cpp and Rover/mode_guided.cp
     yaw rate only: heading / turn rate with zero speed.
 
   A velocity/heading/turn-rate target not renewed for more than GUID_TIMEOUT seconds stops the
-  vehicle with the STATUSTEXT "target not received last %.1f secs, stopping". Turn rates are
-  capped at ATC_STR_RAT_MAX; speed changes (stops too) are limited to ATC_ACCEL_MAX /
-  ATC_DECEL_MAX (default 1 m/s/s; 0 = instant). Setting the mode the rover is in is a no-op.
+  vehicle with the STATUSTEXT "target not received last %.1f secs, stopping". Speed and turn
+  rate go through Rover's attitude-controller limits (:mod:`sim_plant.rover_limits`): speed
+  ramped at ATC_ACCEL_MAX / ATC_DECEL_MAX (default 1 m/s/s; 0 = instant), turn rate slewed at
+  ATC_STR_ACC_MAX (120 deg/s/s) and capped at ATC_STR_RAT_MAX and TURN_MAX_G, each from the
+  limiter's own last output. Setting the mode the rover is in is a no-op.
+* TIMESYNC (message 111) answered as ``GCS_MAVLINK::handle_timesync`` does: tc1 = the boot-clock
+  time the request arrived, ns, ts1 echoed; ``time_boot_ms`` and tc1 are simulated time since
+  the rover booted.
+* Reboots: MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN param1 = 1 (refused armed, as Rover does), or a
+  scheduled power glitch (:meth:`MavSwarm.schedule_reboot`, ``lbcs mavsim --reboot-at``): the
+  rover is silent for REBOOT_S, then boots disarmed in INITIAL_MODE with its boot clock at zero,
+  parameters kept.
 * Bad input never stops the loop: NaN/inf fields are sanitised as Rover's arithmetic does (NaN
   speed -> 0, NaN turn rate -> 0, +-inf saturates) and counted; non-finite command parameters
   are answered FAILED/UNSUPPORTED; any exception in a handler is caught, counted and logged.
@@ -55,7 +64,7 @@ What is simulated (matching Rover/GCS_MAVLink_Rover.cpp and Rover/mode_guided.cp
 
 Vehicle model: the simulated plant's own physics, :func:`sim_plant.kinematics.vehicle_step` (the
 car-like model (3), RK4 with (v, w) held), for all rovers at once every 1/physics_hz simulated
-seconds; w applied as commanded, v rate-limited by ATC_ACCEL_MAX (no other actuator lag).
+seconds; (v, w) as the limits above shape them (no other actuator lag).
 ``--steering-limit`` applies its front-steered limits (eta, phi_max = atan 2, v_turn_min) so the
 car cannot turn in place. Reported velocities are the
 centre-point velocity of (3). Simulated time runs ``--speedup`` times wall time; every period
