@@ -23,6 +23,8 @@ class RebootWatch:
     def update(self, msg: LinkHealth) -> str | None:
         """Take one LinkHealth; returns a new reason to end the mission, or None."""
         before = self._seen.setdefault(msg.vehicle_id, msg.reboots)
+        if msg.reboots < before:  # a restarted bridge counts from zero again
+            self._seen[msg.vehicle_id] = msg.reboots
         if msg.reboots <= before:
             return None
         self._seen[msg.vehicle_id] = msg.reboots
