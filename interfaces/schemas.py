@@ -2,10 +2,16 @@
 
 ``python -m interfaces.schemas`` rewrites ``interfaces/schemas/<TypeName>.json``;
 ``python -m interfaces.schemas --check`` exits 1 if any file is missing or out of date.
-The schema describes the decoded msgpack map (the same structure as JSON), including ``_t``
-and ``_v``. NaN and infinities, which JSON cannot express, are rejected by the codec. An array
-field of a swarm-wide message is a msgpack ``bin`` buffer, which JSON has no type for: its
-schema has no ``type``, and ``x-lbcs-buffer`` gives the item type, byte order and bounds.
+The schema describes a message's JSON form: the decoded msgpack map, ``_t`` and ``_v``
+included, with each array field of a swarm-wide message (on the wire one little-endian ``bin``
+buffer) as a JSON array of its items (``x-lbcs-buffer`` says how the wire packs it; the
+conversion, lossless both ways, is :mod:`interfaces.recording.wire_json`). That JSON form is
+what recordings store and the live Foxglove server sends. NaN and infinities, which JSON cannot
+express, are rejected by the codec.
+
+Every schema keeps to what Foxglove's JSON Schema parser accepts
+(:mod:`interfaces.recording.schema_rules`): every property has one ``type``, every object has
+``properties`` (empty for maps whose keys are data), no arrays of arrays.
 """
 
 from __future__ import annotations
@@ -59,14 +65,12 @@ def _scalar_schema(hint: Any, meta: Any) -> dict[str, Any]:
 
 
 def _array_schema(meta: Any) -> dict[str, Any]:
-    """A buffer field: msgpack bin, which JSON has no type for; the item bounds as annotations."""
+    """A buffer field: an array of its items in JSON; on the wire one little-endian msgpack bin."""
     items = {"float64": "number", "int64": "integer", "bool": "boolean"}[meta["dtype"]]
     item = _number_schema(items, meta) if items != "boolean" else {"type": "boolean"}
-    item.pop("type")
     size = {"float64": 8, "int64": 8, "bool": 1}[meta["dtype"]]
-    return {"contentMediaType": "application/octet-stream",
-            "x-lbcs-buffer": {"dtype": meta["dtype"], "byteorder": "little", "itemBytes": size,
-                              "maxItems": int(meta["max_items"]), **item}}
+    return {"type": "array", "items": item, "maxItems": int(meta["max_items"]),
+            "x-lbcs-buffer": {"dtype": meta["dtype"], "byteorder": "little", "itemBytes": size}}
 
 
 def field_schema(hint: Any, meta: Any) -> dict[str, Any]:
@@ -79,10 +83,10 @@ def field_schema(hint: Any, meta: Any) -> dict[str, Any]:
         if meta.get("unique"):
             out["uniqueItems"] = True
     elif origin is dict and args == (str, int):
-        out = {"type": "object", "additionalProperties": _number_schema("integer", meta),
+        out = {"type": "object", "properties": {}, "additionalProperties": _number_schema("integer", meta),
                "propertyNames": {"maxLength": MAX_STR_LEN}, "maxProperties": int(meta["max_items"])}
-    elif origin is dict:
-        out = {"type": "object"}
+    elif origin is dict:  # keys are data (a scenario, parameter values): no fixed properties
+        out = {"type": "object", "properties": {}}
     else:
         out = _scalar_schema(hint, meta)
     return {"description": meta["doc"], **out}
@@ -92,8 +96,8 @@ def json_schema(cls: type) -> dict[str, Any]:
     """The JSON Schema (draft 2020-12) of message class ``cls`` on the wire."""
     spec = message_spec(cls)
     props: dict[str, Any] = {
-        "_t": {"description": "Message type name.", "const": spec.name},
-        "_v": {"description": "Schema version.", "const": spec.version},
+        "_t": {"description": "Message type name.", "type": "string", "const": spec.name},
+        "_v": {"description": "Schema version.", "type": "integer", "const": spec.version},
     }
     for name in spec.names:
         props[name] = field_schema(spec.hints[name], spec.meta[name])

@@ -258,8 +258,10 @@ def _recorded(schema: Schema | None, ch: Channel, msg: Message, bus: bool) -> Re
     data = bytes(msg.data)
     if bus and ch.message_encoding == JSON_ENCODING:
         data = to_wire(data)
-    return RecordedMessage(ch.topic, data, msg.log_time, msg.publish_time,
-                           schema.name if schema is not None and schema.id != 0 else None, ch.message_encoding)
+    name = schema.name if schema is not None and schema.id != 0 else None
+    if bus and ch.metadata.get("lbcs.type") == "":  # a key of no known type (an open schema at most)
+        name = None
+    return RecordedMessage(ch.topic, data, msg.log_time, msg.publish_time, name, ch.message_encoding)
 
 
 def read_messages(path: str | Path, keys: str | Sequence[str] | None = None, start_ns: int | None = None,

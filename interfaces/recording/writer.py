@@ -8,13 +8,17 @@ Layout (documented in ``docs/recording.md``):
   JSON Schema (``interfaces/schemas``, schema encoding ``jsonschema``, name = type name, e.g.
   ``Pose``), so Foxglove shows and plots every field. A payload that would not come back
   byte-exact (e.g. NaN, or not msgpack) goes, unchanged, to a sibling ``msgpack`` channel of
-  the same topic. Keys of unknown type get a schemaless ``json`` channel. Every bus channel
+  the same topic. The swarm-wide batches are JSON too, their buffers as arrays of numbers.
+  Keys of unknown type get a ``json`` channel with the open schema ``lbcs.Untyped`` (an
+  object, any properties) when their payload is a msgpack map. Every bus channel
   carries the channel metadata ``lbcs.wire = msgpack`` (its payloads are msgpack on the bus).
   With ``encoding="msgpack"`` every payload is stored as its raw bytes (``msgpack`` channels).
 * ``log_time`` = receive time (wall ns), ``publish_time`` = the message's ``stamp_ns`` when it
   is a plausible int64 >= 0, else the receive time.
 * derived JSON channels for Foxglove (:mod:`interfaces.recording.foxglove`): ``/scene``
-  (``foxglove.SceneUpdate``, official schema), ``/plot/lyapunov``, ``/plot/speeds``.
+  (``foxglove.SceneUpdate``, official schema), ``/plot/lyapunov``, ``/plot/speeds``, each
+  registered with its first message (its schema names the subsystems and vehicles seen).
+* every schema keeps to Foxglove's parser rules (:mod:`interfaces.recording.schema_rules`).
 * metadata records ``lbcs.recording`` (software version, start time, command line, prefix,
   encoding, scenario if known) and ``lbcs.mission`` (the first Mission seen).
 
@@ -34,7 +38,7 @@ from typing import IO, Any
 
 from mcap.writer import CompressionType, Writer
 
-from interfaces.recording.foxglove import DERIVED_TOPICS, FoxgloveDerived, derived_schema_bytes
+from interfaces.recording.foxglove import FoxgloveDerived
 from interfaces.keys import DEFAULT_PREFIX, Keys
 from interfaces.schemas import json_schema
 from interfaces.recording.wire_json import to_json, unpack
@@ -47,6 +51,11 @@ PROFILE = "lbcs"
 DEFAULT_CHUNK_SIZE = 256 * 1024
 DEFAULT_FLUSH_S = 1.0
 INT64_MAX = 2**63 - 1
+# The schema of a JSON channel whose key has no known type: Foxglove opens no json channel
+# without a schema, and an object with open properties is what its parser accepts.
+UNTYPED_SCHEMA_NAME = "lbcs.Untyped"
+UNTYPED_SCHEMA = {"title": UNTYPED_SCHEMA_NAME, "type": "object", "properties": {},
+                  "description": "A msgpack map on a key of no known type, as JSON."}
 COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 
 
@@ -99,6 +108,7 @@ class McapRecorder:
         self._closed = False
         self.written = 0
         self.raw_fallbacks = 0  # payloads stored as msgpack in JSON mode (not losslessly JSON)
+        self.derived_errors = 0  # bus messages the Foxglove views could not use
         self._mission_seen = False
         self._derived = FoxgloveDerived(self.keys, scene_hz) if foxglove else None
         meta = {
@@ -116,10 +126,6 @@ class McapRecorder:
                 self._derived.scenario = scenario
         meta.update(metadata or {})
         self._writer.add_metadata("lbcs.recording", {k: str(v) for k, v in meta.items()})
-        if self._derived is not None:
-            for topic in DERIVED_TOPICS:
-                name, data = derived_schema_bytes(topic)
-                self._channel(topic, JSON_ENCODING, name, data)
         self._writer.flush()  # type: ignore[no-untyped-call]  # mcap's writer is untyped
 
     # -- channels ------------------------------------------------------------------------------
@@ -143,6 +149,8 @@ class McapRecorder:
             return cid
         cls = self.keys.message_type_for_key(key)
         meta = {"lbcs.type": "", WIRE_META: MSG_ENCODING}
+        if cls is None and encoding == JSON_ENCODING:
+            return self._channel(key, encoding, UNTYPED_SCHEMA_NAME, json.dumps(UNTYPED_SCHEMA).encode(), meta)
         if cls is None:
             return self._channel(key, encoding, None, None, meta)
         meta.update({"lbcs.type": cls.TYPE_NAME, "lbcs.version": str(cls.SCHEMA_VERSION)})
@@ -156,7 +164,7 @@ class McapRecorder:
         obj = unpack(payload)
         data, enc = payload, MSG_ENCODING
         if self.encoding == JSON_ENCODING:
-            text = to_json(payload, obj) if obj is not None else None
+            text = to_json(payload, obj) if isinstance(obj, dict) else None
             if text is not None:
                 data, enc = text, JSON_ENCODING
         with self._lock:
@@ -171,14 +179,22 @@ class McapRecorder:
             if self._derived is not None:
                 try:
                     extra = self._derived.feed(key, obj, log_time_ns)
-                except Exception:  # the derived channels must never cost a recorded message
+                except Exception as exc:  # the derived channels must never cost a recorded message
+                    self.derived_errors += 1
+                    if self.derived_errors == 1:
+                        print(f"lbcs record: Foxglove view skipped a message on {key}: {exc!r}", file=sys.stderr)
                     extra = []
                 self._add_derived(extra)
             self._maybe_flush_locked()
 
     def _add_derived(self, extra: list[tuple[str, int, bytes]]) -> None:
         for topic, t_ns, data in extra:
-            self._add(self._channels[(topic, JSON_ENCODING)], t_ns, t_ns, data)
+            cid = self._channels.get((topic, JSON_ENCODING))
+            if cid is None and self._derived is not None:
+                name, schema = self._derived.schema(topic)
+                cid = self._channel(topic, JSON_ENCODING, name, schema)
+            if cid is not None:
+                self._add(cid, t_ns, t_ns, data)
 
     def _add(self, cid: int, log_ns: int, pub_ns: int, data: bytes) -> None:
         seq = self._seq[cid]
@@ -224,8 +240,8 @@ class McapRecorder:
                 if self._derived is not None:
                     try:
                         self._add_derived(self._derived.finish())
-                    except Exception:
-                        pass
+                    except Exception as exc:  # the file must still be finished
+                        print(f"lbcs record: the last Foxglove scene was not written: {exc!r}", file=sys.stderr)
                 self._writer.finish()  # type: ignore[no-untyped-call]
             finally:
                 self._file.flush()
