@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "param": ("services.tools.param", "read or change the running controller's parameters (acknowledged)"),
     "bridge": ("services.mavlink.bridge", "MAVLink rover bridge (same Zenoh interface as the plant)"),
     "mavsim": ("services.mavlink.mavsim", "ArduPilot-Rover-like MAVLink simulator of N rovers"),
+    "foxglove": ("services.nodes.foxglove", "live Foxglove view of the running system (Foxglove WebSocket protocol)"),
     "record": ("services.nodes.record", "record the bus into an MCAP file"),
     "replay": ("services.nodes.replay", "replay an MCAP recording onto the bus"),
     "rerun": ("services.tools.rerun", "re-run the controller against a recording and compare"),

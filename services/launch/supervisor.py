@@ -33,7 +33,7 @@ from services.core.service import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_U
 if TYPE_CHECKING:
     from services.launch.secure_profile import SecureProfile
 
-STOP_ORDER = ("controller", "bridge", "plant", "mavsim", "mission", "recorder", "router")
+STOP_ORDER = ("controller", "bridge", "plant", "mavsim", "mission", "foxglove", "recorder", "router")
 MAX_BACKOFF_S = 8.0
 # Simulated time that stands still this long (wall s) while services run ends the run.
 SIM_TIME_STOPPED_S = 120.0
@@ -257,6 +257,10 @@ class Launcher:
         a, common = self.args, self.common()
         if a.record and not self._start_and_wait("recorder", ["record", "--out", a.record, *common]):
             return self._failed_start("recorder")
+        fox = getattr(a, "foxglove", None)  # lbcs up --foxglove [HOST:]PORT: the live view, from the start
+        if fox is not None and not self._start_and_wait("foxglove", ["foxglove", "--bind", f"{fox[0]}:{fox[1]}",
+                                                                     *common]):
+            return self._failed_start("foxglove")
         mission = ["mission", str(self.scenario_path), *common]
         for flag, value in (("--xi", a.xi), ("--pos-sigma", a.pos_sigma), ("--delay-ms", a.delay_ms),
                             ("--jitter-ms", a.jitter_ms), ("--drop", a.drop)):
@@ -301,7 +305,7 @@ class Launcher:
         return EXIT_USAGE if dead is not None and dead.proc.returncode == EXIT_USAGE else EXIT_FAILED
 
     # -- supervision ---------------------------------------------------------------------------
-    RESPAWN = frozenset({"controller", "plant", "mission", "recorder", "bridge"})
+    RESPAWN = frozenset({"controller", "plant", "mission", "recorder", "bridge", "foxglove"})
 
     def _respawn_argv(self, child: Child) -> list[str]:
         """The argv of a restart: a recorder writes a new file (the old one stays readable)."""

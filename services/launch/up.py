@@ -68,6 +68,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"where the system listens (default {LOCAL_UP_ENDPOINT}, where every other "
                              "lbcs command looks when given no --connect; if it is taken, a free port is "
                              "used and printed)")
+    parser.add_argument("--foxglove", metavar="[HOST:]PORT", default=None, type=_foxglove_arg,
+                        help="serve the live system to Foxglove (Open connection -> ws://HOST:PORT; host "
+                             "default 127.0.0.1; docs/foxglove.md), started and supervised with the rest")
     parser.add_argument("--log-dir", default=None, help="service logs (default out/logs/<time>)")
     parser.add_argument("--timeout", type=float, default=None, metavar="S",
                         help="wall seconds before giving up (default: none beyond the mission's own "
@@ -87,6 +90,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --secure: generate the credentials in DIR and keep them, for other "
                              "tools during the run (lbcs impair --zenoh-config DIR/operator.json5, ...)")
     add_mavlink_arguments(parser)
+
+
+def _foxglove_arg(text: str) -> tuple[str, int]:
+    from services.nodes.foxglove import parse_bind
+
+    try:
+        return parse_bind(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def run(args: argparse.Namespace) -> int:
