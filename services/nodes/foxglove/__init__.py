@@ -67,8 +67,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bind", type=_bind_arg, default=parse_bind(DEFAULT_BIND), metavar="[HOST:]PORT",
                         help=f"where Foxglove connects (default {DEFAULT_BIND}; port 0: any free port, "
                              "printed; 0.0.0.0:PORT serves other machines). --listen is Zenoh's")
-    parser.add_argument("--scene-hz", type=_rate_arg, default=15.0, metavar="HZ",
-                        help="/scene updates per wall second (default 15)")
+    parser.add_argument("--scene-hz", type=_rate_arg, default=20.0, metavar="HZ",
+                        help="/scene updates per wall second (default 20)")
     parser.add_argument("--max-hz", type=_rate_arg, default=50.0, metavar="HZ",
                         help="at most this many messages per wall second on each channel; the latest is "
                              "sent, older ones between are dropped (default 50; a recording keeps all)")

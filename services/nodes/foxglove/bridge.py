@@ -75,7 +75,7 @@ def _next_due(due_ns: int, period_ns: int, now_ns: int) -> int:
 class LiveBridge:
     """Bus payloads in (:meth:`offer`), Foxglove channels out (:meth:`pump`); one thread calls both."""
 
-    def __init__(self, keys: Keys, sink: Sink, rejects: RejectCounter, *, scene_hz: float = 15.0,
+    def __init__(self, keys: Keys, sink: Sink, rejects: RejectCounter, *, scene_hz: float = 20.0,
                  max_hz: float = 50.0, vehicle_hz: float = 20.0,
                  on_mission_status: Callable[[dict[str, Any]], None] | None = None) -> None:
         self.keys = keys
