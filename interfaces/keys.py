@@ -1,34 +1,16 @@
 """Zenoh key-expression layout, all under one prefix (default ``lbcs/default``, i.e. ``lbcs/<swarm>``).
 
-======================================  ==================  ==========================================
-key                                     message             meaning
-======================================  ==================  ==========================================
-``{p}/plant/{vid}/pose``                Pose                raw pose from the plant or MAVLink bridge
-``{p}/vehicle/{vid}/pose``              Pose                pose as the controller sees it (impaired)
-``{p}/vehicle/{vid}/cmd``               Command             velocity command to one vehicle
-``{p}/vehicle/{vid}/link``              LinkHealth          MAVLink link state of one vehicle
-``{p}/plant/poses``                     PoseBatch           raw poses of many vehicles (a plant)
-``{p}/vehicle/poses``                   PoseBatch           poses as the controller sees them (impaired)
-``{p}/vehicle/cmds``                    CommandBatch        one controller tick's commands, many vehicles
-``{p}/controller/status``               ControllerStatus    per-tick controller summary
-``{p}/controller/param``                ParamChange         a parameter change the controller applied
-``{p}/controller/param/set``            ParamChange         request to change a parameter (a query)
-``{p}/controller/param/get``            ParamValues         the parameters in force (a query)
-``{p}/mission``                         Mission             the mission (also a queryable)
-``{p}/mission/impairment``              Impairment          impairment levels in force
-``{p}/mission/impairment/set``          Impairment          request to change the levels
-``{p}/mission/status``                  MissionStatus       mission progress and outcome
-``{p}/clock``                           Clock               simulated clock
-``{p}/health/{service}``                Health              service health
-``{p}/alive/{service}/{instance}``      (liveliness token)  presence of a service instance
-======================================  ==================  ==========================================
+The layout is one table: the body of :class:`Keys`, one row per key (its suffix after the
+prefix, the message it carries, what it means). The accessors (``keys.mission_status``,
+``keys.plant_pose("ugv0")``), :meth:`Keys.message_type_for_key`, :data:`KEY_TABLE` and the
+table below are all made from it.
 """
 
 from __future__ import annotations
 
-from typing import Any
-
 from dataclasses import dataclass
+from functools import partial
+from typing import Any, Callable, overload
 
 from interfaces.ids import ID_CHARS, id_problem
 from interfaces.messages import (
@@ -37,29 +19,6 @@ from interfaces.messages import (
 )
 
 DEFAULT_PREFIX = "lbcs/default"
-
-# Key suffixes after the prefix; "*" stands for one identifier chunk.
-_PATTERNS: tuple[tuple[tuple[str, ...], type], ...] = (
-    (("plant", "*", "pose"), Pose),
-    (("vehicle", "*", "pose"), Pose),
-    (("vehicle", "*", "cmd"), Command),
-    (("vehicle", "*", "link"), LinkHealth),
-    # Swarm-wide: two chunks, so no vehicle id can make them collide with the per-vehicle keys.
-    (("plant", "poses"), PoseBatch),
-    (("vehicle", "poses"), PoseBatch),
-    (("vehicle", "cmds"), CommandBatch),
-    (("controller", "status"), ControllerStatus),
-    (("controller", "param"), ParamChange),
-    (("controller", "param", "set"), ParamChange),
-    (("controller", "param", "get"), ParamValues),
-    (("mission",), Mission),
-    (("mission", "impairment"), Impairment),
-    (("mission", "impairment", "set"), Impairment),
-    (("mission", "status"), MissionStatus),
-    (("mission", "outcome"), MissionOutcome),
-    (("clock",), Clock),
-    (("health", "*"), Health),
-)
 
 
 def validate_id(value: str, what: str = "id") -> str:
@@ -81,128 +40,135 @@ def validate_prefix(prefix: str) -> str:
     return prefix
 
 
+VID = "{vid}"
+# What an identifier slot is called in an error message.
+_SLOT_NAMES = {"vid": "vehicle id"}
+
+
+class KeySpec:
+    """One row of the key table: ``suffix`` after the prefix, the message it carries, its meaning.
+
+    On a :class:`Keys` instance the row reads as its full key (``keys.mission_status``).
+    ``message`` is None for a key that carries no payload (a liveliness token); ``typed`` rows
+    are the ones :meth:`Keys.message_type_for_key` maps (not the wildcards over other rows).
+    """
+
+    def __init__(self, suffix: str, message: type[Any] | None, doc: str, *, typed: bool = True) -> None:
+        self.suffix, self.message, self.doc = suffix, message, doc
+        self.chunks = tuple(suffix.split("/"))
+        self.slots = tuple(c[1:-1] for c in self.chunks if c.startswith("{"))
+        self.typed = typed and message is not None
+        self.name = ""
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name = name
+
+    @property
+    def pattern(self) -> str:
+        """The suffix with ``*`` for each identifier: the Zenoh expression of every such key."""
+        return "/".join("*" if c.startswith("{") else c for c in self.chunks)
+
+    @overload
+    def __get__(self, obj: None, owner: type[Any]) -> KeySpec: ...
+    @overload
+    def __get__(self, obj: Keys, owner: type[Any]) -> str: ...
+
+    def __get__(self, obj: Keys | None, owner: type[Any]) -> KeySpec | str:
+        if obj is None:
+            return self
+        key = obj.__dict__[self.name] = f"{obj.prefix}/{self.suffix}"  # cached: later reads skip this
+        return key
+
+
+class KeyTemplate(KeySpec):
+    """A row whose suffix holds identifiers in braces (``plant/{vid}/pose``).
+
+    On a :class:`Keys` instance it reads as a function of those identifiers, each checked
+    (``keys.plant_pose("ugv0")``); :meth:`all` makes the row of the wildcard over all of them.
+    """
+
+    def __init__(self, suffix: str, message: type[Any] | None, doc: str) -> None:
+        super().__init__(suffix, message, doc)
+        self._template = "/" + "/".join("{}" if c.startswith("{") else c for c in self.chunks)
+        self._what = tuple(_SLOT_NAMES.get(slot, slot) for slot in self.slots)
+
+    def all(self, doc: str) -> KeySpec:
+        """A row for the wildcard over every identifier of this one (``plant_pose_all``)."""
+        return KeySpec(self.pattern, self.message, doc, typed=False)
+
+    def format(self, prefix: str, *ids: str) -> str:
+        """The key of these identifiers under ``prefix``; ValueError names a bad identifier."""
+        if len(ids) != len(self._what):
+            raise TypeError(f"Keys.{self.name}() takes {len(self.slots)} identifier(s) "
+                            f"({', '.join(self.slots)}), {len(ids)} given")
+        for value, what in zip(ids, self._what):
+            validate_id(value, what)
+        return prefix + self._template.format(*ids)
+
+    @overload  # type: ignore[override]
+    def __get__(self, obj: None, owner: type[Any]) -> KeyTemplate: ...
+    @overload
+    def __get__(self, obj: Keys, owner: type[Any]) -> Callable[..., str]: ...
+
+    def __get__(self, obj: Keys | None, owner: type[Any]) -> KeyTemplate | Callable[..., str]:
+        if obj is None:
+            return self
+        fn = obj.__dict__[self.name] = self._bind(obj.prefix)  # cached: later reads skip this
+        return fn
+
+    def _bind(self, prefix: str) -> Callable[..., str]:
+        if len(self._what) == 1:  # the per-vehicle keys: as fast as a hand-written method
+            (name,) = self._what
+            head, tail = (prefix + self._template).split("{}")
+
+            def key(value: str) -> str:
+                validate_id(value, name)
+                return head + value + tail
+            return key
+        return partial(self.format, prefix)
+
+
 @dataclass(frozen=True)
 class Keys:
-    """Every key expression of one swarm, under ``prefix``."""
+    """Every key expression of one swarm, under ``prefix``: the one table of the key layout."""
 
     prefix: str = DEFAULT_PREFIX
 
+    # Per vehicle. ``*_all``: the wildcard over every vehicle.
+    plant_pose = KeyTemplate(f"plant/{VID}/pose", Pose, "raw pose from the plant or MAVLink bridge")
+    plant_pose_all = plant_pose.all("every vehicle's raw pose")
+    pose = KeyTemplate(f"vehicle/{VID}/pose", Pose, "pose as the controller sees it (impaired)")
+    pose_all = pose.all("every vehicle's pose as the controller sees it")
+    command = KeyTemplate(f"vehicle/{VID}/cmd", Command, "velocity command to one vehicle")
+    command_all = command.all("every vehicle's command")
+    link = KeyTemplate(f"vehicle/{VID}/link", LinkHealth, "MAVLink link state of one vehicle")
+    link_all = link.all("every vehicle's link state")
+    # Swarm-wide: two chunks, so no vehicle id can make them collide with the per-vehicle keys.
+    plant_poses = KeySpec("plant/poses", PoseBatch, "raw poses of many vehicles (a plant)")
+    poses = KeySpec("vehicle/poses", PoseBatch, "poses as the controller sees them (the mission's impairment relay)")
+    commands = KeySpec("vehicle/cmds", CommandBatch, "one controller tick's commands, many vehicles")
+    # Controller.
+    controller_status = KeySpec("controller/status", ControllerStatus, "per-tick controller summary")
+    param = KeySpec("controller/param", ParamChange, "a parameter change the controller applied (recorded)")
+    param_set = KeySpec("controller/param/set", ParamChange, "request to change a parameter (a query)")
+    param_get = KeySpec("controller/param/get", ParamValues, "the parameters in force (a query)")
+    # Mission.
+    mission = KeySpec("mission", Mission, "the mission (also a queryable)")
+    mission_poses = KeySpec("mission/poses", Pose, "the latest raw pose of every vehicle (a query)")
+    impairment = KeySpec("mission/impairment", Impairment, "impairment levels in force")
+    impairment_set = KeySpec("mission/impairment/set", Impairment, "request to change the levels")
+    mission_status = KeySpec("mission/status", MissionStatus, "mission progress and outcome")
+    mission_outcome = KeySpec("mission/outcome", MissionOutcome, "how the mission ended (put once it has)")
+    clock = KeySpec("clock", Clock, "simulated clock")
+    # Services.
+    health = KeyTemplate("health/{service}", Health, "service health")
+    health_all = health.all("every service's health")
+    alive = KeyTemplate("alive/{service}/{instance}", None, "presence of a service instance (liveliness token)")
+    alive_all = KeySpec("alive/**", None, "every liveliness token")
+    everything = KeySpec("**", None, "every key of this swarm (for a recorder)")
+
     def __post_init__(self) -> None:
         validate_prefix(self.prefix)
-
-    def _vehicle(self, root: str, vid: str, leaf: str) -> str:
-        return f"{self.prefix}/{root}/{validate_id(vid, 'vehicle id')}/{leaf}"
-
-    def plant_pose(self, vid: str) -> str:
-        return self._vehicle("plant", vid, "pose")
-
-    @property
-    def plant_pose_all(self) -> str:
-        return f"{self.prefix}/plant/*/pose"
-
-    def pose(self, vid: str) -> str:
-        return self._vehicle("vehicle", vid, "pose")
-
-    @property
-    def pose_all(self) -> str:
-        return f"{self.prefix}/vehicle/*/pose"
-
-    def command(self, vid: str) -> str:
-        return self._vehicle("vehicle", vid, "cmd")
-
-    @property
-    def command_all(self) -> str:
-        return f"{self.prefix}/vehicle/*/cmd"
-
-    @property
-    def plant_poses(self) -> str:
-        """Swarm-wide PoseBatch of a plant (beside or instead of ``plant/<id>/pose``)."""
-        return f"{self.prefix}/plant/poses"
-
-    @property
-    def poses(self) -> str:
-        """Swarm-wide PoseBatch as the controller sees it (the mission's impairment relay)."""
-        return f"{self.prefix}/vehicle/poses"
-
-    @property
-    def commands(self) -> str:
-        """Swarm-wide CommandBatch of one controller tick (beside ``vehicle/<id>/cmd``)."""
-        return f"{self.prefix}/vehicle/cmds"
-
-    def link(self, vid: str) -> str:
-        return self._vehicle("vehicle", vid, "link")
-
-    @property
-    def link_all(self) -> str:
-        return f"{self.prefix}/vehicle/*/link"
-
-    @property
-    def controller_status(self) -> str:
-        return f"{self.prefix}/controller/status"
-
-    @property
-    def param(self) -> str:
-        """Every parameter change the controller applied, with the tick it acts from (recorded)."""
-        return f"{self.prefix}/controller/param"
-
-    @property
-    def param_set(self) -> str:
-        """Queryable of the controller: change a parameter at run time; the reply is the ack."""
-        return f"{self.prefix}/controller/param/set"
-
-    @property
-    def param_get(self) -> str:
-        """Queryable of the controller: the parameters in force."""
-        return f"{self.prefix}/controller/param/get"
-
-    @property
-    def mission(self) -> str:
-        return f"{self.prefix}/mission"
-
-    @property
-    def mission_poses(self) -> str:
-        """Queryable of the mission service: the latest raw Pose of every vehicle (plant restarts)."""
-        return f"{self.prefix}/mission/poses"
-
-    @property
-    def impairment(self) -> str:
-        return f"{self.prefix}/mission/impairment"
-
-    @property
-    def impairment_set(self) -> str:
-        return f"{self.prefix}/mission/impairment/set"
-
-    @property
-    def mission_status(self) -> str:
-        return f"{self.prefix}/mission/status"
-
-    @property
-    def mission_outcome(self) -> str:
-        """How the mission ended (put once it has, then once a second)."""
-        return f"{self.prefix}/mission/outcome"
-
-    @property
-    def clock(self) -> str:
-        return f"{self.prefix}/clock"
-
-    def health(self, service: str) -> str:
-        return f"{self.prefix}/health/{validate_id(service, 'service')}"
-
-    @property
-    def health_all(self) -> str:
-        return f"{self.prefix}/health/*"
-
-    def alive(self, service: str, instance: str) -> str:
-        return f"{self.prefix}/alive/{validate_id(service, 'service')}/{validate_id(instance, 'instance')}"
-
-    @property
-    def alive_all(self) -> str:
-        return f"{self.prefix}/alive/**"
-
-    @property
-    def everything(self) -> str:
-        """``{prefix}/**``: every key of this swarm (for a recorder)."""
-        return f"{self.prefix}/**"
 
     def _suffix(self, key: str) -> tuple[str, ...] | None:
         head = self.prefix + "/"
@@ -213,30 +179,56 @@ class Keys:
     def vehicle_id_from_key(self, key: str) -> str:
         """The vehicle id in a ``plant/{vid}/pose`` or ``vehicle/{vid}/{pose,cmd,link}`` key."""
         parts = self._suffix(key)
-        if parts is not None and len(parts) == 3 and (
-            (parts[0] == "plant" and parts[2] == "pose")
-            or (parts[0] == "vehicle" and parts[2] in ("pose", "cmd", "link"))
-        ):
-            return validate_id(parts[1], f"vehicle id in key {key!r}")
-        raise ValueError(f"key {key!r} is not a per-vehicle key under {self.prefix!r}")
+        row = _row_for(parts) if parts is not None else None
+        if parts is None or row is None or row.slots != (VID[1:-1],):
+            raise ValueError(f"key {key!r} is not a per-vehicle key under {self.prefix!r}")
+        return parts[row.chunks.index(VID)]
 
     def message_type_for_key(self, key: str) -> type[Any] | None:
         """The message class carried on ``key``, or None (unknown key, or a liveliness token)."""
         parts = self._suffix(key)
-        if parts is None:
-            return None
-        for pattern, cls in _PATTERNS:
-            if len(pattern) == len(parts) and all(
-                p == c or (p == "*" and bool(c) and ID_CHARS.issuperset(c)) for p, c in zip(pattern, parts)
-            ):
-                return cls
-        return None
+        row = _row_for(parts) if parts is not None else None
+        return None if row is None else row.message
 
-    def patterns(self) -> tuple[tuple[str, type], ...]:
+    def patterns(self) -> tuple[tuple[str, type[Any]], ...]:
         """(key expression, message class) for every typed key, wildcards for the per-id ones."""
-        return tuple((f"{self.prefix}/{'/'.join(p)}", cls) for p, cls in _PATTERNS)
+        return tuple((f"{self.prefix}/{row.pattern}", row.message) for row in TYPED_KEYS
+                     if row.message is not None)
+
+
+KEY_TABLE: tuple[KeySpec, ...] = tuple(v for v in vars(Keys).values() if isinstance(v, KeySpec))
+TYPED_KEYS: tuple[KeySpec, ...] = tuple(row for row in KEY_TABLE if row.typed)
+_FIXED: dict[tuple[str, ...], KeySpec] = {row.chunks: row for row in TYPED_KEYS if not row.slots}
+_WITH_IDS: tuple[KeySpec, ...] = tuple(row for row in TYPED_KEYS if row.slots)
+
+
+def _row_for(parts: tuple[str, ...]) -> KeySpec | None:
+    """The typed row whose suffix ``parts`` is (each identifier chunk a valid id), or None."""
+    row = _FIXED.get(parts)
+    if row is not None:
+        return row
+    for row in _WITH_IDS:
+        if len(row.chunks) == len(parts) and all(
+            c == p or (c.startswith("{") and bool(p) and ID_CHARS.issuperset(p)) for c, p in zip(row.chunks, parts)
+        ):
+            return row
+    return None
 
 
 def message_type_for_key(key: str, prefix: str = DEFAULT_PREFIX) -> type[Any] | None:
     """Module-level shortcut of :meth:`Keys.message_type_for_key`."""
     return Keys(prefix).message_type_for_key(key)
+
+
+def table_text() -> str:
+    """The key table as reStructuredText (the end of this module's docstring)."""
+    rows = [(f"``{{p}}/{row.suffix}``", row.message.__name__ if row.message else "(none)", row.doc)
+            for row in KEY_TABLE]
+    widths = [max(len(r[i]) for r in rows + [("key", "message", "meaning")]) for i in range(3)]
+    rule = "  ".join("=" * w for w in widths)
+    line: Callable[[tuple[str, str, str]], str] = lambda r: "  ".join(  # noqa: E731
+        c.ljust(w) for c, w in zip(r, widths)).rstrip()
+    return "\n".join([rule, line(("key", "message", "meaning")), rule, *map(line, rows), rule])
+
+
+__doc__ = f"{__doc__}\n{table_text()}\n"

@@ -1,7 +1,10 @@
 """Typed, versioned messages exchanged between lbcs-swarm processes.
 
-Every message is a frozen, slotted dataclass. Field names carry their unit (``_m``, ``_rad``,
-``_m_s``, ``_ns`` ...). Every message has ``seq`` (uint64, incremented by each publisher) and
+Every message is declared once: a :class:`Message` subclass under ``@message(TYPE_NAME,
+version=..., max_payload=...)``, which makes it a frozen, slotted dataclass (fields in
+declaration order, so positional construction follows the source) with the class constants the
+codec and the schemas read. Field names carry their unit (``_m``, ``_rad``, ``_m_s``, ``_ns``
+...). Every message has ``seq`` (uint64, incremented by each publisher) and
 ``stamp_ns`` (nanoseconds in the system clock domain: the simulated clock when a
 :class:`Clock` is published, else wall ``time.time_ns()``).
 
@@ -12,8 +15,8 @@ them into JSON Schemas. Frames: ENU world frame, x east, y north, theta counter-
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
-from typing import Any, ClassVar
+from dataclasses import Field, dataclass, field, fields
+from typing import Any, Callable, ClassVar, TypeVar, dataclass_transform
 
 import numpy as np
 
@@ -73,13 +76,75 @@ def _vid() -> Any:
     return spec("Vehicle identifier (letters, digits, '_', '.', '-').", ident=True)
 
 
-@dataclass(frozen=True, slots=True)
-class Pose:
+def _batch_ids() -> Any:
+    return spec("Vehicles of this message, each once; entry i of every array belongs to vehicle_ids[i].",
+                ident=True, max_items=MAX_VEHICLES, unique=True)
+
+
+def _arrays_eq(self: Any, other: Any) -> bool:
+    """Field-wise equality, arrays compared item by item (dataclass == would be ambiguous)."""
+    if type(other) is not type(self):
+        return NotImplemented
+    for f in fields(self):
+        a, b = getattr(self, f.name), getattr(other, f.name)
+        if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+            if not np.array_equal(np.asarray(a), np.asarray(b)):
+                return False
+        elif a != b:
+            return False
+    return True
+
+
+class Message:
+    """Base of every wire message: the class constants :func:`message` sets.
+
+    ``TYPE_NAME`` and ``SCHEMA_VERSION`` are the ``_t`` and ``_v`` of every payload,
+    ``MAX_PAYLOAD_BYTES`` bounds an encoded payload (checked before parsing), and ``ARRAYS``
+    names the ``np.ndarray`` fields of a swarm-wide message, in field order (empty otherwise).
+    """
+
+    __slots__ = ()
+    TYPE_NAME: ClassVar[str]
+    SCHEMA_VERSION: ClassVar[int]
+    MAX_PAYLOAD_BYTES: ClassVar[int]
+    ARRAYS: ClassVar[tuple[str, ...]] = ()
+
+
+_M = TypeVar("_M", bound=Message)
+
+
+@dataclass_transform(frozen_default=True, field_specifiers=(field, Field, spec, array_spec, _seq, _stamp, _vid, _batch_ids))
+def message(type_name: str, *, version: int,
+            max_payload: int = DEFAULT_MAX_PAYLOAD) -> Callable[[type[_M]], type[_M]]:
+    """Declare a wire message: ``@message("Pose", version=1)`` over ``class Pose(Message)``.
+
+    The class becomes a frozen, slotted dataclass with ``TYPE_NAME``, ``SCHEMA_VERSION`` and
+    ``MAX_PAYLOAD_BYTES`` set. A class with array fields (``array_spec``) gets ``ARRAYS`` and an
+    item-wise ``==`` (dataclass equality of arrays would be ambiguous) and is unhashable.
+    """
+    if not type_name.isidentifier() or version < 1 or max_payload < 1:
+        raise ValueError(f"message({type_name!r}, version={version}, max_payload={max_payload}): "
+                         "an identifier, a version >= 1 and a positive payload bound")
+
+    def declare(cls: type[_M]) -> type[_M]:
+        if not issubclass(cls, Message):
+            raise TypeError(f"@message({type_name!r}): {cls.__name__} must subclass interfaces.messages.Message")
+        arrays = tuple(name for name, value in vars(cls).items()
+                       if isinstance(value, Field) and value.metadata.get("dtype"))
+        cls.TYPE_NAME, cls.SCHEMA_VERSION, cls.MAX_PAYLOAD_BYTES = type_name, version, max_payload
+        if arrays:
+            cls.ARRAYS = arrays
+            setattr(cls, "__eq__", _arrays_eq)
+            setattr(cls, "__hash__", None)
+        return dataclass(frozen=True, slots=True, eq=not arrays)(cls)
+
+    return declare
+
+
+@message("Pose", version=1)
+class Pose(Message):
     """Pose of one vehicle (ENU world frame) and the command the plant is applying."""
 
-    TYPE_NAME: ClassVar[str] = "Pose"
-    SCHEMA_VERSION: ClassVar[int] = 1
-    MAX_PAYLOAD_BYTES: ClassVar[int] = DEFAULT_MAX_PAYLOAD
 
     vehicle_id: str = _vid()
     seq: int = _seq()
@@ -92,13 +157,10 @@ class Pose:
     w_rad_s: float = spec("Turn-rate command being applied by the plant, rad/s (CCW positive).")
 
 
-@dataclass(frozen=True, slots=True)
-class Command:
+@message("Command", version=1)
+class Command(Message):
     """Velocity command for one vehicle, computed by the controller."""
 
-    TYPE_NAME: ClassVar[str] = "Command"
-    SCHEMA_VERSION: ClassVar[int] = 1
-    MAX_PAYLOAD_BYTES: ClassVar[int] = DEFAULT_MAX_PAYLOAD
 
     vehicle_id: str = _vid()
     seq: int = _seq()
@@ -115,14 +177,10 @@ class Command:
     hold: bool = spec("True: zero command because the pose is stale/missing or the controller is stopping.")
 
 
-@dataclass(frozen=True, slots=True)
-class ControllerStatus:
+# Per-vehicle tuples for up to MAX_VEHICLES vehicles (about 10 bytes per vehicle each).
+@message("ControllerStatus", version=1, max_payload=BATCH_MAX_PAYLOAD)
+class ControllerStatus(Message):
     """Per-tick summary published by the controller."""
-
-    TYPE_NAME: ClassVar[str] = "ControllerStatus"
-    SCHEMA_VERSION: ClassVar[int] = 1
-    # Per-vehicle tuples for up to MAX_VEHICLES vehicles (about 10 bytes per vehicle each).
-    MAX_PAYLOAD_BYTES: ClassVar[int] = BATCH_MAX_PAYLOAD
 
     seq: int = _seq()
     stamp_ns: int = _stamp()
@@ -154,13 +212,9 @@ class ControllerStatus:
         return None
 
 
-@dataclass(frozen=True, slots=True)
-class Mission:
+@message("Mission", version=1, max_payload=1024 * 1024)
+class Mission(Message):
     """The mission being run: its id and the full scenario (late joiners query it)."""
-
-    TYPE_NAME: ClassVar[str] = "Mission"
-    SCHEMA_VERSION: ClassVar[int] = 1
-    MAX_PAYLOAD_BYTES: ClassVar[int] = 1024 * 1024
 
     seq: int = _seq()
     stamp_ns: int = _stamp()
@@ -175,13 +229,9 @@ class Mission:
         return None
 
 
-@dataclass(frozen=True, slots=True)
-class Impairment:
+@message("Impairment", version=1)
+class Impairment(Message):
     """Impairment levels of the live pose path and the paper's measurement noise."""
-
-    TYPE_NAME: ClassVar[str] = "Impairment"
-    SCHEMA_VERSION: ClassVar[int] = 1
-    MAX_PAYLOAD_BYTES: ClassVar[int] = DEFAULT_MAX_PAYLOAD
 
     seq: int = _seq()
     stamp_ns: int = _stamp()
@@ -202,13 +252,9 @@ class Impairment:
                 or self.jitter_ms > 0.0 or self.drop_prob > 0.0)
 
 
-@dataclass(frozen=True, slots=True)
-class MissionStatus:
+@message("MissionStatus", version=1)
+class MissionStatus(Message):
     """Progress and outcome of the mission."""
-
-    TYPE_NAME: ClassVar[str] = "MissionStatus"
-    SCHEMA_VERSION: ClassVar[int] = 1
-    MAX_PAYLOAD_BYTES: ClassVar[int] = DEFAULT_MAX_PAYLOAD
 
     seq: int = _seq()
     stamp_ns: int = _stamp()
@@ -231,13 +277,9 @@ class MissionStatus:
         return None
 
 
-@dataclass(frozen=True, slots=True)
-class Clock:
+@message("Clock", version=1)
+class Clock(Message):
     """Simulated clock, published by a simulating plant; stamp_ns is the simulated time."""
-
-    TYPE_NAME: ClassVar[str] = "Clock"
-    SCHEMA_VERSION: ClassVar[int] = 1
-    MAX_PAYLOAD_BYTES: ClassVar[int] = DEFAULT_MAX_PAYLOAD
 
     seq: int = _seq()
     stamp_ns: int = _stamp()
@@ -245,13 +287,9 @@ class Clock:
     paused: bool = spec("True while simulated time is frozen.")
 
 
-@dataclass(frozen=True, slots=True)
-class Health:
+@message("Health", version=1)
+class Health(Message):
     """Periodic health report of one service instance."""
-
-    TYPE_NAME: ClassVar[str] = "Health"
-    SCHEMA_VERSION: ClassVar[int] = 1
-    MAX_PAYLOAD_BYTES: ClassVar[int] = DEFAULT_MAX_PAYLOAD
 
     seq: int = _seq()
     stamp_ns: int = _stamp()
@@ -265,13 +303,9 @@ class Health:
     detail: str = spec("Free text.")
 
 
-@dataclass(frozen=True, slots=True)
-class LinkHealth:
+@message("LinkHealth", version=1)
+class LinkHealth(Message):
     """State of the MAVLink link to one vehicle (published by the MAVLink bridge)."""
-
-    TYPE_NAME: ClassVar[str] = "LinkHealth"
-    SCHEMA_VERSION: ClassVar[int] = 1
-    MAX_PAYLOAD_BYTES: ClassVar[int] = DEFAULT_MAX_PAYLOAD
 
     seq: int = _seq()
     stamp_ns: int = _stamp()
@@ -283,13 +317,9 @@ class LinkHealth:
     system_id: int = spec("MAVLink system id of the vehicle.", lo=0, hi=255)
 
 
-@dataclass(frozen=True, slots=True)
-class MissionOutcome:
+@message("MissionOutcome", version=1, max_payload=8 * 1024 * 1024)
+class MissionOutcome(Message):
     """How the mission ended, judged from what the vehicles reported (published once it has)."""
-
-    TYPE_NAME: ClassVar[str] = "MissionOutcome"
-    SCHEMA_VERSION: ClassVar[int] = 1
-    MAX_PAYLOAD_BYTES: ClassVar[int] = 8 * 1024 * 1024
 
     seq: int = _seq()
     stamp_ns: int = _stamp()
@@ -317,15 +347,11 @@ class MissionOutcome:
         return None
 
 
-@dataclass(frozen=True, slots=True)
-class ParamChange:
+@message("ParamChange", version=1, max_payload=8 * 1024 * 1024)
+class ParamChange(Message):
     """A run-time change of one controller parameter (``lbcs param set``): the request (a query
     on ``controller/param/set``), the controller's answer to it, and, once applied, the record
     the controller puts on ``controller/param`` (what ``lbcs rerun`` replays)."""
-
-    TYPE_NAME: ClassVar[str] = "ParamChange"
-    SCHEMA_VERSION: ClassVar[int] = 1
-    MAX_PAYLOAD_BYTES: ClassVar[int] = 8 * 1024 * 1024
 
     seq: int = _seq()
     stamp_ns: int = _stamp()
@@ -344,13 +370,9 @@ class ParamChange:
                               "or a rejection.", lo=-1, hi=INT64_MAX)
 
 
-@dataclass(frozen=True, slots=True)
-class ParamValues:
+@message("ParamValues", version=1, max_payload=8 * 1024 * 1024)
+class ParamValues(Message):
     """The controller's run-time parameters now in force (the answer to ``lbcs param get``)."""
-
-    TYPE_NAME: ClassVar[str] = "ParamValues"
-    SCHEMA_VERSION: ClassVar[int] = 1
-    MAX_PAYLOAD_BYTES: ClassVar[int] = 8 * 1024 * 1024
 
     seq: int = _seq()
     stamp_ns: int = _stamp()
@@ -361,23 +383,6 @@ class ParamValues:
     changes: int = spec("Run-time changes applied so far.", lo=0, hi=UINT64_MAX)
 
 
-def _batch_ids() -> Any:
-    return spec("Vehicles of this message, each once; entry i of every array belongs to vehicle_ids[i].",
-                ident=True, max_items=MAX_VEHICLES, unique=True)
-
-
-def _arrays_eq(self: Any, other: Any) -> bool:
-    """Field-wise equality, arrays compared item by item (dataclass == would be ambiguous)."""
-    if type(other) is not type(self):
-        return NotImplemented
-    for f in fields(self):
-        a, b = getattr(self, f.name), getattr(other, f.name)
-        if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
-            if not np.array_equal(np.asarray(a), np.asarray(b)):
-                return False
-        elif a != b:
-            return False
-    return True
 
 
 def _lengths_problem(msg: Any, names: tuple[str, ...]) -> str | None:
@@ -389,18 +394,12 @@ def _lengths_problem(msg: Any, names: tuple[str, ...]) -> str | None:
     return None
 
 
-@dataclass(frozen=True, slots=True, eq=False)
-class PoseBatch:
+@message("PoseBatch", version=1, max_payload=BATCH_MAX_PAYLOAD)
+class PoseBatch(Message):
     """Poses of many vehicles (one plant, or a relay) in one message: ids once, then arrays.
 
     Entry i is the same pose a per-vehicle Pose of vehicle_ids[i] would carry, with its own
     pose_seq and pose_stamp_ns (what a Command names); seq and stamp_ns are the batch's."""
-
-    TYPE_NAME: ClassVar[str] = "PoseBatch"
-    SCHEMA_VERSION: ClassVar[int] = 1
-    MAX_PAYLOAD_BYTES: ClassVar[int] = BATCH_MAX_PAYLOAD
-    __eq__ = _arrays_eq
-    __hash__ = None  # type: ignore[assignment]
 
     seq: int = _seq()
     stamp_ns: int = spec("Time the batch was published, ns, system clock domain; no pose in it is "
@@ -418,9 +417,6 @@ class PoseBatch:
     v_m_s: np.ndarray = array_spec("Forward speed command being applied, m/s, float64.", "float64")
     w_rad_s: np.ndarray = array_spec("Turn-rate command being applied, rad/s, float64.", "float64")
 
-    ARRAYS: ClassVar[tuple[str, ...]] = ("pose_seq", "pose_stamp_ns", "x_m", "y_m", "theta_rad",
-                                         "v_m_s", "w_rad_s")
-
     def check(self) -> str | None:
         problem = _lengths_problem(self, self.ARRAYS)
         if problem is None and len(self.pose_stamp_ns) and int(self.pose_stamp_ns.max()) > self.stamp_ns:
@@ -430,17 +426,11 @@ class PoseBatch:
         return problem
 
 
-@dataclass(frozen=True, slots=True, eq=False)
-class CommandBatch:
+@message("CommandBatch", version=1, max_payload=BATCH_MAX_PAYLOAD)
+class CommandBatch(Message):
     """Velocity commands of one controller tick for many vehicles: ids once, then arrays.
 
     Entry i means what a per-vehicle Command of vehicle_ids[i] at this tick would."""
-
-    TYPE_NAME: ClassVar[str] = "CommandBatch"
-    SCHEMA_VERSION: ClassVar[int] = 1
-    MAX_PAYLOAD_BYTES: ClassVar[int] = BATCH_MAX_PAYLOAD
-    __eq__ = _arrays_eq
-    __hash__ = None  # type: ignore[assignment]
 
     seq: int = _seq()
     stamp_ns: int = _stamp()
@@ -457,15 +447,12 @@ class CommandBatch:
     hold: np.ndarray = array_spec("True: zero command (stale or missing pose, or stopping); one byte "
                                   "per vehicle, 0 or 1.", "bool")
 
-    ARRAYS: ClassVar[tuple[str, ...]] = ("v_m_s", "w_rad_s", "vx_m_s", "vy_m_s", "pose_seq",
-                                         "pose_stamp_ns", "hold")
-
     def check(self) -> str | None:
         return _lengths_problem(self, self.ARRAYS)
 
 
-MESSAGE_TYPES: tuple[type[Any], ...] = (
-    Pose, Command, ControllerStatus, Mission, Impairment, MissionStatus, Clock, Health, LinkHealth,
-    MissionOutcome, ParamChange, ParamValues, PoseBatch, CommandBatch,
-)
-MESSAGE_TYPES_BY_NAME: dict[str, type[Any]] = {cls.TYPE_NAME: cls for cls in MESSAGE_TYPES}
+# Every message declared above, in declaration order (the codec, the schemas and the recorder
+# iterate this).
+MESSAGE_TYPES: tuple[type[Message], ...] = tuple(
+    v for v in tuple(globals().values()) if isinstance(v, type) and issubclass(v, Message) and v is not Message)
+MESSAGE_TYPES_BY_NAME: dict[str, type[Message]] = {cls.TYPE_NAME: cls for cls in MESSAGE_TYPES}

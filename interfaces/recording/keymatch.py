@@ -1,42 +1,57 @@
-"""Zenoh-style key-expression matching, for filtering recorded channels by key."""
+"""Key-expression matching for recorded channels: Zenoh's own (``zenoh.KeyExpr``), not a copy.
+
+A recording's topics are the Zenoh keys the messages were put on, so a filter is a Zenoh key
+expression with Zenoh's grammar: ``*`` one whole chunk, ``**`` any number of chunks (even none),
+``$*`` part of a chunk (``ugv$*``). Importing and using zenoh costs about 3 ms (25 ms cold), small
+beside numpy's import, so the offline tools use it too.
+"""
 
 from __future__ import annotations
 
-import fnmatch
 from typing import Callable, Sequence
+
+import zenoh
+
+
+def key_expr(expr: str) -> zenoh.KeyExpr:
+    """``expr`` as a Zenoh key expression (canonised: ``a/**/**`` is ``a/**``).
+
+    ValueError names the expression and Zenoh's reason (``ugv*`` is not one: Zenoh writes
+    ``ugv$*``).
+    """
+    if not isinstance(expr, str) or not expr:
+        raise ValueError(f"key expression {expr!r}: must be a non-empty string")
+    try:
+        return zenoh.KeyExpr.autocanonize(expr)
+    except zenoh.ZError as exc:
+        reason = str(exc).split(" at /")[0]  # drop the Rust source location
+        raise ValueError(f"key expression {expr!r}: {reason}") from None
 
 
 def key_matches(expr: str, key: str) -> bool:
-    """Zenoh-style match: ``*`` is one non-empty chunk, ``**`` any number of chunks (even 0)."""
-    e, k = expr.split("/"), key.split("/")
-
-    def rec(i: int, j: int) -> bool:
-        if i == len(e):
-            return j == len(k)
-        if e[i] == "**":
-            return any(rec(i + 1, jj) for jj in range(j, len(k) + 1))
-        if j == len(k):
-            return False
-        if e[i] == "*":
-            return bool(k[j]) and rec(i + 1, j + 1)
-        if "*" in e[i]:  # chunk with a partial wildcard, e.g. "ugv*"
-            return fnmatch.fnmatchcase(k[j], e[i]) and rec(i + 1, j + 1)
-        return e[i] == k[j] and rec(i + 1, j + 1)
-
-    return rec(0, 0)
+    """True when the key expression ``expr`` includes the key (or expression) ``key``."""
+    return key_expr(expr).includes(key_expr(key))
 
 
 def matcher(keys: str | Sequence[str] | None) -> Callable[[str], bool] | None:
-    """A cached predicate for ``key_matches(any of keys, key)``; None when ``keys`` is None."""
+    """A cached predicate for "``key`` is included in any of ``keys``"; None when ``keys`` is None.
+
+    Every expression is checked here (ValueError names a bad one), before any key is matched.
+    """
     if keys is None:
         return None
-    exprs = [keys] if isinstance(keys, str) else list(keys)
+    exprs = [key_expr(x) for x in ([keys] if isinstance(keys, str) else list(keys))]
     cache: dict[str, bool] = {}
 
     def match(key: str) -> bool:
         hit = cache.get(key)
         if hit is None:
-            hit = cache[key] = any(key_matches(x, key) for x in exprs)
+            try:
+                k = zenoh.KeyExpr(key)
+            except zenoh.ZError:  # not a Zenoh key (a derived Foxglove topic such as /scene)
+                hit = cache[key] = False
+            else:
+                hit = cache[key] = any(x.includes(k) for x in exprs)
         return hit
 
     return match

@@ -58,11 +58,12 @@ def declare_sync_queryable(session, prefix: str, name: str, info=None):
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from services.core.args import key_expression
     from services.core.service import add_common_args
 
     parser.add_argument("file", metavar="FILE", help="MCAP recording (lbcs record)")
     parser.add_argument("--rate", type=float, default=1.0, help="speed factor (2 = twice as fast; default 1)")
-    parser.add_argument("--keys", action="append", default=None, metavar="EXPR",
+    parser.add_argument("--keys", action="append", default=None, metavar="EXPR", type=key_expression,
                         help="key expression(s) to replay, e.g. 'lbcs/default/plant/**' (repeatable; default all)")
     parser.add_argument("--start", type=float, default=None, metavar="S",
                         help="start at S seconds from the first recorded message")

@@ -90,6 +90,7 @@ def test_patterns_cover_every_typed_key() -> None:
     pats = dict(Keys().patterns())
     assert pats["lbcs/default/vehicle/*/cmd"] is Command
     assert pats["lbcs/default/mission"] is Mission
-    assert len(pats) == 18
+    assert len(pats) == 19  # with mission/poses, the queryable whose replies are Pose
+    assert pats["lbcs/default/mission/poses"] is Pose
     assert pats["lbcs/default/controller/param"] is ParamChange
     assert pats["lbcs/default/mission/outcome"] is MissionOutcome
