@@ -38,6 +38,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sweep": ("services.sweep.cli", "parameter sweeps of scenarios, offline or live, with tables and plots"),
     "topic": ("services.tools.topic", "bus keys: list (types, rates), echo KEY (decoded), hz KEY (rate)"),
     "node": ("services.tools.node", "service instances on the bus: liveliness and latest health"),
+    "ros2": ("services.nodes.ros2.node", "the swarm as ROS 2 topics on rmw_zenoh (Odometry, cmd_vel, /diagnostics)"),
 }
 
 

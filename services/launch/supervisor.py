@@ -33,7 +33,7 @@ from services.core.service import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_U
 if TYPE_CHECKING:
     from services.launch.secure_profile import SecureProfile
 
-STOP_ORDER = ("controller", "bridge", "plant", "mavsim", "mission", "recorder", "router")
+STOP_ORDER = ("controller", "bridge", "plant", "mavsim", "mission", "ros2", "recorder", "router")
 MAX_BACKOFF_S = 8.0
 # Simulated time that stands still this long (wall s) while services run ends the run.
 SIM_TIME_STOPPED_S = 120.0
@@ -271,10 +271,25 @@ class Launcher:
         ctrl += ["--form", a.form] if a.form else []
         if not self._start_and_wait("controller", ctrl):
             return self._failed_start("controller")
+        if getattr(a, "ros2", False) and not self._start_and_wait("ros2", self._ros2_argv(common)):
+            return self._failed_start("ros2")
         if not a.quiet:
             print(f"lbcs up: all services running{self._running_note()} on {self.endpoint}, prefix "
                   f"{a.prefix} (logs in {self.log_dir})", flush=True)
         return self._follow()
+
+    def _ros2_argv(self, common: list[str]) -> list[str]:
+        """``lbcs ros2`` beside the system (``--ros2``): its ROS side as asked, or the default
+        (rmw_zenohd at 7447, or its own router when this system holds 7447: said once here)."""
+        from services.nodes.ros2.endpoints import resolve_ros_side
+
+        a = self.args
+        side = resolve_ros_side(tuple(a.ros_connect), tuple(a.ros_listen), (self.endpoint,))
+        if side.note and not a.quiet:
+            print(f"lbcs up: ROS 2: {side.note}", flush=True)
+        argv = ["ros2", *common, *(["--ros-domain-id", str(a.ros_domain_id)] if a.ros_domain_id is not None else [])]
+        argv += [x for ep in side.connect for x in ("--ros-connect", ep)]
+        return argv + [x for ep in side.listen for x in ("--ros-listen", ep)]
 
     def _start_and_wait(self, name: str, argv: list[str]) -> bool:
         self.start(name, argv)
@@ -301,7 +316,7 @@ class Launcher:
         return EXIT_USAGE if dead is not None and dead.proc.returncode == EXIT_USAGE else EXIT_FAILED
 
     # -- supervision ---------------------------------------------------------------------------
-    RESPAWN = frozenset({"controller", "plant", "mission", "recorder", "bridge"})
+    RESPAWN = frozenset({"controller", "plant", "mission", "recorder", "bridge", "ros2"})
 
     def _respawn_argv(self, child: Child) -> list[str]:
         """The argv of a restart: a recorder writes a new file (the old one stays readable)."""

@@ -86,6 +86,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--keep-credentials", metavar="DIR", default=None,
                         help="with --secure: generate the credentials in DIR and keep them, for other "
                              "tools during the run (lbcs impair --zenoh-config DIR/operator.json5, ...)")
+    parser.add_argument("--ros2", action="store_true",
+                        help="also publish the swarm as ROS 2 topics on rmw_zenoh (lbcs ros2: per-vehicle "
+                             "Odometry and cmd_vel, /diagnostics, /clock; docs/ros2.md)")
+    from services.nodes.ros2.endpoints import add_ros_arguments
+
+    add_ros_arguments(parser)
     add_mavlink_arguments(parser)
 
 
@@ -109,6 +115,13 @@ def run(args: argparse.Namespace) -> int:
         validate_endpoint(args.listen)
     except ValueError as exc:
         print(f"error: --listen: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if getattr(args, "ros2", False) and getattr(args, "secure", False):
+        print("error: --ros2 with --secure: the secure profile has no credential for the ROS 2 bridge yet; "
+              "run lbcs ros2 with an observer's --zenoh-config beside it (docs/ros2.md)", file=sys.stderr)
+        return EXIT_USAGE
+    if not getattr(args, "ros2", False) and (args.ros_connect or args.ros_listen or args.ros_domain_id is not None):
+        print("error: --ros-domain-id, --ros-connect and --ros-listen need --ros2", file=sys.stderr)
         return EXIT_USAGE
     if args.max_restarts < 0:
         print(f"error: --max-restarts = {args.max_restarts}: must be >= 0", file=sys.stderr)
