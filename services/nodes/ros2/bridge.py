@@ -6,7 +6,7 @@ Rates (wall time: they are what a viewer sees): every vehicle's Odometry and Twi
 ``rate_hz``, lowered so that the two together stay within ``budget`` samples a second (n = 1000
 at the default 4000/s: 2 Hz each); the vehicles are spread over the ticks (vehicle i on the ticks
 where (tick + i) % k == 0), so the CPU is used evenly, not in bursts. A vehicle is published only
-when it has a newer stamp than the last one put: a silent source gives a silent topic, as in ROS.
+when something arrived for it since it was last put: a silent source gives a silent topic, as in ROS.
 """
 
 from __future__ import annotations
@@ -74,8 +74,12 @@ class BridgeState:
         self.cmd = {k: np.zeros(n, dtype=np.int64 if k == "stamp_ns" else float) for k in self.CMD}
         self.pose["stamp_ns"][:] = -1
         self.cmd["stamp_ns"][:] = -1
-        self._pose_put = np.full(n, -1, dtype=np.int64)  # stamp of the last pose put, per vehicle
-        self._cmd_put = np.full(n, -1, dtype=np.int64)
+        # Per vehicle: how many updates arrived, and how many had when it was last put. (A
+        # version, not the stamp: a stopping controller's zero command may carry its last tick's.)
+        self._pose_ver = np.zeros(n, dtype=np.int64)
+        self._pose_put = np.zeros(n, dtype=np.int64)
+        self._cmd_ver = np.zeros(n, dtype=np.int64)
+        self._cmd_put = np.zeros(n, dtype=np.int64)
         self._phase = np.arange(n) % schedule.every
         self._lock = threading.Lock()
         self.mission: MissionStatus | None = None
@@ -91,6 +95,7 @@ class BridgeState:
             for name, src in (("x_m", msg.x_m), ("y_m", msg.y_m), ("theta_rad", msg.theta_rad),
                               ("v_m_s", msg.v_m_s), ("w_rad_s", msg.w_rad_s), ("stamp_ns", msg.pose_stamp_ns)):
                 self.pose[name][idx] = src[rows]
+            self._pose_ver[idx] += 1
 
     def on_pose(self, msg: Pose, key: str, rx_ns: int = 0) -> None:
         i = self.inputs.accept(msg, key)
@@ -99,6 +104,7 @@ class BridgeState:
         with self._lock:
             for name in self.POSE:
                 self.pose[name][i] = getattr(msg, name)
+            self._pose_ver[i] += 1
 
     def on_command_batch(self, msg: CommandBatch, key: str, rx_ns: int = 0) -> None:
         rows, idx = self.inputs.accept_batch(msg, key, msg.stamp_ns)
@@ -106,6 +112,7 @@ class BridgeState:
             self.cmd["v_m_s"][idx] = msg.v_m_s[rows]
             self.cmd["w_rad_s"][idx] = msg.w_rad_s[rows]
             self.cmd["stamp_ns"][idx] = msg.stamp_ns
+            self._cmd_ver[idx] += 1
 
     def on_command(self, msg: Command, key: str, rx_ns: int = 0) -> None:
         i = self.inputs.accept(msg, key)
@@ -113,6 +120,7 @@ class BridgeState:
             return
         with self._lock:
             self.cmd["v_m_s"][i], self.cmd["w_rad_s"][i], self.cmd["stamp_ns"][i] = msg.v_m_s, msg.w_rad_s, msg.stamp_ns
+            self._cmd_ver[i] += 1
 
     def on_mission_status(self, msg: MissionStatus, key: str = "", rx_ns: int = 0) -> None:
         self.mission = msg
@@ -131,12 +139,12 @@ class BridgeState:
         """The vehicles whose turn it is and that have something new, marked as put."""
         turn = self._phase == (-tick) % self.schedule.every
         with self._lock:
-            pose_idx = np.flatnonzero(turn & (self.pose["stamp_ns"] > self._pose_put))
-            cmd_idx = np.flatnonzero(turn & (self.cmd["stamp_ns"] > self._cmd_put))
-            pose = {k: v[pose_idx].copy() for k, v in self.pose.items()}
-            cmd = {k: v[cmd_idx].copy() for k, v in self.cmd.items()}
-            self._pose_put[pose_idx] = pose["stamp_ns"]
-            self._cmd_put[cmd_idx] = cmd["stamp_ns"]
+            pose_idx = np.flatnonzero(turn & (self._pose_ver > self._pose_put))
+            cmd_idx = np.flatnonzero(turn & (self._cmd_ver > self._cmd_put))
+            pose = {k: v[pose_idx] for k, v in self.pose.items()}  # fancy indexing copies
+            cmd = {k: v[cmd_idx] for k, v in self.cmd.items()}
+            self._pose_put[pose_idx] = self._pose_ver[pose_idx]
+            self._cmd_put[cmd_idx] = self._cmd_ver[cmd_idx]
         clock = None
         if self._clock_ns > self._clock_put:
             clock = self._clock_put = self._clock_ns

@@ -183,7 +183,7 @@ def controller_diag(prefix: str, cs: ControllerStatus) -> DiagStatus:
         ("tick", str(cs.tick)), ("subsystem", str(cs.subsystem)), ("n_subsystems", str(cs.n_subsystems)),
         ("distance_to_target_m", _num(cs.distance_to_target_m)), ("centroid_x_m", _num(cs.centroid_x_m)),
         ("centroid_y_m", _num(cs.centroid_y_m)), ("missed_ticks", str(cs.missed_ticks)),
-        ("held", str(len(cs.stale))), ("compute_ms", _num(cs.compute_ns * 1e-6)),
+        ("held", str(len(cs.stale))), ("compute_ms", _num(cs.compute_ns / 1e6)),
         ("converged", str(cs.converged).lower()), ("stalled", str(cs.stalled).lower())]
     values += [(f"lyapunov_L{p}", _num(v)) for p, v in enumerate(cs.lyapunov, start=1)]
     return DiagStatus(level, f"{prefix}: controller", message, cs.mission_id, tuple(values))
@@ -196,7 +196,7 @@ def health_diag(prefix: str, h: Health, stale: bool) -> DiagStatus:
     values: list[tuple[str, str]] = [("state", h.state), ("instance", h.instance), ("received", str(h.received)),
                                      ("rejected", str(h.rejected)), ("rate_hz", _num(h.rate_hz))]
     values += [(f"rejected: {k}", str(v)) for k, v in sorted(h.rejected_by_reason.items())[:16]]
-    return DiagStatus(level, f"{prefix}: {h.service}", message, h.instance, tuple(values))
+    return DiagStatus(level, f"{prefix}: service {h.service}", message, h.instance, tuple(values))
 
 
 def type_table(codec: RosCodec) -> Sequence[tuple[str, str]]:
