@@ -43,6 +43,7 @@ from interfaces.session import SessionConfig, SessionOpenError, build_zenoh_conf
 from services.core.exit_codes import EXIT_FAILED, EXIT_OK, EXIT_USAGE
 from services.nodes.ros2 import graph
 from services.nodes.ros2.bridge import BridgeState, schedule_for
+from services.nodes.ros2.cdr_batch import OdometryBatch, TwistBatch
 from services.nodes.ros2.convert import (
     CLOCK, DIAGNOSTIC_ARRAY, DISTROS, ODOMETRY, TWIST_STAMPED, RosCodec, controller_diag, health_diag,
     mission_diag, split_stamp, yaw_quaternion,
@@ -155,9 +156,9 @@ class Ros2Node:
                                     TWIST_STAMPED) for v in vehicle_ids]
         self.diag = self._publisher("/diagnostics", types[DIAGNOSTIC_ARRAY].type_hash, DIAGNOSTIC_ARRAY)
         self.clock = self._publisher("/clock", types[CLOCK].type_hash, CLOCK)
-        world = args.world_frame
-        self._odom_msgs = [self.codec.odometry(world, f"{self.names[v]}/base_link") for v in vehicle_ids]
-        self._cmd_msgs = [self.codec.twist_stamped(f"{self.names[v]}/base_link") for v in vehicle_ids]
+        frames = [f"{self.names[v]}/base_link" for v in vehicle_ids]
+        self._odom_cdr = OdometryBatch(self.codec, args.world_frame, frames)
+        self._cmd_cdr = TwistBatch(self.codec, frames)
         self.published = 0
         self._subscribe()
 
@@ -207,27 +208,25 @@ class Ros2Node:
             self.svc.stop.wait(max(0.0, due - time.monotonic()))
 
     def _put_vehicles(self, tick: int) -> int:
-        due = self.state.due(tick)
-        codec, count = self.codec, 0
+        due, count = self.state.due(tick), 0
         if len(due.pose_idx):
-            sec, nsec = split_stamp(due.pose["stamp_ns"])
-            qz, qw = yaw_quaternion(due.pose["theta_rad"])
-            x, y, v, w = (due.pose[n].tolist() for n in ("x_m", "y_m", "v_m_s", "w_rad_s"))
-            for j, i in enumerate(due.pose_idx.tolist()):
-                msg = self._odom_msgs[i]
-                codec.fill_odometry(msg, int(sec[j]), int(nsec[j]), x[j], y[j], float(qz[j]), float(qw[j]), v[j], w[j])
-                self.odom[i].put(codec.serialize(msg, ODOMETRY))
-            count += len(due.pose_idx)
+            p = due.pose
+            sec, nsec = split_stamp(p["stamp_ns"])
+            qz, qw = yaw_quaternion(p["theta_rad"])
+            payloads = self._odom_cdr.payloads(due.pose_idx, sec, nsec, p["x_m"], p["y_m"], qz, qw,
+                                               p["v_m_s"], p["w_rad_s"])
+            for i, payload in zip(due.pose_idx.tolist(), payloads):
+                self.odom[i].put(payload)
+            count += len(payloads)
         if len(due.cmd_idx):
-            sec, nsec = split_stamp(due.cmd["stamp_ns"])
-            v, w = due.cmd["v_m_s"].tolist(), due.cmd["w_rad_s"].tolist()
-            for j, i in enumerate(due.cmd_idx.tolist()):
-                msg = self._cmd_msgs[i]
-                codec.fill_twist(msg, int(sec[j]), int(nsec[j]), v[j], w[j])
-                self.cmd[i].put(codec.serialize(msg, TWIST_STAMPED))
-            count += len(due.cmd_idx)
+            c = due.cmd
+            sec, nsec = split_stamp(c["stamp_ns"])
+            payloads = self._cmd_cdr.payloads(due.cmd_idx, sec, nsec, c["v_m_s"], c["w_rad_s"])
+            for i, payload in zip(due.cmd_idx.tolist(), payloads):
+                self.cmd[i].put(payload)
+            count += len(payloads)
         if due.clock_ns is not None and self.svc.args.sim_time:
-            self.clock.put(codec.serialize(codec.clock(due.clock_ns), CLOCK))
+            self.clock.put(self.codec.serialize(self.codec.clock(due.clock_ns), CLOCK))
             count += 1
         return count
 

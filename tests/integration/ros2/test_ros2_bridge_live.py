@@ -4,7 +4,7 @@ directly. Everything the ROS side receives is read with rmw_zenoh_reader (a grap
 from rmw_zenoh's sources, mcap_ros2's CDR reader) and checked against what the plant and the
 controller put on the lbcs side at the same stamps.
 
-One mission (short_mission at 5x, about 15-25 s wall) serves every test of this module.
+One mission (short_mission at 8x, about 15-30 s wall) serves every test of this module.
 """
 
 from __future__ import annotations
@@ -93,6 +93,13 @@ def _stdout_lines(proc: subprocess.Popen, lines: list[str]) -> None:
         lines.append(line)
 
 
+def _accepts(port: int) -> bool:
+    import socket
+
+    with socket.socket() as s:
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
 def _all_gone(reader: RosGraphReader, tokens: set[str]) -> bool:
     return tokens <= reader.deleted and not (tokens & reader.tokens)
 
@@ -110,7 +117,7 @@ def run(tmp_path_factory) -> Run:
     t0 = time.time_ns()
     up = subprocess.Popen(
         [sys.executable, "-m", "services.cli", "up", str(ROOT / "scenarios" / "short_mission.toml"),
-         "--speedup", "5", "--listen", f"tcp/127.0.0.1:{lbcs_port}", "--ros2",
+         "--speedup", "8", "--listen", f"tcp/127.0.0.1:{lbcs_port}", "--ros2",
          "--ros-connect", f"tcp/127.0.0.1:{router_port}", "--log-dir", str(tmp / "logs"),
          "--json", str(tmp / "summary.json"), "--timeout", "150"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -118,8 +125,7 @@ def run(tmp_path_factory) -> Run:
     threading.Thread(target=_stdout_lines, args=(up, lines), daemon=True).start()
     lbcs = standalone = None
     try:
-        wait_for(lambda: any("all services running" in ln for ln in lines) or up.poll() is not None, 120,
-                 "lbcs up --ros2 to start")
+        wait_for(lambda: _accepts(lbcs_port) or up.poll() is not None, 60, "lbcs up to listen")
         assert up.poll() is None, "".join(lines)
         truth = Truth()
         lbcs = open_session(SessionConfig(mode="peer", connect=(f"tcp/127.0.0.1:{lbcs_port}",)))
