@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from typing import Any
@@ -40,6 +39,7 @@ from interfaces.messages import (
 )
 from interfaces.session import SessionConfig, SessionOpenError, build_zenoh_config
 
+from services.core.args import positive
 from services.core.exit_codes import EXIT_FAILED, EXIT_OK, EXIT_USAGE
 from services.nodes.ros2 import graph
 from services.nodes.ros2.bridge import BridgeState, schedule_for
@@ -56,16 +56,6 @@ DEFAULT_BUDGET = 4000.0
 QOS = graph.QoS()  # reliable, volatile, keep-last 10: rclcpp's default publisher QoS
 
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: not a number") from None
-    if not (value > 0 and math.isfinite(value)):
-        raise argparse.ArgumentTypeError(f"{text}: must be a finite number > 0")
-    return value
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from services.core.service import add_common_args
 
@@ -76,16 +66,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                             "/lbcs/default)")
     group.add_argument("--world-frame", default="map", metavar="FRAME",
                        help="frame_id of the poses (default map; the child frames are <vehicle>/base_link)")
-    group.add_argument("--rate", type=_positive, default=DEFAULT_RATE_HZ, metavar="HZ",
+    group.add_argument("--rate", type=positive, default=DEFAULT_RATE_HZ, metavar="HZ",
                        help=f"Odometry and cmd_vel per vehicle, Hz (wall time; default {DEFAULT_RATE_HZ:g})")
-    group.add_argument("--budget", type=_positive, default=DEFAULT_BUDGET, metavar="N",
+    group.add_argument("--budget", type=positive, default=DEFAULT_BUDGET, metavar="N",
                        help=f"at most N vehicle samples a second in all; the rate is lowered to fit "
                             f"(default {DEFAULT_BUDGET:g}: n = 1000 gets 2 Hz)")
-    group.add_argument("--diag-rate", type=_positive, default=1.0, metavar="HZ",
+    group.add_argument("--diag-rate", type=positive, default=1.0, metavar="HZ",
                        help="/diagnostics, Hz (default 1)")
     group.add_argument("--distro", choices=sorted(DISTROS), default="jazzy",
                        help="ROS 2 distribution whose message definitions and type hashes to use (default jazzy)")
-    group.add_argument("--mission-timeout", type=_positive, default=60.0, metavar="S",
+    group.add_argument("--mission-timeout", type=positive, default=60.0, metavar="S",
                        help="wait this long for the mission (default 60)")
     add_common_args(parser)
 
