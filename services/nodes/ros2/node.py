@@ -150,6 +150,8 @@ class Ros2Node:
         self._odom_cdr = OdometryBatch(self.codec, args.world_frame, frames)
         self._cmd_cdr = TwistBatch(self.codec, frames)
         self.published = 0
+        self._routers = self._peers = 0
+        self._said_alone = False
         self._subscribe()
 
     def _publisher(self, topic: str, type_hash: str, ros_type: str) -> RosPublisher:
@@ -188,6 +190,7 @@ class Ros2Node:
                 self.svc.rate_hz = window_count / (now - window_start)
                 window_start, window_count = now, 0
                 self.svc.detail = self._detail()
+                self._say_connection(now - start)
             tick += 1
             due = start + tick * period
             late = time.monotonic() - due
@@ -235,9 +238,22 @@ class Ros2Node:
                                            DIAGNOSTIC_ARRAY))
         return 1
 
+    def _say_connection(self, running_s: float) -> None:
+        """Log once when the ROS side has been alone for 5 s, and when it is reached after that."""
+        linked = bool(self._routers or self._peers)
+        if not linked and running_s >= 5.0 and not self._said_alone:
+            self._said_alone = True
+            where = ", ".join(self.side.connect) or ", ".join(self.side.listen)
+            self.svc.log.warning("no ROS 2 router or node on the ROS side yet (%s %s): is rmw_zenohd running "
+                                 "there (ros2 run rmw_zenoh_cpp rmw_zenohd)? still trying",
+                                 "connecting to" if self.side.connect else "listening on", where)
+        elif linked and self._said_alone:
+            self._said_alone = False
+            self.svc.log.info("the ROS side is connected: %d router(s), %d peer(s)", self._routers, self._peers)
+
     def _detail(self) -> str:
-        routers = len(list(self.session.info.routers_zid()))
-        peers = len(list(self.session.info.peers_zid()))
+        routers = self._routers = len(list(self.session.info.routers_zid()))
+        peers = self._peers = len(list(self.session.info.peers_zid()))
         return (f"ROS domain {self.node.domain_id}, {self.namespace}: {len(self.odom)} vehicles at "
                 f"{self.schedule.vehicle_hz:.3g} Hz; ROS side {self.side.mode}, {routers} router(s), "
                 f"{peers} peer(s); {self.published} samples put")
