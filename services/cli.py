@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "param": ("services.tools.param", "read or change the running controller's parameters (acknowledged)"),
     "bridge": ("services.mavlink.bridge", "MAVLink rover bridge (same Zenoh interface as the plant)"),
     "mavsim": ("services.mavlink.mavsim", "ArduPilot-Rover-like MAVLink simulator of N rovers"),
+    "foxglove": ("services.nodes.foxglove", "live Foxglove view of the running system (Foxglove WebSocket protocol)"),
     "record": ("services.nodes.record", "record the bus into an MCAP file"),
     "replay": ("services.nodes.replay", "replay an MCAP recording onto the bus"),
     "rerun": ("services.tools.rerun", "re-run the controller against a recording and compare"),
@@ -38,6 +39,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sweep": ("services.sweep.cli", "parameter sweeps of scenarios, offline or live, with tables and plots"),
     "topic": ("services.tools.topic", "bus keys: list (types, rates), echo KEY (decoded), hz KEY (rate)"),
     "node": ("services.tools.node", "service instances on the bus: liveliness and latest health"),
+    "ros2": ("services.nodes.ros2.node", "the swarm as ROS 2 topics on rmw_zenoh (Odometry, cmd_vel, /diagnostics)"),
 }
 
 
