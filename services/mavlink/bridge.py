@@ -302,19 +302,19 @@ class MavlinkBackend:
 
     def _restore_guid_timeouts(self) -> None:
         """GUID_TIMEOUT back to what each vehicle had, all vehicles at once (a few tries)."""
-        waiting = [link for link in self.links if link.begin_restore()]
+        waiting = [link for link in self.links if link.setup.begin_restore()]
         for attempt in range(self.RESTORE_TRIES):
             left = []
             for link in waiting:
-                if link.finish_restore(self.RESTORE_WAIT_S / max(len(waiting), 1)) is None:
+                if link.setup.finish_restore(self.RESTORE_WAIT_S / max(len(waiting), 1)) is None:
                     left.append(link)
             waiting = left
             if not waiting or attempt == self.RESTORE_TRIES - 1:
                 break
-            waiting = [link for link in waiting if link.begin_restore()]
+            waiting = [link for link in waiting if link.setup.begin_restore()]
         for link in waiting:
             self.svc.log.error("%s: GUID_TIMEOUT not restored to %g s (no PARAM_VALUE); it stays %g s",
-                               link.vid, link.st.guid_original_s, link._guid_wanted())
+                               link.vid, link.st.guid_original_s, link.setup.guid_wanted())
 
 
 def _mission(svc: Service, args: argparse.Namespace, given: Scenario | None) -> Scenario | None:

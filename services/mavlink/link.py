@@ -23,6 +23,8 @@ from interfaces.mavlink import mavlink
 from interfaces.mavlink_time import TimeSync
 from interfaces.messages import LinkHealth
 
+from services.mavlink.vehicle_setup import KEEP, VehicleSetup  # noqa: F401 (KEEP re-exported)
+
 from services.core.service import Service
 
 _AUTOPILOT_INVALID = mavlink.MAV_AUTOPILOT_INVALID
@@ -45,12 +47,8 @@ RECONNECT_MAX_S = 5.0            # backoff doubles up to this, and retries go on
 TELEMETRY_REREQUEST_S = 5.0      # a relay (MAVProxy) lowers our rates after ~10 s: ask again
 STATUSTEXT_BURST = 5             # STATUSTEXT lines logged per vehicle per window...
 STATUSTEXT_WINDOW_S = 10.0       # ...the rest are counted and summarised
-PARAM_TRIES = 5                  # PARAM_SET / PARAM_REQUEST_READ attempts, PARAM_WAIT_S each
-PARAM_WAIT_S = 2.0               # a PARAM_VALUE answer within this (a slow link's round trip)
 TIMESYNC_SYNCED_S = 1.0          # TIMESYNC request period once synchronised (MAVROS: 10 Hz max)
 TIMESYNC_UNSYNCED_S = 0.2        # ... and while not (at link-up, after a reboot or a jump)
-GUID_TIMEOUT = "GUID_TIMEOUT"
-KEEP = "keep"                    # --guid-timeout keep: leave the vehicle's value alone
 
 
 @dataclass
@@ -149,6 +147,7 @@ class VehicleLink:
         self._pose_time = "receipt"
         self._last_telemetry_rx = -math.inf   # monotonic receipt of the last telemetry message
         self._reboot_pending: tuple[int, int] | None = None  # (before, after) ms, until a heartbeat
+        self.setup = VehicleSetup(self)
         self.thread = threading.Thread(target=self._rx_loop, name=f"bridge-{self.vid}-rx", daemon=True)
         self.sender = threading.Thread(target=self._tx_loop, name=f"bridge-{self.vid}-tx", daemon=True)
 
@@ -436,11 +435,11 @@ class VehicleLink:
                              else "not re-armed (only with --rearm-after-reboot)")
         with self.lock:
             st.sent_v = st.sent_w = 0.0
-            st.guid_timeout_ok = None if self._guid_wanted() is not None else st.guid_timeout_ok
+            st.guid_timeout_ok = None if self.setup.guid_wanted() is not None else st.guid_timeout_ok
         self._last_timesync_req = -math.inf
         self._request_telemetry()
         self.publish_link(force=True)
-        threading.Thread(target=self._setup, args=(rearm,), name=f"bridge-{self.vid}-reboot",
+        threading.Thread(target=self.setup.run, args=(rearm,), name=f"bridge-{self.vid}-reboot",
                          daemon=True).start()
 
     def _publish_pose(self, x_n: float, y_e: float, boot_ms: int, rx_ns: int) -> None:
@@ -490,115 +489,8 @@ class VehicleLink:
         first = not self.setup_done
         self.setup_done = True
         # off the receive thread: these wait for answers that this thread delivers
-        threading.Thread(target=self._setup, args=(first,), name=f"bridge-{self.vid}-setup",
+        threading.Thread(target=self.setup.run, args=(first,), name=f"bridge-{self.vid}-setup",
                          daemon=True).start()
-
-    def _setup(self, arm: bool) -> None:
-        """GUID_TIMEOUT (every link-up and reboot), then GUIDED and arming when asked."""
-        wanted = self._guid_wanted()
-        if wanted is None:
-            self._read_guid_timeout()
-        else:
-            self._set_guid_timeout(wanted)
-        if arm and (self.opts["guided"] or self.opts["arm"]):
-            self._guided_and_arm()
-
-    def _guid_wanted(self) -> float | None:
-        """The GUID_TIMEOUT this bridge sets (None: --guid-timeout keep)."""
-        value = self.opts["guid_timeout_s"]
-        return None if value == KEEP or value is None else float(value)
-
-    def _param_exchange(self, send, tries: int = PARAM_TRIES) -> float | None:
-        """Send (PARAM_SET or PARAM_REQUEST_READ) until a PARAM_VALUE for GUID_TIMEOUT comes."""
-        for _ in range(tries):
-            with self.lock:
-                self.st.params.pop(GUID_TIMEOUT, None)
-            send()
-            deadline = time.monotonic() + PARAM_WAIT_S
-            while time.monotonic() < deadline and not self.svc.stop.is_set():
-                with self.lock:
-                    got = self.st.params.get(GUID_TIMEOUT)
-                if got is not None:
-                    return got
-                self.svc.stop.wait(0.02)
-            if self.svc.stop.is_set():
-                return None
-        return None
-
-    def _read_guid_timeout(self, tries: int = PARAM_TRIES, report: bool = True) -> float | None:
-        """PARAM_REQUEST_READ GUID_TIMEOUT; with ``report`` it is what LinkHealth says (keep)."""
-        sysid = self.st.sysid
-        got = self._param_exchange(lambda: self._send(mv.param_request_read, sysid, GUID_TIMEOUT), tries)
-        if not report:
-            return got
-        with self.lock:
-            self.st.guid_timeout_s = -1.0 if got is None else got
-        if got is None:
-            self.svc.log.warning("%s: GUID_TIMEOUT unknown (no PARAM_VALUE; firmware without the "
-                                 "parameter stops after a fixed 3 s)", self.vid)
-        else:
-            self.svc.log.info("%s: GUID_TIMEOUT = %g s (the vehicle's own, --guid-timeout keep)", self.vid, got)
-        self.publish_link(force=True)
-        return got
-
-    def _set_guid_timeout(self, value: float) -> bool:
-        """PARAM_SET GUID_TIMEOUT, confirmed by the PARAM_VALUE the vehicle answers with; the value
-        it had first is kept to restore on exit. Unconfirmed, the vehicle is held (zero targets)."""
-        if self.st.guid_original_s is None:
-            original = self._read_guid_timeout(tries=2, report=False)
-            with self.lock:
-                self.st.guid_original_s = original
-        sysid = self.st.sysid
-        got = self._param_exchange(lambda: self._send(mv.param_set, sysid, GUID_TIMEOUT, value))
-        ok = got is not None and abs(got - value) < 1e-3
-        with self.lock:
-            self.st.guid_timeout_ok = ok
-            self.st.guid_timeout_s = -1.0 if got is None else got
-        if self.svc.stop.is_set():
-            return False
-        if ok:
-            self.svc.log.info("%s: GUID_TIMEOUT = %g s (confirmed by PARAM_VALUE): the vehicle stops "
-                              "within %g s of its last target", self.vid, got, got)
-        elif got is not None:
-            self.svc.log.error("%s: GUID_TIMEOUT is %g s, not the %g s asked: HOLDING this vehicle "
-                               "(zero targets)", self.vid, got, value)
-        else:
-            self.svc.log.error("%s: GUID_TIMEOUT not confirmed (no PARAM_VALUE; firmware without the "
-                               "parameter stops after a fixed 3 s): HOLDING this vehicle (zero targets); "
-                               "--guid-timeout keep drives it on its own timeout", self.vid)
-        self.publish_link(force=True)
-        return ok
-
-    def begin_restore(self) -> bool:
-        """On exit: ask to put back the GUID_TIMEOUT the vehicle had, where this bridge changed
-        it; True when an answer is awaited (:meth:`finish_restore`)."""
-        st = self.st
-        original, wanted = st.guid_original_s, self._guid_wanted()
-        if original is None or wanted is None or not st.guid_timeout_ok or abs(original - wanted) < 1e-6:
-            return False
-        if self.conn is None or st.sysid is None:
-            self.svc.log.warning("%s: GUID_TIMEOUT left at %g s (was %g s): no link to restore it",
-                                 self.vid, wanted, original)
-            return False
-        with self.lock:
-            st.params.pop(GUID_TIMEOUT, None)
-        self._send(mv.param_set, st.sysid, GUID_TIMEOUT, original)
-        return True
-
-    def finish_restore(self, timeout_s: float) -> bool | None:
-        """Read answers for up to timeout_s (the receive thread has stopped: they are read
-        here); True restored, False the vehicle has another value, None no answer yet."""
-        conn, st = self.conn, self.st
-        deadline = time.monotonic() + timeout_s
-        while conn is not None and st.params.get(GUID_TIMEOUT) is None and time.monotonic() < deadline:
-            self._read_once(conn, 0.05)
-        got, original = st.params.get(GUID_TIMEOUT), st.guid_original_s
-        if got is None or original is None:
-            return None
-        ok = abs(got - original) < 1e-3
-        self.svc.log.log(logging.INFO if ok else logging.ERROR, "%s: GUID_TIMEOUT restored to %g s "
-                         "(confirmed %g s)", self.vid, original, got)
-        return ok
 
     def _read_once(self, conn: Any, timeout_s: float) -> None:
         """Read and handle what the link has within timeout_s (only with the receive thread stopped)."""
@@ -624,39 +516,6 @@ class VehicleLink:
         for mid in ids:
             self._send(mv.set_message_interval, sysid, mid, hz)
 
-    def _command_until(self, command: int, send, done, what: str, tries: int = 5) -> bool:
-        """Send a command until it is acked ACCEPTED or ``done()`` holds (seen in a heartbeat);
-        a few tries, 1.5 s each."""
-        for _ in range(tries):
-            if self.svc.stop.is_set():
-                return False
-            with self.lock:
-                self.st.acks.pop(command, None)
-            send()
-            deadline = time.monotonic() + 1.5
-            while time.monotonic() < deadline and not self.svc.stop.is_set():
-                with self.lock:
-                    result = self.st.acks.get(command)
-                if done() or result == mavlink.MAV_RESULT_ACCEPTED:
-                    self.svc.log.info("%s: %s", self.vid, what)
-                    return True
-                if result not in (None, mavlink.MAV_RESULT_IN_PROGRESS):
-                    self.svc.log.error("%s: %s refused (MAV_RESULT %d)", self.vid, what, result)
-                    return False
-                self.svc.stop.wait(0.02)
-        self.svc.log.error("%s: %s: no confirmation", self.vid, what)
-        return False
-
-    def _guided_and_arm(self) -> None:
-        sysid = self.st.sysid
-        ok = self._command_until(mavlink.MAV_CMD_DO_SET_MODE,
-                                 lambda: self._send(mv.set_mode_command, sysid, mv.GUIDED),
-                                 lambda: self.st.mode == mv.GUIDED, "mode GUIDED")
-        if ok and self.opts["arm"]:
-            self._command_until(mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
-                                lambda: self._send(mv.arm_command, sysid, True),
-                                lambda: self.st.armed, "armed")
-
     # ---- commands ----------------------------------------------------------------------------
     def set_command(self, v_m_s: float, w_rad_s: float, why: str) -> None:
         """What the plant port says this vehicle should drive at now (``why`` non-empty: not at
@@ -678,14 +537,15 @@ class VehicleLink:
                 why = f"mode {mv.mode_name(st.mode)}"
             elif not st.armed:
                 why = "disarmed"
-            elif self._guid_wanted() is not None and not st.guid_timeout_ok:
+            elif self.setup.guid_wanted() is not None and not st.guid_timeout_ok:
                 why = "GUID_TIMEOUT not confirmed"
             elif stalled:
                 why = "bridge loop stalled"
             else:
                 why = st.cmd_why
             v, w = (st.cmd_v, st.cmd_w) if not why else (0.0, 0.0)
-            if why != st.holding and why not in ("no command", "hold", "no link", "GUID_TIMEOUT not confirmed"):
+            quiet = ("no command", "hold", "no link", "GUID_TIMEOUT not confirmed")  # logged elsewhere
+            if why != st.holding and why not in quiet:
                 if why:
                     self.svc.log.warning("%s: sending zero targets (%s)", self.vid, why)
                 elif st.holding:
