@@ -46,6 +46,11 @@ SITL serving UDP, ``tcp:HOST:PORT``, a serial device...). The bridge
   y, never publishing them; logs STATUSTEXT at most 5 lines per vehicle per 10 s;
 * re-sends its SET_MESSAGE_INTERVAL requests every 5 s (a relay such as MAVProxy lowers the
   rates about 10 s after it starts, unless run with ``--streamrate -1``);
+* stamps in the service clock: wall time, or with ``--sim-time`` the simulated ``Clock`` (the
+  TIMESYNC mapping is then to simulated time; the vehicles' clocks must run at its rate, as
+  ``lbcs mavsim --speedup K`` does beside a Clock at speedup K: otherwise the samples disagree
+  and poses are stamped at receipt, in the simulated clock, with a warning). Link, command and
+  heartbeat timeouts stay on the monotonic wall clock (the radio is real time);
 * bounds the blind time: at each link-up (and after a reboot) sets the vehicle's GUID_TIMEOUT
   (how long Rover drives on its last target without a new one) by PARAM_SET to the command
   timeout (default the mission's ``live.command_timeout_s``; ``--guid-timeout S`` another value)
@@ -326,9 +331,6 @@ def _mission(svc: Service, args: argparse.Namespace, given: Scenario | None) -> 
 
 
 def run(args: argparse.Namespace) -> int:
-    if getattr(args, "sim_time", False):
-        print("error: the bridge runs on wall time (vehicles are real); drop --sim-time", file=sys.stderr)
-        return EXIT_USAGE
     try:
         opts, specs = resolve(args)
         # a bad file is a usage error, before any connection
@@ -339,6 +341,9 @@ def run(args: argparse.Namespace) -> int:
     # pymavlink logs every badly signed packet at INFO (tens a second with a wrong key).
     logging.getLogger("pymavlink").setLevel(logging.WARNING)
     with Service("bridge", args) as svc:
+        opts["sim_time"] = bool(getattr(args, "sim_time", False))
+        if not svc.wait_clock():  # --sim-time: stamps need the simulated clock first
+            return EXIT_OK if svc.stop.is_set() else EXIT_FAILED
         scenario = _mission(svc, args, given)
         if scenario is None:
             return EXIT_OK if svc.stop.is_set() else EXIT_FAILED
@@ -350,7 +355,7 @@ def run(args: argparse.Namespace) -> int:
         backend = MavlinkBackend(specs, opts, svc)
         g = scenario.geometry
         try:
-            port = PlantPort(svc, scenario.vehicle_ids, backend.ids, now_ns=time.time_ns,
+            port = PlantPort(svc, scenario.vehicle_ids, backend.ids, now_ns=svc.clock.now_ns,
                              command_timeout_s=opts["command_timeout_s"], v_max_m_s=g.v_max,
                              w_max_rad_s=g.w_max, pose_form=opts["pose_form"],
                              stamp_tolerance_s=args.stamp_tolerance)

@@ -90,7 +90,7 @@ class MavlinkLauncher(Launcher):
 
     # -- processes -----------------------------------------------------------------------------
     def common(self) -> list[str]:
-        # wall time: no --sim-time (the bridge refuses it; the vehicles are real-time)
+        # wall time: no --sim-time (the vehicles are real-time; nobody publishes a Clock here)
         return ["--connect", self.endpoint, "--prefix", self.args.prefix, "--log-level", "INFO"]
 
     def mavsim_argv(self) -> list[str]:

@@ -49,6 +49,7 @@ STATUSTEXT_BURST = 5             # STATUSTEXT lines logged per vehicle per windo
 STATUSTEXT_WINDOW_S = 10.0       # ...the rest are counted and summarised
 TIMESYNC_SYNCED_S = 1.0          # TIMESYNC request period once synchronised (MAVROS: 10 Hz max)
 TIMESYNC_UNSYNCED_S = 0.2        # ... and while not (at link-up, after a reboot or a jump)
+SIM_CLOCK_TOLERANCE_S = 0.025    # --sim-time: the Clock advances in plant steps (10-20 ms)
 
 
 @dataclass
@@ -142,7 +143,8 @@ class VehicleLink:
         self._text_window = (-math.inf, 0, 0)  # (window start, logged, suppressed)
         self.send_stats = _SendStats()
         self.now_ns = svc.clock.now_ns     # the system clock poses are stamped in
-        self.timesync = TimeSync()         # the autopilot's boot clock -> now_ns (guarded by lock)
+        # the autopilot's boot clock -> now_ns (guarded by lock); a simulated Clock ticks in steps
+        self.timesync = TimeSync(tolerance_s=SIM_CLOCK_TOLERANCE_S if opts.get("sim_time") else 0.002)
         self._last_timesync_req = -math.inf
         self._pose_time = "receipt"
         self._last_telemetry_rx = -math.inf   # monotonic receipt of the last telemetry message
