@@ -363,6 +363,18 @@ class ControllerNode:
         if self.links.update(msg.vehicle_id, why, self.svc.clock.now_ns()):
             self.svc.log.warning("%s %s: the swarm holds", msg.vehicle_id, why) if why else \
                 self.svc.log.info("%s under control again", msg.vehicle_id)
+        if self.safety is not None and msg.guid_timeout_s > self.safety.limits.blind_s:
+            self._longer_blind_time(self.safety, msg.vehicle_id, msg.guid_timeout_s)
+
+    def _longer_blind_time(self, layer: SafetyFilter, vehicle_id: str, seconds: float) -> None:
+        """A vehicle keeps its last target longer than the layer assumed (its GUID_TIMEOUT, as
+        the bridge confirmed it): from the next tick the layer assumes that for every vehicle."""
+        with self._lock:
+            limits = layer.limits
+            layer.limits = replace(limits, blind_s=float(seconds))
+        self.svc.log.warning("safety layer: %s keeps a target %.2f s without a new one (GUID_TIMEOUT); "
+                             "the layer now assumes %.2f s for every vehicle (was %.2f s)", vehicle_id,
+                             seconds, seconds, limits.blind_s)
 
     def _on_param_set(self, query) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
