@@ -273,9 +273,8 @@ class Launcher:
             return failed
         ctrl = ["controller", *common] + (["--lockstep"] if a.lockstep else [])
         ctrl += ["--form", a.form] if a.form else []
+        # (the rovers' GUID_TIMEOUT reaches the controller's safety layer on their LinkHealth)
         ctrl += ["--no-safety-filter"] if getattr(a, "no_safety_filter", False) else []
-        if getattr(a, "guid_timeout", None):  # rovers keep a target this long on a radio cut
-            ctrl += ["--command-timeout", str(a.guid_timeout)]
         if not self._start_and_wait("controller", ctrl):
             return self._failed_start("controller")
         if getattr(a, "ros2", False) and not self._start_and_wait("ros2", self._ros2_argv(common)):

@@ -16,8 +16,9 @@ not GUIDED, disarmed), the whole swarm holds.
 Every tick, after the law and that check, the safety layer (:mod:`lbcs_control.safety`) changes
 the commands as little as needed so that no two vehicles come within 2 r_V + margin (and none
 within r_V + margin of an obstacle) under the worst case it covers: each pose's true age and the
-(v, w) it says is applied, the scenario's ``[safety]`` limits, the command timeout the plant or
-bridge applies (``--command-timeout``, default ``live.command_timeout_s``). No run-time parameter
+(v, w) it says is applied, the scenario's ``[safety]`` limits, the longest a vehicle keeps a
+command (``live.command_timeout_s``, ``--command-timeout``, or a longer GUID_TIMEOUT a bridge
+confirms on its LinkHealth). No run-time parameter
 turns it off; ``--no-safety-filter`` does, at start only, and then every status says so. What it
 changed is counted per vehicle and published in every ControllerStatus.
 """
@@ -201,8 +202,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mission-timeout", type=float, default=60.0, metavar="S")
     parser.add_argument("--command-timeout", type=_timeout_arg, default=None, metavar="S",
                         help="safety layer: the longest a vehicle keeps a command without a new one "
-                             "(a rover's GUID_TIMEOUT); the layer assumes the larger of this and the "
-                             "mission's live.command_timeout_s (the plant's and bridge's own timeout)")
+                             "(a rover's GUID_TIMEOUT). The layer assumes the largest of this, the "
+                             "mission's live.command_timeout_s (the plant's and bridge's own timeout) "
+                             "and the GUID_TIMEOUT each bridge confirms on its LinkHealth")
     parser.add_argument("--no-safety-filter", action="store_true",
                         help="send the law's commands without the safety layer (only at start; every "
                              "status and summary then says so): for studies of the law itself")

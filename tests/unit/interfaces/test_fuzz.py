@@ -45,9 +45,12 @@ def _valid(cls) -> object:
             "lyapunov": (1.0, 2.0), "pose_age_ns": (0, 0, 0, 0), "stale": (), "switch_times_s": (),
             "landmark_index": 1, "n_landmarks": 1, "min_separation_m": 3.0, "speedup": 1.0,
             "system_id": 1, "heartbeat_age_s": 0.5, "pose_seq": 1, "pose_stamp_ns": 1, "tick": 1,
-            "drop_prob": 0.0, "xi": 0.0, "values": {}, "pose_time": "timesync"}
+            "drop_prob": 0.0, "xi": 0.0, "values": {}, "pose_time": "timesync",
+            "safety_modified": ("ugv1",), "safety_braking": (), "safety_exposed": (),
+            "interventions": (0, 2, 0, 0)}
     if cls.__name__ == "MissionOutcome":
-        base.update(state="succeeded", vehicle_ids=("ugv0",), distance_to_target_m=(1.0,))
+        base.update(state="succeeded", vehicle_ids=("ugv0",), distance_to_target_m=(1.0,),
+                    safety_filter="on", interventions=(2,))
     if cls.__name__.endswith("Batch"):
         base.update(vehicle_ids=("ugv0", "ugv1"))
     hints = typing.get_type_hints(cls)
