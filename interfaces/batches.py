@@ -15,12 +15,16 @@ import numpy as np
 from interfaces.messages import Command, CommandBatch, Pose, PoseBatch
 
 
+def pose_at(batch: PoseBatch, i: int) -> Pose:
+    """The per-vehicle Pose of entry ``i`` of ``batch``."""
+    return Pose(vehicle_id=batch.vehicle_ids[i], seq=int(batch.pose_seq[i]), stamp_ns=int(batch.pose_stamp_ns[i]),
+                x_m=float(batch.x_m[i]), y_m=float(batch.y_m[i]), theta_rad=float(batch.theta_rad[i]),
+                v_m_s=float(batch.v_m_s[i]), w_rad_s=float(batch.w_rad_s[i]))
+
+
 def poses_of(batch: PoseBatch) -> list[Pose]:
     """The per-vehicle Pose of every entry of ``batch``, in its order."""
-    return [Pose(vehicle_id=vid, seq=int(batch.pose_seq[i]), stamp_ns=int(batch.pose_stamp_ns[i]),
-                 x_m=float(batch.x_m[i]), y_m=float(batch.y_m[i]), theta_rad=float(batch.theta_rad[i]),
-                 v_m_s=float(batch.v_m_s[i]), w_rad_s=float(batch.w_rad_s[i]))
-            for i, vid in enumerate(batch.vehicle_ids)]
+    return [pose_at(batch, i) for i in range(len(batch.vehicle_ids))]
 
 
 def pose_batch(poses: Sequence[Pose], seq: int, stamp_ns: int | None = None) -> PoseBatch:
@@ -36,14 +40,18 @@ def pose_batch(poses: Sequence[Pose], seq: int, stamp_ns: int | None = None) -> 
         w_rad_s=np.array([p.w_rad_s for p in poses], dtype=float))
 
 
+def command_at(batch: CommandBatch, i: int, seq: int | None = None) -> Command:
+    """The per-vehicle Command of entry ``i``; ``seq`` is the batch's unless given."""
+    return Command(vehicle_id=batch.vehicle_ids[i], seq=batch.seq if seq is None else seq, stamp_ns=batch.stamp_ns,
+                   v_m_s=float(batch.v_m_s[i]), w_rad_s=float(batch.w_rad_s[i]),
+                   vx_m_s=float(batch.vx_m_s[i]), vy_m_s=float(batch.vy_m_s[i]),
+                   pose_seq=int(batch.pose_seq[i]), pose_stamp_ns=int(batch.pose_stamp_ns[i]),
+                   tick=batch.tick, hold=bool(batch.hold[i]))
+
+
 def commands_of(batch: CommandBatch, seqs: Sequence[int] | None = None) -> list[Command]:
     """The per-vehicle Command of every entry; ``seq`` is the batch's unless ``seqs`` are given."""
-    return [Command(vehicle_id=vid, seq=batch.seq if seqs is None else int(seqs[i]), stamp_ns=batch.stamp_ns,
-                    v_m_s=float(batch.v_m_s[i]), w_rad_s=float(batch.w_rad_s[i]),
-                    vx_m_s=float(batch.vx_m_s[i]), vy_m_s=float(batch.vy_m_s[i]),
-                    pose_seq=int(batch.pose_seq[i]), pose_stamp_ns=int(batch.pose_stamp_ns[i]),
-                    tick=batch.tick, hold=bool(batch.hold[i]))
-            for i, vid in enumerate(batch.vehicle_ids)]
+    return [command_at(batch, i, None if seqs is None else int(seqs[i])) for i in range(len(batch.vehicle_ids))]
 
 
 def command_batch(commands: Sequence[Command], seq: int) -> CommandBatch:

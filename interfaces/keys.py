@@ -21,7 +21,13 @@ key                                     message             meaning
 ``{p}/clock``                           Clock               simulated clock
 ``{p}/health/{service}``                Health              service health
 ``{p}/alive/{service}/{instance}``      (liveliness token)  presence of a service instance
+``{p}/graph/{svc}/{inst}/{kind}/{key}`` (liveliness token)  what an instance publishes (``pub``),
+                                                            subscribes to (``sub``) or answers (``query``)
 ======================================  ==================  ==========================================
+
+In a graph token, ``{key}`` is the key expression relative to the prefix in one chunk: ``/`` is
+written ``%`` and ``*`` is written ``~`` (``plant%~%pose`` for ``plant/*/pose``), as rmw_zenoh
+writes a topic into its ``@ros2_lv`` tokens.
 """
 
 from __future__ import annotations
@@ -37,6 +43,16 @@ from interfaces.messages import (
 )
 
 DEFAULT_PREFIX = "lbcs/default"
+GRAPH_KINDS = ("pub", "sub", "query")  # publisher, subscriber, queryable
+
+
+def graph_chunk(relative_key: str) -> str:
+    """A key expression relative to the prefix as one key chunk (``/`` -> ``%``, ``*`` -> ``~``)."""
+    return relative_key.replace("/", "%").replace("*", "~")
+
+
+def graph_unchunk(chunk: str) -> str:
+    return chunk.replace("%", "/").replace("~", "*")
 
 # Key suffixes after the prefix; "*" stands for one identifier chunk.
 _PATTERNS: tuple[tuple[tuple[str, ...], type], ...] = (
@@ -198,6 +214,27 @@ class Keys:
     @property
     def alive_all(self) -> str:
         return f"{self.prefix}/alive/**"
+
+    def graph(self, service: str, instance: str, kind: str, key: str) -> str:
+        """The graph token of one publisher, subscriber or queryable on ``key`` (under the prefix)."""
+        if kind not in GRAPH_KINDS:
+            raise ValueError(f"graph kind {kind!r}: must be one of {', '.join(GRAPH_KINDS)}")
+        head = self.prefix + "/"
+        if not key.startswith(head):
+            raise ValueError(f"key {key!r} is not under {self.prefix!r}")
+        return (f"{self.prefix}/graph/{validate_id(service, 'service')}/{validate_id(instance, 'instance')}/"
+                f"{kind}/{graph_chunk(key[len(head):])}")
+
+    @property
+    def graph_all(self) -> str:
+        return f"{self.prefix}/graph/**"
+
+    def parse_graph(self, token: str) -> tuple[str, str, str, str] | None:
+        """(service, instance, kind, full key expression) of a graph token, None if it is not one."""
+        parts = self._suffix(token)
+        if parts is None or len(parts) != 5 or parts[0] != "graph" or parts[3] not in GRAPH_KINDS:
+            return None
+        return parts[1], parts[2], parts[3], f"{self.prefix}/{graph_unchunk(parts[4])}"
 
     @property
     def everything(self) -> str:

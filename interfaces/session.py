@@ -4,6 +4,14 @@ Configuration precedence: command line > Zenoh json5 config file > our defaults.
 peer mode, listen on loopback only (``tcp/127.0.0.1:0`` for peers, ``tcp/127.0.0.1:7447`` for a
 router, nothing for clients), multicast scouting off, gossip scouting on (peers need it to learn
 about each other through a common peer or router).
+
+Where a command connects (:func:`resolve_target`): ``--connect``/``--listen``/``--zenoh-config``
+> the running system found in the runtime files (:mod:`interfaces.discovery`: the ``lbcs up`` of
+``--prefix``, or the only one running, or the only ``lbcs router``) > ``LOCAL_UP_ENDPOINT``, said
+on stderr. The prefix, when ``--prefix`` is not given, is the system's found.
+
+Every mistake in what a session is told (a config file that is missing or does not parse, a
+mode, an endpoint, a listen endpoint in use) raises :class:`SessionConfigError` with one line.
 """
 
 from __future__ import annotations
@@ -13,6 +21,7 @@ import dataclasses
 import json
 import logging
 import re
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -22,9 +31,10 @@ from typing import Any, Callable, Generic, Sequence, TypeVar
 import json5
 import zenoh
 
+from interfaces import discovery
 from interfaces.codec import RejectCounter, encode, message_spec, try_decode
 from interfaces.keys import DEFAULT_PREFIX, Keys
-from interfaces.session_errors import SessionOpenError, config_lookup, explain_connect_error
+from interfaces.session_errors import SessionConfigError, SessionOpenError, config_lookup, explain_connect_error
 
 M = TypeVar("M")
 Handler = Callable[[Any, str, int], None]
@@ -37,15 +47,35 @@ _ENDPOINT = re.compile(
     r"|unixsock-stream/[^#?\s]+)(?:[#?]\S*)?$"
 )
 _DEFAULT_LISTEN = {"peer": ["tcp/127.0.0.1:0"], "router": ["tcp/127.0.0.1:7447"], "client": []}
-# Where `lbcs up` listens by default, and so where a command given no endpoint looks for it.
+# Where `lbcs up` listens by default, and so where a command looks when it finds no running system.
 LOCAL_UP_ENDPOINT = "tcp/127.0.0.1:7447"
+# A command that must reach a system (a tool) gives up after this long, with the reason.
+REQUIRED_CONNECT_TIMEOUT_MS = 3000
+_RUST_AT = re.compile(r"\s+at \S+\.rs:\d+\.?")
+
+
+_SERDE = re.compile(r'msg: "(?P<msg>.*?)", location: Some\(Location \{ line: (?P<line>\d+), column: (?P<col>\d+)')
+_JSON5 = re.compile(r"^<string>:(?P<line>\d+) (?P<msg>.*?) at column (?P<col>\d+)$")
+
+
+def zenoh_reason(exc: BaseException) -> str:
+    """Zenoh's error text in one line, without the Rust source locations; a config error as
+    ``line L, column C: what``."""
+    text = " ".join((_RUST_AT.sub("", str(exc)).strip() or type(exc).__name__).split())
+    m = _SERDE.search(text)
+    return f"line {m['line']}, column {m['col']}: {m['msg']}" if m else text
+
+
+def _json5_reason(exc: ValueError) -> str:
+    m = _JSON5.match(str(exc).strip())
+    return f"line {m['line']}, column {m['col']}: {m['msg'].lower()}" if m else str(exc)
 
 
 def validate_endpoint(endpoint: str) -> str:
     """Check a Zenoh locator such as ``tcp/127.0.0.1:7447``; returns it unchanged."""
     match = _ENDPOINT.match(endpoint) if isinstance(endpoint, str) else None
     if match is None or (match.group(1) is not None and int(match.group(1)) > 65535):
-        raise ValueError(
+        raise SessionConfigError(
             f"invalid Zenoh endpoint {endpoint!r}: expected <proto>/<host>:<port> with proto one of "
             "tcp, udp, tls, quic, ws (e.g. tcp/127.0.0.1:7447, tcp/[::1]:7447), or unixsock-stream/<path>"
         )
@@ -62,14 +92,21 @@ class SessionConfig:
     config_file: str | None = None
     multicast_scouting: bool | None = None
     gossip_scouting: bool | None = None
+    # A one-shot command: opening fails (with the reason) when no connect endpoint answers
+    # within REQUIRED_CONNECT_TIMEOUT_MS, instead of a peer that waits for one for ever.
+    require_connect: bool = False
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in MODES:
-            raise ValueError(f"Zenoh mode {self.mode!r}: must be one of {', '.join(MODES)}")
+            raise SessionConfigError(f"Zenoh mode {self.mode!r}: must be one of {', '.join(MODES)}")
         for ep in (*self.connect, *self.listen):
             validate_endpoint(ep)
-        if self.config_file is not None and not Path(self.config_file).is_file():
-            raise ValueError(f"Zenoh config file {self.config_file!r}: not found")
+        if self.config_file is not None:
+            path = Path(self.config_file)
+            if path.is_dir():
+                raise SessionConfigError(f"Zenoh config file {self.config_file!r}: is a directory")
+            if not path.is_file():
+                raise SessionConfigError(f"Zenoh config file {self.config_file!r}: not found")
 
 
 _ABSENT = object()
@@ -78,21 +115,23 @@ _ABSENT = object()
 def _read_file(path: str) -> tuple[zenoh.Config, dict[str, Any]]:
     try:
         data = json5.loads(Path(path).read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"Zenoh config file {path!r}: cannot read ({exc})") from exc
+    except OSError as exc:
+        raise SessionConfigError(f"Zenoh config file {path!r}: cannot read ({exc.strerror or exc})") from None
+    except ValueError as exc:  # json5's message names line and column
+        raise SessionConfigError(f"Zenoh config file {path!r}: not json5 ({_json5_reason(exc)})") from None
     if not isinstance(data, dict):
-        raise ValueError(f"Zenoh config file {path!r}: top level must be an object")
+        raise SessionConfigError(f"Zenoh config file {path!r}: top level must be an object")
     try:
         return zenoh.Config.from_file(path), data
     except Exception as exc:  # zenoh raises its own ZError
-        raise ValueError(f"Zenoh config file {path!r}: rejected by Zenoh ({exc})") from exc
+        raise SessionConfigError(f"Zenoh config file {path!r}: rejected by Zenoh ({zenoh_reason(exc)})") from None
 
 
 def _insert(config: zenoh.Config, key: str, value: Any) -> None:
     try:
         config.insert_json5(key, json.dumps(value))
     except Exception as exc:  # zenoh raises its own ZError
-        raise ValueError(f"Zenoh config {key} = {value!r}: rejected by Zenoh ({exc})") from exc
+        raise SessionConfigError(f"Zenoh config {key} = {value!r}: rejected by Zenoh ({zenoh_reason(exc)})") from None
 
 
 def build_zenoh_config(cfg: SessionConfig) -> zenoh.Config:
@@ -106,6 +145,10 @@ def build_zenoh_config(cfg: SessionConfig) -> zenoh.Config:
         "scouting/multicast/enabled": False,
         "scouting/gossip/enabled": True,
     }
+    if cfg.require_connect:
+        defaults["connect/exit_on_failure"] = {"router": False, "peer": True, "client": True}
+        defaults["connect/timeout_ms"] = {"router": -1, "peer": REQUIRED_CONNECT_TIMEOUT_MS,
+                                          "client": REQUIRED_CONNECT_TIMEOUT_MS}
     for key, value in defaults.items():
         if config_lookup(data, key, _ABSENT) is _ABSENT and (key != "listen/endpoints" or value):
             _insert(config, key, value)
@@ -125,15 +168,23 @@ def build_zenoh_config(cfg: SessionConfig) -> zenoh.Config:
     return config
 
 
+_LISTEN_FAILED = re.compile(r"(?:listener bound to|bind to) (\S+?):\s.*?(Address already in use|Permission denied|"
+                            r"Cannot assign requested address)", re.I)
+
+
 def open_session(cfg: SessionConfig | None = None) -> zenoh.Session:
     """Open a Zenoh session; close it (``with`` or ``close()``), or the process may hang at exit.
     Raises :class:`SessionOpenError` with the cause in one line (unreachable, certificate,
-    password) when the session cannot be opened."""
+    password) when the session cannot be opened, :class:`SessionConfigError` when it cannot
+    listen where it is told to (the address is in use, not this host's, or privileged)."""
     cfg = cfg or SessionConfig()
     config = build_zenoh_config(cfg)
     try:
         return zenoh.open(config)
     except Exception as exc:  # zenoh's ZError: "Unable to connect to any of [...]"
+        listen = _LISTEN_FAILED.search(str(exc))
+        if listen is not None:
+            raise SessionConfigError(f"cannot listen on {listen.group(1)}: {listen.group(2).lower()}") from None
         raise SessionOpenError(explain_connect_error(exc, cfg)) from None
 
 
@@ -161,32 +212,93 @@ def add_session_args(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--zenoh-config", metavar="FILE", default=None,
                        help="Zenoh json5 config file (command-line options override it; default: none)")
     group.add_argument("--connect", metavar="EP", action="append", type=_endpoint_arg, default=[],
-                       help=f"endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable; default: a local "
-                            f"lbcs up at {LOCAL_UP_ENDPOINT} when no endpoint or config file is given)")
+                       help="endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable; default: the "
+                            "running lbcs up (or lbcs router) of this user, found in its runtime file, "
+                            f"else {LOCAL_UP_ENDPOINT})")
     group.add_argument("--listen", metavar="EP", action="append", type=_endpoint_arg, default=[],
                        help="endpoint to listen on (repeatable; default loopback only)")
     group.add_argument("--mode", choices=MODES, default=None, help="Zenoh mode (default peer)")
     group.add_argument("--multicast-scouting", action="store_const", const=True, default=None,
                        help="enable multicast scouting (off by default)")
-    group.add_argument("--prefix", type=_prefix_arg, default=DEFAULT_PREFIX,
-                       help=f"key prefix, lbcs/<swarm> (default {DEFAULT_PREFIX})")
+    group.add_argument("--prefix", type=_prefix_arg, default=None,
+                       help="key prefix, lbcs/<swarm> (default: that of the running system found, "
+                            f"else {DEFAULT_PREFIX}); with two systems running, picks one")
 
 
-def session_config_from_args(ns: argparse.Namespace) -> SessionConfig:
-    """The session the command line asks for. Given no endpoint and no config file at all, a
-    peer or client connects to a local `lbcs up` (``LOCAL_UP_ENDPOINT``), so that every command
-    finds a running system on this machine with no flags."""
-    connect = tuple(ns.connect or ())
-    if not connect and not ns.listen and not ns.zenoh_config and ns.mode in (None, "peer", "client"):
-        connect = (LOCAL_UP_ENDPOINT,)
+@dataclass(frozen=True)
+class Target:
+    """Where a command connects, under which prefix, and how that was decided."""
+
+    prefix: str
+    connect: tuple[str, ...]
+    source: str  # "flags" (endpoints or a config file given), "discovered" or "default"
+    system: discovery.SystemEntry | None = None
+
+
+def _config_endpoints(path: str | None) -> list[str]:
+    if not path:
+        return []
+    try:
+        data = json5.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return []  # SessionConfig says what is wrong with the file
+    found = config_lookup(data, "connect/endpoints", []) if isinstance(data, dict) else []
+    return [str(e) for e in found] if isinstance(found, list) else []
+
+
+def resolve_target(ns: argparse.Namespace) -> Target:
+    """The system a command of these arguments talks to (computed once per namespace): flags >
+    the running system found (:mod:`interfaces.discovery`) > ``LOCAL_UP_ENDPOINT``. Raises
+    :class:`interfaces.discovery.DiscoveryError` when two systems could be meant."""
+    cached = getattr(ns, "_lbcs_target", None)
+    if isinstance(cached, Target):
+        return cached
+    prefix: str | None = getattr(ns, "prefix", None)
+    connect = tuple(getattr(ns, "connect", None) or ())
+    config_file = getattr(ns, "zenoh_config", None)
+    explicit = connect or getattr(ns, "listen", None) or config_file or getattr(ns, "mode", None) == "router"
+    if explicit:
+        target = Target(prefix or DEFAULT_PREFIX, connect, "flags")
+        if prefix is None:  # the prefix of the system at the endpoint given, if one is registered
+            wanted = set(connect) | set(_config_endpoints(config_file))
+            ups = [e for e in discovery.running_systems() if e.kind == "up" and e.endpoint in wanted]
+            if len(ups) == 1 and ups[0].prefix:
+                target = Target(ups[0].prefix, connect, "flags", ups[0])
+    else:
+        systems = discovery.running_systems()
+        found = discovery.choose(systems, prefix)
+        if found is not None:
+            target = Target(prefix or found.prefix or DEFAULT_PREFIX, (found.endpoint,), "discovered", found)
+        else:
+            target = Target(prefix or DEFAULT_PREFIX, (LOCAL_UP_ENDPOINT,), "default")
+            command = getattr(ns, "command", None)
+            print(f"lbcs{' ' + command if command else ''}: {discovery.describe_none(prefix, systems)}; "
+                  f"trying the default {LOCAL_UP_ENDPOINT}", file=sys.stderr, flush=True)
+    _LOG.debug("connecting to %s (%s), prefix %s", ", ".join(target.connect) or "-", target.source, target.prefix)
+    try:
+        ns._lbcs_target = target
+    except AttributeError:  # a namespace that takes no attributes: computed again next time
+        pass
+    return target
+
+
+def session_config_from_args(ns: argparse.Namespace, *, require_connect: bool = False) -> SessionConfig:
+    """The session the command line asks for, connected where :func:`resolve_target` says.
+    ``require_connect``: a one-shot tool, which fails at once (with the reason) when nothing
+    answers there, instead of waiting for a system to come up."""
+    target = resolve_target(ns)
     return SessionConfig(
-        mode=ns.mode, connect=connect, listen=tuple(ns.listen or ()),
-        config_file=ns.zenoh_config, multicast_scouting=getattr(ns, "multicast_scouting", None),
+        mode=getattr(ns, "mode", None), connect=target.connect, listen=tuple(getattr(ns, "listen", None) or ()),
+        config_file=getattr(ns, "zenoh_config", None), multicast_scouting=getattr(ns, "multicast_scouting", None),
+        require_connect=require_connect and bool(target.connect or getattr(ns, "zenoh_config", None)),
     )
 
 
 def keys_from_args(ns: argparse.Namespace) -> Keys:
-    return Keys(getattr(ns, "prefix", DEFAULT_PREFIX))
+    """The keys of the prefix :func:`resolve_target` decided (``--prefix``, else the system's)."""
+    if not hasattr(ns, "connect") and not hasattr(ns, "zenoh_config"):  # no session options at all
+        return Keys(getattr(ns, "prefix", None) or DEFAULT_PREFIX)
+    return Keys(resolve_target(ns).prefix)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -300,5 +412,6 @@ def config_value(config: zenoh.Config, key: str) -> Any:
 __all__: Sequence[str] = (
     "SessionConfig", "validate_endpoint", "build_zenoh_config", "open_session", "add_session_args",
     "session_config_from_args", "keys_from_args", "Publisher", "subscribe_typed", "config_value",
-    "MSGPACK_ENCODING", "MODES", "SessionOpenError", "LOCAL_UP_ENDPOINT",
+    "MSGPACK_ENCODING", "MODES", "SessionOpenError", "SessionConfigError", "LOCAL_UP_ENDPOINT", "Target",
+    "resolve_target", "zenoh_reason",
 )

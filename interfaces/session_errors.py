@@ -23,6 +23,12 @@ class SessionOpenError(ConnectionError):
     """A Zenoh session that could not be opened; the message is the one-line reason."""
 
 
+class SessionConfigError(ValueError):
+    """A session described wrongly (a config file that is missing or does not parse, a bad
+    endpoint or mode, an endpoint that cannot be listened on, no single system to join): the
+    message is one line naming what and where. Commands exit 2 (a usage error) on it."""
+
+
 def _config_data(config: Any) -> dict[str, Any]:
     """The json5 data of ``config``: a path, a SessionConfig (its config_file), a dict or None."""
     if config is None:

@@ -13,6 +13,7 @@ import logging
 import os
 import sys
 from types import ModuleType
+from typing import NoReturn
 
 from services.core.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
 
@@ -88,7 +89,7 @@ def _dispatch(argv: list[str] | None) -> int:
     args.command = name
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
                         format=f"%(asctime)s {name} %(levelname)s %(message)s")
-    from interfaces.session_errors import SessionOpenError
+    from interfaces.session_errors import SessionConfigError, SessionOpenError
 
     try:
         return int(module.run(args) or 0)
@@ -96,15 +97,31 @@ def _dispatch(argv: list[str] | None) -> int:
         _quiet_stdout()
         return EXIT_OK
     except SessionOpenError as exc:  # a refused or unreachable router: the cause, no traceback
-        print(f"lbcs {name}: {exc}", file=sys.stderr)
+        print(f"lbcs {_verb(name, args)}: {exc}", file=sys.stderr)
         return EXIT_FAILED
+    except SessionConfigError as exc:  # a config file, endpoint or system the user named wrongly
+        print(f"lbcs {_verb(name, args)}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+def _verb(name: str, args: argparse.Namespace) -> str:
+    """``topic echo`` for a command with actions, else ``name``."""
+    action = getattr(args, "action", None)
+    return f"{name} {action}" if isinstance(action, str) else name
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with its usage errors in one line (what and where, and where the help is)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def build_parser(name: str) -> tuple[ModuleType, argparse.ArgumentParser]:
     """(module, argument parser) of subcommand ``name``; ModuleNotFoundError if not installed."""
     module_name, text = COMMANDS[name]
     module = importlib.import_module(module_name)
-    parser = argparse.ArgumentParser(prog=f"lbcs {name}", description=text)
+    parser = OneLineParser(prog=f"lbcs {name}", description=text)
     parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
                         help="least severe log messages shown on stderr (default INFO)")
     module.add_arguments(parser, name) if _takes_name(module) else module.add_arguments(parser)

@@ -179,6 +179,7 @@ class Service:
         self._session: zenoh.Session | None = None
         self.clock: ClockSource = WallClock()
         self._signal = 0
+        self._graph: dict[tuple[str, str], set[str]] = {}  # (kind, pattern) -> keys announced
 
     # -- lifecycle -----------------------------------------------------------------------------
     @property
@@ -200,6 +201,7 @@ class Service:
             self.subscribe(self.keys.clock, Clock, sim.on_clock)
             self.clock = sim
         self._health_pub = Publisher(self.session, self.keys.health(self.name), Health)
+        self.announce("pub", self.keys.health(self.name))
         threading.Thread(target=self._health_loop, name=f"{self.name}-health", daemon=True).start()
         self.log.info("%s %s started (prefix %s)", self.name, self.instance, self.keys.prefix)
         return self
@@ -250,6 +252,36 @@ class Service:
                 self.log.exception("answering a query on %s", key)
 
         self.on_close(self.session.declare_queryable(key, guarded).undeclare)
+        self.announce("query", key)
+
+    # Past this many keys of one per-vehicle pattern, the pattern stands for the rest (a plant of
+    # 10,000 vehicles on per-vehicle keys declares 64 tokens and plant/*/pose, not 10,000).
+    GRAPH_KEYS_PER_PATTERN = 64
+
+    def announce(self, kind: str, key: str) -> None:
+        """Declare the graph token saying that this instance publishes (``pub``), subscribes to
+        (``sub``) or answers (``query``) ``key``: what ``lbcs topic info`` reads, as ``ros2 topic
+        info`` reads rmw_zenoh's tokens. Best effort: a token that cannot be declared is logged."""
+        announced = self._graph
+        if not key.startswith(self.keys.prefix + "/"):
+            return  # the graph of a prefix holds its own keys only
+        try:
+            vid = self.keys.vehicle_id_from_key(key)
+            pattern = key.replace(f"/{vid}/", "/*/", 1)
+        except ValueError:
+            pattern = key
+        group = announced.setdefault((kind, pattern), set())
+        if key in group or pattern in group:
+            return
+        if key != pattern and len(group) >= self.GRAPH_KEYS_PER_PATTERN:
+            key = pattern
+        try:
+            token = self.session.liveliness().declare_token(self.keys.graph(self.name, self.instance, kind, key))
+        except Exception as exc:  # zenoh's ZError; the graph is for tools, never worth a failure
+            self.log.warning("cannot declare the graph token of %s %s: %s", kind, key, exc)
+            return
+        group.add(key)
+        self._cleanup.append(token.undeclare)
 
     def running(self) -> None:
         """Start-up is over: move what it allocated out of the collector's way, so that a
@@ -264,6 +296,7 @@ class Service:
         # command is a lost control input; a full queue should slow the sender instead.
         pub: Publisher[M] = Publisher(self.session, key, cls, congestion_control=zenoh.CongestionControl.BLOCK)
         self._cleanup.append(pub.close)
+        self.announce("pub", key)
         return pub
 
     def subscribe(self, key: str, cls: type, handler) -> zenoh.Subscriber:
@@ -275,6 +308,7 @@ class Service:
 
         sub = subscribe_typed(self.session, key, cls, counted, self.rejects, logger=self.log)
         self._cleanup.append(sub.undeclare)
+        self.announce("sub", key)
         return sub
 
     def watch_peers(self, on_change: Callable[[str, str, bool], None] | None = None) -> None:

@@ -114,7 +114,8 @@ def _role_rules(cred: Credential, p: str, batches: bool = True) -> list[dict[str
     not, and such a plant runs ``--pose-form vehicle``."""
     n, role = cred.name, cred.role
     vids = ["*"] if cred.vehicles is None else list(cred.vehicles)
-    alive = [_rule(f"{n}-alive", ["liveliness_token"], [f"{p}/alive/{role}/*"])]
+    # its presence, and its graph tokens (what it publishes and subscribes to: lbcs topic info)
+    alive = [_rule(f"{n}-alive", ["liveliness_token"], [f"{p}/alive/{role}/*", f"{p}/graph/{role}/*/**"])]
     if role == "controller":
         return [_rule(f"{n}-put", ["put"], [f"{p}/vehicle/*/cmd", f"{p}/vehicle/cmds", f"{p}/controller/status",
                                             f"{p}/controller/param", f"{p}/health/controller"]),
@@ -142,7 +143,8 @@ def _role_rules(cred: Credential, p: str, batches: bool = True) -> list[dict[str
         return [_rule(f"{n}-ask", ["query"], [f"{p}/mission/impairment/set", f"{p}/controller/param/set"]),
                 # lbcs replay: recorded messages back on their original keys, as the service "replay"
                 _rule(f"{n}-replay", ["put"], [f"{p}/{k}" for k in _TYPED_KEYS]),
-                _rule(f"{n}-alive", ["liveliness_token"], [f"{p}/alive/replay/*", f"{p}/alive/impair/*"])]
+                _rule(f"{n}-alive", ["liveliness_token"], [f"{p}/alive/replay/*", f"{p}/alive/impair/*",
+                                                          f"{p}/graph/replay/*/**"])]
     return []  # observer: reads only
 
 

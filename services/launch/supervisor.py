@@ -22,13 +22,15 @@ from typing import TYPE_CHECKING
 
 import zenoh
 
-from interfaces.messages import ControllerStatus, MissionOutcome, MissionStatus
+from interfaces import discovery
+from interfaces.messages import ControllerStatus, Impairment, MissionOutcome, MissionStatus, ParamChange
 from interfaces.scenario import load_scenario
-from interfaces.session import SessionConfig, SessionOpenError, open_session, subscribe_typed
+from interfaces.session import SessionConfig, SessionConfigError, SessionOpenError, open_session, subscribe_typed
 from interfaces.codec import RejectCounter
 from interfaces.keys import Keys
 
 from services.core.service import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
+from services.launch.progress import RunTimeChanges, TimeLeft, outcome_line
 
 if TYPE_CHECKING:
     from services.launch.secure_profile import SecureProfile
@@ -92,19 +94,30 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def port_is_free(host: str, port: int) -> bool:
+    """Whether a listener can bind ``host:port`` now. With SO_REUSEADDR, as Zenoh binds its
+    listeners: the TIME_WAIT sockets a run just ended leaves on its port do not count (without
+    it the probe said "taken" right after every run whose side closed first)."""
+    family = socket.AF_INET6 if ":" in host.strip("[]") else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host.strip("[]"), port))
+        except OSError:
+            return False
+    return True
+
+
 def pick_endpoint(wanted: str) -> tuple[str, int]:
     """``wanted`` (a tcp/HOST:PORT endpoint) if its port is free, else the same host on a free port."""
     host, _, port_text = wanted.rpartition("/")[2].rpartition(":")
     port = int(port_text)
-    try:
-        with socket.socket() as s:
-            s.bind((host.strip("[]"), port))
+    if port == 0 or port_is_free(host, port):
         return wanted, port
-    except OSError:
-        other = free_port()
-        print(f"lbcs up: {wanted} is taken (another lbcs up?); listening on tcp/{host}:{other} instead: "
-              f"give other commands --connect tcp/{host}:{other}", file=sys.stderr, flush=True)
-        return f"tcp/{host}:{other}", other
+    other = free_port()
+    print(f"lbcs up: {wanted} is taken (another lbcs up, or another program); listening on tcp/{host}:{other} "
+          "instead (other lbcs commands find it with no flag)", file=sys.stderr, flush=True)
+    return f"tcp/{host}:{other}", other
 
 
 class Launcher:
@@ -127,6 +140,18 @@ class Launcher:
         self.speed = SpeedTracker()
         self.t0 = time.monotonic()
         self.secure: SecureProfile | None = None  # with --secure
+        self.changes = RunTimeChanges()  # impairments and parameter changes, for the progress line
+        self.time_left = self._time_left(scenario_path)
+        self.interrupted = False  # Ctrl-C or SIGTERM
+        self.stopped_by: int = signal.SIGINT  # the signal that stopped the run (on_signal)
+
+    @staticmethod
+    def _time_left(path: Path) -> TimeLeft | None:
+        try:
+            scn = load_scenario(path)
+        except Exception:  # checked by the caller; a launcher without an estimate still runs
+            return None
+        return TimeLeft(scn.landmarks[:, :2], scn.target[:2])
 
     # -- processes -----------------------------------------------------------------------------
     def common(self) -> list[str]:
@@ -194,6 +219,15 @@ class Launcher:
 
     def _on_ctrl_status(self, msg: ControllerStatus, key: str, rx_ns: int) -> None:
         self.ctrl_status = msg
+        st = self.status
+        if self.time_left is not None and st is not None:
+            self.time_left.add(st.elapsed_s, msg.subsystem, (msg.centroid_x_m, msg.centroid_y_m))
+
+    def _on_impairment(self, msg: Impairment, key: str, rx_ns: int) -> None:
+        self.changes.on_impairment(msg)
+
+    def _on_param(self, msg: ParamChange, key: str, rx_ns: int) -> None:
+        self.changes.on_param(msg, self.status.elapsed_s if self.status else 0.0)
 
     # -- main ----------------------------------------------------------------------------------
     def _subscriptions(self, session) -> list:
@@ -205,7 +239,9 @@ class Launcher:
                 subscribe_typed(session, self.keys.mission_outcome, MissionOutcome, self._on_outcome,
                                 RejectCounter()),
                 subscribe_typed(session, self.keys.controller_status, ControllerStatus,
-                                self._on_ctrl_status, RejectCounter())]
+                                self._on_ctrl_status, RejectCounter()),
+                subscribe_typed(session, self.keys.impairment, Impairment, self._on_impairment, RejectCounter()),
+                subscribe_typed(session, self.keys.param, ParamChange, self._on_param, RejectCounter())]
 
     def run(self) -> int:
         if getattr(self.args, "secure", False):
@@ -243,14 +279,36 @@ class Launcher:
         except SessionOpenError as exc:  # says why in one line
             print(f"lbcs up: {exc}", file=sys.stderr)
             return EXIT_FAILED
+        except SessionConfigError as exc:  # cannot listen there
+            print(f"lbcs up: error: {exc}", file=sys.stderr)
+            return EXIT_USAGE
         with session:
             subs = self._subscriptions(session)
+            registration = self._register()
             try:
                 return self._run_services()
             finally:
                 self.stop_all()
                 for sub in subs:
                     sub.undeclare()
+                if registration is not None:
+                    registration.close()
+
+    def _register(self) -> discovery.Registration | None:
+        """The runtime file by which every other command finds this system (with no flag)."""
+        prefix = self.args.prefix
+        for other in discovery.others_with_prefix(prefix):
+            print(f"lbcs up: another system runs with prefix {prefix} ({other.describe()}); commands "
+                  "without --connect will ask which one is meant: give this one its own --prefix",
+                  file=sys.stderr, flush=True)
+        kept = self.secure.directory if self.secure is not None and self.secure.keep else None
+        try:
+            return discovery.register("up", self.endpoint, prefix, secure=self.secure is not None,
+                                      credentials=str(kept) if kept else None)
+        except OSError as exc:  # the system runs all the same; others then need --connect
+            print(f"lbcs up: cannot write the runtime file in {discovery.runtime_dir()} ({exc}); other "
+                  f"commands need --connect {self.endpoint}", file=sys.stderr, flush=True)
+            return None
 
     def _run_services(self) -> int:
         """Recorder, mission, the plant side, then the controller; each up before the next."""
@@ -344,8 +402,9 @@ class Launcher:
         line = (f"t={st.elapsed_s:7.1f}s  landmark {min(st.landmark_index, st.n_landmarks + 1)}"
                 f"/{st.n_landmarks + 1}  distance {st.distance_to_target_m:8.2f} m  "
                 f"min sep {sep} m  collisions {st.collisions}")
-        if (x := self.speed.achieved) is not None and self._sim_time:
-            line += f"  x{x:.1f} (asked {self.args.speedup:g})"
+        achieved = self.speed.achieved if self._sim_time else None
+        if achieved is not None:
+            line += f"  x{achieved:.1f} (asked {self.args.speedup:g})"
         cs = self.ctrl_status
         if cs is not None:
             line += f"  missed ticks {cs.missed_ticks}"
@@ -356,27 +415,39 @@ class Launcher:
                 line += f"  held {len(cs.stale)}"
         if self.restarts:
             line += f"  restarts {len(self.restarts)}"
+        changes = self.changes.text()
+        if changes:
+            line += f"  {changes}"
+        estimate = self.time_left.estimate() if self.time_left is not None and st.state == "running" else None
+        if estimate is not None:
+            line += f"  {estimate.text(achieved if self._sim_time else 1.0)}"
         return line + (f"  [{st.reason}]" if st.reason else "")
 
     @property
     def _sim_time(self) -> bool:
         return "--sim-time" in self.common()
 
+    def on_signal(self, signum: int, frame: object = None) -> None:
+        """SIGINT (Ctrl-C) or SIGTERM: end the run in order, saying how far it got."""
+        self.stopped_by = signum
+        self.stop.set()
+
     def _follow(self) -> int:
         pending: dict[str, tuple[float, Child]] = {}
         self.speed.still_since = time.monotonic()
         deadline = time.monotonic() + self.args.timeout if self.args.timeout else math.inf
-        last_print, said_compiling = 0.0, False
+        last_print, waiting_said = 0.0, 0.0
         while not self.stop.wait(0.1):
             st = self.status
             now = time.monotonic()
             if st is not None and not self.args.quiet and now - last_print >= 1.0:
                 last_print = now
                 if st.elapsed_s == 0.0 and self.ctrl_status is None:
-                    if not said_compiling and now - self.speed.still_since > 3.0:
-                        said_compiling = True  # numba compiles on the first tick after an install
-                        print("lbcs up: waiting for the controller's first tick (the first run after an "
-                              "install compiles the control law, about 20 s)", flush=True)
+                    waited = now - self.speed.still_since
+                    if waited > 3.0 and now - waiting_said >= 5.0:
+                        waiting_said = now  # numba compiles on the first tick after an install
+                        print(f"lbcs up: waiting for the controller's first tick: {waited:.0f} s so far (the "
+                              "first run after an install compiles the control law, about 20 s)", flush=True)
                 else:
                     print(self._progress_line(st), flush=True)
             if st is not None and st.state != "running":
@@ -389,31 +460,56 @@ class Launcher:
                 why = f"no outcome within --timeout {self.args.timeout:g} s"
             if why is not None:
                 print(f"lbcs up: {why}", file=sys.stderr, flush=True)
-                self._write_json("failed", why)
+                self._write_json("failed", why, self.status)
                 return EXIT_FAILED
-        self._write_json("aborted", "interrupted")
+        return self._interrupted()
+
+    def _interrupted(self) -> int:
+        """Stopped by a signal: stop the services in order (the mission says 'aborted' with its
+        final figures as it stops), then the outcome line and the summary with every figure seen."""
+        self.interrupted = True
+        self.stop_all()
+        st = self.status
+        if st is not None:  # the aborted outcome comes with the mission's last status
+            deadline = time.monotonic() + 1.0
+            while (self.outcome is None or self.outcome.mission_id != st.mission_id) and time.monotonic() < deadline:
+                time.sleep(0.02)
+            st = self.status
+        who = "the user (Ctrl-C)" if self.stopped_by == signal.SIGINT else signal.Signals(self.stopped_by).name
+        print(outcome_line("aborted", "", st, speed=self._speed_text(), restarts=self._restarts_text(),
+                           interrupted_by=who), flush=True)
+        self._write_json("aborted", f"interrupted by {who}", st)
         return EXIT_INTERRUPTED
+
+    def _speed_text(self) -> str:
+        achieved = self.speed.achieved
+        return (f"; asked {self.args.speedup:g}x, achieved {achieved:.2f}x"
+                if achieved is not None and self._sim_time else "")
+
+    def _restarts_text(self) -> str:
+        return ", ".join(f"{r.service} ({r.reason})" for r in self.restarts) or "none"
 
     def _finish(self, st: MissionStatus) -> int:
         deadline = time.monotonic() + 2.0  # the outcome follows the final status at once
         while (self.outcome is None or self.outcome.mission_id != st.mission_id) and time.monotonic() < deadline:
             time.sleep(0.05)
-        achieved = self.speed.achieved
-        speed = (f"; asked {self.args.speedup:g}x, achieved {achieved:.2f}x"
-                 if achieved is not None and self._sim_time else "")
-        restarts = ", ".join(f"{r.service} ({r.reason})" for r in self.restarts) or "none"
-        print(f"lbcs up: mission {st.state}: {st.reason} (t = {st.elapsed_s:.1f} s{speed}; "
-              f"restarts: {restarts})", flush=True)
+        print(f"lbcs up: mission {st.state}: {st.reason} (t = {st.elapsed_s:.1f} s{self._speed_text()}; "
+              f"restarts: {self._restarts_text()})", flush=True)
         self._write_json(st.state, st.reason, st)
         return EXIT_OK if st.state == "succeeded" else EXIT_FAILED
 
     def summary(self, state: str, reason: str, st: MissionStatus | None = None) -> dict:
-        """The final summary of the run (``--json``): a LiveRunSummary (docs/summaries.md)."""
+        """The final summary of the run (``--json``): a LiveRunSummary (docs/summaries.md). Every
+        figure the launcher saw is kept, however the run ended (the mission's outcome, else its
+        last status)."""
         from sim_plant.analysis.summary import LiveRunSummary
 
+        st = st or self.status
         out = self.outcome if self.outcome is not None and st is not None \
             and self.outcome.mission_id == st.mission_id else None
         cs = self.ctrl_status
+        centroid = out.centroid_distance_m if out is not None and out.centroid_distance_m >= 0 else \
+            (st.distance_to_target_m if st else None)
         return LiveRunSummary(
             state=state, reason=reason,
             mission_id=st.mission_id if st else None,
@@ -426,7 +522,7 @@ class Launcher:
             collisions=st.collisions if st else None,
             missed_ticks=cs.missed_ticks if cs else None,
             arrival_radius_m=out.arrival_radius_m if out else None,
-            centroid_distance_m=out.centroid_distance_m if out else None,
+            centroid_distance_m=centroid,
             vehicle_distance_to_target_m=dict(zip(out.vehicle_ids, out.distance_to_target_m)) if out else None,
             restarts=[r.__dict__ for r in self.restarts],
             recordings=self.recordings,
@@ -448,5 +544,6 @@ def last_error_line(log_path: Path) -> str:
         lines = log_path.read_text(errors="replace").splitlines()
     except OSError:
         return ""
-    errors = [ln for ln in lines if ln.startswith("error:") or " ERROR " in ln]
+    errors = [ln for ln in lines if ln.startswith("error:") or " ERROR " in ln
+              or (ln.startswith("lbcs ") and ": error: " in ln)]
     return errors[-1].removeprefix("error: ")[:300] if errors else ""

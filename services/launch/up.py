@@ -122,12 +122,8 @@ def run(args: argparse.Namespace) -> int:
 def run_sim(args: argparse.Namespace, path: Path) -> int:
     """``lbcs up --plant sim``: the simulated plant (RK4 swarm) on simulated time."""
     launcher = Launcher(args, path)
-
-    def on_signal(signum, frame):
-        launcher.stop.set()
-
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, on_signal)
+        signal.signal(sig, launcher.on_signal)
     return launcher.run()
 
 

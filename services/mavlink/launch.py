@@ -274,10 +274,7 @@ def run_mavlink(args: argparse.Namespace, scenario_path: Path,
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_USAGE
 
-    def on_signal(signum, frame):
-        launcher.stop.set()
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    old = {s: signal.signal(s, launcher.on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         return launcher.run()
     finally:

@@ -166,6 +166,7 @@ def run(args: argparse.Namespace) -> int:
 
         for expr in exprs:
             sub = svc.session.declare_subscriber(expr, zenoh.handlers.FifoChannel(FIFO_CAPACITY))
+            svc.announce("sub", expr)
             subs.append(sub)
             readers.append(threading.Thread(target=drain, args=(sub.handler,), name="recorder-reader", daemon=True))
             readers[-1].start()

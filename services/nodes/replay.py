@@ -129,6 +129,7 @@ def _replay(args: argparse.Namespace, messages) -> int:
             if m.key not in pubs:
                 pubs[m.key] = svc.session.declare_publisher(
                     m.key, encoding=enc, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
+                svc.announce("pub", m.key)
         def undeclare_all() -> None:
             for p in pubs.values():
                 p.undeclare()

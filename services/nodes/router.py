@@ -14,7 +14,8 @@ import threading
 
 import zenoh
 
-from interfaces.session import SessionConfig, open_session, validate_endpoint
+from interfaces import discovery
+from interfaces.session import SessionConfig, config_value, open_session, validate_endpoint
 
 ROUTER_DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
@@ -53,6 +54,41 @@ def run(args: argparse.Namespace) -> int:
     with open_session(cfg) as session:
         LOG.info("router %s up (listen: %s)", session.info.zid(),
                  ", ".join(args.listen) or f"from the config file, else {ROUTER_DEFAULT_LISTEN}")
-        stop.wait()
+        registration = register(args)
+        try:
+            stop.wait()
+        finally:
+            if registration is not None:
+                registration.close()
     LOG.info("router stopped")
     return 0
+
+
+def local_endpoint(endpoint: str) -> str | None:
+    """How a command on this host reaches a listen endpoint (a wildcard address as loopback)."""
+    proto, _, rest = endpoint.partition("/")
+    host, _, port = rest.partition("#")[0].rpartition(":")
+    if proto not in ("tcp", "tls") or not port.isdigit() or int(port) == 0:
+        return None
+    host = {"0.0.0.0": "127.0.0.1", "[::]": "[::1]"}.get(host, host)
+    return f"{proto}/{host}:{port}"
+
+
+def register(args: argparse.Namespace) -> discovery.Registration | None:
+    """The runtime file by which commands on this host find the router with no flag."""
+    from interfaces.session import build_zenoh_config
+
+    cfg = build_zenoh_config(SessionConfig(mode="router", listen=tuple(args.listen), config_file=args.zenoh_config))
+    listen = config_value(cfg, "listen/endpoints") or []
+    if isinstance(listen, dict):  # the per-mode form {router: [...], peer: [...]}
+        listen = listen.get("router", [])
+    endpoint = next((ep for ep in map(local_endpoint, map(str, listen)) if ep), None)
+    if endpoint is None:
+        return None
+    secure = endpoint.startswith("tls/") or bool(config_value(cfg, "transport/auth/usrpwd/dictionary_file"))
+    try:
+        return discovery.register("router", endpoint, None, secure=secure)
+    except OSError as exc:
+        LOG.warning("cannot write the runtime file in %s (%s): commands need --connect %s",
+                    discovery.runtime_dir(), exc, endpoint)
+        return None

@@ -1,6 +1,6 @@
 """``lbcs node list``: the service instances on the bus, as ``ros2 node list`` shows nodes.
 
-    lbcs node list [--window S] [--json]
+    lbcs node list [--window S | --timeout S] [--json]
 
 Who is up comes from the liveliness tokens ``<prefix>/alive/<service>/<instance>`` (a
 liveliness subscriber with history, so instances that started before this tool are seen); what each one is doing comes from the
@@ -25,7 +25,8 @@ import threading
 import time
 from typing import Any
 
-from services.tools.topic import EXIT_NOTHING, EXIT_OK, emit, positive, run_quietly
+from services.core.exit_codes import EXIT_FAILED as EXIT_NOTHING, EXIT_OK
+from services.tools.common import emit, positive, run_quietly, tool_session
 
 TOP_REASONS = 3
 MIN_LISTEN_S = 1.5  # more than the 1 s health period
@@ -94,7 +95,7 @@ def format_rows(rows: list[dict[str, Any]]) -> str:
 def node_list(args: argparse.Namespace) -> int:
     from interfaces.codec import RejectCounter
     from interfaces.messages import Health
-    from interfaces.session import keys_from_args, open_session, session_config_from_args, subscribe_typed
+    from interfaces.session import keys_from_args, subscribe_typed
 
     keys = keys_from_args(args)
     health: dict[tuple[str, str], Health] = {}
@@ -105,7 +106,7 @@ def node_list(args: argparse.Namespace) -> int:
             health[(msg.service, msg.instance)] = msg
 
     alive = AliveSet(keys.prefix)
-    with open_session(session_config_from_args(args)) as session:
+    with tool_session(args) as session:
         sub = subscribe_typed(session, keys.health_all, Health, on_health, RejectCounter())
         live = session.liveliness().declare_subscriber(keys.alive_all, alive, history=True)
         try:
@@ -148,9 +149,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                    "their latest health: state, rate, received, rejected and the top "
                                    "rejection reasons.",
                        epilog="examples: lbcs node list; lbcs node list --json --prefix lbcs/swarm2")
-    p.add_argument("--window", type=positive(float, "--window"), default=3.0, metavar="S",
-                   help="wait at most S seconds for every instance's health (default 3; "
-                        "health comes once a second)")
+    p.add_argument("--window", "--timeout", dest="window", type=positive(float, "--window"), default=3.0,
+                   metavar="S", help="wait at most S seconds for every instance's health (default 3; "
+                                     "health comes once a second; --timeout is the same)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     add_session_args(p)
 

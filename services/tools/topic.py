@@ -1,179 +1,75 @@
-"""``lbcs topic list | echo | hz``: look at the bus as ``ros2 topic`` does.
+"""``lbcs topic list | echo | hz | info | pub``: the bus as ``ros2 topic`` shows it.
 
     lbcs topic list [--window S] [--json]
-    lbcs topic echo KEY [--count N] [--timeout S] [--json]
-    lbcs topic hz KEY [--window S] [--count N] [--json]
+    lbcs topic echo KEY [--count N] [--timeout S] [--field A.B] [--json]
+    lbcs topic hz KEY [--window S] [--count N] [--timeout S] [--json]
+    lbcs topic info KEY [--window S] [--json]
+    lbcs topic pub KEY JSON [--count N] [--rate HZ] [--timeout S] [--json]
 
 KEY is relative to ``--prefix`` (``plant/v0/pose``) or a full key under it
 (``lbcs/default/plant/v0/pose``), and may hold Zenoh wildcards (``plant/*/pose``,
 ``vehicle/**``). Payloads are decoded with the message type of their key
 (:meth:`interfaces.keys.Keys.message_type_for_key`); a payload that does not decode is shown
-with the codec's reason (naming the field), never dropped silently.
+with the codec's reason (naming the field), never dropped silently. A per-vehicle key
+(``plant/v0/pose``, ``vehicle/*/cmd``) is also read from the swarm-wide batch that carries it
+(``plant/poses``, ``vehicle/cmds``), so it works under ``lbcs up``, whose plant publishes only
+batches (:class:`services.tools.common.VehicleView`).
 
 ``--json`` prints JSON for other programs: ``list`` one object, ``echo`` one object per
-message (``{"key", "type", "rx_ns", "msg"}`` or ``{"key", "type", "rx_ns", "error"}``), ``hz``
-one object per report. Rates are measured at receipt on this machine (wall time; under a
-sped-up plant they are the sped-up rates).
+message (``{"key", "type", "rx_ns", "msg"}``, ``"via"`` the batch key of an entry taken from a
+batch, or ``{"key", "type", "rx_ns", "error"}``), ``hz`` one object per report. Rates are
+measured at receipt on this machine (wall time; under a sped-up plant they are the sped-up rates).
 
-Exit codes: 0 ok (also on Ctrl-C, and when the reader of a pipe goes away, ``... | head``),
-1 nothing arrived (``echo --timeout``, ``list`` with nobody publishing), 2 bad option.
+Exit codes (services/core/exit_codes.py): 0 ok (also on Ctrl-C, and when the reader of a pipe
+goes away, ``... | head``), 1 nothing arrived (``echo``/``hz`` stopped by ``--timeout`` or
+``--count`` with no message, or fewer than ``--count``; ``list`` with nobody publishing; ``pub``
+with no subscriber), 2 bad option or message.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
-import os
-import queue
-import re
-import sys
 import time
 from collections import deque
-from dataclasses import asdict
-from typing import Any, Callable, Iterable
+from typing import Any, Callable
 
-from services.core.exit_codes import EXIT_FAILED as EXIT_NOTHING, EXIT_OK, EXIT_USAGE as EXIT_BAD
+from services.core.exit_codes import EXIT_FAILED, EXIT_OK, EXIT_USAGE
+from services.tools.common import (
+    Inbox, Received, VehicleView, check_field, decode_sample, emit, field_path, field_value,
+    message_to_json, positive, resolve_key, run_quietly, say, text_value, tool_session,
+)
+
+# kept for the tools and tests that imported them from here before services.tools.common
+from services.tools.common import json_value  # noqa: F401  (re-exported)
+
+EXIT_NOTHING = EXIT_FAILED  # "ran, and nothing arrived"
+EXIT_BAD = EXIT_USAGE
 
 
-class PipeClosed(Exception):
-    """The reader of stdout went away (``lbcs topic echo KEY | head``)."""
+def _keys_and_expr(args: argparse.Namespace) -> tuple[Any, str | None]:
+    from interfaces.session import keys_from_args
 
-
-# ----------------------------------------------------------------------------------------------
-# Output shared by the bus tools (also used by services.tools.node)
-
-
-def emit(text: str) -> None:
-    """Print one line (or block) and flush; a closed pipe becomes :class:`PipeClosed`."""
+    keys = keys_from_args(args)
     try:
-        sys.stdout.write(text + "\n")
-        sys.stdout.flush()
-    except BrokenPipeError:
-        raise PipeClosed() from None
+        return keys, resolve_key(args.key, keys.prefix)
+    except ValueError as exc:
+        say(f"topic {args.action}", f"error: {exc}")
+        return keys, None
 
 
-def quiet_stdout() -> None:
-    """Point stdout at /dev/null so that the interpreter's final flush does not complain."""
-    try:
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, sys.stdout.fileno())
-        os.close(devnull)
-    except (OSError, ValueError):
-        pass
+def decoded(keys: Any, item: Received) -> tuple[str | None, Any, str | None]:
+    """(type name, message, reason) of a received item (an entry of a batch is decoded already)."""
+    if item.msg is not None:
+        return type(item.msg).TYPE_NAME, item.msg, None
+    return decode_sample(keys, item.key, item.payload)
 
 
-def run_quietly(body: Callable[[], int]) -> int:
-    """Run a tool: Ctrl-C and a closed pipe end it with code 0 and no traceback."""
-    try:
-        return body()
-    except KeyboardInterrupt:
-        return EXIT_OK
-    except PipeClosed:
-        quiet_stdout()
-        return EXIT_OK
-
-
-def json_value(value: Any) -> Any:
-    """A message field as JSON data: tuples become lists, non-finite floats null."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, (list, tuple)):
-        return [json_value(v) for v in value]
-    if isinstance(value, dict):
-        return {str(k): json_value(v) for k, v in value.items()}
-    return value
-
-
-def message_to_json(msg: Any) -> dict[str, Any]:
-    """A decoded message as a JSON object (field names as in interfaces/messages.py)."""
-    return {k: json_value(v) for k, v in asdict(msg).items()}
-
-
-def positive(kind: type, name: str) -> Callable[[str], Any]:
-    """An argparse type: a number > 0 (``kind`` int or float), else one line naming the option."""
-    def parse(text: str) -> Any:
-        try:
-            value = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} = {text!r}: not {'an integer' if kind is int else 'a number'}") from None
-        if not value > 0 or (isinstance(value, float) and not math.isfinite(value)):
-            raise argparse.ArgumentTypeError(f"{name} = {text}: must be > 0")
-        return value
-    return parse
-
-
-# ----------------------------------------------------------------------------------------------
-# Keys and decoding
-
-
-def resolve_key(text: str, prefix: str) -> str:
-    """KEY relative to the prefix, or a full key under it; checked as a Zenoh key expression."""
-    import zenoh
-
-    key = text.strip()
-    if not key:
-        raise ValueError(f"KEY {text!r}: empty")
-    if key != prefix and not key.startswith(prefix + "/"):
-        key = f"{prefix}/{key.lstrip('/')}"
-    try:
-        zenoh.KeyExpr(key)
-    except Exception as exc:  # zenoh's ZError, with the Rust source location at the end
-        why = re.sub(r"\s+at \S+:\d+\.?$", "", str(exc)).strip()
-        raise ValueError(f"KEY {text!r}: {key!r} is not a valid Zenoh key expression ({why})") from None
-    return key
-
-
-def decode_sample(keys: Any, key: str, payload: bytes) -> tuple[str | None, Any, str | None]:
-    """(type name, message or None, rejection reason or None) of one payload on ``key``.
-
-    The type comes from the key layout; on a key outside it, from the payload's ``_t``."""
-    from interfaces.codec import try_decode
-    from interfaces.messages import MESSAGE_TYPES_BY_NAME
-    from interfaces.recording.wire_json import unpack
-
-    cls = keys.message_type_for_key(key)
-    if cls is None:
-        obj = unpack(payload)
-        name = obj.get("_t") if isinstance(obj, dict) else None
-        cls = MESSAGE_TYPES_BY_NAME.get(name) if isinstance(name, str) else None
-        if cls is None:
-            return None, None, f"unknown key, payload of {len(payload)} bytes is not a typed message"
-    result = try_decode(cls, payload)
-    return cls.TYPE_NAME, result.msg, result.reason
-
-
-class Inbox:
-    """Samples from Zenoh's callback thread, taken one by one in the main thread."""
-
-    def __init__(self) -> None:
-        self._q: queue.Queue[tuple[str, bytes, int, float]] = queue.Queue()
-
-    def __call__(self, sample: Any) -> None:
-        import zenoh
-
-        if sample.kind != zenoh.SampleKind.PUT:
-            return
-        self._q.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns(), time.monotonic()))
-
-    def get(self, timeout_s: float) -> tuple[str, bytes, int, float] | None:
-        try:
-            return self._q.get(timeout=max(timeout_s, 0.0))
-        except queue.Empty:
-            return None
-
-    def drain(self) -> Iterable[tuple[str, bytes, int, float]]:
-        while True:
-            try:
-                yield self._q.get_nowait()
-            except queue.Empty:
-                return
-
-
-def _session(args: argparse.Namespace):
-    from interfaces.session import open_session, session_config_from_args
-
-    return open_session(session_config_from_args(args))
+def expr_type(keys: Any, expr: str) -> Any:
+    """The message type every key of ``expr`` carries, when the layout says (``plant/*/pose``)."""
+    if "**" in expr or "$" in expr:
+        return None
+    return keys.message_type_for_key(expr.replace("/*/", "/id/").replace("/*", "/id"))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -182,6 +78,8 @@ def _session(args: argparse.Namespace):
 
 def period_stats(times_s: list[float]) -> dict[str, float | None]:
     """Rate and period statistics of arrival times (s), as ``ros2 topic hz`` gives them."""
+    import math
+
     if len(times_s) < 2:
         return {"rate_hz": None, "min_period_s": None, "max_period_s": None, "std_period_s": None}
     periods = [b - a for a, b in zip(times_s, times_s[1:])]
@@ -197,7 +95,7 @@ def topic_list(args: argparse.Namespace) -> int:
     keys = keys_from_args(args)
     inbox = Inbox()
     seen: dict[str, dict[str, Any]] = {}
-    with _session(args) as session:
+    with tool_session(args) as session:
         sub = session.declare_subscriber(keys.everything, inbox)
         try:
             deadline = time.monotonic() + args.window
@@ -205,11 +103,12 @@ def topic_list(args: argparse.Namespace) -> int:
                 item = inbox.get(min(left, 0.1))
                 if item is None:
                     continue
-                key, payload, _, t = item
-                type_name, _, reason = decode_sample(keys, key, payload)
-                entry = seen.setdefault(key, {"type": type_name, "times": [], "rejected": 0})
+                type_name, msg, reason = decode_sample(keys, item.key, item.payload)
+                entry = seen.setdefault(item.key, {"type": type_name, "times": [], "rejected": 0, "vehicles": None})
                 entry["rejected"] += reason is not None
-                entry["times"].append(t)
+                entry["times"].append(item.t)
+                if msg is not None and type_name in ("PoseBatch", "CommandBatch"):
+                    entry["vehicles"] = len(msg.vehicle_ids)
         finally:
             sub.undeclare()
     topics: list[dict[str, Any]] = []
@@ -217,7 +116,7 @@ def topic_list(args: argparse.Namespace) -> int:
         e = seen[key]
         topics.append({"key": key, "type": e["type"], "count": len(e["times"]),
                        "rate_hz": period_stats(e["times"])["rate_hz"],
-                       "rejected": e["rejected"]})
+                       "rejected": e["rejected"], "vehicles": e["vehicles"]})
     if args.json:
         emit(json.dumps({"prefix": keys.prefix, "window_s": args.window, "topics": topics}))
     else:
@@ -225,11 +124,11 @@ def topic_list(args: argparse.Namespace) -> int:
         for row in topics:
             rate = "-" if row["rate_hz"] is None else f"{row['rate_hz']:.1f} Hz"
             bad = f"  ({row['rejected']} of {row['count']} payloads do not decode)" if row["rejected"] else ""
-            emit(f"{row['key']:<{width}}  {row['type'] or '?':<16}  {rate:>10}{bad}")
+            many = f"  ({row['vehicles']} vehicles)" if row["vehicles"] is not None else ""
+            emit(f"{row['key']:<{width}}  {row['type'] or '?':<16}  {rate:>10}{many}{bad}")
     if not topics:
-        print(f"lbcs topic list: nothing published under {keys.prefix}/** within {args.window:g} s "
-              "(is a system running with this --prefix, and can this tool reach it: --connect)",
-              file=sys.stderr)
+        say("topic list", f"nothing published under {keys.prefix}/** within {args.window:g} s (is a system "
+                          "running with this --prefix, and can this tool reach it: --connect)")
         return EXIT_NOTHING
     return EXIT_OK
 
@@ -238,31 +137,33 @@ def topic_list(args: argparse.Namespace) -> int:
 # echo
 
 
-def format_message(key: str, type_name: str | None, msg: Any, reason: str | None) -> str:
+def format_message(key: str, type_name: str | None, msg: Any, reason: str | None, via: str | None = None) -> str:
     """The human form of one message: a header line, then one ``field: value`` line per field."""
-    head = f"--- {key}  [{type_name or '?'}]"
+    head = f"--- {key}  [{type_name or '?'}]" + (f"  (from the batch {via})" if via else "")
     if msg is None:
         return f"{head}\n  rejected: {reason}"
-    lines = [head]
-    for name, value in message_to_json(msg).items():
-        text = json.dumps(value) if isinstance(value, (dict, list, str)) else repr(value)
-        lines.append(f"  {name}: {text if len(text) <= 200 else text[:197] + '...'}")
-    return "\n".join(lines)
+    return "\n".join([head, *(f"  {name}: {text_value(value)}" for name, value in message_to_json(msg).items())])
 
 
 def topic_echo(args: argparse.Namespace) -> int:
-    from interfaces.session import keys_from_args
-
-    keys = keys_from_args(args)
-    try:
-        expr = resolve_key(args.key, keys.prefix)
-    except ValueError as exc:
-        print(f"lbcs topic echo: error: {exc}", file=sys.stderr)
+    keys, expr = _keys_and_expr(args)
+    if expr is None:
         return EXIT_BAD
+    path = None
+    if args.field is not None:
+        try:
+            path = field_path(args.field)
+        except ValueError as exc:
+            say("topic echo", f"error: {exc}")
+            return EXIT_BAD
+        problem = check_field(expr_type(keys, expr), path)
+        if problem is not None:
+            say("topic echo", f"error: {problem}")
+            return EXIT_BAD
     inbox = Inbox()
     shown = 0
-    with _session(args) as session:
-        sub = session.declare_subscriber(expr, inbox)
+    with tool_session(args) as session:
+        view = VehicleView(session, keys, expr, inbox)
         try:
             deadline = None if args.timeout is None else time.monotonic() + args.timeout
             while args.count is None or shown < args.count:
@@ -272,22 +173,37 @@ def topic_echo(args: argparse.Namespace) -> int:
                 item = inbox.get(wait)
                 if item is None:
                     continue
-                key, payload, rx_ns, _ = item
-                type_name, msg, reason = decode_sample(keys, key, payload)
-                if args.json:
-                    body: dict[str, Any] = {"key": key, "type": type_name, "rx_ns": rx_ns}
+                type_name, msg, reason = decoded(keys, item)
+                if path is not None and msg is not None:
+                    try:
+                        value = field_value(message_to_json(msg), path)
+                    except KeyError as exc:
+                        say("topic echo", f"error: --field {args.field}: {exc.args[0]} in {type_name} on {item.key}")
+                        return EXIT_BAD
+                    emit(json.dumps({"key": item.key, "type": type_name, "rx_ns": item.rx_ns, "field": args.field,
+                                     "value": value}) if args.json else text_value(value, limit=10**6))
+                elif args.json:
+                    body: dict[str, Any] = {"key": item.key, "type": type_name, "rx_ns": item.rx_ns}
                     body.update({"msg": message_to_json(msg)} if msg is not None else {"error": reason})
+                    if item.via:
+                        body["via"] = item.via
                     emit(json.dumps(body))
                 else:
-                    emit(format_message(key, type_name, msg, reason))
+                    emit(format_message(item.key, type_name, msg, reason, item.via))
                 shown += 1
         finally:
-            sub.undeclare()
-    if args.count is not None and shown < args.count:
-        print(f"lbcs topic echo: {shown} of {args.count} messages on {expr} within {args.timeout:g} s",
-              file=sys.stderr)
+            view.close()
+    if shown == 0 or (args.count is not None and shown < args.count):
+        of = f"{shown} of {args.count} messages" if args.count is not None else "no message"
+        say("topic echo", f"{of} on {expr} within {args.timeout:g} s{_batch_note(view)}")
         return EXIT_NOTHING
     return EXIT_OK
+
+
+def _batch_note(view: VehicleView) -> str:
+    if not view.sources:
+        return ""
+    return f" (read from its own keys and from {', '.join(b for b, _ in view.sources)})"
 
 
 # ----------------------------------------------------------------------------------------------
@@ -295,27 +211,25 @@ def topic_echo(args: argparse.Namespace) -> int:
 
 
 def topic_hz(args: argparse.Namespace) -> int:
-    from interfaces.session import keys_from_args
-
-    keys = keys_from_args(args)
-    try:
-        expr = resolve_key(args.key, keys.prefix)
-    except ValueError as exc:
-        print(f"lbcs topic hz: error: {exc}", file=sys.stderr)
+    keys, expr = _keys_and_expr(args)
+    if expr is None:
         return EXIT_BAD
     inbox = Inbox()
     times: deque[float] = deque()
     seen_keys: set[str] = set()
-    reports = 0
-    with _session(args) as session:
-        sub = session.declare_subscriber(expr, inbox)
+    reports = total = 0
+    with tool_session(args) as session:
+        view = VehicleView(session, keys, expr, inbox)
         try:
-            next_report = time.monotonic() + 1.0
-            while args.count is None or reports < args.count:
-                item = inbox.get(min(0.1, next_report - time.monotonic()))
+            start = time.monotonic()
+            end = start + args.timeout if args.timeout is not None else float("inf")
+            next_report = start + 1.0
+            while (args.count is None or reports < args.count) and time.monotonic() < end:
+                item = inbox.get(min(0.1, next_report - time.monotonic(), end - time.monotonic()))
                 if item is not None:
-                    times.append(item[3])
-                    seen_keys.add(item[0])
+                    times.append(item.t)
+                    seen_keys.add(item.key)
+                    total += 1
                 now = time.monotonic()
                 if now < next_report:
                     continue
@@ -334,7 +248,10 @@ def topic_hz(args: argparse.Namespace) -> int:
                          f"\tmin: {stats['min_period_s']:.3f}s max: {stats['max_period_s']:.3f}s "
                          f"std dev: {stats['std_period_s']:.5f}s window: {len(times)}")
         finally:
-            sub.undeclare()
+            view.close()
+    if total == 0:
+        say("topic hz", f"no message on {expr} in {time.monotonic() - start:.1f} s{_batch_note(view)}")
+        return EXIT_NOTHING
     return EXIT_OK
 
 
@@ -342,30 +259,42 @@ def topic_hz(args: argparse.Namespace) -> int:
 # CLI
 
 
+def _listen_arg(p: argparse.ArgumentParser, default: float, what: str) -> None:
+    """``--window S`` and its alias ``--timeout S``: how long a listing verb listens."""
+    p.add_argument("--window", "--timeout", dest="window", type=positive(float, "--window"), default=default,
+                   metavar="S", help=f"{what} (default {default:g}; --timeout is the same)")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from interfaces.session import add_session_args
 
-    parser.epilog = ("examples: lbcs topic list; lbcs topic echo 'plant/v0/pose' --count 3; "
-                     "lbcs topic hz 'vehicle/*/cmd' --window 5")
+    from services.tools import topic_info, topic_pub
+
+    parser.epilog = ("examples: lbcs topic list; lbcs topic echo plant/v0/pose --count 3; "
+                     "lbcs topic hz 'vehicle/*/cmd' --window 5; lbcs topic info plant/v0/pose")
     sub = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
     p = sub.add_parser("list", help="keys published under the prefix, with message type and rate",
                        description="Listen for --window seconds and list every key that carried a "
                                    "message, with its message type and rate.",
                        epilog="example: lbcs topic list --window 3 --json")
-    p.add_argument("--window", type=positive(float, "--window"), default=2.0, metavar="S",
-                   help="how long to listen, s (default 2; health is published once a second)")
+    _listen_arg(p, 2.0, "how long to listen, s; health is published once a second")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     add_session_args(p)
     p = sub.add_parser("echo", help="print the messages on KEY, decoded, with their type",
                        description="Print every message on KEY (wildcards allowed), decoded with its "
-                                   "message type.",
+                                   "message type; a per-vehicle key is also read from the batch that "
+                                   "carries it.",
                        epilog="examples: lbcs topic echo plant/v0/pose --count 3 --json; "
-                              "lbcs topic echo 'health/*'")
+                              "lbcs topic echo 'health/*'; lbcs topic echo plant/v0/pose --field x_m")
     p.add_argument("key", metavar="KEY", help="key or key expression, relative to --prefix or full")
     p.add_argument("--count", type=positive(int, "--count"), default=None, metavar="N",
                    help="stop after N messages (default: until Ctrl-C)")
     p.add_argument("--timeout", type=positive(float, "--timeout"), default=None, metavar="S",
-                   help="stop after S seconds; with --count, exit 1 if fewer arrived (default: no limit)")
+                   help="stop after S seconds; exit 1 if no message (or fewer than --count) arrived "
+                        "(default: no limit)")
+    p.add_argument("--field", metavar="A.B", default=None,
+                   help="print only this field (a dotted path, list items by index: lyapunov.0) "
+                        "(default: the whole message)")
     p.add_argument("--json", action="store_true", help="one JSON object per message")
     add_session_args(p)
     p = sub.add_parser("hz", help="rate of the messages on KEY, with min/max/std of the period",
@@ -378,14 +307,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="statistics over the last S seconds (default 10)")
     p.add_argument("--count", type=positive(int, "--count"), default=None, metavar="N",
                    help="stop after N reports (default: until Ctrl-C)")
+    p.add_argument("--timeout", type=positive(float, "--timeout"), default=None, metavar="S",
+                   help="stop after S seconds; exit 1 if no message arrived (default: no limit)")
     p.add_argument("--json", action="store_true", help="one JSON object per report")
     add_session_args(p)
+    topic_info.add_parser(sub, _listen_arg)
+    topic_pub.add_parser(sub)
 
 
-ACTIONS: dict[str, Callable[[argparse.Namespace], int]] = {
-    "list": topic_list, "echo": topic_echo, "hz": topic_hz,
-}
+def _actions() -> dict[str, Callable[[argparse.Namespace], int]]:
+    from services.tools import topic_info, topic_pub
+
+    return {"list": topic_list, "echo": topic_echo, "hz": topic_hz, "info": topic_info.topic_info,
+            "pub": topic_pub.topic_pub}
 
 
 def run(args: argparse.Namespace) -> int:
-    return run_quietly(lambda: ACTIONS[args.action](args))
+    return run_quietly(lambda: _actions()[args.action](args))
+
+
+__all__ = ("period_stats", "resolve_key", "format_message", "run", "add_arguments", "EXIT_NOTHING", "EXIT_OK",
+           "emit", "positive", "run_quietly")
