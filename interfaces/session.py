@@ -118,7 +118,7 @@ def _read_file(path: str) -> tuple[zenoh.Config, dict[str, Any]]:
     except OSError as exc:
         raise SessionConfigError(f"Zenoh config file {path!r}: cannot read ({exc.strerror or exc})") from None
     except ValueError as exc:  # json5's message names line and column
-        raise SessionConfigError(f"Zenoh config file {path!r}: not json5 ({_json5_reason(exc)})") from None
+        raise SessionConfigError(f"Zenoh config file {path!r}: cannot read it as json5 ({_json5_reason(exc)})") from None
     if not isinstance(data, dict):
         raise SessionConfigError(f"Zenoh config file {path!r}: top level must be an object")
     try:

@@ -3,15 +3,65 @@
 # Says what it is doing on stderr: the first install takes a few minutes (numpy, numba, Zenoh,
 # matplotlib ... are downloaded), so it shows the step pip is at; pip's own log is kept in
 # .venv/pip-install.log and its last lines are shown if it fails.
+#
+# Ctrl-C (or SIGTERM) stops pip too (a background pip would otherwise ignore Ctrl-C and go on
+# alone). The venv counts as ready only once everything installed and imports (.venv/.installed);
+# a setup that was stopped or failed half-way leaves .venv/.installing, and the next run builds
+# the venv afresh instead of reusing it. Two setups of one checkout at once (./test.sh beside
+# ./run.sh) take turns: the second waits for the first (.venv.lock holds its pid).
 set -eu
 root=$(cd "$(dirname "$0")/.." && pwd)
 venv="$root/.venv"
 stamp="$venv/.installed"
+marker="$venv/.installing"
 log="$venv/pip-install.log"
+lock="$root/.venv.lock"
 start=$(date +%s)
+pid=""
+locked=""
 
 say() {
   printf '[setup %3ds] %s\n' "$(( $(date +%s) - start ))" "$*" >&2
+}
+
+release() {
+  if [ -n "$locked" ]; then rm -rf "$lock"; locked=""; fi
+}
+
+# Stop pip (and what it started) and say what is left behind.
+on_signal() {
+  trap - INT TERM HUP
+  if [ -n "$pid" ]; then
+    pkill -TERM -P "$pid" 2>/dev/null || true
+    kill -TERM "$pid" 2>/dev/null || true
+    wait "$pid" 2>/dev/null || true
+    pid=""
+  fi
+  say "interrupted: pip stopped; $venv is not ready (the next run builds it afresh)"
+  release
+  exit 130
+}
+trap on_signal INT TERM HUP
+trap release EXIT
+
+# One setup at a time per checkout: wait for a live one, take over from a dead one.
+take_lock() {
+  waited=0
+  while ! mkdir "$lock" 2>/dev/null; do
+    other=$(cat "$lock/pid" 2>/dev/null || true)
+    if [ -n "$other" ] && kill -0 "$other" 2>/dev/null; then
+      if [ "$waited" -eq 0 ]; then say "another setup of $venv is running (pid $other): waiting for it"; fi
+      waited=1
+      sleep 1
+    elif [ -z "$other" ] && [ "$waited" -lt 3 ]; then
+      waited=$((waited + 1))  # just made, its pid not written yet
+      sleep 1
+    else
+      rm -rf "$lock"  # its setup died
+    fi
+  done
+  echo $$ >"$lock/pid"
+  locked=1
 }
 
 # Run pip in the background and report the package it is collecting or installing whenever that
@@ -25,7 +75,7 @@ pip_step() {
   pid=$!
   shown=""
   while kill -0 "$pid" 2>/dev/null; do
-    sleep 2
+    sleep 1
     now=$(tail -n +"$first" "$log" | grep -E '^(Collecting|Downloading|Using cached|Building|Installing collected|Successfully)' \
           | tail -n 1 | cut -c1-100)
     if [ -n "$now" ] && [ "$now" != "$shown" ]; then
@@ -35,6 +85,7 @@ pip_step() {
   done
   status=0
   wait "$pid" || status=$?
+  pid=""
   if [ "$status" -ne 0 ]; then
     say "pip failed (exit $status); the end of $log:"
     tail -n 20 "$log" >&2
@@ -42,24 +93,46 @@ pip_step() {
   return "$status"
 }
 
+needs_install() {
+  [ ! -f "$stamp" ] || [ -e "$marker" ] || [ "$root/pyproject.toml" -nt "$stamp" ]
+}
+
 if ! command -v python3 >/dev/null 2>&1; then
   echo "error: python3 not found: install Python 3.11 or newer" >&2
   exit 2
 fi
-if [ ! -x "$venv/bin/python" ]; then
-  if ! python3 -c 'import sys; sys.exit(sys.version_info < (3, 11))'; then
-    echo "error: $(python3 --version 2>&1) found; lbcs-swarm needs Python 3.11 or newer" >&2
-    exit 2
-  fi
-  say "first run: creating $venv"
-  python3 -m venv "$venv"
+if ! needs_install && [ -x "$venv/bin/python" ]; then
+  exit 0  # ready: the common case, no lock needed
 fi
-if [ ! -f "$stamp" ] || [ "$root/pyproject.toml" -nt "$stamp" ]; then
+take_lock
+if needs_install || [ ! -x "$venv/bin/python" ]; then
+  if [ -e "$marker" ] || { [ -d "$venv" ] && ! "$venv/bin/python" -c 'import pip' >/dev/null 2>&1; }; then
+    say "a previous setup of $venv did not finish: building it afresh"
+    rm -rf "$venv"
+  fi
+  if [ ! -x "$venv/bin/python" ]; then
+    if ! python3 -c 'import sys; sys.exit(sys.version_info < (3, 11))'; then
+      echo "error: $(python3 --version 2>&1) found; lbcs-swarm needs Python 3.11 or newer" >&2
+      exit 2
+    fi
+    say "first run: creating $venv"
+    mkdir -p "$venv"
+    : >"$marker"
+    python3 -m venv "$venv"
+  fi
+  : >"$marker"
+  rm -f "$stamp"
   : >"$log"
   say "installing lbcs-swarm and its dependencies into $venv (about 3 minutes the first time; pip's log: $log)"
   pip_step "upgrading pip" install --upgrade pip
   pip_step "installing the project (numpy, numba, eclipse-zenoh, mcap, matplotlib, pytest ...)" \
     install -e "$root[test]"
+  if ! "$venv/bin/python" -c 'import numpy, numba, zenoh, mcap, matplotlib, services.cli' >>"$log" 2>&1; then
+    say "installed, but the project does not import; the end of $log:"
+    tail -n 20 "$log" >&2
+    exit 1
+  fi
   touch "$stamp"
+  rm -f "$marker"
   say "done: $venv is ready"
 fi

@@ -1,6 +1,6 @@
 """``lbcs plot`` and ``lbcs report``: the figures and JSON summary of ``lbcs sim``, from a recording.
 
-    lbcs plot FILE --out DIR [--prefix P]      trajectory.png, lyapunov.png, speeds.png
+    lbcs plot FILE --out DIR [--prefix P]      trajectory.png, separation.png, lyapunov.png, speeds.png
     lbcs report FILE [--json OUT] [--prefix P] the summary (same keys as lbcs sim --json)
 
 Works on a live session's MCAP (``lbcs record``) and on a simulation exported with
@@ -27,7 +27,7 @@ import json
 import math
 import sys
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping
 
@@ -47,7 +47,8 @@ def add_arguments(parser: argparse.ArgumentParser, name: str = "report") -> None
     parser.add_argument("--prefix", default=None, help="key prefix (default: the recording's, else lbcs/default)")
     if name == "plot":
         parser.add_argument("--out", type=Path, required=True, metavar="DIR",
-                            help="directory for trajectory.png, lyapunov.png and speeds.png (created if missing)")
+                            help="directory for trajectory.png, separation.png, lyapunov.png and speeds.png (created "
+                                 "if missing; run-time parameter and impairment changes are marked)")
         parser.epilog = "example:  lbcs plot session.mcap --out figs"
     else:
         parser.add_argument("--json", type=Path, default=None, metavar="FILE",
@@ -68,6 +69,7 @@ class Loaded:
     summary: "RecordedRunSummary"
     applied_v: Any  # (K, n) Pose.v_m_s of the plant pose at each tick
     applied_w: Any
+    markers: list = field(default_factory=list)  # sim_plant.analysis.plots.Marker: run-time changes
 
 
 def load_log(path: str | Path, prefix: str | None = None):
@@ -85,7 +87,7 @@ def load_recording(path: str | Path, prefix: str | None = None) -> Loaded:
     from interfaces.recording import read_messages, read_metadata
     from interfaces.batches import commands_of, poses_of
     from interfaces.messages import (
-        Command, CommandBatch, ControllerStatus, Impairment, Mission, MissionStatus, Pose, PoseBatch,
+        Command, CommandBatch, ControllerStatus, Impairment, Mission, MissionStatus, ParamChange, Pose, PoseBatch,
     )
     from interfaces.scenario import ScenarioError, scenario_from_dict
     from sim_plant.simulate import SimLog
@@ -101,6 +103,7 @@ def load_recording(path: str | Path, prefix: str | None = None) -> Loaded:
     status: list = []
     impair: list = []
     mstatus: list = []
+    params: list = []
     t_first = t_last = None
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -109,7 +112,7 @@ def load_recording(path: str | Path, prefix: str | None = None) -> Loaded:
             t_last = m.log_time_ns
             cls = keys.message_type_for_key(m.key)
             if cls not in (Mission, Pose, Command, ControllerStatus, Impairment, MissionStatus, PoseBatch,
-                           CommandBatch):
+                           CommandBatch, ParamChange):
                 continue
             msg = try_decode(cls, m.payload).msg
             if msg is None:
@@ -134,6 +137,8 @@ def load_recording(path: str | Path, prefix: str | None = None) -> Loaded:
                 impair.append(msg)
             elif cls is MissionStatus:
                 mstatus.append(msg)
+            elif cls is ParamChange and m.key == keys.param:
+                params.append(msg)
     for warned in caught[-1:]:
         print(f"warning: {warned.message}", file=sys.stderr)
     if mission is None:
@@ -192,7 +197,30 @@ def load_recording(path: str | Path, prefix: str | None = None) -> Loaded:
     extras = {"status": status, "impair": impair, "mstatus": mstatus, "meta": meta,
               "span_s": 0.0 if t_first is None or t_last is None else (t_last - t_first) * 1e-9,
               "applied_v": av, "applied_w": aw}
-    return Loaded(log, scenario, summarize(log, scenario, extras), av, aw)
+    markers = change_markers(impair, [c for c in params if c.mission_id in ("", mission.mission_id)],
+                             mission.stamp_ns)
+    return Loaded(log, scenario, summarize(log, scenario, extras), av, aw, markers)
+
+
+def change_markers(impairments: list, params: list, t0_ns: int) -> list:
+    """The run-time changes of a recording as figure markers (mission time): every applied
+    parameter change at the tick it acts from, every change of the impairment levels."""
+    from services.launch.progress import impairment_text
+    from sim_plant.analysis.plots import Marker
+
+    out = []
+    for c in params:
+        if c.applied:
+            at = c.from_stamp_ns if c.from_stamp_ns >= 0 else c.stamp_ns
+            out.append(Marker((at - t0_ns) * 1e-9, "param", f"{c.name.removeprefix('controller.')} = {c.value_json}"))
+    levels = ("xi", "pos_sigma_m", "heading_sigma_rad", "delay_ms", "jitter_ms", "drop_prob")
+    last = None
+    for imp in sorted(impairments, key=lambda i: i.stamp_ns):
+        now = tuple(getattr(imp, f) for f in levels)
+        if last is not None and now != last:
+            out.append(Marker((imp.stamp_ns - t0_ns) * 1e-9, "impairment", impairment_text(imp) or "impairments off"))
+        last = now
+    return sorted(out, key=lambda m: m.t_s)
 
 
 def summarize(log, scenario, extras: dict[str, Any]) -> "RecordedRunSummary":
@@ -358,7 +386,8 @@ def run(args: argparse.Namespace) -> int:
     if getattr(args, "command", "report") == "plot":
         from sim_plant.analysis.plots import write_figures
 
-        paths = write_figures(log, scenario, args.out, applied=(loaded.applied_v, loaded.applied_w))
+        paths = write_figures(log, scenario, args.out, applied=(loaded.applied_v, loaded.applied_w),
+                              markers=loaded.markers)
         print("figures written: " + ", ".join(str(p) for p in paths))
         return EXIT_OK
     if not args.quiet:

@@ -112,6 +112,17 @@ def positive(kind: type, name: str) -> Callable[[str], Any]:
     return parse
 
 
+def period_stats(times_s: list[float]) -> dict[str, float | None]:
+    """Rate and period statistics of arrival times (s), as ``ros2 topic hz`` gives them."""
+    if len(times_s) < 2:
+        return {"rate_hz": None, "min_period_s": None, "max_period_s": None, "std_period_s": None}
+    periods = [b - a for a, b in zip(times_s, times_s[1:])]
+    mean = sum(periods) / len(periods)
+    std = math.sqrt(sum((p - mean) ** 2 for p in periods) / len(periods))
+    return {"rate_hz": 1.0 / mean if mean > 0 else None, "min_period_s": min(periods),
+            "max_period_s": max(periods), "std_period_s": std}
+
+
 # ----------------------------------------------------------------------------------------------
 # Fields
 
@@ -170,6 +181,13 @@ def resolve_key(text: str, prefix: str) -> str:
         why = re.sub(r"\s+at \S+:\d+\.?$", "", str(exc)).strip()
         raise ValueError(f"KEY {text!r}: {key!r} is not a valid Zenoh key expression ({why})") from None
     return key
+
+
+def expr_type(keys: Any, expr: str) -> Any:
+    """The message type every key of ``expr`` carries, when the layout says (``plant/*/pose``)."""
+    if "**" in expr or "$" in expr:
+        return None
+    return keys.message_type_for_key(expr.replace("/*/", "/id/").replace("/*", "/id"))
 
 
 def decode_sample(keys: Any, key: str, payload: bytes) -> tuple[str | None, Any, str | None]:

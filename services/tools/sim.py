@@ -56,7 +56,7 @@ def add_arguments(parser: argparse.ArgumentParser, name: str = "sim") -> None:
     parser.add_argument("--json", type=Path, default=None, metavar="FILE",
                         help="write the JSON summary to this file (NaN/inf as null; default: none)")
     parser.add_argument("--plot", type=Path, default=None, metavar="DIR",
-                        help="write trajectory.png, lyapunov.png and speeds.png into this directory "
+                        help="write trajectory.png, separation.png, lyapunov.png and speeds.png into this directory "
                              "(default: none)")
     parser.add_argument("--out", type=Path, default=None, metavar="FILE.mcap",
                         help="also write the run to this MCAP file (same layout as a live recording; "
@@ -140,26 +140,65 @@ def _simulate_and_report(scenario, args: argparse.Namespace) -> int:
     if getattr(args, "out", None) is not None:
         from services.tools.sim_export import write_sim_mcap
 
-        write_sim_mcap(result, args.out)
+        samples = len(result.log.t)
         if not args.quiet:
-            print(f"recording written to {args.out}")
+            print(f"writing the recording {args.out} ({samples} samples x {scenario.n} vehicles)...",
+                  file=sys.stderr, flush=True)
+        bar, step = _count_bar(samples, "writing the recording", "sample", disable=args.quiet)
+        try:
+            write_sim_mcap(result, args.out, progress=step)
+        finally:
+            if bar is not None:
+                bar.close()
+        if not args.quiet:
+            size = Path(args.out).stat().st_size / 1e6
+            print(f"recording written to {args.out} ({size:.1f} MB)")
     return EXIT_CONVERGED if summary.converged and summary.arrived else EXIT_NOT_CONVERGED
 
 
 def _progress_bar(t_end: float, disable: bool):
-    """A tqdm bar on stderr in simulated seconds; none when quiet or stderr is not a terminal."""
+    """A tqdm bar on stderr in simulated seconds; none when quiet or stderr is not a terminal.
+    Until the first step is reported it says that the loop may be compiling (the first run
+    after an install: numba, about 20 s), and its clock keeps running meanwhile."""
     if disable or not sys.stderr.isatty():
         return None, None
+    import threading
+
     from tqdm import tqdm
 
-    bar = tqdm(total=round(t_end), unit="s", desc="simulating", file=sys.stderr, leave=False,
+    bar = tqdm(total=round(t_end), unit="s", desc="starting (the first run compiles the loop, ~20 s)",
+               file=sys.stderr, leave=False,
                bar_format="{desc} {bar} {n_fmt}/{total_fmt} s sim [{elapsed}<{remaining}] {postfix}")
+    started = threading.Event()
+
+    def tick() -> None:  # the elapsed time moves while nothing is reported
+        while not started.wait(1.0) and not bar.disable:
+            bar.refresh()
+
+    threading.Thread(target=tick, name="sim-bar", daemon=True).start()
 
     def progress(t_s: float, t_end_s: float, p: int) -> None:
+        if not started.is_set():
+            started.set()
+            bar.set_description_str("simulating", refresh=False)
         bar.update(round(t_s) - bar.n)
         bar.set_postfix_str(f"p={p}", refresh=False)
 
     return bar, progress
+
+
+def _count_bar(total: int, desc: str, unit: str, disable: bool):
+    """A tqdm bar on stderr counting to ``total``; none when quiet or stderr is not a terminal."""
+    if disable or not sys.stderr.isatty():
+        return None, None
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, unit=unit, desc=desc, file=sys.stderr, leave=False)
+
+    def step(done: int, total_: int) -> None:
+        bar.update(done - bar.n)
+
+    return bar, step
 
 
 def _fmt(x: Any, spec: str = ".3f") -> str:

@@ -19,7 +19,7 @@ import json
 import math
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
@@ -35,9 +35,14 @@ if TYPE_CHECKING:  # pragma: no cover
     from sim_plant.simulate import SimResult
 
 
+PROGRESS_EVERY = 200  # log samples between two progress calls
+
+
 def write_sim_mcap(result: "SimResult", path: str | Path, *, prefix: str = DEFAULT_PREFIX,
-                   start_ns: int | None = None, mission_id: str | None = None) -> Path:
-    """Write ``result`` as a recording at ``path``; returns the path."""
+                   start_ns: int | None = None, mission_id: str | None = None,
+                   progress: Callable[[int, int], None] | None = None) -> Path:
+    """Write ``result`` as a recording at ``path``; returns the path. ``progress(done, total)``
+    is called every ``PROGRESS_EVERY`` log samples and at the end (a long run is tens of MB)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     sc, log, summary = result.scenario, result.log, result.summary
@@ -59,7 +64,10 @@ def write_sim_mcap(result: "SimResult", path: str | Path, *, prefix: str = DEFAU
             pos_sigma_m=0.0, heading_sigma_rad=0.0, delay_ms=0.0, jitter_ms=0.0, drop_prob=0.0,
             seed=int(im.seed))), t0)
         lyap_ok = np.all(np.isfinite(log.lyapunov), axis=1)
-        for k in range(len(log.t)):
+        total = len(log.t)
+        for k in range(total):
+            if progress is not None and k % PROGRESS_EVERY == 0:
+                progress(k, total)
             st = t0 + round(float(log.t[k]) * 1e9)
             for i, vid in enumerate(ids):
                 x, y, th = (float(a) for a in log.poses[k, i])
@@ -94,4 +102,6 @@ def write_sim_mcap(result: "SimResult", path: str | Path, *, prefix: str = DEFAU
             min_separation_m=float(sep) if sep is not None and math.isfinite(sep) else -1.0,
             collisions=0 if summary.collision_free else 1, stalled=summary.stalled,
             elapsed_s=float(log.t[-1]))), st_end)
+    if progress is not None:
+        progress(total, total)
     return path

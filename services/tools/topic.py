@@ -36,8 +36,8 @@ from typing import Any, Callable
 
 from services.core.exit_codes import EXIT_FAILED, EXIT_OK, EXIT_USAGE
 from services.tools.common import (
-    Inbox, Received, VehicleView, check_field, decode_sample, emit, field_path, field_value,
-    message_to_json, positive, resolve_key, run_quietly, say, text_value, tool_session,
+    Inbox, Received, VehicleView, check_field, decode_sample, emit, expr_type, field_path, field_value,
+    message_to_json, period_stats, positive, resolve_key, run_quietly, say, text_value, tool_session,
 )
 
 # kept for the tools and tests that imported them from here before services.tools.common
@@ -65,28 +65,8 @@ def decoded(keys: Any, item: Received) -> tuple[str | None, Any, str | None]:
     return decode_sample(keys, item.key, item.payload)
 
 
-def expr_type(keys: Any, expr: str) -> Any:
-    """The message type every key of ``expr`` carries, when the layout says (``plant/*/pose``)."""
-    if "**" in expr or "$" in expr:
-        return None
-    return keys.message_type_for_key(expr.replace("/*/", "/id/").replace("/*", "/id"))
-
-
 # ----------------------------------------------------------------------------------------------
 # list
-
-
-def period_stats(times_s: list[float]) -> dict[str, float | None]:
-    """Rate and period statistics of arrival times (s), as ``ros2 topic hz`` gives them."""
-    import math
-
-    if len(times_s) < 2:
-        return {"rate_hz": None, "min_period_s": None, "max_period_s": None, "std_period_s": None}
-    periods = [b - a for a, b in zip(times_s, times_s[1:])]
-    mean = sum(periods) / len(periods)
-    std = math.sqrt(sum((p - mean) ** 2 for p in periods) / len(periods))
-    return {"rate_hz": 1.0 / mean if mean > 0 else None, "min_period_s": min(periods),
-            "max_period_s": max(periods), "std_period_s": std}
 
 
 def topic_list(args: argparse.Namespace) -> int:

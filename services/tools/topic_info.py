@@ -60,8 +60,7 @@ def topic_info(args: argparse.Namespace) -> int:
     import zenoh
 
     from interfaces.session import keys_from_args
-    from services.tools.common import resolve_key
-    from services.tools.topic import expr_type, period_stats
+    from services.tools.common import expr_type, period_stats, resolve_key
 
     keys = keys_from_args(args)
     try:

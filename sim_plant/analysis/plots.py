@@ -7,15 +7,22 @@ functions only, so importing this module has no side effects and costs nothing.
   dashed, landmarks, target and obstacles as discs, start positions marked;
 - :func:`plot_lyapunov` every L_p against time, solid while active, dashed while inactive (log y);
 - :func:`plot_speeds` |v_i| against time (from a recording: the applied speeds solid, the
-  commanded ones dashed).
+  commanded ones dashed);
+- :func:`plot_separation` the smallest distance between two vehicles against time, with the
+  collision bound 2 r_V, beside the trajectory: how close the swarm came, and when.
 
-:func:`write_figures` writes all three as ``trajectory.png``, ``lyapunov.png``, ``speeds.png``.
+Run-time changes (a recording's ``lbcs param set`` and ``lbcs impair`` changes, as
+:class:`Marker`) are drawn on every time axis as labelled vertical lines.
+
+:func:`write_figures` writes all four as ``trajectory.png``, ``separation.png``,
+``lyapunov.png``, ``speeds.png``.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 
@@ -26,6 +33,35 @@ if TYPE_CHECKING:  # pragma: no cover
 
 N_SNAPSHOTS = 7
 DPI = 130
+MAX_SEPARATION_POINTS = 4000  # time samples of the separation figure (each costs n^2 / 2 distances)
+
+
+@dataclass(frozen=True)
+class Marker:
+    """A run-time change to mark on the time axes: ``kind`` "param" or "impairment"."""
+
+    t_s: float
+    kind: str
+    text: str
+
+
+_MARKER_STYLE = {"param": ("#7b2cbf", "-.", "parameter change"),
+                 "impairment": ("#e85d04", "--", "impairment change")}
+
+
+def _mark_changes(ax: Any, markers: Sequence[Marker]) -> None:
+    """Vertical lines at the run-time changes, each labelled with what changed."""
+    kinds = set()
+    for m in markers:
+        colour, ls, _ = _MARKER_STYLE.get(m.kind, ("0.3", ":", m.kind))
+        ax.axvline(m.t_s, color=colour, lw=1.1, ls=ls, alpha=0.85, zorder=1)
+        ax.annotate(m.text if len(m.text) <= 40 else m.text[:37] + "...", (m.t_s, 1.0),
+                    xycoords=("data", "axes fraction"), textcoords="offset points", xytext=(3, -4),
+                    rotation=90, va="top", ha="left", fontsize=7, color=colour)
+        kinds.add(m.kind)
+    for kind in sorted(kinds):
+        colour, ls, label = _MARKER_STYLE.get(kind, ("0.3", ":", kind))
+        ax.plot([], [], color=colour, ls=ls, lw=1.1, label=label)
 
 
 def _pyplot():
@@ -141,7 +177,53 @@ def _active_runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]))
 
 
-def plot_lyapunov(log: "SimLog", scenario: "Scenario", ax: Any = None) -> Any:
+def separation_series(log: "SimLog", max_points: int = MAX_SEPARATION_POINTS) -> tuple[np.ndarray, np.ndarray]:
+    """(t, smallest centre distance between two vehicles at t), at most ``max_points`` samples
+    (evenly spread, the last one included)."""
+    from sim_plant.analysis.metrics import min_pair_distance
+
+    k = len(log.t)
+    idx = np.unique(np.round(np.linspace(0, k - 1, min(k, max_points))).astype(int)) if k else np.zeros(0, int)
+    xy = np.ascontiguousarray(log.poses[:, :, :2], dtype=float)
+    return log.t[idx], np.array([min_pair_distance(xy[j]) for j in idx])
+
+
+def plot_separation(log: "SimLog", scenario: "Scenario", ax: Any = None,
+                    markers: Sequence[Marker] = ()) -> Any:
+    """The smallest distance between two vehicles against time, with 2 r_V (a collision below it)."""
+    plt = _pyplot()
+    if ax is None:
+        fig, ax = plt.subplots(figsize=(10, 4.5), dpi=DPI)
+    else:
+        fig = ax.figure
+    t, d = separation_series(log)
+    bound = 2.0 * scenario.geometry.r_v
+    ax.plot(t, d, color="#1d3557", lw=1.4, label="min distance between two vehicles")
+    ax.axhline(bound, color="#c1121f", lw=1.2, ls="--", label=f"2 r_V = {bound:.3f} m (collision below)")
+    if len(d) and np.isfinite(d).any():
+        j = int(np.nanargmin(d))
+        ax.plot(t[j], d[j], marker="v", color="#c1121f" if d[j] < bound else "#1d3557", ms=7, zorder=5)
+        ax.annotate(f"min {d[j]:.2f} m at t = {t[j]:.0f} s", (t[j], d[j]), textcoords="offset points",
+                    xytext=(6, -12), fontsize=8)
+        below = d < bound
+        if below.any():
+            ax.fill_between(t, d, bound, where=below, color="#c1121f", alpha=0.3, label="collision")
+    for t_s, p in _switch_times(log):
+        ax.axvline(t_s, color="0.5", lw=0.8, ls=":")
+    _mark_changes(ax, markers)
+    top = float(np.nanmax(d[np.isfinite(d)])) if np.isfinite(d).any() else bound * 2
+    ax.set_ylim(0.0, max(top, bound) * 1.1)
+    ax.set_xlim(log.t[0], log.t[-1] if len(log.t) > 1 else 1.0)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("min_ij |p_i - p_j| (m)")
+    ax.set_title(f"{scenario.name}: smallest inter-vehicle distance (dotted: switch times)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="upper right", fontsize=8, framealpha=0.85)
+    fig.tight_layout()
+    return fig
+
+
+def plot_lyapunov(log: "SimLog", scenario: "Scenario", ax: Any = None, markers: Sequence[Marker] = ()) -> Any:
     """Every L_p against time (log scale): solid while p is active, dashed while inactive."""
     plt = _pyplot()
     if ax is None:
@@ -169,6 +251,7 @@ def plot_lyapunov(log: "SimLog", scenario: "Scenario", ax: Any = None) -> Any:
         ax.annotate(f"p={p}", (t_s, 1.0), xycoords=("data", "axes fraction"),
                     textcoords="offset points", xytext=(2, -10), fontsize=8, color="0.35")
     ax.plot([], [], ls="--", lw=1.0, color="0.4", label="inactive")
+    _mark_changes(ax, markers)
     ax.set_yscale("log")
     ax.set_ylim(floor * 0.5, top * 3)
     ax.set_xlabel("t (s)")
@@ -180,7 +263,8 @@ def plot_lyapunov(log: "SimLog", scenario: "Scenario", ax: Any = None) -> Any:
     return fig
 
 
-def plot_speeds(log: "SimLog", scenario: "Scenario", ax: Any = None, applied: Any = None) -> Any:
+def plot_speeds(log: "SimLog", scenario: "Scenario", ax: Any = None, applied: Any = None,
+                markers: Sequence[Marker] = ()) -> Any:
     """|v_i| against time for every vehicle, with v_max and the switch times.
 
     ``applied``: the speeds the plant applied, (K, n) (a recording's Pose.v_m_s), drawn solid
@@ -208,6 +292,7 @@ def plot_speeds(log: "SimLog", scenario: "Scenario", ax: Any = None, applied: An
     ax.axhline(scenario.geometry.v_max, color="k", lw=1.0, ls="--", label="v_max")
     for t_s, p in _switch_times(log):
         ax.axvline(t_s, color="0.5", lw=0.8, ls=":")
+    _mark_changes(ax, markers)
     ax.set_xlim(log.t[0], log.t[-1] if len(log.t) > 1 else 1.0)
     ax.set_ylim(0.0, 1.08 * scenario.geometry.v_max)
     ax.set_xlabel("t (s)")
@@ -221,18 +306,24 @@ def plot_speeds(log: "SimLog", scenario: "Scenario", ax: Any = None, applied: An
     return fig
 
 
-def write_figures(log: "SimLog", scenario: "Scenario", out_dir: str | Path, applied: Any = None) -> list[Path]:
-    """Write ``trajectory.png``, ``lyapunov.png``, ``speeds.png`` into ``out_dir``; return the paths.
+def write_figures(log: "SimLog", scenario: "Scenario", out_dir: str | Path, applied: Any = None,
+                  markers: Sequence[Marker] = ()) -> list[Path]:
+    """Write ``trajectory.png``, ``separation.png``, ``lyapunov.png``, ``speeds.png`` into
+    ``out_dir``; return the paths.
 
-    ``applied``: (v, w) the plant applied, from a recording (see :func:`plot_speeds`)."""
+    ``applied``: (v, w) the plant applied, from a recording (see :func:`plot_speeds`);
+    ``markers``: the run-time changes to mark on the time axes."""
     plt = _pyplot()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    figures = (("trajectory", lambda: plot_trajectory(log, scenario)),
+               ("separation", lambda: plot_separation(log, scenario, markers=markers)),
+               ("lyapunov", lambda: plot_lyapunov(log, scenario, markers=markers)),
+               ("speeds", lambda: plot_speeds(log, scenario, applied=None if applied is None else applied[0],
+                                              markers=markers)))
     paths = []
-    for name, fn in (("trajectory", plot_trajectory), ("lyapunov", plot_lyapunov),
-                     ("speeds", plot_speeds)):
-        fig = plot_speeds(log, scenario, applied=applied[0]) if fn is plot_speeds and applied is not None \
-            else fn(log, scenario)
+    for name, make in figures:
+        fig = make()
         path = out / f"{name}.png"
         fig.savefig(path)
         plt.close(fig)

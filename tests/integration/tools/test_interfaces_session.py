@@ -85,14 +85,15 @@ def test_bad_config_file(tmp_path: Path) -> None:
         SessionConfig(mode="satellite")
 
 
-def test_cli_args(tmp_path: Path) -> None:
+def test_cli_args(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("LBCS_RUNTIME_DIR", str(tmp_path / "runtime"))  # no running system found
     ns = parse(["--connect", "tcp/127.0.0.1:1", "--connect", "tcp/127.0.0.1:2", "--listen", "tcp/127.0.0.1:3",
                 "--mode", "client", "--prefix", "lbcs/s2"])
     cfg = session_config_from_args(ns)
     assert cfg == SessionConfig(mode="client", connect=("tcp/127.0.0.1:1", "tcp/127.0.0.1:2"),
                                 listen=("tcp/127.0.0.1:3",))
     assert keys_from_args(ns) == Keys("lbcs/s2")
-    # Given no endpoint and no file at all, a command looks for a local `lbcs up`.
+    # Given no endpoint and no file at all, and no system running, a command tries `lbcs up`'s default.
     assert session_config_from_args(parse([])) == SessionConfig(connect=(LOCAL_UP_ENDPOINT,))
     assert session_config_from_args(parse(["--listen", "tcp/127.0.0.1:5"])).connect == ()
     assert keys_from_args(parse([])) == Keys()
