@@ -246,8 +246,9 @@ def choose(systems: Sequence[SystemEntry], prefix: str | None) -> SystemEntry | 
     else:
         return None
     if found.secure:
-        where = (f"{found.credentials}/<role>.json5, e.g. {found.credentials}/operator.json5"
-                 if found.credentials else "a credential's config (lbcs up --secure --keep-credentials DIR makes them)")
+        where = (f"{found.credentials}/observer.json5 to look, {found.credentials}/operator.json5 to change "
+                 "impairments and parameters" if found.credentials
+                 else "a credential's config (lbcs up --secure --keep-credentials DIR keeps them)")
         raise DiscoveryError(f"{found.describe()} runs the secure profile: give --zenoh-config {where}")
     return found
 

@@ -125,8 +125,8 @@ def format_info(doc: dict[str, Any]) -> str:
     def block(title: str, rows: list[dict[str, str]]) -> None:
         lines.append(f"{title}: {len(rows)}")
         for r in rows:
-            extra = f"  (in the batch {r['batch']})" if r.get("batch") else ""
-            lines.append(f"  {r['service']}/{r['instance']}  on {r['key']}{extra}")
+            where = f"in the batch {r['batch']}" if r.get("batch") else f"on {r['key']}"
+            lines.append(f"  {r['service']}/{r['instance']}  {where}")
 
     block("Publishers", doc["publishers"])
     block("Subscribers", doc["subscribers"])
