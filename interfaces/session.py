@@ -233,6 +233,7 @@ class Target:
     connect: tuple[str, ...]
     source: str  # "flags" (endpoints or a config file given), "discovered" or "default"
     system: discovery.SystemEntry | None = None
+    note: str = ""  # said on stderr when the session opens (the default endpoint, and why)
 
 
 def _config_endpoints(path: str | None) -> list[str]:
@@ -270,10 +271,10 @@ def resolve_target(ns: argparse.Namespace) -> Target:
         if found is not None:
             target = Target(prefix or found.prefix or DEFAULT_PREFIX, (found.endpoint,), "discovered", found)
         else:
-            target = Target(prefix or DEFAULT_PREFIX, (LOCAL_UP_ENDPOINT,), "default")
             command = getattr(ns, "command", None)
-            print(f"lbcs{' ' + command if command else ''}: {discovery.describe_none(prefix, systems)}; "
-                  f"trying the default {LOCAL_UP_ENDPOINT}", file=sys.stderr, flush=True)
+            note = (f"lbcs{' ' + command if command else ''}: {discovery.describe_none(prefix, systems)}; "
+                    f"trying the default {LOCAL_UP_ENDPOINT}")
+            target = Target(prefix or DEFAULT_PREFIX, (LOCAL_UP_ENDPOINT,), "default", note=note)
     _LOG.debug("connecting to %s (%s), prefix %s", ", ".join(target.connect) or "-", target.source, target.prefix)
     try:
         ns._lbcs_target = target
@@ -287,6 +288,12 @@ def session_config_from_args(ns: argparse.Namespace, *, require_connect: bool = 
     ``require_connect``: a one-shot tool, which fails at once (with the reason) when nothing
     answers there, instead of waiting for a system to come up."""
     target = resolve_target(ns)
+    if target.note and not getattr(ns, "_lbcs_noted", False):
+        print(target.note, file=sys.stderr, flush=True)  # once, as the session is about to open
+        try:
+            ns._lbcs_noted = True
+        except AttributeError:
+            pass
     return SessionConfig(
         mode=getattr(ns, "mode", None), connect=target.connect, listen=tuple(getattr(ns, "listen", None) or ()),
         config_file=getattr(ns, "zenoh_config", None), multicast_scouting=getattr(ns, "multicast_scouting", None),

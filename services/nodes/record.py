@@ -111,6 +111,10 @@ def run(args: argparse.Namespace) -> int:
         except ScenarioError as exc:
             print(f"lbcs record: error: {exc}", file=sys.stderr)
             return EXIT_USAGE
+    from services.core.out_paths import check_outputs
+
+    if not check_outputs("record", (out, "--out", False)):
+        return EXIT_USAGE
     keys = keys_from_args(args)
     exprs = args.keys or [keys.everything]
     try:

@@ -127,6 +127,8 @@ def test_precedence_flags_then_discovered_then_default(rt, capsys):
     ns.command = "topic"
     target = resolve_target(ns)
     assert (target.connect, target.prefix, target.source) == ((LOCAL_UP_ENDPOINT,), "lbcs/default", "default")
+    assert capsys.readouterr().err == ""  # said when the session opens, not before
+    assert session_config_from_args(ns).connect == (LOCAL_UP_ENDPOINT,)
     assert "no running lbcs up or lbcs router found" in capsys.readouterr().err
     with register("up", "tcp/127.0.0.1:40100", "lbcs/swarm2"):
         # discovered, and its prefix taken
@@ -135,7 +137,7 @@ def test_precedence_flags_then_discovered_then_default(rt, capsys):
         assert session_config_from_args(parse([])).connect == ("tcp/127.0.0.1:40100",)
         # a --prefix of no running system: the default endpoint, and the line names what runs
         target = resolve_target(parse(["--prefix", "lbcs/other"]))
-        assert target.connect == (LOCAL_UP_ENDPOINT,) and "lbcs/swarm2" in capsys.readouterr().err
+        assert target.connect == (LOCAL_UP_ENDPOINT,) and "lbcs/swarm2" in target.note
         # flags win; the prefix of the system registered at that endpoint is taken
         target = resolve_target(parse(["--connect", "tcp/127.0.0.1:40100"]))
         assert (target.source, target.prefix) == ("flags", "lbcs/swarm2")
