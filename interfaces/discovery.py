@@ -16,7 +16,8 @@ nothing that misleads the next command.
 
 Which system a command takes (:func:`choose`): the one ``lbcs up`` of ``--prefix`` (or the only
 one running when no prefix is given), else the only ``lbcs router``, else none (the caller
-falls back to its default). Two candidates and no way to choose is an error that names them.
+falls back to its default). Two candidates and no way to choose is an error that names them, and
+so is a ``--prefix`` that no running system has while others run (most likely a typo).
 """
 
 from __future__ import annotations
@@ -243,6 +244,9 @@ def choose(systems: Sequence[SystemEntry], prefix: str | None) -> SystemEntry | 
                              f"{len(routers)} routers are: {_listing(routers)}; give --connect")
     elif routers:
         found = routers[0]
+    elif prefix is not None and any(e.kind == "up" for e in systems):
+        raise DiscoveryError(f"no lbcs up with prefix {prefix} is running (running: {_listing(systems)}); give the "
+                             "prefix of one, or --connect")
     else:
         return None
     if found.secure:
@@ -253,12 +257,9 @@ def choose(systems: Sequence[SystemEntry], prefix: str | None) -> SystemEntry | 
     return found
 
 
-def describe_none(prefix: str | None, systems: Sequence[SystemEntry], base: Path | None = None) -> str:
+def describe_none(base: Path | None = None) -> str:
     """Why nothing was chosen, for the line a command prints before falling back to its default."""
-    where = base or runtime_dir()
-    if not systems:
-        return f"no running lbcs up or lbcs router found in {where}"
-    return f"no lbcs up with prefix {prefix} is running (running: {_listing(systems)})"
+    return f"no running lbcs up or lbcs router found in {base or runtime_dir()}"
 
 
 __all__ = ("SystemEntry", "Registration", "DiscoveryError", "register", "running_systems", "choose",

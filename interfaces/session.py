@@ -272,7 +272,7 @@ def resolve_target(ns: argparse.Namespace) -> Target:
             target = Target(prefix or found.prefix or DEFAULT_PREFIX, (found.endpoint,), "discovered", found)
         else:
             command = getattr(ns, "command", None)
-            note = (f"lbcs{' ' + command if command else ''}: {discovery.describe_none(prefix, systems)}; "
+            note = (f"lbcs{' ' + command if command else ''}: {discovery.describe_none()}; "
                     f"trying the default {LOCAL_UP_ENDPOINT}")
             target = Target(prefix or DEFAULT_PREFIX, (LOCAL_UP_ENDPOINT,), "default", note=note)
     _LOG.debug("connecting to %s (%s), prefix %s", ", ".join(target.connect) or "-", target.source, target.prefix)

@@ -100,6 +100,19 @@ def test_every_command_finds_the_running_system_with_no_flag(up):
         assert "Traceback" not in ln
 
 
+@pytest.mark.integration
+def test_nothing_arrived_exits_1_saying_where_it_looked(up):
+    for argv in (["topic", "echo", "plant/nobody/pose", "--timeout", "2"],
+                 ["topic", "hz", "plant/nobody/pose", "--timeout", "2"],
+                 ["topic", "info", "plant/nobody/x", "--timeout", "2"],
+                 ["node", "list", "--prefix", "lbcs/nobody", "--connect", f"tcp/127.0.0.1:{up.port}",
+                  "--timeout", "2"]):
+        r = lbcs(up.env, *argv)
+        assert r.returncode == 1, (argv, r.stdout, r.stderr)
+        (line,) = r.stderr.strip().splitlines()
+        assert "nobody" in line and "Traceback" not in r.stderr, line
+
+
 def doc_commands() -> list[tuple[str, int]]:
     """Every `$ lbcs ...` line of docs/tools.md but `lbcs up`, with its documented exit code."""
     out = []

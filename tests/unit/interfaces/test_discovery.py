@@ -98,8 +98,10 @@ def test_choose_the_one_system_of_the_prefix_or_name_them_all():
     assert "2 systems are running" in text and "lbcs/default" in text and "lbcs/b" in text and "--prefix" in text
     with pytest.raises(DiscoveryError, match="--connect"):  # two of one prefix: only the endpoint tells them apart
         choose([a, entry(prefix="lbcs/default", endpoint="tcp/127.0.0.1:5", pid=13)], "lbcs/default")
-    # no lbcs up of that prefix: a router carries every prefix
+    # no lbcs up of that prefix: a router carries every prefix; without one, the prefix is a mistake
     assert choose([b, router], "lbcs/c") is router
+    with pytest.raises(DiscoveryError, match=r"no lbcs up with prefix lbcs/c is running \(running: lbcs up, prefix lbcs/b"):
+        choose([b], "lbcs/c")
     assert choose([router], None) is router
     with pytest.raises(DiscoveryError, match="routers"):
         choose([router, entry(kind="router", prefix=None, endpoint="tcp/127.0.0.1:8", pid=14)], None)
@@ -135,9 +137,9 @@ def test_precedence_flags_then_discovered_then_default(rt, capsys):
         target = resolve_target(parse([]))
         assert (target.connect, target.prefix, target.source) == (("tcp/127.0.0.1:40100",), "lbcs/swarm2", "discovered")
         assert session_config_from_args(parse([])).connect == ("tcp/127.0.0.1:40100",)
-        # a --prefix of no running system: the default endpoint, and the line names what runs
-        target = resolve_target(parse(["--prefix", "lbcs/other"]))
-        assert target.connect == (LOCAL_UP_ENDPOINT,) and "lbcs/swarm2" in target.note
+        # a --prefix of no running system while another runs: named, not guessed
+        with pytest.raises(DiscoveryError, match="lbcs/swarm2"):
+            resolve_target(parse(["--prefix", "lbcs/other"]))
         # flags win; the prefix of the system registered at that endpoint is taken
         target = resolve_target(parse(["--connect", "tcp/127.0.0.1:40100"]))
         assert (target.source, target.prefix) == ("flags", "lbcs/swarm2")
