@@ -142,7 +142,6 @@ class Launcher:
         self.secure: SecureProfile | None = None  # with --secure
         self.changes = RunTimeChanges()  # impairments and parameter changes, for the progress line
         self.time_left = self._time_left(scenario_path)
-        self.interrupted = False  # Ctrl-C or SIGTERM
         self.stopped_by: int = signal.SIGINT  # the signal that stopped the run (on_signal)
 
     @staticmethod
@@ -467,7 +466,6 @@ class Launcher:
     def _interrupted(self) -> int:
         """Stopped by a signal: stop the services in order (the mission says 'aborted' with its
         final figures as it stops), then the outcome line and the summary with every figure seen."""
-        self.interrupted = True
         self.stop_all()
         st = self.status
         if st is not None:  # the aborted outcome comes with the mission's last status
