@@ -301,6 +301,42 @@ def session_config_from_args(ns: argparse.Namespace, *, require_connect: bool = 
     )
 
 
+def _listen_problem(endpoint: str) -> str | None:
+    """Why a tcp listen endpoint cannot be bound now (another listener holds it, the address is not
+    this host's), probed as Zenoh binds (SO_REUSEADDR); None when it can, or when not tcp."""
+    import socket
+
+    m = re.match(r"^tcp/(\[[^\]]+\]|[^:/]+):(\d+)", endpoint)
+    if m is None or int(m.group(2)) == 0:
+        return None
+    host = m.group(1).strip("[]")
+    try:
+        infos = socket.getaddrinfo(host, int(m.group(2)), type=socket.SOCK_STREAM)
+    except OSError as exc:
+        return f"cannot listen on {endpoint}: {exc.strerror or exc}"
+    family, _, _, _, addr = infos[0]
+    with socket.socket(family, socket.SOCK_STREAM) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind(addr)
+        except OSError as exc:
+            return f"cannot listen on {endpoint}: {(exc.strerror or str(exc)).lower()}"
+    return None
+
+
+def check_session_args(ns: argparse.Namespace) -> None:
+    """Check the session options of a command line before the command starts anything: the
+    config file, mode and endpoints as Zenoh would take them, and that each tcp ``--listen``
+    endpoint can be bound. Raises :class:`SessionConfigError` with one line."""
+    cfg = SessionConfig(mode=getattr(ns, "mode", None), connect=tuple(getattr(ns, "connect", None) or ()),
+                        listen=tuple(getattr(ns, "listen", None) or ()), config_file=getattr(ns, "zenoh_config", None))
+    build_zenoh_config(cfg)
+    for endpoint in cfg.listen:
+        problem = _listen_problem(endpoint)
+        if problem is not None:
+            raise SessionConfigError(problem)
+
+
 def keys_from_args(ns: argparse.Namespace) -> Keys:
     """The keys of the prefix :func:`resolve_target` decided (``--prefix``, else the system's)."""
     if not hasattr(ns, "connect") and not hasattr(ns, "zenoh_config"):  # no session options at all
@@ -420,5 +456,5 @@ __all__: Sequence[str] = (
     "SessionConfig", "validate_endpoint", "build_zenoh_config", "open_session", "add_session_args",
     "session_config_from_args", "keys_from_args", "Publisher", "subscribe_typed", "config_value",
     "MSGPACK_ENCODING", "MODES", "SessionOpenError", "SessionConfigError", "LOCAL_UP_ENDPOINT", "Target",
-    "resolve_target", "zenoh_reason",
+    "resolve_target", "zenoh_reason", "check_session_args",
 )

@@ -94,6 +94,10 @@ def _dispatch(argv: list[str] | None) -> int:
     from interfaces.session_errors import SessionConfigError, SessionOpenError
 
     try:
+        if hasattr(args, "zenoh_config"):  # a command with a Zenoh session: its options first
+            from interfaces.session import check_session_args
+
+            check_session_args(args)
         return int(module.run(args) or 0)
     except BrokenPipeError:  # the reader went away (lbcs report F | head): stop quietly
         _quiet_stdout()

@@ -52,6 +52,8 @@ def session_verbs(recording: Path, tmp: Path) -> dict[str, list[str]]:
         "mission": ["mission", str(SHORT)],
         "bridge": ["bridge", "--vehicle", "ugv0=udpout:127.0.0.1:14550"],
         "router": ["router"],
+        "foxglove": ["foxglove", "--bind", "127.0.0.1:0"],
+        "ros2": ["ros2"],
     }
 
 
@@ -155,7 +157,7 @@ def test_every_session_command_with_each_mistake_says_one_line_and_exits_2(tmp_p
         busy.listen()
         cases = matrix(tmp_path, busy.getsockname()[1])
         problems = check_all(cases, processes=False)
-    assert len(cases) == 16 * 8 - 1
+    assert len(cases) == 18 * 8 - 1
     assert not problems, f"{len(problems)} of {len(cases)} cases:\n" + "\n".join(problems)
 
 
