@@ -101,6 +101,27 @@ def test_every_command_finds_the_running_system_with_no_flag(up):
 
 
 @pytest.mark.integration
+def test_a_recorder_started_by_hand_finds_it_too(up, tmp_path):
+    from interfaces.recording import read_messages
+
+    out = tmp_path / "by-hand.mcap"
+    rec = subprocess.Popen([sys.executable, "-m", "services.cli", "record", "--out", str(out)], cwd=ROOT, env=up.env,
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True)
+    try:
+        # it joined the system: its token is among the others
+        def recorder_up() -> bool:
+            r = lbcs(up.env, "node", "list", "--json")
+            return r.returncode == 0 and "recorder" in {n["service"] for n in json.loads(r.stdout)["nodes"]}
+        wait_for(recorder_up, 60, "the recorder in node list", interval_s=0.5)
+    finally:
+        rec.send_signal(signal.SIGINT)
+        log, _ = rec.communicate(timeout=60)
+    assert rec.returncode in (0, 130), log
+    keys = {m.key for m in read_messages(out)}
+    assert {"lbcs/default/plant/poses", "lbcs/default/mission/status"} <= keys, sorted(keys)
+
+
+@pytest.mark.integration
 def test_nothing_arrived_exits_1_saying_where_it_looked(up):
     for argv in (["topic", "echo", "plant/nobody/pose", "--timeout", "2"],
                  ["topic", "hz", "plant/nobody/pose", "--timeout", "2"],
