@@ -14,13 +14,29 @@ from __future__ import annotations
 
 import logging
 import time
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 from interfaces import mavlink as mv
 from interfaces.mavlink import mavlink
 
-if TYPE_CHECKING:
-    from services.mavlink.link import VehicleLink
+
+
+class RoverLink(Protocol):
+    """What the setup needs of a rover's link (services.mavlink.link.VehicleLink implements it;
+    a protocol, so that this module does not import the link that imports it)."""
+
+    st: Any
+    lock: Any
+    vid: str
+    svc: Any
+    opts: dict[str, Any]
+    conn: Any
+
+    def _send(self, fn: Any, *a: Any, **kw: Any) -> bool: ...
+
+    def _read_once(self, conn: Any, timeout_s: float) -> None: ...
+
+    def publish_link(self, force: bool = False) -> None: ...
 
 GUID_TIMEOUT = "GUID_TIMEOUT"
 KEEP = "keep"                    # --guid-timeout keep: leave the vehicle's value alone
@@ -31,7 +47,7 @@ PARAM_WAIT_S = 2.0               # a PARAM_VALUE answer within this (a slow link
 class VehicleSetup:
     """The settings one :class:`~services.mavlink.link.VehicleLink` makes on its vehicle."""
 
-    def __init__(self, link: "VehicleLink") -> None:
+    def __init__(self, link: RoverLink) -> None:
         self.link = link
         self.st, self.lock, self.vid = link.st, link.lock, link.vid
         self.log, self.stop = link.svc.log, link.svc.stop
