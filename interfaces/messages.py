@@ -12,7 +12,7 @@ them into JSON Schemas. Frames: ENU world frame, x east, y north, theta counter-
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields
 from typing import Any, ClassVar
 
 import numpy as np
@@ -41,17 +41,20 @@ HEALTH_STATES = ("starting", "running", "stopping")
 
 def spec(doc: str, *, lo: float | None = None, hi: float | None = None, lo_open: bool = False,
          max_len: int = MAX_STR_LEN, ident: bool = False, choices: tuple[str, ...] | None = None,
-         max_items: int = MAX_ITEMS, unique: bool = False, dtype: str | None = None) -> Any:
+         max_items: int = MAX_ITEMS, unique: bool = False, dtype: str | None = None,
+         default: Any = MISSING) -> Any:
     """A dataclass field (no default) carrying validation metadata.
 
     ``lo``/``hi`` bound numbers (and the items of number tuples and arrays); ``lo_open`` makes
     ``lo`` exclusive. ``ident`` restricts a string to identifier characters (letters, digits,
     ``_.-``); ``unique`` forbids repeated items in a tuple. ``dtype`` (one of ``ARRAY_DTYPES``)
-    marks an ``np.ndarray`` field: one contiguous little-endian buffer on the wire.
+    marks an ``np.ndarray`` field: one contiguous little-endian buffer on the wire. ``default``
+    is for Python callers only (a field added by a later schema version): on the wire every
+    field is required.
     """
     meta = {"doc": doc, "lo": lo, "hi": hi, "lo_open": lo_open, "max_len": ID_MAX_LEN if ident else max_len,
             "ident": ident, "choices": choices, "max_items": max_items, "unique": unique, "dtype": dtype}
-    return field(metadata=meta)
+    return field(metadata=meta) if default is MISSING else field(default=default, metadata=meta)
 
 
 def array_spec(doc: str, dtype: str, *, lo: float | None = None, hi: float | None = None) -> Any:
@@ -180,7 +183,7 @@ class Impairment:
     """Impairment levels of the live pose path and the paper's measurement noise."""
 
     TYPE_NAME: ClassVar[str] = "Impairment"
-    SCHEMA_VERSION: ClassVar[int] = 1
+    SCHEMA_VERSION: ClassVar[int] = 2
     MAX_PAYLOAD_BYTES: ClassVar[int] = DEFAULT_MAX_PAYLOAD
 
     seq: int = _seq()
@@ -193,6 +196,8 @@ class Impairment:
     jitter_ms: float = spec("Std-dev of random extra delay, ms.", lo=0.0)
     drop_prob: float = spec("Probability of dropping each pose, in [0, 1].", lo=0.0, hi=1.0)
     seed: int = spec("Seed of the impairment random generator.", lo=0, hi=UINT64_MAX)
+    mission_id: str = spec("Mission these levels are in force for (the mission service's id); empty in "
+                           "a request. A controller takes levels only of its own mission.", default="")
 
     @property
     def pose_path_impaired(self) -> bool:
@@ -236,13 +241,15 @@ class Clock:
     """Simulated clock, published by a simulating plant; stamp_ns is the simulated time."""
 
     TYPE_NAME: ClassVar[str] = "Clock"
-    SCHEMA_VERSION: ClassVar[int] = 1
+    SCHEMA_VERSION: ClassVar[int] = 2
     MAX_PAYLOAD_BYTES: ClassVar[int] = DEFAULT_MAX_PAYLOAD
 
     seq: int = _seq()
     stamp_ns: int = _stamp()
     speedup: float = spec("Simulated seconds per wall second (> 0).", lo=0.0, lo_open=True)
     paused: bool = spec("True while simulated time is frozen.")
+    instance: str = spec("Instance of the plant publishing it, as in its liveliness token "
+                         "alive/plant/<instance>: receivers follow one plant's clock.", default="")
 
 
 @dataclass(frozen=True, slots=True)
@@ -250,7 +257,7 @@ class Health:
     """Periodic health report of one service instance."""
 
     TYPE_NAME: ClassVar[str] = "Health"
-    SCHEMA_VERSION: ClassVar[int] = 1
+    SCHEMA_VERSION: ClassVar[int] = 2
     MAX_PAYLOAD_BYTES: ClassVar[int] = DEFAULT_MAX_PAYLOAD
 
     seq: int = _seq()
@@ -263,6 +270,10 @@ class Health:
     rejected_by_reason: dict[str, int] = spec("Rejections per reason key.", lo=0, hi=UINT64_MAX, max_items=256)
     rate_hz: float = spec("Main loop or message rate, Hz.", lo=0.0)
     detail: str = spec("Free text.")
+    progress: int = spec("Iterations of the service's main loop (tick, physics step, judge loop...): "
+                         "only a working loop advances it; 0 = the service does not report progress "
+                         "(a launcher's watchdog restarts a service whose progress stops).",
+                         lo=0, hi=UINT64_MAX, default=0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -270,7 +281,7 @@ class LinkHealth:
     """State of the MAVLink link to one vehicle (published by the MAVLink bridge)."""
 
     TYPE_NAME: ClassVar[str] = "LinkHealth"
-    SCHEMA_VERSION: ClassVar[int] = 1
+    SCHEMA_VERSION: ClassVar[int] = 2
     MAX_PAYLOAD_BYTES: ClassVar[int] = DEFAULT_MAX_PAYLOAD
 
     seq: int = _seq()
@@ -281,6 +292,9 @@ class LinkHealth:
     mode: str = spec("Flight mode name reported by the autopilot (e.g. GUIDED).")
     armed: bool = spec("True when the vehicle is armed.")
     system_id: int = spec("MAVLink system id of the vehicle.", lo=0, hi=255)
+    instance: str = spec("Instance of the bridge publishing it, as in its liveliness token "
+                         "alive/bridge/<instance>: only the bridge that serves the vehicle is believed.",
+                         default="")
 
 
 @dataclass(frozen=True, slots=True)
@@ -307,7 +321,8 @@ class MissionOutcome:
                                       "-1 if unknown.", lo=-1.0)
     min_separation_m: float = spec("Smallest centre-to-centre distance seen, m; -1 if unknown.", lo=-1.0)
     collisions: int = spec("Number of collisions.", lo=0, hi=UINT64_MAX)
-    restarts: int = spec("Restarts of this mission service seen (0 for the first instance).",
+    restarts: int = spec("Restarts of this mission service that carried its statistics over (0 for "
+                         "the first instance; see docs/summaries.md).",
                          lo=0, hi=UINT64_MAX)
 
     def check(self) -> str | None:

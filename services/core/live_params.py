@@ -188,3 +188,16 @@ class ParamDesk:
     def _rejection(self, name: str, value_json: str, stamp_ns: int, reason: str) -> ParamChange:
         """Not applied: why (a rejection), or an empty reason (queued for the next tick)."""
         return ParamChange(0, stamp_ns, self.mission_id, name, value_json, False, reason[:REASON_MAX_LEN], -1, -1)
+
+
+def scenario_after(scenario: Scenario, changes: "list[tuple[str, str]]") -> Scenario:
+    """``scenario`` with the run-time changes (name, value as JSON text) applied in order, as the
+    controller applied them; one that does not check is skipped (the controller refused it too).
+    The mission and ``lbcs report`` judge arrival from this one scenario."""
+    live = LiveParams(scenario)
+    for name, value_json in changes:
+        try:
+            live.scenario = live.check(name, decode_value(name, value_json))
+        except ParamError:
+            continue
+    return live.scenario

@@ -34,6 +34,7 @@ from interfaces.session import (
     subscribe_typed,
 )
 
+from services.core.clock_check import CLOCK_OWNER_SERVICE, ClockGate
 from services.core.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE  # noqa: F401 (re-exported)
 from services.core.timing import sleep_until
 from services.core.vehicle_input import DEFAULT_FUTURE_TOLERANCE_S, VehicleInput
@@ -60,12 +61,20 @@ class WallClock:
 
 
 class SimClock:
-    """Simulated time from the plant's Clock messages; it stands still when they stop."""
+    """Simulated time from the plant's Clock messages; it stands still when they stop.
 
-    def __init__(self) -> None:
+    Each Clock is judged by a :class:`ClockGate` (one owner plant, a plausible continuation);
+    a rejected one is counted in ``rejects`` under its reason and changes nothing."""
+
+    def __init__(self, rejects: RejectCounter | None = None, gate: ClockGate | None = None,
+                 wall_s: Callable[[], float] = time.monotonic) -> None:
         self._t_ns = -1
         self._speedup = 1.0
         self._cond = threading.Condition()
+        self.gate = gate or ClockGate()
+        self.rejects = rejects or RejectCounter(LOG)
+        self._wall_s = wall_s
+        self.on_wait: Callable[[], None] = lambda: None  # called while waiting (the watchdog's beat)
 
     @property
     def started(self) -> bool:
@@ -78,12 +87,21 @@ class SimClock:
     def now_ns(self) -> int:
         return max(self._t_ns, 0)
 
+    def on_token(self, instance: str, alive: bool) -> None:
+        with self._cond:
+            self.gate.on_token(instance, alive)
+
     def on_clock(self, msg: Clock, key: str = "", rx_ns: int = 0) -> None:
         with self._cond:
-            if msg.stamp_ns < self._t_ns:
-                LOG.warning("simulated clock went back from %d to %d ns (plant restarted?)",
-                            self._t_ns, msg.stamp_ns)
-            self._t_ns, self._speedup = msg.stamp_ns, msg.speedup
+            verdict = self.gate.offer(msg.instance, msg.stamp_ns, msg.speedup, self._wall_s())
+            if not verdict.accepted:
+                self.rejects.add(verdict.reason, f"{key}: {verdict.detail}")
+                return
+            if verdict.restarted:
+                LOG.warning("the plant restarted: following the clock of %s from %.3f s (was %.3f s)",
+                            msg.instance, msg.stamp_ns * 1e-9, self._t_ns * 1e-9)
+            # Time never goes back for a receiver: a restarted plant behind it is waited for.
+            self._t_ns, self._speedup = max(self._t_ns, msg.stamp_ns), msg.speedup
             self._cond.notify_all()
 
     def wait_until(self, t_ns: int, stop: threading.Event) -> bool:
@@ -92,6 +110,7 @@ class SimClock:
                 if stop.is_set():
                     return False
                 self._cond.wait(0.05)
+                self.on_wait()
         return not stop.is_set()
 
     def wait_started(self, stop: threading.Event, timeout_s: float) -> bool:
@@ -171,6 +190,7 @@ class Service:
         self.rejects = RejectCounter(logging.getLogger(f"lbcs.{name}"))
         self.received = 0
         self.rate_hz = 0.0
+        self.progress = 0  # advanced by the main loop only (beat()): the watchdog's proof of work
         self.detail = ""
         self.state = "starting"
         self.log = logging.getLogger(f"lbcs.{name}")
@@ -196,9 +216,7 @@ class Service:
         token = self.session.liveliness().declare_token(self.keys.alive(self.name, self.instance))
         self._cleanup.append(token.undeclare)
         if self.args.sim_time:
-            sim = SimClock()
-            self.subscribe(self.keys.clock, Clock, sim.on_clock)
-            self.clock = sim
+            self.clock = self._follow_clock()
         self._health_pub = Publisher(self.session, self.keys.health(self.name), Health)
         threading.Thread(target=self._health_loop, name=f"{self.name}-health", daemon=True).start()
         self.log.info("%s %s started (prefix %s)", self.name, self.instance, self.keys.prefix)
@@ -218,6 +236,22 @@ class Service:
             self._run_quietly(fn)
         self.log.info("%s %s stopped", self.name, self.instance)
         return isinstance(exc, KeyboardInterrupt)
+
+    def _follow_clock(self) -> "SimClock":
+        """The plant's clock, from the plant that owns it (its liveliness token known first)."""
+        sim = SimClock(self.rejects)
+        owners = f"{self.keys.prefix}/alive/{CLOCK_OWNER_SERVICE}/*"
+
+        def on_token(sample: zenoh.Sample) -> None:
+            sim.on_token(str(sample.key_expr).rsplit("/", 1)[-1], sample.kind == zenoh.SampleKind.PUT)
+
+        for reply in self.session.liveliness().get(owners, timeout=1.0):  # the plants up now
+            if reply.ok is not None:
+                on_token(reply.ok)
+        sub = self.session.liveliness().declare_subscriber(owners, on_token, history=True)
+        self._cleanup.append(sub.undeclare)
+        self.subscribe(self.keys.clock, Clock, sim.on_clock)
+        return sim
 
     def _run_quietly(self, fn: Callable[[], None]) -> None:
         try:
@@ -257,6 +291,16 @@ class Service:
         gc.collect()
         gc.freeze()
         self.state = "running"
+
+    def beat(self) -> None:
+        """The main loop made progress (a tick, a step, a judgement, or a bounded wait for one)."""
+        self.progress += 1
+
+    def beat_while_waiting(self) -> None:
+        """From now on, waiting for simulated time (a plant that is restarting) is progress too:
+        call once the loop has shown it works (after a first tick, which may compile for ~20 s)."""
+        if isinstance(self.clock, SimClock):
+            self.clock.on_wait = self.beat
 
     # -- messaging -----------------------------------------------------------------------------
     def publisher(self, key: str, cls: type[M]) -> Publisher[M]:
@@ -300,6 +344,10 @@ class Service:
         sub = self.session.liveliness().declare_subscriber(self.keys.alive_all, on_sample, history=True)
         self._cleanup.append(sub.undeclare)
 
+    def is_alive(self, service: str, instance: str) -> bool:
+        """Whether ``service``/``instance`` has a live liveliness token (needs watch_peers())."""
+        return instance in getattr(self, "peers", {}).get(service, ())
+
     def vehicle_input(self, ids: tuple[str, ...]) -> VehicleInput:
         """The per-vehicle message checks (mission ids, key, clock) counted in ``rejects``."""
         clock = self.clock
@@ -336,6 +384,6 @@ class Service:
                 stamp_ns=self.clock.now_ns(), service=self.name,
                 instance=self.instance, state=self.state, received=self.received,
                 rejected=self.rejects.total, rejected_by_reason={k[:256]: v for k, v in snap.items()},
-                rate_hz=float(self.rate_hz), detail=self.detail[:256])
+                rate_hz=float(self.rate_hz), detail=self.detail[:256], progress=self.progress)
         except Exception:
             self.log.exception("cannot publish health")

@@ -10,6 +10,16 @@ the mission and the clock, in one place for every consumer of poses and commands
   tolerance. Such a message would otherwise be latched as the newest and shadow every real one.
   In wall time across machines this needs clocks synchronised well within the tolerance.
 
+Then, against what the receiver already holds for that vehicle (:func:`order_codes`):
+
+- ``stale``: stamped before the pose (or command) held: a late, replayed or reordered message;
+- ``duplicate``: the same stamp and the same values again, in the same form (a byte-identical
+  replay, a re-sent message). The same pose in the other form (a plant publishing both a
+  batch and per-vehicle poses) is what such a plant does, and is neither used twice nor counted;
+- ``conflict``: the same stamp and different values: one vehicle cannot be in two places at one
+  instant, so the second is refused (the first stays; a forgery that comes first still meets
+  the mission's check against the plant's poses).
+
 Each rejection is counted in the service's :class:`RejectCounter` under ``<Type>: <reason>``.
 A swarm-wide message (PoseBatch, CommandBatch) names no vehicle in its key; its entries are
 checked the same way with whole-array operations (:meth:`VehicleInput.accept_batch`): the
@@ -29,6 +39,50 @@ from interfaces.keys import Keys
 DEFAULT_FUTURE_TOLERANCE_S = 1.0
 # A LinkHealth older than this (s, service clock) no longer says anything about its vehicle.
 LINK_REPORT_MAX_AGE_S = 3.0
+
+
+# order_codes: what a message is against the one held for its vehicle.
+NEWER, STALE, DUPLICATE, CONFLICT, OTHER_FORM = 0, 1, 2, 3, 4
+ORDER_REASONS = {STALE: "stale", DUPLICATE: "duplicate", CONFLICT: "conflict"}
+
+
+def order_codes(held_stamp: np.ndarray, held_values: tuple[np.ndarray, ...], held_form: np.ndarray,
+                stamp: np.ndarray, values: tuple[np.ndarray, ...], form: int) -> np.ndarray:
+    """Per entry, NEWER (take it), STALE, DUPLICATE, CONFLICT or OTHER_FORM (the same message in
+    the other form: ignore, uncounted). ``held_*`` are what is held for each entry's vehicle
+    (stamp -1: nothing), ``values`` the fields compared at equal stamps, ``form`` 0 for a
+    per-vehicle message and 1 for a swarm-wide one (``held_form`` the form of the held one)."""
+    codes = np.where(stamp > held_stamp, NEWER, STALE).astype(np.int8)
+    same = stamp == held_stamp
+    if same.any():
+        equal = np.ones(stamp.shape, dtype=bool)
+        for a, b in zip(held_values, values):
+            equal &= a == b
+        codes[same & ~equal] = CONFLICT
+        codes[same & equal] = np.where(held_form[same & equal] == form, DUPLICATE, OTHER_FORM)
+    return codes
+
+
+def order_code(held_stamp: int, held_values: tuple, held_form: int, stamp: int, values: tuple, form: int) -> int:
+    """:func:`order_codes` for one message, in scalars (the per-vehicle path)."""
+    if stamp > held_stamp:
+        return NEWER
+    if stamp < held_stamp:
+        return STALE
+    if held_values != values:
+        return CONFLICT
+    return DUPLICATE if held_form == form else OTHER_FORM
+
+
+def count_order(rejects: RejectCounter, kind: str, codes: np.ndarray, key: str, ids: tuple[str, ...],
+                entries: np.ndarray) -> None:
+    """Count the stale, duplicate and conflicting entries of one message (one count per reason
+    and message); ``codes[k]`` belongs to ``ids[entries[k]]``."""
+    for code, reason in ORDER_REASONS.items():
+        hit = codes == code
+        if hit.any():
+            vid = ids[int(entries[int(np.argmax(hit))])]
+            rejects.add(f"{kind}: {reason}", f"{key}: {int(np.count_nonzero(hit))} entries {reason}, e.g. {vid!r}")
 
 
 class VehicleMessage(Protocol):
@@ -131,6 +185,35 @@ def not_controlled_reason(connected: bool, mode: str, armed: bool) -> str:
     if mode != "GUIDED":
         return f"in {mode}"
     return "" if armed else "disarmed"
+
+
+LINK_OWNER_SERVICE = "bridge"
+
+
+class LinkOwners:
+    """Whose LinkHealth is believed for each vehicle: the live bridge that serves it.
+
+    ``LinkHealth.instance`` names the bridge (its liveliness token ``alive/bridge/<instance>``).
+    The first live bridge that reports a vehicle owns it until its token goes (a restarted
+    bridge then takes it over); a report from no live bridge (a replay, a stray tool, a plant of
+    simulated vehicles that has no link) or from another bridge is refused with a reason."""
+
+    def __init__(self, live: Callable[[str], bool]) -> None:
+        self.live = live
+        self._owner: dict[str, str] = {}
+        self._lock = threading.Lock()
+
+    def refuse(self, vehicle_id: str, instance: str) -> tuple[str, str] | None:
+        """None to believe the report, else (counting key, detail)."""
+        if not self.live(instance):
+            return ("LinkHealth: not from a live bridge",
+                    f"{vehicle_id}: instance {instance!r} has no live token alive/{LINK_OWNER_SERVICE}/<instance>")
+        with self._lock:
+            owner = self._owner.get(vehicle_id)
+            if owner is None or owner == instance or not self.live(owner):
+                self._owner[vehicle_id] = instance
+                return None
+        return ("LinkHealth: not the vehicle's bridge", f"{vehicle_id}: from {instance!r}, served by {owner!r}")
 
 
 class LinkWatch:

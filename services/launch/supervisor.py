@@ -22,13 +22,14 @@ from typing import TYPE_CHECKING
 
 import zenoh
 
-from interfaces.messages import ControllerStatus, MissionOutcome, MissionStatus
+from interfaces.messages import ControllerStatus, Health, MissionOutcome, MissionStatus
 from interfaces.scenario import load_scenario
 from interfaces.session import SessionConfig, SessionOpenError, open_session, subscribe_typed
 from interfaces.codec import RejectCounter
 from interfaces.keys import Keys
 
 from services.core.service import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
+from services.launch.watchdog import DEFAULT_WATCHDOG_S, Watchdog
 
 if TYPE_CHECKING:
     from services.launch.secure_profile import SecureProfile
@@ -45,6 +46,8 @@ class Child:
     proc: subprocess.Popen
     log_path: Path
     argv: list[str] = field(default_factory=list)
+    instance: str = ""  # its --instance (its liveliness token, its Health)
+    killed_why: str = ""  # the launcher killed it (the watchdog): why, for the restart's reason
 
 
 @dataclass
@@ -127,6 +130,16 @@ class Launcher:
         self.speed = SpeedTracker()
         self.t0 = time.monotonic()
         self.secure: SecureProfile | None = None  # with --secure
+        # This run's identity: its mission id (the scenario's, plus the run) and its services'
+        # instances; a message of another mission or instance on the prefix (a replay, another
+        # lbcs up) is not this run's, and is ignored and named.
+        self.run_id = f"{stamp}-{os.getpid():x}"
+        self.mission_id = f"{_scenario_mission_id(scenario_path)}.{self.run_id}"
+        self.watchdog = Watchdog(getattr(args, "watchdog", DEFAULT_WATCHDOG_S))
+        self.foreign: dict[str, int] = {}  # mission ids not ours seen, and how often
+        self._warned: set[tuple[str, str]] = set()
+        self._banked_missed = 0  # missed ticks of controllers that were restarted
+        self._starts: dict[str, int] = {}
 
     # -- processes -----------------------------------------------------------------------------
     def common(self) -> list[str]:
@@ -139,12 +152,17 @@ class Launcher:
         full = list(argv)
         if self.secure is not None and name != "router" and name != "mavsim":
             full += self.secure.service_args(name)  # its own role's certificate and password
+        instance = ""
+        if name in self.INSTANCED:
+            self._starts[name] = self._starts.get(name, 0) + 1
+            instance = f"{name}-{self.run_id}-{self._starts[name]}"
+            full += ["--instance", instance]
         cmd = [sys.executable, "-m", "services.cli", *full]
         log = open(log_path, "ab")
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
         log.close()
-        child = Child(name, proc, log_path, list(argv))  # as asked: a restart adds the role again
+        child = Child(name, proc, log_path, list(argv), instance)  # as asked: a restart adds the role again
         self.children.append(child)
         return child
 
@@ -185,15 +203,40 @@ class Launcher:
                 self.alive.add(name)
             self._alive_cond.notify_all()
 
+    def _ours(self, mission_id: str, what: str) -> bool:
+        if mission_id == self.mission_id:
+            return True
+        n = self.foreign[mission_id] = self.foreign.get(mission_id, 0) + 1
+        if n == 1:
+            print(f"lbcs up: warning: {what} of another mission or run on prefix {self.args.prefix} "
+                  f"(mission id {mission_id!r}, this run's is {self.mission_id!r}): a replay or another "
+                  f"lbcs up? ignored", file=sys.stderr, flush=True)
+        return False
+
     def _on_status(self, msg: MissionStatus, key: str, rx_ns: int) -> None:
-        self.status = msg
-        self.speed.add(time.monotonic(), msg.elapsed_s)
+        if self._ours(msg.mission_id, "a MissionStatus"):
+            self.status = msg
+            self.speed.add(time.monotonic(), msg.elapsed_s)
 
     def _on_outcome(self, msg: MissionOutcome, key: str, rx_ns: int) -> None:
-        self.outcome = msg
+        if self._ours(msg.mission_id, "a MissionOutcome"):
+            self.outcome = msg
 
     def _on_ctrl_status(self, msg: ControllerStatus, key: str, rx_ns: int) -> None:
-        self.ctrl_status = msg
+        if self._ours(msg.mission_id, "a ControllerStatus"):
+            self.ctrl_status = msg
+
+    def _on_health(self, msg: Health, key: str, rx_ns: int) -> None:
+        """The watchdog's input, and the rejections of our services, named once each."""
+        child = next((c for c in self.children if c.instance == msg.instance), None)
+        if child is None:
+            return  # not a service of this run (a replayed Health, another run's)
+        self.watchdog.on_health(msg.instance, msg.progress, time.monotonic())
+        for reason, n in msg.rejected_by_reason.items():
+            if (msg.service, reason) not in self._warned and not reason.startswith("handler_error"):
+                self._warned.add((msg.service, reason))
+                print(f"lbcs up: warning: {msg.service} rejected input: {reason!r} ({n} so far; see its "
+                      f"health or log)", file=sys.stderr, flush=True)
 
     # -- main ----------------------------------------------------------------------------------
     def _subscriptions(self, session) -> list:
@@ -205,7 +248,8 @@ class Launcher:
                 subscribe_typed(session, self.keys.mission_outcome, MissionOutcome, self._on_outcome,
                                 RejectCounter()),
                 subscribe_typed(session, self.keys.controller_status, ControllerStatus,
-                                self._on_ctrl_status, RejectCounter())]
+                                self._on_ctrl_status, RejectCounter()),
+                subscribe_typed(session, self.keys.health_all, Health, self._on_health, RejectCounter())]
 
     def run(self) -> int:
         if getattr(self.args, "secure", False):
@@ -257,7 +301,8 @@ class Launcher:
         a, common = self.args, self.common()
         if a.record and not self._start_and_wait("recorder", ["record", "--out", a.record, *common]):
             return self._failed_start("recorder")
-        mission = ["mission", str(self.scenario_path), *common]
+        mission = ["mission", str(self.scenario_path), *common, "--mission-id", self.mission_id,
+                   "--state-file", str(self.log_dir / "mission-state.json")]
         for flag, value in (("--xi", a.xi), ("--pos-sigma", a.pos_sigma), ("--delay-ms", a.delay_ms),
                             ("--jitter-ms", a.jitter_ms), ("--drop", a.drop)):
             if value is not None:
@@ -302,6 +347,30 @@ class Launcher:
 
     # -- supervision ---------------------------------------------------------------------------
     RESPAWN = frozenset({"controller", "plant", "mission", "recorder", "bridge"})
+    # Services given an --instance of this run (and watched by the watchdog).
+    INSTANCED = frozenset({"controller", "plant", "mission", "recorder", "bridge"})
+
+    def _watch(self) -> None:
+        """Kill a service that made no progress for --watchdog seconds; _supervise restarts it."""
+        now = time.monotonic()
+        for child in self.children:
+            if child.instance and not child.killed_why and child.proc.poll() is None \
+                    and self.watchdog.hung(child.instance, now):
+                stalled = self.watchdog.stalled_s(child.instance, now)
+                child.killed_why = f"watchdog: no progress for {stalled:.1f} s"
+                print(f"lbcs up: {child.name} made no progress for {stalled:.1f} s (hung: stopped, "
+                      f"deadlocked or blocked); killing it (--watchdog {self.watchdog.timeout_s:g})",
+                      file=sys.stderr, flush=True)
+                try:
+                    os.killpg(child.proc.pid, signal.SIGKILL)  # a stopped process takes no SIGTERM
+                except OSError:
+                    child.proc.kill()
+
+    def _stalled_note(self) -> str:
+        """Services not progressing for more than half the watchdog time, for the progress line."""
+        now, half = time.monotonic(), self.watchdog.timeout_s / 2
+        late = [(c.name, self.watchdog.stalled_s(c.instance, now)) for c in self.children if c.instance]
+        return "".join(f"  {name} not progressing {t:.0f} s" for name, t in late if half > 0 and t > half)
 
     def _respawn_argv(self, child: Child) -> list[str]:
         """The argv of a restart: a recorder writes a new file (the old one stays readable)."""
@@ -319,7 +388,11 @@ class Launcher:
         now = time.monotonic()
         for child in [c for c in self.children if c.proc.poll() is not None]:
             self.children.remove(child)
-            why = exit_reason(child.proc.returncode)
+            self.watchdog.forget(child.instance)
+            why = child.killed_why or exit_reason(child.proc.returncode)
+            if child.name == "controller" and self.ctrl_status is not None:
+                self._banked_missed += self.ctrl_status.missed_ticks  # its successor counts from 0
+                self.ctrl_status = None
             count = sum(r.service == child.name for r in self.restarts)
             if self.args.no_respawn or child.name not in self.RESPAWN:
                 return f"{child.name} {why}; see {child.log_path}"
@@ -348,7 +421,7 @@ class Launcher:
             line += f"  x{x:.1f} (asked {self.args.speedup:g})"
         cs = self.ctrl_status
         if cs is not None:
-            line += f"  missed ticks {cs.missed_ticks}"
+            line += f"  missed ticks {cs.missed_ticks + self._banked_missed}"
             ages = [a for a in cs.pose_age_ns if a >= 0]
             if ages:
                 line += f"  pose age max {max(ages) * 1e-6:.0f} ms"
@@ -356,6 +429,7 @@ class Launcher:
                 line += f"  held {len(cs.stale)}"
         if self.restarts:
             line += f"  restarts {len(self.restarts)}"
+        line += self._stalled_note()
         return line + (f"  [{st.reason}]" if st.reason else "")
 
     @property
@@ -381,6 +455,7 @@ class Launcher:
                     print(self._progress_line(st), flush=True)
             if st is not None and st.state != "running":
                 return self._finish(st)
+            self._watch()
             why = self._supervise(pending)
             if why is None and now - self.speed.still_since > SIM_TIME_STOPPED_S:
                 why = (f"mission time stood still at {st.elapsed_s if st else 0.0:.1f} s for "
@@ -389,10 +464,19 @@ class Launcher:
                 why = f"no outcome within --timeout {self.args.timeout:g} s"
             if why is not None:
                 print(f"lbcs up: {why}", file=sys.stderr, flush=True)
-                self._write_json("failed", why)
+                self._end_run(why, "launcher")
                 return EXIT_FAILED
-        self._write_json("aborted", "interrupted")
+        self._end_run("interrupted", "interrupt")
         return EXIT_INTERRUPTED
+
+    def _end_run(self, why: str, ended_by: str) -> None:
+        """The launcher ends the run before the mission reached its own outcome: the services are
+        stopped in order, and the mission's last word (aborted, or an outcome it reached while
+        stopping) is the summary's state; ``why`` is the reason."""
+        self.stop_all()
+        out = self.outcome
+        state = out.state if out is not None else "aborted"
+        self._write_json(state, why if state == "aborted" else out.reason, self.status, ended_by=ended_by)
 
     def _finish(self, st: MissionStatus) -> int:
         deadline = time.monotonic() + 2.0  # the outcome follows the final status at once
@@ -402,18 +486,20 @@ class Launcher:
         speed = (f"; asked {self.args.speedup:g}x, achieved {achieved:.2f}x"
                  if achieved is not None and self._sim_time else "")
         restarts = ", ".join(f"{r.service} ({r.reason})" for r in self.restarts) or "none"
-        print(f"lbcs up: mission {st.state}: {st.reason} (t = {st.elapsed_s:.1f} s{speed}; "
+        out = self.outcome if self.outcome is not None and self.outcome.mission_id == st.mission_id else None
+        state, reason = (out.state, out.reason) if out is not None else (st.state, st.reason)
+        print(f"lbcs up: mission {state}: {reason} (t = {st.elapsed_s:.1f} s{speed}; "
               f"restarts: {restarts})", flush=True)
-        self._write_json(st.state, st.reason, st)
-        return EXIT_OK if st.state == "succeeded" else EXIT_FAILED
+        self._write_json(state, reason, st, ended_by="mission")
+        return EXIT_OK if state == "succeeded" else EXIT_FAILED
 
-    def summary(self, state: str, reason: str, st: MissionStatus | None = None) -> dict:
+    def summary(self, state: str, reason: str, st: MissionStatus | None = None, ended_by: str = "mission") -> dict:
         """The final summary of the run (``--json``): a LiveRunSummary (docs/summaries.md)."""
         from sim_plant.analysis.summary import LiveRunSummary
 
-        out = self.outcome if self.outcome is not None and st is not None \
-            and self.outcome.mission_id == st.mission_id else None
+        out = self.outcome if self.outcome is not None and self.outcome.mission_id == self.mission_id else None
         cs = self.ctrl_status
+        carried = self._carried_over()
         return LiveRunSummary(
             state=state, reason=reason,
             mission_id=st.mission_id if st else None,
@@ -422,24 +508,46 @@ class Launcher:
             speedup_asked=self.args.speedup if self._sim_time else None,
             speedup_achieved=self.speed.achieved if self._sim_time else None,
             landmark_index=st.landmark_index if st else None,
-            min_separation_m=st.min_separation_m if st else None,
-            collisions=st.collisions if st else None,
-            missed_ticks=cs.missed_ticks if cs else None,
+            min_separation_m=(out.min_separation_m if out else st.min_separation_m) if (out or st) else None,
+            collisions=(out.collisions if out else st.collisions) if (out or st) else None,
+            missed_ticks=(cs.missed_ticks if cs else 0) + self._banked_missed if (cs or self._banked_missed) else None,
             arrival_radius_m=out.arrival_radius_m if out else None,
             centroid_distance_m=out.centroid_distance_m if out else None,
             vehicle_distance_to_target_m=dict(zip(out.vehicle_ids, out.distance_to_target_m)) if out else None,
             restarts=[r.__dict__ for r in self.restarts],
             recordings=self.recordings,
             log_dir=str(self.log_dir),
+            ended_by=ended_by,
+            mission_restarts=out.restarts if out else None,
+            carried_over=carried,
+            foreign_missions=dict(self.foreign),
         ).to_json()
 
-    def _write_json(self, state: str, reason: str, st: MissionStatus | None = None) -> None:
+    def _carried_over(self) -> list[str]:
+        """The statistics a restarted service carried over (the mission's, from its state file;
+        the controller's missed ticks, banked here)."""
+        from services.nodes.mission_state import load_state
+
+        state, _ = load_state(self.log_dir / "mission-state.json", self.mission_id)
+        names = list(state.carried_over) if state is not None and state.restarts else []
+        if self._banked_missed or any(r.service == "controller" for r in self.restarts):
+            names.append("missed_ticks")
+        return names
+
+    def _write_json(self, state: str, reason: str, st: MissionStatus | None = None, ended_by: str = "mission") -> None:
         if not self.args.json:
             return
         Path(self.args.json).parent.mkdir(parents=True, exist_ok=True)  # as --record and --log-dir
         with open(self.args.json, "w", encoding="utf-8") as f:
-            json.dump(self.summary(state, reason, st), f, indent=2)
+            json.dump(self.summary(state, reason, st, ended_by), f, indent=2)
             f.write("\n")
+
+
+def _scenario_mission_id(path: Path) -> str:
+    """The mission id `lbcs mission` derives from the scenario (its name and content hash)."""
+    from services.nodes.mission import mission_id_for
+
+    return mission_id_for(load_scenario(path))
 
 
 def last_error_line(log_path: Path) -> str:

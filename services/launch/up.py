@@ -9,7 +9,9 @@ Exit code 0 only when the mission succeeded.
 
 It supervises (like systemd's ``Restart=on-failure`` or a ROS 2 launch ``respawn``): a service
 that dies is restarted with backoff while the swarm holds (the plant stops vehicles without
-fresh commands), a recorder into a new file; ``--no-respawn`` ends the run instead. Progress lines
+fresh commands), a recorder into a new file; ``--no-respawn`` ends the run instead. A service
+whose Health shows no progress for ``--watchdog`` seconds (hung: SIGSTOP, a deadlock) is killed
+and restarted the same way (:mod:`services.launch.watchdog`). Progress lines
 show the speed-up achieved, missed ticks, held vehicles and restarts; ``--json FILE`` writes the
 final summary.
 """
@@ -31,6 +33,7 @@ from services.mavlink.launch import add_mavlink_arguments, run_mavlink
 from services.core.service import EXIT_USAGE
 from services.core.out_paths import check_outputs
 from services.launch.supervisor import SIM_TIME_STOPPED_S, Launcher
+from services.launch.watchdog import DEFAULT_WATCHDOG_S, MIN_WATCHDOG_S
 
 def default_scenario() -> Path:
     return Path(str(resources.files("services") / "default_scenario.toml"))
@@ -79,6 +82,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-restarts", type=int, default=5, metavar="N",
                         help="restarts per service before the run fails (default 5)")
     parser.add_argument("--json", metavar="FILE", default=None, help="write the final summary as JSON")
+    parser.add_argument("--watchdog", type=float, default=DEFAULT_WATCHDOG_S, metavar="S",
+                        help="kill and restart a service whose Health shows no progress of its main loop "
+                             f"for S wall seconds (hung, stopped, deadlocked), like systemd's WatchdogSec "
+                             f"(default {DEFAULT_WATCHDOG_S:g}, at least {MIN_WATCHDOG_S:g}; 0 = off)")
     parser.add_argument("--secure", action="store_true",
                         help="run on the secure profile: a throwaway CA, a certificate and password per "
                              "service and a router with access control, removed at the end (default: an "
@@ -109,6 +116,10 @@ def run(args: argparse.Namespace) -> int:
         validate_endpoint(args.listen)
     except ValueError as exc:
         print(f"error: --listen: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if not (math.isfinite(args.watchdog) and (args.watchdog == 0 or args.watchdog >= MIN_WATCHDOG_S)):
+        print(f"error: --watchdog = {args.watchdog}: must be 0 (off) or a number >= {MIN_WATCHDOG_S:g} "
+              "(the slowest loop beats once a second, Health comes once a second)", file=sys.stderr)
         return EXIT_USAGE
     if args.max_restarts < 0:
         print(f"error: --max-restarts = {args.max_restarts}: must be >= 0", file=sys.stderr)

@@ -549,7 +549,7 @@ class VehicleLink:
         pub.publish(stamp_ns=time.time_ns(), vehicle_id=self.vid,
                     connected=state[0], heartbeat_age_s=float(age),
                     mode=mv.mode_name(state[1]) if state[1] >= 0 else "UNKNOWN",
-                    armed=state[2], system_id=int(state[3] or 0))
+                    armed=state[2], system_id=int(state[3] or 0), instance=self.svc.instance)
 
     def detail(self) -> str:
         st = self.st

@@ -40,7 +40,10 @@ from services.core.mission_client import fetch_mission
 from services.plant.port import PLANT_SERVICES
 from services.core.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, TickTimer, add_common_args
 from services.core.timing import SlackCollector, raise_thread_priority
-from services.core.vehicle_input import LINK_REPORT_MAX_AGE_S, LinkWatch, not_controlled_reason
+from services.core.vehicle_input import (
+    CONFLICT, LINK_OWNER_SERVICE, LINK_REPORT_MAX_AGE_S, NEWER, LinkOwners, ORDER_REASONS, LinkWatch, count_order, not_controlled_reason, order_code,
+    order_codes,
+)
 
 # How long a starting controller waits for the mission's status to learn the subsystem reached.
 RESUME_WAIT_S = 2.0
@@ -55,7 +58,10 @@ TICK_SWITCH_INTERVAL_S = 0.0005
 
 
 class PoseTable:
-    """Latest pose per vehicle, written by the subscriber thread, read by the tick."""
+    """Latest pose per vehicle, written by the subscriber threads, read by the tick.
+
+    A pose is taken only when newer than the one held; a stale, duplicate or conflicting one
+    (same stamp, other values) is refused and reported (:func:`order_codes`)."""
 
     def __init__(self, ids: tuple[str, ...]) -> None:
         self.index = {vid: i for i, vid in enumerate(ids)}
@@ -67,35 +73,56 @@ class PoseTable:
         # Stamps of the latest pose taken from a per-vehicle key and from a batch (-1: none).
         self.vehicle_stamp_ns = np.full(n, -1, dtype=np.int64)
         self.batch_stamp_ns = np.full(n, -1, dtype=np.int64)
+        self.form = np.full(n, -1, dtype=np.int8)  # of the pose held: 0 per vehicle, 1 batch
+        # After a switch of stream (plant <-> the mission's relay), the first pose of the new
+        # stream at the stamp held is the same instant seen through the relay, not a conflict.
+        self._switched = np.zeros(n, dtype=bool)
         self._lock = threading.Lock()
         self.changed = threading.Condition(self._lock)
 
-    def update(self, pose: Pose) -> bool:
-        i = self.index.get(pose.vehicle_id)
-        if i is None:
-            return False
+    def switch_stream(self) -> None:
         with self._lock:
-            if pose.stamp_ns >= self.stamp_ns[i]:
+            self._switched[:] = True
+
+    def update(self, pose: Pose) -> int:
+        """NEWER if taken, else why not (STALE, DUPLICATE, CONFLICT, OTHER_FORM); the caller has
+        checked the vehicle (VehicleInput.accept)."""
+        i = self.index[pose.vehicle_id]
+        with self._lock:
+            code = order_code(int(self.stamp_ns[i]), (float(self.xy[i, 0]), float(self.xy[i, 1]), float(self.theta[i])),
+                              int(self.form[i]), pose.stamp_ns, (pose.x_m, pose.y_m, pose.theta_rad), 0)
+            if code == CONFLICT and self._switched[i]:
+                code = NEWER
+            if code == NEWER:
                 self.xy[i] = (pose.x_m, pose.y_m)
                 self.theta[i] = pose.theta_rad
                 self.stamp_ns[i], self.seq[i] = pose.stamp_ns, pose.seq
                 self.vehicle_stamp_ns[i] = pose.stamp_ns
+                self.form[i] = 0
+                self._switched[i] = False
                 self.changed.notify_all()
-        return True
+        return code
 
-    def update_batch(self, batch: PoseBatch, entries: np.ndarray, idx: np.ndarray) -> None:
-        """The ``entries`` of ``batch`` (mission indices ``idx``, distinct), where not older."""
+    def update_batch(self, batch: PoseBatch, entries: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """The ``entries`` of ``batch`` (mission indices ``idx``, distinct) that are newer; the
+        order code of every entry."""
         stamps = batch.pose_stamp_ns[entries]
+        x, y, th = batch.x_m[entries], batch.y_m[entries], batch.theta_rad[entries]
         with self._lock:
-            newer = stamps >= self.stamp_ns[idx]
+            codes = order_codes(self.stamp_ns[idx], (self.xy[idx, 0], self.xy[idx, 1], self.theta[idx]),
+                                self.form[idx], stamps, (x, y, th), 1)
+            codes[(codes == CONFLICT) & self._switched[idx]] = NEWER
+            newer = codes == NEWER
             if not newer.all():
                 entries, idx, stamps = entries[newer], idx[newer], stamps[newer]
-            self.xy[idx, 0] = batch.x_m[entries]
-            self.xy[idx, 1] = batch.y_m[entries]
-            self.theta[idx] = batch.theta_rad[entries]
+                x, y, th = x[newer], y[newer], th[newer]
+            self.xy[idx, 0], self.xy[idx, 1], self.theta[idx] = x, y, th
             self.stamp_ns[idx], self.seq[idx] = stamps, batch.pose_seq[entries]
             self.batch_stamp_ns[idx] = stamps
+            self.form[idx] = 1
+            self._switched[idx] = False
             self.changed.notify_all()
+        return codes
 
     def per_vehicle(self) -> np.ndarray:
         """Vehicles whose latest pose, however old, came on a per-vehicle key: they get a Command
@@ -238,6 +265,7 @@ class ControllerNode:
         self._per_vehicle = np.zeros(len(self.ids), dtype=bool)
         self.stale_waits = 0
         self.links = LinkWatch(LINK_REPORT_MAX_AGE_S)
+        self.link_owners = LinkOwners(lambda inst: svc.is_alive(LINK_OWNER_SERVICE, inst))
         self._lock = threading.Lock()
         self._cmd_pubs: dict[int, Publisher[Command]] = {}  # per-vehicle, made when a vehicle first needs one
         self._batch_pub = svc.publisher(svc.keys.commands, CommandBatch)
@@ -272,8 +300,11 @@ class ControllerNode:
         if self.inputs.accept(pose, key) is None:
             return
         if relayed == self._relayed:
-            self.poses.update(pose)
-            self.lag.add(rx_ns - pose.stamp_ns)
+            code = self.poses.update(pose)
+            if code == NEWER:
+                self.lag.add(rx_ns - pose.stamp_ns)
+            elif code in ORDER_REASONS:
+                self.svc.rejects.add(f"Pose: {ORDER_REASONS[code]}", f"{key}: stamp_ns {pose.stamp_ns}, seq {pose.seq}")
 
     def _on_plant_batch(self, batch: PoseBatch, key: str, rx_ns: int) -> None:
         self._take_batch(batch, key, rx_ns, relayed=False)
@@ -284,12 +315,20 @@ class ControllerNode:
     def _take_batch(self, batch: PoseBatch, key: str, rx_ns: int, relayed: bool) -> None:
         entries, idx = self.inputs.accept_batch(batch, key, batch.pose_stamp_ns)
         if idx.size and relayed == self._relayed:
-            self.poses.update_batch(batch, entries, idx)
-            self.lag.add(rx_ns - batch.stamp_ns)
+            codes = self.poses.update_batch(batch, entries, idx)
+            if (codes == NEWER).any():
+                self.lag.add(rx_ns - batch.stamp_ns)
+            if not (codes == NEWER).all():
+                count_order(self.svc.rejects, "PoseBatch", codes, key, batch.vehicle_ids, entries)
 
     def _on_impairment(self, msg: Impairment, key: str, rx_ns: int) -> None:
+        if msg.mission_id != self.mission.mission_id:  # a replay, another run, a stray put
+            self.svc.rejects.add("Impairment: another mission", f"{key}: mission_id {msg.mission_id!r}, "
+                                                                f"ours {self.mission.mission_id!r}")
+            return
         if msg.pose_path_impaired != self._relayed:
             self._relayed = msg.pose_path_impaired
+            self.poses.switch_stream()
             self.svc.log.info("poses from %s", "the mission's impairment relay" if self._relayed else "the plant")
         self._impairment_known.set()
         if self._xi_seed != (msg.xi, msg.xi_seed):
@@ -301,6 +340,7 @@ class ControllerNode:
     def _on_mission_status(self, msg: MissionStatus, key: str, rx_ns: int) -> None:
         # A restarted controller resumes the subsystem the mission saw last (p is latched).
         if msg.mission_id != self.mission.mission_id:
+            self.svc.rejects.add("MissionStatus: another mission", f"{key}: mission_id {msg.mission_id!r}")
             return
         if msg.landmark_index > self.ctrl.switching.p:
             with self._lock:
@@ -311,6 +351,10 @@ class ControllerNode:
 
     def _on_link(self, msg: LinkHealth, key: str, rx_ns: int) -> None:
         if self.inputs.accept(msg, key) is None:
+            return
+        refused = self.link_owners.refuse(msg.vehicle_id, msg.instance)
+        if refused is not None:
+            self.svc.rejects.add(*refused)
             return
         why = not_controlled_reason(msg.connected, msg.mode, msg.armed)
         if self.links.update(msg.vehicle_id, why, self.svc.clock.now_ns()):
@@ -401,6 +445,9 @@ class ControllerNode:
             elif svc.args.sim_time and self._was_fresh.any():
                 self._grace(tick.scheduled_ns)
             self._do_tick(tick, timer.missed)
+            svc.beat()
+            if self._tick == 1:
+                svc.beat_while_waiting()
             collector.collect_due()  # the tick has published: its slack is the time to collect
             now = time.monotonic()
             if now - last_rate_t >= 1.0:

@@ -28,14 +28,14 @@ import math
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from interfaces.codec import encode, try_decode
 from interfaces.messages import (
     Command, CommandBatch, ControllerStatus, Impairment, LinkHealth, Mission, MissionOutcome, MissionStatus,
-    ParamChange, Pose, PoseBatch,
+    ParamChange, ParamValues, Pose, PoseBatch,
 )
 from interfaces.scenario import Scenario, ScenarioError, load_scenario, scenario_to_dict
 from sim_plant.analysis.arrival import judge_arrival, scenario_arrival_radius_m
@@ -43,9 +43,12 @@ from sim_plant.analysis.metrics import min_pair_distance
 
 from services.core.live_params import LiveParams, ParamError, decode_value
 from services.plant.port import PLANT_SERVICES
+from services.nodes.mission_state import MissionState, load_state, save_state
 from services.nodes.relay import ImpairmentRelay
 from services.core.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, add_common_args
-from services.core.vehicle_input import LINK_REPORT_MAX_AGE_S, LinkWatch, not_controlled_reason
+from services.core.vehicle_input import (
+    LINK_OWNER_SERVICE, LINK_REPORT_MAX_AGE_S, NEWER, ORDER_REASONS, LinkOwners, LinkWatch, count_order, not_controlled_reason, order_code, order_codes,
+)
 from services.nodes.view_check import ViewCheck
 
 
@@ -67,6 +70,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="fail the mission after this much mission time (default live.t_limit_s "
                              "or simulation.t_end)")
     parser.add_argument("--exit-on-end", action="store_true", help="exit once the mission has ended")
+    parser.add_argument("--state-file", default=None, metavar="FILE",
+                        help="keep what the mission saw (min separation, collisions, landmark, outcome) in "
+                             "FILE, written atomically once a second, and resume from it when restarted "
+                             "with the same mission (lbcs up gives LOG_DIR/mission-state.json; default: none)")
 
 
 def impairment_from_args(scenario: Scenario, args: argparse.Namespace) -> Impairment:
@@ -176,8 +183,10 @@ class MissionNode:
         self._last = {name: np.full(len(self.ids), -1 if name.startswith("pose_") else 0,
                                     dtype=np.int64 if name.startswith("pose_") else float)
                       for name in PoseBatch.ARRAYS}
+        self._form = np.full(len(self.ids), -1, dtype=np.int8)  # of the pose held: 0 per vehicle, 1 batch
         self.silence = SilenceTracker(len(self.ids))
         self.links = LinkWatch(LINK_REPORT_MAX_AGE_S)
+        self.link_owners = LinkOwners(lambda inst: svc.is_alive(LINK_OWNER_SERVICE, inst))
         self._lost_services: set[str] = set()
         svc.queryable(svc.keys.mission, self._on_query)
         svc.queryable(svc.keys.mission_poses, self._on_poses_query)
@@ -188,10 +197,58 @@ class MissionNode:
         svc.subscribe(svc.keys.commands, CommandBatch, self._on_command_batch)
         svc.subscribe(svc.keys.link_all, LinkHealth, self._on_link)
         svc.subscribe(svc.keys.controller_status, ControllerStatus, self._on_controller_status)
-        svc.subscribe(svc.keys.impairment_set, Impairment, self._on_impairment_set)
+        svc.subscribe(svc.keys.impairment_set, Impairment, self._on_impairment_put)
         svc.subscribe(svc.keys.param, ParamChange, self._on_param_change)
         svc.on_stop(self._on_stop)
         svc.watch_peers(self._on_peer)
+        self.restarts = 0
+        self.carried_over: list[str] = []
+        if args.state_file:
+            self._resume_state(args.state_file)
+
+    # -- what a restart carries over ------------------------------------------------------------
+    def _resume_state(self, path: str) -> None:
+        state, why = load_state(path, self.mission.mission_id)
+        if state is None:
+            if why:
+                self.svc.log.warning("%s", why)
+            return
+        p = self.progress
+        p.min_separation_m, p.collisions = state.min_separation_m, state.collisions
+        p.landmark_index = max(p.landmark_index, state.landmark_index)
+        self.restarts = state.restarts + 1
+        self.carried_over = [name for name, carried in (
+            ("min_separation_m", math.isfinite(state.min_separation_m)), ("collisions", True),
+            ("landmark_index", True), ("outcome", state.outcome is not None)) if carried]
+        if state.outcome is not None:
+            try:
+                self.outcome = MissionOutcome(**{**state.outcome, "restarts": self.restarts,
+                                                 "vehicle_ids": tuple(state.outcome["vehicle_ids"]),
+                                                 "distance_to_target_m": tuple(state.outcome["distance_to_target_m"])})
+                self.state, self.reason = self.outcome.state, self.outcome.reason
+            except (TypeError, KeyError) as exc:
+                self.svc.log.warning("%s: the saved outcome is unreadable (%s); judging afresh", path, exc)
+                self.carried_over.remove("outcome")
+        self.svc.log.info("restart %d of mission %s: carrying over %s from %s (min separation %.3f m, "
+                          "%d collisions, landmark %d%s)", self.restarts, self.mission.mission_id,
+                          ", ".join(self.carried_over), path, p.min_separation_m, p.collisions, p.landmark_index,
+                          f", outcome {self.state}" if self.outcome is not None else "")
+        self._checkpoint()
+
+    def _checkpoint(self) -> None:
+        path = self.args.state_file
+        if not path:
+            return
+        p = self.progress
+        outcome = None
+        if self.outcome is not None and self.outcome.state != "aborted":  # a stop is no verdict to keep
+            outcome = {name: getattr(self.outcome, name) for name in MissionOutcome.__dataclass_fields__}
+        state = MissionState(self.mission.mission_id, p.min_separation_m, p.collisions, p.landmark_index,
+                             self.restarts, outcome, list(self.carried_over))
+        try:
+            save_state(path, state)
+        except OSError as exc:
+            self.svc.rejects.add("state file: not written", f"{path}: {exc}")
 
     # -- inputs --------------------------------------------------------------------------------
     def _on_query(self, query) -> None:
@@ -212,7 +269,16 @@ class MissionNode:
         i = self.inputs.accept(pose, key)
         if i is None:
             return
+        last = self._last
         with self._lock:
+            code = order_code(int(last["pose_stamp_ns"][i]), (float(last["x_m"][i]), float(last["y_m"][i]),
+                                                             float(last["theta_rad"][i])), int(self._form[i]),
+                              pose.stamp_ns, (pose.x_m, pose.y_m, pose.theta_rad), 0)
+            if code != NEWER:
+                if code in ORDER_REASONS:
+                    self.svc.rejects.add(f"Pose: {ORDER_REASONS[code]}", f"{key}: stamp_ns {pose.stamp_ns}")
+                return
+            self._form[i] = 0
             for name, value in (("pose_seq", pose.seq), ("pose_stamp_ns", pose.stamp_ns), ("x_m", pose.x_m),
                                 ("y_m", pose.y_m), ("theta_rad", pose.theta_rad), ("v_m_s", pose.v_m_s),
                                 ("w_rad_s", pose.w_rad_s)):
@@ -228,7 +294,18 @@ class MissionNode:
         if idx.size == 0:
             return
         eta = self.scenario.geometry.eta
+        last = self._last
         with self._lock:
+            codes = order_codes(last["pose_stamp_ns"][idx], (last["x_m"][idx], last["y_m"][idx], last["theta_rad"][idx]),
+                                self._form[idx], batch.pose_stamp_ns[entries],
+                                (batch.x_m[entries], batch.y_m[entries], batch.theta_rad[entries]), 1)
+            newer = codes == NEWER
+            if not newer.all():
+                count_order(self.svc.rejects, "PoseBatch", codes, key, batch.vehicle_ids, entries)
+                entries, idx = entries[newer], idx[newer]
+                if idx.size == 0:
+                    return
+            self._form[idx] = 1
             for name in PoseBatch.ARRAYS:
                 self._last[name][idx] = getattr(batch, name)[entries]
             self.silence.last_rx_ns[idx] = self.svc.clock.now_ns()
@@ -252,7 +329,12 @@ class MissionNode:
             self.view.on_command(cmd)
 
     def _on_link(self, msg: LinkHealth, key: str, rx_ns: int) -> None:
-        if self.inputs.accept(msg, key) is not None:
+        if self.inputs.accept(msg, key) is None:
+            return
+        refused = self.link_owners.refuse(msg.vehicle_id, msg.instance)
+        if refused is not None:
+            self.svc.rejects.add(*refused)
+        else:
             self.links.update(msg.vehicle_id, not_controlled_reason(msg.connected, msg.mode, msg.armed),
                               self.svc.clock.now_ns())
 
@@ -271,8 +353,11 @@ class MissionNode:
                           imp.heading_sigma_rad, imp.delay_ms, imp.jitter_ms, imp.drop_prob)
         self._publish_impairment()
 
-    def _on_impairment_set(self, imp: Impairment, key: str, rx_ns: int) -> None:
-        self._apply_impairment(imp)
+    def _on_impairment_put(self, imp: Impairment, key: str, rx_ns: int) -> None:
+        """A plain put is not a request: only the acknowledged query changes the levels."""
+        self.svc.rejects.add("Impairment: plain put ignored",
+                             f"{key}: drop_prob={imp.drop_prob:g} delay_ms={imp.delay_ms:g} ...: send it as a "
+                             f"query (lbcs impair), which the mission acknowledges")
 
     def _on_impairment_query(self, query) -> None:
         """An acknowledged change: the reply is the impairment now in force, or why not."""
@@ -282,24 +367,56 @@ class MissionNode:
             self.svc.rejects.add(result.key or "Impairment: rejected", result.reason)
             query.reply_err(f"rejected: {result.reason}".encode())
             return
+        if result.msg.mission_id not in ("", self.mission.mission_id):
+            why = f"mission_id {result.msg.mission_id!r} is not this mission's ({self.mission.mission_id!r})"
+            self.svc.rejects.add("Impairment: another mission", why)
+            query.reply_err(f"rejected: {why}".encode())
+            return
         self._apply_impairment(result.msg)
-        query.reply(self.svc.keys.impairment_set, encode(self.relay.imp))
+        query.reply(self.svc.keys.impairment_set,
+                    encode(replace(self.relay.imp, mission_id=self.mission.mission_id)))
 
     def _on_param_change(self, msg: ParamChange, key: str, rx_ns: int) -> None:
         """A parameter the controller changed at run time (``lbcs param set``): the formation the
-        law rests in changes with beta, gamma and zeta, so the arrival radius is judged anew."""
-        if not msg.applied or msg.mission_id != self.mission.mission_id:
+        law rests in changes with beta, gamma and zeta, so the arrival radius is judged anew.
+        The record is a notice, not a command: it is followed once the controller's own answer
+        (``controller/param/get``) says the value is in force."""
+        if msg.mission_id != self.mission.mission_id:
+            self.svc.rejects.add("ParamChange: another mission", f"{key}: mission_id {msg.mission_id!r}")
             return
+        if not msg.applied:
+            return
+        threading.Thread(target=self._follow_param, args=(msg,), name="mission-param", daemon=True).start()
+
+    def _follow_param(self, msg: ParamChange) -> None:
         try:
-            changed = self._law.check(msg.name, decode_value(msg.name, msg.value_json))
+            value = decode_value(msg.name, msg.value_json)
+            in_force = self._controller_values()
+            if in_force is None or msg.name not in in_force or in_force[msg.name] != value:
+                self.svc.rejects.add("ParamChange: not in force at the controller",
+                                     f"{msg.name} = {msg.value_json[:80]}: the controller answers "
+                                     f"{None if in_force is None else in_force.get(msg.name)!r}")
+                return
+            with self._lock:
+                changed = self._law.check(msg.name, value)
+                self._law.scenario = changed
+                radius = scenario_arrival_radius_m(changed)
+                old, self.arrival_radius_m = self.arrival_radius_m, radius
         except ParamError as exc:
             self.svc.log.warning("controller change of %s not followed: %s", msg.name, exc)
             return
-        self._law.scenario = changed
-        radius = scenario_arrival_radius_m(changed)
         self.svc.log.info("%s = %s from tick %d: arrival radius %.2f -> %.2f m", msg.name, msg.value_json,
-                          msg.from_tick, self.arrival_radius_m, radius)
-        self.arrival_radius_m = radius
+                          msg.from_tick, old, radius)
+
+    def _controller_values(self) -> dict | None:
+        """The parameters in force at this mission's controller (its param/get queryable)."""
+        for reply in self.svc.session.get(self.svc.keys.param_get, timeout=2.0):
+            if reply.ok is None:
+                continue
+            got = try_decode(ParamValues, reply.ok.payload.to_bytes()).msg
+            if got is not None and got.mission_id == self.mission.mission_id:
+                return got.values
+        return None
 
     def _on_peer(self, service: str, instance: str, alive: bool) -> None:
         if service in PLANT_SERVICES or service == "controller":
@@ -316,10 +433,12 @@ class MissionNode:
         next_slow = 0.0
         ended_at = None
         while not svc.stop.wait(0.1):
+            svc.beat()
             self._evaluate()
             self._publish_status()
             now = time.monotonic()
             if now >= next_slow:
+                self._checkpoint()
                 self._mission_pub.publish(self.mission)
                 self._publish_impairment()
                 if self.outcome is not None:
@@ -421,7 +540,8 @@ class MissionNode:
             arrival_radius_m=self.arrival_radius_m,
             centroid_distance_m=verdict.centroid_distance_m if math.isfinite(verdict.centroid_distance_m) else -1.0,
             min_separation_m=p.min_separation_m if math.isfinite(p.min_separation_m) else -1.0,
-            collisions=p.collisions, restarts=0)
+            collisions=p.collisions, restarts=self.restarts)
+        self._checkpoint()
         self._outcome_pub.publish(self.outcome)
         self.svc.log.info("mission %s %s: %s", self.mission.mission_id, state, reason)
 
@@ -446,4 +566,4 @@ class MissionNode:
 
     def _publish_impairment(self) -> None:
         imp = self.relay.imp
-        self._imp_pub.publish(imp, stamp_ns=self.svc.clock.now_ns())
+        self._imp_pub.publish(imp, stamp_ns=self.svc.clock.now_ns(), mission_id=self.mission.mission_id)

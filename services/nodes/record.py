@@ -180,6 +180,7 @@ def run(args: argparse.Namespace) -> int:
         svc.log.info("recording %s into %s", ", ".join(exprs), out)
         meter = RateMeter()
         while not svc.stop.wait(1.0):
+            svc.beat()
             n = received[0]
             rate = meter.update(n)
             svc.rate_hz = svc.rate_hz if rate is None else rate

@@ -7,6 +7,10 @@ Timing follows the recording's log times (receive times): message i goes out at
 never accumulate (a late message does not delay the ones after it). ``--start``/``--end`` are
 seconds from the first message of the recording. The last replayed Mission is also answered on
 the mission queryable, so a controller started against the replay finds its mission.
+``--prefix P`` moves every replayed key from the recording's prefix to ``P`` (as ``ros2 bag
+play --remap``), so that a replay never lands on a live system's keys; without it the keys are
+the recorded ones. A live service takes nothing of another mission or run (docs/interfaces.md,
+*Meaning checks*): a replay onto a running system's prefix is rejected and counted there.
 Only the bus channels are replayed (as their exact msgpack wire bytes, whether the recording
 stored them as JSON or as msgpack), never the derived Foxglove ones. A damaged or cut file is
 replayed from its intact part, with a warning saying how much was lost.
@@ -31,6 +35,7 @@ import sys
 import threading
 import time
 import warnings
+from dataclasses import replace
 
 from services.core.exit_codes import EXIT_OK, EXIT_USAGE
 from services.core.timing import sleep_until
@@ -77,6 +82,33 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="at the end, wait up to S seconds for the subscribers that answer the sync query "
                              "to have received everything (default 60; 0 = do not wait)")
     add_common_args(parser)
+    # No --prefix: the recorded keys as they are. --prefix P: every recorded key moved under P.
+    parser.set_defaults(prefix=None)
+
+
+def source_prefix(meta: dict, keys: list[str]) -> str | None:
+    """The prefix the recording was made under: its metadata's, else the one under which its
+    first typed key parses (None if no key does)."""
+    from interfaces.keys import Keys
+
+    recorded = (meta.get("lbcs.recording") or {}).get("prefix")
+    if recorded and all(k.startswith(recorded + "/") for k in keys):
+        return recorded
+    for key in keys:
+        parts = key.split("/")
+        for k in range(1, len(parts)):
+            try:
+                candidate = Keys("/".join(parts[:k]))
+            except ValueError:
+                continue
+            if candidate.message_type_for_key(key) is not None:
+                return candidate.prefix
+    return None
+
+
+def remap(key: str, source: str, target: str) -> str:
+    """``key`` moved from under ``source`` to under ``target`` (as ``ros2 bag play --remap``)."""
+    return target + key[len(source):] if key.startswith(source + "/") else key
 
 
 def _error(msg: str) -> int:
@@ -112,6 +144,19 @@ def run(args: argparse.Namespace) -> int:
         return _error(f"{args.file}: {exc.strerror or exc}")
     if not messages:
         return _error("no messages match the selected keys and time range")
+    from interfaces.recording import read_metadata
+
+    source = source_prefix(read_metadata(args.file), sorted({m.key for m in messages}))
+    if args.prefix is None:
+        args.prefix = source or "lbcs/default"
+    elif source is None:
+        return _error(f"--prefix {args.prefix}: the recording's own prefix is unknown (no metadata, no "
+                      "typed key), so its keys cannot be moved")
+    elif source != args.prefix:
+        messages = [replace(m, key=remap(m.key, source, args.prefix)) for m in messages]
+        outside = sum(not m.key.startswith(args.prefix + "/") for m in messages)
+        LOG.info("keys moved from %s/... to %s/...%s", source, args.prefix,
+                 f" ({outside} messages outside {source}/ left as they are)" if outside else "")
     return _replay(args, messages)
 
 

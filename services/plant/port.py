@@ -38,7 +38,9 @@ import numpy as np
 from interfaces.messages import Command, CommandBatch, Pose, PoseBatch
 
 from services.core.service import Service
-from services.core.vehicle_input import VehicleInput
+from services.core.vehicle_input import (
+    CONFLICT, NEWER, ORDER_REASONS, VehicleInput, count_order, order_code, order_codes,
+)
 
 # The service names under which a plant side runs: the simulated plant (and any user backend)
 # and the MAVLink bridge. Peers watch these to learn that the vehicles went away.
@@ -167,6 +169,7 @@ class PlantPort:
         self._hold = np.zeros(n, dtype=bool)
         self._rx_ns = np.full(n, np.iinfo(np.int64).min // 2, dtype=np.int64)  # receipt, plant clock
         self.cmd_stamp_ns = np.full(n, -1, dtype=np.int64)  # the newest command's stamp
+        self._form = np.full(n, -1, dtype=np.int8)  # of the command held: 0 per vehicle, 1 batch
         self.last_rx_monotonic = -np.inf  # any command: is a controller sending?
         self.cond = threading.Condition()
         tolerance = {} if stamp_tolerance_s is None else {"future_tolerance_s": stamp_tolerance_s}
@@ -181,18 +184,26 @@ class PlantPort:
 
     # -- commands in ---------------------------------------------------------------------------
     def _take(self, j: np.ndarray, v: np.ndarray, w: np.ndarray, hold: np.ndarray, stamp_ns: int, what: str) -> None:
-        """Hold the commands for our vehicles ``j`` unless a newer one is held; clamp and count."""
+        """Hold the commands for our vehicles ``j`` unless a newer one is held (a stale, duplicate
+        or conflicting one is counted; a hold at the same stamp is always taken); clamp and count."""
         rx = self.now_ns()
+        vc = np.clip(v, -self.v_max, self.v_max)
+        wc = np.clip(w, -self.w_max, self.w_max)
         with self.cond:
-            newer = stamp_ns >= self.cmd_stamp_ns[j]
-            j, v, w, hold = j[newer], v[newer], w[newer], hold[newer]
-            vc = np.clip(v, -self.v_max, self.v_max)
-            wc = np.clip(w, -self.w_max, self.w_max)
+            codes = order_codes(self.cmd_stamp_ns[j], (self._v[j], self._w[j], self._hold[j]), self._form[j],
+                                np.full(j.shape, stamp_ns, dtype=np.int64), (vc, wc, hold), 1)
+            codes[(codes == CONFLICT) & hold] = NEWER  # stopping is always believed
+            newer, j_all = codes == NEWER, j
+            if not newer.all():
+                j, v, w, hold, vc, wc = j[newer], v[newer], w[newer], hold[newer], vc[newer], wc[newer]
             self._v[j], self._w[j], self._hold[j] = vc, wc, hold
+            self._form[j] = 1
             self._rx_ns[j] = rx
             self.cmd_stamp_ns[j] = stamp_ns
             self.last_rx_monotonic = time.monotonic()
             self.cond.notify_all()
+        if not newer.all():
+            count_order(self.svc.rejects, what, codes, f"stamp_ns {stamp_ns}", self.ids, j_all)
         clamped = int(np.count_nonzero((vc != v) | (wc != w)))
         if clamped:
             self.clamped += clamped
@@ -206,9 +217,16 @@ class PlantPort:
         w = min(max(cmd.w_rad_s, -self.w_max), self.w_max)
         rx = self.now_ns()
         with self.cond:
-            if cmd.stamp_ns < self.cmd_stamp_ns[j]:
+            code = order_code(int(self.cmd_stamp_ns[j]), (float(self._v[j]), float(self._w[j]), bool(self._hold[j])),
+                              int(self._form[j]), cmd.stamp_ns, (v, w, cmd.hold), 0)
+            if code == CONFLICT and cmd.hold:
+                code = NEWER  # stopping is always believed
+            if code != NEWER:
+                if code in ORDER_REASONS:
+                    self.svc.rejects.add(f"Command: {ORDER_REASONS[code]}", f"{self.ids[j]}: stamp_ns {cmd.stamp_ns}")
                 return
             self._v[j], self._w[j], self._hold[j] = v, w, cmd.hold
+            self._form[j] = 0
             self._rx_ns[j] = rx
             self.cmd_stamp_ns[j] = cmd.stamp_ns
             self.last_rx_monotonic = time.monotonic()
@@ -295,6 +313,7 @@ def run_backend(svc: Service, port: PlantPort, backend: PlantBackend, wait_s: fl
     most ``wait_s`` for it (so a command reaches the backend within about that)."""
     failures = 0
     while not svc.stop.is_set():
+        svc.beat()
         try:
             backend.apply(port.commands())
             sample = backend.sample(wait_s)

@@ -336,12 +336,23 @@ class PlantNode:
         if not self.lockstep and time.monotonic() - port.last_rx_monotonic > CONTROLLER_ACTIVE_S:
             return
         self.tick_waits += 1
-        if not port.wait_commands(tick_ns, self.tick_wait_s, self.svc.stop) and not self.svc.stop.is_set():
+        if not self._wait_beating(tick_ns, self.tick_wait_s) and not self.svc.stop.is_set():
             self.tick_wait_timeouts += 1
             if self.lockstep:
                 self.svc.log.warning("lockstep: no commands for the tick at %.3f s within %.1f s; "
                                      "advancing (%d so far)", tick_ns * 1e-9, self.tick_wait_s,
                                      self.tick_wait_timeouts)
+
+    def _wait_beating(self, tick_ns: int, timeout_s: float) -> bool:
+        """port.wait_commands in slices, each a beat: a long lockstep wait is not a hung loop."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            if self.port.wait_commands(tick_ns, min(max(left, 0.0), 0.5), self.svc.stop):
+                return True
+            self.svc.beat()
+            if left <= 0.5 or self.svc.stop.is_set():
+                return False
 
     def run(self) -> int:
         svc = self.svc
@@ -366,7 +377,8 @@ class PlantNode:
             if sim_ns % self.pose_ns == 0:
                 self._publish_poses(stamp, sim_ns)
             if self._clock_pub is not None:
-                self._clock_pub.publish(stamp_ns=sim_ns, speedup=max(self.speedup, 1e-9), paused=False)
+                self._clock_pub.publish(stamp_ns=sim_ns, speedup=max(self.speedup, 1e-9), paused=False,
+                                        instance=svc.instance)
             if self.sim_time and sim_ns % self.tick_ns < self.dt_ns:
                 self._wait_commands(stamp - stamp % self.tick_ns)
             backend.apply(self.port.commands(self._now_ns()))
@@ -374,6 +386,7 @@ class PlantNode:
             sim_ns += self.dt_ns
             self._sim_ns_now = sim_ns
             steps += 1
+            svc.beat()
             wall0 = self._pace(wall0, sim_ns)
             now = time.monotonic()
             if now - last_report >= 1.0:
@@ -395,9 +408,11 @@ class PlantNode:
         while not self.svc.stop.is_set():
             self._publish_poses(0, 0)
             if self._clock_pub is not None:
-                self._clock_pub.publish(stamp_ns=0, speedup=max(self.speedup, 1e-9), paused=True)
+                self._clock_pub.publish(stamp_ns=0, speedup=max(self.speedup, 1e-9), paused=True,
+                                        instance=self.svc.instance)
             if self.port.wait_commands(0, 0.1, self.svc.stop):
                 return True
+            self.svc.beat()
         return False
 
     def _pace(self, wall0: int, sim_ns: int) -> int:

@@ -68,6 +68,7 @@ class Loaded:
     summary: "RecordedRunSummary"
     applied_v: Any  # (K, n) Pose.v_m_s of the plant pose at each tick
     applied_w: Any
+    start: dict[str, Any]  # recording_start(): does the recording hold the whole mission
 
 
 def load_log(path: str | Path, prefix: str | None = None):
@@ -85,7 +86,8 @@ def load_recording(path: str | Path, prefix: str | None = None) -> Loaded:
     from interfaces.recording import read_messages, read_metadata
     from interfaces.batches import commands_of, poses_of
     from interfaces.messages import (
-        Command, CommandBatch, ControllerStatus, Impairment, Mission, MissionStatus, Pose, PoseBatch,
+        Command, CommandBatch, ControllerStatus, Impairment, Mission, MissionOutcome, MissionStatus, ParamChange,
+        Pose, PoseBatch,
     )
     from interfaces.scenario import ScenarioError, scenario_from_dict
     from sim_plant.simulate import SimLog
@@ -101,6 +103,8 @@ def load_recording(path: str | Path, prefix: str | None = None) -> Loaded:
     status: list = []
     impair: list = []
     mstatus: list = []
+    changes: list = []
+    outcomes: list = []
     t_first = t_last = None
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -109,8 +113,10 @@ def load_recording(path: str | Path, prefix: str | None = None) -> Loaded:
             t_last = m.log_time_ns
             cls = keys.message_type_for_key(m.key)
             if cls not in (Mission, Pose, Command, ControllerStatus, Impairment, MissionStatus, PoseBatch,
-                           CommandBatch):
+                           CommandBatch, ParamChange, MissionOutcome):
                 continue
+            if cls is ParamChange and m.key != keys.param:
+                continue  # requests and answers: only the controller's record of what it applied
             msg = try_decode(cls, m.payload).msg
             if msg is None:
                 continue
@@ -134,6 +140,10 @@ def load_recording(path: str | Path, prefix: str | None = None) -> Loaded:
                 impair.append(msg)
             elif cls is MissionStatus:
                 mstatus.append(msg)
+            elif cls is ParamChange:
+                changes.append(msg)
+            elif cls is MissionOutcome:
+                outcomes.append(msg)
     for warned in caught[-1:]:
         print(f"warning: {warned.message}", file=sys.stderr)
     if mission is None:
@@ -144,6 +154,8 @@ def load_recording(path: str | Path, prefix: str | None = None) -> Loaded:
         raise AnalysisError(f"{path}: mission scenario rejected: {exc}") from None
     if mission_id_filter := mission.mission_id:
         status = [s for s in status if s.mission_id == mission_id_filter]
+        changes = [c for c in changes if c.mission_id == mission_id_filter and c.applied]
+        outcomes = [o for o in outcomes if o.mission_id == mission_id_filter]
     if not status:
         raise AnalysisError(f"{path}: no ControllerStatus on {keys.controller_status} for mission {mission.mission_id}")
     source = plant if plant else seen
@@ -189,10 +201,54 @@ def load_recording(path: str | Path, prefix: str | None = None) -> Loaded:
         p[k] = s.subsystem
     centroid = poses[:, :, :2].mean(axis=1)
     log = SimLog(t=t, poses=poses, v=v, w=w, lyapunov=lyap, p=p, centroid=centroid)
-    extras = {"status": status, "impair": impair, "mstatus": mstatus, "meta": meta,
+    starts = recording_start(scenario, {vid: tables[vid][1][0] for vid in ids}, mission)
+    extras = {"status": status, "impair": impair, "mstatus": mstatus, "meta": meta, "start": starts,
+              "arrival_radius_m": arrival_radius(scenario, changes, outcomes),
               "span_s": 0.0 if t_first is None or t_last is None else (t_last - t_first) * 1e-9,
               "applied_v": av, "applied_w": aw}
-    return Loaded(log, scenario, summarize(log, scenario, extras), av, aw)
+    return Loaded(log, scenario, summarize(log, scenario, extras), av, aw, starts)
+
+
+# A vehicle first recorded this far (m) from its initial pose had moved before the recording began.
+MOVED_M = 0.5
+
+
+def recording_start(scenario, first_poses: Mapping[str, Any], mission) -> dict[str, Any]:
+    """Whether a recording holds the whole mission: ``partial`` when a vehicle's first recorded
+    pose is away from the scenario's initial pose (the recording began mid-mission), and the
+    mission time of the first recorded pose."""
+    import numpy as np
+
+    init = {vid: scenario.poses[i, :2] for i, vid in enumerate(scenario.vehicle_ids)}
+    moved = {vid: float(np.hypot(p.x_m - init[vid][0], p.y_m - init[vid][1]))
+             for vid, p in first_poses.items() if vid in init}
+    worst = max(moved, key=lambda v: moved[v]) if moved else None
+    t0 = min(p.stamp_ns for p in first_poses.values()) if first_poses else mission.stamp_ns
+    return {"partial": worst is not None and moved[worst] > MOVED_M,
+            "recording_starts_s": max(t0 - mission.stamp_ns, 0) * 1e-9,
+            "moved_vehicle": worst, "moved_m": moved.get(worst, 0.0) if worst else 0.0}
+
+
+def partial_warning(start: Mapping[str, Any]) -> str:
+    """The warning a summary or a re-run of a partial recording prints ('' for a whole one)."""
+    if not start.get("partial"):
+        return ""
+    return (f"warning: the recording starts {start['recording_starts_s']:.1f} s into the mission "
+            f"({start['moved_vehicle']} already {start['moved_m']:.1f} m from its initial pose): a partial "
+            f"run; every figure covers the recorded part only")
+
+
+def arrival_radius(scenario, changes: list, outcomes: list) -> float:
+    """The arrival radius the mission judged with: its outcome's, carried; else the scenario's
+    after the controller's recorded run-time changes, computed as the mission computes it."""
+    from sim_plant.analysis.arrival import scenario_arrival_radius_m
+    from services.core.live_params import scenario_after
+
+    final = [o for o in outcomes if o.state != "aborted"] or outcomes
+    if final:
+        return float(final[-1].arrival_radius_m)
+    changed = scenario_after(scenario, [(c.name, c.value_json) for c in sorted(changes, key=lambda c: c.from_tick)])
+    return scenario_arrival_radius_m(changed)
 
 
 def summarize(log, scenario, extras: dict[str, Any]) -> "RecordedRunSummary":
@@ -204,9 +260,11 @@ def summarize(log, scenario, extras: dict[str, Any]) -> "RecordedRunSummary":
     metrics = _metrics(log, scenario, speed_eps)
     # Arrival is judged as the mission and `lbcs sim` judge it: from where the vehicles were.
     fields = run_summary_fields(scenario, metrics, log.poses[-1], log.centroid[-1],
-                                _outcome(log, scenario, extras))
+                                _outcome(log, scenario, extras), arrival_radius_m=extras.get("arrival_radius_m"))
+    start = extras.get("start") or {"partial": False, "recording_starts_s": 0.0}
     return RecordedRunSummary(**fields, applied_speeds=_applied_speeds(log, scenario, extras, speed_eps),
-                              controller_timing=_controller_timing(extras))
+                              controller_timing=_controller_timing(extras), partial=bool(start["partial"]),
+                              recording_starts_s=float(start["recording_starts_s"]))
 
 
 def _metrics(log, scenario, speed_eps: float):
@@ -288,12 +346,14 @@ def _applied_speeds(log, scenario, extras: dict[str, Any], speed_eps: float) -> 
     moving_cmd = np.abs(log.v) > speed_eps
     held = (np.abs(av) <= speed_eps) & moving_cmd
     frac = {vid: float(held[:, i].mean()) for i, vid in enumerate(ids)}
-    worst = max(frac, key=lambda k: frac[k])
+    worst: str | None = max(frac, key=lambda k: frac[k])
+    if frac[worst] == 0.0:
+        worst = None  # no vehicle was held: none is "most held"
     return {
         "source": "Pose.v_m_s / w_rad_s of the plant poses (the command each vehicle executed)",
         "mean_abs_v_applied": float(np.abs(av).mean()), "mean_abs_v_commanded": float(np.abs(log.v).mean()),
         "max_abs_v_applied": float(np.abs(av).max()),
-        "held_fraction": frac, "most_held_vehicle": worst, "most_held_fraction": frac[worst],
+        "held_fraction": frac, "most_held_vehicle": worst, "most_held_fraction": frac[worst] if worst else 0.0,
     }
 
 
@@ -323,9 +383,11 @@ def format_recorded(summary: Mapping[str, Any]) -> str:
     lines = []
     a = summary.get("applied_speeds")
     if a:
+        held = (f"most held: {a['most_held_vehicle']}, at v = 0 while commanded to move for "
+                f"{100 * a['most_held_fraction']:.0f} % of the ticks" if a.get("most_held_vehicle")
+                else "no vehicle held at v = 0 while commanded to move")
         lines.append(f"applied speeds (from the plant poses): mean |v| {a['mean_abs_v_applied']:.3f} m/s "
-                     f"against {a['mean_abs_v_commanded']:.3f} m/s commanded; most held: {a['most_held_vehicle']}, "
-                     f"at v = 0 while commanded to move for {100 * a['most_held_fraction']:.0f} % of the ticks")
+                     f"against {a['mean_abs_v_commanded']:.3f} m/s commanded; {held}")
     t = summary.get("controller_timing") or {}
     parts = []
     for name, label in (("lateness_ms", "tick lateness"), ("compute_ms", "compute time"), ("pose_age_ms", "pose age")):
@@ -355,6 +417,8 @@ def run(args: argparse.Namespace) -> int:
     except (RecordingError, AnalysisError, ValueError) as exc:
         print(f"lbcs {getattr(args, 'command', 'report')}: error: {exc}", file=sys.stderr)
         return EXIT_BAD
+    if warning := partial_warning(loaded.start):
+        print(warning, file=sys.stderr)
     if getattr(args, "command", "report") == "plot":
         from sim_plant.analysis.plots import write_figures
 

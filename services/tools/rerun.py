@@ -345,12 +345,32 @@ def run(args: argparse.Namespace) -> int:
         print(f"lbcs rerun: error: {exc}", file=sys.stderr)
         return EXIT_BAD
     report["rejected_payloads"] = rejected
+    report["partial"] = _warn_if_partial(mission, poses)
     report["recording_damage"] = None if stats.intact else stats.describe(args.file)
     print(format_report(report))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=2, default=str) + "\n", encoding="utf-8")
     return EXIT_SAME if report["identical"] else EXIT_DIVERGED
+
+
+def _warn_if_partial(mission, poses) -> bool:
+    """A recording that began mid-mission is re-run from its first tick as if the controller
+    started there (its subsystem, windows and noise state before it are not recorded): say so."""
+    from interfaces.scenario import scenario_from_dict
+    from services.tools.analysis import partial_warning, recording_start
+
+    first: dict[str, Any] = {}
+    for (vid, _), seen in poses.items():
+        for source, pose in seen:
+            if source == "plant" and (vid not in first or pose.stamp_ns < first[vid].stamp_ns):
+                first[vid] = pose
+    if not first:
+        return False
+    start = recording_start(scenario_from_dict(mission.scenario), first, mission)
+    if start["partial"]:
+        print(partial_warning(start) + " (the re-run starts from the first recorded tick)", file=sys.stderr)
+    return bool(start["partial"])
 
 
 def format_report(r: dict[str, Any]) -> str:

@@ -99,6 +99,8 @@ class RecordedRunSummary(RunSummary):
 
     applied_speeds: dict[str, Any] | None  # None: no plant poses with speeds recorded
     controller_timing: dict[str, Any]
+    partial: bool = False  # the recording began mid-mission: figures cover the recorded part only
+    recording_starts_s: float = 0.0  # mission time of the first recorded pose
 
 
 @dataclass(frozen=True)
@@ -127,13 +129,16 @@ def summarize_run(scenario: Any, metrics: "RunningMetrics", final_poses: np.ndar
 
 
 def run_summary_fields(scenario: Any, metrics: "RunningMetrics", final_poses: np.ndarray,
-                       final_centroid: np.ndarray, outcome: RunOutcome) -> dict[str, Any]:
-    """The keyword arguments of :class:`RunSummary` (for a subclass adding its own)."""
+                       final_centroid: np.ndarray, outcome: RunOutcome,
+                       arrival_radius_m: float | None = None) -> dict[str, Any]:
+    """The keyword arguments of :class:`RunSummary` (for a subclass adding its own).
+    ``arrival_radius_m``: the radius the run was judged with (a live mission's, after run-time
+    parameter changes); default: the scenario's."""
     from sim_plant.analysis.arrival import judge_arrival, scenario_arrival_radius_m  # numba: only when summarizing
 
     geo, target = scenario.geometry, scenario.target
-    arrival = judge_arrival(final_poses[:, :2], target, scenario_arrival_radius_m(scenario),
-                            scenario.vehicle_ids)
+    radius = scenario_arrival_radius_m(scenario) if arrival_radius_m is None else arrival_radius_m
+    arrival = judge_arrival(final_poses[:, :2], target, radius, scenario.vehicle_ids)
     return dict(
         scenario=scenario.name, form=outcome.form, switching=outcome.switching, xi=float(outcome.xi),
         n=scenario.n, converged=outcome.t_converged is not None, t_converged=outcome.t_converged,
@@ -166,7 +171,7 @@ class LiveRunSummary:
     run has no trajectory here: ``lbcs report`` on its recording gives the :class:`RunSummary`).
     None: not known (no status, outcome or controller status received)."""
 
-    state: str  # succeeded, failed, stalled, aborted (the mission's), or failed/aborted (launcher's)
+    state: str  # the mission's outcome: succeeded, failed or aborted (stopped before it reached one)
     reason: str
     mission_id: str | None
     mission_time_s: float | None
@@ -183,6 +188,10 @@ class LiveRunSummary:
     restarts: list[dict[str, Any]]
     recordings: list[str]
     log_dir: str
+    ended_by: str | None = None  # mission (its own outcome), launcher (reason says why), interrupt
+    mission_restarts: int | None = None  # the outcome's restarts: mission restarts that resumed its state
+    carried_over: list[str] | None = None  # statistics a restarted service carried over
+    foreign_missions: dict[str, int] | None = None  # messages of other missions/runs seen on the prefix
 
     def to_json(self) -> dict[str, Any]:
         """The documented JSON form: plain data, NaN and inf as null."""

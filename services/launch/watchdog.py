@@ -1,0 +1,54 @@
+"""The launcher's watchdog, like systemd's ``WatchdogSec``: a service must prove progress.
+
+Every service's Health carries ``progress``, a counter that only its main loop advances (the
+controller's ticks, the plant's physics steps, the mission's judge loop, the recorder's loop;
+:meth:`services.core.service.Service.beat`). A service whose counter has not moved for
+``timeout_s`` (wall seconds, as the launcher receives its Health) is hung: alive, holding its
+sockets and its liveliness token, doing nothing (SIGSTOP, a deadlock, a blocked call). The
+launcher kills it and restarts it as it restarts a dead one.
+
+A service is watched only once it has reported progress twice (start-up, a first numba
+compilation, may take long), and only the instance the launcher started (``--instance``):
+Health of another run on the same prefix (a replay) is not this run's. A SIGSTOPped process
+publishes no Health at all; that stops its counter too. Pure logic, the clock injected.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+DEFAULT_WATCHDOG_S = 5.0  # below Zenoh's lease (10 s), above the slowest loop's beat (1 s) + Health's period
+MIN_WATCHDOG_S = 2.0
+
+
+@dataclass
+class _Seen:
+    progress: int
+    changed_s: float
+    moves: int = 0
+
+
+class Watchdog:
+    def __init__(self, timeout_s: float) -> None:
+        self.timeout_s = timeout_s
+        self._seen: dict[str, _Seen] = {}  # instance -> its progress
+
+    def on_health(self, instance: str, progress: int, now_s: float) -> None:
+        seen = self._seen.get(instance)
+        if seen is None:
+            self._seen[instance] = _Seen(progress, now_s)
+        elif progress != seen.progress:
+            seen.progress, seen.changed_s, seen.moves = progress, now_s, seen.moves + 1
+
+    def forget(self, instance: str) -> None:
+        self._seen.pop(instance, None)
+
+    def stalled_s(self, instance: str, now_s: float) -> float:
+        """Wall seconds without progress of a watched instance (0 while not watched)."""
+        seen = self._seen.get(instance)
+        if seen is None or seen.moves < 2 or seen.progress <= 0:
+            return 0.0
+        return max(now_s - seen.changed_s, 0.0)
+
+    def hung(self, instance: str, now_s: float) -> bool:
+        return self.timeout_s > 0 and self.stalled_s(instance, now_s) > self.timeout_s
