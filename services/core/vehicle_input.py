@@ -13,9 +13,10 @@ the mission and the clock, in one place for every consumer of poses and commands
 Then, against what the receiver already holds for that vehicle (:func:`order_codes`):
 
 - ``stale``: stamped before the pose (or command) held: a late, replayed or reordered message;
-- ``duplicate``: the same stamp and the same values again, in the same form (a byte-identical
-  replay, a re-sent message). The same pose in the other form (a plant publishing both a
-  batch and per-vehicle poses) is what such a plant does, and is neither used twice nor counted;
+- ``duplicate``: the same stamp, values and seq again, in the same form (a byte-identical
+  replay). The same pose with a new seq (a paused plant re-sending its frozen instant) or in
+  the other form (a plant publishing both a batch and per-vehicle poses) is what such a plant
+  does, and is neither used twice nor counted;
 - ``conflict``: the same stamp and different values: one vehicle cannot be in two places at one
   instant, so the second is refused (the first stays; a forgery that comes first still meets
   the mission's check against the plant's poses).
@@ -42,16 +43,21 @@ LINK_REPORT_MAX_AGE_S = 3.0
 
 
 # order_codes: what a message is against the one held for its vehicle.
-NEWER, STALE, DUPLICATE, CONFLICT, OTHER_FORM = 0, 1, 2, 3, 4
+NEWER, STALE, DUPLICATE, CONFLICT, SAME_AGAIN = 0, 1, 2, 3, 4
 ORDER_REASONS = {STALE: "stale", DUPLICATE: "duplicate", CONFLICT: "conflict"}
 
 
-def order_codes(held_stamp: np.ndarray, held_values: tuple[np.ndarray, ...], held_form: np.ndarray,
-                stamp: np.ndarray, values: tuple[np.ndarray, ...], form: int) -> np.ndarray:
-    """Per entry, NEWER (take it), STALE, DUPLICATE, CONFLICT or OTHER_FORM (the same message in
-    the other form: ignore, uncounted). ``held_*`` are what is held for each entry's vehicle
-    (stamp -1: nothing), ``values`` the fields compared at equal stamps, ``form`` 0 for a
-    per-vehicle message and 1 for a swarm-wide one (``held_form`` the form of the held one)."""
+def order_codes(held_stamp: np.ndarray, held_values: tuple[np.ndarray, ...], held_seq: np.ndarray,
+                held_form: np.ndarray, stamp: np.ndarray, values: tuple[np.ndarray, ...], seq: np.ndarray | int,
+                form: int) -> np.ndarray:
+    """Per entry, NEWER (take it), STALE, DUPLICATE, CONFLICT or SAME_AGAIN (ignore, uncounted).
+
+    ``held_*`` describe what is held for each entry's vehicle (stamp -1: nothing), ``values``
+    the fields compared at equal stamps, ``seq`` the publisher's sequence number of the entry and
+    ``form`` 0 for a per-vehicle message, 1 for a swarm-wide one. At an equal stamp: other values
+    are a CONFLICT; the same values with the same seq in the same form a DUPLICATE (a replay);
+    the same values otherwise SAME_AGAIN: a plant paused at one instant re-sends it (a new seq),
+    a plant publishing both forms sends each pose twice."""
     codes = np.where(stamp > held_stamp, NEWER, STALE).astype(np.int8)
     same = stamp == held_stamp
     if same.any():
@@ -59,11 +65,15 @@ def order_codes(held_stamp: np.ndarray, held_values: tuple[np.ndarray, ...], hel
         for a, b in zip(held_values, values):
             equal &= a == b
         codes[same & ~equal] = CONFLICT
-        codes[same & equal] = np.where(held_form[same & equal] == form, DUPLICATE, OTHER_FORM)
+        again = same & equal
+        replayed = again & (held_seq == seq) & (held_form == form)
+        codes[again] = SAME_AGAIN
+        codes[replayed] = DUPLICATE
     return codes
 
 
-def order_code(held_stamp: int, held_values: tuple, held_form: int, stamp: int, values: tuple, form: int) -> int:
+def order_code(held_stamp: int, held_values: tuple, held_seq: int, held_form: int, stamp: int, values: tuple,
+               seq: int, form: int) -> int:
     """:func:`order_codes` for one message, in scalars (the per-vehicle path)."""
     if stamp > held_stamp:
         return NEWER
@@ -71,7 +81,7 @@ def order_code(held_stamp: int, held_values: tuple, held_form: int, stamp: int, 
         return STALE
     if held_values != values:
         return CONFLICT
-    return DUPLICATE if held_form == form else OTHER_FORM
+    return DUPLICATE if held_seq == seq and held_form == form else SAME_AGAIN
 
 
 def count_order(rejects: RejectCounter, kind: str, codes: np.ndarray, key: str, ids: tuple[str, ...],
@@ -196,7 +206,9 @@ class LinkOwners:
     ``LinkHealth.instance`` names the bridge (its liveliness token ``alive/bridge/<instance>``).
     The first live bridge that reports a vehicle owns it until its token goes (a restarted
     bridge then takes it over); a report from no live bridge (a replay, a stray tool, a plant of
-    simulated vehicles that has no link) or from another bridge is refused with a reason."""
+    simulated vehicles that has no link) or from another bridge is refused with a reason. The
+    controller and the mission also refuse it for a vehicle whose poses do not come on its own
+    per-vehicle key, as a bridge publishes them (``LinkHealth: vehicle not served by a bridge``)."""
 
     def __init__(self, live: Callable[[str], bool]) -> None:
         self.live = live

@@ -85,12 +85,13 @@ class PoseTable:
             self._switched[:] = True
 
     def update(self, pose: Pose) -> int:
-        """NEWER if taken, else why not (STALE, DUPLICATE, CONFLICT, OTHER_FORM); the caller has
+        """NEWER if taken, else why not (STALE, DUPLICATE, CONFLICT, SAME_AGAIN); the caller has
         checked the vehicle (VehicleInput.accept)."""
         i = self.index[pose.vehicle_id]
         with self._lock:
             code = order_code(int(self.stamp_ns[i]), (float(self.xy[i, 0]), float(self.xy[i, 1]), float(self.theta[i])),
-                              int(self.form[i]), pose.stamp_ns, (pose.x_m, pose.y_m, pose.theta_rad), 0)
+                              int(self.seq[i]), int(self.form[i]), pose.stamp_ns, (pose.x_m, pose.y_m, pose.theta_rad),
+                              pose.seq, 0)
             if code == CONFLICT and self._switched[i]:
                 code = NEWER
             if code == NEWER:
@@ -110,7 +111,7 @@ class PoseTable:
         x, y, th = batch.x_m[entries], batch.y_m[entries], batch.theta_rad[entries]
         with self._lock:
             codes = order_codes(self.stamp_ns[idx], (self.xy[idx, 0], self.xy[idx, 1], self.theta[idx]),
-                                self.form[idx], stamps, (x, y, th), 1)
+                                self.seq[idx], self.form[idx], stamps, (x, y, th), batch.pose_seq[entries], 1)
             codes[(codes == CONFLICT) & self._switched[idx]] = NEWER
             newer = codes == NEWER
             if not newer.all():
@@ -353,6 +354,9 @@ class ControllerNode:
         if self.inputs.accept(msg, key) is None:
             return
         refused = self.link_owners.refuse(msg.vehicle_id, msg.instance)
+        if refused is None and self.poses.form[self.poses.index[msg.vehicle_id]] != 0:
+            refused = ("LinkHealth: vehicle not served by a bridge",
+                       f"{msg.vehicle_id}: its poses do not come on its own key (a bridge's)")
         if refused is not None:
             self.svc.rejects.add(*refused)
             return

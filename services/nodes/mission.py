@@ -272,8 +272,8 @@ class MissionNode:
         last = self._last
         with self._lock:
             code = order_code(int(last["pose_stamp_ns"][i]), (float(last["x_m"][i]), float(last["y_m"][i]),
-                                                             float(last["theta_rad"][i])), int(self._form[i]),
-                              pose.stamp_ns, (pose.x_m, pose.y_m, pose.theta_rad), 0)
+                                                             float(last["theta_rad"][i])), int(last["pose_seq"][i]),
+                              int(self._form[i]), pose.stamp_ns, (pose.x_m, pose.y_m, pose.theta_rad), pose.seq, 0)
             if code != NEWER:
                 if code in ORDER_REASONS:
                     self.svc.rejects.add(f"Pose: {ORDER_REASONS[code]}", f"{key}: stamp_ns {pose.stamp_ns}")
@@ -297,8 +297,9 @@ class MissionNode:
         last = self._last
         with self._lock:
             codes = order_codes(last["pose_stamp_ns"][idx], (last["x_m"][idx], last["y_m"][idx], last["theta_rad"][idx]),
-                                self._form[idx], batch.pose_stamp_ns[entries],
-                                (batch.x_m[entries], batch.y_m[entries], batch.theta_rad[entries]), 1)
+                                last["pose_seq"][idx], self._form[idx], batch.pose_stamp_ns[entries],
+                                (batch.x_m[entries], batch.y_m[entries], batch.theta_rad[entries]),
+                                batch.pose_seq[entries], 1)
             newer = codes == NEWER
             if not newer.all():
                 count_order(self.svc.rejects, "PoseBatch", codes, key, batch.vehicle_ids, entries)
@@ -332,6 +333,9 @@ class MissionNode:
         if self.inputs.accept(msg, key) is None:
             return
         refused = self.link_owners.refuse(msg.vehicle_id, msg.instance)
+        if refused is None and self._form[self.index[msg.vehicle_id]] != 0:
+            refused = ("LinkHealth: vehicle not served by a bridge",
+                       f"{msg.vehicle_id}: its poses do not come on its own key (a bridge's)")
         if refused is not None:
             self.svc.rejects.add(*refused)
         else:

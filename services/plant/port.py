@@ -170,6 +170,7 @@ class PlantPort:
         self._rx_ns = np.full(n, np.iinfo(np.int64).min // 2, dtype=np.int64)  # receipt, plant clock
         self.cmd_stamp_ns = np.full(n, -1, dtype=np.int64)  # the newest command's stamp
         self._form = np.full(n, -1, dtype=np.int8)  # of the command held: 0 per vehicle, 1 batch
+        self._cmd_seq = np.full(n, -1, dtype=np.int64)  # its message's seq
         self.last_rx_monotonic = -np.inf  # any command: is a controller sending?
         self.cond = threading.Condition()
         tolerance = {} if stamp_tolerance_s is None else {"future_tolerance_s": stamp_tolerance_s}
@@ -183,21 +184,22 @@ class PlantPort:
         svc.subscribe(svc.keys.commands, CommandBatch, self._on_command_batch)
 
     # -- commands in ---------------------------------------------------------------------------
-    def _take(self, j: np.ndarray, v: np.ndarray, w: np.ndarray, hold: np.ndarray, stamp_ns: int, what: str) -> None:
+    def _take(self, j: np.ndarray, v: np.ndarray, w: np.ndarray, hold: np.ndarray, stamp_ns: int, what: str,
+              seq: int = -1) -> None:
         """Hold the commands for our vehicles ``j`` unless a newer one is held (a stale, duplicate
         or conflicting one is counted; a hold at the same stamp is always taken); clamp and count."""
         rx = self.now_ns()
         vc = np.clip(v, -self.v_max, self.v_max)
         wc = np.clip(w, -self.w_max, self.w_max)
         with self.cond:
-            codes = order_codes(self.cmd_stamp_ns[j], (self._v[j], self._w[j], self._hold[j]), self._form[j],
-                                np.full(j.shape, stamp_ns, dtype=np.int64), (vc, wc, hold), 1)
+            codes = order_codes(self.cmd_stamp_ns[j], (self._v[j], self._w[j], self._hold[j]), self._cmd_seq[j],
+                                self._form[j], np.full(j.shape, stamp_ns, dtype=np.int64), (vc, wc, hold), seq, 1)
             codes[(codes == CONFLICT) & hold] = NEWER  # stopping is always believed
             newer, j_all = codes == NEWER, j
             if not newer.all():
                 j, v, w, hold, vc, wc = j[newer], v[newer], w[newer], hold[newer], vc[newer], wc[newer]
             self._v[j], self._w[j], self._hold[j] = vc, wc, hold
-            self._form[j] = 1
+            self._form[j], self._cmd_seq[j] = 1, seq
             self._rx_ns[j] = rx
             self.cmd_stamp_ns[j] = stamp_ns
             self.last_rx_monotonic = time.monotonic()
@@ -218,7 +220,7 @@ class PlantPort:
         rx = self.now_ns()
         with self.cond:
             code = order_code(int(self.cmd_stamp_ns[j]), (float(self._v[j]), float(self._w[j]), bool(self._hold[j])),
-                              int(self._form[j]), cmd.stamp_ns, (v, w, cmd.hold), 0)
+                              int(self._cmd_seq[j]), int(self._form[j]), cmd.stamp_ns, (v, w, cmd.hold), cmd.seq, 0)
             if code == CONFLICT and cmd.hold:
                 code = NEWER  # stopping is always believed
             if code != NEWER:
@@ -226,7 +228,7 @@ class PlantPort:
                     self.svc.rejects.add(f"Command: {ORDER_REASONS[code]}", f"{self.ids[j]}: stamp_ns {cmd.stamp_ns}")
                 return
             self._v[j], self._w[j], self._hold[j] = v, w, cmd.hold
-            self._form[j] = 0
+            self._form[j], self._cmd_seq[j] = 0, cmd.seq
             self._rx_ns[j] = rx
             self.cmd_stamp_ns[j] = cmd.stamp_ns
             self.last_rx_monotonic = time.monotonic()
@@ -253,7 +255,7 @@ class PlantPort:
             return
         entries = entries[mine]
         self._take(j[mine], batch.v_m_s[entries], batch.w_rad_s[entries], batch.hold[entries],
-                   batch.stamp_ns, "CommandBatch")
+                   batch.stamp_ns, "CommandBatch", batch.seq)
         if self.latency is not None:
             used = batch.pose_stamp_ns[entries]
             used = used[used >= 0]

@@ -1,0 +1,26 @@
+"""The launcher's watchdog (issue 20 §5): progress that stops for longer than the timeout."""
+
+from __future__ import annotations
+
+from services.launch.watchdog import Watchdog
+
+
+def test_a_service_is_hung_when_its_progress_stops_and_not_before_it_is_watched():
+    wd = Watchdog(3.0)
+    wd.on_health("c-1", 0, 0.0)
+    wd.on_health("c-1", 0, 10.0)
+    assert not wd.hung("c-1", 20.0)  # never progressed (starting, compiling): not watched
+    wd.on_health("c-1", 5, 21.0)
+    wd.on_health("c-1", 9, 22.0)
+    assert wd.stalled_s("c-1", 24.0) == 2.0 and not wd.hung("c-1", 24.0)
+    wd.on_health("c-1", 9, 25.0)  # the same counter again: no progress
+    assert wd.hung("c-1", 25.5)
+    wd.forget("c-1")
+    assert not wd.hung("c-1", 100.0)
+
+
+def test_timeout_zero_is_off():
+    wd = Watchdog(0.0)
+    for k, t in enumerate((0.0, 1.0, 2.0)):
+        wd.on_health("p", k + 1, t)
+    assert not wd.hung("p", 1e6)
