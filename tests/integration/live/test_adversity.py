@@ -23,10 +23,10 @@ SHORT = str(ROOT / "scenarios" / "short_mission.toml")
 SCN = load_scenario(SHORT)
 
 
-def start(bus, speedup: float = 5.0, controller_args: tuple[str, ...] = ()) -> list[str]:
+def start(bus, speedup: float = 5.0, controller_args: tuple[str, ...] = (), plant_args: tuple[str, ...] = ()) -> list[str]:
     common = [*bus.args(), "--sim-time"]
     bus.spawn("mission", "mission", SHORT, *common)
-    bus.spawn("plant", "plant", *common, "--speedup", str(speedup), "--start-paused")
+    bus.spawn("plant", "plant", *common, "--speedup", str(speedup), "--start-paused", *plant_args)
     bus.spawn("controller", "controller", *common, *controller_args)
     return common
 
@@ -149,16 +149,19 @@ def test_a_controller_that_believes_a_stale_pose_fails_the_mission_naming_the_ve
 
 def test_a_vehicle_not_under_control_holds_the_swarm_and_is_reported(bus):
     """A LinkHealth saying ugv0 is in MANUAL holds every vehicle (and says why in the mission
-    status); GUIDED again releases it and the mission succeeds."""
+    status); GUIDED again releases it and the mission succeeds. The LinkHealth comes from a
+    live 'bridge' (this session's liveliness token) and the vehicles' poses on their own keys,
+    as a bridge's do: a LinkHealth is believed only so (issue 20)."""
     poses, status, outcome, health, ctrl = observe(bus)
-    start(bus, speedup=2.0)
+    start(bus, speedup=2.0, plant_args=("--pose-form", "vehicle"))
     vid = SCN.vehicle_ids[0]
     wait_for(lambda: now_sim_ns(poses) > 3e9, 60, "3 s of mission time")
     link = bus.publisher(bus.keys.link(vid), LinkHealth)
+    token = bus.session.liveliness().declare_token(bus.keys.alive("bridge", "test-bridge"))
 
     def put(mode: str) -> None:
         link.put(LinkHealth(seq=0, stamp_ns=now_sim_ns(poses), vehicle_id=vid, connected=True,
-                            heartbeat_age_s=0.1, mode=mode, armed=True, system_id=1))
+                            heartbeat_age_s=0.1, mode=mode, armed=True, system_id=1, instance="test-bridge"))
 
     try:
         deadline = time.monotonic() + 3.0
@@ -178,6 +181,7 @@ def test_a_vehicle_not_under_control_holds_the_swarm_and_is_reported(bus):
         wait_for(lambda: not ctrl.last(bus.keys.controller_status).stale, 10, "the swarm released")
     finally:
         link.close()
+        token.undeclare()
     end = wait_outcome(bus, status)
     assert end.state == "succeeded", end.reason
 

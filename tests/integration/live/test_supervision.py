@@ -92,7 +92,9 @@ def test_no_respawn_ends_the_run_naming_the_dead_service(tmp_path):
         if proc.poll() is None:
             proc.kill()
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert rc == 1 and summary["state"] == "failed" and "plant killed by SIGKILL" in summary["reason"], summary
+    # The launcher ended the run: the mission was aborted (its own outcome's word), exit code 1.
+    assert rc == 1 and summary["state"] == "aborted" and "plant killed by SIGKILL" in summary["reason"], summary
+    assert summary["ended_by"] == "launcher"
 
 
 @contextmanager
