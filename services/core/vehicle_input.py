@@ -207,8 +207,9 @@ class LinkOwners:
     The first live bridge that reports a vehicle owns it until its token goes (a restarted
     bridge then takes it over); a report from no live bridge (a replay, a stray tool, a plant of
     simulated vehicles that has no link) or from another bridge is refused with a reason. The
-    controller and the mission also refuse it for a vehicle whose poses do not come on its own
-    per-vehicle key, as a bridge publishes them (``LinkHealth: vehicle not served by a bridge``)."""
+    controller and the mission also refuse it for a vehicle whose poses come in a plant's
+    swarm-wide PoseBatch, not on its own key as a bridge publishes them (``LinkHealth: vehicle not
+    served by a bridge``); before any pose of the vehicle, a report is ignored uncounted."""
 
     def __init__(self, live: Callable[[str], bool]) -> None:
         self.live = live

@@ -354,9 +354,9 @@ class ControllerNode:
         if self.inputs.accept(msg, key) is None:
             return
         refused = self.link_owners.refuse(msg.vehicle_id, msg.instance)
-        if refused is None and self.poses.form[self.poses.index[msg.vehicle_id]] != 0:
+        if refused is None and self.poses.form[self.poses.index[msg.vehicle_id]] == 1:
             refused = ("LinkHealth: vehicle not served by a bridge",
-                       f"{msg.vehicle_id}: its poses do not come on its own key (a bridge's)")
+                       f"{msg.vehicle_id}: its poses come in a plant's PoseBatch, not on its own key (a bridge's)")
         if refused is not None:
             self.svc.rejects.add(*refused)
             return

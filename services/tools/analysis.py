@@ -96,7 +96,7 @@ def load_recording(path: str | Path, prefix: str | None = None) -> Loaded:
     if prefix is None:
         prefix = meta.get("lbcs.recording", {}).get("prefix") or DEFAULT_PREFIX
     keys = Keys(prefix)
-    mission = None
+    missions: dict[str, Any] = {}
     plant: dict[str, list] = {}
     seen: dict[str, list] = {}
     cmds: dict[int, dict[str, Any]] = {}
@@ -127,8 +127,8 @@ def load_recording(path: str | Path, prefix: str | None = None) -> Loaded:
             elif cls is CommandBatch:
                 for c in commands_of(msg):
                     cmds.setdefault(c.tick, {}).setdefault(c.vehicle_id, c)
-            elif cls is Mission and mission is None:
-                mission = msg
+            elif cls is Mission:
+                missions.setdefault(msg.mission_id, msg)
             elif cls is Pose:
                 table = plant if m.key.startswith(keys.prefix + "/plant/") else seen
                 table.setdefault(msg.vehicle_id, []).append(msg)
@@ -146,6 +146,7 @@ def load_recording(path: str | Path, prefix: str | None = None) -> Loaded:
                 outcomes.append(msg)
     for warned in caught[-1:]:
         print(f"warning: {warned.message}", file=sys.stderr)
+    mission = _main_mission(missions, status)
     if mission is None:
         raise AnalysisError(f"{path}: no Mission message on {keys.mission}")
     try:
@@ -207,6 +208,19 @@ def load_recording(path: str | Path, prefix: str | None = None) -> Loaded:
               "span_s": 0.0 if t_first is None or t_last is None else (t_last - t_first) * 1e-9,
               "applied_v": av, "applied_w": aw}
     return Loaded(log, scenario, summarize(log, scenario, extras), av, aw, starts)
+
+
+def _main_mission(missions: dict[str, Any], status: list) -> Any:
+    """The mission a recording is of: the one its controller ticked for (a replay or another run
+    on the same prefix may have put its own Mission there too, which is named and left out)."""
+    if len(missions) <= 1:
+        return next(iter(missions.values()), None)
+    ticks = {mid: sum(s.mission_id == mid for s in status) for mid in missions}
+    main = max(missions, key=lambda mid: ticks[mid])
+    others = ", ".join(f"{mid} ({ticks[mid]} ticks)" for mid in missions if mid != main)
+    print(f"warning: several missions recorded; summarising {main} ({ticks[main]} controller ticks), not "
+          f"{others}", file=sys.stderr)
+    return missions[main]
 
 
 # A vehicle first recorded this far (m) from its initial pose had moved before the recording began.

@@ -196,7 +196,8 @@ def group_ticks(commands, ids: tuple[str, ...]):
 
 def compare(mission, impairments, poses, commands, *, form: str | None, sets: list[str],
             tolerance: float = TOLERANCE, partial_ok: bool = False,
-            lost_from_ns: int | None = None, param_changes: list | None = None) -> dict[str, Any]:
+            lost_from_ns: int | None = None, param_changes: list | None = None,
+            skip_leading: bool = False) -> dict[str, Any]:
     """Re-run every tick and compare. ``partial_ok`` (a cut or damaged file): stop at the first
     tick whose inputs are missing, or that was recorded after ``lost_from_ns`` (the start of a
     damaged part: whole ticks may be gone), and report the ticks before it, instead of raising.
@@ -229,6 +230,7 @@ def compare(mission, impairments, poses, commands, *, form: str | None, sets: li
     first: Divergence | None = None
     diverged_ticks = 0
     missing_poses = 0
+    skipped_leading = 0
     for tick, log_ns, group in ticks:
         if lost_from_ns is not None and log_ns >= lost_from_ns:
             stopped = {"tick": tick, "reason": f"tick {tick}: recorded after the start of a damaged part of the file"}
@@ -276,6 +278,9 @@ def compare(mission, impairments, poses, commands, *, form: str | None, sets: li
                 xy[i] = (pose.x_m, pose.y_m)
                 theta[i] = pose.theta_rad
         if absent is not None:
+            if skip_leading and compared == 0:  # a recording begun mid-mission: from its first whole tick
+                skipped_leading += 1
+                continue
             if not partial_ok:
                 raise InputError(absent)
             stopped = {"tick": tick, "reason": absent}
@@ -302,6 +307,7 @@ def compare(mission, impairments, poses, commands, *, form: str | None, sets: li
         "ticks": compared,
         "ticks_recorded": len(ticks),
         "stopped_early": stopped,
+        "skipped_leading_ticks": skipped_leading,
         "vehicles": n,
         "commands_compared": compared * n,
         "identical": first is None,
@@ -338,14 +344,15 @@ def run(args: argparse.Namespace) -> int:
     params: list = []
     try:
         mission, imps, poses, cmds, rejected = load_inputs(args.file, args.prefix, stats, params)
+        partial = _warn_if_partial(mission, poses)
         report = compare(mission, imps, poses, cmds, form=args.form, sets=args.overrides,
                          tolerance=args.tolerance, partial_ok=not stats.intact,
-                         lost_from_ns=stats.lost_from_ns, param_changes=params)
+                         lost_from_ns=stats.lost_from_ns, param_changes=params, skip_leading=partial)
     except (RecordingError, InputError, ValueError) as exc:
         print(f"lbcs rerun: error: {exc}", file=sys.stderr)
         return EXIT_BAD
     report["rejected_payloads"] = rejected
-    report["partial"] = _warn_if_partial(mission, poses)
+    report["partial"] = partial
     report["recording_damage"] = None if stats.intact else stats.describe(args.file)
     print(format_report(report))
     if args.json is not None:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -146,13 +147,14 @@ def test_a_replay_onto_a_live_run_changes_nothing_and_report_agrees(run_a, tmp_p
         up.wait_elapsed(3.0)
         # The recording of run A, with its own (same-scenario) mission, onto this run's keys.
         replay = subprocess.Popen([*CLI, "replay", str(run_a["mcap"]), "--prefix", up.prefix, "--connect",
-                                   up.endpoint, "--end", "25", "--sync-timeout", "0"], cwd=ROOT,
+                                   up.endpoint, "--start", "10", "--end", "18", "--sync-timeout", "0"], cwd=ROOT,
                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        assert replay.wait(120) == 0
         up.wait_elapsed(10.0)
         param = subprocess.run([*CLI, "param", "set", "controller.beta", "12", "--prefix", up.prefix,
                                 "--connect", up.endpoint], cwd=ROOT, capture_output=True, text=True, timeout=60)
         assert param.returncode == 0, param.stdout + param.stderr
-        up.wait_elapsed(20.0)
+        up.wait_elapsed(max(20.0, up.elapsed() + 3.0))
         rec = subprocess.Popen([*CLI, "record", "--out", str(tmp_path / "c.mcap"), "--prefix", up.prefix,
                                 "--connect", up.endpoint], cwd=ROOT, stdout=subprocess.DEVNULL,
                                stderr=subprocess.DEVNULL)
@@ -201,10 +203,12 @@ def test_replay_prefix_moves_every_recorded_key(run_a, bus):
     subs = [bus.session.declare_subscriber(f"{p}/**", counter(p)) for p in got]
     try:
         proc = subprocess.run([*CLI, "replay", str(run_a["mcap"]), "--prefix", "lbcs/moved", *bus.args()[:2],
-                               "--end", "2", "--wait-subscribers", "5", "--sync-timeout", "0"],
+                               "--end", "5", "--wait-subscribers", "5", "--sync-timeout", "0"],
                               cwd=ROOT, capture_output=True, text=True, timeout=120)
         assert proc.returncode == 0, proc.stderr
-        wait_for(lambda: got["lbcs/moved"] > 100, 10, "the moved keys")
+        sent = int(re.search(r"replayed (\d+) messages", proc.stderr).group(1))
+        assert sent > 0, proc.stderr
+        wait_for(lambda: got["lbcs/moved"] >= sent, 10, f"the {sent} messages on the moved keys ({got})")
         time.sleep(0.5)
     finally:
         for sub in subs:
