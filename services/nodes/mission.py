@@ -333,7 +333,10 @@ class MissionNode:
         if self.inputs.accept(msg, key) is None:
             return
         refused = self.link_owners.refuse(msg.vehicle_id, msg.instance)
-        if refused is None and self._form[self.index[msg.vehicle_id]] == 1:
+        form = int(self._form[self.index[msg.vehicle_id]])
+        if refused is None and form < 0:
+            return  # no pose of it yet: whose it is is not known (a bridge repeats it every second)
+        if refused is None and form == 1:
             refused = ("LinkHealth: vehicle not served by a bridge",
                        f"{msg.vehicle_id}: its poses come in a plant's PoseBatch, not on its own key (a bridge's)")
         if refused is not None:
