@@ -16,7 +16,7 @@ Then, against what the receiver already holds for that vehicle (:func:`order_cod
 - ``duplicate``: the same stamp, values and seq again, in the same form (a byte-identical
   replay). The same pose with a new seq (a paused plant re-sending its frozen instant) or in
   the other form (a plant publishing both a batch and per-vehicle poses) is what such a plant
-  does, and is neither used twice nor counted;
+  does: taken (its seq is the one a command names), not counted;
 - ``conflict``: the same stamp and different values: one vehicle cannot be in two places at one
   instant, so the second is refused (the first stays; a forgery that comes first still meets
   the mission's check against the plant's poses).
@@ -47,17 +47,23 @@ NEWER, STALE, DUPLICATE, CONFLICT, SAME_AGAIN = 0, 1, 2, 3, 4
 ORDER_REASONS = {STALE: "stale", DUPLICATE: "duplicate", CONFLICT: "conflict"}
 
 
+def taken(codes: np.ndarray) -> np.ndarray:
+    """The entries a receiver takes: newer ones, and the same pose again (a re-send)."""
+    return (codes == NEWER) | (codes == SAME_AGAIN)
+
+
 def order_codes(held_stamp: np.ndarray, held_values: tuple[np.ndarray, ...], held_seq: np.ndarray,
                 held_form: np.ndarray, stamp: np.ndarray, values: tuple[np.ndarray, ...], seq: np.ndarray | int,
                 form: int) -> np.ndarray:
-    """Per entry, NEWER (take it), STALE, DUPLICATE, CONFLICT or SAME_AGAIN (ignore, uncounted).
+    """Per entry, NEWER or SAME_AGAIN (take it: :func:`taken`), STALE, DUPLICATE or CONFLICT.
 
     ``held_*`` describe what is held for each entry's vehicle (stamp -1: nothing), ``values``
     the fields compared at equal stamps, ``seq`` the publisher's sequence number of the entry and
     ``form`` 0 for a per-vehicle message, 1 for a swarm-wide one. At an equal stamp: other values
     are a CONFLICT; the same values with the same seq in the same form a DUPLICATE (a replay);
-    the same values otherwise SAME_AGAIN: a plant paused at one instant re-sends it (a new seq),
-    a plant publishing both forms sends each pose twice."""
+    the same values otherwise SAME_AGAIN, taken as before, uncounted: a plant paused at one
+    instant re-sends it with a new seq (and a command names the latest), a plant publishing both
+    forms sends each pose twice."""
     codes = np.where(stamp > held_stamp, NEWER, STALE).astype(np.int8)
     same = stamp == held_stamp
     if same.any():

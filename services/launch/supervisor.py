@@ -475,8 +475,8 @@ class Launcher:
         stopping) is the summary's state; ``why`` is the reason."""
         self.stop_all()
         out = self.outcome
-        state = out.state if out is not None else "aborted"
-        self._write_json(state, why if state == "aborted" else out.reason, self.status, ended_by=ended_by)
+        state, reason = (out.state, out.reason) if out is not None and out.state != "aborted" else ("aborted", why)
+        self._write_json(state, reason, self.status, ended_by=ended_by)
 
     def _finish(self, st: MissionStatus) -> int:
         deadline = time.monotonic() + 2.0  # the outcome follows the final status at once
@@ -508,8 +508,8 @@ class Launcher:
             speedup_asked=self.args.speedup if self._sim_time else None,
             speedup_achieved=self.speed.achieved if self._sim_time else None,
             landmark_index=st.landmark_index if st else None,
-            min_separation_m=(out.min_separation_m if out else st.min_separation_m) if (out or st) else None,
-            collisions=(out.collisions if out else st.collisions) if (out or st) else None,
+            min_separation_m=out.min_separation_m if out else (st.min_separation_m if st else None),
+            collisions=out.collisions if out else (st.collisions if st else None),
             missed_ticks=(cs.missed_ticks if cs else 0) + self._banked_missed if (cs or self._banked_missed) else None,
             arrival_radius_m=out.arrival_radius_m if out else None,
             centroid_distance_m=out.centroid_distance_m if out else None,

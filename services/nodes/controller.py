@@ -41,8 +41,8 @@ from services.plant.port import PLANT_SERVICES
 from services.core.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, TickTimer, add_common_args
 from services.core.timing import SlackCollector, raise_thread_priority
 from services.core.vehicle_input import (
-    CONFLICT, LINK_OWNER_SERVICE, LINK_REPORT_MAX_AGE_S, NEWER, LinkOwners, ORDER_REASONS, LinkWatch, count_order, not_controlled_reason, order_code,
-    order_codes,
+    CONFLICT, LINK_OWNER_SERVICE, LINK_REPORT_MAX_AGE_S, NEWER, ORDER_REASONS, SAME_AGAIN, LinkOwners, LinkWatch,
+    count_order, not_controlled_reason, order_code, order_codes, taken,
 )
 
 # How long a starting controller waits for the mission's status to learn the subsystem reached.
@@ -94,7 +94,7 @@ class PoseTable:
                               pose.seq, 0)
             if code == CONFLICT and self._switched[i]:
                 code = NEWER
-            if code == NEWER:
+            if code in (NEWER, SAME_AGAIN):
                 self.xy[i] = (pose.x_m, pose.y_m)
                 self.theta[i] = pose.theta_rad
                 self.stamp_ns[i], self.seq[i] = pose.stamp_ns, pose.seq
@@ -105,15 +105,15 @@ class PoseTable:
         return code
 
     def update_batch(self, batch: PoseBatch, entries: np.ndarray, idx: np.ndarray) -> np.ndarray:
-        """The ``entries`` of ``batch`` (mission indices ``idx``, distinct) that are newer; the
-        order code of every entry."""
+        """The ``entries`` of ``batch`` (mission indices ``idx``, distinct) that are newer (or the
+        same pose re-sent); the order code of every entry."""
         stamps = batch.pose_stamp_ns[entries]
         x, y, th = batch.x_m[entries], batch.y_m[entries], batch.theta_rad[entries]
         with self._lock:
             codes = order_codes(self.stamp_ns[idx], (self.xy[idx, 0], self.xy[idx, 1], self.theta[idx]),
                                 self.seq[idx], self.form[idx], stamps, (x, y, th), batch.pose_seq[entries], 1)
             codes[(codes == CONFLICT) & self._switched[idx]] = NEWER
-            newer = codes == NEWER
+            newer = taken(codes)
             if not newer.all():
                 entries, idx, stamps = entries[newer], idx[newer], stamps[newer]
                 x, y, th = x[newer], y[newer], th[newer]
@@ -302,7 +302,7 @@ class ControllerNode:
             return
         if relayed == self._relayed:
             code = self.poses.update(pose)
-            if code == NEWER:
+            if code in (NEWER, SAME_AGAIN):
                 self.lag.add(rx_ns - pose.stamp_ns)
             elif code in ORDER_REASONS:
                 self.svc.rejects.add(f"Pose: {ORDER_REASONS[code]}", f"{key}: stamp_ns {pose.stamp_ns}, seq {pose.seq}")
@@ -317,9 +317,10 @@ class ControllerNode:
         entries, idx = self.inputs.accept_batch(batch, key, batch.pose_stamp_ns)
         if idx.size and relayed == self._relayed:
             codes = self.poses.update_batch(batch, entries, idx)
-            if (codes == NEWER).any():
+            used = taken(codes)
+            if used.any():
                 self.lag.add(rx_ns - batch.stamp_ns)
-            if not (codes == NEWER).all():
+            if not used.all():
                 count_order(self.svc.rejects, "PoseBatch", codes, key, batch.vehicle_ids, entries)
 
     def _on_impairment(self, msg: Impairment, key: str, rx_ns: int) -> None:

@@ -47,7 +47,8 @@ from services.nodes.mission_state import MissionState, load_state, save_state
 from services.nodes.relay import ImpairmentRelay
 from services.core.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, add_common_args
 from services.core.vehicle_input import (
-    LINK_OWNER_SERVICE, LINK_REPORT_MAX_AGE_S, NEWER, ORDER_REASONS, LinkOwners, LinkWatch, count_order, not_controlled_reason, order_code, order_codes,
+    CONFLICT, LINK_OWNER_SERVICE, LINK_REPORT_MAX_AGE_S, NEWER, ORDER_REASONS, SAME_AGAIN, LinkOwners, LinkWatch,
+    count_order, not_controlled_reason, order_code, order_codes, taken,
 )
 from services.nodes.view_check import ViewCheck
 
@@ -274,9 +275,11 @@ class MissionNode:
             code = order_code(int(last["pose_stamp_ns"][i]), (float(last["x_m"][i]), float(last["y_m"][i]),
                                                              float(last["theta_rad"][i])), int(last["pose_seq"][i]),
                               int(self._form[i]), pose.stamp_ns, (pose.x_m, pose.y_m, pose.theta_rad), pose.seq, 0)
-            if code != NEWER:
+            if code not in (NEWER, SAME_AGAIN):
                 if code in ORDER_REASONS:
                     self.svc.rejects.add(f"Pose: {ORDER_REASONS[code]}", f"{key}: stamp_ns {pose.stamp_ns}")
+                if code != CONFLICT:  # a pose the plant did publish (a re-send, a late one): the view check knows it
+                    self.view.on_pose(pose)
                 return
             self._form[i] = 0
             for name, value in (("pose_seq", pose.seq), ("pose_stamp_ns", pose.stamp_ns), ("x_m", pose.x_m),
@@ -300,9 +303,13 @@ class MissionNode:
                                 last["pose_seq"][idx], self._form[idx], batch.pose_stamp_ns[entries],
                                 (batch.x_m[entries], batch.y_m[entries], batch.theta_rad[entries]),
                                 batch.pose_seq[entries], 1)
-            newer = codes == NEWER
+            newer = taken(codes)
             if not newer.all():
                 count_order(self.svc.rejects, "PoseBatch", codes, key, batch.vehicle_ids, entries)
+                published = codes != CONFLICT  # the view check knows every pose the plant did publish
+                late = published & ~newer
+                if late.any():
+                    self.view.on_pose_batch(batch.pose_stamp_ns[entries[late]], idx[late], batch.pose_seq[entries[late]])
                 entries, idx = entries[newer], idx[newer]
                 if idx.size == 0:
                     return

@@ -39,7 +39,7 @@ from interfaces.messages import Command, CommandBatch, Pose, PoseBatch
 
 from services.core.service import Service
 from services.core.vehicle_input import (
-    CONFLICT, NEWER, ORDER_REASONS, VehicleInput, count_order, order_code, order_codes,
+    CONFLICT, NEWER, ORDER_REASONS, SAME_AGAIN, VehicleInput, count_order, order_code, order_codes, taken,
 )
 
 # The service names under which a plant side runs: the simulated plant (and any user backend)
@@ -195,7 +195,7 @@ class PlantPort:
             codes = order_codes(self.cmd_stamp_ns[j], (self._v[j], self._w[j], self._hold[j]), self._cmd_seq[j],
                                 self._form[j], np.full(j.shape, stamp_ns, dtype=np.int64), (vc, wc, hold), seq, 1)
             codes[(codes == CONFLICT) & hold] = NEWER  # stopping is always believed
-            newer, j_all = codes == NEWER, j
+            newer, j_all = taken(codes), j
             if not newer.all():
                 j, v, w, hold, vc, wc = j[newer], v[newer], w[newer], hold[newer], vc[newer], wc[newer]
             self._v[j], self._w[j], self._hold[j] = vc, wc, hold
@@ -223,7 +223,7 @@ class PlantPort:
                               int(self._cmd_seq[j]), int(self._form[j]), cmd.stamp_ns, (v, w, cmd.hold), cmd.seq, 0)
             if code == CONFLICT and cmd.hold:
                 code = NEWER  # stopping is always believed
-            if code != NEWER:
+            if code not in (NEWER, SAME_AGAIN):
                 if code in ORDER_REASONS:
                     self.svc.rejects.add(f"Command: {ORDER_REASONS[code]}", f"{self.ids[j]}: stamp_ns {cmd.stamp_ns}")
                 return

@@ -159,7 +159,7 @@ SUMMARY_KEYS = {
 }
 
 
-RECORDING_KEYS = {"applied_speeds", "controller_timing"}  # what only a recording has
+RECORDING_KEYS = {"applied_speeds", "controller_timing", "partial", "recording_starts_s"}  # what only a recording has
 
 
 @pytest.fixture(scope="module")
