@@ -34,7 +34,7 @@ from services.launch.watchdog import DEFAULT_WATCHDOG_S, Watchdog
 if TYPE_CHECKING:
     from services.launch.secure_profile import SecureProfile
 
-STOP_ORDER = ("controller", "bridge", "plant", "mavsim", "mission", "recorder", "router")
+STOP_ORDER = ("controller", "bridge", "plant", "mavsim", "mission", "foxglove", "ros2", "recorder", "router")
 MAX_BACKOFF_S = 8.0
 # Simulated time that stands still this long (wall s) while services run ends the run.
 SIM_TIME_STOPPED_S = 120.0
@@ -301,6 +301,10 @@ class Launcher:
         a, common = self.args, self.common()
         if a.record and not self._start_and_wait("recorder", ["record", "--out", a.record, *common]):
             return self._failed_start("recorder")
+        fox = getattr(a, "foxglove", None)  # lbcs up --foxglove [HOST:]PORT: the live view, from the start
+        if fox is not None and not self._start_and_wait("foxglove", ["foxglove", "--bind", f"{fox[0]}:{fox[1]}",
+                                                                     *common]):
+            return self._failed_start("foxglove")
         mission = ["mission", str(self.scenario_path), *common, "--mission-id", self.mission_id,
                    "--state-file", str(self.log_dir / "mission-state.json")]
         for flag, value in (("--xi", a.xi), ("--pos-sigma", a.pos_sigma), ("--delay-ms", a.delay_ms),
@@ -316,10 +320,25 @@ class Launcher:
         ctrl += ["--form", a.form] if a.form else []
         if not self._start_and_wait("controller", ctrl):
             return self._failed_start("controller")
+        if getattr(a, "ros2", False) and not self._start_and_wait("ros2", self._ros2_argv(common)):
+            return self._failed_start("ros2")
         if not a.quiet:
             print(f"lbcs up: all services running{self._running_note()} on {self.endpoint}, prefix "
                   f"{a.prefix} (logs in {self.log_dir})", flush=True)
         return self._follow()
+
+    def _ros2_argv(self, common: list[str]) -> list[str]:
+        """``lbcs ros2`` beside the system (``--ros2``): its ROS side as asked, or the default
+        (rmw_zenohd at 7447, or its own router when this system holds 7447: said once here)."""
+        from services.nodes.ros2.endpoints import resolve_ros_side
+
+        a = self.args
+        side = resolve_ros_side(tuple(a.ros_connect), tuple(a.ros_listen), (self.endpoint,))
+        if side.note and not a.quiet:
+            print(f"lbcs up: ROS 2: {side.note}", flush=True)
+        argv = ["ros2", *common, *(["--ros-domain-id", str(a.ros_domain_id)] if a.ros_domain_id is not None else [])]
+        argv += [x for ep in side.connect for x in ("--ros-connect", ep)]
+        return argv + [x for ep in side.listen for x in ("--ros-listen", ep)]
 
     def _start_and_wait(self, name: str, argv: list[str]) -> bool:
         self.start(name, argv)
@@ -346,7 +365,7 @@ class Launcher:
         return EXIT_USAGE if dead is not None and dead.proc.returncode == EXIT_USAGE else EXIT_FAILED
 
     # -- supervision ---------------------------------------------------------------------------
-    RESPAWN = frozenset({"controller", "plant", "mission", "recorder", "bridge"})
+    RESPAWN = frozenset({"controller", "plant", "mission", "recorder", "bridge", "foxglove", "ros2"})
     # Services given an --instance of this run (and watched by the watchdog).
     INSTANCED = frozenset({"controller", "plant", "mission", "recorder", "bridge"})
 
