@@ -73,7 +73,9 @@ def test_round_trip(cls: type) -> None:
     payload = encode(msg)
     assert decode(cls, payload) == msg
     data = msgpack.unpackb(payload, raw=False)
-    assert data["_t"] == cls.TYPE_NAME and data["_v"] == cls.SCHEMA_VERSION == 1
+    # version 2: the types that gained a sender's instance, a mission id or a progress counter (issue 20)
+    expected = 2 if cls.TYPE_NAME in ("Clock", "Health", "Impairment", "LinkHealth") else 1
+    assert data["_t"] == cls.TYPE_NAME and data["_v"] == cls.SCHEMA_VERSION == expected
     assert set(data) == {f.name for f in dataclasses.fields(cls)} | {"_t", "_v"}
 
 

@@ -20,7 +20,9 @@ def test_every_declared_message_is_listed_once_in_declaration_order() -> None:
                 if isinstance(v, type) and issubclass(v, Message) and v is not Message]
     assert list(MESSAGE_TYPES) == declared and len(MESSAGE_TYPES) == 14
     assert set(MESSAGE_TYPES_BY_NAME) == {cls.TYPE_NAME for cls in MESSAGE_TYPES}
-    assert all(cls.TYPE_NAME == cls.__name__ and cls.SCHEMA_VERSION == 1 for cls in MESSAGE_TYPES)
+    v2 = {"Clock", "Health", "Impairment", "LinkHealth"}  # issue 20: a sender's instance, a mission id, progress
+    assert all(cls.TYPE_NAME == cls.__name__ and cls.SCHEMA_VERSION == (2 if cls.__name__ in v2 else 1)
+               for cls in MESSAGE_TYPES)
 
 
 def test_constants_and_dataclass_shape() -> None:
