@@ -20,7 +20,10 @@ from typing import Any
 
 from interfaces import mavlink as mv
 from interfaces.mavlink import mavlink
+from interfaces.mavlink_time import TimeSync
 from interfaces.messages import LinkHealth
+
+from services.mavlink.vehicle_setup import KEEP, VehicleSetup  # noqa: F401 (KEEP re-exported)
 
 from services.core.service import Service
 
@@ -44,7 +47,9 @@ RECONNECT_MAX_S = 5.0            # backoff doubles up to this, and retries go on
 TELEMETRY_REREQUEST_S = 5.0      # a relay (MAVProxy) lowers our rates after ~10 s: ask again
 STATUSTEXT_BURST = 5             # STATUSTEXT lines logged per vehicle per window...
 STATUSTEXT_WINDOW_S = 10.0       # ...the rest are counted and summarised
-PARAM_TRIES = 5                  # PARAM_SET GUID_TIMEOUT attempts, 1 s each
+TIMESYNC_SYNCED_S = 1.0          # TIMESYNC request period once synchronised (MAVROS: 10 Hz max)
+TIMESYNC_UNSYNCED_S = 0.2        # ... and while not (at link-up, after a reboot or a jump)
+SIM_CLOCK_TOLERANCE_S = 0.025    # --sim-time: the Clock advances in plant steps (10-20 ms)
 
 
 @dataclass
@@ -71,7 +76,11 @@ class _State:
     rejected_positions: int = 0
     acks: dict[int, int] = field(default_factory=dict)
     params: dict[str, float] = field(default_factory=dict)
-    guid_timeout_ok: bool | None = None
+    guid_timeout_ok: bool | None = None   # the value asked for is confirmed (None: not yet asked)
+    guid_timeout_s: float = -1.0          # what the vehicle confirmed it has (-1: unknown)
+    guid_original_s: float | None = None  # what it had before this bridge changed it
+    boot_ms: int | None = None            # the latest telemetry time_boot_ms
+    reboots: int = 0
 
 
 class _SendStats:
@@ -133,6 +142,14 @@ class VehicleLink:
         self._last_reject_log = -math.inf
         self._text_window = (-math.inf, 0, 0)  # (window start, logged, suppressed)
         self.send_stats = _SendStats()
+        self.now_ns = svc.clock.now_ns     # the system clock poses are stamped in
+        # the autopilot's boot clock -> now_ns (guarded by lock); a simulated Clock ticks in steps
+        self.timesync = TimeSync(tolerance_s=SIM_CLOCK_TOLERANCE_S if opts.get("sim_time") else 0.002)
+        self._last_timesync_req = -math.inf
+        self._pose_time = "receipt"
+        self._last_telemetry_rx = -math.inf   # monotonic receipt of the last telemetry message
+        self._reboot_pending: tuple[int, int] | None = None  # (before, after) ms, until a heartbeat
+        self.setup = VehicleSetup(self)
         self.thread = threading.Thread(target=self._rx_loop, name=f"bridge-{self.vid}-rx", daemon=True)
         self.sender = threading.Thread(target=self._tx_loop, name=f"bridge-{self.vid}-tx", daemon=True)
 
@@ -235,16 +252,19 @@ class VehicleLink:
                     self._close()
                     self._schedule_reopen()
                 continue
+            self._parse_and_handle(conn, data, self.now_ns())
+
+    def _parse_and_handle(self, conn: Any, data: bytes, rx_ns: int) -> None:
+        try:
+            msgs = conn.mav.parse_buffer(data) or []
+        except Exception as exc:  # a parser error must not end the receive thread
+            self.svc.log.warning("%s: unparsable data: %r", self.vid, exc)
+            return
+        for msg in msgs:
             try:
-                msgs = conn.mav.parse_buffer(data) or []
-            except Exception as exc:  # a parser error must not end the receive thread
-                self.svc.log.warning("%s: unparsable data: %r", self.vid, exc)
-                continue
-            for msg in msgs:
-                try:
-                    self._handle(msg)
-                except Exception:
-                    self.svc.log.exception("%s: handling %s", self.vid, msg.get_type())
+                self._handle(msg, rx_ns)
+            except Exception:
+                self.svc.log.exception("%s: handling %s", self.vid, msg.get_type())
 
     def _schedule_reopen(self) -> None:
         self._next_open = time.monotonic() + self._backoff
@@ -260,7 +280,9 @@ class VehicleLink:
             self.svc.log.warning("%s: rejected %s (%d rejected so far; bound |x|,|y| <= %.0e m)",
                                  self.vid, what, n, POSITION_BOUND_M)
 
-    def _handle(self, msg: Any) -> None:
+    def _handle(self, msg: Any, rx_ns: int | None = None) -> None:
+        """One message from the link, received at ``rx_ns`` (system clock; default now)."""
+        rx_ns = self.now_ns() if rx_ns is None else rx_ns
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
             return
@@ -280,8 +302,11 @@ class VehicleLink:
                 old = (st.mode, st.armed)
                 st.mode, st.armed = int(msg.custom_mode), mv.is_armed(msg.base_mode)
                 up = not st.connected
+                reboot, self._reboot_pending = self._reboot_pending, None
             self._backoff = RECONNECT_MIN_S
             self._open_failures = 0
+            if reboot is not None:
+                self._on_reboot(*reboot)
             if up:
                 self._on_link_up()
             elif old != (st.mode, st.armed):
@@ -295,6 +320,9 @@ class VehicleLink:
             return
         if st.sysid is None or src != st.sysid:
             return
+        boot_ms = getattr(msg, "time_boot_ms", None)
+        if boot_ms is not None and mtype in ("ATTITUDE", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT"):
+            self._note_boot_ms(int(boot_ms))
         if mtype == "ATTITUDE":
             if not math.isfinite(msg.yaw):
                 self._reject(f"ATTITUDE yaw {msg.yaw}")
@@ -305,7 +333,7 @@ class VehicleLink:
             if not position_ok(msg.x, msg.y):
                 self._reject(f"LOCAL_POSITION_NED ({msg.x}, {msg.y})")
                 return
-            self._publish_pose(msg.x, msg.y)
+            self._publish_pose(msg.x, msg.y, msg.time_boot_ms, rx_ns)
         elif mtype == "GLOBAL_POSITION_INT" and self.opts["position"] == "global":
             lat, lon = msg.lat * 1e-7, msg.lon * 1e-7
             if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
@@ -319,7 +347,9 @@ class VehicleLink:
             if st.att_yaw is None and msg.hdg != 65535:
                 with self.lock:
                     st.att_yaw = mv.wrap_pi(math.radians(msg.hdg * 0.01))
-            self._publish_pose(x_n, y_e)
+            self._publish_pose(x_n, y_e, msg.time_boot_ms, rx_ns)
+        elif mtype == "TIMESYNC":
+            self._on_timesync(int(msg.tc1), int(msg.ts1), rx_ns)
         elif mtype == "COMMAND_ACK":
             with self.lock:
                 st.acks[msg.command] = msg.result
@@ -347,9 +377,86 @@ class VehicleLink:
             suppressed += 1
         self._text_window = (start, logged, suppressed)
 
-    def _publish_pose(self, x_n: float, y_e: float) -> None:
-        """Keep the position (ENU, stamped with the wall time of receipt) for the next sample."""
-        stamp_ns = time.time_ns()
+    # ---- time: TIMESYNC and time_boot_ms (interfaces.mavlink_time) -------------------------
+    def _on_timesync(self, tc1: int, ts1: int, rx_ns: int) -> None:
+        if tc1 == 0:  # the autopilot asks (GCS_MAVLINK::send_timesync): answer as MAVROS does
+            self._send(lambda c: c.mav.timesync_send(self.now_ns(), ts1))
+            return
+        with self.lock:
+            verdict = self.timesync.on_reply(tc1, ts1, rx_ns)
+            rtt = self.timesync.rtt_ns
+        if verdict == "synced":
+            self.svc.log.info("%s: autopilot clock mapped by TIMESYNC (round trip %.1f ms)", self.vid,
+                              (rtt or 0) * 1e-6)
+        elif verdict == "resynced":
+            self.svc.log.warning("%s: the autopilot's clock jumped: TIMESYNC mapping rebuilt", self.vid)
+        if verdict in ("synced", "resynced"):
+            self.publish_link(force=True)
+
+    def _request_timesync(self, now: float) -> None:
+        with self.lock:
+            synced = self.timesync.synced
+        period = TIMESYNC_SYNCED_S if synced else TIMESYNC_UNSYNCED_S
+        if now - self._last_timesync_req < period:
+            return
+        self._last_timesync_req = now
+        with self.lock:
+            ts1 = self.timesync.request(self.now_ns())
+        self._send(lambda c: c.mav.timesync_send(0, ts1))
+
+    def _note_boot_ms(self, boot_ms: int) -> None:
+        """A reboot shows as time_boot_ms going back. The vehicle is disarmed from then on (zero
+        targets at once); it is named with the mode of the first heartbeat after the reboot
+        (the one that came before this message if it is newer than the last telemetry)."""
+        now = time.monotonic()
+        with self.lock:
+            rebooted = self.timesync.on_boot_ms(boot_ms)
+            before, self.st.boot_ms = self.st.boot_ms, boot_ms
+            heard_since = self.st.last_hb is not None and self.st.last_hb > self._last_telemetry_rx
+            self._last_telemetry_rx = now
+            if not rebooted:
+                return
+            self.st.armed = False
+            self.st.sent_v = self.st.sent_w = 0.0
+            if not heard_since:
+                self._reboot_pending = (before or 0, boot_ms)
+                return
+        self._on_reboot(before or 0, boot_ms)
+
+    def _on_reboot(self, before_ms: int, after_ms: int) -> None:
+        """The autopilot restarted: it is disarmed, in its initial mode, with default stream
+        rates. Name it at once (log, LinkHealth.reboots); set it up again."""
+        st = self.st
+        with self.lock:
+            st.reboots += 1
+        rearm = self.opts["rearm_after_reboot"]
+        self.svc.log.warning("%s: autopilot REBOOTED (time_boot_ms %.1f s -> %.1f s; reboot %d): back in "
+                             "%s, %s; %s", self.vid, before_ms * 1e-3, after_ms * 1e-3, st.reboots,
+                             mv.mode_name(st.mode), "armed" if st.armed else "disarmed",
+                             "re-entering GUIDED and re-arming (--rearm-after-reboot)" if rearm
+                             else "not re-armed (only with --rearm-after-reboot)")
+        with self.lock:
+            st.sent_v = st.sent_w = 0.0
+            st.guid_timeout_ok = None if self.setup.guid_wanted() is not None else st.guid_timeout_ok
+        self._last_timesync_req = -math.inf
+        self._request_telemetry()
+        self.publish_link(force=True)
+        threading.Thread(target=self.setup.run, args=(rearm,), name=f"bridge-{self.vid}-reboot",
+                         daemon=True).start()
+
+    def _publish_pose(self, x_n: float, y_e: float, boot_ms: int, rx_ns: int) -> None:
+        """Keep the position (ENU) for the next sample, stamped when the autopilot sent it (its
+        time_boot_ms mapped by TIMESYNC), or at receipt while the mapping is not there."""
+        with self.lock:
+            mapped = self.timesync.stamp_ns(boot_ms, rx_ns)
+        stamp_ns = rx_ns if mapped is None else mapped
+        pose_time = "receipt" if mapped is None else "timesync"
+        if pose_time != self._pose_time:
+            self._pose_time = pose_time
+            if pose_time == "receipt":
+                self.svc.log.warning("%s: poses stamped at receipt (no TIMESYNC mapping): their age "
+                                     "leaves out the link delay", self.vid)
+            self.publish_link(force=True)
         x_e, y_n, _ = mv.ned_to_enu(x_n, y_e, 0.0)
         with self.lock:
             yaw = self.st.att_yaw
@@ -379,48 +486,25 @@ class VehicleLink:
             self.svc.log.warning("%s: link back (mode %s, %s)", self.vid, mv.mode_name(st.mode),
                                  "armed" if st.armed else "disarmed")
         self._request_telemetry()
+        self._last_timesync_req = -math.inf
         self.publish_link(force=True)
         first = not self.setup_done
         self.setup_done = True
-        if (first and (self.opts["guided"] or self.opts["arm"])) or self.opts["guid_timeout_s"] is not None:
-            # off the receive thread: these wait for acks that this thread delivers
-            threading.Thread(target=self._setup, args=(first,), name=f"bridge-{self.vid}-setup",
-                             daemon=True).start()
+        # off the receive thread: these wait for answers that this thread delivers
+        threading.Thread(target=self.setup.run, args=(first,), name=f"bridge-{self.vid}-setup",
+                         daemon=True).start()
 
-    def _setup(self, first: bool) -> None:
-        if self.opts["guid_timeout_s"] is not None:
-            self._set_guid_timeout(float(self.opts["guid_timeout_s"]))
-        if first and (self.opts["guided"] or self.opts["arm"]):
-            self._guided_and_arm()
-
-    def _set_guid_timeout(self, value: float) -> bool:
-        """PARAM_SET GUID_TIMEOUT, confirmed by the PARAM_VALUE the vehicle answers with."""
-        sysid = self.st.sysid
-        for _ in range(PARAM_TRIES):
-            with self.lock:
-                self.st.params.pop("GUID_TIMEOUT", None)
-            self._send(mv.param_set, sysid, "GUID_TIMEOUT", value)
-            deadline = time.monotonic() + 1.0
-            while time.monotonic() < deadline and not self.svc.stop.is_set():
-                with self.lock:
-                    got = self.st.params.get("GUID_TIMEOUT")
-                if got is not None:
-                    ok = abs(got - value) < 1e-3
-                    with self.lock:
-                        self.st.guid_timeout_ok = ok
-                    if ok:
-                        self.svc.log.info("%s: GUID_TIMEOUT = %g s (confirmed by PARAM_VALUE)", self.vid, got)
-                    else:
-                        self.svc.log.error("%s: GUID_TIMEOUT is %g s, not %g s", self.vid, got, value)
-                    return ok
-                self.svc.stop.wait(0.02)
-            if self.svc.stop.is_set():
-                return False
-        with self.lock:
-            self.st.guid_timeout_ok = False
-        self.svc.log.error("%s: GUID_TIMEOUT not confirmed (no PARAM_VALUE; firmware without the "
-                           "parameter stops after a fixed 3 s)", self.vid)
-        return False
+    def _read_once(self, conn: Any, timeout_s: float) -> None:
+        """Read and handle what the link has within timeout_s (only with the receive thread stopped)."""
+        try:
+            ready, _, _ = select.select([conn.fd], [], [], timeout_s)
+            if not ready:
+                return
+            data = conn.port.recv(65536) if self.tcp else conn.recv()
+        except (OSError, ValueError, BlockingIOError):
+            return
+        if data:
+            self._parse_and_handle(conn, data, self.now_ns())
 
     def _request_telemetry(self) -> None:
         self._last_telemetry_req = time.monotonic()
@@ -433,39 +517,6 @@ class VehicleLink:
                else mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT]
         for mid in ids:
             self._send(mv.set_message_interval, sysid, mid, hz)
-
-    def _command_until(self, command: int, send, done, what: str, tries: int = 5) -> bool:
-        """Send a command until it is acked ACCEPTED or ``done()`` holds (seen in a heartbeat);
-        a few tries, 1.5 s each."""
-        for _ in range(tries):
-            if self.svc.stop.is_set():
-                return False
-            with self.lock:
-                self.st.acks.pop(command, None)
-            send()
-            deadline = time.monotonic() + 1.5
-            while time.monotonic() < deadline and not self.svc.stop.is_set():
-                with self.lock:
-                    result = self.st.acks.get(command)
-                if done() or result == mavlink.MAV_RESULT_ACCEPTED:
-                    self.svc.log.info("%s: %s", self.vid, what)
-                    return True
-                if result not in (None, mavlink.MAV_RESULT_IN_PROGRESS):
-                    self.svc.log.error("%s: %s refused (MAV_RESULT %d)", self.vid, what, result)
-                    return False
-                self.svc.stop.wait(0.02)
-        self.svc.log.error("%s: %s: no confirmation", self.vid, what)
-        return False
-
-    def _guided_and_arm(self) -> None:
-        sysid = self.st.sysid
-        ok = self._command_until(mavlink.MAV_CMD_DO_SET_MODE,
-                                 lambda: self._send(mv.set_mode_command, sysid, mv.GUIDED),
-                                 lambda: self.st.mode == mv.GUIDED, "mode GUIDED")
-        if ok and self.opts["arm"]:
-            self._command_until(mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
-                                lambda: self._send(mv.arm_command, sysid, True),
-                                lambda: self.st.armed, "armed")
 
     # ---- commands ----------------------------------------------------------------------------
     def set_command(self, v_m_s: float, w_rad_s: float, why: str) -> None:
@@ -488,12 +539,15 @@ class VehicleLink:
                 why = f"mode {mv.mode_name(st.mode)}"
             elif not st.armed:
                 why = "disarmed"
+            elif self.setup.guid_wanted() is not None and not st.guid_timeout_ok:
+                why = "GUID_TIMEOUT not confirmed"
             elif stalled:
                 why = "bridge loop stalled"
             else:
                 why = st.cmd_why
             v, w = (st.cmd_v, st.cmd_w) if not why else (0.0, 0.0)
-            if why != st.holding and why not in ("no command", "hold", "no link"):
+            quiet = ("no command", "hold", "no link", "GUID_TIMEOUT not confirmed")  # logged elsewhere
+            if why != st.holding and why not in quiet:
                 if why:
                     self.svc.log.warning("%s: sending zero targets (%s)", self.vid, why)
                 elif st.holding:
@@ -532,8 +586,10 @@ class VehicleLink:
             self._mark_down(f"no heartbeat for {age:.1f} s")
             if self.tcp:
                 self._reopen.set()  # the receive thread closes and reopens: it owns the socket
-        elif connected and now - self._last_telemetry_req >= TELEMETRY_REREQUEST_S:
-            self._request_telemetry()
+        elif connected:
+            if now - self._last_telemetry_req >= TELEMETRY_REREQUEST_S:
+                self._request_telemetry()
+            self._request_timesync(now)
         self.publish_link()
 
     def publish_link(self, force: bool = False) -> None:
@@ -541,22 +597,31 @@ class VehicleLink:
         st = self.st
         with self.lock:
             age = -1.0 if st.last_hb is None else now - st.last_hb
-            state = (st.connected, st.mode, st.armed, st.sysid)
+            rtt = self.timesync.rtt_ns
+            state = (st.connected, st.mode, st.armed, st.sysid, st.guid_timeout_s, self._pose_time,
+                     st.reboots)
             if not force and state == self._last_link_state and now - self._last_link_pub < 1.0:
                 return
             self._last_link_state, self._last_link_pub = state, now
         pub = self.link_pub
-        pub.publish(stamp_ns=time.time_ns(), vehicle_id=self.vid,
+        pub.publish(stamp_ns=self.now_ns(), vehicle_id=self.vid,
                     connected=state[0], heartbeat_age_s=float(age),
                     mode=mv.mode_name(state[1]) if state[1] >= 0 else "UNKNOWN",
-                    armed=state[2], system_id=int(state[3] or 0), instance=self.svc.instance)
+                    armed=state[2], system_id=int(state[3] or 0), guid_timeout_s=float(state[4]),
+                    pose_time=state[5], timesync_rtt_s=-1.0 if rtt is None else rtt * 1e-9,
+                    reboots=int(state[6]), rearm_after_reboot=bool(self.opts["rearm_after_reboot"]),
+                    instance=self.svc.instance)
 
     def detail(self) -> str:
         st = self.st
         link = "up" if st.connected else "down"
         extra = f",hold={st.holding.replace(' ', '_')}" if st.holding else ""
         bad = f",rejected={st.rejected_positions}" if st.rejected_positions else ""
-        return f"{self.vid}:{link}{extra}{bad}"
+        c = self.timesync.counts
+        sync = "" if self._pose_time == "timesync" else ",t=receipt"
+        sync += f",timesync_rejected={c.rejected()}" if c.rejected() else ""
+        sync += f",reboots={st.reboots}" if st.reboots else ""
+        return f"{self.vid}:{link}{extra}{bad}{sync}"
 
     def stop_vehicle(self) -> None:
         """Zero targets (and HOLD / disarm as asked) on the way out."""
