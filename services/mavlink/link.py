@@ -609,7 +609,8 @@ class VehicleLink:
                     mode=mv.mode_name(state[1]) if state[1] >= 0 else "UNKNOWN",
                     armed=state[2], system_id=int(state[3] or 0), guid_timeout_s=float(state[4]),
                     pose_time=state[5], timesync_rtt_s=-1.0 if rtt is None else rtt * 1e-9,
-                    reboots=int(state[6]), rearm_after_reboot=bool(self.opts["rearm_after_reboot"]))
+                    reboots=int(state[6]), rearm_after_reboot=bool(self.opts["rearm_after_reboot"]),
+                    instance=self.svc.instance)
 
     def detail(self) -> str:
         st = self.st

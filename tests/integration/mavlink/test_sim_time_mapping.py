@@ -23,6 +23,8 @@ DELAY_MS = 150
 @pytest.mark.timeout(90)
 def test_bridge_under_sim_time_stamps_poses_in_the_simulated_clock(bus):
     clock_pub = bus.publisher(bus.keys.clock, Clock)
+    # A Clock is followed only from a live plant that names itself (issue 20): this test is that plant.
+    plant_token = bus.session.liveliness().declare_token(bus.keys.alive("plant", "test-clock"))
     t0, wall0_ns = time.monotonic(), time.time_ns()
     stop = threading.Event()
 
@@ -31,7 +33,7 @@ def test_bridge_under_sim_time_stamps_poses_in_the_simulated_clock(bus):
 
     def tick() -> None:
         while not stop.wait(0.01):
-            clock_pub.put(Clock(seq=0, stamp_ns=sim_now_ns(), speedup=1.0, paused=False))
+            clock_pub.put(Clock(seq=0, stamp_ns=sim_now_ns(), speedup=1.0, paused=False, instance="test-clock"))
 
     ticker = threading.Thread(target=tick, daemon=True)
     ticker.start()
@@ -64,3 +66,4 @@ def test_bridge_under_sim_time_stamps_poses_in_the_simulated_clock(bus):
     finally:
         stop.set()
         ticker.join(2)
+        plant_token.undeclare()
