@@ -257,7 +257,7 @@ class Mission(Message):
         return None
 
 
-@message("Impairment", version=1)
+@message("Impairment", version=2)
 class Impairment(Message):
     """Impairment levels of the live pose path and the paper's measurement noise."""
 
@@ -271,6 +271,8 @@ class Impairment(Message):
     jitter_ms: float = spec("Std-dev of random extra delay, ms.", lo=0.0)
     drop_prob: float = spec("Probability of dropping each pose, in [0, 1].", lo=0.0, hi=1.0)
     seed: int = spec("Seed of the impairment random generator.", lo=0, hi=UINT64_MAX)
+    mission_id: str = spec("Mission these levels are in force for (the mission service's id); empty in "
+                           "a request. A controller takes levels only of its own mission.", default="")
 
     @property
     def pose_path_impaired(self) -> bool:
@@ -305,7 +307,7 @@ class MissionStatus(Message):
         return None
 
 
-@message("Clock", version=1)
+@message("Clock", version=2)
 class Clock(Message):
     """Simulated clock, published by a simulating plant; stamp_ns is the simulated time."""
 
@@ -313,9 +315,11 @@ class Clock(Message):
     stamp_ns: int = _stamp()
     speedup: float = spec("Simulated seconds per wall second (> 0).", lo=0.0, lo_open=True)
     paused: bool = spec("True while simulated time is frozen.")
+    instance: str = spec("Instance of the plant publishing it, as in its liveliness token "
+                         "alive/plant/<instance>: receivers follow one plant's clock.", default="")
 
 
-@message("Health", version=1)
+@message("Health", version=2)
 class Health(Message):
     """Periodic health report of one service instance."""
 
@@ -329,9 +333,13 @@ class Health(Message):
     rejected_by_reason: dict[str, int] = spec("Rejections per reason key.", lo=0, hi=UINT64_MAX, max_items=256)
     rate_hz: float = spec("Main loop or message rate, Hz.", lo=0.0)
     detail: str = spec("Free text.")
+    progress: int = spec("Iterations of the service's main loop (tick, physics step, judge loop...): "
+                         "only a working loop advances it; 0 = the service does not report progress "
+                         "(a launcher's watchdog restarts a service whose progress stops).",
+                         lo=0, hi=UINT64_MAX, default=0)
 
 
-@message("LinkHealth", version=2)
+@message("LinkHealth", version=3)
 class LinkHealth(Message):
     """State of the MAVLink link to one vehicle (published by the MAVLink bridge)."""
 
@@ -359,6 +367,9 @@ class LinkHealth(Message):
                         lo=0, hi=UINT64_MAX, default=0)
     rearm_after_reboot: bool = spec("True when the bridge re-enters GUIDED and re-arms this vehicle "
                                     "after a reboot (lbcs bridge --rearm-after-reboot).", default=False)
+    instance: str = spec("Instance of the bridge publishing it, as in its liveliness token "
+                         "alive/bridge/<instance>: only the bridge that serves the vehicle is believed.",
+                         default="")
 
 
 # Version 2: the safety layer's fields.
@@ -384,7 +395,8 @@ class MissionOutcome(Message):
                                       "-1 if unknown.", lo=-1.0)
     min_separation_m: float = spec("Smallest centre-to-centre distance seen, m; -1 if unknown.", lo=-1.0)
     collisions: int = spec("Number of collisions.", lo=0, hi=UINT64_MAX)
-    restarts: int = spec("Restarts of this mission service seen (0 for the first instance).",
+    restarts: int = spec("Restarts of this mission service that carried its statistics over (0 for "
+                         "the first instance; see docs/summaries.md).",
                          lo=0, hi=UINT64_MAX)
     safety_filter: str = spec("Whether the controller ran the safety layer, as its statuses said: "
                               "'on', 'off' (--no-safety-filter), 'mixed' (a restarted controller "

@@ -22,13 +22,16 @@ from typing import TYPE_CHECKING
 
 import zenoh
 
-from interfaces.messages import ControllerStatus, MissionOutcome, MissionStatus
+from interfaces import discovery
+from interfaces.messages import ControllerStatus, Health, Impairment, MissionOutcome, MissionStatus, ParamChange
 from interfaces.scenario import ScenarioError, load_scenario
-from interfaces.session import SessionConfig, SessionOpenError, open_session, subscribe_typed
+from interfaces.session import SessionConfig, SessionConfigError, SessionOpenError, open_session, subscribe_typed
 from interfaces.codec import RejectCounter
 from interfaces.keys import Keys
 
 from services.core.service import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
+from services.launch.progress import RunTimeChanges, TimeLeft, outcome_line
+from services.launch.watchdog import DEFAULT_WATCHDOG_S, Watchdog
 
 if TYPE_CHECKING:
     from services.launch.secure_profile import SecureProfile
@@ -45,6 +48,8 @@ class Child:
     proc: subprocess.Popen
     log_path: Path
     argv: list[str] = field(default_factory=list)
+    instance: str = ""  # its --instance (its liveliness token, its Health)
+    killed_why: str = ""  # the launcher killed it (the watchdog): why, for the restart's reason
 
 
 @dataclass
@@ -92,19 +97,30 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def port_is_free(host: str, port: int) -> bool:
+    """Whether a listener can bind ``host:port`` now. With SO_REUSEADDR, as Zenoh binds its
+    listeners: the TIME_WAIT sockets a run just ended leaves on its port do not count (without
+    it the probe said "taken" right after every run whose side closed first)."""
+    family = socket.AF_INET6 if ":" in host.strip("[]") else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host.strip("[]"), port))
+        except OSError:
+            return False
+    return True
+
+
 def pick_endpoint(wanted: str) -> tuple[str, int]:
     """``wanted`` (a tcp/HOST:PORT endpoint) if its port is free, else the same host on a free port."""
     host, _, port_text = wanted.rpartition("/")[2].rpartition(":")
     port = int(port_text)
-    try:
-        with socket.socket() as s:
-            s.bind((host.strip("[]"), port))
+    if port == 0 or port_is_free(host, port):
         return wanted, port
-    except OSError:
-        other = free_port()
-        print(f"lbcs up: {wanted} is taken (another lbcs up?); listening on tcp/{host}:{other} instead: "
-              f"give other commands --connect tcp/{host}:{other}", file=sys.stderr, flush=True)
-        return f"tcp/{host}:{other}", other
+    other = free_port()
+    print(f"lbcs up: {wanted} is taken (another lbcs up, or another program); listening on tcp/{host}:{other} "
+          "instead (other lbcs commands find it with no flag)", file=sys.stderr, flush=True)
+    return f"tcp/{host}:{other}", other
 
 
 class Launcher:
@@ -127,6 +143,27 @@ class Launcher:
         self.speed = SpeedTracker()
         self.t0 = time.monotonic()
         self.secure: SecureProfile | None = None  # with --secure
+        # This run's identity: its mission id (the scenario's, plus the run) and its services'
+        # instances; a message of another mission or instance on the prefix (a replay, another
+        # lbcs up) is not this run's, and is ignored and named.
+        self.run_id = f"{stamp}-{os.getpid():x}"
+        self.mission_id = f"{_scenario_mission_id(scenario_path)}.{self.run_id}"
+        self.watchdog = Watchdog(getattr(args, "watchdog", DEFAULT_WATCHDOG_S))
+        self.foreign: dict[str, int] = {}  # mission ids not ours seen, and how often
+        self._warned: set[tuple[str, str]] = set()
+        self._banked_missed = 0  # missed ticks of controllers that were restarted
+        self._starts: dict[str, int] = {}
+        self.changes = RunTimeChanges()  # impairments and parameter changes, for the progress line
+        self.time_left = self._time_left(scenario_path)
+        self.stopped_by: int = signal.SIGINT  # the signal that stopped the run (on_signal)
+
+    @staticmethod
+    def _time_left(path: Path) -> TimeLeft | None:
+        try:
+            scn = load_scenario(path)
+        except Exception:  # checked by the caller; a launcher without an estimate still runs
+            return None
+        return TimeLeft(scn.landmarks[:, :2], scn.target[:2])
 
     # -- processes -----------------------------------------------------------------------------
     def common(self) -> list[str]:
@@ -139,12 +176,17 @@ class Launcher:
         full = list(argv)
         if self.secure is not None and name != "router" and name != "mavsim":
             full += self.secure.service_args(name)  # its own role's certificate and password
+        instance = ""
+        if name in self.INSTANCED:
+            self._starts[name] = self._starts.get(name, 0) + 1
+            instance = f"{name}-{self.run_id}-{self._starts[name]}"
+            full += ["--instance", instance]
         cmd = [sys.executable, "-m", "services.cli", *full]
         log = open(log_path, "ab")
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
         log.close()
-        child = Child(name, proc, log_path, list(argv))  # as asked: a restart adds the role again
+        child = Child(name, proc, log_path, list(argv), instance)  # as asked: a restart adds the role again
         self.children.append(child)
         return child
 
@@ -185,15 +227,51 @@ class Launcher:
                 self.alive.add(name)
             self._alive_cond.notify_all()
 
+    def _ours(self, mission_id: str, what: str) -> bool:
+        if mission_id == self.mission_id:
+            return True
+        n = self.foreign[mission_id] = self.foreign.get(mission_id, 0) + 1
+        if n == 1:
+            print(f"lbcs up: warning: {what} of another mission or run on prefix {self.args.prefix} "
+                  f"(mission id {mission_id!r}, this run's is {self.mission_id!r}): a replay or another "
+                  f"lbcs up? ignored", file=sys.stderr, flush=True)
+        return False
+
     def _on_status(self, msg: MissionStatus, key: str, rx_ns: int) -> None:
-        self.status = msg
-        self.speed.add(time.monotonic(), msg.elapsed_s)
+        if self._ours(msg.mission_id, "a MissionStatus"):
+            self.status = msg
+            self.speed.add(time.monotonic(), msg.elapsed_s)
 
     def _on_outcome(self, msg: MissionOutcome, key: str, rx_ns: int) -> None:
-        self.outcome = msg
+        if self._ours(msg.mission_id, "a MissionOutcome"):
+            self.outcome = msg
 
     def _on_ctrl_status(self, msg: ControllerStatus, key: str, rx_ns: int) -> None:
-        self.ctrl_status = msg
+        if self._ours(msg.mission_id, "a ControllerStatus"):
+            self.ctrl_status = msg
+            st = self.status
+            if self.time_left is not None and st is not None:
+                self.time_left.add(st.elapsed_s, msg.subsystem, (msg.centroid_x_m, msg.centroid_y_m))
+
+    def _on_impairment(self, msg: Impairment, key: str, rx_ns: int) -> None:
+        if not msg.mission_id or self._ours(msg.mission_id, "an Impairment"):
+            self.changes.on_impairment(msg)
+
+    def _on_param(self, msg: ParamChange, key: str, rx_ns: int) -> None:
+        if self._ours(msg.mission_id, "a ParamChange"):
+            self.changes.on_param(msg, self.status.elapsed_s if self.status else 0.0)
+
+    def _on_health(self, msg: Health, key: str, rx_ns: int) -> None:
+        """The watchdog's input, and the rejections of our services, named once each."""
+        child = next((c for c in self.children if c.instance == msg.instance), None)
+        if child is None:
+            return  # not a service of this run (a replayed Health, another run's)
+        self.watchdog.on_health(msg.instance, msg.progress, time.monotonic())
+        for reason, n in msg.rejected_by_reason.items():
+            if (msg.service, reason) not in self._warned and not reason.startswith("handler_error"):
+                self._warned.add((msg.service, reason))
+                print(f"lbcs up: warning: {msg.service} rejected input: {reason!r} ({n} so far; see its "
+                      f"health or log)", file=sys.stderr, flush=True)
 
     # -- main ----------------------------------------------------------------------------------
     def _subscriptions(self, session) -> list:
@@ -205,7 +283,10 @@ class Launcher:
                 subscribe_typed(session, self.keys.mission_outcome, MissionOutcome, self._on_outcome,
                                 RejectCounter()),
                 subscribe_typed(session, self.keys.controller_status, ControllerStatus,
-                                self._on_ctrl_status, RejectCounter())]
+                                self._on_ctrl_status, RejectCounter()),
+                subscribe_typed(session, self.keys.impairment, Impairment, self._on_impairment, RejectCounter()),
+                subscribe_typed(session, self.keys.param, ParamChange, self._on_param, RejectCounter()),
+                subscribe_typed(session, self.keys.health_all, Health, self._on_health, RejectCounter())]
 
     def run(self) -> int:
         if getattr(self.args, "secure", False):
@@ -243,14 +324,36 @@ class Launcher:
         except SessionOpenError as exc:  # says why in one line
             print(f"lbcs up: {exc}", file=sys.stderr)
             return EXIT_FAILED
+        except SessionConfigError as exc:  # cannot listen there
+            print(f"lbcs up: error: {exc}", file=sys.stderr)
+            return EXIT_USAGE
         with session:
             subs = self._subscriptions(session)
+            registration = self._register()
             try:
                 return self._run_services()
             finally:
                 self.stop_all()
                 for sub in subs:
                     sub.undeclare()
+                if registration is not None:
+                    registration.close()
+
+    def _register(self) -> discovery.Registration | None:
+        """The runtime file by which every other command finds this system (with no flag)."""
+        prefix = self.args.prefix
+        for other in discovery.others_with_prefix(prefix):
+            print(f"lbcs up: another system runs with prefix {prefix} ({other.describe()}); commands "
+                  "without --connect will ask which one is meant: give this one its own --prefix",
+                  file=sys.stderr, flush=True)
+        kept = self.secure.directory if self.secure is not None and self.secure.keep else None
+        try:
+            return discovery.register("up", self.endpoint, prefix, secure=self.secure is not None,
+                                      credentials=str(kept) if kept else None)
+        except OSError as exc:  # the system runs all the same; others then need --connect
+            print(f"lbcs up: cannot write the runtime file in {discovery.runtime_dir()} ({exc}); other "
+                  f"commands need --connect {self.endpoint}", file=sys.stderr, flush=True)
+            return None
 
     def _run_services(self) -> int:
         """Recorder, mission, the plant side, then the controller; each up before the next."""
@@ -261,7 +364,8 @@ class Launcher:
         if fox is not None and not self._start_and_wait("foxglove", ["foxglove", "--bind", f"{fox[0]}:{fox[1]}",
                                                                      *common]):
             return self._failed_start("foxglove")
-        mission = ["mission", str(self.scenario_path), *common]
+        mission = ["mission", str(self.scenario_path), *common, "--mission-id", self.mission_id,
+                   "--state-file", str(self.log_dir / "mission-state.json")]
         for flag, value in (("--xi", a.xi), ("--pos-sigma", a.pos_sigma), ("--delay-ms", a.delay_ms),
                             ("--jitter-ms", a.jitter_ms), ("--drop", a.drop)):
             if value is not None:
@@ -323,6 +427,30 @@ class Launcher:
 
     # -- supervision ---------------------------------------------------------------------------
     RESPAWN = frozenset({"controller", "plant", "mission", "recorder", "bridge", "foxglove", "ros2"})
+    # Services given an --instance of this run (and watched by the watchdog).
+    INSTANCED = frozenset({"controller", "plant", "mission", "recorder", "bridge"})
+
+    def _watch(self) -> None:
+        """Kill a service that made no progress for --watchdog seconds; _supervise restarts it."""
+        now = time.monotonic()
+        for child in self.children:
+            if child.instance and not child.killed_why and child.proc.poll() is None \
+                    and self.watchdog.hung(child.instance, now):
+                stalled = self.watchdog.stalled_s(child.instance, now)
+                child.killed_why = f"watchdog: no progress for {stalled:.1f} s"
+                print(f"lbcs up: {child.name} made no progress for {stalled:.1f} s (hung: stopped, "
+                      f"deadlocked or blocked); killing it (--watchdog {self.watchdog.timeout_s:g})",
+                      file=sys.stderr, flush=True)
+                try:
+                    os.killpg(child.proc.pid, signal.SIGKILL)  # a stopped process takes no SIGTERM
+                except OSError:
+                    child.proc.kill()
+
+    def _stalled_note(self) -> str:
+        """Services not progressing for more than half the watchdog time, for the progress line."""
+        now, half = time.monotonic(), self.watchdog.timeout_s / 2
+        late = [(c.name, self.watchdog.stalled_s(c.instance, now)) for c in self.children if c.instance]
+        return "".join(f"  {name} not progressing {t:.0f} s" for name, t in late if half > 0 and t > half)
 
     def _respawn_argv(self, child: Child) -> list[str]:
         """The argv of a restart: a recorder writes a new file (the old one stays readable)."""
@@ -340,7 +468,11 @@ class Launcher:
         now = time.monotonic()
         for child in [c for c in self.children if c.proc.poll() is not None]:
             self.children.remove(child)
-            why = exit_reason(child.proc.returncode)
+            self.watchdog.forget(child.instance)
+            why = child.killed_why or exit_reason(child.proc.returncode)
+            if child.name == "controller" and self.ctrl_status is not None:
+                self._banked_missed += self.ctrl_status.missed_ticks  # its successor counts from 0
+                self.ctrl_status = None
             count = sum(r.service == child.name for r in self.restarts)
             if self.args.no_respawn or child.name not in self.RESPAWN:
                 return f"{child.name} {why}; see {child.log_path}"
@@ -365,11 +497,12 @@ class Launcher:
         line = (f"t={st.elapsed_s:7.1f}s  landmark {min(st.landmark_index, st.n_landmarks + 1)}"
                 f"/{st.n_landmarks + 1}  distance {st.distance_to_target_m:8.2f} m  "
                 f"min sep {sep} m  collisions {st.collisions}")
-        if (x := self.speed.achieved) is not None and self._sim_time:
-            line += f"  x{x:.1f} (asked {self.args.speedup:g})"
+        achieved = self.speed.achieved if self._sim_time else None
+        if achieved is not None:
+            line += f"  x{achieved:.1f} (asked {self.args.speedup:g})"
         cs = self.ctrl_status
         if cs is not None:
-            line += f"  missed ticks {cs.missed_ticks}"
+            line += f"  missed ticks {cs.missed_ticks + self._banked_missed}"
             ages = [a for a in cs.pose_age_ns if a >= 0]
             if ages:
                 line += f"  pose age max {max(ages) * 1e-6:.0f} ms"
@@ -378,31 +511,45 @@ class Launcher:
             line += _safety_note(cs)
         if self.restarts:
             line += f"  restarts {len(self.restarts)}"
+        changes = self.changes.text()
+        if changes:
+            line += f"  {changes}"
+        estimate = self.time_left.estimate() if self.time_left is not None and st.state == "running" else None
+        if estimate is not None:
+            line += f"  {estimate.text(achieved if self._sim_time else 1.0)}"
+        line += self._stalled_note()
         return line + (f"  [{st.reason}]" if st.reason else "")
 
     @property
     def _sim_time(self) -> bool:
         return "--sim-time" in self.common()
 
+    def on_signal(self, signum: int, frame: object = None) -> None:
+        """SIGINT (Ctrl-C) or SIGTERM: end the run in order, saying how far it got."""
+        self.stopped_by = signum
+        self.stop.set()
+
     def _follow(self) -> int:
         pending: dict[str, tuple[float, Child]] = {}
         self.speed.still_since = time.monotonic()
         deadline = time.monotonic() + self.args.timeout if self.args.timeout else math.inf
-        last_print, said_compiling = 0.0, False
+        last_print, waiting_said = 0.0, 0.0
         while not self.stop.wait(0.1):
             st = self.status
             now = time.monotonic()
             if st is not None and not self.args.quiet and now - last_print >= 1.0:
                 last_print = now
                 if st.elapsed_s == 0.0 and self.ctrl_status is None:
-                    if not said_compiling and now - self.speed.still_since > 3.0:
-                        said_compiling = True  # numba compiles on the first tick after an install
-                        print("lbcs up: waiting for the controller's first tick (the first run after an "
-                              "install compiles the control law, about 20 s)", flush=True)
+                    waited = now - self.speed.still_since
+                    if waited > 3.0 and now - waiting_said >= 5.0:
+                        waiting_said = now  # numba compiles on the first tick after an install
+                        print(f"lbcs up: waiting for the controller's first tick: {waited:.0f} s so far (the "
+                              "first run after an install compiles the control law, about 20 s)", flush=True)
                 else:
                     print(self._progress_line(st), flush=True)
             if st is not None and st.state != "running":
                 return self._finish(st)
+            self._watch()
             why = self._supervise(pending)
             if why is None and now - self.speed.still_since > SIM_TIME_STOPPED_S:
                 why = (f"mission time stood still at {st.elapsed_s if st else 0.0:.1f} s for "
@@ -411,31 +558,66 @@ class Launcher:
                 why = f"no outcome within --timeout {self.args.timeout:g} s"
             if why is not None:
                 print(f"lbcs up: {why}", file=sys.stderr, flush=True)
-                self._write_json("failed", why)
+                self._end_run(why, "launcher")
                 return EXIT_FAILED
-        self._write_json("aborted", "interrupted")
+        return self._interrupted()
+
+    def _interrupted(self) -> int:
+        """Stopped by a signal: stop the services in order (the mission says 'aborted' with its
+        final figures as it stops), then the outcome line and the summary with every figure seen."""
+        self.stop_all()
+        st = self.status
+        if st is not None:  # the aborted outcome comes with the mission's last status
+            deadline = time.monotonic() + 1.0
+            while (self.outcome is None or self.outcome.mission_id != st.mission_id) and time.monotonic() < deadline:
+                time.sleep(0.02)
+            st = self.status
+        who = "the user (Ctrl-C)" if self.stopped_by == signal.SIGINT else signal.Signals(self.stopped_by).name
+        print(outcome_line("aborted", "", st, speed=self._speed_text(), restarts=self._restarts_text(),
+                           interrupted_by=who), flush=True)
+        self._write_json("aborted", f"interrupted by {who}", st, ended_by="interrupt")
         return EXIT_INTERRUPTED
+
+    def _end_run(self, why: str, ended_by: str) -> None:
+        """The launcher ends the run before the mission reached its own outcome: the services are
+        stopped in order, and the mission's last word (aborted, or an outcome it reached while
+        stopping) is the summary's state; ``why`` is the reason."""
+        self.stop_all()
+        out = self.outcome
+        state, reason = (out.state, out.reason) if out is not None and out.state != "aborted" else ("aborted", why)
+        self._write_json(state, reason, self.status, ended_by=ended_by)
+
+    def _speed_text(self) -> str:
+        achieved = self.speed.achieved
+        return (f"; asked {self.args.speedup:g}x, achieved {achieved:.2f}x"
+                if achieved is not None and self._sim_time else "")
+
+    def _restarts_text(self) -> str:
+        return ", ".join(f"{r.service} ({r.reason})" for r in self.restarts) or "none"
 
     def _finish(self, st: MissionStatus) -> int:
         deadline = time.monotonic() + 2.0  # the outcome follows the final status at once
         while (self.outcome is None or self.outcome.mission_id != st.mission_id) and time.monotonic() < deadline:
             time.sleep(0.05)
-        achieved = self.speed.achieved
-        speed = (f"; asked {self.args.speedup:g}x, achieved {achieved:.2f}x"
-                 if achieved is not None and self._sim_time else "")
-        restarts = ", ".join(f"{r.service} ({r.reason})" for r in self.restarts) or "none"
-        print(f"lbcs up: mission {st.state}: {st.reason} (t = {st.elapsed_s:.1f} s{speed}; "
-              f"restarts: {restarts})", flush=True)
-        self._write_json(st.state, st.reason, st)
-        return EXIT_OK if st.state == "succeeded" else EXIT_FAILED
+        out = self.outcome if self.outcome is not None and self.outcome.mission_id == st.mission_id else None
+        state, reason = (out.state, out.reason) if out is not None else (st.state, st.reason)
+        print(f"lbcs up: mission {state}: {reason} (t = {st.elapsed_s:.1f} s{self._speed_text()}; "
+              f"restarts: {self._restarts_text()})", flush=True)
+        self._write_json(state, reason, st, ended_by="mission")
+        return EXIT_OK if state == "succeeded" else EXIT_FAILED
 
-    def summary(self, state: str, reason: str, st: MissionStatus | None = None) -> dict:
-        """The final summary of the run (``--json``): a LiveRunSummary (docs/summaries.md)."""
+    def summary(self, state: str, reason: str, st: MissionStatus | None = None, ended_by: str = "mission") -> dict:
+        """The final summary of the run (``--json``): a LiveRunSummary (docs/summaries.md). Every
+        figure the launcher saw is kept, however the run ended (the mission's outcome, else its
+        last status)."""
         from sim_plant.analysis.summary import LiveRunSummary
 
-        out = self.outcome if self.outcome is not None and st is not None \
-            and self.outcome.mission_id == st.mission_id else None
+        st = st or self.status
+        out = self.outcome if self.outcome is not None and self.outcome.mission_id == self.mission_id else None
         cs = self.ctrl_status
+        carried = self._carried_over()
+        centroid = out.centroid_distance_m if out is not None and out.centroid_distance_m >= 0 else \
+            (st.distance_to_target_m if st else None)
         return LiveRunSummary(
             state=state, reason=reason,
             mission_id=st.mission_id if st else None,
@@ -444,15 +626,19 @@ class Launcher:
             speedup_asked=self.args.speedup if self._sim_time else None,
             speedup_achieved=self.speed.achieved if self._sim_time else None,
             landmark_index=st.landmark_index if st else None,
-            min_separation_m=st.min_separation_m if st else None,
-            collisions=st.collisions if st else None,
-            missed_ticks=cs.missed_ticks if cs else None,
+            min_separation_m=out.min_separation_m if out else (st.min_separation_m if st else None),
+            collisions=out.collisions if out else (st.collisions if st else None),
+            missed_ticks=(cs.missed_ticks if cs else 0) + self._banked_missed if (cs or self._banked_missed) else None,
             arrival_radius_m=out.arrival_radius_m if out else None,
-            centroid_distance_m=out.centroid_distance_m if out else None,
+            centroid_distance_m=centroid,
             vehicle_distance_to_target_m=dict(zip(out.vehicle_ids, out.distance_to_target_m)) if out else None,
             restarts=[r.__dict__ for r in self.restarts],
             recordings=self.recordings,
             log_dir=str(self.log_dir),
+            ended_by=ended_by,
+            mission_restarts=out.restarts if out else None,
+            carried_over=carried,
+            foreign_missions=dict(self.foreign),
             **_safety_summary(out, cs, self._vehicle_ids()),
         ).to_json()
 
@@ -462,12 +648,23 @@ class Launcher:
         except ScenarioError:  # checked at start: only if the file changed since
             return ()
 
-    def _write_json(self, state: str, reason: str, st: MissionStatus | None = None) -> None:
+    def _carried_over(self) -> list[str]:
+        """The statistics a restarted service carried over (the mission's, from its state file;
+        the controller's missed ticks, banked here)."""
+        from services.nodes.mission_state import load_state
+
+        state, _ = load_state(self.log_dir / "mission-state.json", self.mission_id)
+        names = list(state.carried_over) if state is not None and state.restarts else []
+        if self._banked_missed or any(r.service == "controller" for r in self.restarts):
+            names.append("missed_ticks")
+        return names
+
+    def _write_json(self, state: str, reason: str, st: MissionStatus | None = None, ended_by: str = "mission") -> None:
         if not self.args.json:
             return
         Path(self.args.json).parent.mkdir(parents=True, exist_ok=True)  # as --record and --log-dir
         with open(self.args.json, "w", encoding="utf-8") as f:
-            json.dump(self.summary(state, reason, st), f, indent=2)
+            json.dump(self.summary(state, reason, st, ended_by), f, indent=2)
             f.write("\n")
 
 
@@ -496,11 +693,19 @@ def _safety_summary(out, cs, ids: tuple[str, ...]) -> dict:
     return dict(safety_filter=None, safety_interventions=None)
 
 
+def _scenario_mission_id(path: Path) -> str:
+    """The mission id `lbcs mission` derives from the scenario (its name and content hash)."""
+    from services.nodes.mission import mission_id_for
+
+    return mission_id_for(load_scenario(path))
+
+
 def last_error_line(log_path: Path) -> str:
     """The service's own one-line reason (``error: ...``) from its log, if it wrote one."""
     try:
         lines = log_path.read_text(errors="replace").splitlines()
     except OSError:
         return ""
-    errors = [ln for ln in lines if ln.startswith("error:") or " ERROR " in ln]
+    errors = [ln for ln in lines if ln.startswith("error:") or " ERROR " in ln
+              or (ln.startswith("lbcs ") and ": error: " in ln)]
     return errors[-1].removeprefix("error: ")[:300] if errors else ""
