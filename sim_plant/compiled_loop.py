@@ -25,6 +25,11 @@ What is replicated, and how exactly:
   :func:`lbcs_control.safety_kernels.filter_commands` with the memory
   :class:`lbcs_control.safety.SafetyFilter` keeps, in the same arithmetic. Off, none of it runs.
 
+numba's on-disk cache keys this module's compiled loop on this file alone: after editing a kernel
+it calls in another module (``lbcs_control.kernels``, ``lbcs_control.safety_kernels``,
+``sim_plant.kinematics``), clear ``__pycache__`` (or touch this file), or the loop runs the old
+kernel (``tests/unit/control/test_safety_closed_loop.py`` then sees the engines disagree).
+
 The kernel is pure (no I/O, no clock): Python keeps the generator and the progress callback and
 calls it once per chunk (chunks are aligned so that every ``k % 1000 == 0`` starts one).
 """
