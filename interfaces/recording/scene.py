@@ -83,6 +83,10 @@ def safety_marks(status: dict[str, Any] | None, vehicle_ids: list[str]) -> dict[
         lname = name.lower()
         if not isinstance(name, str) or not ("safety" in lname or "intervention" in lname):
             continue
+        # ControllerStatus v2: `interventions` is cumulative per vehicle and `safety_exposed` names
+        # vehicles certified against all but a partner's partial link loss: neither is an action
+        if lname == "interventions" or "exposed" in lname:
+            continue
         if not isinstance(value, list) or not value:
             continue
         kind = "braking" if "brak" in lname or "stop" in lname else "modified"

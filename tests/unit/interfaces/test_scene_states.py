@@ -28,3 +28,13 @@ def test_view_states_and_active_landmark() -> None:
     ents = {e["id"]: e for e in scene["entities"]}
     assert [t["text"] for t in ents["map"]["texts"]] == ["L1", "L2 active", "target"]
     assert ents["vehicles"]["cubes"][0]["color"]["r"] > 0.9 and "[braking]" in ents["vehicles"]["texts"][0]["text"]
+
+
+def test_the_safety_layer_fields_of_a_controller_status_mark_this_tick_only():
+    """ControllerStatus v2: modified and braking ids mark the vehicles; the cumulative
+    `interventions` counts and the `safety_exposed` ids mark nothing."""
+    from interfaces.recording.scene import safety_marks
+
+    status = {"safety_filter": True, "safety_modified": ["v1"], "safety_braking": ["v2"],
+              "safety_exposed": ["v0"], "interventions": [5, 3, 9]}
+    assert safety_marks(status, ["v0", "v1", "v2"]) == {"v1": "modified", "v2": "braking"}
