@@ -28,7 +28,7 @@ import math
 import sys
 import threading
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
@@ -259,7 +259,8 @@ class MissionNode:
             try:
                 self.outcome = MissionOutcome(**{**state.outcome, "restarts": self.restarts,
                                                  "vehicle_ids": tuple(state.outcome["vehicle_ids"]),
-                                                 "distance_to_target_m": tuple(state.outcome["distance_to_target_m"])})
+                                                 "distance_to_target_m": tuple(state.outcome["distance_to_target_m"]),
+                                                 "interventions": tuple(state.outcome.get("interventions", ()))})
                 self.state, self.reason = self.outcome.state, self.outcome.reason
             except (TypeError, KeyError) as exc:
                 self.svc.log.warning("%s: the saved outcome is unreadable (%s); judging afresh", path, exc)
@@ -277,7 +278,7 @@ class MissionNode:
         p = self.progress
         outcome = None
         if self.outcome is not None and self.outcome.state != "aborted":  # a stop is no verdict to keep
-            outcome = {name: getattr(self.outcome, name) for name in MissionOutcome.__dataclass_fields__}
+            outcome = {f.name: getattr(self.outcome, f.name) for f in fields(MissionOutcome)}
         state = MissionState(self.mission.mission_id, p.min_separation_m, p.collisions, p.landmark_index,
                              self.restarts, outcome, list(self.carried_over))
         try:
