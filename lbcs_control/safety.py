@@ -48,7 +48,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .safety_kernels import BRAKING, HELD, INACTIVE, MODIFIED, RATE_CAP, filter_tick
+from .safety_bound import RATE_CAP
+from .safety_kernels import BRAKING, HELD, INACTIVE, MODIFIED, filter_tick
 
 STATUS_NAMES = {INACTIVE: "inactive", MODIFIED: "modified", BRAKING: "braking", HELD: "held"}
 

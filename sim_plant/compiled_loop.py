@@ -26,9 +26,10 @@ What is replicated, and how exactly:
   :class:`lbcs_control.safety.SafetyFilter` keeps, in the same arithmetic. Off, none of it runs.
 
 numba's on-disk cache keys this module's compiled loop on this file alone: after editing a kernel
-it calls in another module (``lbcs_control.kernels``, ``lbcs_control.safety_kernels``,
-``sim_plant.kinematics``), clear ``__pycache__`` (or touch this file), or the loop runs the old
-kernel (``tests/unit/control/test_safety_closed_loop.py`` then sees the engines disagree).
+it calls in another module (``lbcs_control.kernels``, ``lbcs_control.safety_bound``,
+``lbcs_control.safety_kernels``, ``sim_plant.kinematics``), clear ``__pycache__`` (or touch this
+file), or the loop runs the old kernel (``tests/unit/control/test_safety_closed_loop.py`` then
+sees the engines disagree).
 
 The kernel is pure (no I/O, no clock): Python keeps the generator and the progress callback and
 calls it once per chunk (chunks are aligned so that every ``k % 1000 == 0`` starts one).
@@ -45,7 +46,8 @@ from interfaces.scenario import Scenario
 from lbcs_control import ControlParams, SwitchEvent, SwitchingState, landmark_distances
 from lbcs_control import switching as reference_switching
 
-from lbcs_control.safety_kernels import BRAKING, MODIFIED, RATE_CAP, filter_commands
+from lbcs_control.safety_bound import RATE_CAP
+from lbcs_control.safety_kernels import BRAKING, MODIFIED, filter_commands
 
 from .kinematics import closed_loop_rk4, closed_loop_rk4_held
 from sim_plant.analysis.metrics import RunningMetrics, min_obstacle_clearance, min_pair_distance, steering_stats

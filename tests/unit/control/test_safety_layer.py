@@ -10,9 +10,8 @@ import numpy as np
 import pytest
 
 from lbcs_control.safety import BRAKING, HELD, INACTIVE, MODIFIED, SafetyFilter, SafetyLimits
-from lbcs_control.safety_kernels import (
-    NF, _all_pairs, advance, candidate_pairs, family, pair_budgets, solve_vehicle,
-)
+from lbcs_control.safety_bound import NF, advance, family
+from lbcs_control.safety_kernels import _all_pairs, candidate_pairs, pair_budgets, solve_vehicle
 from sim_plant.actuators import ActuatorLimits, Actuators
 
 from safety_worst_case import (
