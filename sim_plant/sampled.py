@@ -15,6 +15,7 @@ import numpy as np
 from interfaces.scenario import Scenario
 from lbcs_control.loop import SwitchedController
 
+from .command_hold import CommandHold
 from .plant import SwarmPlant
 from .setup import control_params, switching_state
 from .simulate import SimLog
@@ -48,15 +49,19 @@ def make_controller(scenario: Scenario, xi: float | None = None, seed: int | Non
                               seed=scenario.noise.seed if seed is None else seed)
 
 
-def make_plant(scenario: Scenario, steering_limit: bool = False, rows: list[int] | None = None,
-               command_timeout_s: float | None = None) -> SwarmPlant:
-    """The scenario's vehicles (or those at ``rows``) as a plant; the timeout defaults to the
-    scenario's ``live.command_timeout_s``."""
+def make_plant(scenario: Scenario, steering_limit: bool = False, rows: list[int] | None = None) -> SwarmPlant:
+    """The scenario's vehicles (or those at ``rows``) as simulated physics."""
     g = scenario.geometry
     poses = scenario.poses if rows is None else scenario.poses[rows]
+    return SwarmPlant(poses, g.eta, phi_max=g.phi_max if steering_limit else None)
+
+
+def make_command_hold(scenario: Scenario, n: int | None = None, command_timeout_s: float | None = None) -> CommandHold:
+    """The command rules of the scenario's vehicles: its limits and ``live.command_timeout_s``."""
+    g = scenario.geometry
     timeout = scenario.live.command_timeout_s if command_timeout_s is None else command_timeout_s
-    return SwarmPlant(poses, g.eta, timeout,
-                      phi_max=g.phi_max if steering_limit else None, v_max=g.v_max, w_max=g.w_max)
+    return CommandHold(scenario.n if n is None else n, v_max_m_s=g.v_max, w_max_rad_s=g.w_max,
+                       timeout_ns=round(timeout * 1e9))
 
 
 def simulate_sampled(scenario: Scenario, timing: Timing | None = None, t_end_s: float | None = None,
@@ -66,6 +71,8 @@ def simulate_sampled(scenario: Scenario, timing: Timing | None = None, t_end_s: 
     timing = timing or Timing(live.controller_rate_hz, live.plant_rate_hz, live.physics_rate_hz)
     t_end_ns = round(1e9 * (t_end_s if t_end_s is not None else scenario.simulation.t_end))
     ctrl, plant = make_controller(scenario), make_plant(scenario, steering_limit)
+    hold, every = make_command_hold(scenario), np.arange(scenario.n)
+    no_hold = np.zeros(scenario.n, dtype=bool)
     pose_timeout = live.pose_timeout_s
     published = plant.state.copy()
     pose_t = 0.0
@@ -78,14 +85,15 @@ def simulate_sampled(scenario: Scenario, timing: Timing | None = None, t_end_s: 
         if t_ns >= next_tick:
             fresh = np.full(plant.n, t - pose_t <= pose_timeout)
             res = ctrl.tick(next_tick * 1e-9, published[:, :2], published[:, 2], fresh)
-            for i in range(plant.n):
-                plant.set_command(i, float(res.v[i]), float(res.w[i]), next_tick * 1e-9)
+            hold.take(every, res.v, res.w, no_hold, next_tick, next_tick)  # received as computed
             rows.append((next_tick * 1e-9, published.copy(), res.v, res.w, res.lyapunov, res.p,
                          res.centroid))
             next_tick += timing.tick_ns
             if stop_on_convergence and res.converged:
                 break
-        plant.step(t, timing.physics_ns * 1e-9)
+        v, w, _ = hold.in_force(t_ns)
+        plant.set(v, w)
+        plant.step(timing.physics_ns * 1e-9)
         t_ns += timing.physics_ns
     return SimLog(
         t=np.array([r[0] for r in rows]), poses=np.array([r[1] for r in rows]),

@@ -14,6 +14,7 @@ import subprocess
 import sys
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable
 
@@ -191,3 +192,113 @@ def vehicles_scenario(directory: Path, ids: list[str]) -> str:
     path = directory / f"scenario-{'-'.join(ids)}.toml"
     path.write_text(tomli_w.dumps(data), encoding="utf-8")
     return str(path)
+
+
+# -- scenarios and docs --------------------------------------------------------------------------
+SHORT = ROOT / "scenarios" / "short_mission.toml"
+
+
+def near_mission(directory: Path) -> str:
+    """short_mission with the landmark and target close by: a wall-time run of ~20 s."""
+    import tomllib
+
+    import tomli_w
+
+    data = tomllib.loads(SHORT.read_text(encoding="utf-8"))
+    data["landmarks"] = [{"x": 8.0, "y": 3.0, "r": 4.0}]
+    data["target"] = {"x": 14.0, "y": 3.0, "r": 3.0}
+    data["simulation"]["t_end"] = 90.0
+    path = directory / "near_mission.toml"
+    path.write_text(tomli_w.dumps(data), encoding="utf-8")
+    return str(path)
+
+
+def doc_python_block(doc: str, name: str, max_lines: int | None = None) -> str:
+    """The python block of ``docs/<doc>`` that is the file ``name`` (it starts with its docstring)."""
+    import re
+
+    text = (ROOT / "docs" / doc).read_text(encoding="utf-8")
+    blocks = [b for b in re.findall(r"```python\n(.*?)```", text, flags=re.S) if b.startswith(f'"""{name}')]
+    assert len(blocks) == 1, f"docs/{doc} should hold one python block that is {name}"
+    if max_lines is not None:
+        assert len(blocks[0].splitlines()) <= max_lines, f"{name}: {len(blocks[0].splitlines())} lines"
+    return blocks[0]
+
+
+# -- lbcs up and other whole commands -----------------------------------------------------------
+def lbcs_up(tmp_path: Path, prefix: str, *argv: str, env: dict[str, str] | None = None) -> subprocess.Popen:
+    """``lbcs up ...`` on a free port (``proc.endpoint``), its logs and JSON summary in ``tmp_path``."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "up", *argv, "--prefix", prefix, "--listen", endpoint,
+         "--log-dir", str(tmp_path / "logs"), "--json", str(tmp_path / "summary.json")],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    proc.endpoint = endpoint  # type: ignore[attr-defined]
+    return proc
+
+
+@contextmanager
+def watching(endpoint: str, key: str, cls: type):
+    """A session connected to ``endpoint`` keeping the latest ``cls`` on ``key`` (``latest.last(key)``)."""
+    session = open_session(SessionConfig(connect=(endpoint,)))
+    latest = Latest()
+    sub = subscribe_typed(session, key, cls, latest, RejectCounter())
+    try:
+        yield latest
+    finally:
+        sub.undeclare()
+        session.close()
+
+
+def service_pid(service: str, prefix: str) -> int | None:
+    """The pid of the ``lbcs SERVICE`` process started with ``--prefix PREFIX``, if one runs."""
+    out = subprocess.run(["pgrep", "-f", f"services.cli {service} .*--prefix {prefix}( |$)"],
+                         capture_output=True, text=True).stdout.split()
+    return int(out[0]) if out else None
+
+
+def finish(proc: subprocess.Popen, timeout_s: float = 400) -> tuple[int, str, str]:
+    """(exit code, stdout, stderr) of a process given ``timeout_s`` to end (then interrupted)."""
+    try:
+        out, err = proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+        raise AssertionError(f"did not finish in {timeout_s} s:\n{out}\n{err}")
+    return proc.returncode, out, err
+
+
+# -- an injected transport for unit tests of the plant port and driver ---------------------------
+class FakeService:
+    """What the plant port and driver use of a Service, without a bus: ``sent`` holds every
+    (key, message) published, ``handlers`` every subscription's callback by key."""
+
+    def __init__(self, prefix: str = "lbcs/test") -> None:
+        import argparse
+        import logging
+
+        self.keys = Keys(prefix)
+        self.rejects = RejectCounter(logging.getLogger("test"))
+        self.log = logging.getLogger("test")
+        self.args = argparse.Namespace(stamp_tolerance=1.0)
+        self.stop = threading.Event()
+        self.sent: list[tuple[str, object]] = []
+        self.handlers: dict[str, object] = {}
+        self.detail, self.rate_hz, self.clock = "", 0.0, None
+
+    def publisher(self, key: str, cls: type) -> "FakePublisher":
+        return FakePublisher(self, key, cls)
+
+    def subscribe(self, key: str, cls: type, handler) -> None:
+        self.handlers[key] = handler
+
+
+class FakePublisher:
+    def __init__(self, svc: FakeService, key: str, cls: type) -> None:
+        self.svc, self.key, self.cls = svc, key, cls
+
+    def put(self, msg) -> None:
+        self.svc.sent.append((self.key, msg))
+
+    def publish(self, msg=None, **fields) -> None:
+        self.put(self.cls(seq=0, **fields))

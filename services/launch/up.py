@@ -28,6 +28,7 @@ from interfaces.keys import DEFAULT_PREFIX
 from interfaces.session import LOCAL_UP_ENDPOINT, validate_endpoint
 
 from services.mavlink.launch import add_mavlink_arguments, run_mavlink
+from services.launch.user_plant import plant_arg, run_user_plant
 from services.core.service import EXIT_USAGE
 from services.core.out_paths import check_outputs
 from services.launch.supervisor import SIM_TIME_STOPPED_S, Launcher
@@ -46,8 +47,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="plant and controller in strict lockstep: reproducible, as the offline sampled "
                              "simulation (with --speedup 0: as fast as the loop allows)")
     parser.add_argument("--record", metavar="FILE", default=None, help="record the session to MCAP (default: none)")
-    parser.add_argument("--plant", choices=["sim", "mavlink"], default="sim",
-                        help="simulated vehicles, or MAVLink rovers (mavsim, or --vehicle ID=URL) (default sim)")
+    parser.add_argument("--plant", type=plant_arg, default="sim", metavar="sim|mavlink|MODULE:FACTORY",
+                        help="simulated vehicles (default), MAVLink rovers (mavsim, or --vehicle ID=URL), or "
+                             "your plant backend (docs/plant_backends.md)")
     parser.add_argument("--form", choices=["paper", "exact"], default=None,
                         help="control law: (20)-(21) as printed, or the exact gradient (default: the scenario's)")
     parser.add_argument("--xi", type=float, default=None,
@@ -116,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
     if not check_outputs("up", (args.json, "--json", False), (args.record, "--record", False),
                          (args.log_dir, "--log-dir", True)):
         return EXIT_USAGE
-    return PLANT_BACKENDS[args.plant](args, path)
+    return PLANT_BACKENDS.get(args.plant, run_user_plant)(args, path)
 
 
 def run_sim(args: argparse.Namespace, path: Path) -> int:

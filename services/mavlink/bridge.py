@@ -1,6 +1,8 @@
 """``lbcs bridge``: MAVLink rovers (ArduPilot Rover, or ``lbcs mavsim``) as a plant backend.
 
-The vehicles are the mission's (``--scenario FILE``, or asked of the mission service): each
+``lbcs bridge`` is ``lbcs plant --backend mavlink`` (:mod:`services.plant.cli`): one plant verb,
+one driver, one port; this module is the backend (``make_backend``) and its options
+(``add_options``, ``check_options``). The vehicles are the mission's (``--scenario FILE``, or asked of the mission service): each
 ``--vehicle ID=URL`` (or ``[[vehicles]]`` of ``--config``) says where one of them is reached; a
 mission vehicle without a URL is left to another plant (a mixed swarm), a URL for a vehicle
 the mission does not have is an error. Poses and commands go through the same
@@ -56,7 +58,6 @@ import argparse
 import json
 import logging
 import math
-import sys
 import time
 import tomllib
 from pathlib import Path
@@ -67,12 +68,11 @@ import threading
 import numpy as np
 
 from interfaces.keys import validate_id
-from interfaces.scenario import Scenario, ScenarioError, load_scenario
+from interfaces.scenario import Scenario
 
 from services.mavlink.link import VehicleLink, VehicleSpec
-from services.core.mission_client import fetch_mission
-from services.plant.port import POSE_FORMS, CommandSet, PlantPort, PoseSample, run_backend
-from services.core.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, add_common_args
+from services.plant.api import POSE_FORMS, BackendOptions, CommandSet, PoseSample
+from services.core.service import Service
 from services.core.timing import RateMeter
 
 DEFAULTS: dict[str, Any] = {
@@ -116,13 +116,9 @@ def _vehicle_arg(text: str) -> VehicleSpec:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_common_args(parser)
-    parser.add_argument("--scenario", default=None, metavar="FILE",
-                        help="the mission's vehicles and limits from this scenario (default: ask the "
-                             "mission service)")
-    parser.add_argument("--mission-timeout", type=float, default=60.0, metavar="S")
-    g = parser.add_argument_group("MAVLink bridge")
+def add_options(parser: argparse.ArgumentParser) -> None:
+    """The options of the MAVLink backend (``lbcs bridge``, ``lbcs plant --backend mavlink``)."""
+    g = parser.add_argument_group("MAVLink backend (--backend mavlink; lbcs bridge)")
     g.add_argument("--vehicle", action="append", type=_vehicle_arg, default=[], metavar="ID=URL[@SYSID]",
                    help="a vehicle and its MAVLink URL, e.g. ugv0=udpout:127.0.0.1:14550 (repeatable)")
     g.add_argument("--config", metavar="FILE", default=None,
@@ -134,12 +130,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--rate-hz", type=float, default=None, help="target renewal rate (default 20)")
     g.add_argument("--telemetry-hz", type=float, default=None,
                    help="position/attitude rate asked of the vehicle (default 20; 0: do not ask)")
-    g.add_argument("--command-timeout", dest="command_timeout_s", type=float, default=None, metavar="S",
-                   help="no Command for S seconds -> send zero velocity (default: the mission's "
-                        "live.command_timeout_s)")
-    g.add_argument("--pose-form", choices=POSE_FORMS, default=None,
-                   help="vehicle (default): one Pose per vehicle on plant/<id>/pose; batch: one "
-                        "PoseBatch per sample on plant/poses; both")
     g.add_argument("--link-timeout", dest="link_timeout_s", type=float, default=None, metavar="S",
                    help="no heartbeat for S seconds -> link lost (default 3)")
     g.add_argument("--signing-key", default=None, help="MAVLink 2 signing key (64 hex digits)")
@@ -196,6 +186,8 @@ class MavlinkBackend:
     ``apply`` hands each link what to drive at (its sender thread sends it at ``--rate-hz``)."""
 
     HOUSEKEEPING_S = 0.1  # heartbeats, link health, telemetry re-requests
+    pose_form = "vehicle"  # the plant port's defaults for it (the --config file may say otherwise)
+    command_timeout_s: float | None = None
 
     def __init__(self, specs: list[VehicleSpec], opts: dict[str, Any], svc: Service) -> None:
         self.svc = svc
@@ -252,51 +244,27 @@ class MavlinkBackend:
                               link.st.rejected_positions)
 
 
-def _mission(svc: Service, args: argparse.Namespace, given: Scenario | None) -> Scenario | None:
-    if given is not None:
-        return given
-    got = fetch_mission(svc.session, svc.keys, svc.stop, args.mission_timeout,
-                            hint=", or give --scenario FILE")
-    return None if got is None else got[1]
+def check_options(args: argparse.Namespace) -> None:
+    """The MAVLink options (command line > ``--config`` file > defaults) usable: ValueError or
+    OSError says why not, before anything connects."""
+    resolve(args)
 
 
-def run(args: argparse.Namespace) -> int:
-    if getattr(args, "sim_time", False):
-        print("error: the bridge runs on wall time (vehicles are real); drop --sim-time", file=sys.stderr)
-        return EXIT_USAGE
-    try:
-        opts, specs = resolve(args)
-        # a bad file is a usage error, before any connection
-        given = load_scenario(args.scenario) if args.scenario else None
-    except (ValueError, OSError, tomllib.TOMLDecodeError, ScenarioError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+def make_backend(scenario: Scenario, ids: tuple[str, ...], options: BackendOptions) -> MavlinkBackend:
+    """The rovers of ``--vehicle ID=URL`` (or the ``--config`` file), their links started; each
+    must be one of ``ids`` (the mission's vehicles, or ``--vehicles``)."""
+    opts, specs = resolve(options.args)
+    if opts["command_timeout_s"] is None:
+        opts["command_timeout_s"] = scenario.live.command_timeout_s
+    outside = [spec.vid for spec in specs if spec.vid not in ids]
+    if outside:
+        raise ValueError(f"--vehicle {', '.join(outside)}: not among the mission's vehicles "
+                         f"served here ({', '.join(ids)})")
     # pymavlink logs every badly signed packet at INFO (tens a second with a wrong key).
     logging.getLogger("pymavlink").setLevel(logging.WARNING)
-    with Service("bridge", args) as svc:
-        scenario = _mission(svc, args, given)
-        if scenario is None:
-            return EXIT_OK if svc.stop.is_set() else EXIT_FAILED
-        if opts["command_timeout_s"] is None:
-            opts["command_timeout_s"] = scenario.live.command_timeout_s
-        backend = MavlinkBackend(specs, opts, svc)
-        g = scenario.geometry
-        try:
-            port = PlantPort(svc, scenario.vehicle_ids, backend.ids, now_ns=time.time_ns,
-                             command_timeout_s=opts["command_timeout_s"], v_max_m_s=g.v_max,
-                             w_max_rad_s=g.w_max, pose_form=opts["pose_form"],
-                             stamp_tolerance_s=args.stamp_tolerance)
-        except ValueError as exc:
-            svc.log.error("--vehicle: %s", exc)
-            return EXIT_USAGE
-        elsewhere = [v for v in scenario.vehicle_ids if v not in backend.ids]
-        if elsewhere:
-            svc.log.info("mission vehicles not bridged here (another plant serves them): %s", ", ".join(elsewhere))
-        svc.on_stop(backend.close)
-        backend.start()
-        svc.running()
-        svc.log.info("bridging %d vehicles at %.0f Hz: %s", len(specs), opts["rate_hz"],
+    backend = MavlinkBackend(specs, opts, options.service)
+    backend.pose_form, backend.command_timeout_s = opts["pose_form"], opts["command_timeout_s"]
+    backend.start()
+    options.log.info("bridging %d vehicles at %.0f Hz: %s", len(specs), opts["rate_hz"],
                      ", ".join(f"{s.vid}={s.url}" for s in specs))
-        run_backend(svc, port, backend)
-        return EXIT_OK
-    return EXIT_FAILED
+    return backend

@@ -37,7 +37,7 @@ from sim_plant.sampled import make_controller
 
 from services.core.live_params import LiveParams, ParamDesk
 from services.core.mission_client import fetch_mission
-from services.plant.port import PLANT_SERVICES
+from services.core.roles import PLANT_SERVICES
 from services.core.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, TickTimer, add_common_args
 from services.core.timing import SlackCollector, raise_thread_priority
 from services.core.vehicle_input import LINK_REPORT_MAX_AGE_S, LinkWatch, not_controlled_reason

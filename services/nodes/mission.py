@@ -42,7 +42,7 @@ from sim_plant.analysis.arrival import judge_arrival, scenario_arrival_radius_m
 from sim_plant.analysis.metrics import min_pair_distance
 
 from services.core.live_params import LiveParams, ParamError, decode_value
-from services.plant.port import PLANT_SERVICES
+from services.core.roles import PLANT_SERVICES
 from services.nodes.relay import ImpairmentRelay
 from services.core.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, add_common_args
 from services.core.vehicle_input import LINK_REPORT_MAX_AGE_S, LinkWatch, not_controlled_reason

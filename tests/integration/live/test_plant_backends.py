@@ -135,11 +135,12 @@ def test_served_vehicles_must_be_distinct_mission_vehicles():
 
 
 # -- live --------------------------------------------------------------------------------------
-def example_backend_source() -> str:
+def example_backend_source(name: str = "my_rovers.py", max_lines: int = 32) -> str:
+    """The python block of docs/plant_backends.md that is the file ``name``, as written there."""
     text = (ROOT / "docs" / "plant_backends.md").read_text(encoding="utf-8")
-    blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
-    assert len(blocks) == 1, "docs/plant_backends.md should hold one python block: the example"
-    assert len(blocks[0].splitlines()) <= 32
+    blocks = [b for b in re.findall(r"```python\n(.*?)```", text, flags=re.S) if b.startswith(f'"""{name}')]
+    assert len(blocks) == 1, f"docs/plant_backends.md should hold one python block that is {name}"
+    assert len(blocks[0].splitlines()) <= max_lines
     return blocks[0]
 
 
@@ -214,5 +215,5 @@ def test_mixed_swarm_of_simulated_vehicles_and_a_mavlink_rover(bus, tmp_path):
         assert outcome.state == "succeeded", outcome.reason + "\n" + bus.log("bridge")
         final = poses.last(bus.keys.plant_pose(rover))
         assert math.hypot(final.x_m - x, final.y_m - y) > 8.0  # the rover drove the mission
-        assert "not bridged here" in bus.log("bridge") and all(v in bus.log("bridge") for v in ids[:-1])
+        assert "not served here" in bus.log("bridge") and all(v in bus.log("bridge") for v in ids[:-1])
         assert bus.stop("bridge") == 0

@@ -35,13 +35,13 @@ def synthetic_live_recording(path: Path, ticks: int = 160, xi: float = 0.3, xi_s
     from interfaces.recording import McapRecorder
     from interfaces.messages import Command, ControllerStatus, Impairment, Mission, Pose
     from interfaces.scenario import load_scenario, scenario_to_dict
-    from sim_plant.sampled import make_controller, make_plant
+    from sim_plant.sampled import make_command_hold, make_controller, make_plant
 
     k = Keys(PREFIX)
     sc = load_scenario(ROOT / "scenarios" / "short_mission.toml")
     ids = sc.vehicle_ids
     ctrl = make_controller(sc)
-    plant = make_plant(sc)
+    plant, hold = make_plant(sc), make_command_hold(sc)
     rng = np.random.default_rng(11)
     tick_ns, pose_ns, phys_ns = 50_000_000, 20_000_000, 10_000_000
     base_tick = T0 // tick_ns + 1
@@ -84,13 +84,14 @@ def synthetic_live_recording(path: Path, ticks: int = 160, xi: float = 0.3, xi_s
                         vid, tick - base_tick, t_ns, float(res.v[i]), float(res.w[i]), float(res.velocity[i, 0]),
                         float(res.velocity[i, 1]), p.seq if p else -1, p.stamp_ns if p else -1, tick,
                         bool(res.hold[i]))), t_ns + 1_000_000)
-                    plant.set_command(i, float(res.v[i]), float(res.w[i]), t_ns * 1e-9)
+                hold.take(np.arange(len(ids)), res.v, res.w, np.zeros(len(ids), bool), t_ns, t_ns)
                 lyap = tuple(float(a) for a in res.lyapunov) if np.all(np.isfinite(res.lyapunov)) else ()
                 rec.write(k.controller_status, encode(ControllerStatus(
                     tick - base_tick, t_ns, tick, res.p, ctrl.params.n_subsystems, lyap, float(res.centroid[0]),
                     float(res.centroid[1]), res.distance_to_target_m, 0, 1000, 0, tuple(0 for _ in ids), (),
                     tuple(ctrl.switching.switch_times), res.stalled, res.converged, 0, "live-1")), t_ns + 1_100_000)
-            plant.step(t_ns * 1e-9, phys_ns * 1e-9)
+            plant.set(*hold.in_force(t_ns)[:2])
+            plant.step(phys_ns * 1e-9)
             t_ns += phys_ns
         for vid in ids:  # the controller's stop-time holds
             rec.write(k.command(vid), encode(Command(vid, 10**6, t_ns + 7, 0.0, 0.0, 0.0, 0.0, -1, -1, ticks, True)),

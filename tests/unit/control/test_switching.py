@@ -19,7 +19,7 @@ from lbcs_control import (
     gradient_reference, lyapunov,
 )
 from lbcs_control.loop import SwitchedController
-from sim_plant.sampled import make_controller, make_plant
+from sim_plant.sampled import make_command_hold, make_controller, make_plant
 from sim_plant.simulate import simulate
 
 SCENARIOS = Path(__file__).resolve().parents[3] / "scenarios"
@@ -312,17 +312,17 @@ def test_frozen_poses_the_law_moves_are_not_a_stall_nor_a_rest():
 
 def _lockstep(sc, t_end_s: float):
     """Controller at 20 Hz on the real plant at 100 Hz, poses every tick; ticks until stall."""
-    ctrl, plant = make_controller(sc), make_plant(sc)
+    ctrl, plant, hold = make_controller(sc), make_plant(sc), make_command_hold(sc)
     t_ns, tick_ns, step_ns, res = 0, 50_000_000, 10_000_000, None
     while t_ns <= round(t_end_s * 1e9):
         if t_ns % tick_ns == 0:
             res = ctrl.tick(t_ns * 1e-9, plant.state[:, :2].copy(), plant.state[:, 2].copy(),
                             np.ones(plant.n, bool))
-            for i in range(plant.n):
-                plant.set_command(i, float(res.v[i]), float(res.w[i]), t_ns * 1e-9)
+            hold.take(np.arange(plant.n), res.v, res.w, np.zeros(plant.n, bool), t_ns, t_ns)
             if res.stalled or res.converged:
                 break
-        plant.step(t_ns * 1e-9, step_ns * 1e-9)
+        plant.set(*hold.in_force(t_ns)[:2])
+        plant.step(step_ns * 1e-9)
         t_ns += step_ns
     return ctrl, res, t_ns * 1e-9
 

@@ -19,6 +19,7 @@ from services.nodes.controller import sanitise
 from services.nodes.mission import VEHICLE_LOST_S, SilenceTracker, ViewCheck
 from services.core.vehicle_input import VehicleInput
 from sim_plant.analysis.arrival import judge_arrival, rest_spread_m, scenario_arrival_radius_m
+from sim_plant.command_hold import CommandHold
 from sim_plant.plant import SwarmPlant
 from sim_plant.setup import control_params
 from sim_plant.simulate import simulate
@@ -77,12 +78,14 @@ def test_absurd_positions_are_rejected_at_decode_naming_the_field():
 
 
 def test_plant_clamps_commands_to_the_vehicle_limits_and_counts_them():
-    plant = SwarmPlant(np.zeros((2, 3)), eta=2.0, v_max=1.0, w_max=1.0)
-    assert plant.set_command(0, 1e6, -1e6, 0.0) is True
-    assert plant.set_command(1, 0.5, 0.2, 0.0) is False
-    plant.step(0.0, 0.1)
+    hold = CommandHold(2, v_max_m_s=1.0, w_max_rad_s=1.0, timeout_ns=500_000_000)
+    assert hold.take_one(0, 1e6, -1e6, False, 0, 0) is True
+    assert hold.take_one(1, 0.5, 0.2, False, 0, 0) is False
+    plant = SwarmPlant(np.zeros((2, 3)), eta=2.0)
+    plant.set(*hold.in_force(0)[:2])
+    plant.step(0.1)
     assert plant.applied_v.tolist() == [1.0, 0.5] and plant.applied_w.tolist() == [-1.0, 0.2]
-    assert plant.clamped == 1
+    assert hold.clamped == 1
     assert np.all(np.hypot(*plant.state[:, :2].T) <= 0.1 * 1.0 * math.hypot(1, 1) + 1e-12)
 
 

@@ -1,0 +1,261 @@
+"""``lbcs plant``: vehicles on the bus through one plant port, whatever moves them.
+
+    lbcs plant [--backend swarm|mavlink|MODULE:FACTORY] [--vehicles ID,...] [--sim-time ...]
+
+``--backend`` chooses what moves the vehicles, one way for all of them: ``swarm`` (default) the
+simulated RK4 swarm, ``mavlink`` MAVLink rovers (``lbcs bridge`` is this verb with it),
+``MODULE:FACTORY`` yours (docs/plant_backends.md): ``FACTORY(scenario, ids[, options])``
+returns the backend. The mission (``--scenario FILE``, or asked of the mission service) gives the
+vehicles and their limits; ``--vehicles`` serves some of them (a mixed swarm: the others are
+driven by another plant). A backend that steps (the swarm, or yours with ``advance_to``) can run
+on simulated time (``--sim-time``, ``--speedup``, ``--lockstep``); see :mod:`services.plant.run`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from dataclasses import dataclass
+from typing import Any, Callable
+
+from interfaces.scenario import Scenario, ScenarioError, load_scenario
+
+from services.core.args import finite, module_factory, non_negative
+from services.core.mission_client import fetch_last_poses, fetch_mission
+from services.core.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, add_common_args
+from services.plant.api import POSE_FORMS, BackendOptions, CommandSet, Restorable, make_backend, steps
+from services.plant.port import LatencyLog, served_indices
+from services.plant.run import Driver, DriverOptions
+
+
+@dataclass(frozen=True)
+class Builtin:
+    """An in-tree backend, a module found by name (as a plugin; the plant imports none of them):
+    its ``make_backend(scenario, ids, options)`` builds it, its optional ``add_options(parser)``
+    declares its options and ``check_options(args)`` rejects bad ones before anything connects."""
+
+    module: str
+    service: str  # the service name on the bus (peers watch "plant" and "bridge")
+    steps: bool   # it can run on simulated time
+
+
+BUILTIN_BACKENDS = {
+    "swarm": Builtin("services.plant.swarm", "plant", steps=True),
+    "mavlink": Builtin("services.mavlink.bridge", "bridge", steps=False),
+}
+
+
+def backend_arg(text: str) -> str:
+    """``swarm``, ``mavlink`` or ``MODULE:FACTORY``."""
+    return text if text in BUILTIN_BACKENDS else module_factory(text)
+
+
+def silence_arg(text: str) -> tuple[str, float]:
+    """``VID@T``: vehicle VID's poses withheld from T s on."""
+    vid, _, t = text.partition("@")
+    try:
+        return vid, finite(lo=0.0)(t or "0")
+    except argparse.ArgumentTypeError as exc:
+        raise argparse.ArgumentTypeError(f"{text!r}: time {exc}") from None
+
+
+def key_value_arg(text: str) -> tuple[str, str]:
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected KEY=VALUE")
+    return key, value
+
+
+# Verbs that are this one with a backend chosen (services/cli.py maps them to this module).
+ALIASES = {"bridge": "mavlink"}
+ADD_ARGUMENTS_TAKES_NAME = True
+
+
+def add_arguments(parser: argparse.ArgumentParser, name: str = "plant") -> None:
+    """The options of ``lbcs plant``, or of an alias (``lbcs bridge``: the MAVLink backend's only)."""
+    backend = ALIASES.get(name)
+    add_common_args(parser)
+    parser.add_argument("--scenario", default=None, metavar="FILE",
+                        help="the mission's vehicles and limits from this scenario (default: ask the mission service)")
+    parser.add_argument("--mission-timeout", type=non_negative, default=60.0, metavar="S")
+    parser.add_argument("--pose-form", choices=POSE_FORMS, default=None,
+                        help="batch: one PoseBatch per instant on plant/poses; vehicle: one Pose per "
+                             "vehicle on plant/<id>/pose (the hardware-style interface); both "
+                             "(default: the backend's, batch for the swarm, vehicle for MAVLink)")
+    parser.add_argument("--command-timeout", dest="command_timeout_s", type=finite(lo=0.0, lo_open=True),
+                        default=None, metavar="S",
+                        help="no command for S seconds -> zero velocity (default: the mission's live.command_timeout_s)")
+    parser.add_argument("--latency-out", default=None, metavar="FILE",
+                        help="on exit, write pose-to-command latencies (wall time only) as JSON")
+    if backend is not None:
+        parser.set_defaults(backend=backend, vehicles=None, silence=[], backend_option=[], speedup=1.0,
+                            lockstep=False, lockstep_timeout=5.0, tick_wait=1.0, start_paused=False,
+                            steering_limit=False, no_resume=True)
+        _add_backend_options(parser, (backend,))
+        return
+    parser.add_argument("--backend", type=backend_arg, default="swarm", metavar="swarm|mavlink|MODULE:FACTORY",
+                        help="what moves the vehicles: the simulated swarm (default), MAVLink rovers "
+                             "(the options below), or FACTORY(scenario, ids[, options]) of yours "
+                             "(docs/plant_backends.md)")
+    parser.add_argument("--backend-option", action="append", type=key_value_arg, default=[], metavar="KEY=VALUE",
+                        help="a setting for your backend (options.settings[KEY]), repeatable")
+    parser.add_argument("--vehicles", default=None, metavar="ID,ID,...",
+                        help="serve only these mission vehicles (a mixed swarm: the others are driven "
+                             "by another plant or a bridge; default: all)")
+    parser.add_argument("--silence", action="append", type=silence_arg, default=[], metavar="VID@T",
+                        help="fault injection: stop publishing vehicle VID's pose from time T s on")
+    parser.add_argument("--no-resume", action="store_true",
+                        help="start from the scenario's initial poses even if the mission knows later ones")
+    g = parser.add_argument_group("time (a backend that steps: the swarm, or yours with advance_to)")
+    g.add_argument("--speedup", type=non_negative, default=1.0,
+                   help="simulated seconds per wall second (with --sim-time; 0 = as fast as possible)")
+    g.add_argument("--lockstep", action="store_true",
+                   help="advance past a controller tick only once its commands arrived (implies --sim-time)")
+    g.add_argument("--lockstep-timeout", type=non_negative, default=5.0, metavar="S",
+                   help="lockstep: wall seconds to wait for a tick's commands before advancing anyway")
+    g.add_argument("--tick-wait", type=non_negative, default=1.0, metavar="S",
+                   help="simulated time: wall seconds to wait for a tick's commands while the "
+                        "controller is sending (default 1.0; 0 = free-running, never wait)")
+    g.add_argument("--start-paused", action="store_true",
+                   help="hold simulated time at 0 until every vehicle has a command "
+                        "(default with --lockstep): the run starts when the controller does")
+    g.add_argument("--steering-limit", action="store_true",
+                   help="front-steered car limits: |w| <= |v| tan(phi_max) / eta")
+    _add_backend_options(parser, tuple(BUILTIN_BACKENDS))
+
+
+def _add_backend_options(parser: argparse.ArgumentParser, names: tuple[str, ...]) -> None:
+    for name in names:
+        add = getattr(importlib.import_module(BUILTIN_BACKENDS[name].module), "add_options", None)
+        if add is not None:
+            add(parser)
+
+
+def load_backend_factory(spec: str) -> Callable[..., Any]:
+    """``MODULE:NAME`` -> the callable ``NAME`` of module ``MODULE`` (ValueError saying why not)."""
+    module_name, _, name = spec.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise ValueError(f"--backend {spec!r}: cannot import {module_name!r}: {exc}") from None
+    factory = getattr(module, name, None)
+    if not callable(factory):
+        raise ValueError(f"--backend {spec!r}: module {module_name!r} has no callable {name!r}")
+    return factory
+
+
+def resolve_backend(spec: str, args: argparse.Namespace, sim_time: bool) -> tuple[Callable[..., Any], str]:
+    """(factory, service name) of ``--backend``; ValueError names what is wrong, before connecting."""
+    builtin = BUILTIN_BACKENDS.get(spec)
+    if builtin is None:
+        factory = load_backend_factory(spec)
+        if sim_time and isinstance(factory, type) and not steps(factory):
+            raise ValueError(f"--backend {spec}: simulated time and lockstep need a backend that steps "
+                             f"(advance_to); {factory.__name__} runs in its own real time: drop --sim-time "
+                             "and --lockstep")
+        return factory, "plant"
+    if sim_time and not builtin.steps:
+        raise ValueError(f"the {spec} backend runs on wall time (its vehicles are real): drop --sim-time and --lockstep")
+    module = importlib.import_module(builtin.module)
+    check = getattr(module, "check_options", None)
+    if check is not None:
+        check(args)
+    return module.make_backend, builtin.service
+
+
+def served_ids(mission_ids: tuple[str, ...], text: str | None) -> tuple[str, ...]:
+    """The vehicles ``--vehicles`` names (all the mission's when None), each in the mission."""
+    if text is None:
+        return tuple(mission_ids)
+    ids = tuple(v.strip() for v in text.split(",") if v.strip())
+    if not ids:
+        raise ValueError(f"{text!r} names no vehicle")
+    served_indices(mission_ids, ids)  # each a mission vehicle, none twice
+    return ids
+
+
+def _error(text: str) -> int:
+    print(f"error: {text}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+def run(args: argparse.Namespace) -> int:
+    sim_time = bool(args.sim_time or args.lockstep)
+    try:
+        factory, service = resolve_backend(args.backend, args, sim_time)
+        scenario = load_scenario(args.scenario) if args.scenario else None
+    except (ValueError, OSError, ScenarioError) as exc:
+        return _error(str(exc))
+    # The plant is the clock source: its service follows no clock (a copy of the options says so).
+    own = argparse.Namespace(**{**vars(args), "sim_time": False})
+    with Service(service, own) as svc:
+        if scenario is None:
+            got = fetch_mission(svc.session, svc.keys, svc.stop, args.mission_timeout,
+                                hint=", or give --scenario FILE")
+            if got is None:
+                return EXIT_OK if svc.stop.is_set() else EXIT_FAILED
+            scenario = got[1]
+        return serve(svc, scenario, factory, args, sim_time)
+    return EXIT_FAILED
+
+
+def serve(svc: Service, scenario: Scenario, factory: Callable[..., Any], args: argparse.Namespace,
+          sim_time: bool) -> int:
+    """Build the backend for the mission, check what it serves, and drive it until stopped."""
+    try:
+        ids = served_ids(scenario.vehicle_ids, args.vehicles)
+    except ValueError as exc:
+        return _service_error(svc, f"--vehicles: {exc}", EXIT_USAGE)
+    silenced = {vid: t for vid, t in args.silence}
+    unknown = [vid for vid in silenced if vid not in ids]
+    if unknown:
+        return _service_error(svc, f"--silence {unknown[0]}: vehicle {unknown[0]!r} is not served here "
+                                   f"({', '.join(ids)})", EXIT_USAGE)
+    options = BackendOptions(steering_limit=args.steering_limit, settings=dict(args.backend_option),
+                             log=svc.log, args=args, service=svc)
+    try:
+        backend = make_backend(factory, scenario, ids, options)
+        served = tuple(backend.ids)
+        served_indices(ids, served)  # some of the vehicles asked for, each once
+    except Exception as exc:  # the user's code, or an unusable option: say what failed, no traceback
+        return _service_error(svc, f"--backend {args.backend}: could not start: {type(exc).__name__}: {exc}",
+                              EXIT_USAGE if isinstance(exc, ValueError) else EXIT_FAILED)
+    elsewhere = [v for v in scenario.vehicle_ids if v not in served]
+    if elsewhere:
+        svc.log.info("mission vehicles not served here (another plant serves them): %s", ", ".join(elsewhere))
+    silence = tuple((served.index(vid), t) for vid, t in silenced.items() if vid in served)
+    latency = LatencyLog(args.latency_out) if args.latency_out and not sim_time else None
+    driver_options = DriverOptions(sim_time=sim_time, speedup=args.speedup, lockstep=args.lockstep,
+                                   lockstep_timeout_s=args.lockstep_timeout, tick_wait_s=args.tick_wait,
+                                   start_paused=args.start_paused, silence=silence)
+    try:
+        driver = Driver(svc, scenario, backend, driver_options, latency=latency,
+                        pose_form=args.pose_form or getattr(backend, "pose_form", "batch"),
+                        command_timeout_s=args.command_timeout_s or getattr(backend, "command_timeout_s", None))
+    except ValueError as exc:
+        backend.close()
+        return _service_error(svc, f"--backend {args.backend}: {exc}", EXIT_USAGE)
+
+    def stop_vehicles() -> None:  # zero velocity first, then the backend goes
+        try:
+            backend.apply(CommandSet.stop(len(served)))
+        finally:
+            backend.close()
+            if latency is not None:
+                latency.write()
+
+    svc.on_stop(stop_vehicles)
+    if not args.no_resume and isinstance(backend, Restorable):
+        driver.resume(fetch_last_poses(svc.session, svc.keys))
+    svc.running()
+    svc.log.info("%d vehicles on backend %s, %s", len(served), args.backend, driver.describe())
+    driver.run()
+    return EXIT_OK
+
+
+def _service_error(svc: Service, text: str, code: int) -> int:
+    """A usage or start-up error found once the mission is known: logged and one line on stderr."""
+    svc.log.error("%s", text)
+    print(f"error: {text}", file=sys.stderr)
+    return code

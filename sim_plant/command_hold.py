@@ -1,0 +1,76 @@
+"""The plant's command rules, written once: newer-than, the clamp to the limits, the timeout.
+
+Every plant applies them the same way, the live ones (``services.plant.port.PlantPort``, for
+every backend) and the offline sampled simulator: a command older than the one held is a late
+duplicate and ignored; a command beyond ``|v| <= v_max``, ``|w| <= w_max`` is clamped (and
+counted), as a motor controller would; a command lapses ``timeout_ns`` after it was *received*,
+on the plant's clock, as ArduPilot's GUID_TIMEOUT counts. Pure: times are passed in (ns), no
+lock (the port holds its own).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+# Why a vehicle is (not) driving: the ``state`` of what is in force.
+DRIVING, NO_COMMAND, TIMED_OUT, HOLDING = 0, 1, 2, 3
+STATE_NAMES = {DRIVING: "", NO_COMMAND: "no command", TIMED_OUT: "command timeout", HOLDING: "hold"}
+_NEVER = np.iinfo(np.int64).min // 2
+
+
+class CommandHold:
+    """The latest command of each of ``n`` vehicles, checked, clamped and timed out."""
+
+    def __init__(self, n: int, *, v_max_m_s: float, w_max_rad_s: float, timeout_ns: int) -> None:
+        if not (v_max_m_s > 0 and w_max_rad_s > 0 and timeout_ns > 0):
+            raise ValueError(f"v_max_m_s = {v_max_m_s}, w_max_rad_s = {w_max_rad_s}, timeout_ns = {timeout_ns}: "
+                             "each must be > 0")
+        self.v_max, self.w_max, self.timeout_ns = float(v_max_m_s), float(w_max_rad_s), int(timeout_ns)
+        self.v = np.zeros(n)
+        self.w = np.zeros(n)
+        self.hold = np.zeros(n, dtype=bool)
+        self.rx_ns = np.full(n, _NEVER, dtype=np.int64)  # receipt, plant clock
+        self.stamp_ns = np.full(n, -1, dtype=np.int64)  # the newest command's stamp; -1: none yet
+        self.clamped = 0  # commands that asked for more than the limits
+
+    @property
+    def n(self) -> int:
+        return int(self.v.shape[0])
+
+    def take(self, j: np.ndarray, v: np.ndarray, w: np.ndarray, hold: np.ndarray, stamp_ns: int,
+             rx_ns: int) -> np.ndarray:
+        """Hold the commands of vehicles ``j`` (distinct) stamped ``stamp_ns``, received at
+        ``rx_ns``, unless a newer one is held; the mask of those clamped (among ``j``)."""
+        newer = stamp_ns >= self.stamp_ns[j]
+        vc = np.clip(v, -self.v_max, self.v_max)
+        wc = np.clip(w, -self.w_max, self.w_max)
+        clamped = newer & ((vc != v) | (wc != w))
+        j = j[newer]
+        self.v[j], self.w[j], self.hold[j] = vc[newer], wc[newer], hold[newer]
+        self.rx_ns[j] = rx_ns
+        self.stamp_ns[j] = stamp_ns
+        self.clamped += int(np.count_nonzero(clamped))
+        return clamped
+
+    def take_one(self, j: int, v: float, w: float, hold: bool, stamp_ns: int, rx_ns: int) -> bool | None:
+        """:meth:`take` for one vehicle, in scalars (n messages a tick): None if a newer command
+        is held, else whether this one was clamped."""
+        if stamp_ns < self.stamp_ns[j]:
+            return None
+        vc = min(max(v, -self.v_max), self.v_max)
+        wc = min(max(w, -self.w_max), self.w_max)
+        self.v[j], self.w[j], self.hold[j] = vc, wc, hold
+        self.rx_ns[j] = rx_ns
+        self.stamp_ns[j] = stamp_ns
+        clamped = vc != v or wc != w
+        self.clamped += clamped
+        return clamped
+
+    def in_force(self, now_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(v_m_s, w_rad_s, state)`` at ``now_ns``: zero velocity wherever ``state`` (int8) is
+        not DRIVING (no command yet, timed out, or holding)."""
+        state = np.where(self.stamp_ns < 0, NO_COMMAND,
+                         np.where(now_ns - self.rx_ns > self.timeout_ns, TIMED_OUT,
+                                  np.where(self.hold, HOLDING, DRIVING))).astype(np.int8)
+        driving = state == DRIVING
+        return np.where(driving, self.v, 0.0), np.where(driving, self.w, 0.0), state
