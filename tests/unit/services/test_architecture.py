@@ -1,66 +1,33 @@
-"""Imports flow one way: services -> sim_plant -> (lbcs_control, interfaces); the last two use
-none of our other packages. Checked on the source, so a stray import fails here first."""
+"""The import rules are declared, not hand-checked: import-linter's contracts in pyproject.toml
+(services over sim_plant over the law and the interfaces; the role packages inside services;
+the Zenoh-free plant API; the pure law), run here in-process as ``lint-imports`` runs them in
+CI. Also: no import cycle between our modules, and the lists kept twice across the layering."""
 
 from __future__ import annotations
 
-import ast
 from pathlib import Path
 
-import pytest
+import grimp
+from importlinter.cli import lint_imports
 
 ROOT = Path(__file__).resolve().parents[3]
-OURS = {"lbcs_control", "sim_plant", "interfaces", "services"}
-ALLOWED = {
-    "lbcs_control": set(),
-    "interfaces": set(),
-    "sim_plant": {"lbcs_control", "interfaces"},
-    "services": {"lbcs_control", "interfaces", "sim_plant"},
-}
+OURS = ("lbcs_control", "sim_plant", "interfaces", "services")
 
 
-def imported_packages(path: Path) -> set[str]:
-    tree = ast.parse(path.read_text(encoding="utf-8"))
-    found = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            found |= {a.name.split(".")[0] for a in node.names}
-        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-            found.add(node.module.split(".")[0])
-    return found & OURS
+def test_the_import_contracts_are_kept(monkeypatch):
+    monkeypatch.chdir(ROOT)
+    assert lint_imports(no_cache=True, no_logo=True) == 0, "run lint-imports for the broken contract"
 
 
-@pytest.mark.parametrize("package", sorted(ALLOWED))
-def test_imports_flow_one_way(package):
-    bad = {}
-    for path in sorted((ROOT / package).rglob("*.py")):
-        extra = imported_packages(path) - ALLOWED[package] - {package}
-        if extra:
-            bad[str(path.relative_to(ROOT))] = sorted(extra)
-    assert not bad, f"{package} may not import {bad}"
-
-
-def module_name(path: Path) -> str:
-    parts = list(path.relative_to(ROOT).with_suffix("").parts)
-    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
-
-
-def imported_modules(path: Path, known: set[str]) -> set[str]:
-    """Our modules that ``path`` imports, anywhere in the file (function-level imports too)."""
-    me = module_name(path)
-    package = me if path.name == "__init__.py" else me.rpartition(".")[0]
-    found = set()
-    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
-        if isinstance(node, ast.Import):
-            found |= {a.name for a in node.names}
-        elif isinstance(node, ast.ImportFrom):
-            base = node.module or ""
-            if node.level:
-                anchor = package.split(".")[: len(package.split(".")) - node.level + 1]
-                base = ".".join(anchor + ([base] if base else []))
-            found.add(base)
-            found |= {f"{base}.{a.name}" for a in node.names}
-    # a submodule import also runs its package's __init__, which cannot form a cycle we care about
-    return {m for m in found if m in known and m != me}
+def test_a_broken_contract_is_reported(tmp_path, monkeypatch):
+    """The checker is live: a contract the code breaks (the plant port imports the service
+    core) fails."""
+    (tmp_path / "broken.toml").write_text(
+        '[tool.importlinter]\nroot_packages = ["services"]\n\n[[tool.importlinter.contracts]]\n'
+        'name = "port without core"\ntype = "forbidden"\nsource_modules = ["services.plant.port"]\n'
+        'forbidden_modules = ["services.core"]\n', encoding="utf-8")
+    monkeypatch.chdir(ROOT)
+    assert lint_imports(config_filename=str(tmp_path / "broken.toml"), no_cache=True, no_logo=True) == 1
 
 
 def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
@@ -92,15 +59,14 @@ def test_find_cycle_reports_one():
 
 
 def test_no_import_cycles_between_our_modules():
-    """Imports inside a package form no cycle either (function-level imports included: that is
-    how the launcher and launcher_mavlink hid theirs)."""
-    paths = [p for pkg in sorted(ALLOWED) for p in sorted((ROOT / pkg).rglob("*.py"))]
-    known = {module_name(p) for p in paths}
-    graph = {module_name(p): imported_modules(p, known) for p in paths}
-    packages = {m for m in known if (ROOT / m.replace(".", "/") / "__init__.py").exists()}
-    # package __init__ files that import their own submodules are not a cycle of concepts
-    graph = {m: {d for d in deps if not (d in packages and m.startswith(d + "."))} for m, deps in graph.items()}
-    cycle = find_cycle(graph)
+    """Imports between our modules form no cycle (function-level imports included: that is how
+    the launcher and launcher_mavlink hid theirs). A package's __init__ importing its own
+    submodules is not a cycle of concepts."""
+    graph = grimp.build_graph(*OURS)
+    modules = set(graph.modules)
+    deps = {m: {d for d in graph.find_modules_directly_imported_by(m)
+                if d in modules and d != m and not m.startswith(d + ".")} for m in modules}
+    cycle = find_cycle(deps)
     assert cycle is None, "import cycle: " + " -> ".join(cycle)
 
 
