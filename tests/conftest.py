@@ -1,10 +1,45 @@
-"""Shared fixtures. ``bus``: a loopback Zenoh peer in the test process for integration tests."""
+"""Shared fixtures and the parallel-run rules.
+
+``bus``: a loopback Zenoh peer in the test process for integration tests (each test its own
+port and prefix). ``./test.sh`` runs the suite on every core (pytest-xdist, ``--dist
+loadgroup``): tests are independent by their ports, prefixes and tmp_path, except the groups
+below, whose members run one after the other on one worker.
+"""
 
 from __future__ import annotations
 
 import pytest
 
 from livebus import Bus
+
+# Tests whose ``lbcs up`` listens where it does by default (tcp/127.0.0.1:7447, else the next
+# free port: a probe that two launchers at once would race for), or that need 7447 itself; and
+# the network-namespace tests (fixed namespace names and addresses).
+SERIAL_GROUPS: dict[str, tuple[str, ...]] = {
+    "default_port": (
+        "integration/live/test_supervision.py::test_other_commands_find_a_local_lbcs_up_with_no_flags",
+        "integration/live/test_live_system.py::test_up_completes_the_short_mission",
+        "integration/mavlink/test_mavlink_mission.py::test_up_plant_mavlink_completes_the_mission",
+        "integration/mavlink/test_mavlink_mission.py::test_up_drives_vehicles_already_running_elsewhere",
+        "integration/security/test_secure_profile.py::test_lbcs_up_secure_runs_the_mission_and_leaves_no_credentials",
+        "integration/tools/test_sweep.py::test_tiny_live_sweep_runs_lbcs_up_and_records_success",
+    ),
+    "netns": ("integration/security/test_netns.py::",),
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    used = {prefix: False for prefixes in SERIAL_GROUPS.values() for prefix in prefixes}
+    for item in items:
+        for group, prefixes in SERIAL_GROUPS.items():
+            for prefix in prefixes:
+                if prefix in item.nodeid:
+                    item.add_marker(pytest.mark.xdist_group(group))
+                    used[prefix] = True
+    full_run = not config.args or any(a.rstrip("/").endswith("tests") for a in config.args)
+    missing = [p for p, hit in used.items() if not hit]
+    if full_run and missing and not config.option.keyword and not config.option.markexpr:
+        raise pytest.UsageError(f"tests/conftest.py SERIAL_GROUPS names tests that do not exist: {missing}")
 
 
 @pytest.fixture

@@ -190,7 +190,9 @@ def test_the_outcome_is_final_and_a_stopped_mission_says_aborted(bus):
     end = wait_outcome(bus, status)
     assert end.state == "succeeded", end.reason
     assert bus.stop("plant") == 0 and bus.stop("controller") == 0
-    time.sleep(1.5)  # the mission publishes at 10 Hz: give it the chance to overwrite
+    # the mission publishes at 10 Hz: 15 more statuses after both stopped are its chance to overwrite
+    seen = len(status.snapshot())
+    wait_for(lambda: len(status.snapshot()) >= seen + 15, 30, "15 more mission statuses")
     after = status.last(bus.keys.mission_status)
     assert (after.state, after.reason) == (end.state, end.reason)
     assert bus.stop("mission") == 0

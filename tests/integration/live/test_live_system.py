@@ -15,7 +15,7 @@ import pytest
 
 from interfaces.codec import encode
 from interfaces.messages import (
-    Clock, Command, ControllerStatus, Health, Impairment, MissionStatus, Pose,
+    Clock, Command, ControllerStatus, Health, Impairment, Mission, MissionStatus, Pose,
 )
 from interfaces.scenario import load_scenario
 from livebus import ROOT, Latest, wait_for
@@ -205,7 +205,10 @@ def test_late_joining_controller_gets_the_mission_and_services_exit_cleanly(bus)
     common = [*bus.args(), "--sim-time"]
     bus.spawn("mission", "mission", SHORT, *common)
     bus.spawn("plant", "plant", *common, "--speedup", "2")
-    time.sleep(2.0)  # the mission was published well before the controller exists
+    missions = Latest()
+    bus.subscribe(bus.keys.mission, Mission, missions)
+    # the mission was published (twice: once a second) well before the controller exists
+    wait_for(lambda: len(missions.snapshot()) >= 2, 30, "the mission published twice")
     bus.spawn("controller", "controller", *common)
     wait_for(lambda: len(status.snapshot()) > 5, 30, "controller status")
     mission_ids = {m.mission_id for _, m, _ in status.snapshot()}

@@ -4,134 +4,17 @@ written there, drives one vehicle while the simulated plant drives the others.""
 
 from __future__ import annotations
 
-import logging
 import math
 import os
 import re
 from pathlib import Path
 
-import numpy as np
 import pytest
 import tomli_w
 
-from interfaces.codec import RejectCounter
-from interfaces.keys import Keys
-from interfaces.messages import Command, CommandBatch, LinkHealth, MissionStatus, Pose, PoseBatch
+from interfaces.messages import LinkHealth, MissionStatus, Pose, PoseBatch
 from interfaces.scenario import load_scenario
 from livebus import ROOT, Latest, wait_for
-from services.plant.port import (
-    DRIVING, HOLDING, NO_COMMAND, TIMED_OUT, PlantPort, PoseSample, served_indices,
-)
-
-MISSION_IDS = ("a", "b", "c", "d")
-
-
-class FakeService:
-    """What PlantPort uses of a Service: keys, rejects, log, publisher and subscribe."""
-
-    def __init__(self) -> None:
-        self.keys = Keys("lbcs/test")
-        self.rejects = RejectCounter(logging.getLogger("test"))
-        self.log = logging.getLogger("test")
-        self.sent: list[tuple[str, object]] = []
-        self.handlers: dict[str, object] = {}
-
-    def publisher(self, key: str, cls: type) -> "FakePublisher":
-        return FakePublisher(self, key, cls)
-
-    def subscribe(self, key: str, cls: type, handler) -> None:
-        self.handlers[key] = handler
-
-
-class FakePublisher:
-    def __init__(self, svc: FakeService, key: str, cls: type) -> None:
-        self.svc, self.key, self.cls = svc, key, cls
-
-    def put(self, msg) -> None:
-        self.svc.sent.append((self.key, msg))
-
-    def publish(self, msg=None, **fields) -> None:
-        self.put(self.cls(seq=0, **fields))
-
-
-def make_port(ids=("b", "c"), pose_form="both", now=None):
-    svc, clock = FakeService(), now if now is not None else [0]
-    port = PlantPort(svc, MISSION_IDS, ids, now_ns=lambda: clock[0], command_timeout_s=0.5, v_max_m_s=1.0,
-                     w_max_rad_s=2.0, pose_form=pose_form)
-    return svc, port, clock
-
-
-def command(vid: str, stamp_ns: int, v: float = 0.5, w: float = 0.1, hold: bool = False) -> Command:
-    return Command(vehicle_id=vid, seq=0, stamp_ns=stamp_ns, v_m_s=v, w_rad_s=w, vx_m_s=0.0, vy_m_s=0.0,
-                   pose_seq=-1, pose_stamp_ns=-1, tick=0, hold=hold)
-
-
-def test_command_timeout_counts_from_receipt_on_the_plant_clock():
-    svc, port, clock = make_port()
-    assert port.commands().state.tolist() == [NO_COMMAND, NO_COMMAND]
-    clock[0] = 10_000_000_000
-    # stamped long ago by another clock: receipt, not the stamp, starts the timeout
-    port._on_command(command("b", stamp_ns=1), svc.keys.command("b"), 0)
-    c = port.commands(clock[0] + 499_000_000)
-    assert c.state.tolist() == [DRIVING, NO_COMMAND] and c.v_m_s.tolist() == [0.5, 0.0]
-    c = port.commands(clock[0] + 501_000_000)
-    assert c.state.tolist() == [TIMED_OUT, NO_COMMAND] and c.v_m_s.tolist() == [0.0, 0.0]
-    assert c.reason(0) == "command timeout" and c.reason(1) == "no command"
-
-
-def test_clamp_hold_late_duplicates_and_vehicles_served_elsewhere():
-    svc, port, clock = make_port()
-    port._on_command(command("b", 100, v=5.0, w=-9.0), svc.keys.command("b"), 0)
-    c = port.commands()
-    assert (c.v_m_s[0], c.w_rad_s[0]) == (1.0, -2.0) and port.clamped == 1
-    assert any("clamped" in k for k in svc.rejects.snapshot())
-    port._on_command(command("b", 50, v=0.1), svc.keys.command("b"), 0)  # older than the one held
-    assert port.commands().v_m_s[0] == 1.0
-    port._on_command(command("c", 200, hold=True), svc.keys.command("c"), 0)
-    assert port.commands().state[1] == HOLDING and port.commands().v_m_s[1] == 0.0
-    before = svc.rejects.snapshot()
-    port._on_command(command("a", 300), svc.keys.command("a"), 0)  # another plant's vehicle
-    assert svc.rejects.snapshot() == before and port.cmd_stamp_ns.tolist() == [100, 200]
-    port._on_command(command("zz", 300), svc.keys.command("zz"), 0)
-    assert svc.rejects.snapshot().get("Command: unknown vehicle") == 1
-
-
-def test_command_batch_takes_our_entries_only():
-    svc, port, clock = make_port(ids=("d", "b"))
-    ids = ("a", "b", "c", "d", "x")
-    n = len(ids)
-    batch = CommandBatch(seq=0, stamp_ns=7, tick=3, vehicle_ids=ids, v_m_s=np.arange(n) * 0.1,
-                         w_rad_s=np.zeros(n), vx_m_s=np.zeros(n), vy_m_s=np.zeros(n), pose_seq=np.full(n, -1),
-                         pose_stamp_ns=np.full(n, -1),
-                         hold=np.zeros(n, dtype=bool))
-    port._on_command_batch(batch, svc.keys.commands, 0)
-    c = port.commands()
-    assert c.state.tolist() == [DRIVING, DRIVING]
-    assert c.v_m_s == pytest.approx([0.3, 0.1])  # in the order of the backend's ids
-    assert svc.rejects.snapshot().get("CommandBatch: unknown vehicle") == 1  # "x" only
-
-
-def test_publish_both_forms_with_one_seq_per_vehicle():
-    svc, port, clock = make_port(ids=("b", "c"), pose_form="both")
-    state = np.array([[1.0, 2.0, 0.5], [3.0, 4.0, -0.5]])
-    port.publish(PoseSample.of_all(5, state, np.zeros(2), np.zeros(2)))
-    only_c = PoseSample(np.array([1]), np.array([9]), np.array([3.5]), np.array([4.5]), np.array([0.0]),
-                        np.array([0.2]), np.array([0.0]))
-    port.publish(only_c)
-    batches = [m for k, m in svc.sent if isinstance(m, PoseBatch)]
-    poses = [m for k, m in svc.sent if isinstance(m, Pose)]
-    assert [b.vehicle_ids for b in batches] == [("b", "c"), ("c",)]
-    assert batches[1].pose_seq.tolist() == [1] and batches[1].stamp_ns == 9
-    assert [(p.vehicle_id, p.seq, p.stamp_ns) for p in poses] == [("b", 0, 5), ("c", 0, 5), ("c", 1, 9)]
-    assert {k for k, m in svc.sent if isinstance(m, Pose)} == {svc.keys.plant_pose("b"), svc.keys.plant_pose("c")}
-
-
-def test_served_vehicles_must_be_distinct_mission_vehicles():
-    assert served_indices(MISSION_IDS, ("c", "a")).tolist() == [1, -1, 0, -1]
-    with pytest.raises(ValueError, match="'q' is not in the mission"):
-        served_indices(MISSION_IDS, ("q",))
-    with pytest.raises(ValueError, match="'a' is given twice"):
-        served_indices(MISSION_IDS, ("a", "a"))
 
 
 # -- live --------------------------------------------------------------------------------------

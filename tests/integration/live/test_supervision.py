@@ -21,47 +21,37 @@ from pathlib import Path
 import pytest
 
 from interfaces.recording import read_messages
-from livebus import ROOT, wait_for
+from interfaces.keys import Keys
+from interfaces.messages import MissionStatus
+from livebus import ROOT, SHORT as LIVE_SHORT, finish, lbcs_up, service_pid, wait_for, watching
 
 pytestmark = pytest.mark.integration
 
-SHORT = str(ROOT / "scenarios" / "short_mission.toml")
+SHORT = str(LIVE_SHORT)
 
 
 def up(tmp_path: Path, prefix: str, *argv: str) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "services.cli", "up", *argv, "--quiet", "--prefix", prefix,
-         "--log-dir", str(tmp_path / "logs"), "--json", str(tmp_path / "summary.json")],
-        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-
-def service_pid(service: str, prefix: str) -> int | None:
-    out = subprocess.run(["pgrep", "-f", f"services.cli {service} .*--prefix {prefix}( |$)"],
-                         capture_output=True, text=True).stdout.split()
-    return int(out[0]) if out else None
-
-
-def finish(proc: subprocess.Popen, timeout_s: float = 400) -> tuple[int, str, str]:
-    try:
-        out, err = proc.communicate(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=30)
-        raise AssertionError(f"lbcs up did not finish in {timeout_s} s:\n{out}\n{err}")
-    return proc.returncode, out, err
+    """``lbcs up ... --quiet`` on a port of its own (livebus.lbcs_up)."""
+    return lbcs_up(tmp_path, prefix, *argv, "--quiet")
 
 
 def test_a_killed_controller_is_restarted_and_the_mission_completes(tmp_path):
     prefix = "lbcs/sup1"
     proc = up(tmp_path, prefix, SHORT, "--speedup", "5", "--record", str(tmp_path / "s.mcap"))
     try:
-        wait_for(lambda: service_pid("controller", prefix) is not None and
-                 b"mission " in (tmp_path / "logs" / "controller.log").read_bytes(), 90, "the controller running")
-        time.sleep(3.0)  # well into the mission
-        os.kill(service_pid("controller", prefix), signal.SIGKILL)
-        wait_for(lambda: service_pid("record", prefix) is not None, 30, "the recorder")
-        time.sleep(2.0)
-        os.kill(service_pid("record", prefix), signal.SIGKILL)
+        key = Keys(prefix).mission_status
+        with watching(proc.endpoint, key, MissionStatus) as status:
+            def mission_time() -> float:
+                st = status.last(key)
+                return st.elapsed_s if st is not None else -1.0
+
+            wait_for(lambda: mission_time() > 10.0 or proc.poll() is not None, 120, "well into the mission")
+            os.kill(service_pid("controller", prefix), signal.SIGKILL)
+            killed_at = mission_time()
+            # the restarted controller drives the mission on (and the recorder records it)
+            wait_for(lambda: mission_time() > killed_at + 5.0 or proc.poll() is not None, 120, "the mission going on")
+            wait_for(lambda: service_pid("record", prefix) is not None, 30, "the recorder")
+            os.kill(service_pid("record", prefix), signal.SIGKILL)
         rc, out, err = finish(proc)
     finally:
         if proc.poll() is None:

@@ -67,7 +67,9 @@ def test_bridge_with_the_wrong_key_cannot_move_the_rover(bus):
         try:
             # The bridge keeps trying for a while (its GCS heartbeats, signed with its key).
             wait_for(lambda: links.last(lk) is not None, 10, "the bridge's link report")
-            time.sleep(4.0)
+            # ... for 4 more of its 1 Hz link reports, all the while sending wrongly signed commands
+            reports = len(links.snapshot())
+            wait_for(lambda: len(links.snapshot()) >= reports + 4, 30, "4 more link reports")
             # An independent ground station with the right key sees a rover that obeyed nothing.
             gcs = connect(url, 1, key=KEY)
             try:

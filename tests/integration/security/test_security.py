@@ -108,6 +108,16 @@ def stop(proc: subprocess.Popen, timeout_s: float = 15.0) -> int | None:
     return proc.returncode
 
 
+def until(cond, timeout_s: float) -> bool:
+    """Wait (at most ``timeout_s``) for ``cond()``; whether it held."""
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
 def session(config: Path) -> zenoh.Session:
     return open_session(SessionConfig(config_file=str(config)))
 
@@ -125,7 +135,6 @@ def delivered(sub_cfg: Path, key: str, publishers: dict[str, Path], duration_s: 
 
     with session(sub_cfg) as sub_session:
         sub = sub_session.declare_subscriber(key, on_sample)
-        time.sleep(0.3)  # the declaration reaches the router
         try:
             for name, cfg in publishers.items():
                 try:
@@ -133,10 +142,15 @@ def delivered(sub_cfg: Path, key: str, publishers: dict[str, Path], duration_s: 
                 except Exception:
                     continue
                 with pub_session:
+                    pub = pub_session.declare_publisher(key)
+                    # the subscriber's declaration has reached this publisher (never, where the
+                    # router keeps them apart): an observed state, not a fixed wait
+                    until(lambda: pub.matching_status.matching, duration_s)
                     deadline = time.monotonic() + duration_s
                     while time.monotonic() < deadline and name not in got:
-                        pub_session.put(key, name.encode())
+                        pub.put(name.encode())
                         time.sleep(0.05)
+                    pub.undeclare()
         finally:
             sub.undeclare()
     return got
@@ -315,10 +329,12 @@ def test_only_the_mission_role_answers_mission_queries(secure):
     def answers(server: Path, asker: Path) -> list[bytes]:
         with session(server) as s_srv, session(asker) as s_ask:
             q = s_srv.declare_queryable(key, lambda query: query.reply(key, b"from-server"))
+            querier = s_ask.declare_querier(key, timeout=1.0)
             try:
-                time.sleep(0.3)
-                return [r.ok.payload.to_bytes() for r in s_ask.get(key, timeout=1.0) if r.ok is not None]
+                until(lambda: querier.matching_status.matching, 2.0)  # the queryable is known (or never)
+                return [r.ok.payload.to_bytes() for r in querier.get() if r.ok is not None]
             finally:
+                querier.undeclare()
                 q.undeclare()
 
     assert answers(secure["mission"], secure["controller"]) == [b"from-server"]

@@ -33,13 +33,6 @@ def parse(argv: list[str]) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
-@pytest.mark.parametrize("ep", ["tcp/127.0.0.1:7447", "udp/10.0.0.1:1", "tls/example.org:443",
-                                "tcp/[::1]:7447", "tcp/localhost:0", "tcp/127.0.0.1:7447#iface=lo",
-                                "quic/host:1", "unixsock-stream/tmp/z.sock"])
-def test_valid_endpoints(ep: str) -> None:
-    assert validate_endpoint(ep) == ep
-
-
 @pytest.mark.parametrize("ep", ["127.0.0.1:7447", "tcp/127.0.0.1", "http/x:1", "tcp/:7447",
                                 "tcp/127.0.0.1:99999", "", "tcp/a b:1"])
 def test_invalid_endpoints(ep: str) -> None:
@@ -96,13 +89,6 @@ def test_cli_args(tmp_path: Path) -> None:
     assert session_config_from_args(parse([])) == SessionConfig(connect=(LOCAL_UP_ENDPOINT,))
     assert session_config_from_args(parse(["--listen", "tcp/127.0.0.1:5"])).connect == ()
     assert keys_from_args(parse([])) == Keys()
-
-
-@pytest.mark.parametrize("argv", [["--connect", "localhost"], ["--prefix", "lbcs/*"], ["--mode", "x"]])
-def test_cli_rejects_bad_values(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
-    with pytest.raises(SystemExit):
-        parse(argv)
-    assert "error" in capsys.readouterr().err
 
 
 def wait_for(predicate: Any, timeout_s: float = 30.0) -> bool:

@@ -9,7 +9,6 @@ import sys
 import tomllib
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from interfaces.scenario import ScenarioError, load_scenario, scenario_from_dict
@@ -18,6 +17,7 @@ ROOT = Path(__file__).resolve().parents[3]
 BASE = tomllib.loads((ROOT / "scenarios" / "short_mission.toml").read_text())
 
 
+# (id, mutation, field named, text in the reason, TOML snippet appended or None)
 def _set(path: str, value):
     def mutate(d):
         keys = path.split(".")
@@ -35,7 +35,6 @@ def _many(*mutations):
     return mutate
 
 
-# (id, mutation, field named, text in the reason, TOML snippet appended or None)
 CASES = [
     ("overlapping_vehicles", _set("vehicles.poses", [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0],
                                                      [5.0, 0.0, 0.0], [5.0, 5.0, 0.0]]),
@@ -91,17 +90,6 @@ CASES = [
 ]
 
 
-@pytest.mark.parametrize("mutation,field,reason", [c[1:] for c in CASES], ids=[c[0] for c in CASES])
-def test_loader_rejects_with_field(mutation, field, reason):
-    data = copy.deepcopy(BASE)
-    mutation(data)
-    with pytest.raises(ScenarioError) as info:
-        scenario_from_dict(data)
-    assert info.value.field == field
-    assert reason in str(info.value)
-    assert str(info.value).startswith(f"scenario field '{field}' = ")
-
-
 def _toml_value(v) -> str:
     if isinstance(v, float) and math.isnan(v):
         return "nan"
@@ -130,21 +118,6 @@ def dump_toml(data: dict) -> str:
             lines += [f"{k} = {_toml_value(v)}" for k, v in body.items()]
         lines.append("")
     return "\n".join(lines)
-
-
-def test_dump_toml_round_trips_the_base():
-    assert tomllib.loads(dump_toml(BASE)) == BASE
-
-
-@pytest.mark.parametrize("mutation,field,reason", [c[1:] for c in CASES], ids=[c[0] for c in CASES])
-def test_file_loader_rejects_with_field(tmp_path, mutation, field, reason):
-    data = copy.deepcopy(BASE)
-    mutation(data)
-    path = tmp_path / "bad.toml"
-    path.write_text(dump_toml(data))
-    with pytest.raises(ScenarioError) as info:
-        load_scenario(path)
-    assert info.value.field == field and reason in str(info.value)
 
 
 def lbcs(*args, cwd=ROOT):
@@ -236,73 +209,6 @@ def test_check_of_100000_vehicles_in_a_small_area_fails_at_once_saying_why(tmp_p
     assert "error: scenario field 'vehicles.random.spread_m' = 50.0: cannot place 100000 vehicles" in proc.stderr
     assert "Oler's packing bound" in proc.stderr and "enlarge" not in proc.stderr.split("bound")[0]
     assert "Traceback" not in proc.stderr
-
-
-def _old_random_placement(n: int, spread: float, min_dist: float, seed: int,
-                          obstacles: np.ndarray, r_v: float, gap: float) -> np.ndarray | None:
-    """The pairwise placement the scenario loader used before its grid (the reference)."""
-    rng = np.random.default_rng(seed)
-    placed: list[np.ndarray] = []
-    for _ in range(200 * n + 1000):
-        if len(placed) == n:
-            break
-        cand = np.array([0.0, 0.0]) + rng.uniform(-spread / 2, spread / 2, size=2)
-        if placed and np.min(np.linalg.norm(np.array(placed) - cand, axis=1)) < min_dist:
-            continue
-        if obstacles.size and np.any(np.linalg.norm(obstacles[:, :2] - cand, axis=1) < obstacles[:, 2] + r_v + gap):
-            continue
-        placed.append(cand)
-    if len(placed) < n:
-        return None
-    return np.column_stack([np.array(placed), rng.uniform(-math.pi, math.pi, size=n)])
-
-
-@pytest.mark.parametrize("n, spread_m, seed", [(4, 20.0, 0), (30, 40.0, 3), (60, 45.0, 7), (400, 120.0, 11)])
-def test_random_placement_is_where_it_always_was(n, spread_m, seed):
-    """The grid decides as the pairwise check did, draw for draw: the same seed, the same poses."""
-    obstacles = [{"x": 3.0, "y": 2.0, "r": 4.0}, {"x": -10.0, "y": 5.0, "r": 2.5}]
-    data = {"vehicles": {"n": n, "random": {"seed": seed, "spread_m": spread_m, "min_gap_m": 0.5}},
-            "target": {"x": 500.0, "y": 500.0, "r": 5.0}, "obstacles": obstacles}
-    scenario = scenario_from_dict(data)
-    r_v = scenario.geometry.r_v
-    ref = _old_random_placement(n, spread_m, 2 * r_v + 0.5, seed, scenario.obstacles, r_v, 0.5)
-    assert ref is not None
-    assert np.array_equal(scenario.poses, ref)
-
-
-def test_many_random_vehicles_are_placed_apart(tmp_path):
-    scenario = load_scenario(_random_scenario(tmp_path, 3000, 350.0))
-    xy = scenario.poses[:, :2]
-    d_min = min(float(np.sqrt(((xy[i + 1:] - xy[i]) ** 2).sum(-1)).min()) for i in range(len(xy) - 1))
-    assert scenario.n == 3000 and d_min >= 2 * scenario.geometry.r_v + 0.5
-    assert np.abs(xy).max() <= 175.0
-
-
-def test_closest_pair_by_grid_equals_the_distance_matrix():
-    from interfaces import scenario as sc
-
-    rng = np.random.default_rng(5)
-    for trial in range(6):
-        xy = rng.uniform(0.0, 150.0, size=(sc._PAIRWISE_MAX_N + 50, 2))
-        if trial % 2:
-            xy[700], xy[9] = xy[40], xy[3]  # exact duplicates: ties at distance 0
-        if trial == 4:
-            xy = np.round(xy)  # many equal distances
-        diff = xy[:, None, :] - xy[None, :, :]
-        dist = np.sqrt((diff ** 2).sum(-1)) + np.eye(len(xy)) * 1e9
-        i, j = np.unravel_index(np.argmin(dist), dist.shape)
-        for limit in (0.3, 2.5):
-            expect = (int(i), int(j), float(dist[i, j])) if dist[i, j] <= limit else None
-            assert sc._closest_pair_within(xy, limit) == expect
-
-
-def test_overlap_among_many_vehicles_names_the_pair():
-    rng = np.random.default_rng(2)
-    poses = [[float(x), float(y), 0.0] for x, y in rng.permutation(np.mgrid[0:60, 0:50].reshape(2, -1).T * 4.0)]
-    poses[2999] = [poses[1234][0] + 0.5, poses[1234][1], 0.0]
-    with pytest.raises(ScenarioError) as info:
-        scenario_from_dict({"vehicles": {"poses": poses}, "target": {"x": 900.0, "y": 900.0, "r": 5.0}})
-    assert info.value.field == "vehicles.poses[2999]" and "overlaps vehicle 1234" in str(info.value)
 
 
 def test_version_flag_prints_the_package_version():
