@@ -22,14 +22,10 @@ from numba import njit
 from .kernels import field_kernel, field_kernel_large, steering_kernel
 from .params import ControlParams, Noise
 
-# From LARGE_MIN_N vehicles on, evaluate takes the large-n kernel (field_kernel_large: with a
-# scalar beta, each vehicle's pair sums in SIMD lanes, ~3.5x faster at n = 1000); below it, the
-# kernel it always had, bit for bit (n = 10 is a ~4.5 us call). From PARALLEL_MIN_N on, that
-# kernel also runs on all of numba's threads: 2x on two idle cores, but the live controller
-# shares its cores with the plant. Measured live at n = 10,000, 2 Hz (bench_live.py, 30 s, two
-# runs each): 2 threads, compute p99 757 / 448 ms and pose age p99 2.3 / 1.9 s (the plant
-# starved); 1 thread, compute p99 397 / 358 ms, pose age p99 0.42 / 0.03 s. So threads only
-# where one thread would take most of a 2 Hz tick (~0.27 s at n = 20,000).
+# From LARGE_MIN_N vehicles on, evaluate takes the large-n kernel (field_kernel_large); below it,
+# the kernel it always had, bit for bit. From PARALLEL_MIN_N on, that kernel also runs on all of
+# numba's threads: only where one thread would take most of a 2 Hz tick, since the live
+# controller shares its cores with the plant. Figures: benchmarks/RESULTS.md.
 LARGE_MIN_N = 100
 PARALLEL_MIN_N = 20_000
 
