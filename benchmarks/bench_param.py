@@ -18,7 +18,7 @@ from interfaces.codec import encode
 from interfaces.messages import ParamChange
 from interfaces.scenario import Scenario, scenario_from_dict
 from services.core.live_params import LiveParams, ParamDesk
-from sim_plant.sampled import make_controller
+from sim_plant.from_scenario import make_controller
 
 
 def grid_scenario(n: int) -> Scenario:

@@ -15,9 +15,7 @@ import numpy as np
 from interfaces.scenario import Scenario
 from lbcs_control.loop import SwitchedController
 
-from .command_hold import CommandHold
-from .plant import SwarmPlant
-from .setup import control_params, switching_state
+from .from_scenario import make_command_hold, make_controller, make_plant  # noqa: F401 (used, and re-exported)
 from .simulate import SimLog
 
 
@@ -38,30 +36,6 @@ class Timing:
     @property
     def physics_ns(self) -> int:
         return round(1e9 / self.physics_rate_hz)
-
-
-def make_controller(scenario: Scenario, xi: float | None = None, seed: int | None = None,
-                    form: str | None = None) -> SwitchedController:
-    """The controller as both the service and this simulator build it from a scenario."""
-    params = control_params(scenario, form)
-    sw = switching_state(scenario, scenario.poses[:, :2].mean(axis=0))
-    return SwitchedController(params, sw, xi=scenario.noise.xi if xi is None else xi,
-                              seed=scenario.noise.seed if seed is None else seed)
-
-
-def make_plant(scenario: Scenario, steering_limit: bool = False, rows: list[int] | None = None) -> SwarmPlant:
-    """The scenario's vehicles (or those at ``rows``) as simulated physics."""
-    g = scenario.geometry
-    poses = scenario.poses if rows is None else scenario.poses[rows]
-    return SwarmPlant(poses, g.eta, phi_max=g.phi_max if steering_limit else None)
-
-
-def make_command_hold(scenario: Scenario, n: int | None = None, command_timeout_s: float | None = None) -> CommandHold:
-    """The command rules of the scenario's vehicles: its limits and ``live.command_timeout_s``."""
-    g = scenario.geometry
-    timeout = scenario.live.command_timeout_s if command_timeout_s is None else command_timeout_s
-    return CommandHold(scenario.n if n is None else n, v_max_m_s=g.v_max, w_max_rad_s=g.w_max,
-                       timeout_ns=round(timeout * 1e9))
 
 
 def simulate_sampled(scenario: Scenario, timing: Timing | None = None, t_end_s: float | None = None,

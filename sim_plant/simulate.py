@@ -23,7 +23,7 @@ from lbcs_control import Noise, SwitchEvent
 
 from .kinematics import closed_loop_rk4
 from sim_plant.analysis.metrics import RunningMetrics
-from .setup import control_params, switching_state
+from .from_scenario import control_params, switching_state
 from sim_plant.analysis.summary import RunOutcome, RunSummary, summarize_run
 
 ProgressFn = Callable[[float, float, int], None]  # (t_s, t_end_s, active p)

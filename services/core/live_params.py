@@ -23,7 +23,7 @@ from interfaces.messages import ParamChange, ParamValues
 from interfaces.scenario import Scenario, ScenarioError, scenario_from_dict, scenario_to_dict
 from lbcs_control import ControlParams, SwitchConfig
 from lbcs_control.loop import SwitchedController
-from sim_plant.setup import control_params, switch_config
+from sim_plant.from_scenario import control_params, switch_config
 
 # The controller keys of a scenario file (docs/scenarios.md); all of them act on the next tick.
 NAMES: tuple[str, ...] = tuple(f"controller.{k}" for k in (

@@ -33,14 +33,14 @@ from interfaces.messages import (
 from interfaces.scenario import Scenario
 from interfaces.session import Publisher
 from lbcs_control.loop import SwitchedController, TickResult
-from sim_plant.sampled import make_controller
+from sim_plant.from_scenario import make_controller
 
 from services.core.live_params import LiveParams, ParamDesk
 from services.core.mission_client import fetch_mission
 from services.core.roles import PLANT_SERVICES
 from services.core.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, TickTimer, add_common_args
 from services.core.timing import SlackCollector, raise_thread_priority
-from services.core.vehicle_input import LINK_REPORT_MAX_AGE_S, LinkWatch, not_controlled_reason
+from services.core.link_watch import LINK_REPORT_MAX_AGE_S, LinkWatch, not_controlled_reason
 
 # How long a starting controller waits for the mission's status to learn the subsystem reached.
 RESUME_WAIT_S = 2.0

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim_plant.sampled import make_plant
+from sim_plant.from_scenario import make_plant
 
 from services.plant.api import BackendOptions, CommandSet, PoseSample
 

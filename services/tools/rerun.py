@@ -204,7 +204,7 @@ def compare(mission, impairments, poses, commands, *, form: str | None, sets: li
     import numpy as np
 
     from interfaces.scenario import ScenarioError, scenario_from_dict
-    from sim_plant.sampled import make_controller
+    from sim_plant.from_scenario import make_controller
 
     from services.core.live_params import LiveParams, ParamError, decode_value
 

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim_plant.setup import control_params
+from sim_plant.from_scenario import control_params
 
 SPREAD_MARGIN = 1.5
 # Above this many vehicles the n x n descent is too costly at start-up: s is bounded instead by

@@ -35,7 +35,7 @@ def synthetic_live_recording(path: Path, ticks: int = 160, xi: float = 0.3, xi_s
     from interfaces.recording import McapRecorder
     from interfaces.messages import Command, ControllerStatus, Impairment, Mission, Pose
     from interfaces.scenario import load_scenario, scenario_to_dict
-    from sim_plant.sampled import make_command_hold, make_controller, make_plant
+    from sim_plant.from_scenario import make_command_hold, make_controller, make_plant
 
     k = Keys(PREFIX)
     sc = load_scenario(ROOT / "scenarios" / "short_mission.toml")

@@ -170,7 +170,7 @@ def test_cli_engine_option(tmp_path):
 
 
 def _params(scenario):
-    from sim_plant.setup import control_params
+    from sim_plant.from_scenario import control_params
 
     return control_params(scenario)
 

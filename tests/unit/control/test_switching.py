@@ -19,7 +19,7 @@ from lbcs_control import (
     gradient_reference, lyapunov,
 )
 from lbcs_control.loop import SwitchedController
-from sim_plant.sampled import make_command_hold, make_controller, make_plant
+from sim_plant.from_scenario import make_command_hold, make_controller, make_plant
 from sim_plant.simulate import simulate
 
 SCENARIOS = Path(__file__).resolve().parents[3] / "scenarios"
@@ -111,7 +111,7 @@ def test_offline_simulation_steps_with_the_new_subsystem_from_the_switch_step():
     k = int(np.argmax(res.log.p == 2))
     # the first step run under p = 2 is the step at which the switch was decided
     assert res.log.t[k] == pytest.approx(event.t_s, abs=1e-9)
-    from sim_plant.setup import control_params
+    from sim_plant.from_scenario import control_params
 
     params = control_params(sc)
     out = evaluate(res.log.poses[k, :, :2], res.log.poses[k, :, 2], 2, params)

@@ -9,7 +9,7 @@ from interfaces.messages import ParamChange
 from interfaces.scenario import load_scenario
 from livebus import ROOT
 from services.core.live_params import NAMES, LiveParams, ParamDesk, ParamError, encode_value, parse_value
-from sim_plant.sampled import make_controller
+from sim_plant.from_scenario import make_controller
 
 
 SHORT = ROOT / "scenarios" / "short_mission.toml"
