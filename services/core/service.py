@@ -1,4 +1,4 @@
-"""What every service shares: lifecycle, clocks, the fixed-rate tick timer, liveliness, health.
+"""What every service shares: lifecycle, liveliness, health, pub/sub (clocks: :mod:`services.core.clock`).
 
 A service is a thin adapter: it builds its pure core, then runs inside :class:`Service`, which
 opens the Zenoh session, declares the liveliness token, publishes health once a second, turns
@@ -20,9 +20,7 @@ import signal
 import socket
 import sys
 import threading
-import time
-from dataclasses import dataclass
-from typing import Callable, Protocol, TypeVar
+from typing import Callable, TypeVar
 
 import zenoh
 
@@ -34,109 +32,13 @@ from interfaces.session import (
     subscribe_typed,
 )
 
+from services.core.clock import ClockSource, SimClock, Tick, TickTimer, WallClock  # noqa: F401 (re-exported)
 from services.core.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE  # noqa: F401 (re-exported)
-from services.core.timing import sleep_until
 from services.core.vehicle_input import DEFAULT_FUTURE_TOLERANCE_S, VehicleInput
 
 LOG = logging.getLogger("lbcs")
 
 M = TypeVar("M")
-
-
-class ClockSource(Protocol):
-    def now_ns(self) -> int: ...
-
-    def wait_until(self, t_ns: int, stop: threading.Event) -> bool:
-        """Block until now_ns() >= t_ns; False if ``stop`` was set first."""
-        ...
-
-
-class WallClock:
-    def now_ns(self) -> int:
-        return time.time_ns()
-
-    def wait_until(self, t_ns: int, stop: threading.Event) -> bool:
-        return sleep_until(t_ns, stop, time.time_ns)
-
-
-class SimClock:
-    """Simulated time from the plant's Clock messages; it stands still when they stop."""
-
-    def __init__(self) -> None:
-        self._t_ns = -1
-        self._speedup = 1.0
-        self._cond = threading.Condition()
-
-    @property
-    def started(self) -> bool:
-        return self._t_ns >= 0
-
-    @property
-    def speedup(self) -> float:
-        return self._speedup
-
-    def now_ns(self) -> int:
-        return max(self._t_ns, 0)
-
-    def on_clock(self, msg: Clock, key: str = "", rx_ns: int = 0) -> None:
-        with self._cond:
-            if msg.stamp_ns < self._t_ns:
-                LOG.warning("simulated clock went back from %d to %d ns (plant restarted?)",
-                            self._t_ns, msg.stamp_ns)
-            self._t_ns, self._speedup = msg.stamp_ns, msg.speedup
-            self._cond.notify_all()
-
-    def wait_until(self, t_ns: int, stop: threading.Event) -> bool:
-        with self._cond:
-            while self._t_ns < t_ns:
-                if stop.is_set():
-                    return False
-                self._cond.wait(0.05)
-        return not stop.is_set()
-
-    def wait_started(self, stop: threading.Event, timeout_s: float) -> bool:
-        deadline = time.monotonic() + timeout_s
-        with self._cond:
-            while self._t_ns < 0 and not stop.is_set() and time.monotonic() < deadline:
-                self._cond.wait(0.05)
-        return self._t_ns >= 0
-
-
-@dataclass
-class Tick:
-    index: int
-    scheduled_ns: int
-    lateness_ns: int
-    skipped: int  # ticks skipped just before this one
-
-
-class TickTimer:
-    """Fixed-rate ticks on a clock. On overrun the missed ticks are skipped, never burst."""
-
-    def __init__(self, clock: ClockSource, period_ns: int, offset_ns: int = 0) -> None:
-        """Ticks at k * period + offset of the clock: on the same grid in every process."""
-        self.clock = clock
-        self.period_ns = int(period_ns)
-        self.offset_ns = int(offset_ns)
-        self._next_index = -(-(clock.now_ns() - self.offset_ns) // self.period_ns)
-        self.missed = 0
-
-    def _at(self, index: int) -> int:
-        return index * self.period_ns + self.offset_ns
-
-    def wait(self, stop: threading.Event) -> Tick | None:
-        index = self._next_index
-        if not self.clock.wait_until(self._at(index), stop):
-            return None
-        now = self.clock.now_ns()
-        behind = (now - self._at(index)) // self.period_ns
-        skipped = 0
-        if behind >= 1:  # a whole period late: drop the ticks we cannot make up
-            skipped = int(behind)
-            index += skipped
-            self.missed += skipped
-        self._next_index = index + 1
-        return Tick(index, self._at(index), now - self._at(index), skipped)
 
 
 def add_common_args(parser: argparse.ArgumentParser) -> None:
