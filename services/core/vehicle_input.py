@@ -18,7 +18,6 @@ entries that fail are dropped and counted, the others are used.
 
 from __future__ import annotations
 
-import threading
 from typing import Callable, Protocol
 
 import numpy as np
@@ -26,9 +25,9 @@ import numpy as np
 from interfaces.codec import RejectCounter
 from interfaces.keys import Keys
 
+from services.core.link_watch import LINK_REPORT_MAX_AGE_S, LinkWatch, not_controlled_reason  # noqa: F401 (re-exported)
+
 DEFAULT_FUTURE_TOLERANCE_S = 1.0
-# A LinkHealth older than this (s, service clock) no longer says anything about its vehicle.
-LINK_REPORT_MAX_AGE_S = 3.0
 
 
 class VehicleMessage(Protocol):
@@ -122,39 +121,3 @@ class VehicleInput:
                                  f"clock (tolerance {tolerance_s:.3f} s)")
                 return None
         return i
-
-
-def not_controlled_reason(connected: bool, mode: str, armed: bool) -> str:
-    """Why a vehicle's autopilot is not taking our commands ('' when it is)."""
-    if not connected:
-        return "link lost"
-    if mode != "GUIDED":
-        return f"in {mode}"
-    return "" if armed else "disarmed"
-
-
-class LinkWatch:
-    """Vehicles whose latest LinkHealth says they are not under our control, and why.
-
-    A report older than ``max_age_s`` (service clock) no longer counts: a dead bridge publishes
-    nothing, and its vehicles are held by their stale poses instead."""
-
-    def __init__(self, max_age_s: float) -> None:
-        self.max_age_ns = round(max_age_s * 1e9)
-        self._bad: dict[str, tuple[int, str]] = {}
-        self._lock = threading.Lock()
-
-    def update(self, vehicle_id: str, why: str, now_ns: int) -> bool:
-        """Record the latest report; True when the vehicle's state (controlled or not) changed."""
-        with self._lock:
-            was = self._bad.pop(vehicle_id, None)
-            if why:
-                self._bad[vehicle_id] = (now_ns, why)
-        return bool(why) != (was is not None)
-
-    def current(self, now_ns: int) -> list[tuple[str, str]]:
-        """(vehicle, why) for every recent report of a vehicle not under control, sorted."""
-        with self._lock:
-            if not self._bad:
-                return []
-            return sorted((vid, why) for vid, (t, why) in self._bad.items() if now_ns - t <= self.max_age_ns)

@@ -45,7 +45,7 @@ from services.core.live_params import LiveParams, ParamError, decode_value
 from services.core.roles import PLANT_SERVICES
 from services.nodes.relay import ImpairmentRelay
 from services.core.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, add_common_args
-from services.core.vehicle_input import LINK_REPORT_MAX_AGE_S, LinkWatch, not_controlled_reason
+from services.core.link_watch import LINK_REPORT_MAX_AGE_S, LinkWatch, not_controlled_reason
 from services.nodes.view_check import ViewCheck
 
 

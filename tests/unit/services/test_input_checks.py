@@ -21,7 +21,7 @@ from services.core.vehicle_input import VehicleInput
 from sim_plant.analysis.arrival import judge_arrival, rest_spread_m, scenario_arrival_radius_m
 from sim_plant.command_hold import CommandHold
 from sim_plant.plant import SwarmPlant
-from sim_plant.setup import control_params
+from sim_plant.from_scenario import control_params
 from sim_plant.simulate import simulate
 
 KEYS = Keys("lbcs/t")
@@ -191,7 +191,7 @@ def test_judge_arrival_names_the_vehicle_outside():
 
 
 def test_link_watch_names_vehicles_not_under_control_while_their_reports_are_recent():
-    from services.core.vehicle_input import LinkWatch, not_controlled_reason
+    from services.core.link_watch import LinkWatch, not_controlled_reason
 
     assert not_controlled_reason(True, "GUIDED", True) == ""
     assert not_controlled_reason(False, "GUIDED", True) == "link lost"
