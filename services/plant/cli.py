@@ -25,7 +25,8 @@ from services.core.args import finite, module_factory, non_negative
 from services.core.mission_client import fetch_last_poses, fetch_mission
 from services.core.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, add_common_args
 from services.plant.api import POSE_FORMS, BackendOptions, CommandSet, Restorable, make_backend, steps
-from services.plant.port import LatencyLog, served_indices
+from services.plant.latency import LatencyLog
+from services.plant.port import served_indices
 from services.plant.run import Driver, DriverOptions
 
 

@@ -18,7 +18,6 @@ vehicles; :class:`PlantPort` does everything else:
 
 from __future__ import annotations
 
-import json
 import threading
 import time
 from typing import Any, Callable
@@ -31,31 +30,10 @@ from sim_plant.command_hold import CommandHold
 from services.core.roles import PLANT_SERVICES  # noqa: F401 (re-exported)
 from services.core.service import Service
 from services.core.vehicle_input import VehicleInput
+from services.plant.latency import LatencyLog  # noqa: F401 (re-exported)
 from services.plant.api import (  # noqa: F401 (re-exported: backends written before api.py import them here)
     DRIVING, HOLDING, NO_COMMAND, POSE_FORMS, STATE_NAMES, TIMED_OUT, CommandSet, PlantBackend, PoseSample,
 )
-
-
-class LatencyLog:
-    """Pose-to-command latency at the plant: command receipt minus the stamp of the pose it was
-    computed from, and minus the controller tick it belongs to (both wall ns); per-vehicle
-    Commands and CommandBatches (one figure per batch, from its oldest pose) kept apart."""
-
-    def __init__(self, path: str, capacity: int = 2_000_000) -> None:
-        self.path = path
-        self.lists: dict[str, list[int]] = {k: [] for k in (
-            "pose_to_command_ns", "tick_to_plant_ns", "batch_pose_to_command_ns", "batch_tick_to_plant_ns")}
-        self.capacity = capacity
-
-    def add(self, total_ns: int, from_tick_ns: int, batch: bool = False) -> None:
-        head = "batch_" if batch else ""
-        if len(self.lists[head + "pose_to_command_ns"]) < self.capacity:
-            self.lists[head + "pose_to_command_ns"].append(total_ns)
-            self.lists[head + "tick_to_plant_ns"].append(from_tick_ns)
-
-    def write(self) -> None:
-        with open(self.path, "w", encoding="utf-8") as f:
-            json.dump(self.lists, f)
 
 
 def served_indices(mission_ids: tuple[str, ...], ids: tuple[str, ...]) -> np.ndarray:

@@ -32,7 +32,8 @@ from interfaces.messages import Clock, Pose
 
 from services.core.service import Service
 from services.plant.api import PlantBackend, PoseSample, Restorable, Steppable
-from services.plant.port import LatencyLog, PlantPort
+from services.plant.latency import LatencyLog
+from services.plant.port import PlantPort
 
 # A controller counts as sending while its last command is this recent (wall s): the driver waits
 # for a tick's commands only then, so a dead or hung controller never freezes simulated time.
