@@ -70,12 +70,6 @@ class Loaded:
     applied_w: Any
 
 
-def load_log(path: str | Path, prefix: str | None = None):
-    """(SimLog, Scenario, RecordedRunSummary) rebuilt from a recording."""
-    r = load_recording(path, prefix)
-    return r.log, r.scenario, r.summary
-
-
 def load_recording(path: str | Path, prefix: str | None = None) -> Loaded:
     """The recording rebuilt: log (commanded speeds), scenario, summary, applied speeds."""
     import numpy as np
