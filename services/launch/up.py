@@ -70,6 +70,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"where the system listens (default {LOCAL_UP_ENDPOINT}, where every other "
                              "lbcs command looks when given no --connect; if it is taken, a free port is "
                              "used and printed)")
+    parser.add_argument("--foxglove", metavar="[HOST:]PORT", default=None, type=_foxglove_arg,
+                        help="serve the live system to Foxglove (Open connection -> ws://HOST:PORT; host "
+                             "default 127.0.0.1; docs/foxglove.md), started and supervised with the rest")
     parser.add_argument("--log-dir", default=None, help="service logs (default out/logs/<time>)")
     parser.add_argument("--timeout", type=float, default=None, metavar="S",
                         help="wall seconds before giving up (default: none beyond the mission's own "
@@ -88,7 +91,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--keep-credentials", metavar="DIR", default=None,
                         help="with --secure: generate the credentials in DIR and keep them, for other "
                              "tools during the run (lbcs impair --zenoh-config DIR/operator.json5, ...)")
+    parser.add_argument("--ros2", action="store_true",
+                        help="also publish the swarm as ROS 2 topics on rmw_zenoh (lbcs ros2: per-vehicle "
+                             "Odometry and cmd_vel, /diagnostics, /clock; docs/ros2.md)")
+    from services.nodes.ros2.endpoints import add_ros_arguments
+
+    add_ros_arguments(parser)
     add_mavlink_arguments(parser)
+
+
+def _foxglove_arg(text: str) -> tuple[str, int]:
+    from services.nodes.foxglove import parse_bind
+
+    try:
+        return parse_bind(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -111,6 +129,13 @@ def run(args: argparse.Namespace) -> int:
         validate_endpoint(args.listen)
     except ValueError as exc:
         print(f"error: --listen: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if getattr(args, "ros2", False) and getattr(args, "secure", False):
+        print("error: --ros2 with --secure: the secure profile has no credential for the ROS 2 bridge yet; "
+              "run lbcs ros2 with an observer's --zenoh-config beside it (docs/ros2.md)", file=sys.stderr)
+        return EXIT_USAGE
+    if not getattr(args, "ros2", False) and (args.ros_connect or args.ros_listen or args.ros_domain_id is not None):
+        print("error: --ros-domain-id, --ros-connect and --ros-listen need --ros2", file=sys.stderr)
         return EXIT_USAGE
     if args.max_restarts < 0:
         print(f"error: --max-restarts = {args.max_restarts}: must be >= 0", file=sys.stderr)
