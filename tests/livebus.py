@@ -302,3 +302,10 @@ class FakePublisher:
 
     def publish(self, msg=None, **fields) -> None:
         self.put(self.cls(seq=0, **fields))
+
+
+# -- the fuzzing budget ---------------------------------------------------------------------------
+def fuzz_examples(n: int) -> int:
+    """``n`` Hypothesis examples in a full run of the suite; a twentieth (at least 100) in the
+    quick loop, ``LBCS_FUZZ=quick``, which ``./test.sh`` sets when given a subset of the tests."""
+    return max(100, n // 20) if os.environ.get("LBCS_FUZZ") == "quick" else n

@@ -81,3 +81,18 @@ def test_json_safe_nan_inf_as_null():
 
     assert json_safe({"a": float("nan"), "b": [float("inf"), np.float64(2.0)], "c": np.int64(3)}) \
         == {"a": None, "b": [None, 2.0], "c": 3}
+
+
+def test_cli_engine_option(tmp_path):
+    out = {}
+    for engine in ("compiled", "python"):
+        path = tmp_path / f"{engine}.json"
+        proc = subprocess.run([sys.executable, "-m", "services.cli", "sim",
+                               str(ROOT / "scenarios" / "short_mission.toml"), "--t-end", "40",
+                               "--engine", engine, "--json", str(path)],
+                              cwd=ROOT, capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 1, proc.stderr  # not converged by 40 s
+        assert f"[{engine} loop]" in proc.stdout
+        out[engine] = json.loads(path.read_text())
+    for key in ("switch_times", "min_separation", "final_centroid_error", "steps", "max_speed"):
+        assert out["compiled"][key] == pytest.approx(out["python"][key], rel=1e-9), key

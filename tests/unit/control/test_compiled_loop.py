@@ -9,10 +9,7 @@ Options the compiled loop does not support fall back to the reference.
 
 from __future__ import annotations
 
-import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -152,21 +149,6 @@ def test_unsupported_options_fall_back_to_the_reference(monkeypatch):
 def test_unknown_engine_is_rejected_naming_it():
     with pytest.raises(ValueError, match="engine must be one of .* got 'fast'"):
         simulate(_scenario("short_mission", {}), engine="fast")
-
-
-def test_cli_engine_option(tmp_path):
-    out = {}
-    for engine in ("compiled", "python"):
-        path = tmp_path / f"{engine}.json"
-        proc = subprocess.run([sys.executable, "-m", "services.cli", "sim",
-                               str(SCENARIOS / "short_mission.toml"), "--t-end", "40",
-                               "--engine", engine, "--json", str(path)],
-                              cwd=ROOT, capture_output=True, text=True, timeout=300)
-        assert proc.returncode == 1, proc.stderr  # not converged by 40 s
-        assert f"[{engine} loop]" in proc.stdout
-        out[engine] = json.loads(path.read_text())
-    for key in ("switch_times", "min_separation", "final_centroid_error", "steps", "max_speed"):
-        assert out["compiled"][key] == pytest.approx(out["python"][key], rel=1e-9), key
 
 
 def _params(scenario):

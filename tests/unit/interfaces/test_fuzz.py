@@ -1,5 +1,5 @@
-"""Property-based fuzzing (Hypothesis), 10,000 cases per input: every decoder, scenario files and
-data, and the command line. Zero crashes: each bad input is rejected with a reason, never with
+"""Property-based fuzzing (Hypothesis), 10,000 cases per input in a full run (a twentieth in the
+quick loop, ``LBCS_FUZZ=quick``): every decoder, scenario files and data, and the command line. Zero crashes: each bad input is rejected with a reason, never with
 an exception other than the documented one."""
 
 from __future__ import annotations
@@ -21,10 +21,10 @@ from hypothesis import strategies as st
 from interfaces.codec import encode, try_decode
 from interfaces.messages import MESSAGE_TYPES
 from interfaces.scenario import ScenarioError, load_scenario, scenario_from_dict, scenario_to_dict
-from livebus import ROOT
+from livebus import ROOT, fuzz_examples
 from services.cli import COMMANDS
 
-FUZZ = settings(max_examples=10_000, deadline=None, database=None,
+FUZZ = settings(max_examples=fuzz_examples(10_000), deadline=None, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 
 leaf = st.one_of(
@@ -76,7 +76,7 @@ def assert_rejected_or_valid(cls, payload) -> None:
 
 
 @pytest.mark.parametrize("cls", MESSAGE_TYPES, ids=lambda c: c.__name__)
-@settings(FUZZ, max_examples=2_000)
+@settings(FUZZ, max_examples=fuzz_examples(2_000))
 @given(payload=st.binary(max_size=400))
 def test_decoders_reject_random_bytes(cls, payload):
     """With the 8,000 mutated messages below: 10,000 cases per decoder."""
@@ -84,7 +84,7 @@ def test_decoders_reject_random_bytes(cls, payload):
 
 
 @pytest.mark.parametrize("cls", MESSAGE_TYPES, ids=lambda c: c.__name__)
-@settings(FUZZ, max_examples=8_000)
+@settings(FUZZ, max_examples=fuzz_examples(8_000))
 @given(data=st.data())
 def test_decoders_reject_mutated_messages(cls, data):
     """A valid message with one field replaced, removed or added; or truncated."""

@@ -3,17 +3,16 @@ one driver loop for a backend that steps and one that runs in its own time (inje
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import threading
 import time
 
+import grimp
 import numpy as np
 import pytest
 
 from interfaces.messages import Clock, CommandBatch, PoseBatch
 from interfaces.scenario import load_scenario
-from livebus import ROOT, SHORT, FakeService, wait_for
+from livebus import SHORT, FakeService, wait_for
 from services.plant.api import (
     DRIVING, HOLDING, NO_COMMAND, TIMED_OUT, BackendOptions, CommandSet, PoseSample, Restorable, Steppable,
     make_backend, steps,
@@ -24,9 +23,12 @@ from sim_plant.command_hold import CommandHold
 
 
 def test_the_api_imports_nothing_from_zenoh_nor_the_services_core():
-    code = "import sys, services.plant.api; print(sorted(m for m in sys.modules if 'zenoh' in m or 'services.core' in m))"
-    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0 and out.stdout.strip() == "[]", out.stderr
+    """No chain of imports, direct or not, from the API (and the rules it names) to the bus."""
+    graph = grimp.build_graph("services", "sim_plant", "interfaces", "lbcs_control", include_external_packages=True)
+    for module in ("services.plant.api", "sim_plant.command_hold"):
+        for bus in ("zenoh", "services.core", "services.plant.port"):
+            chain = graph.find_shortest_chain(importer=module, imported=bus, as_packages=True)
+            assert chain is None, f"{module} imports {bus}: {' -> '.join(chain or ())}"
 
 
 def test_command_hold_newer_than_clamp_timeout_and_hold():
