@@ -36,22 +36,30 @@ def key_matches(expr: str, key: str) -> bool:
 def matcher(keys: str | Sequence[str] | None) -> Callable[[str], bool] | None:
     """A cached predicate for "``key`` is included in any of ``keys``"; None when ``keys`` is None.
 
-    Every expression is checked here (ValueError names a bad one), before any key is matched.
+    A name that starts with ``/`` is a derived Foxglove topic (``/scene``, ``/plot/...``), not a
+    Zenoh key: it matches that topic exactly. Every other expression is checked here (ValueError
+    names a bad one), before any key is matched.
     """
     if keys is None:
         return None
-    exprs = [key_expr(x) for x in ([keys] if isinstance(keys, str) else list(keys))]
+    given = [keys] if isinstance(keys, str) else list(keys)
+    topics = {x for x in given if isinstance(x, str) and x.startswith("/")}
+    exprs = [key_expr(x) for x in given if x not in topics]
     cache: dict[str, bool] = {}
 
     def match(key: str) -> bool:
         hit = cache.get(key)
         if hit is None:
-            try:
-                k = zenoh.KeyExpr(key)
-            except zenoh.ZError:  # not a Zenoh key (a derived Foxglove topic such as /scene)
-                hit = cache[key] = False
+            if key in topics:
+                hit = True
             else:
-                hit = cache[key] = any(x.includes(k) for x in exprs)
+                try:
+                    k = zenoh.KeyExpr(key)
+                except zenoh.ZError:  # not a Zenoh key (a derived Foxglove topic not asked for)
+                    hit = False
+                else:
+                    hit = any(x.includes(k) for x in exprs)
+            cache[key] = hit
         return hit
 
     return match

@@ -38,8 +38,9 @@ def test_zero_chunk_double_star_and_partial_chunk() -> None:
 def test_what_zenoh_rejects_is_rejected_with_the_expression_named(bad: str) -> None:
     with pytest.raises(ValueError, match="key expression"):
         key_expr(bad)
-    with pytest.raises(ValueError):
-        matcher(["lbcs/**", bad])
+    if not bad.startswith("/"):  # a leading '/' names a derived Foxglove topic instead
+        with pytest.raises(ValueError):
+            matcher(["lbcs/**", bad])
     with pytest.raises(argparse.ArgumentTypeError, match=re.escape(repr(bad)) if bad else "non-empty"):
         key_expression(bad)
     if bad:  # Zenoh rejects it too: the grammar is Zenoh's, not a copy
@@ -55,3 +56,9 @@ def test_non_canonical_input_is_canonised_as_zenoh_does() -> None:
 def test_a_topic_that_is_no_zenoh_key_matches_nothing() -> None:
     match = matcher("**")
     assert match is not None and not match("/scene") and match("lbcs/default/mission")
+
+
+def test_a_derived_foxglove_topic_is_matched_by_its_exact_name():
+    match = matcher(["/scene", "lbcs/default/plant/**"])
+    assert match is not None and match("/scene") and not match("/plot/speeds")
+    assert match("lbcs/default/plant/poses") and not match("lbcs/default/vehicle/cmds")
