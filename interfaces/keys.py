@@ -4,6 +4,11 @@ The layout is one table: the body of :class:`Keys`, one row per key (its suffix 
 prefix, the message it carries, what it means). The accessors (``keys.mission_status``,
 ``keys.plant_pose("ugv0")``), :meth:`Keys.message_type_for_key`, :data:`KEY_TABLE` and the
 table below are all made from it.
+
+Graph tokens (``{p}/graph/{service}/{instance}/{kind}/{key}``, :meth:`Keys.graph`): what an
+instance publishes (``pub``), subscribes to (``sub``) or answers (``query``); ``{key}`` is the
+key expression relative to the prefix in one chunk, ``/`` written ``%`` and ``*`` written ``~``
+(``plant%~%pose`` for ``plant/*/pose``), as rmw_zenoh writes a topic into its ``@ros2_lv`` tokens.
 """
 
 from __future__ import annotations
@@ -19,6 +24,16 @@ from interfaces.messages import (
 )
 
 DEFAULT_PREFIX = "lbcs/default"
+GRAPH_KINDS = ("pub", "sub", "query")  # publisher, subscriber, queryable
+
+
+def graph_chunk(relative_key: str) -> str:
+    """A key expression relative to the prefix as one key chunk (``/`` -> ``%``, ``*`` -> ``~``)."""
+    return relative_key.replace("/", "%").replace("*", "~")
+
+
+def graph_unchunk(chunk: str) -> str:
+    return chunk.replace("%", "/").replace("~", "*")
 
 
 def validate_id(value: str, what: str = "id") -> str:
@@ -165,10 +180,29 @@ class Keys:
     health_all = health.all("every service's health")
     alive = KeyTemplate("alive/{service}/{instance}", None, "presence of a service instance (liveliness token)")
     alive_all = KeySpec("alive/**", None, "every liveliness token")
+    graph_all = KeySpec("graph/**", None, "every graph token: what each instance publishes, subscribes to "
+                                          "or answers (liveliness; Keys.graph)")
     everything = KeySpec("**", None, "every key of this swarm (for a recorder)")
 
     def __post_init__(self) -> None:
         validate_prefix(self.prefix)
+
+    def graph(self, service: str, instance: str, kind: str, key: str) -> str:
+        """The graph token of one publisher, subscriber or queryable on ``key`` (under the prefix)."""
+        if kind not in GRAPH_KINDS:
+            raise ValueError(f"graph kind {kind!r}: must be one of {', '.join(GRAPH_KINDS)}")
+        head = self.prefix + "/"
+        if not key.startswith(head):
+            raise ValueError(f"key {key!r} is not under {self.prefix!r}")
+        return (f"{self.prefix}/graph/{validate_id(service, 'service')}/{validate_id(instance, 'instance')}/"
+                f"{kind}/{graph_chunk(key[len(head):])}")
+
+    def parse_graph(self, token: str) -> tuple[str, str, str, str] | None:
+        """(service, instance, kind, full key expression) of a graph token, None if it is not one."""
+        parts = self._suffix(token)
+        if parts is None or len(parts) != 5 or parts[0] != "graph" or parts[3] not in GRAPH_KINDS:
+            return None
+        return parts[1], parts[2], parts[3], f"{self.prefix}/{graph_unchunk(parts[4])}"
 
     def _suffix(self, key: str) -> tuple[str, ...] | None:
         head = self.prefix + "/"

@@ -42,19 +42,26 @@ MISSION_STATES = ("running", "succeeded", "failed", "aborted")
 HEALTH_STATES = ("starting", "running", "stopping")
 
 
+_NO_DEFAULT: Any = object()
+
+
 def spec(doc: str, *, lo: float | None = None, hi: float | None = None, lo_open: bool = False,
          max_len: int = MAX_STR_LEN, ident: bool = False, choices: tuple[str, ...] | None = None,
-         max_items: int = MAX_ITEMS, unique: bool = False, dtype: str | None = None) -> Any:
+         max_items: int = MAX_ITEMS, unique: bool = False, dtype: str | None = None,
+         default: Any = _NO_DEFAULT) -> Any:
     """A dataclass field (no default) carrying validation metadata.
 
     ``lo``/``hi`` bound numbers (and the items of number tuples and arrays); ``lo_open`` makes
     ``lo`` exclusive. ``ident`` restricts a string to identifier characters (letters, digits,
     ``_.-``); ``unique`` forbids repeated items in a tuple. ``dtype`` (one of ``ARRAY_DTYPES``)
-    marks an ``np.ndarray`` field: one contiguous little-endian buffer on the wire.
+    marks an ``np.ndarray`` field: one contiguous little-endian buffer on the wire. ``default``
+    (scalars only) is for constructors; on the wire every field is still required.
     """
     meta = {"doc": doc, "lo": lo, "hi": hi, "lo_open": lo_open, "max_len": ID_MAX_LEN if ident else max_len,
             "ident": ident, "choices": choices, "max_items": max_items, "unique": unique, "dtype": dtype}
-    return field(metadata=meta)
+    if default is _NO_DEFAULT:
+        return field(metadata=meta)
+    return field(default=default, metadata=meta)
 
 
 def array_spec(doc: str, dtype: str, *, lo: float | None = None, hi: float | None = None) -> Any:
@@ -229,7 +236,7 @@ class Mission(Message):
         return None
 
 
-@message("Impairment", version=1)
+@message("Impairment", version=2)
 class Impairment(Message):
     """Impairment levels of the live pose path and the paper's measurement noise."""
 
@@ -243,6 +250,8 @@ class Impairment(Message):
     jitter_ms: float = spec("Std-dev of random extra delay, ms.", lo=0.0)
     drop_prob: float = spec("Probability of dropping each pose, in [0, 1].", lo=0.0, hi=1.0)
     seed: int = spec("Seed of the impairment random generator.", lo=0, hi=UINT64_MAX)
+    mission_id: str = spec("Mission these levels are in force for (the mission service's id); empty in "
+                           "a request. A controller takes levels only of its own mission.", default="")
 
     @property
     def pose_path_impaired(self) -> bool:
@@ -277,7 +286,7 @@ class MissionStatus(Message):
         return None
 
 
-@message("Clock", version=1)
+@message("Clock", version=2)
 class Clock(Message):
     """Simulated clock, published by a simulating plant; stamp_ns is the simulated time."""
 
@@ -285,9 +294,11 @@ class Clock(Message):
     stamp_ns: int = _stamp()
     speedup: float = spec("Simulated seconds per wall second (> 0).", lo=0.0, lo_open=True)
     paused: bool = spec("True while simulated time is frozen.")
+    instance: str = spec("Instance of the plant publishing it, as in its liveliness token "
+                         "alive/plant/<instance>: receivers follow one plant's clock.", default="")
 
 
-@message("Health", version=1)
+@message("Health", version=2)
 class Health(Message):
     """Periodic health report of one service instance."""
 
@@ -301,11 +312,17 @@ class Health(Message):
     rejected_by_reason: dict[str, int] = spec("Rejections per reason key.", lo=0, hi=UINT64_MAX, max_items=256)
     rate_hz: float = spec("Main loop or message rate, Hz.", lo=0.0)
     detail: str = spec("Free text.")
+    progress: int = spec("Iterations of the service's main loop (tick, physics step, judge loop...): "
+                         "only a working loop advances it; 0 = the service does not report progress "
+                         "(a launcher's watchdog restarts a service whose progress stops).",
+                         lo=0, hi=UINT64_MAX, default=0)
 
 
-@message("LinkHealth", version=1)
+@message("LinkHealth", version=3)
 class LinkHealth(Message):
     """State of the MAVLink link to one vehicle (published by the MAVLink bridge)."""
+
+    POSE_TIMES: ClassVar[tuple[str, ...]] = ("timesync", "receipt")
 
     seq: int = _seq()
     stamp_ns: int = _stamp()
@@ -315,6 +332,23 @@ class LinkHealth(Message):
     mode: str = spec("Flight mode name reported by the autopilot (e.g. GUIDED).")
     armed: bool = spec("True when the vehicle is armed.")
     system_id: int = spec("MAVLink system id of the vehicle.", lo=0, hi=255)
+    # (defaults: what a link that knows nothing yet reports)
+    guid_timeout_s: float = spec("GUID_TIMEOUT the vehicle confirmed (PARAM_VALUE), s: the longest it "
+                                 "drives on its last target without a new one (its blind time); -1 "
+                                 "unknown.", lo=-1.0, default=-1.0)
+    pose_time: str = spec("How the bridge stamps this vehicle's poses: 'timesync' (the autopilot's "
+                          "time_boot_ms mapped by TIMESYNC: the true age) or 'receipt' (time of "
+                          "receipt: the link delay is missing from the age).",
+                          choices=POSE_TIMES, default="receipt")
+    timesync_rtt_s: float = spec("Round trip of the TIMESYNC exchange the mapping rests on, s (stamps "
+                                 "are within half of it); -1 when not synchronised.", lo=-1.0, default=-1.0)
+    reboots: int = spec("Autopilot reboots seen since the bridge started (time_boot_ms went back).",
+                        lo=0, hi=UINT64_MAX, default=0)
+    rearm_after_reboot: bool = spec("True when the bridge re-enters GUIDED and re-arms this vehicle "
+                                    "after a reboot (lbcs bridge --rearm-after-reboot).", default=False)
+    instance: str = spec("Instance of the bridge publishing it, as in its liveliness token "
+                         "alive/bridge/<instance>: only the bridge that serves the vehicle is believed.",
+                         default="")
 
 
 @message("MissionOutcome", version=1, max_payload=8 * 1024 * 1024)
@@ -337,7 +371,8 @@ class MissionOutcome(Message):
                                       "-1 if unknown.", lo=-1.0)
     min_separation_m: float = spec("Smallest centre-to-centre distance seen, m; -1 if unknown.", lo=-1.0)
     collisions: int = spec("Number of collisions.", lo=0, hi=UINT64_MAX)
-    restarts: int = spec("Restarts of this mission service seen (0 for the first instance).",
+    restarts: int = spec("Restarts of this mission service that carried its statistics over (0 for "
+                         "the first instance; see docs/summaries.md).",
                          lo=0, hi=UINT64_MAX)
 
     def check(self) -> str | None:

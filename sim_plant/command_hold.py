@@ -31,37 +31,46 @@ class CommandHold:
         self.hold = np.zeros(n, dtype=bool)
         self.rx_ns = np.full(n, _NEVER, dtype=np.int64)  # receipt, plant clock
         self.stamp_ns = np.full(n, -1, dtype=np.int64)  # the newest command's stamp; -1: none yet
+        self.seq = np.full(n, -1, dtype=np.int64)  # its message's seq
+        self.form = np.full(n, -1, dtype=np.int8)  # its message's form: 0 per vehicle, 1 swarm-wide
         self.clamped = 0  # commands that asked for more than the limits
 
     @property
     def n(self) -> int:
         return int(self.v.shape[0])
 
+    def clamp(self, v: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The velocities within the limits."""
+        return np.clip(v, -self.v_max, self.v_max), np.clip(w, -self.w_max, self.w_max)
+
     def take(self, j: np.ndarray, v: np.ndarray, w: np.ndarray, hold: np.ndarray, stamp_ns: int,
-             rx_ns: int) -> np.ndarray:
+             rx_ns: int, *, seq: int = -1, form: int = 1, mask: np.ndarray | None = None) -> np.ndarray:
         """Hold the commands of vehicles ``j`` (distinct) stamped ``stamp_ns``, received at
-        ``rx_ns``, unless a newer one is held; the mask of those clamped (among ``j``)."""
-        newer = stamp_ns >= self.stamp_ns[j]
-        vc = np.clip(v, -self.v_max, self.v_max)
-        wc = np.clip(w, -self.w_max, self.w_max)
+        ``rx_ns``: those of ``mask`` (a receiver's order rules), by default those not older than
+        the one held. The mask of those clamped (among ``j``)."""
+        newer = stamp_ns >= self.stamp_ns[j] if mask is None else mask
+        vc, wc = self.clamp(v, w)
         clamped = newer & ((vc != v) | (wc != w))
         j = j[newer]
         self.v[j], self.w[j], self.hold[j] = vc[newer], wc[newer], hold[newer]
         self.rx_ns[j] = rx_ns
         self.stamp_ns[j] = stamp_ns
+        self.seq[j], self.form[j] = seq, form
         self.clamped += int(np.count_nonzero(clamped))
         return clamped
 
-    def take_one(self, j: int, v: float, w: float, hold: bool, stamp_ns: int, rx_ns: int) -> bool | None:
-        """:meth:`take` for one vehicle, in scalars (n messages a tick): None if a newer command
-        is held, else whether this one was clamped."""
-        if stamp_ns < self.stamp_ns[j]:
+    def take_one(self, j: int, v: float, w: float, hold: bool, stamp_ns: int, rx_ns: int, *, seq: int = -1,
+                 form: int = 0, accept: bool | None = None) -> bool | None:
+        """:meth:`take` for one vehicle, in scalars (n messages a tick): None if not taken (by
+        ``accept``, by default: a newer command is held), else whether this one was clamped."""
+        if not (stamp_ns >= self.stamp_ns[j] if accept is None else accept):
             return None
         vc = min(max(v, -self.v_max), self.v_max)
         wc = min(max(w, -self.w_max), self.w_max)
         self.v[j], self.w[j], self.hold[j] = vc, wc, hold
         self.rx_ns[j] = rx_ns
         self.stamp_ns[j] = stamp_ns
+        self.seq[j], self.form[j] = seq, form
         clamped = vc != v or wc != w
         self.clamped += clamped
         return clamped

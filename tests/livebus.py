@@ -285,6 +285,10 @@ class FakeService:
         self.sent: list[tuple[str, object]] = []
         self.handlers: dict[str, object] = {}
         self.detail, self.rate_hz, self.clock = "", 0.0, None
+        self.instance, self.beats = "test-1", 0
+
+    def beat(self) -> None:
+        self.beats += 1
 
     def publisher(self, key: str, cls: type) -> "FakePublisher":
         return FakePublisher(self, key, cls)

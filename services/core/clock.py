@@ -11,10 +11,12 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Callable, Protocol
 
+from interfaces.codec import RejectCounter
 from interfaces.messages import Clock
 
+from services.core.clock_check import ClockGate
 from services.core.timing import sleep_until
 
 LOG = logging.getLogger("lbcs")
@@ -37,12 +39,20 @@ class WallClock:
 
 
 class SimClock:
-    """Simulated time from the plant's Clock messages; it stands still when they stop."""
+    """Simulated time from the plant's Clock messages; it stands still when they stop.
 
-    def __init__(self) -> None:
+    Each Clock is judged by a :class:`ClockGate` (one owner plant, a plausible continuation);
+    a rejected one is counted in ``rejects`` under its reason and changes nothing."""
+
+    def __init__(self, rejects: RejectCounter | None = None, gate: ClockGate | None = None,
+                 wall_s: Callable[[], float] = time.monotonic) -> None:
         self._t_ns = -1
         self._speedup = 1.0
         self._cond = threading.Condition()
+        self.gate = gate or ClockGate()
+        self.rejects = rejects or RejectCounter(LOG)
+        self._wall_s = wall_s
+        self.on_wait: Callable[[], None] = lambda: None  # called while waiting (the watchdog's beat)
 
     @property
     def started(self) -> bool:
@@ -55,12 +65,21 @@ class SimClock:
     def now_ns(self) -> int:
         return max(self._t_ns, 0)
 
+    def on_token(self, instance: str, alive: bool) -> None:
+        with self._cond:
+            self.gate.on_token(instance, alive)
+
     def on_clock(self, msg: Clock, key: str = "", rx_ns: int = 0) -> None:
         with self._cond:
-            if msg.stamp_ns < self._t_ns:
-                LOG.warning("simulated clock went back from %d to %d ns (plant restarted?)",
-                            self._t_ns, msg.stamp_ns)
-            self._t_ns, self._speedup = msg.stamp_ns, msg.speedup
+            verdict = self.gate.offer(msg.instance, msg.stamp_ns, msg.speedup, self._wall_s())
+            if not verdict.accepted:
+                self.rejects.add(verdict.reason, f"{key}: {verdict.detail}")
+                return
+            if verdict.restarted:
+                LOG.warning("the plant restarted: following the clock of %s from %.3f s (was %.3f s)",
+                            msg.instance, msg.stamp_ns * 1e-9, self._t_ns * 1e-9)
+            # Time never goes back for a receiver: a restarted plant behind it is waited for.
+            self._t_ns, self._speedup = max(self._t_ns, msg.stamp_ns), msg.speedup
             self._cond.notify_all()
 
     def wait_until(self, t_ns: int, stop: threading.Event) -> bool:
@@ -69,6 +88,7 @@ class SimClock:
                 if stop.is_set():
                     return False
                 self._cond.wait(0.05)
+                self.on_wait()
         return not stop.is_set()
 
     def wait_started(self, stop: threading.Event, timeout_s: float) -> bool:

@@ -8,6 +8,7 @@ checks*). A report that is too old no longer counts.
 from __future__ import annotations
 
 import threading
+from typing import Callable
 
 # A LinkHealth older than this (s, service clock) no longer says anything about its vehicle.
 LINK_REPORT_MAX_AGE_S = 3.0
@@ -20,6 +21,38 @@ def not_controlled_reason(connected: bool, mode: str, armed: bool) -> str:
     if mode != "GUIDED":
         return f"in {mode}"
     return "" if armed else "disarmed"
+
+
+LINK_OWNER_SERVICE = "bridge"
+
+
+class LinkOwners:
+    """Whose LinkHealth is believed for each vehicle: the live bridge that serves it.
+
+    ``LinkHealth.instance`` names the bridge (its liveliness token ``alive/bridge/<instance>``).
+    The first live bridge that reports a vehicle owns it until its token goes (a restarted
+    bridge then takes it over); a report from no live bridge (a replay, a stray tool, a plant of
+    simulated vehicles that has no link) or from another bridge is refused with a reason. The
+    controller and the mission also refuse it for a vehicle whose poses come in a plant's
+    swarm-wide PoseBatch, not on its own key as a bridge publishes them (``LinkHealth: vehicle not
+    served by a bridge``); before any pose of the vehicle, a report is ignored uncounted."""
+
+    def __init__(self, live: Callable[[str], bool]) -> None:
+        self.live = live
+        self._owner: dict[str, str] = {}
+        self._lock = threading.Lock()
+
+    def refuse(self, vehicle_id: str, instance: str) -> tuple[str, str] | None:
+        """None to believe the report, else (counting key, detail)."""
+        if not self.live(instance):
+            return ("LinkHealth: not from a live bridge",
+                    f"{vehicle_id}: instance {instance!r} has no live token alive/{LINK_OWNER_SERVICE}/<instance>")
+        with self._lock:
+            owner = self._owner.get(vehicle_id)
+            if owner is None or owner == instance or not self.live(owner):
+                self._owner[vehicle_id] = instance
+                return None
+        return ("LinkHealth: not the vehicle's bridge", f"{vehicle_id}: from {instance!r}, served by {owner!r}")
 
 
 class LinkWatch:

@@ -33,6 +33,7 @@ from interfaces.session import (
 )
 
 from services.core.clock import ClockSource, SimClock, Tick, TickTimer, WallClock  # noqa: F401 (re-exported)
+from services.core.clock_check import CLOCK_OWNER_SERVICE, ClockGate  # noqa: F401 (ClockGate re-exported)
 from services.core.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE  # noqa: F401 (re-exported)
 from services.core.vehicle_input import DEFAULT_FUTURE_TOLERANCE_S, VehicleInput
 
@@ -73,6 +74,7 @@ class Service:
         self.rejects = RejectCounter(logging.getLogger(f"lbcs.{name}"))
         self.received = 0
         self.rate_hz = 0.0
+        self.progress = 0  # advanced by the main loop only (beat()): the watchdog's proof of work
         self.detail = ""
         self.state = "starting"
         self.log = logging.getLogger(f"lbcs.{name}")
@@ -81,6 +83,7 @@ class Service:
         self._session: zenoh.Session | None = None
         self.clock: ClockSource = WallClock()
         self._signal = 0
+        self._graph: dict[tuple[str, str], set[str]] = {}  # (kind, pattern) -> keys announced
 
     # -- lifecycle -----------------------------------------------------------------------------
     @property
@@ -98,10 +101,9 @@ class Service:
         token = self.session.liveliness().declare_token(self.keys.alive(self.name, self.instance))
         self._cleanup.append(token.undeclare)
         if self.args.sim_time:
-            sim = SimClock()
-            self.subscribe(self.keys.clock, Clock, sim.on_clock)
-            self.clock = sim
+            self.clock = self._follow_clock()
         self._health_pub = Publisher(self.session, self.keys.health(self.name), Health)
+        self.announce("pub", self.keys.health(self.name))
         threading.Thread(target=self._health_loop, name=f"{self.name}-health", daemon=True).start()
         self.log.info("%s %s started (prefix %s)", self.name, self.instance, self.keys.prefix)
         return self
@@ -120,6 +122,22 @@ class Service:
             self._run_quietly(fn)
         self.log.info("%s %s stopped", self.name, self.instance)
         return isinstance(exc, KeyboardInterrupt)
+
+    def _follow_clock(self) -> "SimClock":
+        """The plant's clock, from the plant that owns it (its liveliness token known first)."""
+        sim = SimClock(self.rejects)
+        owners = f"{self.keys.prefix}/alive/{CLOCK_OWNER_SERVICE}/*"
+
+        def on_token(sample: zenoh.Sample) -> None:
+            sim.on_token(str(sample.key_expr).rsplit("/", 1)[-1], sample.kind == zenoh.SampleKind.PUT)
+
+        for reply in self.session.liveliness().get(owners, timeout=1.0):  # the plants up now
+            if reply.ok is not None:
+                on_token(reply.ok)
+        sub = self.session.liveliness().declare_subscriber(owners, on_token, history=True)
+        self._cleanup.append(sub.undeclare)
+        self.subscribe(self.keys.clock, Clock, sim.on_clock)
+        return sim
 
     def _run_quietly(self, fn: Callable[[], None]) -> None:
         try:
@@ -152,6 +170,36 @@ class Service:
                 self.log.exception("answering a query on %s", key)
 
         self.on_close(self.session.declare_queryable(key, guarded).undeclare)
+        self.announce("query", key)
+
+    # Past this many keys of one per-vehicle pattern, the pattern stands for the rest (a plant of
+    # 10,000 vehicles on per-vehicle keys declares 64 tokens and plant/*/pose, not 10,000).
+    GRAPH_KEYS_PER_PATTERN = 64
+
+    def announce(self, kind: str, key: str) -> None:
+        """Declare the graph token saying that this instance publishes (``pub``), subscribes to
+        (``sub``) or answers (``query``) ``key``: what ``lbcs topic info`` reads, as ``ros2 topic
+        info`` reads rmw_zenoh's tokens. Best effort: a token that cannot be declared is logged."""
+        announced = self._graph
+        if not key.startswith(self.keys.prefix + "/"):
+            return  # the graph of a prefix holds its own keys only
+        try:
+            vid = self.keys.vehicle_id_from_key(key)
+            pattern = key.replace(f"/{vid}/", "/*/", 1)
+        except ValueError:
+            pattern = key
+        group = announced.setdefault((kind, pattern), set())
+        if key in group or pattern in group:
+            return
+        if key != pattern and len(group) >= self.GRAPH_KEYS_PER_PATTERN:
+            key = pattern
+        try:
+            token = self.session.liveliness().declare_token(self.keys.graph(self.name, self.instance, kind, key))
+        except Exception as exc:  # zenoh's ZError; the graph is for tools, never worth a failure
+            self.log.warning("cannot declare the graph token of %s %s: %s", kind, key, exc)
+            return
+        group.add(key)
+        self._cleanup.append(token.undeclare)
 
     def running(self) -> None:
         """Start-up is over: move what it allocated out of the collector's way, so that a
@@ -160,12 +208,23 @@ class Service:
         gc.freeze()
         self.state = "running"
 
+    def beat(self) -> None:
+        """The main loop made progress (a tick, a step, a judgement, or a bounded wait for one)."""
+        self.progress += 1
+
+    def beat_while_waiting(self) -> None:
+        """From now on, waiting for simulated time (a plant that is restarting) is progress too:
+        call once the loop has shown it works (after a first tick, which may compile for ~20 s)."""
+        if isinstance(self.clock, SimClock):
+            self.clock.on_wait = self.beat
+
     # -- messaging -----------------------------------------------------------------------------
     def publisher(self, key: str, cls: type[M]) -> Publisher[M]:
         # BLOCK, not Zenoh's default DROP: under a burst (lockstep, speed-up) a dropped pose or
         # command is a lost control input; a full queue should slow the sender instead.
         pub: Publisher[M] = Publisher(self.session, key, cls, congestion_control=zenoh.CongestionControl.BLOCK)
         self._cleanup.append(pub.close)
+        self.announce("pub", key)
         return pub
 
     def subscribe(self, key: str, cls: type, handler) -> zenoh.Subscriber:
@@ -177,6 +236,7 @@ class Service:
 
         sub = subscribe_typed(self.session, key, cls, counted, self.rejects, logger=self.log)
         self._cleanup.append(sub.undeclare)
+        self.announce("sub", key)
         return sub
 
     def watch_peers(self, on_change: Callable[[str, str, bool], None] | None = None) -> None:
@@ -201,6 +261,10 @@ class Service:
 
         sub = self.session.liveliness().declare_subscriber(self.keys.alive_all, on_sample, history=True)
         self._cleanup.append(sub.undeclare)
+
+    def is_alive(self, service: str, instance: str) -> bool:
+        """Whether ``service``/``instance`` has a live liveliness token (needs watch_peers())."""
+        return instance in getattr(self, "peers", {}).get(service, ())
 
     def vehicle_input(self, ids: tuple[str, ...]) -> VehicleInput:
         """The per-vehicle message checks (mission ids, key, clock) counted in ``rejects``."""
@@ -238,6 +302,6 @@ class Service:
                 stamp_ns=self.clock.now_ns(), service=self.name,
                 instance=self.instance, state=self.state, received=self.received,
                 rejected=self.rejects.total, rejected_by_reason={k[:256]: v for k, v in snap.items()},
-                rate_hz=float(self.rate_hz), detail=self.detail[:256])
+                rate_hz=float(self.rate_hz), detail=self.detail[:256], progress=self.progress)
         except Exception:
             self.log.exception("cannot publish health")

@@ -10,6 +10,17 @@ the mission and the clock, in one place for every consumer of poses and commands
   tolerance. Such a message would otherwise be latched as the newest and shadow every real one.
   In wall time across machines this needs clocks synchronised well within the tolerance.
 
+Then, against what the receiver already holds for that vehicle (:func:`order_codes`):
+
+- ``stale``: stamped before the pose (or command) held: a late, replayed or reordered message;
+- ``duplicate``: the same stamp, values and seq again, in the same form (a byte-identical
+  replay). The same pose with a new seq (a paused plant re-sending its frozen instant) or in
+  the other form (a plant publishing both a batch and per-vehicle poses) is what such a plant
+  does: taken (its seq is the one a command names), not counted;
+- ``conflict``: the same stamp and different values: one vehicle cannot be in two places at one
+  instant, so the second is refused (the first stays; a forgery that comes first still meets
+  the mission's check against the plant's poses).
+
 Each rejection is counted in the service's :class:`RejectCounter` under ``<Type>: <reason>``.
 A swarm-wide message (PoseBatch, CommandBatch) names no vehicle in its key; its entries are
 checked the same way with whole-array operations (:meth:`VehicleInput.accept_batch`): the
@@ -25,9 +36,70 @@ import numpy as np
 from interfaces.codec import RejectCounter
 from interfaces.keys import Keys
 
-from services.core.link_watch import LINK_REPORT_MAX_AGE_S, LinkWatch, not_controlled_reason  # noqa: F401 (re-exported)
+from services.core.link_watch import (  # noqa: F401 (re-exported)
+    LINK_OWNER_SERVICE, LINK_REPORT_MAX_AGE_S, LinkOwners, LinkWatch, not_controlled_reason,
+)
 
 DEFAULT_FUTURE_TOLERANCE_S = 1.0
+
+
+# order_codes: what a message is against the one held for its vehicle.
+NEWER, STALE, DUPLICATE, CONFLICT, SAME_AGAIN = 0, 1, 2, 3, 4
+ORDER_REASONS = {STALE: "stale", DUPLICATE: "duplicate", CONFLICT: "conflict"}
+
+
+def taken(codes: np.ndarray) -> np.ndarray:
+    """The entries a receiver takes: newer ones, and the same pose again (a re-send)."""
+    return (codes == NEWER) | (codes == SAME_AGAIN)
+
+
+def order_codes(held_stamp: np.ndarray, held_values: tuple[np.ndarray, ...], held_seq: np.ndarray,
+                held_form: np.ndarray, stamp: np.ndarray, values: tuple[np.ndarray, ...], seq: np.ndarray | int,
+                form: int) -> np.ndarray:
+    """Per entry, NEWER or SAME_AGAIN (take it: :func:`taken`), STALE, DUPLICATE or CONFLICT.
+
+    ``held_*`` describe what is held for each entry's vehicle (stamp -1: nothing), ``values``
+    the fields compared at equal stamps, ``seq`` the publisher's sequence number of the entry and
+    ``form`` 0 for a per-vehicle message, 1 for a swarm-wide one. At an equal stamp: other values
+    are a CONFLICT; the same values with the same seq in the same form a DUPLICATE (a replay);
+    the same values otherwise SAME_AGAIN, taken as before, uncounted: a plant paused at one
+    instant re-sends it with a new seq (and a command names the latest), a plant publishing both
+    forms sends each pose twice."""
+    codes = np.where(stamp > held_stamp, NEWER, STALE).astype(np.int8)
+    same = stamp == held_stamp
+    if same.any():
+        equal = np.ones(stamp.shape, dtype=bool)
+        for a, b in zip(held_values, values):
+            equal &= a == b
+        codes[same & ~equal] = CONFLICT
+        again = same & equal
+        replayed = again & (held_seq == seq) & (held_form == form)
+        codes[again] = SAME_AGAIN
+        codes[replayed] = DUPLICATE
+    return codes
+
+
+def order_code(held_stamp: int, held_values: tuple, held_seq: int, held_form: int, stamp: int, values: tuple,
+               seq: int, form: int) -> int:
+    """:func:`order_codes` for one message, in scalars (the per-vehicle path)."""
+    if stamp > held_stamp:
+        return NEWER
+    if stamp < held_stamp:
+        return STALE
+    if held_values != values:
+        return CONFLICT
+    return DUPLICATE if held_seq == seq and held_form == form else SAME_AGAIN
+
+
+def count_order(rejects: RejectCounter, kind: str, codes: np.ndarray, key: str, ids: tuple[str, ...],
+                entries: np.ndarray) -> None:
+    """Count the stale, duplicate and conflicting entries of one message (one count per reason
+    and message); ``codes[k]`` belongs to ``ids[entries[k]]``."""
+    for code, reason in ORDER_REASONS.items():
+        hit = codes == code
+        if hit.any():
+            vid = ids[int(entries[int(np.argmax(hit))])]
+            rejects.add(f"{kind}: {reason}", f"{key}: {int(np.count_nonzero(hit))} entries {reason}, e.g. {vid!r}")
 
 
 class VehicleMessage(Protocol):

@@ -111,6 +111,10 @@ def run(args: argparse.Namespace) -> int:
         except ScenarioError as exc:
             print(f"lbcs record: error: {exc}", file=sys.stderr)
             return EXIT_USAGE
+    from services.core.out_paths import check_outputs
+
+    if not check_outputs("record", (out, "--out", False)):
+        return EXIT_USAGE
     keys = keys_from_args(args)
     exprs = args.keys or [keys.everything]
     try:
@@ -166,6 +170,7 @@ def run(args: argparse.Namespace) -> int:
 
         for expr in exprs:
             sub = svc.session.declare_subscriber(expr, zenoh.handlers.FifoChannel(FIFO_CAPACITY))
+            svc.announce("sub", expr)
             subs.append(sub)
             readers.append(threading.Thread(target=drain, args=(sub.handler,), name="recorder-reader", daemon=True))
             readers[-1].start()
@@ -180,6 +185,7 @@ def run(args: argparse.Namespace) -> int:
         svc.log.info("recording %s into %s", ", ".join(exprs), out)
         meter = RateMeter()
         while not svc.stop.wait(1.0):
+            svc.beat()
             n = received[0]
             rate = meter.update(n)
             svc.rate_hz = svc.rate_hz if rate is None else rate

@@ -38,12 +38,12 @@ class Builtin:
 
     module: str
     service: str  # the service name on the bus (peers watch "plant" and "bridge")
-    steps: bool   # it can run on simulated time
+    clock: str    # under --sim-time: "own" (it steps: the plant publishes the clock) or "follow"
 
 
 BUILTIN_BACKENDS = {
-    "swarm": Builtin("services.plant.swarm", "plant", steps=True),
-    "mavlink": Builtin("services.mavlink.bridge", "bridge", steps=False),
+    "swarm": Builtin("services.plant.swarm", "plant", clock="own"),
+    "mavlink": Builtin("services.mavlink.bridge", "bridge", clock="follow"),
 }
 
 
@@ -156,8 +156,9 @@ def resolve_backend(spec: str, args: argparse.Namespace, sim_time: bool) -> tupl
                              f"(advance_to); {factory.__name__} runs in its own real time: drop --sim-time "
                              "and --lockstep")
         return factory, "plant"
-    if sim_time and not builtin.steps:
-        raise ValueError(f"the {spec} backend runs on wall time (its vehicles are real): drop --sim-time and --lockstep")
+    if args.lockstep and builtin.clock != "own":
+        raise ValueError(f"--lockstep needs a backend that steps; the {spec} backend's vehicles run in their own "
+                         "time (with --sim-time it follows the simulated clock of another plant)")
     module = importlib.import_module(builtin.module)
     check = getattr(module, "check_options", None)
     if check is not None:
@@ -183,26 +184,31 @@ def _error(text: str) -> int:
 
 def run(args: argparse.Namespace) -> int:
     sim_time = bool(args.sim_time or args.lockstep)
+    builtin = BUILTIN_BACKENDS.get(args.backend)
+    follow = sim_time and builtin is not None and builtin.clock == "follow"
     try:
-        factory, service = resolve_backend(args.backend, args, sim_time)
+        factory, service = resolve_backend(args.backend, args, sim_time and not follow)
         scenario = load_scenario(args.scenario) if args.scenario else None
     except (ValueError, OSError, ScenarioError) as exc:
         return _error(str(exc))
-    # The plant is the clock source: its service follows no clock (a copy of the options says so).
-    own = argparse.Namespace(**{**vars(args), "sim_time": False})
+    # A plant that steps is the clock source: its service follows no clock (a copy of the options
+    # says so); one that follows (the MAVLink bridge with --sim-time) follows the plant's Clock.
+    own = args if follow else argparse.Namespace(**{**vars(args), "sim_time": False})
     with Service(service, own) as svc:
+        if follow and not svc.wait_clock():  # its stamps need the simulated clock first
+            return EXIT_OK if svc.stop.is_set() else EXIT_FAILED
         if scenario is None:
             got = fetch_mission(svc.session, svc.keys, svc.stop, args.mission_timeout,
                                 hint=", or give --scenario FILE")
             if got is None:
                 return EXIT_OK if svc.stop.is_set() else EXIT_FAILED
             scenario = got[1]
-        return serve(svc, scenario, factory, args, sim_time)
+        return serve(svc, scenario, factory, args, sim_time and not follow, follow)
     return EXIT_FAILED
 
 
 def serve(svc: Service, scenario: Scenario, factory: Callable[..., Any], args: argparse.Namespace,
-          sim_time: bool) -> int:
+          sim_time: bool, follow: bool = False) -> int:
     """Build the backend for the mission, check what it serves, and drive it until stopped."""
     try:
         ids = served_ids(scenario.vehicle_ids, args.vehicles)
@@ -229,7 +235,7 @@ def serve(svc: Service, scenario: Scenario, factory: Callable[..., Any], args: a
     latency = LatencyLog(args.latency_out) if args.latency_out and not sim_time else None
     driver_options = DriverOptions(sim_time=sim_time, speedup=args.speedup, lockstep=args.lockstep,
                                    lockstep_timeout_s=args.lockstep_timeout, tick_wait_s=args.tick_wait,
-                                   start_paused=args.start_paused, silence=silence)
+                                   start_paused=args.start_paused, silence=silence, follow_clock=follow)
     try:
         driver = Driver(svc, scenario, backend, driver_options, latency=latency,
                         pose_form=args.pose_form or getattr(backend, "pose_form", "batch"),

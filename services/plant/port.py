@@ -9,8 +9,11 @@ vehicles; :class:`PlantPort` does everything else:
   ``vehicle/<id>/cmd``), with the checks every consumer makes (:class:`VehicleInput`: unknown
   vehicle, key/payload mismatch, stamp from the future); commands for mission vehicles that
   another plant serves (a mixed swarm) are ignored, not rejected;
-* the command rules of :class:`sim_plant.command_hold.CommandHold` (their one owner): a late
-  duplicate is ignored, a command beyond the mission's limits clamped (counted and logged), and
+* the command rules of :class:`sim_plant.command_hold.CommandHold` (their one owner), with the
+  receivers' order rules (:func:`services.core.vehicle_input.order_codes`: an older command is
+  stale, the same again in the same form a duplicate, other values at the same stamp a conflict,
+  each counted; a hold is always believed): a command beyond the mission's limits is clamped
+  (counted and logged), and
   a command lapses ``command_timeout_s`` after it was *received*, on the plant's clock (the
   simulated time it publishes under ``--sim-time``, wall time otherwise), as ArduPilot's
   GUID_TIMEOUT counts. A lapsed, missing or holding command reaches the backend as zero velocity.
@@ -29,7 +32,9 @@ from sim_plant.command_hold import CommandHold
 
 from services.core.roles import PLANT_SERVICES  # noqa: F401 (re-exported)
 from services.core.service import Service
-from services.core.vehicle_input import VehicleInput
+from services.core.vehicle_input import (
+    CONFLICT, NEWER, ORDER_REASONS, SAME_AGAIN, VehicleInput, count_order, order_code, order_codes, taken,
+)
 from services.plant.latency import LatencyLog  # noqa: F401 (re-exported)
 from services.plant.api import (  # noqa: F401 (re-exported: backends written before api.py import them here)
     DRIVING, HOLDING, NO_COMMAND, POSE_FORMS, STATE_NAMES, TIMED_OUT, CommandSet, PlantBackend, PoseSample,
@@ -107,13 +112,22 @@ class PlantPort:
         return self.hold.stamp_ns
 
     # -- commands in ---------------------------------------------------------------------------
-    def _hold_batch(self, j: np.ndarray, v: np.ndarray, w: np.ndarray, hold: np.ndarray, stamp_ns: int) -> None:
-        """The commands of our vehicles ``j`` from one CommandBatch into the hold."""
+    def _hold_batch(self, j: np.ndarray, v: np.ndarray, w: np.ndarray, hold: np.ndarray, stamp_ns: int,
+                    seq: int = -1) -> None:
+        """The commands of our vehicles ``j`` from one CommandBatch into the hold (a stale,
+        duplicate or conflicting one counted, not taken; a hold at the same stamp always taken)."""
         rx = self.now_ns()
+        h = self.hold
+        vc, wc = h.clamp(v, w)
         with self.cond:
-            clamped = self.hold.take(j, v, w, hold, stamp_ns, rx)
+            codes = order_codes(h.stamp_ns[j], (h.v[j], h.w[j], h.hold[j]), h.seq[j], h.form[j],
+                                np.full(j.shape, stamp_ns, dtype=np.int64), (vc, wc, hold), seq, 1)
+            codes[(codes == CONFLICT) & hold] = NEWER  # stopping is always believed
+            clamped = h.take(j, v, w, hold, stamp_ns, rx, seq=seq, form=1, mask=taken(codes))
             self.last_rx_monotonic = time.monotonic()
             self.cond.notify_all()
+        if not taken(codes).all():
+            count_order(self.svc.rejects, "CommandBatch", codes, f"stamp_ns {stamp_ns}", self.ids, j)
         k = int(np.count_nonzero(clamped))
         if k:
             i = int(np.argmax(clamped))
@@ -124,9 +138,18 @@ class PlantPort:
     def _hold_one(self, j: int, cmd: Command) -> None:
         """One per-vehicle Command into the hold (in scalars: n messages a tick)."""
         rx = self.now_ns()
+        h = self.hold
+        v, w = min(max(cmd.v_m_s, -h.v_max), h.v_max), min(max(cmd.w_rad_s, -h.w_max), h.w_max)
         with self.cond:
-            clamped = self.hold.take_one(j, cmd.v_m_s, cmd.w_rad_s, cmd.hold, cmd.stamp_ns, rx)
-            if clamped is None:  # a late duplicate
+            code = order_code(int(h.stamp_ns[j]), (float(h.v[j]), float(h.w[j]), bool(h.hold[j])), int(h.seq[j]),
+                              int(h.form[j]), cmd.stamp_ns, (v, w, cmd.hold), cmd.seq, 0)
+            if code == CONFLICT and cmd.hold:
+                code = NEWER  # stopping is always believed
+            clamped = h.take_one(j, cmd.v_m_s, cmd.w_rad_s, cmd.hold, cmd.stamp_ns, rx, seq=cmd.seq, form=0,
+                                 accept=code in (NEWER, SAME_AGAIN))
+            if clamped is None:
+                if code in ORDER_REASONS:
+                    self.svc.rejects.add(f"Command: {ORDER_REASONS[code]}", f"{self.ids[j]}: stamp_ns {cmd.stamp_ns}")
                 return
             self.last_rx_monotonic = time.monotonic()
             self.cond.notify_all()
@@ -151,7 +174,7 @@ class PlantPort:
             return
         entries = entries[mine]
         self._hold_batch(j[mine], batch.v_m_s[entries], batch.w_rad_s[entries], batch.hold[entries],
-                         batch.stamp_ns)
+                         batch.stamp_ns, batch.seq)
         if self.latency is not None:
             used = batch.pose_stamp_ns[entries]
             used = used[used >= 0]

@@ -55,6 +55,8 @@ class DriverOptions:
     tick_wait_s: float = 1.0      # sim time: the bounded wait for a tick's commands (0: never)
     start_paused: bool = False    # sim time: hold t = 0 until every vehicle has a command
     silence: tuple[tuple[int, float], ...] = ()  # (index into ids, from time s): poses withheld
+    follow_clock: bool = False    # a backend in its own time under simulated time another plant
+    #                               owns (the MAVLink bridge with --sim-time): the port's clock is it
 
 
 class _OwnSimTime:
@@ -146,12 +148,15 @@ class Driver:
         self.svc.log.info("resuming from the mission's last poses (t = %.2f s)", self.start_ns * 1e-9)
 
     def now_ns(self) -> int:
-        """The plant's clock: the simulated time it publishes, or wall time."""
-        return self.sim_ns if self.sim_time else time.time_ns()
+        """The plant's clock: the simulated time it publishes (or follows), or wall time."""
+        if self.sim_time:
+            return self.sim_ns
+        return self.svc.clock.now_ns() if self.opt.follow_clock else time.time_ns()
 
     def clock_rate(self) -> float:
         """Simulated s per wall s, for the future-stamp check (a run flat out: allow 20x)."""
-        return self.speedup if self.speedup > 0 else 20.0
+        speedup = getattr(self.svc.clock, "speedup", 1.0) if self.opt.follow_clock else self.speedup
+        return speedup if speedup > 1e-6 else 20.0
 
     def stamp(self, sim_ns: int) -> int:
         return sim_ns if self.sim_time else self.t0_wall + sim_ns
@@ -170,6 +175,7 @@ class Driver:
         meter, last_report, count = SpeedMeter(), time.monotonic(), 0
         t_start = time.monotonic()
         while not self.svc.stop.is_set():
+            self.svc.beat()  # the watchdog's proof of work
             try:
                 if stepper is not None:
                     sample = self._step(stepper)
@@ -213,7 +219,8 @@ class Driver:
 
     def _publish_clock(self, paused: bool) -> None:
         if self._clock_pub is not None:
-            self._clock_pub.publish(stamp_ns=self.sim_ns, speedup=max(self.speedup, 1e-9), paused=paused)
+            self._clock_pub.publish(stamp_ns=self.sim_ns, speedup=max(self.speedup, 1e-9), paused=paused,
+                                    instance=self.svc.instance)  # receivers follow one plant's clock
 
     def _failed(self) -> None:
         """A backend's fault: logged (the first and every 1000th) and counted; the loop goes on."""
@@ -231,6 +238,7 @@ class Driver:
             self._publish_clock(paused=True)
             if self.port.wait_commands(0, 0.1, self.svc.stop):
                 return True
+            self.svc.beat()
         return False
 
     def _wait_commands(self, tick_ns: int) -> None:
@@ -242,12 +250,23 @@ class Driver:
         if not self.opt.lockstep and time.monotonic() - port.last_rx_monotonic > CONTROLLER_ACTIVE_S:
             return
         self.tick_waits += 1
-        if not port.wait_commands(tick_ns, self.tick_wait_s, self.svc.stop) and not self.svc.stop.is_set():
+        if not self._wait_beating(tick_ns, self.tick_wait_s) and not self.svc.stop.is_set():
             self.tick_wait_timeouts += 1
             if self.opt.lockstep:
                 self.svc.log.warning("lockstep: no commands for the tick at %.3f s within %.1f s; "
                                      "advancing (%d so far)", tick_ns * 1e-9, self.tick_wait_s,
                                      self.tick_wait_timeouts)
+
+    def _wait_beating(self, tick_ns: int, timeout_s: float) -> bool:
+        """port.wait_commands in slices, each a beat: a long lockstep wait is not a hung loop."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            if self.port.wait_commands(tick_ns, min(max(left, 0.0), 0.5), self.svc.stop):
+                return True
+            self.svc.beat()
+            if left <= 0.5 or self.svc.stop.is_set():
+                return False
 
     def _wall_of_start(self) -> int:
         """The wall time (ns) at which the stepped clock's 0 is due."""
