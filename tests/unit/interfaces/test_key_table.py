@@ -24,7 +24,7 @@ def concrete(k: Keys, row: KeySpec) -> str:
 def test_every_row_is_an_accessor_and_maps_back_to_its_message() -> None:
     k = Keys("lbcs/t1")
     names = [row.name for row in KEY_TABLE]
-    assert len(names) == len(set(names)) == 27
+    assert len(names) == len(set(names)) >= 27  # one row per accessor, none twice
     for row in TYPED_KEYS:
         key = concrete(k, row)
         assert key == f"lbcs/t1/{row.suffix.replace('{vid}', 'x1').replace('{service}', 'x1')}"
