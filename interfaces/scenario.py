@@ -31,7 +31,8 @@ class ScenarioError(ValueError):
         self.field = field_name
         self.value = value
         self.reason = reason
-        super().__init__(f"scenario field '{field_name}' = {_short(value)}: {reason}")
+        shown = repr(value) if field_name == "<file>" else _short(value)  # a path is shown whole: its name is at the end
+        super().__init__(f"scenario field '{field_name}' = {shown}: {reason}")
 
 
 def _short(value: Any, limit: int = 80) -> str:

@@ -58,3 +58,11 @@ def pytest_runtest_makereport(item, call):
     outcome = yield
     rep = outcome.get_result()
     setattr(item, "rep_" + rep.when, rep)
+
+
+@pytest.fixture(autouse=True)
+def _own_runtime_dir(tmp_path, monkeypatch):
+    """Each test its own discovery directory (interfaces/discovery.py: where a running lbcs up
+    says where it listens): run in parallel, a tool with no --connect finds the system its own
+    test started, never another test's (and two tests' systems never clash on a prefix)."""
+    monkeypatch.setenv("LBCS_RUNTIME_DIR", str(tmp_path / "lbcs-runtime"))

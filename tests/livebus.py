@@ -225,6 +225,16 @@ def doc_python_block(doc: str, name: str, max_lines: int | None = None) -> str:
     return blocks[0]
 
 
+def start_system(bus, *, lockstep: bool = False, speedup: float = 10.0, scenario: str = str(SHORT),
+                 mission_args: tuple[str, ...] = (), plant_args: tuple[str, ...] = ()) -> None:
+    """mission, plant and controller on ``bus``, on simulated time."""
+    common = [*bus.args(), "--sim-time"]
+    bus.spawn("mission", "mission", scenario, *common, *mission_args)
+    plant = ["plant", *common, "--speedup", str(speedup), "--start-paused", *plant_args]
+    bus.spawn("plant", *plant, *(["--lockstep"] if lockstep else []))
+    bus.spawn("controller", "controller", *common, *(["--lockstep"] if lockstep else []))
+
+
 # -- lbcs up and other whole commands -----------------------------------------------------------
 def lbcs_up(tmp_path: Path, prefix: str, *argv: str, env: dict[str, str] | None = None) -> subprocess.Popen:
     """``lbcs up ...`` on a free port (``proc.endpoint``), its logs and JSON summary in ``tmp_path``."""

@@ -2,7 +2,8 @@
 
 ``lbcs bridge`` is ``lbcs plant --backend mavlink`` (:mod:`services.plant.cli`): one plant verb,
 one driver, one port; this module is the backend (``make_backend``) and its options
-(``add_options``, ``check_options``). The vehicles are the mission's (``--scenario FILE``, or asked of the mission service): each
+(``add_options``, ``check_options``). The vehicles are the mission's (``--scenario FILE``, or
+asked of the mission service): each
 ``--vehicle ID=URL`` (or ``[[vehicles]]`` of ``--config``) says where one of them is reached; a
 mission vehicle without a URL is left to another plant (a mixed swarm), a URL for a vehicle
 the mission does not have is an error. Poses and commands go through the same

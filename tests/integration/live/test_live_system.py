@@ -18,22 +18,13 @@ from interfaces.messages import (
     Clock, Command, ControllerStatus, Health, Impairment, Mission, MissionStatus, Pose,
 )
 from interfaces.scenario import load_scenario
-from livebus import ROOT, Latest, wait_for
+from livebus import Latest, ROOT, start_system, wait_for
 from sim_plant.analysis.metrics import one_sided_distance
 from sim_plant.sampled import simulate_sampled
 
 pytestmark = pytest.mark.integration
 
 SHORT = str(ROOT / "scenarios" / "short_mission.toml")
-
-
-def start_system(bus, *, lockstep: bool = False, speedup: float = 10.0, scenario: str = SHORT,
-                 mission_args: tuple[str, ...] = (), plant_args: tuple[str, ...] = ()) -> None:
-    common = [*bus.args(), "--sim-time"]
-    bus.spawn("mission", "mission", scenario, *common, *mission_args)
-    plant = ["plant", *common, "--speedup", str(speedup), "--start-paused", *plant_args]
-    bus.spawn("plant", *plant, *(["--lockstep"] if lockstep else []))
-    bus.spawn("controller", "controller", *common, *(["--lockstep"] if lockstep else []))
 
 
 def wait_outcome(bus, status: Latest, timeout_s: float) -> MissionStatus:

@@ -19,8 +19,7 @@ import pytest
 from interfaces.codec import encode
 from interfaces.messages import Pose
 from interfaces.scenario import load_scenario
-from livebus import ROOT, Latest, wait_for
-from test_live_system import SHORT, start_system
+from livebus import Latest, ROOT, SHORT, start_system, wait_for
 
 VIDS = load_scenario(SHORT).vehicle_ids
 
