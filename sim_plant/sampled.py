@@ -15,8 +15,7 @@ import numpy as np
 from interfaces.scenario import Scenario
 from lbcs_control.loop import SwitchedController
 
-from .plant import SwarmPlant
-from .setup import control_params, switching_state
+from .from_scenario import make_command_hold, make_controller, make_plant  # noqa: F401 (used, and re-exported)
 from .simulate import SimLog
 
 
@@ -39,26 +38,6 @@ class Timing:
         return round(1e9 / self.physics_rate_hz)
 
 
-def make_controller(scenario: Scenario, xi: float | None = None, seed: int | None = None,
-                    form: str | None = None) -> SwitchedController:
-    """The controller as both the service and this simulator build it from a scenario."""
-    params = control_params(scenario, form)
-    sw = switching_state(scenario, scenario.poses[:, :2].mean(axis=0))
-    return SwitchedController(params, sw, xi=scenario.noise.xi if xi is None else xi,
-                              seed=scenario.noise.seed if seed is None else seed)
-
-
-def make_plant(scenario: Scenario, steering_limit: bool = False, rows: list[int] | None = None,
-               command_timeout_s: float | None = None) -> SwarmPlant:
-    """The scenario's vehicles (or those at ``rows``) as a plant; the timeout defaults to the
-    scenario's ``live.command_timeout_s``."""
-    g = scenario.geometry
-    poses = scenario.poses if rows is None else scenario.poses[rows]
-    timeout = scenario.live.command_timeout_s if command_timeout_s is None else command_timeout_s
-    return SwarmPlant(poses, g.eta, timeout,
-                      phi_max=g.phi_max if steering_limit else None, v_max=g.v_max, w_max=g.w_max)
-
-
 def simulate_sampled(scenario: Scenario, timing: Timing | None = None, t_end_s: float | None = None,
                      steering_limit: bool = False, stop_on_convergence: bool = True) -> SimLog:
     """Run plant and controller on the live grid; one log row per controller tick."""
@@ -66,6 +45,8 @@ def simulate_sampled(scenario: Scenario, timing: Timing | None = None, t_end_s: 
     timing = timing or Timing(live.controller_rate_hz, live.plant_rate_hz, live.physics_rate_hz)
     t_end_ns = round(1e9 * (t_end_s if t_end_s is not None else scenario.simulation.t_end))
     ctrl, plant = make_controller(scenario), make_plant(scenario, steering_limit)
+    hold, every = make_command_hold(scenario), np.arange(scenario.n)
+    no_hold = np.zeros(scenario.n, dtype=bool)
     pose_timeout = live.pose_timeout_s
     published = plant.state.copy()
     pose_t = 0.0
@@ -78,14 +59,15 @@ def simulate_sampled(scenario: Scenario, timing: Timing | None = None, t_end_s: 
         if t_ns >= next_tick:
             fresh = np.full(plant.n, t - pose_t <= pose_timeout)
             res = ctrl.tick(next_tick * 1e-9, published[:, :2], published[:, 2], fresh)
-            for i in range(plant.n):
-                plant.set_command(i, float(res.v[i]), float(res.w[i]), next_tick * 1e-9)
+            hold.take(every, res.v, res.w, no_hold, next_tick, next_tick)  # received as computed
             rows.append((next_tick * 1e-9, published.copy(), res.v, res.w, res.lyapunov, res.p,
                          res.centroid))
             next_tick += timing.tick_ns
             if stop_on_convergence and res.converged:
                 break
-        plant.step(t, timing.physics_ns * 1e-9)
+        v, w, _ = hold.in_force(t_ns)
+        plant.set(v, w)
+        plant.step(timing.physics_ns * 1e-9)
         t_ns += timing.physics_ns
     return SimLog(
         t=np.array([r[0] for r in rows]), poses=np.array([r[1] for r in rows]),

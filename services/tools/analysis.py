@@ -73,12 +73,6 @@ class Loaded:
     markers: list = field(default_factory=list)  # sim_plant.analysis.plots.Marker: run-time changes
 
 
-def load_log(path: str | Path, prefix: str | None = None):
-    """(SimLog, Scenario, RecordedRunSummary) rebuilt from a recording."""
-    r = load_recording(path, prefix)
-    return r.log, r.scenario, r.summary
-
-
 def load_recording(path: str | Path, prefix: str | None = None) -> Loaded:
     """The recording rebuilt: log (commanded speeds), scenario, summary, applied speeds."""
     import numpy as np

@@ -15,25 +15,16 @@ import pytest
 
 from interfaces.codec import encode
 from interfaces.messages import (
-    Clock, Command, ControllerStatus, Health, Impairment, MissionStatus, Pose,
+    Clock, Command, ControllerStatus, Health, Impairment, Mission, MissionStatus, Pose,
 )
 from interfaces.scenario import load_scenario
-from livebus import ROOT, Latest, wait_for
+from livebus import Latest, ROOT, start_system, wait_for
 from sim_plant.analysis.metrics import one_sided_distance
 from sim_plant.sampled import simulate_sampled
 
 pytestmark = pytest.mark.integration
 
 SHORT = str(ROOT / "scenarios" / "short_mission.toml")
-
-
-def start_system(bus, *, lockstep: bool = False, speedup: float = 10.0, scenario: str = SHORT,
-                 mission_args: tuple[str, ...] = (), plant_args: tuple[str, ...] = ()) -> None:
-    common = [*bus.args(), "--sim-time"]
-    bus.spawn("mission", "mission", scenario, *common, *mission_args)
-    plant = ["plant", *common, "--speedup", str(speedup), "--start-paused", *plant_args]
-    bus.spawn("plant", *plant, *(["--lockstep"] if lockstep else []))
-    bus.spawn("controller", "controller", *common, *(["--lockstep"] if lockstep else []))
 
 
 def wait_outcome(bus, status: Latest, timeout_s: float) -> MissionStatus:
@@ -205,7 +196,10 @@ def test_late_joining_controller_gets_the_mission_and_services_exit_cleanly(bus)
     common = [*bus.args(), "--sim-time"]
     bus.spawn("mission", "mission", SHORT, *common)
     bus.spawn("plant", "plant", *common, "--speedup", "2")
-    time.sleep(2.0)  # the mission was published well before the controller exists
+    missions = Latest()
+    bus.subscribe(bus.keys.mission, Mission, missions)
+    # the mission was published (twice: once a second) well before the controller exists
+    wait_for(lambda: len(missions.snapshot()) >= 2, 30, "the mission published twice")
     bus.spawn("controller", "controller", *common)
     wait_for(lambda: len(status.snapshot()) > 5, 30, "controller status")
     mission_ids = {m.mission_id for _, m, _ in status.snapshot()}
