@@ -12,7 +12,10 @@ the mission and the clock, in one place for every consumer of poses and commands
 
 Then, against what the receiver already holds for that vehicle (:func:`order_codes`):
 
-- ``stale``: stamped before the pose (or command) held: a late, replayed or reordered message;
+- ``stale``: stamped before the pose (or command) held in the same form: a late, replayed or
+  reordered message. An older one in the *other* form is a late copy (a plant publishing both
+  forms, whose per-vehicle pose of one instant arrives after its next batch): not taken, and not
+  counted either, since nothing about it is wrong;
 - ``duplicate``: the same stamp, values and seq again, in the same form (a byte-identical
   replay). The same pose with a new seq (a paused plant re-sending its frozen instant) or in
   the other form (a plant publishing both a batch and per-vehicle poses) is what such a plant
@@ -44,7 +47,7 @@ DEFAULT_FUTURE_TOLERANCE_S = 1.0
 
 
 # order_codes: what a message is against the one held for its vehicle.
-NEWER, STALE, DUPLICATE, CONFLICT, SAME_AGAIN = 0, 1, 2, 3, 4
+NEWER, STALE, DUPLICATE, CONFLICT, SAME_AGAIN, LATE_COPY = 0, 1, 2, 3, 4, 5
 ORDER_REASONS = {STALE: "stale", DUPLICATE: "duplicate", CONFLICT: "conflict"}
 
 
@@ -56,7 +59,8 @@ def taken(codes: np.ndarray) -> np.ndarray:
 def order_codes(held_stamp: np.ndarray, held_values: tuple[np.ndarray, ...], held_seq: np.ndarray,
                 held_form: np.ndarray, stamp: np.ndarray, values: tuple[np.ndarray, ...], seq: np.ndarray | int,
                 form: int) -> np.ndarray:
-    """Per entry, NEWER or SAME_AGAIN (take it: :func:`taken`), STALE, DUPLICATE or CONFLICT.
+    """Per entry, NEWER or SAME_AGAIN (take it: :func:`taken`), STALE, DUPLICATE, CONFLICT or
+    LATE_COPY (older, in the other form: not taken, not counted).
 
     ``held_*`` describe what is held for each entry's vehicle (stamp -1: nothing), ``values``
     the fields compared at equal stamps, ``seq`` the publisher's sequence number of the entry and
@@ -65,7 +69,7 @@ def order_codes(held_stamp: np.ndarray, held_values: tuple[np.ndarray, ...], hel
     the same values otherwise SAME_AGAIN, taken as before, uncounted: a plant paused at one
     instant re-sends it with a new seq (and a command names the latest), a plant publishing both
     forms sends each pose twice."""
-    codes = np.where(stamp > held_stamp, NEWER, STALE).astype(np.int8)
+    codes = np.where(stamp > held_stamp, NEWER, np.where(held_form == form, STALE, LATE_COPY)).astype(np.int8)
     same = stamp == held_stamp
     if same.any():
         equal = np.ones(stamp.shape, dtype=bool)
@@ -85,7 +89,7 @@ def order_code(held_stamp: int, held_values: tuple, held_seq: int, held_form: in
     if stamp > held_stamp:
         return NEWER
     if stamp < held_stamp:
-        return STALE
+        return STALE if held_form == form else LATE_COPY
     if held_values != values:
         return CONFLICT
     return DUPLICATE if held_seq == seq and held_form == form else SAME_AGAIN

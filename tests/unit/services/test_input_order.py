@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from services.core.vehicle_input import (
-    CONFLICT, DUPLICATE, NEWER, SAME_AGAIN, STALE, LinkOwners, order_code, order_codes,
+    CONFLICT, DUPLICATE, LATE_COPY, NEWER, SAME_AGAIN, STALE, LinkOwners, order_code, order_codes,
 )
 
 
@@ -20,6 +20,9 @@ def test_order_codes_name_stale_duplicate_conflict_and_benign_repeats():
     seq = np.array([6, 4, 5, 5, 5, 0])
     codes = order_codes(held_stamp, held, held_seq, held_form, stamp, values, seq, 1)
     assert codes.tolist() == [NEWER, STALE, DUPLICATE, SAME_AGAIN, CONFLICT, NEWER]
+    late = order_codes(held_stamp[:1], (held[0][:1],), held_seq[:1], held_form[:1], np.array([9]),
+                       (np.array([0.5]),), np.array([4]), 0)
+    assert late.tolist() == [LATE_COPY]  # older, other form: not taken (taken() is False), not counted
     # a paused plant re-sending its frozen instant: a new seq, the same pose
     assert order_codes(held_stamp[:1], (held[0][:1],), held_seq[:1], held_form[:1], np.array([10]),
                        (np.array([1.0]),), np.array([6]), 1).tolist() == [SAME_AGAIN]
@@ -28,6 +31,8 @@ def test_order_codes_name_stale_duplicate_conflict_and_benign_repeats():
 def test_order_code_is_the_scalar_form_of_order_codes():
     assert order_code(10, (1.0, 2.0), 3, 0, 11, (5.0, 5.0), 4, 0) == NEWER
     assert order_code(10, (1.0, 2.0), 3, 0, 9, (1.0, 2.0), 3, 0) == STALE
+    # older, in the other form (a plant publishing both: the per-vehicle copy after the next batch)
+    assert order_code(10, (1.0, 2.0), 3, 1, 9, (1.0, 2.0), 2, 0) == LATE_COPY
     assert order_code(10, (1.0, 2.0), 3, 0, 10, (1.0, 2.0), 3, 0) == DUPLICATE
     assert order_code(10, (1.0, 2.0), 3, 0, 10, (1.0, 2.5), 3, 0) == CONFLICT
     assert order_code(10, (1.0, 2.0), 3, 1, 10, (1.0, 2.0), 3, 0) == SAME_AGAIN
