@@ -425,7 +425,7 @@ def _chunk_steps(per_step_doubles: int, noisy: bool, with_progress: bool, total:
 
 
 def _safety_config(scenario: Scenario, dt: float, on: bool) -> tuple[np.ndarray, np.ndarray]:
-    from .setup import safety_limits
+    from .from_scenario import safety_limits
 
     n = scenario.n
     sf = np.zeros(N_SF)

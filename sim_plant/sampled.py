@@ -18,12 +18,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from interfaces.scenario import Scenario
-from lbcs_control.loop import SwitchedController
 from lbcs_control.safety import SafetyFilter, SafetyLimits
 
 from .actuators import ActuatorLimits, Actuators
-from .plant import SwarmPlant
-from .setup import control_params, safety_limits, switching_state
+from .from_scenario import (  # noqa: F401 (used, and re-exported)
+    make_command_hold, make_controller, make_plant, safety_limits,
+)
 from .simulate import SimLog
 
 
@@ -46,26 +46,6 @@ class Timing:
         return round(1e9 / self.physics_rate_hz)
 
 
-def make_controller(scenario: Scenario, xi: float | None = None, seed: int | None = None,
-                    form: str | None = None) -> SwitchedController:
-    """The controller as both the service and this simulator build it from a scenario."""
-    params = control_params(scenario, form)
-    sw = switching_state(scenario, scenario.poses[:, :2].mean(axis=0))
-    return SwitchedController(params, sw, xi=scenario.noise.xi if xi is None else xi,
-                              seed=scenario.noise.seed if seed is None else seed)
-
-
-def make_plant(scenario: Scenario, steering_limit: bool = False, rows: list[int] | None = None,
-               command_timeout_s: float | None = None) -> SwarmPlant:
-    """The scenario's vehicles (or those at ``rows``) as a plant; the timeout defaults to the
-    scenario's ``live.command_timeout_s``."""
-    g = scenario.geometry
-    poses = scenario.poses if rows is None else scenario.poses[rows]
-    timeout = scenario.live.command_timeout_s if command_timeout_s is None else command_timeout_s
-    return SwarmPlant(poses, g.eta, timeout,
-                      phi_max=g.phi_max if steering_limit else None, v_max=g.v_max, w_max=g.w_max)
-
-
 def simulate_sampled(scenario: Scenario, timing: Timing | None = None, t_end_s: float | None = None,
                      steering_limit: bool = False, stop_on_convergence: bool = True,
                      safety_filter: bool = False, safety: SafetyLimits | None = None,
@@ -77,9 +57,10 @@ def simulate_sampled(scenario: Scenario, timing: Timing | None = None, t_end_s: 
     t_end_ns = round(1e9 * (t_end_s if t_end_s is not None else scenario.simulation.t_end))
     ctrl, plant = make_controller(scenario), make_plant(scenario, steering_limit)
     n = plant.n
+    hold, every = make_command_hold(scenario), np.arange(n)
+    no_hold = np.zeros(n, dtype=bool)
     filt = SafetyFilter(safety or safety_limits(scenario), n) if safety_filter else None
     act = Actuators(n, actuators) if actuators is not None else None
-    everyone = np.arange(n)
     pose_timeout = live.pose_timeout_s
     published = plant.state.copy()
     pub_v, pub_w = np.zeros(n), np.zeros(n)
@@ -102,19 +83,20 @@ def simulate_sampled(scenario: Scenario, timing: Timing | None = None, t_end_s: 
                                  pub_v, pub_w, np.full(n, t_tick - pose_t))
                 v, w = out.v, out.w
                 statuses.append(out.status)
-            if act is not None:
-                act.send(t_tick, everyone, v, w)
+            if act is not None:  # the vehicles' own actuators: lag, rate limits, their timeout
+                act.send(t_tick, every, v, w)
             else:
-                for i in range(n):
-                    plant.set_command(i, float(v[i]), float(w[i]), t_tick)
+                hold.take(every, v, w, no_hold, next_tick, next_tick)  # received as computed
             rows.append((t_tick, published.copy(), v, w, res.lyapunov, res.p, res.centroid))
             next_tick += timing.tick_ns
             if stop_on_convergence and res.converged:
                 break
         if act is not None:
-            av, aw = act.step(t, timing.physics_ns * 1e-9)
-            plant.set_commands(everyone, av, aw, t)
-        plant.step(t, timing.physics_ns * 1e-9)
+            v, w = act.step(t, timing.physics_ns * 1e-9)
+        else:
+            v, w, _ = hold.in_force(t_ns)
+        plant.set(v, w)
+        plant.step(timing.physics_ns * 1e-9)
         t_ns += timing.physics_ns
     return SimLog(
         t=np.array([r[0] for r in rows]), poses=np.array([r[1] for r in rows]),

@@ -12,7 +12,10 @@ the mission and the clock, in one place for every consumer of poses and commands
 
 Then, against what the receiver already holds for that vehicle (:func:`order_codes`):
 
-- ``stale``: stamped before the pose (or command) held: a late, replayed or reordered message;
+- ``stale``: stamped before the pose (or command) held in the same form: a late, replayed or
+  reordered message. An older one in the *other* form is a late copy (a plant publishing both
+  forms, whose per-vehicle pose of one instant arrives after its next batch): not taken, and not
+  counted either, since nothing about it is wrong;
 - ``duplicate``: the same stamp, values and seq again, in the same form (a byte-identical
   replay). The same pose with a new seq (a paused plant re-sending its frozen instant) or in
   the other form (a plant publishing both a batch and per-vehicle poses) is what such a plant
@@ -29,7 +32,6 @@ entries that fail are dropped and counted, the others are used.
 
 from __future__ import annotations
 
-import threading
 from typing import Callable, Protocol
 
 import numpy as np
@@ -37,13 +39,15 @@ import numpy as np
 from interfaces.codec import RejectCounter
 from interfaces.keys import Keys
 
+from services.core.link_watch import (  # noqa: F401 (re-exported)
+    LINK_OWNER_SERVICE, LINK_REPORT_MAX_AGE_S, LinkOwners, LinkWatch, not_controlled_reason,
+)
+
 DEFAULT_FUTURE_TOLERANCE_S = 1.0
-# A LinkHealth older than this (s, service clock) no longer says anything about its vehicle.
-LINK_REPORT_MAX_AGE_S = 3.0
 
 
 # order_codes: what a message is against the one held for its vehicle.
-NEWER, STALE, DUPLICATE, CONFLICT, SAME_AGAIN = 0, 1, 2, 3, 4
+NEWER, STALE, DUPLICATE, CONFLICT, SAME_AGAIN, LATE_COPY = 0, 1, 2, 3, 4, 5
 ORDER_REASONS = {STALE: "stale", DUPLICATE: "duplicate", CONFLICT: "conflict"}
 
 
@@ -55,7 +59,8 @@ def taken(codes: np.ndarray) -> np.ndarray:
 def order_codes(held_stamp: np.ndarray, held_values: tuple[np.ndarray, ...], held_seq: np.ndarray,
                 held_form: np.ndarray, stamp: np.ndarray, values: tuple[np.ndarray, ...], seq: np.ndarray | int,
                 form: int) -> np.ndarray:
-    """Per entry, NEWER or SAME_AGAIN (take it: :func:`taken`), STALE, DUPLICATE or CONFLICT.
+    """Per entry, NEWER or SAME_AGAIN (take it: :func:`taken`), STALE, DUPLICATE, CONFLICT or
+    LATE_COPY (older, in the other form: not taken, not counted).
 
     ``held_*`` describe what is held for each entry's vehicle (stamp -1: nothing), ``values``
     the fields compared at equal stamps, ``seq`` the publisher's sequence number of the entry and
@@ -64,7 +69,7 @@ def order_codes(held_stamp: np.ndarray, held_values: tuple[np.ndarray, ...], hel
     the same values otherwise SAME_AGAIN, taken as before, uncounted: a plant paused at one
     instant re-sends it with a new seq (and a command names the latest), a plant publishing both
     forms sends each pose twice."""
-    codes = np.where(stamp > held_stamp, NEWER, STALE).astype(np.int8)
+    codes = np.where(stamp > held_stamp, NEWER, np.where(held_form == form, STALE, LATE_COPY)).astype(np.int8)
     same = stamp == held_stamp
     if same.any():
         equal = np.ones(stamp.shape, dtype=bool)
@@ -84,7 +89,7 @@ def order_code(held_stamp: int, held_values: tuple, held_seq: int, held_form: in
     if stamp > held_stamp:
         return NEWER
     if stamp < held_stamp:
-        return STALE
+        return STALE if held_form == form else LATE_COPY
     if held_values != values:
         return CONFLICT
     return DUPLICATE if held_seq == seq and held_form == form else SAME_AGAIN
@@ -192,71 +197,3 @@ class VehicleInput:
                                  f"clock (tolerance {tolerance_s:.3f} s)")
                 return None
         return i
-
-
-def not_controlled_reason(connected: bool, mode: str, armed: bool) -> str:
-    """Why a vehicle's autopilot is not taking our commands ('' when it is)."""
-    if not connected:
-        return "link lost"
-    if mode != "GUIDED":
-        return f"in {mode}"
-    return "" if armed else "disarmed"
-
-
-LINK_OWNER_SERVICE = "bridge"
-
-
-class LinkOwners:
-    """Whose LinkHealth is believed for each vehicle: the live bridge that serves it.
-
-    ``LinkHealth.instance`` names the bridge (its liveliness token ``alive/bridge/<instance>``).
-    The first live bridge that reports a vehicle owns it until its token goes (a restarted
-    bridge then takes it over); a report from no live bridge (a replay, a stray tool, a plant of
-    simulated vehicles that has no link) or from another bridge is refused with a reason. The
-    controller and the mission also refuse it for a vehicle whose poses come in a plant's
-    swarm-wide PoseBatch, not on its own key as a bridge publishes them (``LinkHealth: vehicle not
-    served by a bridge``); before any pose of the vehicle, a report is ignored uncounted."""
-
-    def __init__(self, live: Callable[[str], bool]) -> None:
-        self.live = live
-        self._owner: dict[str, str] = {}
-        self._lock = threading.Lock()
-
-    def refuse(self, vehicle_id: str, instance: str) -> tuple[str, str] | None:
-        """None to believe the report, else (counting key, detail)."""
-        if not self.live(instance):
-            return ("LinkHealth: not from a live bridge",
-                    f"{vehicle_id}: instance {instance!r} has no live token alive/{LINK_OWNER_SERVICE}/<instance>")
-        with self._lock:
-            owner = self._owner.get(vehicle_id)
-            if owner is None or owner == instance or not self.live(owner):
-                self._owner[vehicle_id] = instance
-                return None
-        return ("LinkHealth: not the vehicle's bridge", f"{vehicle_id}: from {instance!r}, served by {owner!r}")
-
-
-class LinkWatch:
-    """Vehicles whose latest LinkHealth says they are not under our control, and why.
-
-    A report older than ``max_age_s`` (service clock) no longer counts: a dead bridge publishes
-    nothing, and its vehicles are held by their stale poses instead."""
-
-    def __init__(self, max_age_s: float) -> None:
-        self.max_age_ns = round(max_age_s * 1e9)
-        self._bad: dict[str, tuple[int, str]] = {}
-        self._lock = threading.Lock()
-
-    def update(self, vehicle_id: str, why: str, now_ns: int) -> bool:
-        """Record the latest report; True when the vehicle's state (controlled or not) changed."""
-        with self._lock:
-            was = self._bad.pop(vehicle_id, None)
-            if why:
-                self._bad[vehicle_id] = (now_ns, why)
-        return bool(why) != (was is not None)
-
-    def current(self, now_ns: int) -> list[tuple[str, str]]:
-        """(vehicle, why) for every recent report of a vehicle not under control, sorted."""
-        with self._lock:
-            if not self._bad:
-                return []
-            return sorted((vid, why) for vid, (t, why) in self._bad.items() if now_ns - t <= self.max_age_ns)

@@ -43,13 +43,15 @@ from sim_plant.analysis.metrics import min_pair_distance
 
 from services.core.live_params import LiveParams, ParamError, decode_value
 from services.mavlink.reboot_watch import RebootWatch
-from services.plant.port import PLANT_SERVICES
+from services.core.roles import PLANT_SERVICES
 from services.nodes.mission_state import MissionState, load_state, save_state
 from services.nodes.relay import ImpairmentRelay
 from services.core.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, add_common_args
+from services.core.link_watch import (
+    LINK_OWNER_SERVICE, LINK_REPORT_MAX_AGE_S, LinkOwners, LinkWatch, not_controlled_reason,
+)
 from services.core.vehicle_input import (
-    CONFLICT, LINK_OWNER_SERVICE, LINK_REPORT_MAX_AGE_S, NEWER, ORDER_REASONS, SAME_AGAIN, LinkOwners, LinkWatch,
-    count_order, not_controlled_reason, order_code, order_codes, taken,
+    CONFLICT, NEWER, ORDER_REASONS, SAME_AGAIN, count_order, order_code, order_codes, taken,
 )
 from services.nodes.view_check import ViewCheck
 

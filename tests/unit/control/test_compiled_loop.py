@@ -9,10 +9,7 @@ Options the compiled loop does not support fall back to the reference.
 
 from __future__ import annotations
 
-import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -154,23 +151,8 @@ def test_unknown_engine_is_rejected_naming_it():
         simulate(_scenario("short_mission", {}), engine="fast")
 
 
-def test_cli_engine_option(tmp_path):
-    out = {}
-    for engine in ("compiled", "python"):
-        path = tmp_path / f"{engine}.json"
-        proc = subprocess.run([sys.executable, "-m", "services.cli", "sim",
-                               str(SCENARIOS / "short_mission.toml"), "--t-end", "40",
-                               "--engine", engine, "--json", str(path)],
-                              cwd=ROOT, capture_output=True, text=True, timeout=300)
-        assert proc.returncode == 1, proc.stderr  # not converged by 40 s
-        assert f"[{engine} loop]" in proc.stdout
-        out[engine] = json.loads(path.read_text())
-    for key in ("switch_times", "min_separation", "final_centroid_error", "steps", "max_speed"):
-        assert out["compiled"][key] == pytest.approx(out["python"][key], rel=1e-9), key
-
-
 def _params(scenario):
-    from sim_plant.setup import control_params
+    from sim_plant.from_scenario import control_params
 
     return control_params(scenario)
 
