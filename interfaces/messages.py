@@ -185,9 +185,13 @@ class Command(Message):
 
 
 # Per-vehicle tuples for up to MAX_VEHICLES vehicles (about 10 bytes per vehicle each).
-@message("ControllerStatus", version=1, max_payload=BATCH_MAX_PAYLOAD)
+# Version 2: the safety layer's fields.
+@message("ControllerStatus", version=2, max_payload=BATCH_MAX_PAYLOAD)
 class ControllerStatus(Message):
     """Per-tick summary published by the controller."""
+
+    UPGRADES: ClassVar[dict[int, Any]] = {1: lambda m: m.update(  # recorded before the layer
+        safety_filter=False, safety_modified=[], safety_braking=[], safety_exposed=[], interventions=[])}
 
     seq: int = _seq()
     stamp_ns: int = _stamp()
@@ -210,6 +214,23 @@ class ControllerStatus(Message):
     converged: bool = spec("True when the swarm is at rest in the target.")
     rejected: int = spec("Total payloads rejected by the controller's decoders.", lo=0, hi=UINT64_MAX)
     mission_id: str = spec("Mission this status belongs to.")
+    safety_filter: bool = spec("True: the safety layer filtered this tick's commands; False: the "
+                               "controller runs without it (--no-safety-filter, set at start).",
+                               default=False)
+    safety_modified: tuple[str, ...] = spec(
+        "Ids of vehicles whose command the safety layer changed at this tick (the law's near-miss).",
+        ident=True, max_items=MAX_VEHICLES, default=())
+    safety_braking: tuple[str, ...] = spec(
+        "Ids of vehicles braking because the safety layer found no safe command at this tick.",
+        ident=True, max_items=MAX_VEHICLES, default=())
+    safety_exposed: tuple[str, ...] = spec(
+        "Ids of vehicles whose command is not certified against a neighbour that misses this "
+        "tick's command (a partial link loss) at this tick.", ident=True, max_items=MAX_VEHICLES,
+        default=())
+    interventions: tuple[int, ...] = spec(
+        "Ticks at which the safety layer changed each vehicle's command so far (modified or "
+        "braking), in mission order; empty without the layer.", lo=0, hi=UINT64_MAX,
+        max_items=MAX_VEHICLES, default=())
 
     def check(self) -> str | None:
         if self.subsystem > self.n_subsystems:
@@ -351,9 +372,12 @@ class LinkHealth(Message):
                          default="")
 
 
-@message("MissionOutcome", version=1, max_payload=8 * 1024 * 1024)
+# Version 2: the safety layer's fields.
+@message("MissionOutcome", version=2, max_payload=8 * 1024 * 1024)
 class MissionOutcome(Message):
     """How the mission ended, judged from what the vehicles reported (published once it has)."""
+
+    UPGRADES: ClassVar[dict[int, Any]] = {1: lambda m: m.update(safety_filter="unknown", interventions=[])}
 
     seq: int = _seq()
     stamp_ns: int = _stamp()
@@ -374,10 +398,21 @@ class MissionOutcome(Message):
     restarts: int = spec("Restarts of this mission service that carried its statistics over (0 for "
                          "the first instance; see docs/summaries.md).",
                          lo=0, hi=UINT64_MAX)
+    safety_filter: str = spec("Whether the controller ran the safety layer, as its statuses said: "
+                              "'on', 'off' (--no-safety-filter), 'mixed' (a restarted controller "
+                              "changed it) or 'unknown' (no status seen).",
+                              choices=("on", "off", "mixed", "unknown"), default="unknown")
+    interventions: tuple[int, ...] = spec(
+        "Ticks at which the safety layer changed each vehicle's command, in mission order (summed "
+        "over controller restarts); empty if the layer never ran.", lo=0, hi=UINT64_MAX,
+        max_items=MAX_VEHICLES, default=())
 
     def check(self) -> str | None:
         if len(self.distance_to_target_m) != len(self.vehicle_ids):
             return (f"field 'distance_to_target_m': {len(self.distance_to_target_m)} values for "
+                    f"{len(self.vehicle_ids)} vehicle_ids")
+        if self.interventions and len(self.interventions) != len(self.vehicle_ids):
+            return (f"field 'interventions': {len(self.interventions)} values for "
                     f"{len(self.vehicle_ids)} vehicle_ids")
         return None
 

@@ -1,6 +1,6 @@
 """From a validated scenario to what runs it: the law (parameters, switching state, the
-controller), the simulated physics and the plant's command rules, as every simulator and
-service builds them."""
+controller), the safety layer's limits, the simulated physics and the plant's command rules, as
+every simulator and service builds them."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import numpy as np
 from interfaces.scenario import Scenario
 from lbcs_control import ControlParams, SwitchConfig, SwitchingState
 from lbcs_control.loop import SwitchedController
+from lbcs_control.safety import SafetyLimits
 
 from .command_hold import CommandHold
 from .plant import SwarmPlant
@@ -58,3 +59,21 @@ def make_command_hold(scenario: Scenario, n: int | None = None, command_timeout_
     timeout = scenario.live.command_timeout_s if command_timeout_s is None else command_timeout_s
     return CommandHold(scenario.n if n is None else n, v_max_m_s=g.v_max, w_max_rad_s=g.w_max,
                        timeout_ns=round(timeout * 1e9))
+
+
+def safety_limits(scenario: Scenario, *, ideal_step_s: float | None = None,
+                  blind_s: float | None = None) -> SafetyLimits:
+    """What the safety layer assumes: the scenario's ``[safety]`` section with the blind time
+    ``live.command_timeout_s`` (or ``blind_s``: the timeout the plant or bridge really applies,
+    e.g. a rover's GUID_TIMEOUT); with ``ideal_step_s``, an ideal plant re-commanded every step
+    (the offline RK4 loop) with the scenario's margin."""
+    g, s = scenario.geometry, scenario.safety
+    if ideal_step_s is not None:
+        return SafetyLimits.ideal(r_v=g.r_v, eta=g.eta, v_max=g.v_max, w_max=g.w_max,
+                                  step_s=ideal_step_s, margin_m=s.margin_m,
+                                  obstacles=scenario.obstacles)
+    return SafetyLimits(r_v=g.r_v, eta=g.eta, v_max=g.v_max, w_max=g.w_max, margin_m=s.margin_m,
+                        accel_m_s2=s.accel_m_s2, decel_m_s2=s.decel_m_s2,
+                        turn_accel_rad_s2=s.turn_accel_rad_s2, lag_s=s.lag_s,
+                        blind_s=scenario.live.command_timeout_s if blind_s is None else blind_s,
+                        obstacles=scenario.obstacles)

@@ -24,7 +24,7 @@ import zenoh
 
 from interfaces import discovery
 from interfaces.messages import ControllerStatus, Health, Impairment, MissionOutcome, MissionStatus, ParamChange
-from interfaces.scenario import load_scenario
+from interfaces.scenario import ScenarioError, load_scenario
 from interfaces.session import SessionConfig, SessionConfigError, SessionOpenError, open_session, subscribe_typed
 from interfaces.codec import RejectCounter
 from interfaces.keys import Keys
@@ -377,6 +377,8 @@ class Launcher:
             return failed
         ctrl = ["controller", *common] + (["--lockstep"] if a.lockstep else [])
         ctrl += ["--form", a.form] if a.form else []
+        # (the rovers' GUID_TIMEOUT reaches the controller's safety layer on their LinkHealth)
+        ctrl += ["--no-safety-filter"] if getattr(a, "no_safety_filter", False) else []
         if not self._start_and_wait("controller", ctrl):
             return self._failed_start("controller")
         if getattr(a, "ros2", False) and not self._start_and_wait("ros2", self._ros2_argv(common)):
@@ -506,6 +508,7 @@ class Launcher:
                 line += f"  pose age max {max(ages) * 1e-6:.0f} ms"
             if cs.stale:
                 line += f"  held {len(cs.stale)}"
+            line += _safety_note(cs)
         if self.restarts:
             line += f"  restarts {len(self.restarts)}"
         changes = self.changes.text()
@@ -636,7 +639,14 @@ class Launcher:
             mission_restarts=out.restarts if out else None,
             carried_over=carried,
             foreign_missions=dict(self.foreign),
+            **_safety_summary(out, cs, self._vehicle_ids()),
         ).to_json()
+
+    def _vehicle_ids(self) -> tuple[str, ...]:
+        try:
+            return load_scenario(self.scenario_path).vehicle_ids
+        except ScenarioError:  # checked at start: only if the file changed since
+            return ()
 
     def _carried_over(self) -> list[str]:
         """The statistics a restarted service carried over (the mission's, from its state file;
@@ -656,6 +666,31 @@ class Launcher:
         with open(self.args.json, "w", encoding="utf-8") as f:
             json.dump(self.summary(state, reason, st, ended_by), f, indent=2)
             f.write("\n")
+
+
+def _safety_note(cs) -> str:
+    """The progress line's word on the safety layer: always there when it is off."""
+    if not cs.safety_filter:
+        return "  SAFETY LAYER OFF"
+    note = f"  interventions {sum(cs.interventions)}"
+    if cs.safety_braking:
+        note += f" (braking: {', '.join(cs.safety_braking[:3])}{' ...' if len(cs.safety_braking) > 3 else ''})"
+    return note
+
+
+def _safety_summary(out, cs, ids: tuple[str, ...]) -> dict:
+    """safety_filter and safety_interventions of the summary: the mission's outcome (summed over
+    controller restarts) when there is one, else the last controller status."""
+    if out is not None and out.safety_filter != "unknown":
+        ids = out.vehicle_ids
+        counts = dict(zip(ids, out.interventions)) if out.interventions else None
+        return dict(safety_filter={"on": True, "off": False}.get(out.safety_filter),
+                    safety_interventions=counts)
+    if cs is not None:
+        known = bool(ids) and len(cs.interventions) == len(ids)
+        return dict(safety_filter=cs.safety_filter,
+                    safety_interventions=dict(zip(ids, cs.interventions)) if known else None)
+    return dict(safety_filter=None, safety_interventions=None)
 
 
 def _scenario_mission_id(path: Path) -> str:

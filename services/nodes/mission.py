@@ -28,7 +28,7 @@ import math
 import sys
 import threading
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
@@ -116,6 +116,37 @@ def mission_id_for(scenario: Scenario) -> str:
 
 
 @dataclass
+class SafetyTally:
+    """The safety layer's interventions per vehicle over the mission, as the controller's
+    statuses report them (cumulative per controller instance: a restarted controller starts
+    again from 0, so what the previous one had counted is kept), and whether it ran."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.before = np.zeros(n, dtype=np.int64)  # counted by controllers that have gone
+        self.last = np.zeros(n, dtype=np.int64)
+        self.modes: set[bool] = set()
+
+    def update(self, st: ControllerStatus) -> None:
+        self.modes.add(st.safety_filter)
+        if len(st.interventions) != self.n:
+            return
+        now = np.asarray(st.interventions, dtype=np.int64)
+        if (now < self.last).any():  # a new controller instance
+            self.before += self.last
+        self.last = now
+
+    @property
+    def mode(self) -> str:
+        if not self.modes:
+            return "unknown"
+        return "mixed" if len(self.modes) > 1 else ("on" if True in self.modes else "off")
+
+    @property
+    def interventions(self) -> tuple[int, ...]:
+        return tuple((self.before + self.last).tolist()) if True in self.modes else ()
+
+
 class Progress:
     landmark_index: int = 1
     distance_to_target_m: float = math.inf
@@ -170,6 +201,7 @@ class MissionNode:
         self.arrival_radius_m = scenario_arrival_radius_m(scenario)
         self._law = LiveParams(scenario)  # the law's parameters as the controller changed them
         self.progress = Progress()
+        self.safety = SafetyTally(len(self.ids))
         self.state, self.reason, self.note = "running", "", ""
         self._unsettled = ""  # why the swarm does not count as at rest yet (see _why_not_settled)
         self.outcome: MissionOutcome | None = None
@@ -229,7 +261,8 @@ class MissionNode:
             try:
                 self.outcome = MissionOutcome(**{**state.outcome, "restarts": self.restarts,
                                                  "vehicle_ids": tuple(state.outcome["vehicle_ids"]),
-                                                 "distance_to_target_m": tuple(state.outcome["distance_to_target_m"])})
+                                                 "distance_to_target_m": tuple(state.outcome["distance_to_target_m"]),
+                                                 "interventions": tuple(state.outcome.get("interventions", ()))})
                 self.state, self.reason = self.outcome.state, self.outcome.reason
             except (TypeError, KeyError) as exc:
                 self.svc.log.warning("%s: the saved outcome is unreadable (%s); judging afresh", path, exc)
@@ -247,7 +280,7 @@ class MissionNode:
         p = self.progress
         outcome = None
         if self.outcome is not None and self.outcome.state != "aborted":  # a stop is no verdict to keep
-            outcome = {name: getattr(self.outcome, name) for name in MissionOutcome.__dataclass_fields__}
+            outcome = {f.name: getattr(self.outcome, f.name) for f in fields(MissionOutcome)}
         state = MissionState(self.mission.mission_id, p.min_separation_m, p.collisions, p.landmark_index,
                              self.restarts, outcome, list(self.carried_over))
         try:
@@ -366,6 +399,7 @@ class MissionNode:
         p.landmark_index = max(p.landmark_index, st.subsystem)
         p.stalled, p.held = st.stalled, st.stale
         p.last_status_ns = self.svc.clock.now_ns()
+        self.safety.update(st)
 
     def _apply_impairment(self, imp: Impairment) -> None:
         self.relay.set(imp)
@@ -563,7 +597,8 @@ class MissionNode:
             arrival_radius_m=self.arrival_radius_m,
             centroid_distance_m=verdict.centroid_distance_m if math.isfinite(verdict.centroid_distance_m) else -1.0,
             min_separation_m=p.min_separation_m if math.isfinite(p.min_separation_m) else -1.0,
-            collisions=p.collisions, restarts=self.restarts)
+            collisions=p.collisions, restarts=self.restarts, safety_filter=self.safety.mode,
+            interventions=self.safety.interventions)
         self._checkpoint()
         self._outcome_pub.publish(self.outcome)
         self.svc.log.info("mission %s %s: %s", self.mission.mission_id, state, reason)
