@@ -71,9 +71,11 @@ class Up:
     def elapsed(self) -> float:
         return self.status.elapsed_s if self.status else 0.0
 
-    def wait_elapsed(self, t_s: float, timeout_s: float = 180.0) -> None:
+    def wait_elapsed(self, t_s: float, timeout_s: float = 180.0, still_running: bool = True) -> None:
+        """Until the mission time reaches ``t_s`` (or the run ends: then, if ``still_running``, fail)."""
         wait_for(lambda: self.elapsed() >= t_s or self.proc.poll() is not None, timeout_s, f"mission time {t_s} s")
-        assert self.proc.poll() is None, self.stderr()
+        if still_running:
+            assert self.proc.poll() is None, self.stderr()
 
     def pid(self, service: str) -> int | None:
         out = subprocess.run(["pgrep", "-f", f"services.cli {service} .*--prefix {self.prefix}( |$)"],
@@ -154,12 +156,14 @@ def test_a_replay_onto_a_live_run_changes_nothing_and_report_agrees(run_a, tmp_p
         param = subprocess.run([*CLI, "param", "set", "controller.beta", "12", "--prefix", up.prefix,
                                 "--connect", up.endpoint], cwd=ROOT, capture_output=True, text=True, timeout=60)
         assert param.returncode == 0, param.stdout + param.stderr
-        up.wait_elapsed(max(20.0, up.elapsed() + 3.0))
+        up.wait_elapsed(up.elapsed() + 3.0)
+        # A recorder begun mid-mission. Its start takes seconds of wall time on a loaded machine
+        # (tens of mission seconds at x5): the run may end meanwhile, and that is fine here.
         rec = subprocess.Popen([*CLI, "record", "--out", str(tmp_path / "c.mcap"), "--prefix", up.prefix,
                                 "--connect", up.endpoint], cwd=ROOT, stdout=subprocess.DEVNULL,
                                stderr=subprocess.DEVNULL)
         wait_for(lambda: (tmp_path / "c.mcap").exists() or rec.poll() is not None, 60, "the late recorder")
-        up.wait_elapsed(up.elapsed() + 8.0)
+        up.wait_elapsed(up.elapsed() + 5.0, still_running=False)
         rec.send_signal(signal.SIGINT)
         rec.wait(30)
         summary = up.finish()
