@@ -17,6 +17,7 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 
 @dataclass(frozen=True)
@@ -38,13 +39,27 @@ class ActuatorLimits:
 def rate_limit(x: np.ndarray, target: np.ndarray, dt: float, up: float, down: float) -> np.ndarray:
     """One step of a magnitude-aware rate limiter: toward ``target``, |x| grows at most ``up``
     and shrinks at ``down``; a sign change brakes to zero first."""
-    shrink = (np.abs(target) < np.abs(x)) | (np.sign(target) * np.sign(x) < 0)
-    toward_zero = np.where(np.sign(target) * np.sign(x) < 0, 0.0, target)
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    target = np.ascontiguousarray(target, dtype=np.float64)
+    out = np.empty_like(x)
+    _rate_limit_into(x.reshape(-1), target.reshape(-1), float(dt), float(up), float(down), out.reshape(-1))
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _rate_limit_into(x, target, dt, up, down, out):
     step_dn = down * dt
     step_up = up * dt
-    dn = np.where(x > 0, np.maximum(x - step_dn, toward_zero), np.minimum(x + step_dn, toward_zero))
-    upv = np.where(target > x, np.minimum(x + step_up, target), np.maximum(x - step_up, target))
-    return np.where(shrink, dn, upv)
+    for i in range(x.shape[0]):
+        xi, ti = x[i], target[i]
+        flip = (ti > 0.0 and xi < 0.0) or (ti < 0.0 and xi > 0.0)
+        if flip or abs(ti) < abs(xi):  # shrinking: toward the target, or to zero first on a flip
+            floor = 0.0 if flip else ti
+            out[i] = max(xi - step_dn, floor) if xi > 0.0 else min(xi + step_dn, floor)
+        elif ti > xi:
+            out[i] = min(xi + step_up, ti)
+        else:
+            out[i] = max(xi - step_up, ti)
 
 
 class Actuators:

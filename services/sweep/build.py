@@ -4,11 +4,22 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
-from .spec import SpecError, SweepSpec, read_spec, set_path
+from .spec import LAYER_KEY, SpecError, SweepSpec, read_spec, set_path
+
+
+def _run_key(key: str) -> bool:
+    """A key that sets how the run is made, not the scenario (sampled.*, the layer axis)."""
+    return key == LAYER_KEY or key.startswith("sampled.")
+
+
+def run_conditions(spec: SweepSpec, cell: Mapping[str, Any]) -> dict[str, Any]:
+    """The ``sampled.*`` values of a run ([set], then the cell), without the prefix."""
+    return {k.split(".", 1)[1]: v for k, v in list(spec.fixed) + list(cell.items())
+            if k.startswith("sampled.")}
 
 
 def scenario_data(spec: SweepSpec, cell: Mapping[str, Any], seed: int) -> dict:
@@ -16,6 +27,8 @@ def scenario_data(spec: SweepSpec, cell: Mapping[str, Any], seed: int) -> dict:
     data = copy.deepcopy(spec.base)
     base_n = _base_n(spec.base)
     for key, value in list(spec.fixed) + list(cell.items()):
+        if _run_key(key):
+            continue
         try:
             set_path(data, key, value)
         except KeyError as exc:
@@ -146,6 +159,8 @@ class RunTask:
     seed: int
     scenario: dict  # scenario_to_dict of the built scenario (picklable, exact poses)
     safety_filter: bool = False  # the run has the safety layer
+    plant: str = "rk4"  # offline: "rk4" (sim_plant.simulate) or "sampled" (sim_plant.sampled)
+    conditions: dict = field(default_factory=dict)  # sampled.* values (services.sweep.sampled)
 
 
 def make_tasks(spec: SweepSpec) -> list[RunTask]:
@@ -153,19 +168,24 @@ def make_tasks(spec: SweepSpec) -> list[RunTask]:
 
     tasks = []
     for ci, cell in enumerate(spec.cells()):
+        layer = cell.get(LAYER_KEY, spec.runs_safety_filter)
         for seed in spec.seeds:
             scn = build_scenario(spec, cell, seed)
             tasks.append(RunTask(f"c{ci:03d}-s{seed:03d}", ci, dict(cell), seed, scenario_to_dict(scn),
-                                 spec.runs_safety_filter))
+                                 bool(layer), spec.plant, run_conditions(spec, cell)))
     return tasks
 
 
 def load_spec(path: str | Path, seeds_override: int | None = None) -> SweepSpec:
     """Read and validate a sweep spec, including every cell's scenario (nothing runs on a bad spec)."""
+    from .sampled import conditions_from
+
     spec = read_spec(path, seeds_override)
     # every cell with the first seed, and every seed for the placement of the first cell
     for cell in spec.cells():
-        build_scenario(spec, cell, spec.seeds[0])
+        scenario = build_scenario(spec, cell, spec.seeds[0])
+        if spec.plant == "sampled":
+            conditions_from(run_conditions(spec, cell), scenario, spec_key=lambda k: _spec_key(spec, k))
     for s in spec.seeds[1:]:
         build_scenario(spec, spec.cells()[0], s)
     return spec

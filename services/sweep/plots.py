@@ -108,3 +108,96 @@ def write_plots(spec: SweepSpec, records: list[dict], rows: list[dict], out: Pat
     plt.close(fig)
     paths.append(path)
     return paths
+
+
+def axis_values(records: list[dict], axes: list[str], baseline: dict) -> dict[str, list[dict]]:
+    """For a star design: per axis, the records of the cells that vary only that axis (the
+    baseline's in every axis); the rest (``[[cell]]`` combinations) under "combined"."""
+    out: dict[str, list[dict]] = {a: [] for a in axes}
+    out["combined"] = []
+    for r in records:
+        cell = r.get("cell", {})
+        off = [k for k in axes if cell.get(k, baseline[k]) != baseline[k]]
+        off += [k for k in cell if k not in baseline and k not in axes and k != "safety_filter"]
+        if not off:
+            for a in axes:
+                out[a].append(r)
+        elif len(off) == 1:
+            out[off[0]].append(r)
+        else:
+            out["combined"].append(r)
+    return out
+
+
+def write_axis_panels(records: list[dict], axes: list[str], baseline: dict, path: Path, title: str,
+                      r_v: float | None, labels: dict[str, str] | None = None) -> Path:
+    """Min separation against each axis of a star design (one panel per axis, the combined cells
+    last), a line per scenario with the layer (solid) and without it (dashed), the 2 r_V line;
+    a cross marks a run that collided."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = axis_values(records, axes, baseline)
+    panels = [a for a in axes if groups[a]] + (["combined"] if groups["combined"] else [])
+    scenarios = list(dict.fromkeys(r.get("scenario", "?") for r in records))
+    cols = 3
+    rows = math.ceil(len(panels) / cols)
+    fig, axs = plt.subplots(rows, cols, figsize=(4.3 * cols, 3.2 * rows), squeeze=False)
+    for k, panel in enumerate(panels):
+        ax = axs[k // cols][k % cols]
+        rs = groups[panel]
+        if panel == "combined":
+            names = list(dict.fromkeys(_combo(r, baseline) for r in rs))
+            pos = {nm: i for i, nm in enumerate(names)}
+            xval = lambda r: pos[_combo(r, baseline)]  # noqa: E731
+            ax.set_xticks(range(len(names)), [nm.replace(", ", "\n") for nm in names], fontsize=6)
+        else:
+            vals = list(dict.fromkeys(r["cell"].get(panel, baseline[panel]) for r in rs))
+            numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                          for v in vals)
+            order = sorted(vals) if numeric else vals
+            pos = {v: (float(v) if numeric else i) for i, v in enumerate(order)}
+            xval = lambda r: pos[r["cell"].get(panel, baseline[panel])]  # noqa: E731
+            if not numeric:
+                ax.set_xticks(range(len(order)), [str(v) for v in order], fontsize=7, rotation=15)
+        for si, scn in enumerate(scenarios):
+            for layer, style in ((False, "--"), (True, "-")):
+                pts = sorted((xval(r), r["min_separation_m"], bool(r.get("collided")))
+                             for r in rs if r.get("scenario", "?") == scn and bool(r.get("safety_filter")) == layer
+                             and r.get("min_separation_m") is not None)
+                if not pts:
+                    continue
+                xs = sorted({p[0] for p in pts})
+                ys = [min(p[1] for p in pts if p[0] == x) for x in xs]
+                ax.plot(xs, ys, style, marker="o" if layer else "v", ms=3.5, color=f"C{si}", lw=1.2,
+                        label=f"{scn} {'layer on' if layer else 'layer off'}" if k == 0 else None)
+                bad = [p for p in pts if p[2]]
+                if bad:
+                    ax.plot([p[0] for p in bad], [p[1] for p in bad], "x", color=f"C{si}", ms=7)
+        if r_v:
+            ax.axhline(2 * r_v, color="red", lw=1, ls=":")
+        ax.set_yscale("log")
+        ax.set_xlabel((labels or {}).get(panel, panel), fontsize=8)
+        ax.set_ylabel("min separation [m]", fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3, which="both")
+    for k in range(len(panels), rows * cols):
+        axs[k // cols][k % cols].axis("off")
+    handles, names = axs[0][0].get_legend_handles_labels()
+    if r_v:
+        handles.append(plt.Line2D([], [], color="red", ls=":"))
+        names.append(f"2 r_V = {2 * r_v:.3f} m")
+    fig.legend(handles, names, loc="lower center", ncol=min(4, len(names)), fontsize=7)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout(rect=(0, 0.04 + 0.02 * math.ceil(len(names) / 4), 1, 0.97))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _combo(record: dict, baseline: dict) -> str:
+    cell = record.get("cell", {})
+    return ", ".join(f"{k.split('.')[-1]}={cell[k]}" for k in cell
+                     if k != "safety_filter" and (k not in baseline or cell[k] != baseline[k]))

@@ -44,15 +44,40 @@ def run_offline(task: RunTask) -> dict:
               "mode": "offline"}
     try:
         from interfaces.scenario import scenario_from_dict
-        from sim_plant.simulate import simulate
 
         scenario = scenario_from_dict(task.scenario)
-        summary = simulate(scenario, safety_filter=task.safety_filter).summary
-        record.update(offline_record(summary), noise_seed=scenario.noise.seed)
+        if task.plant == "sampled":
+            record.update(sampled_record(scenario, task))
+        else:
+            from sim_plant.simulate import simulate
+
+            summary = simulate(scenario, safety_filter=task.safety_filter).summary
+            record.update(offline_record(summary))
+        record.update(scenario=scenario.name, noise_seed=scenario.noise.seed)
     except Exception as exc:  # a broken run is a result, not a crash of the sweep
         record.update(success=False, reason="error", error=f"{type(exc).__name__}: {exc}")
     record["wall_s"] = time.perf_counter() - wall0
     return record
+
+
+def sampled_record(scenario, task: RunTask) -> dict[str, Any]:
+    """A run on the sampled simulator: the summary's fields, the parameter change's outcome and
+    the poses the link lost."""
+    from . import sampled
+
+    conditions = sampled.conditions_from(task.conditions, scenario)
+    result, change = sampled.run(scenario, conditions, task.safety_filter)
+    return dict(offline_record(result.summary), plant="sampled", param_change=change,
+                poses_dropped=result.poses_dropped)
+
+
+def stopped_short(s: RunSummary) -> list[str]:
+    """The vehicles that did not reach the target: outside the arrival radius at the end (all of
+    them when only the centroid is out of the target disc); none if the run arrived."""
+    if s.arrived:
+        return []
+    far = [vid for vid, d in s.vehicle_distance_to_target_m.items() if not d <= s.arrival_radius_m]
+    return far or list(s.vehicle_distance_to_target_m)
 
 
 def offline_record(s: RunSummary) -> dict[str, Any]:
@@ -60,7 +85,7 @@ def offline_record(s: RunSummary) -> dict[str, Any]:
     ok, reason = classify_offline(s)
     lca = list(s.landmark_closest_approach)
     return dict(
-        success=ok, reason=reason, time_to_target_s=s.t_converged if ok else None,
+        success=ok, reason=reason, collided=not s.collision_free, stopped_short=stopped_short(s), time_to_target_s=s.t_converged if ok else None,
         min_separation_m=s.min_separation, protective_radius_m=s.protective_radius,
         min_obstacle_clearance_m=s.min_obstacle_clearance,
         landmark_closest_max_m=max(lca) if lca else None, landmark_closest_approach_m=lca,
@@ -73,6 +98,7 @@ def offline_record(s: RunSummary) -> dict[str, Any]:
         safety_filter=s.safety_filter,
         safety_interventions=sum(s.safety_interventions.values()) if s.safety_interventions else 0,
         safety_braking=sum(s.safety_braking.values()) if s.safety_braking else 0,
+        interventions_per_vehicle=s.safety_interventions,
     )
 
 

@@ -12,8 +12,15 @@ from pathlib import Path
 from typing import Any, Mapping
 
 MODES = ("offline", "live")
-_SPEC_SECTIONS = {"sweep", "grid", "set", "placement", "live"}
-_SWEEP_KEYS = {"name", "scenario", "mode", "seeds", "description", "safety_filter"}
+PLANTS = ("rk4", "sampled")  # offline: sim_plant.simulate, or sim_plant.sampled (actuators, link)
+GRID_RULES = ("product", "star")
+_SPEC_SECTIONS = {"sweep", "grid", "set", "placement", "live", "cell"}
+_SWEEP_KEYS = {"name", "scenario", "mode", "seeds", "description", "safety_filter", "plant", "grid_rule"}
+# The conditions of a sampled run that are not in a scenario file (docs/sweeps.md): the
+# vehicles' actuators, the command path, radio cuts and a run-time parameter change.
+SAMPLED_KEYS = {"accel_m_s2", "decel_m_s2", "turn_accel_rad_s2", "lag_s", "command_latency_ms", "cut_s",
+                "cut_at_s", "cut_vehicles", "param_set", "param_at_s", "declare"}
+LAYER_KEY = "safety_filter"  # the pseudo grid key of safety_filter = "both"
 _PLACEMENT_KEYS = {"rule", "jitter_m", "jitter_heading_rad", "spread_per_sqrt_n_m", "center",
                    "min_gap_m", "max_tries"}
 _PLACEMENT_RULES = ("auto", "fixed")
@@ -60,22 +67,44 @@ class SweepSpec:
     placement: Placement = Placement()
     live: LiveOptions = LiveOptions()
     description: str = ""
-    safety_filter: bool | None = None  # None: the default of the mode (offline off, live on)
+    safety_filter: bool | str | None = None  # None: the default of the mode; "both": a grid axis
+    plant: str = "rk4"
+    grid_rule: str = "product"
+    extra_cells: tuple[dict[str, Any], ...] = ()  # [[cell]]: values of grid keys, the rest baseline
 
     @property
     def runs_safety_filter(self) -> bool:
-        """Whether each run has the safety layer: as asked, else lbcs sim's / lbcs up's default."""
-        return self.mode == "live" if self.safety_filter is None else self.safety_filter
+        """Whether each run has the safety layer: as asked, else lbcs sim's / lbcs up's default
+        (with "both", the cell's ``safety_filter`` says)."""
+        if self.safety_filter is None:
+            return self.mode == "live"
+        return self.safety_filter is True
 
     @property
     def keys(self) -> list[str]:
-        return [k for k, _ in self.grid]
+        return [k for k, _ in self.grid] + ([LAYER_KEY] if self.safety_filter == "both" else [])
+
+    @property
+    def baseline(self) -> dict[str, Any]:
+        """The first value of every grid key (the star's centre)."""
+        return {k: v[0] for k, v in self.grid}
 
     def cells(self) -> list[dict[str, Any]]:
-        """Every parameter combination, in grid order (first key slowest)."""
+        """Every parameter combination: with ``grid_rule = "product"`` the cartesian product in
+        grid order (first key slowest); with ``"star"`` the baseline, then each key's other
+        values with every other key at the baseline; then the ``[[cell]]`` tables. With
+        ``safety_filter = "both"`` each of them without and with the layer."""
         if not self.grid:
-            return [{}]
-        return [dict(zip(self.keys, combo)) for combo in itertools.product(*(v for _, v in self.grid))]
+            base = [{}]
+        elif self.grid_rule == "star":
+            base = [self.baseline] + [dict(self.baseline, **{k: x}) for k, vals in self.grid for x in vals[1:]]
+        else:
+            base = [dict(zip([k for k, _ in self.grid], combo))
+                    for combo in itertools.product(*(v for _, v in self.grid))]
+        base += [dict(self.baseline, **c) for c in self.extra_cells]
+        if self.safety_filter != "both":
+            return base
+        return [dict(c, **{LAYER_KEY: layer}) for c in base for layer in (False, True)]
 
 
 def flatten(table: Mapping[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
@@ -136,15 +165,24 @@ def read_spec(path: str | Path, seeds_override: int | None = None) -> SweepSpec:
         raise SpecError("sweep.mode", f"{mode!r} must be one of {', '.join(MODES)}")
     seeds = _read_seeds(sweep.get("seeds", 1) if seeds_override is None else seeds_override)
     safety_filter = sweep.get("safety_filter")
-    if safety_filter is not None and not isinstance(safety_filter, bool):
-        raise SpecError("sweep.safety_filter", f"{safety_filter!r} must be true or false (default: "
-                        "offline runs the pure law, live runs the controller's safety layer)")
-    grid = _read_grid(data.get("grid", {}))
-    fixed = _read_set(data.get("set", {}), dict(grid))
+    if safety_filter is not None and not isinstance(safety_filter, bool) and safety_filter != "both":
+        raise SpecError("sweep.safety_filter", f"{safety_filter!r} must be true or false, or \"both\" "
+                        "(default: offline runs the pure law, live runs the controller's safety layer)")
+    plant = sweep.get("plant", "rk4")
+    if plant not in PLANTS:
+        raise SpecError("sweep.plant", f"{plant!r} must be one of {', '.join(PLANTS)}")
+    if plant == "sampled" and mode != "offline":
+        raise SpecError("sweep.plant", "'sampled' is an offline simulator; live runs use lbcs up's plant")
+    grid_rule = sweep.get("grid_rule", "product")
+    if grid_rule not in GRID_RULES:
+        raise SpecError("sweep.grid_rule", f"{grid_rule!r} must be one of {', '.join(GRID_RULES)}")
+    grid = _read_grid(data.get("grid", {}), plant)
+    fixed = _read_set(data.get("set", {}), dict(grid), plant)
+    extra = _read_cells(data.get("cell", []), dict(grid), plant)
     return SweepSpec(name=name, path=path.resolve(), scenario_path=scenario_path, base=base, mode=mode,
                      seeds=seeds, grid=grid, fixed=fixed, placement=_read_placement(data.get("placement", {})),
                      live=_read_live(data.get("live", {})), description=str(sweep.get("description", "")),
-                     safety_filter=safety_filter)
+                     safety_filter=safety_filter, plant=plant, grid_rule=grid_rule, extra_cells=extra)
 
 
 def _check_keys(table: Mapping[str, Any], section: str, known: set[str]) -> None:
@@ -165,24 +203,40 @@ def _read_seeds(raw: Any) -> tuple[int, ...]:
     return seeds
 
 
-def _read_grid(raw: Any) -> tuple[tuple[str, tuple[Any, ...]], ...]:
+def _read_grid(raw: Any, plant: str = "rk4") -> tuple[tuple[str, tuple[Any, ...]], ...]:
     if not isinstance(raw, Mapping):
         raise SpecError("grid", "must be a table of dotted scenario paths to lists of values")
     grid = []
     for key, values in flatten(raw):
         if not isinstance(values, list) or not values:
             raise SpecError(f"grid.{key}", f"{values!r} must be a non-empty list of values")
-        _check_path(key, f"grid.{key}")
+        _check_path(key, f"grid.{key}", plant)
         grid.append((key, tuple(values)))
     return tuple(grid)
 
 
-def _read_set(raw: Any, grid: Mapping[str, Any]) -> tuple[tuple[str, Any], ...]:
+def _read_cells(raw: Any, grid: Mapping[str, Any], plant: str = "rk4") -> tuple[dict[str, Any], ...]:
+    """``[[cell]]`` tables: extra cells, each setting some keys (grid keys or any other path);
+    the grid keys it does not set are at the baseline."""
+    if not isinstance(raw, list) or not all(isinstance(c, Mapping) for c in raw):
+        raise SpecError("cell", "must be an array of tables ([[cell]]) of dotted paths to values")
+    cells = []
+    for i, table in enumerate(raw):
+        cell = dict(flatten(table))
+        if not cell:
+            raise SpecError(f"cell[{i}]", "empty: give the values this cell changes")
+        for key in cell:
+            _check_path(key, f"cell[{i}].{key}", plant)
+        cells.append(cell)
+    return tuple(cells)
+
+
+def _read_set(raw: Any, grid: Mapping[str, Any], plant: str = "rk4") -> tuple[tuple[str, Any], ...]:
     if not isinstance(raw, Mapping):
         raise SpecError("set", "must be a table of dotted scenario paths to values")
     fixed = []
     for key, value in flatten(raw):
-        _check_path(key, f"set.{key}")
+        _check_path(key, f"set.{key}", plant)
         if key in grid:
             raise SpecError(f"set.{key}", "also in [grid]; give it in one place")
         fixed.append((key, value))
@@ -225,11 +279,19 @@ def _read_live(raw: Mapping[str, Any]) -> LiveOptions:
     return live
 
 
-def _check_path(path: str, spec_key: str) -> None:
-    """A dotted path must name a scenario section or key (``landmarks[0].x`` indexes arrays)."""
+def _check_path(path: str, spec_key: str, plant: str = "rk4") -> None:
+    """A dotted path must name a scenario section or key (``landmarks[0].x`` indexes arrays),
+    or with ``plant = "sampled"`` a condition of the sampled run (``sampled.lag_s``)."""
     from interfaces.scenario import SECTION_KEYS  # the scenario's own list of keys
 
     parts = path.split(".")
+    if parts[0] == "sampled":
+        if plant != "sampled":
+            raise SpecError(spec_key, "sampled.* keys need [sweep] plant = \"sampled\"")
+        if len(parts) != 2 or parts[1] not in SAMPLED_KEYS:
+            raise SpecError(spec_key, f"unknown key '{path}' (known: "
+                                      f"{', '.join('sampled.' + k for k in sorted(SAMPLED_KEYS))})")
+        return
     m = re.fullmatch(r"(landmarks|obstacles)(?:\[(\d+)\])?", parts[0])
     if m:
         if m.group(2) is None and len(parts) > 1:
