@@ -46,11 +46,13 @@ def make_controller(scenario: Scenario, xi: float | None = None, seed: int | Non
                               seed=scenario.noise.seed if seed is None else seed)
 
 
-def make_plant(scenario: Scenario, steering_limit: bool = False, rows: list[int] | None = None) -> SwarmPlant:
-    """The scenario's vehicles (or those at ``rows``) as simulated physics."""
+def make_plant(scenario: Scenario, steering_limit: bool = False, rows: list[int] | None = None,
+               compiled: bool = False) -> SwarmPlant:
+    """The scenario's vehicles (or those at ``rows``) as simulated physics (``compiled``: see
+    :class:`SwarmPlant`)."""
     g = scenario.geometry
     poses = scenario.poses if rows is None else scenario.poses[rows]
-    return SwarmPlant(poses, g.eta, phi_max=g.phi_max if steering_limit else None)
+    return SwarmPlant(poses, g.eta, phi_max=g.phi_max if steering_limit else None, compiled=compiled)
 
 
 def make_command_hold(scenario: Scenario, n: int | None = None, command_timeout_s: float | None = None) -> CommandHold:

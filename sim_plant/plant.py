@@ -10,14 +10,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from .kinematics import vehicle_step
+from .kinematics import rk4_hold_wrapped, vehicle_step
 
 
 class SwarmPlant:
     def __init__(self, poses: np.ndarray, eta: float, phi_max: float | None = None,
-                 v_turn_min: float = 0.05) -> None:
+                 v_turn_min: float = 0.05, compiled: bool = False) -> None:
         """``poses`` (n, 3) as x, y, theta; ``phi_max`` set: a front-steered car's limits apply
-        (no turning in place)."""
+        (no turning in place). ``compiled``: without ``phi_max``, step with the compiled RK4
+        (equal to rounding, several times faster at small n; the live plant keeps numpy)."""
+        self.compiled = compiled and phi_max is None
         self.state = np.asarray(poses, dtype=np.float64).copy()
         n = self.state.shape[0]
         self.eta = float(eta)
@@ -39,6 +41,10 @@ class SwarmPlant:
 
     def step(self, dt_s: float) -> np.ndarray:
         """Advance by ``dt_s`` at the velocities set; the new state."""
+        if self.compiled:
+            self.state = rk4_hold_wrapped(self.state, self._v, self._w, self.eta, float(dt_s))
+            self.applied_v, self.applied_w = self._v, self._w
+            return self.state
         self.state, self.applied_v, self.applied_w = vehicle_step(
             self.state, self._v, self._w, self.eta, dt_s, self.phi_max, self.v_turn_min)
         return self.state

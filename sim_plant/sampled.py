@@ -85,19 +85,22 @@ def run_sampled(scenario: Scenario, timing: Timing | None = None, t_end_s: float
                 steering_limit: bool = False, stop_on_convergence: bool = True,
                 safety_filter: bool = False, safety: SafetyLimits | None = None,
                 actuators: ActuatorLimits | None = None, link: LinkModel | None = None,
-                on_tick: TickHook | None = None) -> SampledRun:
+                on_tick: TickHook | None = None, stop_on_collision: bool = False) -> SampledRun:
     """:func:`simulate_sampled` with the run's summary. A link that is not ideal needs
     actuators (the command path ends there): ideal ones with the scenario's command timeout
-    unless given. Stops at convergence or a stall with ``stop_on_convergence``."""
+    unless given. Stops at convergence or a stall with ``stop_on_convergence``, at the first
+    step closer than 2 r_V (or r_V to an obstacle) with ``stop_on_collision`` (stop reason
+    "collision": the run's verdict is in; the figures are those up to that step)."""
     wall0 = time.perf_counter()
     live = scenario.live
     timing = timing or Timing(live.controller_rate_hz, live.plant_rate_hz, live.physics_rate_hz)
     t_end_ns = round(1e9 * (t_end_s if t_end_s is not None else scenario.simulation.t_end))
-    ctrl, plant = make_controller(scenario), make_plant(scenario, steering_limit)
-    n = plant.n
     link = link or LinkModel()
     if actuators is None and not link.ideal:
         actuators = ActuatorLimits(timeout_s=live.command_timeout_s)
+    # without actuators the live plant's own numpy step (a lockstep live run equals this one)
+    ctrl, plant = make_controller(scenario), make_plant(scenario, steering_limit, compiled=actuators is not None)
+    n = plant.n
     hold, every = make_command_hold(scenario), np.arange(n)
     no_hold = np.zeros(n, dtype=bool)
     filt = SafetyFilter(safety or safety_limits(scenario), n) if safety_filter else None
@@ -114,6 +117,10 @@ def run_sampled(scenario: Scenario, timing: Timing | None = None, t_end_s: float
         t = t_ns * 1e-9
         xy_true = plant.state[:, :2]
         _add_safety(metrics, xy_true, obstacles)  # the truth at every physics step
+        if stop_on_collision and (metrics.min_separation < 2.0 * geo.r_v
+                                  or metrics.min_obstacle_clearance < geo.r_v):
+            stop_reason = "collision"
+            break
         if t_ns % timing.pose_ns == 0:
             poses.publish(t, plant.state, plant.applied_v, plant.applied_w)
         poses.deliver(t)

@@ -178,7 +178,7 @@ def write_axis_panels(records: list[dict], axes: list[str], baseline: dict, path
                     ax.plot([p[0] for p in bad], [p[1] for p in bad], "x", color=f"C{si}", ms=7)
         if r_v:
             ax.axhline(2 * r_v, color="red", lw=1, ls=":")
-        ax.set_yscale("log")
+        ax.set_ylim(bottom=0.0)
         ax.set_xlabel((labels or {}).get(panel, panel), fontsize=8)
         ax.set_ylabel("min separation [m]", fontsize=8)
         ax.tick_params(labelsize=7)

@@ -16,7 +16,9 @@ parameter change, set by the ``sampled.*`` keys (docs/sweeps.md).
   scenario's ``[safety]``, whatever the vehicles do.
 
 The poses are impaired by the scenario's ``[impairment]`` (delay, jitter, noise, drops, as the
-live relay does), the law's noise is ``noise.xi``.
+live relay does), the law's noise is ``noise.xi``. A run stops at convergence, a stall or its
+first collision (closer than 2 r_V, or r_V to an obstacle: the verdict is in, and a pure law
+that collided would only drive on through the other vehicle).
 """
 
 from __future__ import annotations
@@ -170,5 +172,5 @@ def run(scenario, conditions: Conditions, safety_filter: bool):
     hook = ParamAt(scenario, *c.param_set, c.param_at_s) if c.param_set is not None else None
     result = run_sampled(scenario, stop_on_convergence=True,
                          safety_filter=safety_filter, safety=layer_limits(c, scenario) if safety_filter else None,
-                         actuators=acts, link=link, on_tick=hook)
+                         actuators=acts, link=link, on_tick=hook, stop_on_collision=True)
     return result, (hook.result if hook is not None else None)
