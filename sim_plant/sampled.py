@@ -177,7 +177,7 @@ def run_sampled(scenario: Scenario, timing: Timing | None = None, t_end_s: float
     )
     counts = braking = None
     if filt is not None:
-        st = log.safety_status if statuses else np.zeros((0, n), dtype=np.int8)
+        st = np.array(statuses, dtype=np.int8).reshape(-1, n)
         counts = ((st == MODIFIED) | (st == BRAKING)).sum(axis=0).astype(np.int64)
         braking = (st == BRAKING).sum(axis=0).astype(np.int64)
     sw = ctrl.switching

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any, Callable
 
 from .report import FAILURE_REASONS, METRICS, cell_text, finite_values
 from .spec import SweepSpec
@@ -150,16 +151,16 @@ def write_axis_panels(records: list[dict], axes: list[str], baseline: dict, path
         rs = groups[panel]
         if panel == "combined":
             names = list(dict.fromkeys(_combo(r, baseline) for r in rs))
-            pos = {nm: i for i, nm in enumerate(names)}
-            xval = lambda r: pos[_combo(r, baseline)]  # noqa: E731
+            pos = {nm: float(i) for i, nm in enumerate(names)}
+            xval: Callable[[dict], float] = lambda r: pos[_combo(r, baseline)]  # noqa: E731
             ax.set_xticks(range(len(names)), [nm.replace(", ", "\n") for nm in names], fontsize=6)
         else:
             vals = list(dict.fromkeys(r["cell"].get(panel, baseline[panel]) for r in rs))
             numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
                           for v in vals)
             order = sorted(vals) if numeric else vals
-            pos = {v: (float(v) if numeric else i) for i, v in enumerate(order)}
-            xval = lambda r: pos[r["cell"].get(panel, baseline[panel])]  # noqa: E731
+            where: dict[Any, float] = {v: (float(v) if numeric else float(i)) for i, v in enumerate(order)}
+            xval = lambda r: where[r["cell"].get(panel, baseline[panel])]  # noqa: E731
             if not numeric:
                 ax.set_xticks(range(len(order)), [str(v) for v in order], fontsize=7, rotation=15)
         for si, scn in enumerate(scenarios):

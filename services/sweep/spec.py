@@ -94,6 +94,7 @@ class SweepSpec:
         grid order (first key slowest); with ``"star"`` the baseline, then each key's other
         values with every other key at the baseline; then the ``[[cell]]`` tables. With
         ``safety_filter = "both"`` each of them without and with the layer."""
+        base: list[dict[str, Any]]
         if not self.grid:
             base = [{}]
         elif self.grid_rule == "star":

@@ -127,3 +127,19 @@ def test_the_summary_is_the_truth_at_every_physics_step_not_the_poses_seen():
     safe = run_sampled(scenario, link=LinkModel(delay_s=0.3), stop_on_convergence=False, safety_filter=True)
     assert safe.summary.min_separation >= 2 * scenario.geometry.r_v + scenario.safety.margin_m - 1e-6
     assert safe.interventions.sum() > 0 and safe.summary.safety_interventions["a"] > 0
+
+
+def test_the_compiled_plant_step_equals_the_live_plants_numpy_step_to_rounding():
+    from sim_plant.plant import SwarmPlant
+
+    rng = np.random.default_rng(5)
+    poses = np.column_stack([rng.uniform(-5, 5, (6, 2)), rng.uniform(-3, 3, 6)])
+    ref, fast = SwarmPlant(poses, 2.0), SwarmPlant(poses, 2.0, compiled=True)
+    assert not SwarmPlant(poses, 2.0, phi_max=1.1, compiled=True).compiled  # steering limit: numpy
+    for _ in range(300):
+        v, w = rng.uniform(-1, 1, 6), rng.uniform(-1, 1, 6)
+        for plant in (ref, fast):
+            plant.set(v, w)
+            plant.step(0.01)
+    np.testing.assert_allclose(fast.state, ref.state, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(fast.applied_v, ref.applied_v)
