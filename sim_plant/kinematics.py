@@ -68,30 +68,6 @@ def vehicle_step(state: np.ndarray, v: np.ndarray, w: np.ndarray, eta: float, dt
 
 
 @njit(cache=True, nogil=True)
-def rk4_hold_wrapped(state, v, w, eta, dt):
-    """:func:`rk4_hold` and the heading wrap of :func:`vehicle_step` (no steering limit) in one
-    compiled call: the same formula, equal to rounding (the offline sampled simulator's plant
-    on actuators, where a step's numpy calls cost more than the step)."""
-    n = state.shape[0]
-    ks = np.empty((4, n, 3))
-    stage = state.copy()
-    weights = (0.5, 0.5, 1.0)
-    for s in range(4):
-        if s > 0:
-            for i in range(n):
-                for d in range(3):
-                    stage[i, d] = state[i, d] + weights[s - 1] * dt * ks[s - 1, i, d]
-        _derivative_into(stage, v, w, eta, ks[s])
-    new = np.empty_like(state)
-    for i in range(n):
-        for d in range(3):
-            new[i, d] = state[i, d] + (dt / 6.0) * (ks[0, i, d] + 2.0 * ks[1, i, d]
-                                                   + 2.0 * ks[2, i, d] + ks[3, i, d])
-        new[i, 2] = math.atan2(math.sin(new[i, 2]), math.cos(new[i, 2]))
-    return new
-
-
-@njit(cache=True, nogil=True)
 def _derivative_into(state, v, w, eta, out):
     for i in range(state.shape[0]):
         c = math.cos(state[i, 2])

@@ -8,9 +8,12 @@ sampled simulator alike.
 
 from __future__ import annotations
 
-import numpy as np
+import math
 
-from .kinematics import rk4_hold_wrapped, vehicle_step
+import numpy as np
+from numba import njit
+
+from .kinematics import _derivative_into, vehicle_step
 
 
 class SwarmPlant:
@@ -48,3 +51,27 @@ class SwarmPlant:
         self.state, self.applied_v, self.applied_w = vehicle_step(
             self.state, self._v, self._w, self.eta, dt_s, self.phi_max, self.v_turn_min)
         return self.state
+
+
+@njit(cache=True, nogil=True)
+def rk4_hold_wrapped(state, v, w, eta, dt):
+    """:func:`sim_plant.kinematics.rk4_hold` and the heading wrap of ``vehicle_step`` (no
+    steering limit) in one compiled call: the same formula, equal to rounding (the offline
+    sampled simulator's plant on actuators, where a step's numpy calls cost more than the step)."""
+    n = state.shape[0]
+    ks = np.empty((4, n, 3))
+    stage = state.copy()
+    weights = (0.5, 0.5, 1.0)
+    for s in range(4):
+        if s > 0:
+            for i in range(n):
+                for d in range(3):
+                    stage[i, d] = state[i, d] + weights[s - 1] * dt * ks[s - 1, i, d]
+        _derivative_into(stage, v, w, eta, ks[s])
+    new = np.empty_like(state)
+    for i in range(n):
+        for d in range(3):
+            new[i, d] = state[i, d] + (dt / 6.0) * (ks[0, i, d] + 2.0 * ks[1, i, d]
+                                                   + 2.0 * ks[2, i, d] + ks[3, i, d])
+        new[i, 2] = math.atan2(math.sin(new[i, 2]), math.cos(new[i, 2]))
+    return new
