@@ -61,7 +61,10 @@ STACKED = {"sampled.accel_m_s2": 0.5, "sampled.lag_s": 0.25, "sampled.command_la
            "impairment.delay_ms": 150}
 BETA0 = {"sampled.param_set": "controller.beta=0"}
 CUT_BLIND = {"sampled.cut_s": 5.0, "live.command_timeout_s": 3.0}
-MISSION_CELLS = [
+# The same star with the law's own pair avoidance off from t = 15 s (beta = 0): only the layer
+# keeps the vehicles apart, so every axis tests the layer (with beta > 0 the law alone does).
+MISSION_CELLS = [{**BETA0, k: v} for k, vals in MISSION_GRID.items() if k != "sampled.param_set"
+                 for v in vals[1:]] + [
     STACKED,
     {**STACKED, **BETA0},
     {**BETA0, **CUT_BLIND},
@@ -96,6 +99,7 @@ LABELS = {
     "live.command_timeout_s": "command timeout = blind time [s]",
     "sampled.param_set": "run-time change at t = 15 s",
     "combined": "combinations",
+    "sampled.cut_vehicles": "cut of",
 }
 
 
@@ -136,6 +140,98 @@ def run_all(spec_paths: list[Path], workers: int, out: Path) -> tuple[list[dict]
             print(f"\r{k}/{len(tasks)} runs, {time.perf_counter() - wall0:.0f} s", end="", file=sys.stderr)
     print(file=sys.stderr)
     return records, time.perf_counter() - wall0
+
+
+def figure(records: list[dict], path: Path, r_v: float) -> Path:
+    """Min separation against each axis of the missions' stars, with the law's avoidance (beta
+    as in the scenario) and without it (beta = 0 from 15 s), layer on (solid) and off (dashed);
+    a last panel with the paper's examples per cell. A cross: the run collided (it stops there)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    base = {k: v[0] for k, v in MISSION_GRID.items()}
+    axes = [k for k in MISSION_GRID if k != "sampled.param_set"]
+    missions = [s for s in SCENARIOS if SCENARIOS[s][0] is MISSION_GRID]
+    fig, axs = plt.subplots(4, 3, figsize=(13.5, 13.0), squeeze=False)
+    flat = [a for row in axs for a in row]
+
+    def off(r):  # the keys of the cell away from the baseline, param_set apart
+        return [k for k, v in r["cell"].items() if k not in ("safety_filter", "sampled.param_set")
+                and (k not in base or v != base[k])]
+
+    def draw(ax, pts, color, layer, label):
+        pts = sorted(pts)
+        if not pts:
+            return
+        ax.plot([p[0] for p in pts], [p[1] for p in pts], "-" if layer else "--", marker="o" if layer else "v",
+                ms=4, color=color, lw=1.3, label=label)
+        bad = [p for p in pts if p[2]]
+        ax.plot([p[0] for p in bad], [p[1] for p in bad], "x", color=color, ms=9, mew=2)
+
+    for k, axis in enumerate(axes):
+        ax = flat[k]
+        for si, scn in enumerate(missions):
+            for law, beta0 in (("beta as set", False), ("beta = 0", True)):
+                for layer in (False, True):
+                    pts = [(float(r["cell"].get(axis, base[axis])), r["min_separation_m"], r["collided"])
+                           for r in records if r["scenario"] == scn and bool(r["safety_filter"]) == layer
+                           and (r["cell"].get("sampled.param_set", "none") == "controller.beta=0") == beta0
+                           and r["cell"].get("sampled.param_set", "none") in ("none", "controller.beta=0")
+                           and set(off(r)) <= {axis}]
+                    draw(ax, pts, f"C{2 * si + beta0}", layer,
+                         f"{scn}, {law}, layer {'on' if layer else 'off'}" if k == 0 else None)
+        ax.set_xlabel(LABELS.get(axis, axis), fontsize=9)
+    # the run-time changes and the combinations of the missions, the paper's examples
+    for k, (title, pick) in enumerate((
+            ("run-time change at t = 15 s (missions)",
+             lambda r: r["scenario"] in missions and not off(r)),
+            ("combinations (missions)", lambda r: r["scenario"] in missions and len(off(r)) > 1
+             or r["scenario"] in missions and "sampled.cut_vehicles" in r["cell"]),
+            ("the paper's examples", lambda r: r["scenario"] not in missions))):
+        ax = flat[len(axes) + k]
+        rs = [r for r in records if pick(r)]
+        names = list(dict.fromkeys(_short_label(r) for r in rs))
+        for si, scn in enumerate(dict.fromkeys(r["scenario"] for r in rs)):
+            for layer in (False, True):
+                pts = [(names.index(_short_label(r)), r["min_separation_m"], r["collided"]) for r in rs
+                       if r["scenario"] == scn and bool(r["safety_filter"]) == layer]
+                draw(ax, pts, f"C{si + 4}" if k == 2 else f"C{2 * list(missions).index(scn)}", layer,
+                     f"{scn}, layer {'on' if layer else 'off'}" if k == 2 else None)
+        ax.set_xticks(range(len(names)), names, fontsize=6.5, rotation=35, ha="right")
+        ax.set_xlabel(title, fontsize=9)
+        if k == 2:
+            ax.legend(fontsize=6.5, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    for ax in flat[len(axes) + 3:]:
+        ax.axis("off")
+    for ax in flat[:len(axes) + 3]:
+        ax.axhline(2 * r_v, color="red", lw=1, ls=":")
+        ax.set_ylim(0.0, 5.6)
+        ax.set_ylabel("min separation [m]", fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3)
+    handles, names = flat[0].get_legend_handles_labels()
+    handles.append(plt.Line2D([], [], color="red", ls=":"))
+    names.append(f"2 r_V = {2 * r_v:.3f} m")
+    fig.legend(handles, names, loc="lower center", ncol=3, fontsize=8)
+    fig.suptitle("Minimum separation, layer on (solid) and off (dashed); x: collided (the run stops there)",
+                 fontsize=11)
+    fig.tight_layout(rect=(0, 0.07, 1, 0.98))
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def _short_label(r: dict) -> str:
+    base = {k: v[0] for k, v in MISSION_GRID.items()}
+    cell = {k: v for k, v in r["cell"].items() if k != "safety_filter"}
+    text = _cell_label(cell, base)
+    for long, short in (("param_set = controller.", ""), ("accel_m_s2", "a"), ("command_latency_ms", "lat"),
+                        ("delay_ms", "delay"), ("command_timeout_s", "timeout"), ("pos_sigma_m", "sigma"),
+                        ("cut_vehicles", "cut of")):
+        text = text.replace(long, short)
+    return text
 
 
 def table_rows(records: list[dict]) -> list[dict]:
@@ -261,12 +357,14 @@ def main(argv: list[str] | None = None) -> int:
     print(f"layer off: {sum(1 for r in off if r['collided'])} of {len(off)} runs collided")
     for r in errors:
         print(f"error in {r['run_id']}: {r['error']}")
-    axes = list(dict.fromkeys(k for grid, _ in scenarios.values() for k in grid))
-    baseline = {k: v[0] for grid, _ in scenarios.values() for k, v in grid.items()}
     fig_dir = args.out if args.no_docs else ROOT / "docs" / "figures"
-    fig = write_axis_panels(records, axes, baseline, fig_dir / "safety_sweep.png",
-                            "Min separation: layer on (solid) and off (dashed); x: collided",
-                            r_v, LABELS)
+    if args.quick:
+        axes = list(dict.fromkeys(k for grid, _ in scenarios.values() for k in grid))
+        baseline = {k: v[0] for grid, _ in scenarios.values() for k, v in grid.items()}
+        fig = write_axis_panels(records, axes, baseline, fig_dir / "safety_sweep.png",
+                                "Min separation: layer on (solid) and off (dashed); x: collided", r_v, LABELS)
+    else:
+        fig = figure(records, fig_dir / "safety_sweep.png", r_v)
     (fig_dir / "safety_sweep.json").write_text(json.dumps(rows, indent=1, allow_nan=False) + "\n", encoding="utf-8")
     print(f"wrote {fig}, {fig_dir / 'safety_sweep.json'}")
     if args.no_docs or args.quick:

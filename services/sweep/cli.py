@@ -58,7 +58,7 @@ from pathlib import Path
 
 from .build import RunTask, load_spec, make_tasks
 from .engines import ENGINES, Engine, EngineError, check_engine
-from .plots import write_plots
+from .plots import write_axis_panels, write_plots
 from .report import aggregate, limits_text, write_tables
 from .runs import run_live, run_offline
 from .spec import SpecError, SweepSpec
@@ -114,6 +114,10 @@ def run(args: argparse.Namespace) -> int:
     limits = limits_text(spec, rows, r_v)
     (out / "limits.md").write_text(limits, encoding="utf-8")
     plots = write_plots(spec, records, rows, out)
+    if spec.grid_rule == "star" and spec.grid:
+        plots.append(write_axis_panels(records, [k for k, _ in spec.grid], spec.baseline,
+                                       out / "min_separation_by_axis.png",
+                                       f"{spec.name}: min separation, one axis at a time", r_v))
     if not args.quiet:
         print((out / "cells.md").read_text(encoding="utf-8"))
         print(limits)

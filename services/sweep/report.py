@@ -66,6 +66,8 @@ def aggregate(spec: SweepSpec, records: list[dict]) -> list[dict]:
             "landmark_approach_p90_m": _pct(lca, 90),
             "wall_ms_per_step_mean": sum(wps) / len(wps) if wps else None,
             "wall_s_mean": sum(r.get("wall_s", 0.0) for r in rs) / len(rs) if rs else None,
+            "stopped_short_runs": sum(1 for r in rs if r.get("stopped_short")),
+            "interventions": sum(r.get("safety_interventions") or 0 for r in rs),
         })
         rows.append(row)
     return rows
@@ -129,6 +131,7 @@ _COLUMNS = [  # (key, header, format)
     ("obstacle_clear_min_m", "obst. clear min m", ".3f"),
     ("landmark_approach_mean_m", "LM approach m", ".2f"),
     ("wall_ms_per_step_mean", "ms/step", ".3f"),
+    ("stopped_short_runs", "stopped short", "d"), ("interventions", "interventions", "d"),
 ]
 
 
