@@ -69,6 +69,11 @@ def array_spec(doc: str, dtype: str, *, lo: float | None = None, hi: float | Non
     return spec(doc, lo=lo, hi=hi, max_items=MAX_VEHICLES, dtype=dtype)
 
 
+# The tick of a command or status: its instant's index on the controller's grid (instant k / rate
+# on the clock), not a count from 0.
+TICK_DOC = "Controller tick: the index k of the tick's instant k / rate on the clock's grid (not a count from 0)."
+
+
 def _seq() -> Any:
     return spec("Sequence number, incremented by 1 per message by each publisher (uint64).",
                 lo=0, hi=UINT64_MAX)
@@ -173,14 +178,14 @@ class Command(Message):
     seq: int = _seq()
     stamp_ns: int = _stamp()
     v_m_s: float = spec("Forward speed command, m/s (body frame, along the heading); a plant clamps "
-                        "it to the vehicle's limit, |v| <= controller.v_max of the mission.")
+                        "it to the vehicle's limit, |v| <= vehicle.v_max of the mission.")
     w_rad_s: float = spec("Turn-rate command, rad/s (CCW positive); a plant clamps it to "
                           "|w| <= 2 v_max / eta of the mission.")
     vx_m_s: float = spec("World-frame velocity of the vehicle centre, east component, m/s.")
     vy_m_s: float = spec("World-frame velocity of the vehicle centre, north component, m/s.")
     pose_seq: int = spec("seq of the Pose this command was computed from, -1 if none.", lo=-1, hi=UINT64_MAX)
     pose_stamp_ns: int = spec("stamp_ns of that Pose, ns, -1 if none.", lo=-1, hi=INT64_MAX)
-    tick: int = spec("Controller tick number (0-based).", lo=0, hi=UINT64_MAX)
+    tick: int = spec(TICK_DOC, lo=0, hi=UINT64_MAX)
     hold: bool = spec("True: zero command because the pose is stale/missing or the controller is stopping.")
 
 
@@ -195,7 +200,7 @@ class ControllerStatus(Message):
 
     seq: int = _seq()
     stamp_ns: int = _stamp()
-    tick: int = spec("Controller tick number (0-based).", lo=0, hi=UINT64_MAX)
+    tick: int = spec(TICK_DOC, lo=0, hi=UINT64_MAX)
     subsystem: int = spec("Active subsystem p (1-based, 1..n_subsystems).", lo=1, hi=INT64_MAX)
     n_subsystems: int = spec("Number of subsystems (landmarks + target).", lo=1, hi=INT64_MAX)
     lyapunov: tuple[float, ...] = spec("Every L_p at this tick, p = 1..n_subsystems.")
@@ -504,7 +509,7 @@ class CommandBatch(Message):
 
     seq: int = _seq()
     stamp_ns: int = _stamp()
-    tick: int = spec("Controller tick number (0-based).", lo=0, hi=UINT64_MAX)
+    tick: int = spec(TICK_DOC, lo=0, hi=UINT64_MAX)
     vehicle_ids: tuple[str, ...] = _batch_ids()
     v_m_s: np.ndarray = array_spec("Forward speed command, m/s, float64 (as Command.v_m_s).", "float64")
     w_rad_s: np.ndarray = array_spec("Turn-rate command, rad/s, float64 (as Command.w_rad_s).", "float64")

@@ -45,14 +45,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 
 def version() -> str:
-    """The installed lbcs-swarm version (from the package metadata)."""
-    from importlib.metadata import PackageNotFoundError
-    from importlib.metadata import version as dist_version
+    """The installed lbcs-swarm version, with a hint when the package is not installed."""
+    from interfaces.version import UNKNOWN, software_version
 
-    try:
-        return dist_version("lbcs-swarm")
-    except PackageNotFoundError:
-        return "unknown (not installed: pip install -e .)"
+    found = software_version()
+    return f"{found} (not installed: pip install -e .)" if found == UNKNOWN else found
 
 
 def _usage() -> str:

@@ -22,5 +22,5 @@ from interfaces.recording.reader import (  # noqa: F401
 )
 from interfaces.recording.writer import (  # noqa: F401
     DEFAULT_CHUNK_SIZE, DEFAULT_FLUSH_S, ENCODINGS, JSON_ENCODING, MSG_ENCODING, PROFILE, McapRecorder,
-    software_version,
 )
+from interfaces.version import software_version  # noqa: F401

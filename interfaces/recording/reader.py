@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import heapq
 import io
+import logging
 import os
 import warnings
 from dataclasses import dataclass, field
@@ -36,6 +37,7 @@ from interfaces.recording.keymatch import matcher
 from interfaces.recording.writer import JSON_ENCODING, MSG_ENCODING, WIRE_META
 from interfaces.recording.wire_json import to_wire
 
+LOG = logging.getLogger("lbcs.recording")
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
@@ -310,8 +312,8 @@ def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
             for rec in StreamReader(f, emit_chunks=True).records:
                 if isinstance(rec, Metadata):
                     out[rec.name] = dict(rec.metadata)
-        except Exception:
-            pass
+        except Exception as exc:  # a cut or damaged file: the records before the damage count
+            LOG.debug("%s: metadata read stopped at a damaged record (%d read): %r", path, len(out), exc)
     return out
 
 
@@ -331,8 +333,8 @@ def channel_list(path: str | Path) -> list[Any]:
             summary = make_reader(f).get_summary()
             if summary is not None:
                 return list(summary.channels.values())
-        except Exception:
-            pass
+        except Exception as exc:  # no usable summary: read the channels from the records instead
+            LOG.debug("%s: no usable summary (%r): reading the channels front to back", path, exc)
     seen: dict[int, Channel] = {}
     for _, ch, _ in iter_records(path):
         seen.setdefault(ch.id, ch)

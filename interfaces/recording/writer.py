@@ -29,6 +29,7 @@ most about a second of data (see :mod:`interfaces.recording.reader` and ``lbcs r
 from __future__ import annotations
 
 import json
+import logging
 import os
 import sys
 import threading
@@ -41,8 +42,10 @@ from mcap.writer import CompressionType, Writer
 from interfaces.recording.foxglove import FoxgloveDerived
 from interfaces.keys import DEFAULT_PREFIX, Keys
 from interfaces.schemas import json_schema
+from interfaces.version import software_version
 from interfaces.recording.wire_json import to_json, unpack
 
+LOG = logging.getLogger("lbcs.recording")
 MSG_ENCODING = "msgpack"
 JSON_ENCODING = "json"
 ENCODINGS = (JSON_ENCODING, MSG_ENCODING)
@@ -57,15 +60,6 @@ UNTYPED_SCHEMA_NAME = "lbcs.Untyped"
 UNTYPED_SCHEMA = {"title": UNTYPED_SCHEMA_NAME, "type": "object", "properties": {},
                   "description": "A msgpack map on a key of no known type, as JSON."}
 COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
-
-
-def software_version() -> str:
-    try:
-        from importlib.metadata import version
-
-        return version("lbcs-swarm")
-    except Exception:
-        return "unknown"
 
 
 def _stamp(obj: Any, fallback: int) -> int:
@@ -109,6 +103,7 @@ class McapRecorder:
         self.written = 0
         self.raw_fallbacks = 0  # payloads stored as msgpack in JSON mode (not losslessly JSON)
         self.derived_errors = 0  # bus messages the Foxglove views could not use
+        self.metadata_errors = 0  # lbcs.mission records that could not be written
         self._mission_seen = False
         self._derived = FoxgloveDerived(self.keys, scene_hz) if foxglove else None
         meta = {
@@ -210,8 +205,10 @@ class McapRecorder:
                 "mission_id": str(obj.get("mission_id", "")), "stamp_ns": str(obj.get("stamp_ns", "")),
                 "scenario": json.dumps(obj.get("scenario"))})
             self._mission_seen = True
-        except Exception:
-            pass
+        except Exception as exc:  # the message itself is recorded; only its metadata copy is lost
+            self.metadata_errors += 1
+            LOG.warning("%s: the lbcs.mission metadata record was not written (%d so far): %r",
+                        self.path, self.metadata_errors, exc)
 
     def _maybe_flush_locked(self) -> None:
         now = time.monotonic_ns()
@@ -247,8 +244,8 @@ class McapRecorder:
                 self._file.flush()
                 try:
                     os.fsync(self._file.fileno())
-                except OSError:
-                    pass
+                except OSError as exc:  # e.g. a pipe or a file system without fsync: finished, not synced
+                    LOG.warning("%s: finished but not synced to disk: %s", self.path, exc)
                 self._file.close()
 
     def __enter__(self) -> "McapRecorder":

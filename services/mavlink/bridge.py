@@ -287,7 +287,7 @@ class MavlinkBackend:
             link.stop_vehicle()
         self._restore_guid_timeouts()
         for link in self.links:
-            link._close(publish=False)  # the bridge going away is not a vehicle's link loss
+            link.close(publish=False)  # the bridge going away is not a vehicle's link loss
             c = link.timesync.counts
             self.svc.log.info("%s: %s; %d positions rejected; TIMESYNC %d samples taken, %d rejected "
                               "(%d outliers, %d not ours, %d bad round trips), %d clock jumps, %d reboots",

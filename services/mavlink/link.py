@@ -177,7 +177,8 @@ class VehicleLink:
         self._send_gcs_heartbeat(force=True)
         return True
 
-    def _close(self, publish: bool = True) -> None:
+    def close(self, publish: bool = True) -> None:
+        """Close the connection; ``publish=False`` when the bridge goes away (not a link loss)."""
         with self.send_lock:  # never under a write in progress
             with self.lock:
                 conn, self.conn = self.conn, None
@@ -222,7 +223,7 @@ class VehicleLink:
             if self._reopen.is_set():
                 self._reopen.clear()
                 if self.conn is not None:
-                    self._close()
+                    self.close()
                     self._schedule_reopen()
             if self.conn is None:
                 # the retry time is set only by a failed attempt (an idle loop must not push it on)
@@ -243,13 +244,13 @@ class VehicleLink:
                 continue
             except (OSError, ValueError) as exc:
                 self.svc.log.warning("%s: link error: %s", self.vid, exc)
-                self._close()
+                self.close()
                 self._schedule_reopen()
                 continue
             if not data:
                 if self.tcp:  # EOF: the vehicle closed the connection
                     self.svc.log.warning("%s: TCP connection closed by the vehicle", self.vid)
-                    self._close()
+                    self.close()
                     self._schedule_reopen()
                 continue
             self._parse_and_handle(conn, data, self.now_ns())

@@ -157,6 +157,11 @@ class PoseTable:
         with self._lock:
             return self.v_m_s.copy(), self.w_rad_s.copy()
 
+    def older_than(self, mask: np.ndarray, t_ns: int) -> np.ndarray:
+        """Vehicles in ``mask`` whose latest pose is stamped before ``t_ns`` (or is missing)."""
+        with self._lock:
+            return mask & (self.stamp_ns < t_ns)
+
     def wait_fresh(self, mask: np.ndarray, t_ns: int, timeout_s: float) -> bool:
         """Wait until every vehicle in ``mask`` has a pose stamped at or after ``t_ns``."""
         deadline = time.monotonic() + timeout_s
@@ -544,8 +549,7 @@ class ControllerNode:
     def _grace(self, now_ns: int) -> None:
         """Give a pose that just went stale a short (wall) chance to arrive; see STALE_GRACE_S."""
         oldest_fresh = now_ns - self.pose_timeout_ns
-        with self.poses._lock:
-            late = self._was_fresh & (self.poses.stamp_ns < oldest_fresh)
+        late = self.poses.older_than(self._was_fresh, oldest_fresh)
         if late.any():
             self.stale_waits += 1
             self.poses.wait_fresh(late, oldest_fresh, STALE_GRACE_S)

@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import logging
 import sys
 import threading
 import time
@@ -28,6 +29,7 @@ from pathlib import Path
 
 from services.core.exit_codes import EXIT_FAILED, EXIT_OK, EXIT_USAGE
 from services.core.timing import RateMeter
+LOG = logging.getLogger("lbcs.recorder")  # the Service's logger: same name
 FIFO_CAPACITY = 200_000  # samples held per subscriber before Zenoh's receive thread waits (back-pressure)
 
 
@@ -84,8 +86,11 @@ class WriterThread:
                 try:
                     rec.write(key, payload, rx_ns)
                     self.written += 1
-                except Exception:
+                except Exception as exc:  # one message lost, counted; the writer goes on
                     self.errors += 1
+                    if self.errors == 1 or self.errors % 1000 == 0:
+                        LOG.error("write error %d (message on %s lost): %r", self.errors, key, exc,
+                                  exc_info=self.errors == 1)
             rec.maybe_flush()
             if self._done.is_set() and not q:
                 return
@@ -138,8 +143,8 @@ def run(args: argparse.Namespace) -> int:
         for sub in subs:
             try:
                 sub.undeclare()
-            except Exception:
-                pass
+            except Exception as exc:  # the session may be closing already: its readers end anyway
+                LOG.warning("cannot undeclare a subscriber at stop: %r", exc)
         for t in readers:
             t.join(30.0)
         with counts_lock:
@@ -159,7 +164,10 @@ def run(args: argparse.Namespace) -> int:
             while True:
                 try:
                     sample = fifo.recv()
-                except Exception:  # "channel is empty and closed": undeclared and drained
+                except zenoh.ZError:  # "channel is empty and closed": undeclared and drained
+                    return
+                except Exception as exc:  # not the end of the channel: say so, this reader stops
+                    LOG.error("a subscriber's reader stopped: %r", exc, exc_info=True)
                     return
                 rx = now()
                 if sample.kind != put_kind:

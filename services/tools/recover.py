@@ -34,7 +34,8 @@ def recover(src: str | Path, dst: str | Path, compression: str = "zstd") -> dict
     from mcap.writer import Writer
 
     from interfaces.recording.reader import ReadStats, iter_records, read_metadata
-    from interfaces.recording.writer import COMPRESSIONS, PROFILE, software_version
+    from interfaces.recording.writer import COMPRESSIONS, PROFILE
+    from interfaces.version import software_version
 
     src, dst = Path(src), Path(dst)
     meta = read_metadata(src)

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from interfaces.messages import (
-    Clock, Command, CommandBatch, ControllerStatus, Health, MissionStatus, Pose, PoseBatch,
+    Command, CommandBatch, ControllerStatus, Health, MissionStatus, Pose, PoseBatch,
 )
 
 from services.core.vehicle_input import VehicleInput
@@ -85,7 +85,6 @@ class BridgeState:
         self.mission: MissionStatus | None = None
         self.controller: ControllerStatus | None = None
         self.health: dict[str, tuple[Health, float]] = {}
-        self._clock_ns = -1
         self._clock_put = -1
 
     # -- inputs (Zenoh threads; ``inputs`` checks vehicle, key and stamp, and counts rejects) ----
@@ -131,12 +130,10 @@ class BridgeState:
     def on_health(self, msg: Health, now_s: float) -> None:
         self.health[msg.service] = (msg, now_s)
 
-    def on_clock(self, msg: Clock, key: str = "", rx_ns: int = 0) -> None:
-        self._clock_ns = max(self._clock_ns, msg.stamp_ns)
-
     # -- output (the bridge's timer) -----------------------------------------------------------
-    def due(self, tick: int) -> Due:
-        """The vehicles whose turn it is and that have something new, marked as put."""
+    def due(self, tick: int, clock_ns: int | None = None) -> Due:
+        """The vehicles whose turn it is and that have something new, marked as put; and
+        ``clock_ns`` (the service's own gated clock, None: not followed) if it has advanced."""
         turn = self._phase == (-tick) % self.schedule.every
         with self._lock:
             pose_idx = np.flatnonzero(turn & (self._pose_ver > self._pose_put))
@@ -146,8 +143,8 @@ class BridgeState:
             self._pose_put[pose_idx] = self._pose_ver[pose_idx]
             self._cmd_put[cmd_idx] = self._cmd_ver[cmd_idx]
         clock = None
-        if self._clock_ns > self._clock_put:
-            clock = self._clock_put = self._clock_ns
+        if clock_ns is not None and clock_ns > self._clock_put:
+            clock = self._clock_put = clock_ns
         return Due(pose_idx, pose, cmd_idx, cmd, clock)
 
     def stale_services(self, now_s: float) -> set[str]:

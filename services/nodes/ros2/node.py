@@ -6,7 +6,8 @@ as its own (``ros2 topic list``, ``ros2 topic echo``, ``ros2 node list``, RViz, 
 A service like any other (liveliness, health, orderly stop): it fetches the mission, follows the
 plant's poses (``plant/poses`` and ``plant/<id>/pose``), the controller's commands
 (``vehicle/cmds`` and ``vehicle/<id>/cmd``), the mission's and controller's status, every
-service's health and the simulated clock, and puts on its ROS-side Zenoh session, as the ROS 2
+service's health and the simulated clock (under ``--sim-time``: the Service's own clock, gated to the
+plant that owns it), and puts on its ROS-side Zenoh session, as the ROS 2
 node ``<namespace>/lbcs_bridge``:
 
 ==========================================  ==================================  ================
@@ -35,11 +36,12 @@ from typing import Any
 import zenoh
 
 from interfaces.messages import (
-    Clock, Command, CommandBatch, ControllerStatus, Health, MissionStatus, Pose, PoseBatch,
+    Command, CommandBatch, ControllerStatus, Health, MissionStatus, Pose, PoseBatch,
 )
 from interfaces.session import SessionConfig, SessionOpenError, build_zenoh_config
 
 from services.core.args import positive
+from services.core.clock import SimClock
 from services.core.exit_codes import EXIT_FAILED, EXIT_OK, EXIT_USAGE
 from services.nodes.ros2 import graph
 from services.nodes.ros2.bridge import BridgeState, schedule_for
@@ -168,7 +170,6 @@ class Ros2Node:
         svc.subscribe(k.command_all, Command, st.on_command)
         svc.subscribe(k.mission_status, MissionStatus, st.on_mission_status)
         svc.subscribe(k.controller_status, ControllerStatus, st.on_controller_status)
-        svc.subscribe(k.clock, Clock, st.on_clock)
         svc.subscribe(k.health_all, Health, lambda msg, key, rx: st.on_health(msg, time.monotonic()))
 
     # -- the timer -----------------------------------------------------------------------------
@@ -200,8 +201,14 @@ class Ros2Node:
                 due += skipped * period
             self.svc.stop.wait(max(0.0, due - time.monotonic()))
 
+    def _sim_now_ns(self) -> int | None:
+        """The simulated time this service follows (``--sim-time``: the Service's SimClock, gated
+        to the owning plant like every service's), None in wall time or before the first Clock."""
+        clock = self.svc.clock
+        return clock.now_ns() if isinstance(clock, SimClock) and clock.started else None
+
     def _put_vehicles(self, tick: int) -> int:
-        due, count = self.state.due(tick), 0
+        due, count = self.state.due(tick, self._sim_now_ns()), 0
         if len(due.pose_idx):
             p = due.pose
             sec, nsec = split_stamp(p["stamp_ns"])
@@ -218,7 +225,7 @@ class Ros2Node:
             for i, payload in zip(due.cmd_idx.tolist(), payloads):
                 self.cmd[i].put(payload)
             count += len(payloads)
-        if due.clock_ns is not None and self.svc.args.sim_time:
+        if due.clock_ns is not None:
             self.clock.put(self.codec.serialize(self.codec.clock(due.clock_ns), CLOCK))
             count += 1
         return count

@@ -86,6 +86,35 @@ def test_round_trip_every_message_type(tmp_path: Path) -> None:
     assert meta["lbcs.mission"]["mission_id"] == "m1"
 
 
+def test_a_mission_metadata_record_that_cannot_be_written_is_logged_and_counted(tmp_path: Path, caplog) -> None:
+    """The lbcs.mission metadata copy fails (a scenario that is not JSON): the message itself is
+    still recorded, the failure counted and logged (it used to pass silently)."""
+    import msgpack
+
+    path = tmp_path / "meta.mcap"
+    payload = msgpack.packb({"_t": "Mission", "_v": 1, "seq": 0, "stamp_ns": T0, "mission_id": "m1",
+                             "scenario": b"\x00 not JSON"}, use_bin_type=True)
+    with caplog.at_level("WARNING", logger="lbcs.recording"):
+        with McapRecorder(path) as rec:
+            rec.write(K.mission, payload, T0)
+            assert rec.metadata_errors == 1 and rec.written == 1
+    assert [m.payload for m in read_messages(path)] == [payload]
+    assert "lbcs.mission" not in read_metadata(path)
+    assert any("lbcs.mission metadata record was not written" in r.getMessage() for r in caplog.records)
+
+
+def test_one_software_version_for_the_cli_and_the_recordings(tmp_path: Path) -> None:
+    from importlib.metadata import version
+
+    from interfaces.version import software_version
+    from services.cli import version as cli_version
+
+    assert software_version() == version("lbcs-swarm") == cli_version()
+    path = tmp_path / "v.mcap"
+    McapRecorder(path).close()
+    assert read_metadata(path)["lbcs.recording"]["software_version"] == software_version()
+
+
 def test_unknown_key_recorded_raw_without_schema(tmp_path: Path) -> None:
     path = tmp_path / "raw.mcap"
     with McapRecorder(path) as rec:

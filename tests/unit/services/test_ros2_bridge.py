@@ -107,14 +107,35 @@ def test_wrong_input_is_counted_and_left_out():
     assert due.pose_idx.tolist() == [0] and due.pose["stamp_ns"].tolist() == [5_000]
 
 
-def test_clock_put_once_per_new_time():
+def test_clock_put_is_the_gated_sim_clock_once_per_new_time():
+    """/clock is the service's own SimClock (gated to the live plant that owns it), put once per
+    new time: a Clock from no live plant or a jump ahead never reaches the ROS side."""
+    from types import SimpleNamespace
+
+    from services.core.clock import SimClock, WallClock
+    from services.nodes.ros2.node import Ros2Node
+
+    wall = [100.0]
+    clock = SimClock(wall_s=lambda: wall[0])
+    node = SimpleNamespace(svc=SimpleNamespace(clock=clock))
     state, _ = make_state(["a"])
-    assert state.due(0).clock_ns is None
-    state.on_clock(Clock(seq=0, stamp_ns=3_000, speedup=1.0, paused=False))
-    assert state.due(1).clock_ns == 3_000
-    assert state.due(2).clock_ns is None
-    state.on_clock(Clock(seq=1, stamp_ns=2_000, speedup=1.0, paused=False))  # never back
-    assert state.due(3).clock_ns is None
+
+    def due(tick):
+        return state.due(tick, Ros2Node._sim_now_ns(node)).clock_ns  # type: ignore[arg-type]
+
+    assert due(0) is None  # no Clock yet
+    clock.on_clock(Clock(seq=0, stamp_ns=3_000, speedup=1.0, paused=False, instance="p1"))
+    assert due(1) is None and clock.rejects.snapshot() == {"Clock: not from a live plant": 1}
+    clock.on_token("p1", True)
+    clock.on_clock(Clock(seq=1, stamp_ns=3_000, speedup=1.0, paused=False, instance="p1"))
+    assert due(2) == 3_000
+    assert due(3) is None  # nothing new
+    clock.on_clock(Clock(seq=2, stamp_ns=1000 * 10**9, speedup=1.0, paused=False, instance="p1"))
+    assert due(4) is None and clock.rejects.snapshot()["Clock: jump ahead"] == 1
+    wall[0] += 0.01
+    clock.on_clock(Clock(seq=3, stamp_ns=3_000 + 10_000_000, speedup=1.0, paused=False, instance="p1"))
+    assert due(5) == 3_000 + 10_000_000
+    assert Ros2Node._sim_now_ns(SimpleNamespace(svc=SimpleNamespace(clock=WallClock()))) is None  # type: ignore[arg-type]
 
 
 def test_ros_side_defaults():
