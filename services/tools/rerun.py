@@ -14,6 +14,11 @@ first tick whose commands were received after the Impairment. Parameter changes 
 (``lbcs param set``; the ParamChange records on ``{prefix}/controller/param``) are applied before
 the tick they name (``from_tick``), as the controller applied them.
 
+The safety layer (docs/safety.md) is not re-run: a recorded command that the layer changed at
+its tick (named in that tick's ``ControllerStatus.safety_modified`` or ``safety_braking``) is
+not the law's, so it is counted and left out of the comparison, not called a divergence. The
+law's state does not depend on the layer (it reads the poses), so every later tick is still checked.
+
 Limits: the recording must cover the controller from its first tick (the switching state and
 the noise generator start from scratch); the stop-time hold commands the controller publishes
 when it shuts down (pose_seq -1, hold, out-of-order tick) are recognised and skipped.
@@ -102,15 +107,19 @@ def is_offline_export(meta: dict[str, dict[str, str]]) -> bool:
     return rec.get("source") == "lbcs sim" or "sim_summary" in rec or "lbcs.sim" in meta
 
 
-def load_inputs(path: str | Path, prefix: str | None, stats=None, params: list | None = None):
+def load_inputs(path: str | Path, prefix: str | None, stats=None, params: list | None = None,
+                safety: dict[int, set[str]] | None = None):
     """(mission, impairments [(log_ns, Impairment)], poses {(vid, seq): [Pose]}, commands [(log_ns, Command)],
     rejected); ``stats``: a :class:`interfaces.recording.reader.ReadStats` filled with what the read lost;
-    ``params``: a list that receives the recorded ParamChange messages (run-time parameter changes)."""
+    ``params``: a list that receives the recorded ParamChange messages (run-time parameter changes);
+    ``safety``: a dict that receives, per tick, the vehicles whose command the safety layer changed."""
     from interfaces.codec import try_decode
     from interfaces.keys import DEFAULT_PREFIX, Keys
     from interfaces.recording import read_messages, read_metadata
     from interfaces.batches import commands_of, poses_of
-    from interfaces.messages import Command, CommandBatch, Impairment, Mission, ParamChange, Pose, PoseBatch
+    from interfaces.messages import (
+        Command, CommandBatch, ControllerStatus, Impairment, Mission, ParamChange, Pose, PoseBatch,
+    )
 
     meta = read_metadata(path)
     if is_offline_export(meta):
@@ -121,6 +130,8 @@ def load_inputs(path: str | Path, prefix: str | None, stats=None, params: list |
     keys = Keys(prefix)
     exprs = [keys.mission, keys.impairment, keys.pose_all, keys.plant_pose_all, keys.command_all,
              keys.poses, keys.plant_poses, keys.commands, keys.param]
+    if safety is not None:
+        exprs.append(keys.controller_status)
     mission = None
     impairments: list[Any] = []
     commands: list[Any] = []
@@ -156,6 +167,8 @@ def load_inputs(path: str | Path, prefix: str | None, stats=None, params: list |
                 params.append(msg)
             elif cls is CommandBatch:
                 batch_commands.extend((m.log_time_ns, c) for c in commands_of(msg))
+            elif cls is ControllerStatus and safety is not None and (msg.safety_modified or msg.safety_braking):
+                safety.setdefault(msg.tick, set()).update(msg.safety_modified, msg.safety_braking)
     for w in caught[-1:]:
         print(f"warning: {w.message}", file=sys.stderr)
     # A vehicle on per-vehicle keys gets its tick's command in both forms: one is a duplicate.
@@ -197,11 +210,13 @@ def group_ticks(commands, ids: tuple[str, ...]):
 def compare(mission, impairments, poses, commands, *, form: str | None, sets: list[str],
             tolerance: float = TOLERANCE, partial_ok: bool = False,
             lost_from_ns: int | None = None, param_changes: list | None = None,
-            skip_leading: bool = False) -> dict[str, Any]:
+            skip_leading: bool = False, safety_changed: dict[int, set[str]] | None = None) -> dict[str, Any]:
     """Re-run every tick and compare. ``partial_ok`` (a cut or damaged file): stop at the first
     tick whose inputs are missing, or that was recorded after ``lost_from_ns`` (the start of a
     damaged part: whole ticks may be gone), and report the ticks before it, instead of raising.
-    ``param_changes``: the recorded ParamChange messages, applied before the tick each names."""
+    ``param_changes``: the recorded ParamChange messages, applied before the tick each names.
+    ``safety_changed``: per tick, the vehicles whose recorded command the safety layer changed
+    (not the law's: counted, not compared)."""
     import numpy as np
 
     from interfaces.scenario import ScenarioError, scenario_from_dict
@@ -231,6 +246,8 @@ def compare(mission, impairments, poses, commands, *, form: str | None, sets: li
     diverged_ticks = 0
     missing_poses = 0
     skipped_leading = 0
+    by_layer = 0
+    safety_changed = safety_changed or {}
     for tick, log_ns, group in ticks:
         if lost_from_ns is not None and log_ns >= lost_from_ns:
             stopped = {"tick": tick, "reason": f"tick {tick}: recorded after the start of a damaged part of the file"}
@@ -288,8 +305,12 @@ def compare(mission, impairments, poses, commands, *, form: str | None, sets: li
         t_s = max(stamp - mission.stamp_ns, 0) * 1e-9
         res = ctrl.tick(t_s, xy, theta, fresh)
         bad = False
+        layer = safety_changed.get(tick, ())
         for vid, c in group.items():
             i = index[vid]
+            if vid in layer:  # the safety layer's command, not the law's: not re-run
+                by_layer += 1
+                continue
             dv, dw = abs(float(res.v[i]) - c.v_m_s), abs(float(res.w[i]) - c.w_rad_s)
             if not (math.isfinite(dv) and math.isfinite(dw)):
                 dv = dw = math.inf
@@ -309,7 +330,8 @@ def compare(mission, impairments, poses, commands, *, form: str | None, sets: li
         "stopped_early": stopped,
         "skipped_leading_ticks": skipped_leading,
         "vehicles": n,
-        "commands_compared": compared * n,
+        "commands_compared": compared * n - by_layer,
+        "safety_changed_commands": by_layer,
         "identical": first is None,
         "tolerance": tolerance,
         "max_abs_diff_v": max_dv,
@@ -342,12 +364,14 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_BAD
     stats = ReadStats()
     params: list = []
+    safety: dict[int, set[str]] = {}
     try:
-        mission, imps, poses, cmds, rejected = load_inputs(args.file, args.prefix, stats, params)
+        mission, imps, poses, cmds, rejected = load_inputs(args.file, args.prefix, stats, params, safety)
         partial = _warn_if_partial(mission, poses)
         report = compare(mission, imps, poses, cmds, form=args.form, sets=args.overrides,
                          tolerance=args.tolerance, partial_ok=not stats.intact,
-                         lost_from_ns=stats.lost_from_ns, param_changes=params, skip_leading=partial)
+                         lost_from_ns=stats.lost_from_ns, param_changes=params, skip_leading=partial,
+                         safety_changed=safety)
     except (RecordingError, InputError, ValueError) as exc:
         print(f"lbcs rerun: error: {exc}", file=sys.stderr)
         return EXIT_BAD
@@ -386,6 +410,9 @@ def format_report(r: dict[str, Any]) -> str:
     diff = f"max |dv| = {r['max_abs_diff_v']:.3g} m/s, max |dw| = {r['max_abs_diff_w']:.3g} rad/s"
     if r.get("param_changes"):
         head += f"\n  run-time parameter changes applied (name=value@tick): {', '.join(r['param_changes'])}"
+    if r.get("safety_changed_commands"):
+        head += (f"\n  {r['safety_changed_commands']} commands changed by the safety layer at their tick: "
+                 "not compared (the law is re-run, not the layer)")
     stop = r.get("stopped_early")
     if stop:
         head += (f"\n  PARTIAL: {r['ticks']} of {r['ticks_recorded']} recorded ticks checked; stopped at "
