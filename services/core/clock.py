@@ -48,6 +48,7 @@ class SimClock:
                  wall_s: Callable[[], float] = time.monotonic) -> None:
         self._t_ns = -1
         self._speedup = 1.0
+        self._paused = False
         self._cond = threading.Condition()
         self.gate = gate or ClockGate()
         self.rejects = rejects or RejectCounter(LOG)
@@ -61,6 +62,11 @@ class SimClock:
     @property
     def speedup(self) -> float:
         return self._speedup
+
+    @property
+    def paused(self) -> bool:
+        """The last accepted Clock said simulated time is frozen (a plant waiting at t = 0)."""
+        return self._paused
 
     def now_ns(self) -> int:
         return max(self._t_ns, 0)
@@ -80,15 +86,18 @@ class SimClock:
                             msg.instance, msg.stamp_ns * 1e-9, self._t_ns * 1e-9)
             # Time never goes back for a receiver: a restarted plant behind it is waited for.
             self._t_ns, self._speedup = max(self._t_ns, msg.stamp_ns), msg.speedup
+            self._paused = bool(msg.paused)
             self._cond.notify_all()
 
     def wait_until(self, t_ns: int, stop: threading.Event) -> bool:
-        with self._cond:
-            while self._t_ns < t_ns:
+        while True:
+            with self._cond:
+                if self._t_ns >= t_ns:
+                    break
                 if stop.is_set():
                     return False
                 self._cond.wait(0.05)
-                self.on_wait()
+            self.on_wait()  # outside the lock: it may publish, and Clocks must keep coming in
         return not stop.is_set()
 
     def wait_started(self, stop: threading.Event, timeout_s: float) -> bool:

@@ -212,11 +212,16 @@ class Service:
         """The main loop made progress (a tick, a step, a judgement, or a bounded wait for one)."""
         self.progress += 1
 
-    def beat_while_waiting(self) -> None:
+    def beat_while_waiting(self, also: Callable[[], None] | None = None) -> None:
         """From now on, waiting for simulated time (a plant that is restarting) is progress too:
-        call once the loop has shown it works (after a first tick, which may compile for ~20 s)."""
+        call once the loop has shown it works (after a first tick, which may compile for ~20 s).
+        ``also`` runs beside each beat (every ~50 ms of the wait)."""
         if isinstance(self.clock, SimClock):
-            self.clock.on_wait = self.beat
+            def on_wait() -> None:
+                self.beat()
+                if also is not None:
+                    also()
+            self.clock.on_wait = on_wait
 
     # -- messaging -----------------------------------------------------------------------------
     def publisher(self, key: str, cls: type[M]) -> Publisher[M]:

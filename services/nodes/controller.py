@@ -48,7 +48,7 @@ from sim_plant.from_scenario import make_controller, safety_limits
 from services.core.live_params import LiveParams, ParamDesk, Prepared, SwarmNow, law_problem
 from services.core.mission_client import fetch_mission
 from services.core.roles import PLANT_SERVICES
-from services.core.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, TickTimer, add_common_args
+from services.core.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, SimClock, TickTimer, add_common_args
 from services.core.timing import SlackCollector, raise_thread_priority
 from services.core.link_watch import (
     LINK_OWNER_SERVICE, LINK_REPORT_MAX_AGE_S, LinkOwners, LinkWatch, not_controlled_reason,
@@ -67,6 +67,8 @@ STALE_GRACE_S = 0.25
 # Python's GIL hand-over interval while the tick loop runs (default 5 ms): a tick that wakes while
 # a Zenoh callback thread runs Python waits at most this long for the GIL, not a 500 Hz period.
 TICK_SWITCH_INTERVAL_S = 0.0005
+# While the plant holds simulated time at t = 0, the last commands go again this often (wall s).
+PAUSED_RESEND_S = 0.25
 
 
 class PoseTable:
@@ -310,6 +312,8 @@ class ControllerNode:
         self.link_owners = LinkOwners(lambda inst: svc.is_alive(LINK_OWNER_SERVICE, inst))
         self._lock = threading.Lock()
         self._cmd_pubs: dict[int, Publisher[Command]] = {}  # per-vehicle, made when a vehicle first needs one
+        self._last_sent: list[tuple[Publisher, CommandBatch | Command]] = []  # the last tick's puts
+        self._last_sent_wall_s = 0.0
         self._batch_pub = svc.publisher(svc.keys.commands, CommandBatch)
         self._status_pub = svc.publisher(svc.keys.controller_status, ControllerStatus)
         # Poses come straight from the plant unless the mission impairs them (then relayed).
@@ -532,7 +536,7 @@ class ControllerNode:
             self._do_tick(tick, timer.missed)
             svc.beat()
             if self._tick == 1:
-                svc.beat_while_waiting()
+                svc.beat_while_waiting(also=self._resend_while_paused)
             collector.collect_due()  # the tick has published: its slack is the time to collect
             now = time.monotonic()
             if now - last_rate_t >= 1.0:
@@ -624,17 +628,19 @@ class ControllerNode:
     def _publish(self, tick, res: TickResult, stamp, seq, age, compute_ns: int, missed: int,
                  safe: SafetyResult | None = None) -> None:
         ids, now_ns = self.ids, tick.scheduled_ns
-        self._batch_pub.publish(
+        self._last_sent = []
+        self._last_sent_wall_s = time.monotonic()
+        self._sent(self._batch_pub, self._batch_pub.publish(
             stamp_ns=now_ns, tick=tick.index, vehicle_ids=ids, v_m_s=res.v,
             w_rad_s=res.w, vx_m_s=res.velocity[:, 0], vy_m_s=res.velocity[:, 1], pose_seq=seq,
-            pose_stamp_ns=stamp, hold=res.hold)
+            pose_stamp_ns=stamp, hold=res.hold))
         for i in np.nonzero(self._per_vehicle)[0].tolist():  # vehicles on per-vehicle keys
             pub = self._cmd_pub(i)
-            pub.publish(
+            self._sent(pub, pub.publish(
                 vehicle_id=ids[i], stamp_ns=now_ns, v_m_s=float(res.v[i]),
                 w_rad_s=float(res.w[i]), vx_m_s=float(res.velocity[i, 0]),
                 vy_m_s=float(res.velocity[i, 1]), pose_seq=int(seq[i]), pose_stamp_ns=int(stamp[i]),
-                tick=tick.index, hold=bool(res.hold[i]))
+                tick=tick.index, hold=bool(res.hold[i])))
         lyap = tuple(float(x) for x in res.lyapunov) if np.all(np.isfinite(res.lyapunov)) else ()
         c = res.centroid if np.all(np.isfinite(res.centroid)) else np.zeros(2)
         dist = res.distance_to_target_m if math.isfinite(res.distance_to_target_m) else 0.0
@@ -648,6 +654,23 @@ class ControllerNode:
             switch_times_s=tuple(self.ctrl.switching.switch_times), stalled=res.stalled,
             converged=res.converged, rejected=self.svc.rejects.total, mission_id=self.mission.mission_id,
             **self._safety_fields(safe))
+
+    def _sent(self, pub: Publisher, msg: CommandBatch | Command) -> None:
+        self._last_sent.append((pub, msg))
+
+    def _resend_while_paused(self) -> None:
+        """While the plant holds simulated time (waiting at t = 0 for every vehicle's first
+        command), send the last tick's commands again, each ~0.25 s of wall time. A put made
+        before Zenoh has propagated the plant's subscription is dropped, not queued: under load
+        the one command of t = 0 could be lost, and the plant and this controller would then
+        wait for each other for ever. Same stamp and values, a new seq: taken as a repeat."""
+        if not (isinstance(self.svc.clock, SimClock) and self.svc.clock.paused and self._last_sent):
+            return
+        if time.monotonic() - self._last_sent_wall_s < PAUSED_RESEND_S:
+            return
+        self._last_sent_wall_s = time.monotonic()
+        for pub, msg in self._last_sent:
+            pub.publish(msg)
 
     def _safety_fields(self, safe: SafetyResult | None) -> dict:
         if safe is None or self.safety is None:
