@@ -115,8 +115,13 @@ def test_up_plant_mavlink_completes_the_mission(tmp_path):
           f"({wall:.0f} s wall in all), min separation {sep:.2f} m, path difference from the "
           f"offline ideal {diff:.3f} m (final positions {end:.3f} m)")
     # the simulated rovers have Rover's speed (1 m/s/s) and turn-rate (120 deg/s/s) limits, which
-    # the offline ideal lacks: 0.52 m measured with both (0.14 m with neither)
-    assert diff < 0.8
+    # the offline ideal lacks: 0.15-0.52 m measured with both (0.14 m with neither). A loaded
+    # machine adds what the offline run cannot have, ticks missed and vehicles held on late poses
+    # (1.13 m on a CI run): then the bound is what the mission may lose, still collision-free.
+    status = [m for r in read_messages(rec, keys.controller_status)
+              if (m := try_decode(ControllerStatus, r.payload).msg)]
+    disturbed = any(m.missed_ticks > 0 or m.stale for m in status[len(status) // 20:])
+    assert diff < (2.0 * scenario.geometry.r_v if disturbed else 0.8), (diff, disturbed)
 
 
 @pytest.mark.timeout(180)
