@@ -8,8 +8,8 @@ set -eu
 root=$(cd "$(dirname "$0")" && pwd)
 "$root/scripts/ensure-venv.sh"
 cd "$root"
-# A subset of the tests is the quick loop: Hypothesis fuzzing at a twentieth of its examples
-# (tests/livebus.py fuzz_examples); the whole suite, as CI runs it, at all of them.
+# A subset of the tests is the quick loop: Hypothesis fuzzing at a twentieth of its deep budget
+# (tests/livebus.py fuzz_examples); the whole suite, as CI runs it, at a fifth; LBCS_FUZZ=deep: all.
 if [ "$#" -gt 0 ] && [ -z "${LBCS_FUZZ:-}" ]; then export LBCS_FUZZ=quick; fi
 workers=${LBCS_TEST_WORKERS:-$((2 * $(nproc 2>/dev/null || echo 1)))}
 exec "$root/.venv/bin/python" -m pytest -q -n "$workers" --dist loadgroup "$@"

@@ -14,15 +14,12 @@ from livebus import Bus
 
 # Tests whose ``lbcs up`` listens where it does by default (tcp/127.0.0.1:7447, else the next
 # free port: a probe that two launchers at once would race for), or that need 7447 itself; and
-# the network-namespace tests (fixed namespace names and addresses).
+# the network-namespace tests (fixed namespace names and addresses). Every other ``lbcs up`` in
+# the suite is given ``--listen`` on a free port.
 SERIAL_GROUPS: dict[str, tuple[str, ...]] = {
     "default_port": (
         "integration/live/test_supervision.py::test_other_commands_find_a_local_lbcs_up_with_no_flags",
         "integration/live/test_live_system.py::test_up_completes_the_short_mission",
-        "integration/mavlink/test_mavlink_mission.py::test_up_plant_mavlink_completes_the_mission",
-        "integration/mavlink/test_mavlink_mission.py::test_up_drives_vehicles_already_running_elsewhere",
-        "integration/security/test_secure_profile.py::test_lbcs_up_secure_runs_the_mission_and_leaves_no_credentials",
-        "integration/tools/test_sweep.py::test_tiny_live_sweep_runs_lbcs_up_and_records_success",
     ),
     "netns": ("integration/security/test_netns.py::",),
 }

@@ -319,7 +319,13 @@ class FakePublisher:
 
 
 # -- the fuzzing budget ---------------------------------------------------------------------------
+FUZZ_SHARE = {"quick": 20, "deep": 1}  # LBCS_FUZZ: the examples run are n / this
+
+
 def fuzz_examples(n: int) -> int:
-    """``n`` Hypothesis examples in a full run of the suite; a twentieth (at least 100) in the
-    quick loop, ``LBCS_FUZZ=quick``, which ``./test.sh`` sets when given a subset of the tests."""
-    return max(100, n // 20) if os.environ.get("LBCS_FUZZ") == "quick" else n
+    """Hypothesis examples for a fuzz test whose deep budget is ``n``: a fifth of them (at least
+    100) in the whole suite as CI runs it; a twentieth in the quick loop, ``LBCS_FUZZ=quick``,
+    which ``./test.sh`` sets when given a subset of the tests; all of them with
+    ``LBCS_FUZZ=deep`` (the soak: ``LBCS_FUZZ=deep ./test.sh tests/unit/interfaces``, ~8 min of
+    CPU, run before a release and after any change to the codec or the scenario loader)."""
+    return max(100, n // FUZZ_SHARE.get(os.environ.get("LBCS_FUZZ", ""), 5))

@@ -11,7 +11,6 @@ import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -29,6 +28,7 @@ from interfaces.session import SessionConfig, SessionConfigError, SessionOpenErr
 from interfaces.codec import RejectCounter
 from interfaces.keys import Keys
 
+from services.core.ports import free_port, port_is_free  # noqa: F401 (port_is_free: re-exported)
 from services.core.service import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
 from services.launch.progress import RunTimeChanges, TimeLeft, outcome_line
 from services.launch.watchdog import DEFAULT_WATCHDOG_S, Watchdog
@@ -89,26 +89,6 @@ class SpeedTracker:
         if self.first is None or self.last is None or self.last[0] - self.first[0] < 0.5:
             return None
         return (self.last[1] - self.first[1]) / (self.last[0] - self.first[0])
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def port_is_free(host: str, port: int) -> bool:
-    """Whether a listener can bind ``host:port`` now. With SO_REUSEADDR, as Zenoh binds its
-    listeners: the TIME_WAIT sockets a run just ended leaves on its port do not count (without
-    it the probe said "taken" right after every run whose side closed first)."""
-    family = socket.AF_INET6 if ":" in host.strip("[]") else socket.AF_INET
-    with socket.socket(family, socket.SOCK_STREAM) as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind((host.strip("[]"), port))
-        except OSError:
-            return False
-    return True
 
 
 def pick_endpoint(wanted: str) -> tuple[str, int]:

@@ -13,6 +13,8 @@ import tomli_w
 
 from sim_plant.analysis.summary import LiveRunSummary, RunSummary
 
+from services.core.ports import free_port
+
 from .build import RunTask
 from .spec import SweepSpec, flatten
 
@@ -98,8 +100,11 @@ def run_live(task: RunTask, spec: SweepSpec, runs_dir: Path, prefix_stem: str) -
     scn_path.write_text(to_toml(task.scenario), encoding="utf-8")
     prefix = f"{prefix_stem}-{task.run_id}"
     summary_path = run_dir / "summary.json"
+    # Each run on a port of its own: never the default one a user's own lbcs up listens on, and
+    # runs in parallel never race for one.
     cmd = [sys.executable, "-m", "services.cli", "up", str(scn_path), "--speedup", str(spec.live.speedup),
-           "--prefix", prefix, "--log-dir", str(run_dir / "logs"), "--json", str(summary_path)]
+           "--prefix", prefix, "--log-dir", str(run_dir / "logs"), "--json", str(summary_path),
+           "--listen", f"tcp/127.0.0.1:{free_port()}"]
     if spec.live.lockstep:
         cmd.append("--lockstep")
     if not task.safety_filter:

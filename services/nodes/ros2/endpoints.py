@@ -13,10 +13,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import socket
 from dataclasses import dataclass
 
 from interfaces.session import validate_endpoint
+
+from services.core.ports import free_port, port_is_free
 
 ROS_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"  # rmw_zenohd's default (DEFAULT_RMW_ZENOH_ROUTER_CONFIG.json5)
 ROS_ROUTER_PORT = 7447
@@ -41,16 +42,6 @@ def port_of(endpoint: str) -> int | None:
     return int(tail) if tail.isdigit() else None
 
 
-def port_free(host: str, port: int) -> bool:
-    with socket.socket() as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind((host, port))
-        except OSError:
-            return False
-    return True
-
-
 def resolve_ros_side(connect: tuple[str, ...], listen: tuple[str, ...],
                      lbcs_endpoints: tuple[str, ...]) -> RosSide:
     """The ROS side asked for, or the default: rmw_zenohd at 7447, unless lbcs itself is there."""
@@ -58,19 +49,13 @@ def resolve_ros_side(connect: tuple[str, ...], listen: tuple[str, ...],
         return RosSide(tuple(connect), tuple(listen))
     if ROS_ROUTER_PORT not in {port_of(ep) for ep in lbcs_endpoints}:
         return RosSide((ROS_ROUTER_ENDPOINT,), ())
-    port = FALLBACK_LISTEN_PORT if port_free("127.0.0.1", FALLBACK_LISTEN_PORT) else _free_port()
+    port = FALLBACK_LISTEN_PORT if port_is_free("127.0.0.1", FALLBACK_LISTEN_PORT) else free_port()
     ep = f"tcp/127.0.0.1:{port}"
     note = (f"lbcs listens on port {ROS_ROUTER_PORT} itself, where ROS 2 nodes look for rmw_zenohd: "
             f"the ROS 2 bridge is their router on {ep} instead; in each ROS 2 shell: export "
             f"RMW_IMPLEMENTATION=rmw_zenoh_cpp ZENOH_CONFIG_OVERRIDE='connect/endpoints=[\"{ep}\"]' "
             f"(or start rmw_zenohd before lbcs)")
     return RosSide((), (ep,), note)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def check_domain_id(domain_id: int) -> int:

@@ -20,7 +20,7 @@ from interfaces.keys import Keys
 from interfaces.recording import read_messages
 from interfaces.messages import Command, ControllerStatus, LinkHealth, MissionStatus, Pose
 from interfaces.scenario import Scenario, load_scenario
-from livebus import ROOT, Latest, wait_for
+from livebus import ROOT, Latest, free_port, wait_for
 from sim_plant.analysis.metrics import min_separation_from_poses, path_deviation, paths_from_poses
 from sim_plant.sampled import simulate_sampled
 from interfaces import mavlink as mv
@@ -91,7 +91,8 @@ def test_up_plant_mavlink_completes_the_mission(tmp_path):
     t0 = time.monotonic()
     proc = subprocess.run(
         [sys.executable, "-m", "services.cli", "up", str(MAV_SHORT), "--plant", "mavlink", "--quiet",
-         "--record", str(rec), "--prefix", prefix, "--log-dir", str(tmp_path / "logs")],
+         "--record", str(rec), "--prefix", prefix, "--log-dir", str(tmp_path / "logs"),
+         "--listen", f"tcp/127.0.0.1:{free_port()}"],
         cwd=ROOT, capture_output=True, text=True, timeout=220)
     wall = time.monotonic() - t0
     logs = "".join(f"\n--- {p.name}\n{p.read_text(errors='replace')[-3000:]}"
@@ -292,7 +293,8 @@ def test_up_drives_vehicles_already_running_elsewhere(tmp_path):
                     for a in ("--vehicle", f"{vid}={v['client_url']}@{v['sysid']}")]
         proc = subprocess.run(
             [sys.executable, "-m", "services.cli", "up", str(MAV_SHORT), "--plant", "mavlink", "--quiet",
-             "--prefix", "lbcs/mavext", "--log-dir", str(logs), "--guid-timeout", "0.5", *vehicles],
+             "--prefix", "lbcs/mavext", "--log-dir", str(logs), "--guid-timeout", "0.5", *vehicles,
+             "--listen", f"tcp/127.0.0.1:{free_port()}"],
             cwd=ROOT, capture_output=True, text=True, timeout=220)
         text = "".join(f"\n--- {p.name}\n{p.read_text(errors='replace')[-3000:]}" for p in sorted(logs.glob("*.log")))
         assert proc.returncode == 0, proc.stdout + proc.stderr + text

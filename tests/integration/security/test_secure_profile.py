@@ -266,7 +266,7 @@ def test_lbcs_up_secure_runs_the_mission_and_leaves_no_credentials(tmp_path):
         # (speedup 5 as in tests/integration/live/test_faults.py: at 10 the 0.5 s simulated pose timeout is 50 ms of wall
         # time, which the extra router hop misses on a loaded machine and the swarm is held)
         proc = subprocess.Popen([sys.executable, "-m", "services.cli", "up", str(ROOT / "scenarios" / "short_mission.toml"),
-                                 "--secure", "--speedup", "5",
+                                 "--secure", "--speedup", "5", "--listen", f"tcp/127.0.0.1:{free_port()}",
                                  "--prefix", "lbcs/upsec", "--log-dir", str(tmp_path / "logs")],
                                 cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 env={**__import__("os").environ, "TMPDIR": str(tmp), "PYTHONUNBUFFERED": "1"})

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from interfaces.scenario import load_scenario, scenario_to_dict
+from interfaces.session import LOCAL_UP_ENDPOINT
 from services.sweep.build import load_spec
 from services.sweep.spec import SpecError
 from sim_plant.simulate import simulate
@@ -209,6 +210,8 @@ timeout_s = 90.0
     assert run["success"] is True, run
     assert run["reason"] == "converged" and run["time_to_target_s"] > 30
     assert "--delay-ms" in run["command"] and "--prefix" in run["command"]
+    listen = run["command"][run["command"].index("--listen") + 1]
+    assert listen != LOCAL_UP_ENDPOINT, "a sweep's run took the port a user's own lbcs up listens on"
     with (out / "cells.csv").open() as fh:
         (cell,) = list(csv.DictReader(fh))
     assert float(cell["success_rate"]) == 1.0

@@ -1,5 +1,6 @@
-"""Property-based fuzzing (Hypothesis), 10,000 cases per input in a full run (a twentieth in the
-quick loop, ``LBCS_FUZZ=quick``): every decoder, scenario files and data, and the command line. Zero crashes: each bad input is rejected with a reason, never with
+"""Property-based fuzzing (Hypothesis), 10,000 cases per input in the deep run (``LBCS_FUZZ=deep``),
+a fifth of them in the suite as CI runs it, a twentieth in the quick loop (``LBCS_FUZZ=quick``;
+tests/livebus.py fuzz_examples): every decoder, scenario files and data, and the command line. Zero crashes: each bad input is rejected with a reason, never with
 an exception other than the documented one."""
 
 from __future__ import annotations
