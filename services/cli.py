@@ -13,8 +13,8 @@ import logging
 import os
 import sys
 from types import ModuleType
-from typing import NoReturn
 
+from services.core.args import OneLineParser, UsageError
 from services.core.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
 
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -88,7 +88,6 @@ def _dispatch(argv: list[str] | None) -> int:
         print(f"lbcs {name}: not available in this build ({exc.name} missing)", file=sys.stderr)
         return EXIT_USAGE
     args = parser.parse_args(rest)
-    args.command = name
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
                         format=f"%(asctime)s {name} %(levelname)s %(message)s")
     from interfaces.session_errors import SessionConfigError, SessionOpenError
@@ -98,7 +97,12 @@ def _dispatch(argv: list[str] | None) -> int:
             from interfaces.session import check_session_args
 
             check_session_args(args)
+        check = getattr(module, "check", None)  # rules over several options, before anything starts
+        if check is not None:
+            check(args)
         return int(module.run(args) or 0)
+    except UsageError as exc:  # found after parsing (rules over options, the mission): argparse's line
+        parser.usage_error(exc)
     except BrokenPipeError:  # the reader went away (lbcs report F | head): stop quietly
         _quiet_stdout()
         return EXIT_OK
@@ -116,18 +120,12 @@ def _verb(name: str, args: argparse.Namespace) -> str:
     return f"{name} {action}" if isinstance(action, str) else name
 
 
-class OneLineParser(argparse.ArgumentParser):
-    """argparse with its usage errors in one line (what and where, and where the help is)."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
-
-
-def build_parser(name: str) -> tuple[ModuleType, argparse.ArgumentParser]:
+def build_parser(name: str) -> tuple[ModuleType, OneLineParser]:
     """(module, argument parser) of subcommand ``name``; ModuleNotFoundError if not installed."""
     module_name, text = COMMANDS[name]
     module = importlib.import_module(module_name)
     parser = OneLineParser(prog=f"lbcs {name}", description=text)
+    parser.set_defaults(command=name)  # the verb, for modules that serve two (report/plot, sim/check)
     parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
                         help="least severe log messages shown on stderr (default INFO)")
     module.add_arguments(parser, name) if _takes_name(module) else module.add_arguments(parser)

@@ -1,34 +1,78 @@
-"""Shared argparse types: every usage error is argparse's own (``lbcs VERB: error: ...``, exit 2).
+"""One place for argument checks: shared argparse types, the one-line parser, the usage error.
 
-Use them as ``type=``: ``parser.add_argument("--speedup", type=finite(lo=0, lo_open=True))``.
-Each names the value it rejects and why; argparse adds the option's name.
+Every usage error of every verb reads the same and exits 2 (``EXIT_USAGE``)::
+
+    lbcs controller: error: --rate-hz: must be >= 0.1 and <= 1000, got nan (see lbcs controller --help)
+
+- A value is checked where it is parsed, by a ``type=`` of this module:
+  ``parser.add_argument("--speedup", type=finite(lo=0))``. It says what it wants and what it
+  got; argparse adds the option's name, :class:`OneLineParser` the verb.
+- A rule over several options (``--rearm-after-reboot`` needs ``--arm``), or one that needs the
+  mission (``--vehicles`` names a vehicle it does not have), raises :class:`UsageError`, from
+  the verb's ``check(args)`` or from its ``run``; ``services.cli`` turns it into the same line.
+- Precedence, for every verb: command line > file (``--config``, the scenario) > defaults. An
+  option left out is ``None`` (or its default), never assigned after parsing: each node builds a
+  frozen options object from ``args`` once (``ControllerOptions.from_args``).
 """
 
 from __future__ import annotations
 
 import argparse
 import math
-from typing import Callable
+from typing import Callable, NoReturn
+
+from services.core.exit_codes import EXIT_USAGE
+
+
+class UsageError(ValueError):
+    """Bad arguments or input found after parsing: one line, exit 2. ``option`` names it."""
+
+    def __init__(self, option: str, message: str) -> None:
+        super().__init__(f"{option}: {message}" if option else message)
+        self.option = option
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with its usage errors in one line: ``lbcs VERB: error: --opt: why, got X``."""
+
+    def error(self, message: str) -> NoReturn:
+        if message.startswith("argument "):  # argparse's "argument --opt: ..." -> "--opt: ..."
+            message = message[len("argument "):]
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+    def usage_error(self, exc: UsageError) -> NoReturn:
+        """The same line for an error found after parsing (the help named when an option is)."""
+        if exc.option:
+            self.error(str(exc))
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {exc}\n")
+
+
+def _bounds(lo: float | None, hi: float | None, lo_open: bool, hi_open: bool, fmt: str) -> str:
+    lo_text = "" if lo is None else f"{'>' if lo_open else '>='} {lo:{fmt}}"
+    hi_text = "" if hi is None else f"{'<' if hi_open else '<='} {hi:{fmt}}"
+    return " and ".join(t for t in (lo_text, hi_text) if t)
+
+
+def _wrong(wanted: str, text: str) -> argparse.ArgumentTypeError:
+    return argparse.ArgumentTypeError(f"must be {wanted}, got {text.strip() or repr(text)}")
 
 
 def finite(lo: float | None = None, hi: float | None = None, *, lo_open: bool = False,
            hi_open: bool = False) -> Callable[[str], float]:
     """A finite float within [lo, hi] (``lo_open``/``hi_open``: that bound excluded)."""
-    lo_text = "" if lo is None else f"{'>' if lo_open else '>='} {lo:g}"
-    hi_text = "" if hi is None else f"{'<' if hi_open else '<='} {hi:g}"
-    wanted = " and ".join(t for t in (lo_text, hi_text) if t)
+    wanted = _bounds(lo, hi, lo_open, hi_open, "g")
 
     def parse(text: str) -> float:
         try:
             value = float(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+            raise _wrong("a number", text) from None
         if not math.isfinite(value):
-            raise argparse.ArgumentTypeError(f"{text}: must be a finite number")
+            raise _wrong(f"a finite number{' ' + wanted if wanted else ''}", text)
         below = lo is not None and (value <= lo if lo_open else value < lo)
         above = hi is not None and (value >= hi if hi_open else value > hi)
         if below or above:
-            raise argparse.ArgumentTypeError(f"{text}: must be {wanted}")
+            raise _wrong(wanted, text)
         return value
 
     parse.__name__ = "number"  # argparse names the type in "invalid <name> value" messages
@@ -37,15 +81,15 @@ def finite(lo: float | None = None, hi: float | None = None, *, lo_open: bool = 
 
 def integer(lo: int | None = None, hi: int | None = None) -> Callable[[str], int]:
     """An integer within [lo, hi]."""
+    wanted = _bounds(lo, hi, False, False, "d")
 
     def parse(text: str) -> int:
         try:
             value = int(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+            raise _wrong(f"an integer{' ' + wanted if wanted else ''}", text) from None
         if (lo is not None and value < lo) or (hi is not None and value > hi):
-            bounds = " and ".join(t for t in ("" if lo is None else f">= {lo}", "" if hi is None else f"<= {hi}") if t)
-            raise argparse.ArgumentTypeError(f"{text}: must be {bounds}")
+            raise _wrong(wanted, text)
         return value
 
     parse.__name__ = "integer"
@@ -55,7 +99,37 @@ def integer(lo: int | None = None, hi: int | None = None) -> Callable[[str], int
 positive = finite(lo=0.0, lo_open=True)
 non_negative = finite(lo=0.0)
 positive_int = integer(lo=1)
-duration_s = non_negative  # seconds: a finite number >= 0
+non_negative_int = integer(lo=0)
+probability = finite(0.0, 1.0)
+duration_s = non_negative              # seconds: a finite number >= 0
+positive_duration_s = positive         # seconds: a finite number > 0 (a timeout, a window)
+rate_hz = positive                     # a rate: a finite number > 0
+system_id = integer(1, 255)            # a MAVLink system or component id
+
+
+def id_list(text: str) -> tuple[str, ...]:
+    """``ID,ID,...``: one or more vehicle ids (key chunks), none twice."""
+    from interfaces.ids import id_problem
+
+    ids = tuple(v.strip() for v in text.split(","))
+    if not text.strip() or not all(ids):
+        raise _wrong("a comma-separated list of ids, none empty", repr(text))
+    for vid in ids:
+        problem = id_problem(vid)
+        if problem:
+            raise _wrong(f"ids that are key chunks (id {vid!r}: {problem})", repr(text))
+    twice = sorted({v for v in ids if ids.count(v) > 1})
+    if twice:
+        raise _wrong(f"ids named once each ({', '.join(twice)} twice)", repr(text))
+    return ids
+
+
+def key_value(text: str) -> tuple[str, str]:
+    """``KEY=VALUE`` (a non-empty key)."""
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise _wrong("KEY=VALUE", repr(text))
+    return key, value
 
 
 def key_expression(text: str) -> str:
@@ -72,5 +146,5 @@ def module_factory(text: str) -> str:
     """``MODULE:FACTORY`` (an importable module, then a name in it); checked for shape only."""
     module, sep, name = text.partition(":")
     if not sep or not module or not name.isidentifier() or not all(p.isidentifier() for p in module.split(".")):
-        raise argparse.ArgumentTypeError(f"{text!r}: expected MODULE:FACTORY, e.g. my_robots.plant:make")
+        raise _wrong("MODULE:FACTORY, e.g. my_robots.plant:make", repr(text))
     return text

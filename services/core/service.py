@@ -18,8 +18,8 @@ import logging
 import os
 import signal
 import socket
-import sys
 import threading
+from dataclasses import dataclass
 from typing import Callable, TypeVar
 
 import zenoh
@@ -28,10 +28,11 @@ from interfaces.codec import RejectCounter
 from interfaces.keys import Keys
 from interfaces.messages import Clock, Health
 from interfaces.session import (
-    Publisher, add_session_args, keys_from_args, open_session, session_config_from_args,
+    Publisher, SessionConfig, add_session_args, keys_from_args, open_session, session_config_from_args,
     subscribe_typed,
 )
 
+from services.core.args import UsageError, positive_duration_s
 from services.core.clock import ClockSource, SimClock, Tick, TickTimer, WallClock  # noqa: F401 (re-exported)
 from services.core.clock_check import CLOCK_OWNER_SERVICE, ClockGate  # noqa: F401 (ClockGate re-exported)
 from services.core.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE  # noqa: F401 (re-exported)
@@ -47,29 +48,40 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sim-time", action="store_true",
                         help="follow the plant's simulated clock (rates and timeouts in sim time)")
     parser.add_argument("--instance", default=None, help="instance name (default host-pid)")
-    parser.add_argument("--stamp-tolerance", type=_tolerance_arg, default=DEFAULT_FUTURE_TOLERANCE_S,
+    parser.add_argument("--stamp-tolerance", type=positive_duration_s, default=DEFAULT_FUTURE_TOLERANCE_S,
                         metavar="S", help="reject a pose or command stamped more than S seconds ahead "
                         f"of this service's clock (default {DEFAULT_FUTURE_TOLERANCE_S})")
 
 
-def _tolerance_arg(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--stamp-tolerance = {text!r}: not a number") from None
-    if not value > 0.0:  # also rejects NaN
-        raise argparse.ArgumentTypeError(f"--stamp-tolerance = {text}: must be > 0")
-    return value
+@dataclass(frozen=True)
+class ServiceOptions:
+    """What every service takes from its command line (:func:`add_common_args`), built once."""
+
+    session: SessionConfig
+    keys: Keys
+    instance: str | None = None  # None: host-pid
+    sim_time: bool = False       # follow the plant's Clock
+    stamp_tolerance_s: float = DEFAULT_FUTURE_TOLERANCE_S
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace, *, prefix: str | None = None) -> "ServiceOptions":
+        """``prefix``: the one a command decided (a replay: its recording's) where ``--prefix`` is
+        not given; the system is found under it as under ``--prefix``."""
+        if prefix is not None and getattr(args, "prefix", None) is None:
+            args = argparse.Namespace(**{**vars(args), "prefix": prefix, "_lbcs_target": None})
+        return cls(session=session_config_from_args(args), keys=keys_from_args(args),
+                   instance=getattr(args, "instance", None), sim_time=bool(getattr(args, "sim_time", False)),
+                   stamp_tolerance_s=getattr(args, "stamp_tolerance", DEFAULT_FUTURE_TOLERANCE_S))
 
 
 class Service:
     """Scoped lifecycle of one service process. Use as ``with Service(...) as svc: ...``."""
 
-    def __init__(self, name: str, args: argparse.Namespace) -> None:
+    def __init__(self, name: str, options: ServiceOptions) -> None:
         self.name = name
-        self.args = args
-        self.instance = args.instance or f"{socket.gethostname()}-{os.getpid()}"
-        self.keys: Keys = keys_from_args(args)
+        self.options = options
+        self.instance = options.instance or f"{socket.gethostname()}-{os.getpid()}"
+        self.keys: Keys = options.keys
         self.stop = threading.Event()
         self.rejects = RejectCounter(logging.getLogger(f"lbcs.{name}"))
         self.received = 0
@@ -96,11 +108,11 @@ class Service:
     def __enter__(self) -> "Service":
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._on_signal)
-        self._session = open_session(session_config_from_args(self.args))
+        self._session = open_session(self.options.session)
         self._cleanup.append(self._session.close)
         token = self.session.liveliness().declare_token(self.keys.alive(self.name, self.instance))
         self._cleanup.append(token.undeclare)
-        if self.args.sim_time:
+        if self.options.sim_time:
             self.clock = self._follow_clock()
         self._health_pub = Publisher(self.session, self.keys.health(self.name), Health)
         self.announce("pub", self.keys.health(self.name))
@@ -111,8 +123,8 @@ class Service:
     def __exit__(self, exc_type, exc, tb) -> bool:
         self.state = "stopping"
         self.stop.set()
-        if isinstance(exc, SystemExit) and isinstance(exc.code, str):
-            print(exc.code, file=sys.stderr)  # a usage error found once the mission was known
+        if isinstance(exc, UsageError):  # found once the mission was known: services.cli prints it
+            self.log.error("%s", exc)
         elif exc is not None and not isinstance(exc, (KeyboardInterrupt, SystemExit)):
             self.log.error("%s failed: %s", self.name, exc, exc_info=(exc_type, exc, tb))
         for hook in self._stop_hooks:  # e.g. zero velocity, flush recordings
@@ -279,7 +291,7 @@ class Service:
             return 20.0 if speedup < 1e-6 else speedup
 
         return VehicleInput(ids, self.keys, self.rejects, now_ns,
-                            getattr(self.args, "stamp_tolerance", DEFAULT_FUTURE_TOLERANCE_S), rate)
+                            self.options.stamp_tolerance_s, rate)
 
     def wait_clock(self, timeout_s: float = 30.0) -> bool:
         """With --sim-time, wait for the first Clock message; True at once on wall time."""

@@ -91,15 +91,16 @@ class PlantPort:
     @classmethod
     def for_mission(cls, svc: Service, scenario: Any, ids: tuple[str, ...], *, now_ns: Callable[[], int],
                     pose_form: str = "batch", command_timeout_s: float | None = None,
-                    latency: LatencyLog | None = None, clock_rate: Callable[[], float] = lambda: 1.0) -> PlantPort:
+                    latency: LatencyLog | None = None, clock_rate: Callable[[], float] = lambda: 1.0,
+                    stamp_tolerance_s: float | None = None) -> PlantPort:
         """The port of vehicles ``ids`` of ``scenario``'s mission: its vehicles and limits, its
         ``live.command_timeout_s`` unless ``command_timeout_s`` is given, the service's
-        ``--stamp-tolerance``."""
+        ``--stamp-tolerance`` (None: the default)."""
         g = scenario.geometry
         timeout = scenario.live.command_timeout_s if command_timeout_s is None else command_timeout_s
         return cls(svc, scenario.vehicle_ids, ids, now_ns=now_ns, command_timeout_s=timeout, v_max_m_s=g.v_max,
                    w_max_rad_s=g.w_max, pose_form=pose_form, latency=latency, clock_rate=clock_rate,
-                   stamp_tolerance_s=getattr(svc.args, "stamp_tolerance", None))
+                   stamp_tolerance_s=stamp_tolerance_s)
 
     @property
     def clamped(self) -> int:

@@ -57,6 +57,7 @@ class DriverOptions:
     silence: tuple[tuple[int, float], ...] = ()  # (index into ids, from time s): poses withheld
     follow_clock: bool = False    # a backend in its own time under simulated time another plant
     #                               owns (the MAVLink bridge with --sim-time): the port's clock is it
+    stamp_tolerance_s: float | None = None  # --stamp-tolerance (None: the port's default)
 
 
 class _OwnSimTime:
@@ -127,7 +128,8 @@ class Driver:
             svc.clock = _OwnSimTime(self)
         self.port = PlantPort.for_mission(svc, scenario, tuple(backend.ids), now_ns=self.now_ns,
                                           pose_form=pose_form, command_timeout_s=command_timeout_s,
-                                          latency=latency, clock_rate=self.clock_rate)
+                                          latency=latency, clock_rate=self.clock_rate,
+                                          stamp_tolerance_s=options.stamp_tolerance_s)
 
     # -- set-up --------------------------------------------------------------------------------
     def resume(self, poses: list[Pose]) -> None:

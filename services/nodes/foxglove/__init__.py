@@ -98,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
     except ImportError as exc:
         print(f"lbcs foxglove: the Foxglove SDK is not installed ({exc}); pip install foxglove-sdk", file=sys.stderr)
         return 2
-    from services.core.service import EXIT_OK, EXIT_USAGE, Service
+    from services.core.service import EXIT_OK, EXIT_USAGE, Service, ServiceOptions
     from services.nodes.foxglove.subprotocol import SubprotocolPort
 
     if args.nice:
@@ -117,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     try:
         code = EXIT_OK
-        with Service("foxglove", args) as svc:
+        with Service("foxglove", ServiceOptions.from_args(args)) as svc:
             code = _serve(svc, server, public, context, args)
     finally:
         public.close()

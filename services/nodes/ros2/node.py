@@ -218,7 +218,7 @@ class Ros2Node:
             for i, payload in zip(due.cmd_idx.tolist(), payloads):
                 self.cmd[i].put(payload)
             count += len(payloads)
-        if due.clock_ns is not None and self.svc.args.sim_time:
+        if due.clock_ns is not None and self.svc.options.sim_time:
             self.clock.put(self.codec.serialize(self.codec.clock(due.clock_ns), CLOCK))
             count += 1
         return count
@@ -261,7 +261,7 @@ class Ros2Node:
 
 def run(args: argparse.Namespace) -> int:
     from services.core.mission_client import fetch_mission
-    from services.core.service import Service
+    from services.core.service import Service, ServiceOptions
 
     try:
         namespace = args.ros_namespace
@@ -278,7 +278,7 @@ def run(args: argparse.Namespace) -> int:
                             session_config_from_args(args).connect)
     if side.note:
         print(f"lbcs ros2: {side.note}", file=sys.stderr, flush=True)
-    with Service("ros2", args) as svc:
+    with Service("ros2", ServiceOptions.from_args(args)) as svc:
         got = fetch_mission(svc.session, svc.keys, svc.stop, args.mission_timeout)
         if got is None:
             return EXIT_FAILED if not svc.stop.is_set() else EXIT_OK
