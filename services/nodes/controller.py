@@ -30,7 +30,7 @@ import math
 import sys
 import threading
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -45,10 +45,11 @@ from lbcs_control.loop import SwitchedController, TickResult
 from lbcs_control.safety import SafetyFilter, SafetyResult
 from sim_plant.from_scenario import make_controller, safety_limits
 
+from services.core.args import duration_s, finite, integer, non_negative, positive_duration_s
 from services.core.live_params import LiveParams, ParamDesk, Prepared, SwarmNow, law_problem
 from services.core.mission_client import fetch_mission
 from services.core.roles import PLANT_SERVICES
-from services.core.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, TickTimer, add_common_args
+from services.core.service import EXIT_FAILED, EXIT_OK, Service, ServiceOptions, TickTimer, add_common_args
 from services.core.timing import SlackCollector, raise_thread_priority
 from services.core.link_watch import (
     LINK_OWNER_SERVICE, LINK_REPORT_MAX_AGE_S, LinkOwners, LinkWatch, not_controlled_reason,
@@ -180,13 +181,6 @@ class PoseTable:
         return True
 
 
-def _offset_arg(text: str) -> float:
-    value = float(text)
-    if not (math.isfinite(value) and value >= 0.0):
-        raise argparse.ArgumentTypeError(f"--tick-offset-ms = {text}: must be a finite number >= 0")
-    return value
-
-
 class ArrivalLag:
     """Recent pose arrival lags (receipt minus stamp, wall ns) -> the tick offset to use.
 
@@ -211,25 +205,48 @@ class ArrivalLag:
         return int(min(max(lag + self.MARGIN_NS, self.MARGIN_NS), period_ns // 2))
 
 
+@dataclass(frozen=True)
+class ControllerOptions:
+    """``lbcs controller``'s options, built once from the command line (None: the mission's)."""
+
+    rate_hz: float | None = None
+    pose_timeout_s: float | None = None
+    form: str | None = None
+    lockstep: bool = False
+    tick_offset_ms: float | None = None  # None: adaptive
+    rt_priority: int = 0
+    mission_timeout_s: float = 60.0
+    command_timeout_s: float | None = None
+    safety_filter: bool = True
+    sim_time: bool = False
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> "ControllerOptions":
+        return cls(rate_hz=args.rate_hz, pose_timeout_s=args.pose_timeout, form=args.form, lockstep=args.lockstep,
+                   tick_offset_ms=args.tick_offset_ms, rt_priority=args.rt_priority,
+                   mission_timeout_s=args.mission_timeout, command_timeout_s=args.command_timeout,
+                   safety_filter=not args.no_safety_filter, sim_time=args.sim_time)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_common_args(parser)
-    parser.add_argument("--rate-hz", type=float, default=None,
+    parser.add_argument("--rate-hz", type=finite(0.1, 1000.0), default=None,
                         help="tick rate (default: the mission's live.controller_rate_hz)")
-    parser.add_argument("--pose-timeout", type=float, default=None, metavar="S",
+    parser.add_argument("--pose-timeout", type=positive_duration_s, default=None, metavar="S",
                         help="pose age beyond which a vehicle is held (default: the mission's)")
     parser.add_argument("--form", choices=["paper", "exact"], default=None)
     parser.add_argument("--lockstep", action="store_true",
                         help="wait (bounded) for every pose due at each tick: reproducible runs")
-    parser.add_argument("--tick-offset-ms", type=_offset_arg, default=None, metavar="MS",
+    parser.add_argument("--tick-offset-ms", type=non_negative, default=None, metavar="MS",
                         help="wall time only: tick this long after each grid instant, when the poses "
                              "the plant published on the same grid have arrived (default: adaptive, "
                              "the 99th percentile of pose arrival lags + 0.5 ms, within 0.5 ms and "
                              "half a period)")
-    parser.add_argument("--rt-priority", type=int, default=0, metavar="P",
+    parser.add_argument("--rt-priority", type=integer(0, 99), default=0, metavar="P",
                         help="run the tick thread under SCHED_FIFO at priority P (1-99, needs the "
                              "privilege): other processes no longer delay its ticks (default 0: off)")
-    parser.add_argument("--mission-timeout", type=float, default=60.0, metavar="S")
-    parser.add_argument("--command-timeout", type=_timeout_arg, default=None, metavar="S",
+    parser.add_argument("--mission-timeout", type=duration_s, default=60.0, metavar="S")
+    parser.add_argument("--command-timeout", type=finite(0.0, 3600.0, lo_open=True), default=None, metavar="S",
                         help="safety layer: the longest a vehicle keeps a command without a new one "
                              "(a rover's GUID_TIMEOUT). The layer assumes the largest of this, the "
                              "mission's live.command_timeout_s (the plant's and bridge's own timeout) "
@@ -239,31 +256,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "status and summary then says so): for studies of the law itself")
 
 
-def _timeout_arg(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not (math.isfinite(value) and 0.0 < value <= 3600.0):
-        raise argparse.ArgumentTypeError(f"--command-timeout = {text}: must be a number of seconds in (0, 3600]")
-    return value
-
-
 def run(args: argparse.Namespace) -> int:
-    if args.rate_hz is not None and not 0.1 <= args.rate_hz <= 1000.0:
-        print(f"error: --rate-hz = {args.rate_hz}: must be within 0.1..1000", file=sys.stderr)
-        return EXIT_USAGE
-    if not 0 <= args.rt_priority <= 99:
-        print(f"error: --rt-priority = {args.rt_priority}: must be within 0..99", file=sys.stderr)
-        return EXIT_USAGE
-    with Service("controller", args) as svc:
-        got = fetch_mission(svc.session, svc.keys, svc.stop, args.mission_timeout)
+    options = ControllerOptions.from_args(args)
+    with Service("controller", ServiceOptions.from_args(args)) as svc:
+        got = fetch_mission(svc.session, svc.keys, svc.stop, options.mission_timeout_s)
         if got is None:
             if svc.stop.is_set():
                 return EXIT_OK
-            svc.log.error("no mission answered on %s within %.0f s", svc.keys.mission, args.mission_timeout)
+            svc.log.error("no mission answered on %s within %.0f s", svc.keys.mission, options.mission_timeout_s)
             return EXIT_FAILED
-        node = ControllerNode(svc, *got, args)
+        node = ControllerNode(svc, *got, options)
         return node.run()
     return EXIT_FAILED
 
@@ -281,21 +283,21 @@ def sanitise(res: TickResult, v_max: float, w_max: float) -> tuple[TickResult, n
 
 
 class ControllerNode:
-    def __init__(self, svc: Service, mission: Mission, scenario: Scenario, args: argparse.Namespace) -> None:
-        self.svc, self.mission, self.scenario = svc, mission, scenario
+    def __init__(self, svc: Service, mission: Mission, scenario: Scenario, options: ControllerOptions) -> None:
+        self.svc, self.mission, self.scenario, self.options = svc, mission, scenario, options
         live = scenario.live
-        self.rate_hz = args.rate_hz or live.controller_rate_hz
-        self.pose_timeout_ns = round(1e9 * (args.pose_timeout or live.pose_timeout_s))
+        self.rate_hz = options.rate_hz or live.controller_rate_hz
+        self.pose_timeout_ns = round(1e9 * (options.pose_timeout_s or live.pose_timeout_s))
         self.pose_ns = round(1e9 / live.plant_rate_hz)
-        self.lockstep = args.lockstep
-        self.tick_offset_ms = args.tick_offset_ms  # None: adaptive
+        self.lockstep = options.lockstep
+        self.tick_offset_ms = options.tick_offset_ms  # None: adaptive
         self.lag = ArrivalLag()
         self.lockstep_timeout_s = 5.0
         self.lockstep_timeouts = 0
         self.ids = scenario.vehicle_ids
-        self.ctrl: SwitchedController = make_controller(scenario, form=args.form)
+        self.ctrl: SwitchedController = make_controller(scenario, form=options.form)
         self.v_max, self.w_max = scenario.geometry.v_max, scenario.geometry.w_max
-        self.safety = None if args.no_safety_filter else self._make_safety(scenario, args)
+        self.safety = self._make_safety(scenario, options) if options.safety_filter else None
         self.poses = PoseTable(self.ids)
         self.inputs = svc.vehicle_input(self.ids)
         self.invalid_outputs = 0
@@ -325,16 +327,16 @@ class ControllerNode:
         svc.on_stop(self._hold_all)
         svc.watch_peers(self._on_peer)
         # lbcs param: changes checked on arrival, applied at the next tick boundary, recorded.
-        self.params = ParamDesk(LiveParams(scenario, args.form), mission.mission_id, self._law_check)
+        self.params = ParamDesk(LiveParams(scenario, options.form), mission.mission_id, self._law_check)
         self._param_pub = svc.publisher(svc.keys.param, ParamChange)
         svc.queryable(svc.keys.param_set, self._on_param_set)
         svc.queryable(svc.keys.param_get, self._on_param_get)
         svc.on_stop(self._refuse_queued_params)
 
-    def _make_safety(self, scenario: Scenario, args: argparse.Namespace) -> SafetyFilter:
+    def _make_safety(self, scenario: Scenario, options: ControllerOptions) -> SafetyFilter:
         # a vehicle stops on whichever timeout comes later: the plant's or bridge's own
         # (live.command_timeout_s, the controller silent) or the vehicle's (GUID_TIMEOUT: a radio cut)
-        blind = max(args.command_timeout or 0.0, scenario.live.command_timeout_s)
+        blind = max(options.command_timeout_s or 0.0, scenario.live.command_timeout_s)
         limits = safety_limits(scenario, blind_s=blind)
         # the ring of commands sent must reach back over the lag and the oldest pose still used
         history = math.ceil((limits.lag_s + self.pose_timeout_ns * 1e-9) * self.rate_hz) + 4
@@ -484,11 +486,11 @@ class ControllerNode:
             svc.log.warning("no mission status within %.0f s: starting at subsystem %d",
                             RESUME_WAIT_S, self.ctrl.switching.p)
         # Simulated time: ticks exactly on the grid (what the offline sampled simulator does).
-        adaptive = not svc.args.sim_time and self.tick_offset_ms is None
-        offset_ns = 0 if svc.args.sim_time else round((self.tick_offset_ms or 3.0) * 1e6)
+        adaptive = not self.options.sim_time and self.tick_offset_ms is None
+        offset_ns = 0 if self.options.sim_time else round((self.tick_offset_ms or 3.0) * 1e6)
         timer = TickTimer(svc.clock, round(1e9 / self.rate_hz), offset_ns)
-        if svc.args.rt_priority:
-            why = raise_thread_priority(svc.args.rt_priority)
+        if self.options.rt_priority:
+            why = raise_thread_priority(self.options.rt_priority)
             if why is not None:
                 svc.log.warning("%s: the tick thread keeps the normal priority", why)
         svc.running()
@@ -527,7 +529,7 @@ class ControllerNode:
                     svc.log.warning("lockstep: poses due at %.3f s missing after %.1f s; ticking "
                                     "with older ones (%d so far)", due * 1e-9,
                                     self.lockstep_timeout_s, self.lockstep_timeouts)
-            elif svc.args.sim_time and self._was_fresh.any():
+            elif self.options.sim_time and self._was_fresh.any():
                 self._grace(tick.scheduled_ns)
             self._do_tick(tick, timer.missed)
             svc.beat()
