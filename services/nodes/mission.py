@@ -25,7 +25,6 @@ import argparse
 import hashlib
 import json
 import math
-import sys
 import threading
 import time
 from dataclasses import dataclass, fields, replace
@@ -41,12 +40,13 @@ from interfaces.scenario import Scenario, ScenarioError, load_scenario, scenario
 from sim_plant.analysis.arrival import judge_arrival, scenario_arrival_radius_m
 from sim_plant.analysis.metrics import min_pair_distance
 
+from services.core.args import UsageError, non_negative, positive_duration_s, probability
 from services.core.live_params import LiveParams, ParamError, decode_value
 from services.mavlink.reboot_watch import RebootWatch
 from services.core.roles import PLANT_SERVICES
 from services.nodes.mission_state import MissionState, load_state, save_state
 from services.nodes.relay import ImpairmentRelay
-from services.core.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, add_common_args
+from services.core.service import EXIT_FAILED, EXIT_OK, Service, ServiceOptions, add_common_args
 from services.core.link_watch import (
     LINK_OWNER_SERVICE, LINK_REPORT_MAX_AGE_S, LinkOwners, LinkWatch, not_controlled_reason,
 )
@@ -60,17 +60,42 @@ VEHICLE_LOST_S = 5.0
 
 
 
+@dataclass(frozen=True)
+class MissionOptions:
+    """``lbcs mission``'s options, built once from the command line (None: the scenario's)."""
+
+    scenario_path: str
+    mission_id: str | None = None
+    xi: float | None = None
+    pos_sigma_m: float | None = None
+    heading_sigma_rad: float | None = None
+    delay_ms: float | None = None
+    jitter_ms: float | None = None
+    drop_prob: float | None = None
+    t_limit_s: float | None = None
+    exit_on_end: bool = False
+    state_file: str | None = None
+    sim_time: bool = False
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> "MissionOptions":
+        return cls(scenario_path=args.scenario, mission_id=args.mission_id, xi=args.xi, pos_sigma_m=args.pos_sigma,
+                   heading_sigma_rad=args.heading_sigma, delay_ms=args.delay_ms, jitter_ms=args.jitter_ms,
+                   drop_prob=args.drop, t_limit_s=args.t_limit, exit_on_end=args.exit_on_end,
+                   state_file=args.state_file, sim_time=args.sim_time)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scenario", help="scenario TOML file")
     add_common_args(parser)
     parser.add_argument("--mission-id", default=None)
-    parser.add_argument("--xi", type=float, default=None, help="paper noise level (overrides the file)")
-    parser.add_argument("--pos-sigma", type=float, default=None, metavar="M")
-    parser.add_argument("--heading-sigma", type=float, default=None, metavar="RAD")
-    parser.add_argument("--delay-ms", type=float, default=None)
-    parser.add_argument("--jitter-ms", type=float, default=None)
-    parser.add_argument("--drop", type=float, default=None, metavar="P", help="pose drop probability")
-    parser.add_argument("--t-limit", type=float, default=None, metavar="S",
+    parser.add_argument("--xi", type=probability, default=None, help="paper noise level (overrides the file)")
+    parser.add_argument("--pos-sigma", type=non_negative, default=None, metavar="M")
+    parser.add_argument("--heading-sigma", type=non_negative, default=None, metavar="RAD")
+    parser.add_argument("--delay-ms", type=non_negative, default=None)
+    parser.add_argument("--jitter-ms", type=non_negative, default=None)
+    parser.add_argument("--drop", type=probability, default=None, metavar="P", help="pose drop probability")
+    parser.add_argument("--t-limit", type=positive_duration_s, default=None, metavar="S",
                         help="fail the mission after this much mission time (default live.t_limit_s "
                              "or simulation.t_end)")
     parser.add_argument("--exit-on-end", action="store_true", help="exit once the mission has ended")
@@ -80,33 +105,33 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "with the same mission (lbcs up gives LOG_DIR/mission-state.json; default: none)")
 
 
-def impairment_from_args(scenario: Scenario, args: argparse.Namespace) -> Impairment:
+def impairment_from(scenario: Scenario, options: MissionOptions) -> Impairment:
+    """The starting impairment: each field from the command line, else the scenario's."""
     imp, noise = scenario.impairment, scenario.noise
 
     def pick(cli, default):
         return default if cli is None else cli
 
     return Impairment(
-        seq=0, stamp_ns=0, xi=pick(args.xi, noise.xi), xi_seed=noise.seed,
-        pos_sigma_m=pick(args.pos_sigma, imp.pos_sigma_m),
-        heading_sigma_rad=pick(args.heading_sigma, imp.heading_sigma_rad),
-        delay_ms=pick(args.delay_ms, imp.delay_ms), jitter_ms=pick(args.jitter_ms, imp.jitter_ms),
-        drop_prob=pick(args.drop, imp.drop_prob), seed=imp.seed)
+        seq=0, stamp_ns=0, xi=pick(options.xi, noise.xi), xi_seed=noise.seed,
+        pos_sigma_m=pick(options.pos_sigma_m, imp.pos_sigma_m),
+        heading_sigma_rad=pick(options.heading_sigma_rad, imp.heading_sigma_rad),
+        delay_ms=pick(options.delay_ms, imp.delay_ms), jitter_ms=pick(options.jitter_ms, imp.jitter_ms),
+        drop_prob=pick(options.drop_prob, imp.drop_prob), seed=imp.seed)
 
 
 def run(args: argparse.Namespace) -> int:
+    options = MissionOptions.from_args(args)
     try:
-        scenario = load_scenario(args.scenario)
+        scenario = load_scenario(options.scenario_path)
     except ScenarioError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    impairment = impairment_from_args(scenario, args)
+        raise UsageError("", str(exc)) from None
+    impairment = impairment_from(scenario, options)
     check = try_decode(Impairment, encode(impairment))  # the same validation as on the wire
     if check.msg is None:
-        print(f"error: impairment {check.reason}", file=sys.stderr)
-        return EXIT_USAGE
-    with Service("mission", args) as svc:
-        return MissionNode(svc, scenario, impairment, args).run()
+        raise UsageError("", f"impairment {check.reason}")
+    with Service("mission", ServiceOptions.from_args(args)) as svc:
+        return MissionNode(svc, scenario, impairment, options).run()
     return EXIT_FAILED
 
 
@@ -187,17 +212,17 @@ class SilenceTracker:
 
 class MissionNode:
     def __init__(self, svc: Service, scenario: Scenario, impairment: Impairment,
-                 args: argparse.Namespace) -> None:
-        self.svc, self.scenario, self.args = svc, scenario, args
+                 options: MissionOptions) -> None:
+        self.svc, self.scenario, self.options = svc, scenario, options
         self.ids = scenario.vehicle_ids
         self.index = {v: i for i, v in enumerate(self.ids)}
-        self.start_ns = 0 if args.sim_time else time.time_ns()
+        self.start_ns = 0 if options.sim_time else time.time_ns()
         # Deterministic: a restarted mission service carries on the same mission.
-        mission_id = args.mission_id or mission_id_for(scenario)
+        mission_id = options.mission_id or mission_id_for(scenario)
         self.mission = Mission(seq=0, stamp_ns=self.start_ns, mission_id=mission_id,
                                scenario=scenario_to_dict(scenario))
         self._mission_payload = encode(self.mission)
-        self.t_limit_s = args.t_limit or scenario.live.t_limit_s or scenario.simulation.t_end
+        self.t_limit_s = options.t_limit_s or scenario.live.t_limit_s or scenario.simulation.t_end
         self.arrival_radius_m = scenario_arrival_radius_m(scenario)
         self._law = LiveParams(scenario)  # the law's parameters as the controller changed them
         self.progress = Progress()
@@ -240,8 +265,8 @@ class MissionNode:
         svc.watch_peers(self._on_peer)
         self.restarts = 0
         self.carried_over: list[str] = []
-        if args.state_file:
-            self._resume_state(args.state_file)
+        if options.state_file:
+            self._resume_state(options.state_file)
 
     # -- what a restart carries over ------------------------------------------------------------
     def _resume_state(self, path: str) -> None:
@@ -274,7 +299,7 @@ class MissionNode:
         self._checkpoint()
 
     def _checkpoint(self) -> None:
-        path = self.args.state_file
+        path = self.options.state_file
         if not path:
             return
         p = self.progress
@@ -501,7 +526,7 @@ class MissionNode:
                 next_slow = now + 1.0
             if self.state != "running":
                 ended_at = ended_at or now
-                if self.args.exit_on_end and now - ended_at > 0.5:
+                if self.options.exit_on_end and now - ended_at > 0.5:
                     break
         return EXIT_OK if self.state in ("running", "succeeded", "aborted") else EXIT_FAILED
 
