@@ -24,11 +24,34 @@ import json
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
+from services.core.args import UsageError, integer, key_expression
 from services.core.exit_codes import EXIT_FAILED, EXIT_OK, EXIT_USAGE
 from services.core.timing import RateMeter
 FIFO_CAPACITY = 200_000  # samples held per subscriber before Zenoh's receive thread waits (back-pressure)
+
+
+@dataclass(frozen=True)
+class RecorderOptions:
+    """``lbcs record``'s options, built once from the command line."""
+
+    out: Path
+    keys: tuple[str, ...] | None = None  # None: the prefix's every key
+    scenario_meta: str | None = None
+    compression: str = "zstd"
+    encoding: str = "json"
+    chunk_kib: int = 256
+    foxglove: bool = True
+    mission_query: bool = True
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> "RecorderOptions":
+        return cls(out=args.out or Path(time.strftime("lbcs-%Y%m%d-%H%M%S.mcap")),
+                   keys=tuple(args.keys) if args.keys else None, scenario_meta=args.scenario_meta,
+                   compression=args.compression, encoding=args.encoding, chunk_kib=args.chunk_kib,
+                   foxglove=not args.no_foxglove, mission_query=not args.no_mission_query)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -36,7 +59,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("--out", type=Path, default=None, metavar="FILE",
                         help="output file (default lbcs-YYYYmmdd-HHMMSS.mcap)")
-    parser.add_argument("--keys", action="append", default=None, metavar="EXPR",
+    parser.add_argument("--keys", action="append", default=None, metavar="EXPR", type=key_expression,
                         help="key expression to record (repeatable; default {prefix}/**)")
     parser.add_argument("--scenario-meta", default=None, metavar="SCENARIO",
                         help="scenario TOML file to store in the recording's metadata")
@@ -44,7 +67,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--encoding", choices=["json", "msgpack"], default="json",
                         help="how bus messages are stored: json (default; Foxglove shows and plots every "
                              "channel, converted back to the exact msgpack bytes on replay) or msgpack (raw bytes)")
-    parser.add_argument("--chunk-kib", type=int, default=256, help="chunk size, KiB (default 256)")
+    parser.add_argument("--chunk-kib", type=integer(1, 1 << 20), default=256,
+                        help="chunk size, KiB (default 256)")
     parser.add_argument("--no-foxglove", action="store_true",
                         help="do not write the derived /scene and /plot/* JSON channels")
     parser.add_argument("--no-mission-query", action="store_true",
@@ -101,31 +125,30 @@ def run(args: argparse.Namespace) -> int:
     from interfaces.scenario import ScenarioError, load_scenario, scenario_to_dict
     from interfaces.session import keys_from_args
 
-    from services.core.service import Service
+    from services.core.service import Service, ServiceOptions
 
-    out = args.out or Path(time.strftime("lbcs-%Y%m%d-%H%M%S.mcap"))
+    options = RecorderOptions.from_args(args)
+    out = options.out
     scenario = None
-    if args.scenario_meta:
+    if options.scenario_meta:
         try:
-            scenario = scenario_to_dict(load_scenario(args.scenario_meta))
+            scenario = scenario_to_dict(load_scenario(options.scenario_meta))
         except ScenarioError as exc:
-            print(f"lbcs record: error: {exc}", file=sys.stderr)
-            return EXIT_USAGE
+            raise UsageError("--scenario-meta", str(exc)) from None
     from services.core.out_paths import check_outputs
 
     if not check_outputs("record", (out, "--out", False)):
         return EXIT_USAGE
     keys = keys_from_args(args)
-    exprs = args.keys or [keys.everything]
+    exprs = list(options.keys or [keys.everything])
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
-        recorder = McapRecorder(out, prefix=keys.prefix, scenario=scenario, compression=args.compression,
-                                chunk_size=args.chunk_kib * 1024, foxglove=not args.no_foxglove,
-                                encoding=args.encoding,
+        recorder = McapRecorder(out, prefix=keys.prefix, scenario=scenario, compression=options.compression,
+                                chunk_size=options.chunk_kib * 1024, foxglove=options.foxglove,
+                                encoding=options.encoding,
                                 metadata={"keys": json.dumps(exprs)})
     except OSError as exc:
-        print(f"lbcs record: error: cannot write {out}: {exc.strerror or exc}", file=sys.stderr)
-        return EXIT_USAGE
+        raise UsageError("--out", f"cannot write {out}: {exc.strerror or exc}") from None
     writer = WriterThread(recorder)
     counts_lock = threading.Lock()
     received = [0]
@@ -147,7 +170,7 @@ def run(args: argparse.Namespace) -> int:
         writer.stop()
         recorder.close()
 
-    with Service("recorder", args) as svc:
+    with Service("recorder", ServiceOptions.from_args(args)) as svc:
         svc.on_stop(finish)
         import zenoh
 
@@ -178,7 +201,7 @@ def run(args: argparse.Namespace) -> int:
 
         sync = declare_sync_queryable(svc.session, keys.prefix, "recorder", lambda: f"received {received[0]}")
         subs.append(sync)  # undeclared with the subscribers
-        if not args.no_mission_query and any(_covers(e, keys.mission) for e in exprs):
+        if options.mission_query and any(_covers(e, keys.mission) for e in exprs):
             threading.Thread(target=_query_mission, args=(svc, push, received, counts_lock, closed),
                              daemon=True).start()
         svc.running()
