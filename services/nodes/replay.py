@@ -35,9 +35,11 @@ import sys
 import threading
 import time
 import warnings
-from dataclasses import replace
+from dataclasses import dataclass, replace
+from typing import NoReturn
 
-from services.core.exit_codes import EXIT_OK, EXIT_USAGE
+from services.core.args import UsageError
+from services.core.exit_codes import EXIT_OK
 from services.core.timing import sleep_until
 LOG = logging.getLogger("lbcs.replay")
 SYNC_CHUNK = "@sync"
@@ -62,24 +64,48 @@ def declare_sync_queryable(session, prefix: str, name: str, info=None):
     return session.declare_queryable(key, zenoh.handlers.Callback(answer, indirect=False))
 
 
+@dataclass(frozen=True)
+class ReplayOptions:
+    """``lbcs replay``'s options, built once from the command line."""
+
+    file: str
+    rate: float = 1.0
+    keys: tuple[str, ...] | None = None
+    start_s: float | None = None
+    end_s: float | None = None
+    loop: bool = False
+    spin_us: float = 500.0
+    wait_subscribers_s: float = 0.0
+    sync_timeout_s: float = 60.0
+    prefix: str | None = None  # None: the recorded keys as they are
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> "ReplayOptions":
+        if args.start is not None and args.end is not None and args.end <= args.start:
+            raise UsageError("--end", f"must be after --start = {args.start:g}, got {args.end:g}")
+        return cls(file=args.file, rate=args.rate, keys=tuple(args.keys) if args.keys else None,
+                   start_s=args.start, end_s=args.end, loop=args.loop, spin_us=args.spin_us,
+                   wait_subscribers_s=args.wait_subscribers, sync_timeout_s=args.sync_timeout, prefix=args.prefix)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from services.core.args import key_expression
+    from services.core.args import duration_s, finite, key_expression, non_negative, positive
     from services.core.service import add_common_args
 
     parser.add_argument("file", metavar="FILE", help="MCAP recording (lbcs record)")
-    parser.add_argument("--rate", type=float, default=1.0, help="speed factor (2 = twice as fast; default 1)")
+    parser.add_argument("--rate", type=positive, default=1.0, help="speed factor (2 = twice as fast; default 1)")
     parser.add_argument("--keys", action="append", default=None, metavar="EXPR", type=key_expression,
                         help="key expression(s) to replay, e.g. 'lbcs/default/plant/**' (repeatable; default all)")
-    parser.add_argument("--start", type=float, default=None, metavar="S",
+    parser.add_argument("--start", type=duration_s, default=None, metavar="S",
                         help="start at S seconds from the first recorded message")
-    parser.add_argument("--end", type=float, default=None, metavar="S",
+    parser.add_argument("--end", type=duration_s, default=None, metavar="S",
                         help="stop at S seconds from the first recorded message")
     parser.add_argument("--loop", action="store_true", help="start over at the end until interrupted")
-    parser.add_argument("--spin-us", type=float, default=500.0,
+    parser.add_argument("--spin-us", type=finite(0.0, 1e6), default=500.0,
                         help="busy-wait this long before each send for accuracy (default 500 us)")
-    parser.add_argument("--wait-subscribers", type=float, default=0.0, metavar="S",
+    parser.add_argument("--wait-subscribers", type=duration_s, default=0.0, metavar="S",
                         help="wait up to S seconds for a subscriber to match before starting (default 0)")
-    parser.add_argument("--sync-timeout", type=float, default=60.0, metavar="S",
+    parser.add_argument("--sync-timeout", type=non_negative, default=60.0, metavar="S",
                         help="at the end, wait up to S seconds for the subscribers that answer the sync query "
                              "to have received everything (default 60; 0 = do not wait)")
     add_common_args(parser)
@@ -112,63 +138,61 @@ def remap(key: str, source: str, target: str) -> str:
     return target + key[len(source):] if key.startswith(source + "/") else key
 
 
-def _error(msg: str) -> int:
-    print(f"lbcs replay: error: {msg}", file=sys.stderr)
-    return EXIT_USAGE
+def _error(msg: str) -> NoReturn:
+    raise UsageError("", msg)
 
 
 def run(args: argparse.Namespace) -> int:
     from interfaces.recording import RecordingError, read_messages
 
-    if not args.rate > 0 or args.rate != args.rate or args.rate == float("inf"):
-        return _error(f"--rate = {args.rate}: must be a finite number > 0")
-    if args.start is not None and args.end is not None and args.end <= args.start:
-        return _error(f"--end = {args.end} must be after --start = {args.start}")
-    if not args.sync_timeout >= 0 or args.sync_timeout == float("inf"):
-        return _error(f"--sync-timeout = {args.sync_timeout}: must be a finite number >= 0")
+    options = ReplayOptions.from_args(args)
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            first = next(iter(read_messages(args.file)), None)
+            first = next(iter(read_messages(options.file)), None)
             if first is None:
-                return _error(f"{args.file}: the recording holds no bus messages")
+                return _error(f"{options.file}: the recording holds no bus messages")
             t_first = first.log_time_ns
-            start_ns = None if args.start is None else t_first + round(args.start * 1e9)
-            end_ns = None if args.end is None else t_first + round(args.end * 1e9)
-            messages = list(read_messages(args.file, args.keys, start_ns, end_ns))
+            start_ns = None if options.start_s is None else t_first + round(options.start_s * 1e9)
+            end_ns = None if options.end_s is None else t_first + round(options.end_s * 1e9)
+            messages = list(read_messages(options.file, list(options.keys) if options.keys else None,
+                                          start_ns, end_ns))
         for w in caught[-1:]:
             LOG.warning("%s", w.message)
             print(f"lbcs replay: warning: {w.message}", file=sys.stderr)
     except RecordingError as exc:
         return _error(str(exc))
     except OSError as exc:
-        return _error(f"{args.file}: {exc.strerror or exc}")
+        return _error(f"{options.file}: {exc.strerror or exc}")
     if not messages:
         return _error("no messages match the selected keys and time range")
     from interfaces.recording import read_metadata
 
-    source = source_prefix(read_metadata(args.file), sorted({m.key for m in messages}))
-    if args.prefix is None:
-        args.prefix = source or "lbcs/default"
+    source = source_prefix(read_metadata(options.file), sorted({m.key for m in messages}))
+    target = options.prefix
+    if target is None:
+        target = source or "lbcs/default"
     elif source is None:
-        return _error(f"--prefix {args.prefix}: the recording's own prefix is unknown (no metadata, no "
-                      "typed key), so its keys cannot be moved")
-    elif source != args.prefix:
-        messages = [replace(m, key=remap(m.key, source, args.prefix)) for m in messages]
-        outside = sum(not m.key.startswith(args.prefix + "/") for m in messages)
-        LOG.info("keys moved from %s/... to %s/...%s", source, args.prefix,
+        raise UsageError("--prefix", f"{target}: the recording's own prefix is unknown (no metadata, no "
+                         "typed key), so its keys cannot be moved")
+    elif source != target:
+        messages = [replace(m, key=remap(m.key, source, target)) for m in messages]
+        outside = sum(not m.key.startswith(target + "/") for m in messages)
+        LOG.info("keys moved from %s/... to %s/...%s", source, target,
                  f" ({outside} messages outside {source}/ left as they are)" if outside else "")
-    return _replay(args, messages)
+    from services.core.service import ServiceOptions
+
+    return _replay(ServiceOptions.from_args(args, prefix=target), options, messages)
 
 
-def _replay(args: argparse.Namespace, messages) -> int:
+def _replay(service_options, options: ReplayOptions, messages) -> int:
     import zenoh
 
     from interfaces.session import MSGPACK_ENCODING
 
     from services.core.service import Service
 
-    with Service("replay", args) as svc:
+    with Service("replay", service_options) as svc:
         pubs: dict[str, zenoh.Publisher] = {}
         enc = zenoh.Encoding(MSGPACK_ENCODING)
         for m in messages:
@@ -192,23 +216,23 @@ def _replay(args: argparse.Namespace, messages) -> int:
 
         if any(m.key == svc.keys.mission for m in messages):
             svc.queryable(svc.keys.mission, answer)
-        if args.wait_subscribers > 0:
-            deadline = time.monotonic() + args.wait_subscribers
+        if options.wait_subscribers_s > 0:
+            deadline = time.monotonic() + options.wait_subscribers_s
             # zenoh's stub types matching_status as bool; at run time it is a MatchingStatus
             while not any(p.matching_status.matching for p in pubs.values()):  # type: ignore[attr-defined]
                 if time.monotonic() > deadline or svc.stop.wait(0.01):
-                    svc.log.warning("no subscriber after %.1f s: replaying anyway", args.wait_subscribers)
+                    svc.log.warning("no subscriber after %.1f s: replaying anyway", options.wait_subscribers_s)
                     break
             else:
                 svc.stop.wait(0.2)  # let the new route settle before the first put
         svc.running()
-        spin_ns = round(args.spin_us * 1e3)
+        spin_ns = round(options.spin_us * 1e3)
         t0 = messages[0].log_time_ns
         span_s = (messages[-1].log_time_ns - t0) * 1e-9
         svc.log.info("replaying %d messages on %d keys, %.2f s of recording at rate %g",
-                     len(messages), len(pubs), span_s, args.rate)
+                     len(messages), len(pubs), span_s, options.rate)
         sent, rounds = 0, 0
-        scale = 1.0 / args.rate
+        scale = 1.0 / options.rate
         while not svc.stop.is_set():
             wall0 = time.perf_counter_ns()
             for m in messages:
@@ -222,9 +246,9 @@ def _replay(args: argparse.Namespace, messages) -> int:
                 sent += 1
             rounds += 1
             svc.rate_hz = sent / max((time.perf_counter_ns() - wall0) * 1e-9, 1e-9)
-            if not args.loop:
+            if not options.loop:
                 break
-        synced = _final_sync(svc, args.sync_timeout) if args.sync_timeout > 0 and not svc.stop.is_set() else None
+        synced = _final_sync(svc, options.sync_timeout_s) if options.sync_timeout_s > 0 and not svc.stop.is_set() else None
         svc.log.info("replay done: %d messages sent in %d round(s)", sent, rounds)
         tail = "" if synced is None else (f", received by every one of {len(synced)} sync-aware subscriber(s)"
                                           if synced else ", no subscriber answered the sync query "
