@@ -16,14 +16,14 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Callable
 
 from interfaces.scenario import Scenario, ScenarioError, load_scenario
 
-from services.core.args import finite, module_factory, non_negative
+from services.core.args import UsageError, duration_s, finite, id_list, key_value, module_factory, non_negative
 from services.core.mission_client import fetch_last_poses, fetch_mission
-from services.core.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, Service, add_common_args
+from services.core.service import EXIT_FAILED, EXIT_OK, Service, ServiceOptions, add_common_args
 from services.plant.api import POSE_FORMS, BackendOptions, CommandSet, Restorable, make_backend, steps
 from services.plant.latency import LatencyLog
 from services.plant.port import served_indices
@@ -61,11 +61,38 @@ def silence_arg(text: str) -> tuple[str, float]:
         raise argparse.ArgumentTypeError(f"{text!r}: time {exc}") from None
 
 
-def key_value_arg(text: str) -> tuple[str, str]:
-    key, sep, value = text.partition("=")
-    if not sep or not key:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected KEY=VALUE")
-    return key, value
+@dataclass(frozen=True)
+class PlantOptions:
+    """``lbcs plant``'s (and ``lbcs bridge``'s) options, built once from the command line."""
+
+    backend: str = "swarm"
+    scenario_path: str | None = None     # None: ask the mission service
+    mission_timeout_s: float = 60.0
+    pose_form: str | None = None         # None: the backend's
+    command_timeout_s: float | None = None  # None: the mission's (or the backend's)
+    latency_out: str | None = None
+    settings: tuple[tuple[str, str], ...] = ()
+    vehicles: tuple[str, ...] | None = None  # None: every mission vehicle
+    silence: tuple[tuple[str, float], ...] = ()
+    resume: bool = True
+    sim_time: bool = False               # --sim-time or --lockstep
+    speedup: float = 1.0
+    lockstep: bool = False
+    lockstep_timeout_s: float = 5.0
+    tick_wait_s: float = 1.0
+    start_paused: bool = False
+    steering_limit: bool = False
+    stamp_tolerance_s: float | None = None
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> "PlantOptions":
+        return cls(backend=args.backend, scenario_path=args.scenario, mission_timeout_s=args.mission_timeout,
+                   pose_form=args.pose_form, command_timeout_s=args.command_timeout_s, latency_out=args.latency_out,
+                   settings=tuple(args.backend_option), vehicles=args.vehicles, silence=tuple(args.silence),
+                   resume=not args.no_resume, sim_time=bool(args.sim_time or args.lockstep), speedup=args.speedup,
+                   lockstep=args.lockstep, lockstep_timeout_s=args.lockstep_timeout, tick_wait_s=args.tick_wait,
+                   start_paused=args.start_paused, steering_limit=args.steering_limit,
+                   stamp_tolerance_s=args.stamp_tolerance)
 
 
 # Verbs that are this one with a backend chosen (services/cli.py maps them to this module).
@@ -79,7 +106,7 @@ def add_arguments(parser: argparse.ArgumentParser, name: str = "plant") -> None:
     add_common_args(parser)
     parser.add_argument("--scenario", default=None, metavar="FILE",
                         help="the mission's vehicles and limits from this scenario (default: ask the mission service)")
-    parser.add_argument("--mission-timeout", type=non_negative, default=60.0, metavar="S")
+    parser.add_argument("--mission-timeout", type=duration_s, default=60.0, metavar="S")
     parser.add_argument("--pose-form", choices=POSE_FORMS, default=None,
                         help="batch: one PoseBatch per instant on plant/poses; vehicle: one Pose per "
                              "vehicle on plant/<id>/pose (the hardware-style interface); both "
@@ -99,9 +126,9 @@ def add_arguments(parser: argparse.ArgumentParser, name: str = "plant") -> None:
                         help="what moves the vehicles: the simulated swarm (default), MAVLink rovers "
                              "(the options below), or FACTORY(scenario, ids[, options]) of yours "
                              "(docs/plant_backends.md)")
-    parser.add_argument("--backend-option", action="append", type=key_value_arg, default=[], metavar="KEY=VALUE",
+    parser.add_argument("--backend-option", action="append", type=key_value, default=[], metavar="KEY=VALUE",
                         help="a setting for your backend (options.settings[KEY]), repeatable")
-    parser.add_argument("--vehicles", default=None, metavar="ID,ID,...",
+    parser.add_argument("--vehicles", type=id_list, default=None, metavar="ID,ID,...",
                         help="serve only these mission vehicles (a mixed swarm: the others are driven "
                              "by another plant or a bridge; default: all)")
     parser.add_argument("--silence", action="append", type=silence_arg, default=[], metavar="VID@T",
@@ -113,9 +140,9 @@ def add_arguments(parser: argparse.ArgumentParser, name: str = "plant") -> None:
                    help="simulated seconds per wall second (with --sim-time; 0 = as fast as possible)")
     g.add_argument("--lockstep", action="store_true",
                    help="advance past a controller tick only once its commands arrived (implies --sim-time)")
-    g.add_argument("--lockstep-timeout", type=non_negative, default=5.0, metavar="S",
+    g.add_argument("--lockstep-timeout", type=duration_s, default=5.0, metavar="S",
                    help="lockstep: wall seconds to wait for a tick's commands before advancing anyway")
-    g.add_argument("--tick-wait", type=non_negative, default=1.0, metavar="S",
+    g.add_argument("--tick-wait", type=duration_s, default=1.0, metavar="S",
                    help="simulated time: wall seconds to wait for a tick's commands while the "
                         "controller is sending (default 1.0; 0 = free-running, never wait)")
     g.add_argument("--start-paused", action="store_true",
@@ -147,7 +174,8 @@ def load_backend_factory(spec: str) -> Callable[..., Any]:
 
 
 def resolve_backend(spec: str, args: argparse.Namespace, sim_time: bool) -> tuple[Callable[..., Any], str]:
-    """(factory, service name) of ``--backend``; ValueError names what is wrong, before connecting."""
+    """(factory, service name) of ``--backend``; ValueError names what is wrong, before connecting
+    (``args``: the backend's own options, which its ``check_options`` reads)."""
     builtin = BUILTIN_BACKENDS.get(spec)
     if builtin is None:
         factory = load_backend_factory(spec)
@@ -166,83 +194,79 @@ def resolve_backend(spec: str, args: argparse.Namespace, sim_time: bool) -> tupl
     return module.make_backend, builtin.service
 
 
-def served_ids(mission_ids: tuple[str, ...], text: str | None) -> tuple[str, ...]:
+def served_ids(mission_ids: tuple[str, ...], wanted: tuple[str, ...] | None) -> tuple[str, ...]:
     """The vehicles ``--vehicles`` names (all the mission's when None), each in the mission."""
-    if text is None:
+    if wanted is None:
         return tuple(mission_ids)
-    ids = tuple(v.strip() for v in text.split(",") if v.strip())
-    if not ids:
-        raise ValueError(f"{text!r} names no vehicle")
-    served_indices(mission_ids, ids)  # each a mission vehicle, none twice
-    return ids
-
-
-def _error(text: str) -> int:
-    print(f"error: {text}", file=sys.stderr)
-    return EXIT_USAGE
+    served_indices(mission_ids, wanted)  # each a mission vehicle, none twice
+    return wanted
 
 
 def run(args: argparse.Namespace) -> int:
-    sim_time = bool(args.sim_time or args.lockstep)
-    builtin = BUILTIN_BACKENDS.get(args.backend)
+    options = PlantOptions.from_args(args)
+    sim_time = options.sim_time
+    builtin = BUILTIN_BACKENDS.get(options.backend)
     follow = sim_time and builtin is not None and builtin.clock == "follow"
     try:
-        factory, service = resolve_backend(args.backend, args, sim_time and not follow)
-        scenario = load_scenario(args.scenario) if args.scenario else None
+        factory, service = resolve_backend(options.backend, args, sim_time and not follow)
+        scenario = load_scenario(options.scenario_path) if options.scenario_path else None
     except (ValueError, OSError, ScenarioError) as exc:
-        return _error(str(exc))
-    # A plant that steps is the clock source: its service follows no clock (a copy of the options
-    # says so); one that follows (the MAVLink bridge with --sim-time) follows the plant's Clock.
-    own = args if follow else argparse.Namespace(**{**vars(args), "sim_time": False})
-    with Service(service, own) as svc:
+        raise UsageError("", str(exc)) from None
+    # A plant that steps is the clock source: its service follows no clock; one that follows
+    # (the MAVLink bridge with --sim-time) follows the plant's Clock.
+    service_options = ServiceOptions.from_args(args)
+    with Service(service, replace(service_options, sim_time=follow)) as svc:
         if follow and not svc.wait_clock():  # its stamps need the simulated clock first
             return EXIT_OK if svc.stop.is_set() else EXIT_FAILED
         if scenario is None:
-            got = fetch_mission(svc.session, svc.keys, svc.stop, args.mission_timeout,
+            got = fetch_mission(svc.session, svc.keys, svc.stop, options.mission_timeout_s,
                                 hint=", or give --scenario FILE")
             if got is None:
                 return EXIT_OK if svc.stop.is_set() else EXIT_FAILED
             scenario = got[1]
-        return serve(svc, scenario, factory, args, sim_time and not follow, follow)
+        return serve(svc, scenario, factory, options, args, sim_time and not follow, follow)
     return EXIT_FAILED
 
 
-def serve(svc: Service, scenario: Scenario, factory: Callable[..., Any], args: argparse.Namespace,
-          sim_time: bool, follow: bool = False) -> int:
-    """Build the backend for the mission, check what it serves, and drive it until stopped."""
+def serve(svc: Service, scenario: Scenario, factory: Callable[..., Any], options: PlantOptions,
+          backend_args: argparse.Namespace, sim_time: bool, follow: bool = False) -> int:
+    """Build the backend for the mission, check what it serves, and drive it until stopped
+    (``backend_args``: the command line, for a built-in backend's own options)."""
     try:
-        ids = served_ids(scenario.vehicle_ids, args.vehicles)
+        ids = served_ids(scenario.vehicle_ids, options.vehicles)
     except ValueError as exc:
-        return _service_error(svc, f"--vehicles: {exc}", EXIT_USAGE)
-    silenced = {vid: t for vid, t in args.silence}
+        raise UsageError("--vehicles", str(exc)) from None
+    silenced = {vid: t for vid, t in options.silence}
     unknown = [vid for vid in silenced if vid not in ids]
     if unknown:
-        return _service_error(svc, f"--silence {unknown[0]}: vehicle {unknown[0]!r} is not served here "
-                                   f"({', '.join(ids)})", EXIT_USAGE)
-    options = BackendOptions(steering_limit=args.steering_limit, settings=dict(args.backend_option),
-                             log=svc.log, args=args, service=svc)
+        raise UsageError(f"--silence {unknown[0]}", f"vehicle {unknown[0]!r} is not served here ({', '.join(ids)})")
+    backend_options = BackendOptions(steering_limit=options.steering_limit, settings=dict(options.settings),
+                                     log=svc.log, args=backend_args, service=svc)
     try:
-        backend = make_backend(factory, scenario, ids, options)
+        backend = make_backend(factory, scenario, ids, backend_options)
         served = tuple(backend.ids)
         served_indices(ids, served)  # some of the vehicles asked for, each once
     except Exception as exc:  # the user's code, or an unusable option: say what failed, no traceback
-        return _service_error(svc, f"--backend {args.backend}: could not start: {type(exc).__name__}: {exc}",
-                              EXIT_USAGE if isinstance(exc, ValueError) else EXIT_FAILED)
+        text = f"could not start: {type(exc).__name__}: {exc}"
+        if isinstance(exc, ValueError):
+            raise UsageError(f"--backend {options.backend}", text) from None
+        return _service_error(svc, f"--backend {options.backend}: {text}", EXIT_FAILED)
     elsewhere = [v for v in scenario.vehicle_ids if v not in served]
     if elsewhere:
         svc.log.info("mission vehicles not served here (another plant serves them): %s", ", ".join(elsewhere))
     silence = tuple((served.index(vid), t) for vid, t in silenced.items() if vid in served)
-    latency = LatencyLog(args.latency_out) if args.latency_out and not sim_time else None
-    driver_options = DriverOptions(sim_time=sim_time, speedup=args.speedup, lockstep=args.lockstep,
-                                   lockstep_timeout_s=args.lockstep_timeout, tick_wait_s=args.tick_wait,
-                                   start_paused=args.start_paused, silence=silence, follow_clock=follow)
+    latency = LatencyLog(options.latency_out) if options.latency_out and not sim_time else None
+    driver_options = DriverOptions(sim_time=sim_time, speedup=options.speedup, lockstep=options.lockstep,
+                                   lockstep_timeout_s=options.lockstep_timeout_s, tick_wait_s=options.tick_wait_s,
+                                   start_paused=options.start_paused, silence=silence, follow_clock=follow,
+                                   stamp_tolerance_s=options.stamp_tolerance_s)
     try:
         driver = Driver(svc, scenario, backend, driver_options, latency=latency,
-                        pose_form=args.pose_form or getattr(backend, "pose_form", "batch"),
-                        command_timeout_s=args.command_timeout_s or getattr(backend, "command_timeout_s", None))
+                        pose_form=options.pose_form or getattr(backend, "pose_form", "batch"),
+                        command_timeout_s=options.command_timeout_s or getattr(backend, "command_timeout_s", None))
     except ValueError as exc:
         backend.close()
-        return _service_error(svc, f"--backend {args.backend}: {exc}", EXIT_USAGE)
+        raise UsageError(f"--backend {options.backend}", str(exc)) from None
 
     def stop_vehicles() -> None:  # zero velocity first, then the backend goes
         try:
@@ -253,16 +277,16 @@ def serve(svc: Service, scenario: Scenario, factory: Callable[..., Any], args: a
                 latency.write()
 
     svc.on_stop(stop_vehicles)
-    if not args.no_resume and isinstance(backend, Restorable):
+    if options.resume and isinstance(backend, Restorable):
         driver.resume(fetch_last_poses(svc.session, svc.keys))
     svc.running()
-    svc.log.info("%d vehicles on backend %s, %s", len(served), args.backend, driver.describe())
+    svc.log.info("%d vehicles on backend %s, %s", len(served), options.backend, driver.describe())
     driver.run()
     return EXIT_OK
 
 
 def _service_error(svc: Service, text: str, code: int) -> int:
-    """A usage or start-up error found once the mission is known: logged and one line on stderr."""
+    """A start-up failure found once the mission is known: logged and one line on stderr."""
     svc.log.error("%s", text)
-    print(f"error: {text}", file=sys.stderr)
+    print(f"lbcs {svc.name}: error: {text}", file=sys.stderr)
     return code
