@@ -87,6 +87,7 @@ import numpy as np
 from interfaces.keys import validate_id
 from interfaces.scenario import Scenario
 
+from services.core.args import non_negative, positive_duration_s, rate_hz, system_id
 from services.mavlink.link import KEEP, VehicleLink, VehicleSpec
 from services.plant.api import POSE_FORMS, BackendOptions, CommandSet, PoseSample
 from services.core.service import Service
@@ -165,14 +166,14 @@ def add_options(parser: argparse.ArgumentParser) -> None:
                    help="set GUIDED and arm each vehicle at its first heartbeat")
     g.add_argument("--guided", action="store_const", const=True, default=None,
                    help="set GUIDED (without arming) at the first heartbeat")
-    g.add_argument("--rate-hz", type=float, default=None, help="target renewal rate (default 20)")
-    g.add_argument("--telemetry-hz", type=float, default=None,
+    g.add_argument("--rate-hz", type=rate_hz, default=None, help="target renewal rate (default 20)")
+    g.add_argument("--telemetry-hz", type=non_negative, default=None,
                    help="position/attitude rate asked of the vehicle (default 20; 0: do not ask)")
-    g.add_argument("--link-timeout", dest="link_timeout_s", type=float, default=None, metavar="S",
+    g.add_argument("--link-timeout", dest="link_timeout_s", type=positive_duration_s, default=None, metavar="S",
                    help="no heartbeat for S seconds -> link lost (default 3)")
     g.add_argument("--signing-key", default=None, help="MAVLink 2 signing key (64 hex digits)")
-    g.add_argument("--source-system", type=int, default=None, help="our MAVLink system id (default 255)")
-    g.add_argument("--source-component", type=int, default=None,
+    g.add_argument("--source-system", type=system_id, default=None, help="our MAVLink system id (default 255)")
+    g.add_argument("--source-component", type=system_id, default=None,
                    help="our MAVLink component id (default 191, onboard computer)")
     g.add_argument("--position", choices=("local", "global"), default=None,
                    help="pose from LOCAL_POSITION_NED (default) or GLOBAL_POSITION_INT around --origin")
