@@ -18,9 +18,7 @@ final summary.
 from __future__ import annotations
 
 import argparse
-import math
 import signal
-import sys
 from importlib import resources
 from pathlib import Path
 from typing import Callable
@@ -31,7 +29,10 @@ from interfaces.session import LOCAL_UP_ENDPOINT, validate_endpoint
 
 from services.mavlink.launch import add_mavlink_arguments, run_mavlink
 from services.launch.user_plant import plant_arg, run_user_plant
-from services.core.service import EXIT_USAGE
+from services.core.args import (
+    UsageError, non_negative, non_negative_int, positive_duration_s, probability,
+)
+from services.core.exit_codes import EXIT_USAGE
 from services.core.out_paths import check_outputs
 from services.launch.supervisor import SIM_TIME_STOPPED_S, Launcher
 from services.launch.watchdog import DEFAULT_WATCHDOG_S, MIN_WATCHDOG_S
@@ -43,7 +44,7 @@ def default_scenario() -> Path:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scenario", nargs="?", default=None,
                         help="scenario TOML (default: the embedded short mission)")
-    parser.add_argument("--speedup", type=float, default=1.0,
+    parser.add_argument("--speedup", type=non_negative, default=1.0,
                         help="simulated seconds per wall second, at most (simulated plant; default 1): "
                              "a busy machine slows the run down, and the speed-up achieved is reported")
     parser.add_argument("--lockstep", action="store_true",
@@ -55,21 +56,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "your plant backend (docs/plant_backends.md)")
     parser.add_argument("--form", choices=["paper", "exact"], default=None,
                         help="control law: (20)-(21) as printed, or the exact gradient (default: the scenario's)")
-    parser.add_argument("--xi", type=float, default=None,
+    parser.add_argument("--xi", type=probability, default=None,
                         help="the paper's noise level xi in [0, 1] (default: the scenario's noise.xi)")
-    parser.add_argument("--pos-sigma", type=float, default=None, metavar="M",
+    parser.add_argument("--pos-sigma", type=non_negative, default=None, metavar="M",
                         help="Gaussian position noise on the poses, m (default: the scenario's, 0)")
-    parser.add_argument("--delay-ms", type=float, default=None,
+    parser.add_argument("--delay-ms", type=non_negative, default=None,
                         help="fixed pose delay, ms (default: the scenario's, 0)")
-    parser.add_argument("--jitter-ms", type=float, default=None,
+    parser.add_argument("--jitter-ms", type=non_negative, default=None,
                         help="random extra pose delay (std-dev), ms (default: the scenario's, 0)")
-    parser.add_argument("--drop", type=float, default=None, metavar="P",
+    parser.add_argument("--drop", type=probability, default=None, metavar="P",
                         help="pose drop probability in [0, 1] (default: the scenario's, 0)")
     parser.add_argument("--prefix", default=DEFAULT_PREFIX,
                         help=f"key prefix lbcs/<swarm> of every message (default {DEFAULT_PREFIX})")
     parser.epilog = ("examples:  lbcs up --speedup 5   |   lbcs up scenarios/ex8_3_obstacles.toml --speedup 20 "
                      "--record s.mcap --json summary.json   |   lbcs up --drop 0.1 --delay-ms 50")
-    parser.add_argument("--listen", metavar="EP", default=LOCAL_UP_ENDPOINT,
+    parser.add_argument("--listen", metavar="EP", default=LOCAL_UP_ENDPOINT, type=_listen_arg,
                         help=f"where the system listens (default {LOCAL_UP_ENDPOINT}, where every other "
                              "lbcs command looks when given no --connect; if it is taken, a free port is "
                              "used and printed)")
@@ -77,20 +78,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="serve the live system to Foxglove (Open connection -> ws://HOST:PORT; host "
                              "default 127.0.0.1; docs/foxglove.md), started and supervised with the rest")
     parser.add_argument("--log-dir", default=None, help="service logs (default out/logs/<time>)")
-    parser.add_argument("--timeout", type=float, default=None, metavar="S",
+    parser.add_argument("--timeout", type=positive_duration_s, default=None, metavar="S",
                         help="wall seconds before giving up (default: none beyond the mission's own "
                              "time limit in mission time, and simulated time standing still for "
                              f"{SIM_TIME_STOPPED_S:.0f} s)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     parser.add_argument("--no-respawn", action="store_true",
                         help="end the run when a service dies (default: restart it with backoff)")
-    parser.add_argument("--max-restarts", type=int, default=5, metavar="N",
+    parser.add_argument("--max-restarts", type=non_negative_int, default=5, metavar="N",
                         help="restarts per service before the run fails (default 5)")
     parser.add_argument("--json", metavar="FILE", default=None, help="write the final summary as JSON")
     parser.add_argument("--no-safety-filter", action="store_true",
                         help="run the controller without the safety layer (the law's commands as they "
                              "are; every progress line and the summary say so): for studies of the law")
-    parser.add_argument("--watchdog", type=float, default=DEFAULT_WATCHDOG_S, metavar="S",
+    parser.add_argument("--watchdog", type=_watchdog_arg, default=DEFAULT_WATCHDOG_S, metavar="S",
                         help="kill and restart a service whose Health shows no progress of its main loop "
                              f"for S wall seconds (hung, stopped, deadlocked), like systemd's WatchdogSec "
                              f"(default {DEFAULT_WATCHDOG_S:g}, at least {MIN_WATCHDOG_S:g}; 0 = off)")
@@ -119,41 +120,42 @@ def _foxglove_arg(text: str) -> tuple[str, int]:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
+def _listen_arg(text: str) -> str:
+    """``--listen``: a tcp/HOST:PORT endpoint (what lbcs up listens on)."""
+    if not text.startswith("tcp/"):
+        raise argparse.ArgumentTypeError(f"must be a tcp/HOST:PORT endpoint, got {text}")
+    try:
+        return validate_endpoint(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _watchdog_arg(text: str) -> float:
+    """``--watchdog``: 0 (off) or at least MIN_WATCHDOG_S (the slowest loop beats once a second)."""
+    value = non_negative(text)
+    if 0.0 < value < MIN_WATCHDOG_S:
+        raise argparse.ArgumentTypeError(f"must be 0 (off) or a number >= {MIN_WATCHDOG_S:g} (the slowest "
+                                         f"loop beats once a second, Health comes once a second), got {text}")
+    return value
+
+
+def check(args: argparse.Namespace) -> None:
+    """The rules over several options, before anything starts (UsageError: one line, exit 2)."""
+    if args.keep_credentials is not None and not args.secure:
+        raise UsageError("--keep-credentials DIR", "needs --secure")
+    if args.ros2 and args.secure:
+        raise UsageError("--ros2 with --secure", "the secure profile has no credential for the ROS 2 bridge "
+                         "yet; run lbcs ros2 with an observer's --zenoh-config beside it (docs/ros2.md)")
+    if not args.ros2 and (args.ros_connect or args.ros_listen or args.ros_domain_id is not None):
+        raise UsageError("--ros-domain-id, --ros-connect and --ros-listen", "need --ros2")
+
+
 def run(args: argparse.Namespace) -> int:
     path = Path(args.scenario) if args.scenario else default_scenario()
     try:
         load_scenario(path)
     except ScenarioError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    if getattr(args, "keep_credentials", None) is not None and not getattr(args, "secure", False):
-        print("error: --keep-credentials DIR needs --secure", file=sys.stderr)
-        return EXIT_USAGE
-    if args.speedup < 0 or not math.isfinite(args.speedup):
-        print(f"error: --speedup = {args.speedup}: must be a finite number >= 0", file=sys.stderr)
-        return EXIT_USAGE
-    if not str(args.listen).startswith("tcp/"):
-        print(f"error: --listen {args.listen!r}: lbcs up listens on a tcp/HOST:PORT endpoint", file=sys.stderr)
-        return EXIT_USAGE
-    try:
-        validate_endpoint(args.listen)
-    except ValueError as exc:
-        print(f"error: --listen: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    if not (math.isfinite(args.watchdog) and (args.watchdog == 0 or args.watchdog >= MIN_WATCHDOG_S)):
-        print(f"error: --watchdog = {args.watchdog}: must be 0 (off) or a number >= {MIN_WATCHDOG_S:g} "
-              "(the slowest loop beats once a second, Health comes once a second)", file=sys.stderr)
-        return EXIT_USAGE
-    if getattr(args, "ros2", False) and getattr(args, "secure", False):
-        print("error: --ros2 with --secure: the secure profile has no credential for the ROS 2 bridge yet; "
-              "run lbcs ros2 with an observer's --zenoh-config beside it (docs/ros2.md)", file=sys.stderr)
-        return EXIT_USAGE
-    if not getattr(args, "ros2", False) and (args.ros_connect or args.ros_listen or args.ros_domain_id is not None):
-        print("error: --ros-domain-id, --ros-connect and --ros-listen need --ros2", file=sys.stderr)
-        return EXIT_USAGE
-    if args.max_restarts < 0:
-        print(f"error: --max-restarts = {args.max_restarts}: must be >= 0", file=sys.stderr)
-        return EXIT_USAGE
+        raise UsageError("", str(exc)) from None
     if not check_outputs("up", (args.json, "--json", False), (args.record, "--record", False),
                          (args.log_dir, "--log-dir", True)):
         return EXIT_USAGE

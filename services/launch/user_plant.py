@@ -18,8 +18,7 @@ import typing
 from pathlib import Path
 from typing import Any, Callable
 
-from services.core.args import module_factory
-from services.core.service import EXIT_USAGE
+from services.core.args import UsageError, module_factory
 from services.launch.supervisor import Launcher
 from services.plant.api import steps
 from services.plant.cli import load_backend_factory
@@ -72,16 +71,13 @@ def run_user_plant(args: argparse.Namespace, scenario_path: Path) -> int:
     try:
         factory = load_backend_factory(args.plant)
     except ValueError as exc:
-        print(f"error: --plant: {exc.args[0].removeprefix('--backend ')}", file=sys.stderr)
-        return EXIT_USAGE
+        raise UsageError("--plant", exc.args[0].removeprefix("--backend ")) from None
     stepped = factory_steps(factory)
     if not stepped and (args.lockstep or args.speedup != 1.0):
-        print(f"error: --plant {args.plant}: --speedup and --lockstep need a backend that steps "
-              "(advance_to, docs/plant_backends.md); this one runs in its own real time", file=sys.stderr)
-        return EXIT_USAGE
+        raise UsageError(f"--plant {args.plant}", "--speedup and --lockstep need a backend that steps "
+                         "(advance_to, docs/plant_backends.md); this one runs in its own real time")
     if args.mav_vehicles:
-        print("error: --vehicle ID=URL is for --plant mavlink", file=sys.stderr)
-        return EXIT_USAGE
+        raise UsageError("--vehicle ID=URL", "is for --plant mavlink")
     launcher = UserPlantLauncher(args, scenario_path, stepped)
 
     def on_signal(signum, frame):

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import signal
 import sys
 import time
@@ -42,7 +41,8 @@ from interfaces.messages import LinkHealth
 from interfaces.scenario import ScenarioError, load_scenario
 from interfaces.session import subscribe_typed
 
-from services.core.service import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE
+from services.core.args import UsageError, positive_duration_s
+from services.core.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED
 from services.launch.supervisor import Launcher
 
 READY_TIMEOUT_S = 20.0   # mavsim's ready line
@@ -58,7 +58,7 @@ def add_mavlink_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--signing-key", default=None, help="MAVLink 2 signing key (simulator and bridge)")
     g.add_argument("--sim-param", action="append", default=[], metavar="NAME=VALUE",
                    help="initial rover parameter (mavsim --param), repeatable")
-    g.add_argument("--link-timeout", type=float, default=None, metavar="S",
+    g.add_argument("--link-timeout", type=positive_duration_s, default=None, metavar="S",
                    help="bridge: no heartbeat for S seconds -> link lost (default 3)")
     g.add_argument("--vehicle", dest="mav_vehicles", action="append", default=[], metavar="ID=URL[@SYSID]",
                    help="drive a vehicle already running elsewhere (SITL or real) instead of starting "
@@ -277,9 +277,6 @@ def check_args(args: argparse.Namespace) -> str | None:
             guid_timeout_arg(args.guid_timeout)
         except ValueError as exc:
             return str(exc)
-    link_timeout = args.link_timeout
-    if link_timeout is not None and not (math.isfinite(link_timeout) and link_timeout > 0):
-        return f"--link-timeout = {link_timeout}: must be > 0"
     return None
 
 
@@ -288,13 +285,11 @@ def run_mavlink(args: argparse.Namespace, scenario_path: Path,
     """``lbcs up --plant mavlink``: exit code 0 only when the mission succeeded."""
     why = check_args(args)
     if why:
-        print(f"error: {why}", file=sys.stderr)
-        return EXIT_USAGE
+        raise UsageError("", why)
     try:
         launcher = MavlinkLauncher(args, scenario_path, on_session)
     except (ScenarioError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+        raise UsageError("", str(exc)) from None
 
     old = {s: signal.signal(s, launcher.on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
