@@ -105,6 +105,7 @@ duration_s = non_negative              # seconds: a finite number >= 0
 positive_duration_s = positive         # seconds: a finite number > 0 (a timeout, a window)
 rate_hz = positive                     # a rate: a finite number > 0
 system_id = integer(1, 255)            # a MAVLink system or component id
+seed = integer(0, 2**64 - 1)           # a random generator's seed (the wire's uint64)
 
 
 def id_list(text: str) -> tuple[str, ...]:

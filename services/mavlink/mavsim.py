@@ -27,6 +27,7 @@ from sim_plant.mavsim import DEFAULT_ORIGIN, PARAM_NAMES, MavSwarm
 
 from services.mavlink.mavsim_server import MavSimServer
 
+from services.core.args import OneLineParser, finite, integer, non_negative, positive, positive_int, rate_hz, system_id
 from services.core.exit_codes import EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
 
 
@@ -80,24 +81,24 @@ def _reboot(text: str) -> tuple[int, float]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--vehicles", "-n", type=int, default=1, help="number of rovers (default 1)")
-    parser.add_argument("--base-port", type=int, default=14550,
+    parser.add_argument("--vehicles", "-n", type=positive_int, default=1, help="number of rovers (default 1)")
+    parser.add_argument("--base-port", type=integer(0, 65535), default=14550,
                         help="port of rover 0; rover i uses base + port-step*i (0: OS picks free ports)")
-    parser.add_argument("--port-step", type=int, default=10, help="port spacing (default 10, as SITL)")
+    parser.add_argument("--port-step", type=integer(1, 1000), default=10, help="port spacing (default 10, as SITL)")
     parser.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     parser.add_argument("--transport", choices=("udp", "tcp"), default="udp",
                         help="udp: the rover serves udpin:HOST:PORT; tcp: tcpin:HOST:PORT")
-    parser.add_argument("--sysid-base", type=int, default=1, help="system id of rover 0 (default 1)")
-    parser.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per wall second")
+    parser.add_argument("--sysid-base", type=system_id, default=1, help="system id of rover 0 (default 1)")
+    parser.add_argument("--speedup", type=positive, default=1.0, help="simulated seconds per wall second")
     parser.add_argument("--steering-limit", action="store_true",
                         help="front-steered limits (limit_steering): no turning in place")
-    parser.add_argument("--eta", type=float, default=2.0, help="car-like model eta, m (default 2)")
-    parser.add_argument("--phi-max", type=float, default=math.atan(2.0),
+    parser.add_argument("--eta", type=positive, default=2.0, help="car-like model eta, m (default 2)")
+    parser.add_argument("--phi-max", type=positive, default=math.atan(2.0),
                         help="max steering angle, rad (default atan 2)")
-    parser.add_argument("--v-turn-min", type=float, default=0.05,
+    parser.add_argument("--v-turn-min", type=non_negative, default=0.05,
                         help="creep speed when asked to turn with no speed, m/s (steering limit)")
-    parser.add_argument("--physics-hz", type=float, default=100.0, help="physics step rate, simulated Hz")
-    parser.add_argument("--telemetry-hz", type=float, default=10.0,
+    parser.add_argument("--physics-hz", type=rate_hz, default=100.0, help="physics step rate, simulated Hz")
+    parser.add_argument("--telemetry-hz", type=rate_hz, default=10.0,
                         help="default LOCAL_POSITION_NED/ATTITUDE/GLOBAL_POSITION_INT rate (default 10)")
     parser.add_argument("--lateral", choices=("ardupilot", "centre"), default="ardupilot",
                         help="how vy is read with a velocity+yaw-rate target (see sim_plant.mavsim)")
@@ -109,7 +110,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="initial ENU poses: FILE or 'x,y,theta;x,y,theta' (default 3 m apart along x)")
     parser.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
                         help="initial parameter value, repeatable (e.g. GUID_TIMEOUT=0.5)")
-    parser.add_argument("--link-delay-ms", type=float, default=0.0, metavar="MS",
+    parser.add_argument("--link-delay-ms", type=non_negative, default=0.0, metavar="MS",
                         help="delay every packet by MS wall milliseconds each way (a slow radio; "
                              "TIMESYNC then measures a round trip of 2 MS)")
     parser.add_argument("--reboot-at", type=_reboot, action="append", default=[], metavar="INDEX@SECONDS",
@@ -118,8 +119,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build(args: argparse.Namespace) -> MavSimServer:
-    if args.vehicles < 1:
-        raise ValueError("--vehicles must be >= 1")
     if not 1 <= args.sysid_base <= 256 - args.vehicles:
         raise ValueError("system ids must stay within 1..255")
     swarm = MavSwarm(args.vehicles, sysid_base=args.sysid_base, poses=parse_poses(args.poses, args.vehicles),
@@ -178,7 +177,7 @@ def stopped_line(server: MavSimServer, cpu_s: float, wall_s: float) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="lbcs mavsim", description=__doc__.split("\n\n")[0])
+    parser = OneLineParser(prog="lbcs mavsim", description=__doc__.split("\n\n")[0])
     add_arguments(parser)
     try:
         return run(parser.parse_args(argv))

@@ -35,7 +35,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from sim_plant.analysis.summary import RecordedRunSummary
 
 ADD_ARGUMENTS_TAKES_NAME = True
-from services.core.exit_codes import EXIT_FAILED as EXIT_NOT_CONVERGED, EXIT_OK, EXIT_USAGE as EXIT_BAD
+from services.core.exit_codes import EXIT_FAILED, EXIT_OK, EXIT_USAGE
 
 
 class AnalysisError(Exception):
@@ -460,13 +460,13 @@ def run(args: argparse.Namespace) -> int:
     command = getattr(args, "command", "report")
     out = (args.out, "--out", True) if command == "plot" else (args.json, "--json", False)
     if not check_outputs(command, out):
-        return EXIT_BAD
+        return EXIT_USAGE
     try:
         loaded = load_recording(args.file, args.prefix)
         log, scenario, summary = loaded.log, loaded.scenario, loaded.summary
     except (RecordingError, AnalysisError, ValueError) as exc:
         print(f"lbcs {getattr(args, 'command', 'report')}: error: {exc}", file=sys.stderr)
-        return EXIT_BAD
+        return EXIT_USAGE
     if warning := partial_warning(loaded.start):
         print(warning, file=sys.stderr)
     if getattr(args, "command", "report") == "plot":
@@ -484,4 +484,4 @@ def run(args: argparse.Namespace) -> int:
         args.json.write_text(json.dumps(summary.to_json(), indent=2, allow_nan=False) + "\n", encoding="utf-8")
         if not args.quiet:
             print(f"summary written to {args.json}")
-    return EXIT_OK if summary["converged"] else EXIT_NOT_CONVERGED
+    return EXIT_OK if summary["converged"] else EXIT_FAILED

@@ -99,19 +99,6 @@ def text_value(value: Any, limit: int = 200) -> str:
     return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
-def positive(kind: type, name: str) -> Callable[[str], Any]:
-    """An argparse type: a number > 0 (``kind`` int or float), else one line naming the option."""
-    def parse(text: str) -> Any:
-        try:
-            value = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} = {text!r}: not {'an integer' if kind is int else 'a number'}") from None
-        if not value > 0 or (isinstance(value, float) and not math.isfinite(value)):
-            raise argparse.ArgumentTypeError(f"{name} = {text}: must be > 0")
-        return value
-    return parse
-
-
 def period_stats(times_s: list[float]) -> dict[str, float | None]:
     """Rate and period statistics of arrival times (s), as ``ros2 topic hz`` gives them."""
     if len(times_s) < 2:

@@ -23,6 +23,7 @@ from interfaces.session import (
     add_session_args, keys_from_args, open_session, session_config_from_args, subscribe_typed,
 )
 
+from services.core.args import UsageError, non_negative, positive_duration_s, probability, seed
 from services.core.exit_codes import EXIT_FAILED, EXIT_OK, EXIT_USAGE
 
 FIELDS = {"xi": "xi", "xi_seed": "xi_seed", "pos_sigma": "pos_sigma_m",
@@ -33,25 +34,27 @@ FIELDS = {"xi": "xi", "xi_seed": "xi_seed", "pos_sigma": "pos_sigma_m",
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_session_args(parser)
     keep = "default: unchanged"
-    parser.add_argument("--xi", type=float, help=f"the paper's noise level in [0, 1] of (31) ({keep})")
-    parser.add_argument("--xi-seed", type=int, help=f"seed of the xi noise ({keep})")
-    parser.add_argument("--pos-sigma", type=float, metavar="M", help=f"position noise std-dev, m ({keep})")
-    parser.add_argument("--heading-sigma", type=float, metavar="RAD", help=f"heading noise std-dev, rad ({keep})")
-    parser.add_argument("--delay-ms", type=float, metavar="MS", help=f"fixed delay of each pose, ms ({keep})")
-    parser.add_argument("--jitter-ms", type=float, metavar="MS", help=f"std-dev of extra random delay, ms ({keep})")
-    parser.add_argument("--drop", type=float, metavar="P", help=f"pose drop probability in [0, 1] ({keep})")
-    parser.add_argument("--seed", type=int, help=f"seed of the impairment generator ({keep})")
-    parser.add_argument("--timeout", type=float, default=10.0, metavar="S",
+    parser.add_argument("--xi", type=probability, help=f"the paper's noise level in [0, 1] of (31) ({keep})")
+    parser.add_argument("--xi-seed", type=seed, help=f"seed of the xi noise ({keep})")
+    parser.add_argument("--pos-sigma", type=non_negative, metavar="M", help=f"position noise std-dev, m ({keep})")
+    parser.add_argument("--heading-sigma", type=non_negative, metavar="RAD", help=f"heading noise std-dev, rad ({keep})")
+    parser.add_argument("--delay-ms", type=non_negative, metavar="MS", help=f"fixed delay of each pose, ms ({keep})")
+    parser.add_argument("--jitter-ms", type=non_negative, metavar="MS", help=f"std-dev of extra random delay, ms ({keep})")
+    parser.add_argument("--drop", type=probability, metavar="P", help=f"pose drop probability in [0, 1] ({keep})")
+    parser.add_argument("--seed", type=seed, help=f"seed of the impairment generator ({keep})")
+    parser.add_argument("--timeout", type=positive_duration_s, default=10.0, metavar="S",
                         help="how long to wait for the mission's impairment and acknowledgement (default 10 s)")
     parser.epilog = "examples:  lbcs impair --drop 0.1 --delay-ms 50   |   lbcs impair --xi 0.5 --pos-sigma 0.01"
 
 
+def check(args: argparse.Namespace) -> None:
+    if all(getattr(args, arg) is None for arg in FIELDS):
+        raise UsageError("", "nothing to change (give at least one of --xi, --pos-sigma, --heading-sigma, "
+                         "--delay-ms, --jitter-ms, --drop, --seed, --xi-seed)")
+
+
 def run(args: argparse.Namespace) -> int:
     changes = {field: getattr(args, arg) for arg, field in FIELDS.items() if getattr(args, arg) is not None}
-    if not changes:
-        print("error: nothing to change (give at least one of --xi, --pos-sigma, --heading-sigma, "
-              "--delay-ms, --jitter-ms, --drop, --seed, --xi-seed)", file=sys.stderr)
-        return EXIT_USAGE
     keys = keys_from_args(args)
     current: list[Impairment] = []
     got = threading.Event()

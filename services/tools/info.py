@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from services.core.exit_codes import EXIT_OK, EXIT_USAGE as EXIT_BAD
+from services.core.exit_codes import EXIT_OK, EXIT_USAGE
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -105,9 +105,9 @@ def run(args: argparse.Namespace) -> int:
         info = recording_info(args.file)
     except RecordingError as exc:
         print(f"lbcs info: error: {exc}", file=sys.stderr)
-        return EXIT_BAD
+        return EXIT_USAGE
     except OSError as exc:
         print(f"lbcs info: error: {args.file}: {exc.strerror or exc}", file=sys.stderr)
-        return EXIT_BAD
+        return EXIT_USAGE
     print(json.dumps(info, indent=1) if args.json else format_info(info))
     return EXIT_OK

@@ -25,8 +25,9 @@ import threading
 import time
 from typing import Any
 
-from services.core.exit_codes import EXIT_FAILED as EXIT_NOTHING, EXIT_OK
-from services.tools.common import emit, positive, run_quietly, tool_session
+from services.core.args import positive
+from services.core.exit_codes import EXIT_FAILED, EXIT_OK
+from services.tools.common import emit, run_quietly, tool_session
 
 TOP_REASONS = 3
 MIN_LISTEN_S = 1.5  # more than the 1 s health period
@@ -135,7 +136,7 @@ def node_list(args: argparse.Namespace) -> int:
         print(f"lbcs node list: no service under {keys.prefix} (no liveliness token, no health within "
               f"{args.window:g} s; is a system running with this --prefix, and can this tool reach it: "
               "--connect)", file=sys.stderr)
-        return EXIT_NOTHING
+        return EXIT_FAILED
     return EXIT_OK
 
 
@@ -149,7 +150,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                    "their latest health: state, rate, received, rejected and the top "
                                    "rejection reasons.",
                        epilog="examples: lbcs node list; lbcs node list --json --prefix lbcs/swarm2")
-    p.add_argument("--window", "--timeout", dest="window", type=positive(float, "--window"), default=3.0,
+    p.add_argument("--window", "--timeout", dest="window", type=positive, default=3.0,
                    metavar="S", help="wait at most S seconds for every instance's health (default 3; "
                                      "health comes once a second; --timeout is the same)")
     p.add_argument("--json", action="store_true", help="print one JSON object")

@@ -26,7 +26,8 @@ from interfaces.session_errors import explain_no_ack
 
 from services.core.live_params import NAMES, ParamError, encode_value, name_problem, parse_value
 
-EXIT_OK, EXIT_NO_ANSWER, EXIT_BAD = 0, 1, 2
+from services.core.args import positive_duration_s
+from services.core.exit_codes import EXIT_FAILED, EXIT_OK, EXIT_USAGE  # 1: no answer within --timeout
 DEFAULT_TIMEOUT_S = 10.0
 RETRY_S = 0.2
 
@@ -49,24 +50,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     get.add_argument("name", metavar="NAME", nargs="?", default=None, help="one parameter (default: all)")
     for p in (put, get):
         add_session_args(p)
-        p.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S, metavar="S",
+        p.add_argument("--timeout", type=positive_duration_s, default=DEFAULT_TIMEOUT_S, metavar="S",
                        help=f"how long to wait for the controller's answer (default {DEFAULT_TIMEOUT_S:g} s)")
 
 
 def run(args: argparse.Namespace) -> int:
-    if not args.timeout > 0:
-        print(f"lbcs param: error: --timeout = {args.timeout}: must be > 0", file=sys.stderr)
-        return EXIT_BAD
     if args.name is not None and (problem := name_problem(args.name)) is not None:
         print(f"lbcs param: error: {problem}", file=sys.stderr)
-        return EXIT_BAD
+        return EXIT_USAGE
     keys = keys_from_args(args)
     with open_session(session_config_from_args(args)) as session:
         deadline = time.monotonic() + args.timeout
         values = _current(session, keys.param_get, deadline)
         if values is None:
             print(f"lbcs param: error: {_why(session, keys, keys.param_get, args)}", file=sys.stderr)
-            return EXIT_NO_ANSWER
+            return EXIT_FAILED
         if args.action == "get":
             return _print_values(values, args.name)
         return _set(session, keys, values, deadline, args)
@@ -97,7 +95,7 @@ def _set(session: zenoh.Session, keys, values: ParamValues, deadline: float, arg
         value_json = encode_value(parse_value(args.value))
     except ParamError as exc:
         print(f"lbcs param: error: {args.name}: {exc}", file=sys.stderr)
-        return EXIT_BAD
+        return EXIT_USAGE
     request = ParamChange(0, time.time_ns(), values.mission_id, args.name, value_json, False, "", -1, -1)
     left = max(deadline - time.monotonic(), 1.0)  # the tick that applies it answers: at most a period
     queued = False
@@ -108,7 +106,7 @@ def _set(session: zenoh.Session, keys, values: ParamValues, deadline: float, arg
             if queued:  # Zenoh's own "Timeout", or the controller stopped before its next tick
                 return _not_applied(args, value_json, why)
             print(f"lbcs param: error: the controller did not apply it: {why}", file=sys.stderr)
-            return EXIT_NO_ANSWER
+            return EXIT_FAILED
         ack = try_decode(ParamChange, reply.ok.payload.to_bytes()).msg
         if ack is None:
             continue
@@ -117,14 +115,14 @@ def _set(session: zenoh.Session, keys, values: ParamValues, deadline: float, arg
             continue
         if not ack.applied:
             print(f"lbcs param: error: rejected by the controller: {ack.reason}", file=sys.stderr)
-            return EXIT_BAD
+            return EXIT_USAGE
         print(f"{ack.name} = {ack.value_json} (acknowledged by the controller: from tick {ack.from_tick}, "
               f"t = {ack.from_stamp_ns * 1e-9:.3f} s, mission {ack.mission_id})")
         return EXIT_OK
     if queued:
         return _not_applied(args, value_json, "")
     print(f"lbcs param: error: {_why(session, keys, keys.param_set, args)}", file=sys.stderr)
-    return EXIT_NO_ANSWER
+    return EXIT_FAILED
 
 
 def _not_applied(args: argparse.Namespace, value_json: str, why: str) -> int:
@@ -132,7 +130,7 @@ def _not_applied(args: argparse.Namespace, value_json: str, why: str) -> int:
     print(f"lbcs param: error: {args.name} = {value_json} accepted by the controller but not applied within "
           f"{args.timeout:g} s{said}: it has not ticked since (simulated clock paused or stopped?); it applies "
           "at its next tick if it runs one (lbcs param get shows the values in force)", file=sys.stderr)
-    return EXIT_NO_ANSWER
+    return EXIT_FAILED
 
 
 def _why(session: zenoh.Session, keys, key: str, args: argparse.Namespace) -> str:

@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from services.core.exit_codes import EXIT_OK, EXIT_USAGE as EXIT_BAD
+from services.core.exit_codes import EXIT_OK, EXIT_USAGE
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -82,10 +82,10 @@ def run(args: argparse.Namespace) -> int:
         res = recover(src, dst, args.compression)
     except RecordingError as exc:
         print(f"lbcs recover: error: {exc}", file=sys.stderr)
-        return EXIT_BAD
+        return EXIT_USAGE
     except OSError as exc:
         print(f"lbcs recover: error: {exc.filename or dst}: {exc.strerror or exc}", file=sys.stderr)
-        return EXIT_BAD
+        return EXIT_USAGE
     print(f"{res['summary']}")
     print(f"wrote {res['messages']} messages on {res['channels']} channels into {dst} (finished, indexed)")
     return EXIT_OK

@@ -39,7 +39,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from services.core.exit_codes import EXIT_FAILED as EXIT_DIVERGED, EXIT_OK as EXIT_SAME, EXIT_USAGE as EXIT_BAD
+from services.core.args import non_negative
+from services.core.exit_codes import EXIT_FAILED, EXIT_OK, EXIT_USAGE
 TOLERANCE = 1e-12
 
 
@@ -59,7 +60,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also write the comparison to this JSON file (default: none)")
     parser.epilog = ("examples:  lbcs rerun session.mcap   |   lbcs rerun session.mcap --set controller.beta=12 "
                      "--json diff.json")
-    parser.add_argument("--tolerance", type=float, default=TOLERANCE,
+    parser.add_argument("--tolerance", type=non_negative, default=TOLERANCE,
                         help=f"largest |difference| counted as identical (default {TOLERANCE:g})")
 
 
@@ -339,7 +340,7 @@ def run(args: argparse.Namespace) -> int:
     from services.core.out_paths import check_outputs
 
     if not check_outputs("rerun", (args.json, "--json", False)):
-        return EXIT_BAD
+        return EXIT_USAGE
     stats = ReadStats()
     params: list = []
     try:
@@ -350,7 +351,7 @@ def run(args: argparse.Namespace) -> int:
                          lost_from_ns=stats.lost_from_ns, param_changes=params, skip_leading=partial)
     except (RecordingError, InputError, ValueError) as exc:
         print(f"lbcs rerun: error: {exc}", file=sys.stderr)
-        return EXIT_BAD
+        return EXIT_USAGE
     report["rejected_payloads"] = rejected
     report["partial"] = partial
     report["recording_damage"] = None if stats.intact else stats.describe(args.file)
@@ -358,7 +359,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=2, default=str) + "\n", encoding="utf-8")
-    return EXIT_SAME if report["identical"] else EXIT_DIVERGED
+    return EXIT_OK if report["identical"] else EXIT_FAILED
 
 
 def _warn_if_partial(mission, poses) -> bool:

@@ -31,7 +31,8 @@ from typing import Any, Mapping
 
 ADD_ARGUMENTS_TAKES_NAME = True
 
-from services.core.exit_codes import EXIT_FAILED as EXIT_NOT_CONVERGED, EXIT_OK as EXIT_CONVERGED, EXIT_USAGE as EXIT_BAD_INPUT
+from services.core.args import positive_duration_s, probability, seed
+from services.core.exit_codes import EXIT_FAILED, EXIT_OK, EXIT_USAGE
 
 
 def add_arguments(parser: argparse.ArgumentParser, name: str = "sim") -> None:
@@ -50,9 +51,9 @@ def add_arguments(parser: argparse.ArgumentParser, name: str = "sim") -> None:
                         help="switching rule: paper = (18) as printed, nothing added; distance = (18) "
                              "plus rest capture; arrival = on entering the landmark's disc, plus rest "
                              "and pass capture (default: the scenario's)")
-    parser.add_argument("--xi", type=float, default=None, help="noise level xi in [0, 1] of (31) (default: the scenario's)")
-    parser.add_argument("--seed", type=int, default=None, help="seed of the noise generator (default: the scenario's)")
-    parser.add_argument("--t-end", type=float, default=None, dest="t_end",
+    parser.add_argument("--xi", type=probability, default=None, help="noise level xi in [0, 1] of (31) (default: the scenario's)")
+    parser.add_argument("--seed", type=seed, default=None, help="seed of the noise generator (default: the scenario's)")
+    parser.add_argument("--t-end", type=positive_duration_s, default=None, dest="t_end",
                         help="simulated time to run, s (default: the scenario's simulation.t_end)")
     parser.add_argument("--engine", choices=["auto", "compiled", "python"], default="auto",
                         help="closed loop: compiled (one numba kernel), python (the readable "
@@ -79,17 +80,17 @@ def run(args: argparse.Namespace) -> int:
         scenario = load_scenario(args.scenario)
         if getattr(args, "command", "sim") == "check":
             print(describe(scenario))
-            return EXIT_CONVERGED
+            return EXIT_OK
         scenario = apply_overrides(scenario, form=args.form, switching=args.switching, xi=args.xi,
                                    seed=args.seed, t_end=args.t_end)
     except ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return EXIT_USAGE
     from services.core.out_paths import check_outputs
 
     if not check_outputs("sim", (args.json, "--json", False), (args.plot, "--plot", True),
                          (args.out, "--out", False)):
-        return EXIT_BAD_INPUT  # before the run, not a traceback after it
+        return EXIT_USAGE  # before the run, not a traceback after it
     return _simulate_and_report(scenario, args)
 
 
@@ -127,7 +128,7 @@ def _simulate_and_report(scenario, args: argparse.Namespace) -> int:
                           safety_filter=getattr(args, "safety_filter", False))
     except EngineUnsupported as exc:
         print(f"error: --engine: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return EXIT_USAGE
     finally:
         if bar is not None:
             bar.close()
@@ -162,7 +163,7 @@ def _simulate_and_report(scenario, args: argparse.Namespace) -> int:
         if not args.quiet:
             size = Path(args.out).stat().st_size / 1e6
             print(f"recording written to {args.out} ({size:.1f} MB)")
-    return EXIT_CONVERGED if summary.converged and summary.arrived else EXIT_NOT_CONVERGED
+    return EXIT_OK if summary.converged and summary.arrived else EXIT_FAILED
 
 
 def _progress_bar(t_end: float, disable: bool):

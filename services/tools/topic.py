@@ -34,17 +34,16 @@ import time
 from collections import deque
 from typing import Any, Callable
 
+from services.core.args import positive, positive_int
 from services.core.exit_codes import EXIT_FAILED, EXIT_OK, EXIT_USAGE
 from services.tools.common import (
     Inbox, Received, VehicleView, check_field, decode_sample, emit, expr_type, field_path, field_value,
-    message_to_json, period_stats, positive, resolve_key, run_quietly, say, text_value, tool_session,
+    message_to_json, period_stats, resolve_key, run_quietly, say, text_value, tool_session,
 )
 
 # kept for the tools and tests that imported them from here before services.tools.common
 from services.tools.common import json_value  # noqa: F401  (re-exported)
 
-EXIT_NOTHING = EXIT_FAILED  # "ran, and nothing arrived"
-EXIT_BAD = EXIT_USAGE
 
 
 def _keys_and_expr(args: argparse.Namespace) -> tuple[Any, str | None]:
@@ -109,7 +108,7 @@ def topic_list(args: argparse.Namespace) -> int:
     if not topics:
         say("topic list", f"nothing published under {keys.prefix}/** within {args.window:g} s (is a system "
                           "running with this --prefix, and can this tool reach it: --connect)")
-        return EXIT_NOTHING
+        return EXIT_FAILED
     return EXIT_OK
 
 
@@ -128,18 +127,18 @@ def format_message(key: str, type_name: str | None, msg: Any, reason: str | None
 def topic_echo(args: argparse.Namespace) -> int:
     keys, expr = _keys_and_expr(args)
     if expr is None:
-        return EXIT_BAD
+        return EXIT_USAGE
     path = None
     if args.field is not None:
         try:
             path = field_path(args.field)
         except ValueError as exc:
             say("topic echo", f"error: {exc}")
-            return EXIT_BAD
+            return EXIT_USAGE
         problem = check_field(expr_type(keys, expr), path)
         if problem is not None:
             say("topic echo", f"error: {problem}")
-            return EXIT_BAD
+            return EXIT_USAGE
     inbox = Inbox()
     shown = 0
     with tool_session(args) as session:
@@ -159,7 +158,7 @@ def topic_echo(args: argparse.Namespace) -> int:
                         value = field_value(message_to_json(msg), path)
                     except KeyError as exc:
                         say("topic echo", f"error: --field {args.field}: {exc.args[0]} in {type_name} on {item.key}")
-                        return EXIT_BAD
+                        return EXIT_USAGE
                     emit(json.dumps({"key": item.key, "type": type_name, "rx_ns": item.rx_ns, "field": args.field,
                                      "value": value}) if args.json else text_value(value, limit=10**6))
                 elif args.json:
@@ -176,7 +175,7 @@ def topic_echo(args: argparse.Namespace) -> int:
     if shown == 0 or (args.count is not None and shown < args.count):
         of = f"{shown} of {args.count} messages" if args.count is not None else "no message"
         say("topic echo", f"{of} on {expr} within {args.timeout:g} s{_batch_note(view)}")
-        return EXIT_NOTHING
+        return EXIT_FAILED
     return EXIT_OK
 
 
@@ -193,7 +192,7 @@ def _batch_note(view: VehicleView) -> str:
 def topic_hz(args: argparse.Namespace) -> int:
     keys, expr = _keys_and_expr(args)
     if expr is None:
-        return EXIT_BAD
+        return EXIT_USAGE
     inbox = Inbox()
     times: deque[float] = deque()
     seen_keys: set[str] = set()
@@ -231,7 +230,7 @@ def topic_hz(args: argparse.Namespace) -> int:
             view.close()
     if total == 0:
         say("topic hz", f"no message on {expr} in {time.monotonic() - start:.1f} s{_batch_note(view)}")
-        return EXIT_NOTHING
+        return EXIT_FAILED
     return EXIT_OK
 
 
@@ -241,7 +240,7 @@ def topic_hz(args: argparse.Namespace) -> int:
 
 def _listen_arg(p: argparse.ArgumentParser, default: float, what: str) -> None:
     """``--window S`` and its alias ``--timeout S``: how long a listing verb listens."""
-    p.add_argument("--window", "--timeout", dest="window", type=positive(float, "--window"), default=default,
+    p.add_argument("--window", "--timeout", dest="window", type=positive, default=default,
                    metavar="S", help=f"{what} (default {default:g}; --timeout is the same)")
 
 
@@ -267,9 +266,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        epilog="examples: lbcs topic echo plant/v0/pose --count 3 --json; "
                               "lbcs topic echo 'health/*'; lbcs topic echo plant/v0/pose --field x_m")
     p.add_argument("key", metavar="KEY", help="key or key expression, relative to --prefix or full")
-    p.add_argument("--count", type=positive(int, "--count"), default=None, metavar="N",
+    p.add_argument("--count", type=positive_int, default=None, metavar="N",
                    help="stop after N messages (default: until Ctrl-C)")
-    p.add_argument("--timeout", type=positive(float, "--timeout"), default=None, metavar="S",
+    p.add_argument("--timeout", type=positive, default=None, metavar="S",
                    help="stop after S seconds; exit 1 if no message (or fewer than --count) arrived "
                         "(default: no limit)")
     p.add_argument("--field", metavar="A.B", default=None,
@@ -283,11 +282,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                    "(receipt times on this machine).",
                        epilog="example: lbcs topic hz 'plant/*/pose' --window 5 --count 10")
     p.add_argument("key", metavar="KEY", help="key or key expression, relative to --prefix or full")
-    p.add_argument("--window", type=positive(float, "--window"), default=10.0, metavar="S",
+    p.add_argument("--window", type=positive, default=10.0, metavar="S",
                    help="statistics over the last S seconds (default 10)")
-    p.add_argument("--count", type=positive(int, "--count"), default=None, metavar="N",
+    p.add_argument("--count", type=positive_int, default=None, metavar="N",
                    help="stop after N reports (default: until Ctrl-C)")
-    p.add_argument("--timeout", type=positive(float, "--timeout"), default=None, metavar="S",
+    p.add_argument("--timeout", type=positive, default=None, metavar="S",
                    help="stop after S seconds; exit 1 if no message arrived (default: no limit)")
     p.add_argument("--json", action="store_true", help="one JSON object per report")
     add_session_args(p)
@@ -306,5 +305,5 @@ def run(args: argparse.Namespace) -> int:
     return run_quietly(lambda: _actions()[args.action](args))
 
 
-__all__ = ("period_stats", "resolve_key", "format_message", "run", "add_arguments", "EXIT_NOTHING", "EXIT_OK",
+__all__ = ("period_stats", "resolve_key", "format_message", "run", "add_arguments", "EXIT_FAILED", "EXIT_OK",
            "emit", "positive", "run_quietly")

@@ -27,8 +27,9 @@ import threading
 import time
 from typing import Any
 
+from services.core.args import positive, positive_int
 from services.core.exit_codes import EXIT_FAILED, EXIT_OK, EXIT_USAGE
-from services.tools.common import emit, message_to_json, positive, resolve_key, say
+from services.tools.common import emit, message_to_json, resolve_key, say
 
 # Keys that are queries (answered), not topics: a put there reaches nobody.
 QUERY_KEYS = {"controller/param/set": "lbcs param set", "controller/param/get": "lbcs param get",
@@ -226,11 +227,11 @@ def add_parser(sub: Any) -> None:
                               "'{x_m: 1, y_m: 2, theta_rad: 0, v_m_s: 0, w_rad_s: 0}' --count 10 --rate 50")
     p.add_argument("key", metavar="KEY", help="a key (no wildcards), relative to --prefix or full")
     p.add_argument("message", metavar="JSON", help="the message's fields as a JSON (or json5) object")
-    p.add_argument("--count", type=positive(int, "--count"), default=1, metavar="N",
+    p.add_argument("--count", type=positive_int, default=1, metavar="N",
                    help="publish N messages (default 1)")
-    p.add_argument("--rate", type=positive(float, "--rate"), default=None, metavar="HZ",
+    p.add_argument("--rate", type=positive, default=None, metavar="HZ",
                    help="messages per second with --count (default: back to back)")
-    p.add_argument("--timeout", type=positive(float, "--timeout"), default=5.0, metavar="S",
+    p.add_argument("--timeout", type=positive, default=5.0, metavar="S",
                    help="wait at most S seconds for a subscriber before the first message (default 5)")
     p.add_argument("--json", action="store_true", help="print each message sent as one JSON object")
     add_session_args(p)

@@ -24,6 +24,8 @@ import sys
 import time
 from typing import Any
 
+from services.core.args import finite, integer
+
 DEFAULT_BIND = "127.0.0.1:8765"
 RING_CAPACITY = 4096  # samples Zenoh holds for this node; the oldest go when it is full
 ADD_ARGUMENTS_TAKES_NAME = False
@@ -51,14 +53,7 @@ def _bind_arg(text: str) -> tuple[str, int]:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def _rate_arg(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: not a number of Hz") from None
-    if not 0.0 < value <= 10_000.0:
-        raise argparse.ArgumentTypeError(f"{text}: must be in (0, 10000] Hz")
-    return value
+_rate_arg = finite(0.0, 10_000.0, lo_open=True)  # Hz
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -74,7 +69,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "sent, older ones between are dropped (default 50; a recording keeps all)")
     parser.add_argument("--vehicle-hz", type=_rate_arg, default=20.0, metavar="HZ",
                         help="per-vehicle messages split out of the batches, per wall second (default 20)")
-    parser.add_argument("--nice", type=int, default=10, metavar="N",
+    parser.add_argument("--nice", type=integer(0, 19), default=10, metavar="N",
                         help="lower this process's CPU priority by N (default 10: the control path first)")
     add_common_args(parser)
 
