@@ -63,6 +63,7 @@ from .report import aggregate, limits_text, write_tables
 from .runs import run_live, run_offline
 from .spec import SpecError, SweepSpec
 
+from services.core.args import positive_int
 from services.core.exit_codes import EXIT_FAILED as EXIT_RUN_ERRORS, EXIT_OK, EXIT_USAGE as EXIT_BAD_INPUT
 
 
@@ -70,13 +71,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("spec", metavar="SPEC", help="sweep spec TOML (docs/sweeps.md)")
     parser.add_argument("--out", type=Path, default=None, metavar="DIR",
                         help="output directory (default out/sweeps/<name>)")
-    parser.add_argument("--workers", type=int, default=None,
+    parser.add_argument("--workers", type=positive_int, default=None,
                         help="offline worker processes (default: CPU cores); live: missions at a time")
     parser.add_argument("--engine", choices=ENGINES, default="local",
                         help="offline executor: local process pool, dask.distributed or ray")
     parser.add_argument("--scheduler", default=None, metavar="ADDR",
                         help="dask scheduler (tcp://host:8786) or ray address; default a local cluster")
-    parser.add_argument("--seeds", type=int, default=None, metavar="N",
+    parser.add_argument("--seeds", type=positive_int, default=None, metavar="N",
                         help="override the spec's seeds with 0..N-1 (quick look)")
     parser.add_argument("--runs-dir", type=Path, default=None, metavar="DIR",
                         help="live: per-run scenario file, lbcs up output and service logs "
