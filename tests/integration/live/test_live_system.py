@@ -234,4 +234,4 @@ def test_impairments_change_at_run_time(bus):
     assert "noise level xi = 0.300" in bus.log("controller")
     bad = subprocess.run([sys.executable, "-m", "services.cli", "impair", *bus.args(), "--drop", "1.5"],
                          cwd=ROOT, capture_output=True, text=True, timeout=60)
-    assert bad.returncode == 2 and "drop_prob" in bad.stderr and "Traceback" not in bad.stderr
+    assert bad.returncode == 2 and "--drop: must be >= 0 and <= 1, got 1.5" in bad.stderr and "Traceback" not in bad.stderr

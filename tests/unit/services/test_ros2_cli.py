@@ -22,7 +22,7 @@ def test_bad_domain_and_endpoint(capsys):
     code, err = run(capsys, "ros2", "--ros-connect", "localhost:7447")
     assert code == 2 and "invalid Zenoh endpoint 'localhost:7447'" in err
     code, err = run(capsys, "ros2", "--rate", "0")
-    assert code == 2 and "--rate" in err and "0: must be > 0" in err
+    assert code == 2 and "--rate: must be > 0, got 0" in err
 
 
 def test_bad_environment_and_namespace(capsys, monkeypatch):
