@@ -6,7 +6,8 @@ decodes every binary frame by hand (opcode 0x01, uint32 LE subscription id, uint
 timestamp, payload). Each payload must validate against the JSON Schema its channel advertised,
 and each schema must pass Foxglove's parser rules. The scene rate is measured from the frame
 timestamps. The same run is recorded: every channel of the recording must open in Foxglove
-too. A run of the same mission without the viewer is the baseline for missed ticks.
+too. A run of the same mission without the viewer, at the same time, is the baseline for missed
+ticks.
 """
 
 from __future__ import annotations
@@ -123,9 +124,8 @@ def _lbcs_up(tmp: Path, name: str, *extra: str) -> tuple[subprocess.Popen, Path,
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("foxglove")
-    # baseline: the same mission, no viewer
-    proc, base_json, base_log = _lbcs_up(tmp, "baseline")
-    assert proc.wait(150) == 0, base_log.read_text()
+    # baseline: the same mission without the viewer, at the same time (the same load on both)
+    base, base_json, base_log = _lbcs_up(tmp, "baseline", "--prefix", "lbcs/foxbase")
     port = free_port()
     rec = tmp / "run.mcap"
     client = SpecClient(f"ws://127.0.0.1:{port}")
@@ -135,13 +135,15 @@ def runs(tmp_path_factory):
     try:
         second = SpecClient(f"ws://127.0.0.1:{port}", "foxglove.sdk.v1")  # the SDK's own name passes too
         threading.Thread(target=second.run, args=(20.0,), daemon=True).start()
-        code = proc.wait(150)
+        code, base_code = proc.wait(150), base.wait(150)
     finally:
-        if proc.poll() is None:
-            proc.kill()
+        for p in (proc, base):
+            if p.poll() is None:
+                p.kill()
     client.done.wait(30)
     second.done.wait(30)
     assert code == 0, fox_log.read_text()
+    assert base_code == 0, base_log.read_text()
     return {"client": client, "second": second, "baseline": json.loads(base_json.read_text()),
             "summary": json.loads(fox_json.read_text()), "recording": rec, "log": fox_log}
 
