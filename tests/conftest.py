@@ -25,14 +25,36 @@ SERIAL_GROUPS: dict[str, tuple[str, ...]] = {
 }
 
 
+def _shared_fixtures(item) -> tuple[str, ...]:
+    """The module- or session-scoped fixtures defined in ``item``'s own module that it uses (a
+    running system its tests share): run on different workers, each would start one of its own."""
+    defs = getattr(getattr(item, "_fixtureinfo", None), "name2fixturedefs", {})
+    module = getattr(item, "module", None)
+    if module is None or "integration/" not in item.nodeid:
+        return ()
+    return tuple(sorted(name for name, fixturedefs in defs.items() for d in fixturedefs
+                        if d.scope in ("module", "session")
+                        and getattr(d.func, "__module__", None) == module.__name__))
+
+
 def pytest_collection_modifyitems(config, items):
     used = {prefix: False for prefixes in SERIAL_GROUPS.values() for prefix in prefixes}
+    grouped: set[str] = set()
     for item in items:
         for group, prefixes in SERIAL_GROUPS.items():
             for prefix in prefixes:
                 if prefix in item.nodeid:
                     item.add_marker(pytest.mark.xdist_group(group))
                     used[prefix] = True
+                    grouped.add(item.nodeid)
+        shared = _shared_fixtures(item)
+        if item.nodeid not in grouped and shared:
+            # one worker for the tests of a shared system: it starts once
+            item.add_marker(pytest.mark.xdist_group(f"{item.module.__name__}:{'+'.join(shared)}"))
+            grouped.add(item.nodeid)
+    # The long ones first: the groups (whole modules, or tests one after the other), then the
+    # other integration tests, then the unit tests, which fill the workers at the end.
+    items.sort(key=lambda it: 0 if it.nodeid in grouped else 1 if "integration/" in it.nodeid else 2)
     full_run = not config.args or any(a.rstrip("/").endswith("tests") for a in config.args)
     missing = [p for p, hit in used.items() if not hit]
     if full_run and missing and not config.option.keyword and not config.option.markexpr:

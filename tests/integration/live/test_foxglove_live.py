@@ -28,7 +28,7 @@ from interfaces.keys import Keys
 from interfaces.messages import CommandBatch, PoseBatch
 from interfaces.recording import read_messages
 from interfaces.recording.schema_rules import channel_problems
-from tests.livebus import ROOT, free_port
+from livebus import ROOT, free_port, wait_for
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 SCENARIO = ROOT / "scenarios" / "short_mission.toml"
@@ -133,7 +133,10 @@ def runs(tmp_path_factory):
     thread.start()
     proc, fox_json, fox_log = _lbcs_up(tmp, "foxglove", "--foxglove", f"127.0.0.1:{port}", "--record", str(rec))
     try:
-        second = SpecClient(f"ws://127.0.0.1:{port}", "foxglove.sdk.v1")  # the SDK's own name passes too
+        # the SDK's own name passes too (once the server is up: the first client says when)
+        wait_for(lambda: client.accepted is not None or client.done.is_set() or proc.poll() is not None, 120,
+                 "the Foxglove server")
+        second = SpecClient(f"ws://127.0.0.1:{port}", "foxglove.sdk.v1")
         threading.Thread(target=second.run, args=(20.0,), daemon=True).start()
         code, base_code = proc.wait(150), base.wait(150)
     finally:
