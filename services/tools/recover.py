@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from services.core.exit_codes import EXIT_OK, EXIT_USAGE as EXIT_BAD
+from services.core.exit_codes import EXIT_OK, EXIT_USAGE
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -34,7 +34,8 @@ def recover(src: str | Path, dst: str | Path, compression: str = "zstd") -> dict
     from mcap.writer import Writer
 
     from interfaces.recording.reader import ReadStats, iter_records, read_metadata
-    from interfaces.recording.writer import COMPRESSIONS, PROFILE, software_version
+    from interfaces.recording.writer import COMPRESSIONS, PROFILE
+    from interfaces.version import software_version
 
     src, dst = Path(src), Path(dst)
     meta = read_metadata(src)
@@ -82,10 +83,10 @@ def run(args: argparse.Namespace) -> int:
         res = recover(src, dst, args.compression)
     except RecordingError as exc:
         print(f"lbcs recover: error: {exc}", file=sys.stderr)
-        return EXIT_BAD
+        return EXIT_USAGE
     except OSError as exc:
         print(f"lbcs recover: error: {exc.filename or dst}: {exc.strerror or exc}", file=sys.stderr)
-        return EXIT_BAD
+        return EXIT_USAGE
     print(f"{res['summary']}")
     print(f"wrote {res['messages']} messages on {res['channels']} channels into {dst} (finished, indexed)")
     return EXIT_OK
