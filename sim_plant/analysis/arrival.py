@@ -69,7 +69,9 @@ def rest_spread_m(initial_xy: np.ndarray, gamma: np.ndarray, beta: np.ndarray, z
     n = xy.shape[0]
     if n < 2:
         return 0.0
-    if n > MAX_N_FOR_DESCENT:
+    # Without pair repulsion (beta = 0) the bracket's rest is every vehicle on the centroid: the
+    # descent would only halve its step against the contact for max_iter iterations (seconds).
+    if n > MAX_N_FOR_DESCENT or not np.any(np.asarray(beta) > 0.0):
         start = float(np.hypot(*(xy - xy.mean(axis=0)).T).max())
         packing = r_v * math.sqrt(n / 0.9069)  # hexagonal packing density pi / sqrt(12)
         return 1.5 * max(start, packing)
