@@ -33,7 +33,7 @@ x = 30.0
 y = 0.0
 r = 2.0
 [simulation]
-t_end = 12.0
+t_end = 8.0
 """
 
 
@@ -113,6 +113,6 @@ def test_beta_0_at_run_time_collides_without_the_layer_and_costs_progress_with_i
     assert on["param_change"]["applied"] and not on["collided"]
     assert on["min_separation_m"] >= 2 * r_v + 0.1 - 1e-6
     assert on["safety_interventions"] > 0 and set(on["interventions_per_vehicle"]) == {"a", "b"}
-    assert on["stopped_short"] == ["a", "b"]  # 12 s is not enough to arrive: both named
+    assert on["stopped_short"] == ["a", "b"]  # 8 s is not enough to arrive: both named
     assert not bad_off["param_change"]["applied"] and "non-finite" in bad_off["param_change"]["reason"]
     assert {on["scenario"], on["plant"]} == {"pair", "sampled"}

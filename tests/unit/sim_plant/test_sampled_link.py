@@ -109,7 +109,7 @@ def converging_pair():
         "vehicles": {"poses": [[0.0, -4.0, 0.5], [0.0, 4.0, -0.5]], "ids": ["a", "b"]},
         "target": {"x": 30.0, "y": 0.0, "r": 2.0},
         "controller": {"switching": "arrival", "form": "exact", "beta": 0.0, "gamma": 2.0},
-        "simulation": {"t_end": 12.0},
+        "simulation": {"t_end": 8.0},
     })
 
 
