@@ -21,12 +21,14 @@ from numba import njit
 # Family record layout.
 F_I1 = 0  # 4: phase 1 integrals: v+, v-, l+, l-
 F_J = 4  # 4: phase BC integrals (hold, then brake): v+, v-, l+, l-
-F_A1 = 8  # 5: phase 1 heading arc: e_lo (x, y), e_hi (x, y), width (rad)
-F_ABC = 13  # 5: phase BC heading arc
-F_REACH = 18  # sum of all integrals: an upper bound of the distance travelled
-F_OFF = 19  # 4: heading offsets from theta0: phase 1 lo, hi; phase BC lo, hi (rad)
-F_Q0 = 23  # 4: where phase BC starts, per signed axis: v+, v-, l+, l- (for the gradient)
-NF = 27
+# 7 per arc: e_lo (x, y), e_hi (x, y), width (rad), e_lo + e_hi (x, y)
+F_A1 = 8  # phase 1 heading arc
+F_ABC = 15  # phase BC heading arc
+F_REACH = 22  # sum of all integrals: an upper bound of the distance travelled
+F_OFF = 23  # 4: heading offsets from theta0: phase 1 lo, hi; phase BC lo, hi (rad)
+F_Q0 = 27  # 4: where phase BC starts, per signed axis: v+, v-, l+, l- (for the gradient)
+F_W1 = 31  # 2: the turn-rate range phase BC starts from (lo, hi), rad/s
+NF = 33
 
 RATE_CAP = 1e9  # an "instantaneous" rate, kept finite so that 0 * rate never makes NaN
 
@@ -89,6 +91,8 @@ def family_arcs(out, c0, s0):
         out[k], out[k + 1] = _unit(c0, s0, lo)
         out[k + 2], out[k + 3] = _unit(c0, s0, hi)
         out[k + 4] = hi - lo
+        out[k + 5] = out[k] + out[k + 2]
+        out[k + 6] = out[k + 1] + out[k + 3]
 
 
 @njit(cache=True, nogil=True)
@@ -149,8 +153,16 @@ def family_integrals(out, v_lo, v_hi, w_lo, w_hi, vc, wc, tau1, cap, t_hold, hal
     # Heading ranges (relative to theta0): phase 1, then hold, then the turn-rate brake.
     w_lo1 = min(w_lo, 0.0) if capped else w_lo
     w_hi1 = max(w_hi, 0.0) if capped else w_hi
-    lo1 = min(0.0, tau1 * w_lo1)
-    hi1 = max(0.0, tau1 * w_hi1)
+    out[F_OFF] = min(0.0, tau1 * w_lo1)
+    out[F_OFF + 1] = max(0.0, tau1 * w_hi1)
+    out[F_W1], out[F_W1 + 1] = w_lo1, w_hi1
+    _bc_offsets(out, wc, t_hold, w_rate)
+
+
+@njit(cache=True, nogil=True)
+def _bc_offsets(out, wc, t_hold, w_rate):
+    """Phase BC's heading offsets for the command's turn rate ``wc``, from phase 1's."""
+    lo1, hi1, w_lo1, w_hi1 = out[F_OFF], out[F_OFF + 1], out[F_W1], out[F_W1 + 1]
     w_lo2 = min(w_lo1, wc)
     w_hi2 = max(w_hi1, wc)
     lo = lo1 + min(0.0, t_hold * w_lo2)
@@ -159,7 +171,33 @@ def family_integrals(out, v_lo, v_hi, w_lo, w_hi, vc, wc, tau1, cap, t_hold, hal
         lo -= w_lo2 * w_lo2 / (2.0 * w_rate)
     if w_hi2 > 0.0:
         hi += w_hi2 * w_hi2 / (2.0 * w_rate)
-    out[F_OFF], out[F_OFF + 1], out[F_OFF + 2], out[F_OFF + 3] = lo1, hi1, lo, hi
+    out[F_OFF + 2], out[F_OFF + 3] = lo, hi
+
+
+@njit(cache=True, nogil=True)
+def retarget(out, vc, wc, t_hold, half_eta, a_up, a_dn, w_rate, c0, s0):
+    """Rewrite a whole family record (:func:`family`) for another command (vc, wc): only phase BC
+    depends on it (its integrals, heading offsets and arc; F_REACH is left stale). The same
+    arithmetic as :func:`family`, so the same record to the bit; c0, s0 are cos and sin of the
+    pose heading."""
+    l_rate = half_eta * w_rate
+    for s in range(2):
+        sg = 1.0 if s == 0 else -1.0
+        out[F_J + s] = _axis_bound(out[F_Q0 + s], sg * vc, t_hold, a_up, a_dn)
+        out[F_J + 2 + s] = _axis_bound(out[F_Q0 + 2 + s], sg * half_eta * wc, t_hold, l_rate, l_rate)
+    _bc_offsets(out, wc, t_hold, w_rate)
+    bc_arc(out, c0, s0)
+
+
+@njit(cache=True, nogil=True)
+def bc_arc(out, c0, s0):
+    """Phase BC's heading arc from its offsets (the second half of :func:`family_arcs`)."""
+    lo, hi = out[F_OFF + 2], out[F_OFF + 3]
+    out[F_ABC], out[F_ABC + 1] = _unit(c0, s0, lo)
+    out[F_ABC + 2], out[F_ABC + 3] = _unit(c0, s0, hi)
+    out[F_ABC + 4] = hi - lo
+    out[F_ABC + 5] = out[F_ABC] + out[F_ABC + 2]
+    out[F_ABC + 6] = out[F_ABC + 1] + out[F_ABC + 3]
 
 
 @njit(cache=True, nogil=True)
@@ -180,18 +218,70 @@ def _arc_max(ux, uy, fam, k):
 
 
 @njit(cache=True, nogil=True)
+def arc_factors(fam, k, mx, my):
+    """:func:`_arc_max` over arc k for the four directions an advance along m needs, u = m, -m,
+    R m = (my, -mx) and -R m, from four products shared between them. Every comparison and
+    product is the one :func:`_arc_max` makes (negation and commutation are exact in IEEE
+    arithmetic), so the same values to the bit."""
+    if fam[k + 4] >= math.pi:
+        return 1.0, 1.0, 1.0, 1.0
+    ax, ay, bx, by, sx, sy = fam[k], fam[k + 1], fam[k + 2], fam[k + 3], fam[k + 5], fam[k + 6]
+    p = mx * ax + my * ay  # m . e_lo
+    q = mx * bx + my * by  # m . e_hi
+    ca = ax * my - ay * mx  # e_lo x m
+    cb = mx * by - my * bx  # m x e_hi
+    pm = mx * sx + my * sy  # m . (e_lo + e_hi)
+    cm = my * sx - mx * sy  # R m . (e_lo + e_hi)
+    return (_inside_or_end(ca, cb, pm, p, q), _inside_or_end(-ca, -cb, -pm, -p, -q),
+            _inside_or_end(-p, q, cm, ca, -cb), _inside_or_end(p, -q, -cm, -ca, cb))
+
+
+@njit(cache=True, nogil=True)
+def _inside_or_end(t1, t2, mid, end_a, end_b):
+    if t1 >= 0.0 and t2 >= 0.0 and mid > 0.0:
+        return 1.0
+    best = end_b if end_b > end_a else end_a
+    return best if best > 0.0 else 0.0
+
+
+@njit(cache=True, nogil=True)
 def _phase_advance(fam, base, arc, mx, my):
+    f0, f1, f2, f3 = arc_factors(fam, arc, mx, my)
     total = 0.0
     # v axis: factor m . e(theta); lateral axis: m . n(theta) = (R(-90) m) . e(theta)
     if fam[base] > 0.0:
-        total += fam[base] * _arc_max(mx, my, fam, arc)
+        total += fam[base] * f0
     if fam[base + 1] > 0.0:
-        total += fam[base + 1] * _arc_max(-mx, -my, fam, arc)
+        total += fam[base + 1] * f1
     if fam[base + 2] > 0.0:
-        total += fam[base + 2] * _arc_max(my, -mx, fam, arc)
+        total += fam[base + 2] * f2
     if fam[base + 3] > 0.0:
-        total += fam[base + 3] * _arc_max(-my, mx, fam, arc)
+        total += fam[base + 3] * f3
     return total
+
+
+@njit(cache=True, nogil=True)
+def phase1_advance(fam, mx, my):
+    """The first term of :func:`advance`: phase 1 alone (it does not depend on the command)."""
+    return _phase_advance(fam, F_I1, F_A1, mx, my)
+
+
+@njit(cache=True, nogil=True)
+def bc_advance(fam, mx, my):
+    """The second term of :func:`advance`: phase BC alone."""
+    return _phase_advance(fam, F_J, F_ABC, mx, my)
+
+
+@njit(cache=True, nogil=True)
+def bc_sum(fam):
+    """An upper bound of :func:`bc_advance` along any direction: its positive integrals summed
+    in its order (each of its terms is an integral times a factor of at most 1, rounding is
+    monotone), raised by 1e-9 for a factor a rounding above 1 (a dot product of unit vectors)."""
+    total = 0.0
+    for k in range(F_J, F_J + 4):
+        if fam[k] > 0.0:
+            total += fam[k]
+    return total * (1.0 + 1e-9)
 
 
 @njit(cache=True, nogil=True)

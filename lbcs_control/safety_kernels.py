@@ -13,8 +13,8 @@ import numpy as np
 from numba import njit
 
 from .safety_bound import (  # noqa: F401 (advance, family, NF, RATE_CAP: re-exported for callers)
-    F_ABC, F_I1, F_J, F_Q0, F_REACH, NF, RATE_CAP, _arc_max, _axis_bound, advance, family, family_arcs,
-    family_integrals,
+    F_A1, F_ABC, F_I1, F_J, F_Q0, F_REACH, NF, RATE_CAP, _axis_bound, advance, arc_factors,
+    bc_advance, bc_arc, bc_sum, family, family_arcs, family_integrals, phase1_advance, retarget,
 )
 
 # Filter status per vehicle.
@@ -30,19 +30,6 @@ TOL = 1e-9
 
 # ----------------------------------------------------------------------------------------------
 # Neighbours: a grid of square cells, vehicles sorted by cell.
-
-
-@njit(cache=True, nogil=True)
-def _push(pi, pj, k, i, j):
-    if k == pi.shape[0]:
-        pi2 = np.empty(2 * k, dtype=np.int64)
-        pj2 = np.empty(2 * k, dtype=np.int64)
-        pi2[:k] = pi
-        pj2[:k] = pj
-        pi, pj = pi2, pj2
-    pi[k] = i
-    pj[k] = j
-    return pi, pj, k + 1
 
 
 BRUTE_MAX_N = 48  # up to here every pair is looked at (cheaper than sorting into cells)
@@ -138,7 +125,15 @@ def candidate_pairs(xy, valid, reach, sep):
                     ey = xy[j, 1] - xy[i, 1]
                     lim = sep + reach[i] + reach[j]
                     if ex * ex + ey * ey < lim * lim:
-                        pi, pj, k = _push(pi, pj, k, i, j)
+                        if k == pi.shape[0]:  # grown here, not in a function returning arrays
+                            pi2 = np.empty(2 * k, dtype=np.int64)
+                            pj2 = np.empty(2 * k, dtype=np.int64)
+                            pi2[:k] = pi
+                            pj2[:k] = pj
+                            pi, pj = pi2, pj2
+                        pi[k] = i
+                        pj[k] = j
+                        k += 1
     return pi[:k], pj[:k]
 
 
@@ -228,17 +223,15 @@ def project_halfplanes(h0, h1, a0, a1, b, k):
 
 
 @njit(cache=True, nogil=True)
-def _family_for(out, i, z0, z1, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap, t_hold, half_eta,
-                a_up, a_dn, w_rate):
-    family(out, theta[i], v_lo[i], v_hi[i], w_lo[i], w_hi[i], z0, z1 / half_eta, tau1[i],
-           cap[i], t_hold, half_eta, a_up, a_dn, w_rate)
-
-
-@njit(cache=True, nogil=True)
-def _fits(fam, cm0, cm1, cb, lo, hi):
-    """Every constraint lo..hi within its budget (stops at the first that is not)."""
+def _fits(fam, cm0, cm1, cb, adv1, lo, hi):
+    """Every constraint lo..hi within its budget (stops at the first that is not). ``adv1`` holds
+    each row's phase-1 advance; a row whose bound with every factor at 1 fits is not looked at."""
+    jsum = bc_sum(fam)
     for c in range(lo, hi):
-        if advance(fam, cm0[c], cm1[c]) > cb[c] + TOL:
+        r = c - lo
+        if adv1[r] + jsum <= cb[c] + TOL:
+            continue
+        if adv1[r] + bc_advance(fam, cm0[c], cm1[c]) > cb[c] + TOL:
             return False
     return True
 
@@ -247,22 +240,25 @@ def _fits(fam, cm0, cm1, cb, lo, hi):
 def _gradient(fam, mx, my, z0, z1, t_hold, a_up, a_dn, l_rate):
     """d advance / d (v, l) of the command, the heading arcs held: only the hold-and-brake
     integrals depend on the command; each one's slope by a difference of the scalar bound."""
-    g = np.zeros(2)
+    f = arc_factors(fam, F_ABC, mx, my)  # u = m, -m, R m, -R m: v+, v-, l+, l-
+    g0 = 0.0
+    g1 = 0.0
     for axis in range(2):
         z = z0 if axis == 0 else z1
         up, dn = (a_up, a_dn) if axis == 0 else (l_rate, l_rate)
         for s in range(2):
             sg = 1.0 if s == 0 else -1.0
             k = 2 * axis + s
-            ux, uy = (sg * mx, sg * my) if axis == 0 else (sg * my, -sg * mx)
-            f = _arc_max(ux, uy, fam, F_ABC)
-            if f <= 0.0:
+            if f[k] <= 0.0:
                 continue
             q0 = fam[F_Q0 + k]
             d = (_axis_bound(q0, sg * z + FD_STEP, t_hold, up, dn)
                  - _axis_bound(q0, sg * z, t_hold, up, dn)) / FD_STEP
-            g[axis] += sg * f * d
-    return g[0], g[1]
+            if axis == 0:
+                g0 += sg * f[k] * d
+            else:
+                g1 += sg * f[k] * d
+    return g0, g1
 
 
 @njit(cache=True, nogil=True)
@@ -273,19 +269,34 @@ def solve_vehicle(i, h0, h1, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap, t_hold, h
     Linearised projections (exact 2-D QPs), each checked against the exact bound; failing
     that, the largest safe fraction of the way from braking (0, 0) to the last projection.
     Returns (status, z0, z1)."""
-    fam = np.empty(NF)
-    kmax = hi - lo + 4
-    a0 = np.empty(kmax)
-    a1 = np.empty(kmax)
-    bb = np.empty(kmax)
+    scratch = np.empty((4, hi - lo + 4))
+    return _solve(i, h0, h1, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap, t_hold, half_eta, a_up,
+                  a_dn, w_rate, v_max, l_max, cm0, cm1, cb, lo, hi, np.empty(NF), scratch)
+
+
+@njit(cache=True, nogil=True)
+def _solve(i, h0, h1, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap, t_hold, half_eta, a_up, a_dn,
+           w_rate, v_max, l_max, cm0, cm1, cb, lo, hi, fam, scratch):
+    """:func:`solve_vehicle` with its scratch given (fam: NF, scratch: 4 x rows + 4). What does
+    not depend on the command is worked out once: phase 1 of the family and its advance along
+    every row; each candidate command then rewrites phase BC only (:func:`retarget`), and a row
+    whose bound with every heading factor at 1 is slack is not evaluated. The same decisions and
+    commands as evaluating everything each time, to the bit."""
+    a0, a1, bb, adv1 = scratch[0], scratch[1], scratch[2], scratch[3]
     l_rate = half_eta * w_rate
     z0, z1 = h0, h1
-    _family_for(fam, i, z0, z1, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap, t_hold, half_eta,
-                a_up, a_dn, w_rate)
+    family(fam, theta[i], v_lo[i], v_hi[i], w_lo[i], w_hi[i], z0, z1 / half_eta, tau1[i], cap[i],
+           t_hold, half_eta, a_up, a_dn, w_rate)
+    c0, s0 = math.cos(theta[i]), math.sin(theta[i])
+    for c in range(lo, hi):
+        adv1[c - lo] = phase1_advance(fam, cm0[c], cm1[c])
     for _ in range(LIN_ITERATIONS):
         k = 0
+        jsum = bc_sum(fam)
         for c in range(lo, hi):
-            adv = advance(fam, cm0[c], cm1[c])
+            if adv1[c - lo] + jsum < cb[c] - RELEVANT_M:
+                continue  # its advance is below that bound: not relevant
+            adv = adv1[c - lo] + bc_advance(fam, cm0[c], cm1[c])
             if adv < cb[c] - RELEVANT_M:
                 continue
             g0, g1 = _gradient(fam, cm0[c], cm1[c], z0, z1, t_hold, a_up, a_dn, l_rate)
@@ -303,22 +314,19 @@ def solve_vehicle(i, h0, h1, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap, t_hold, h
             break
         moved = abs(n0 - z0) + abs(n1 - z1)
         z0, z1 = n0, n1
-        _family_for(fam, i, z0, z1, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap, t_hold, half_eta,
-                    a_up, a_dn, w_rate)
-        if _fits(fam, cm0, cm1, cb, lo, hi):
+        retarget(fam, z0, z1 / half_eta, t_hold, half_eta, a_up, a_dn, w_rate, c0, s0)
+        if _fits(fam, cm0, cm1, cb, adv1, lo, hi):
             return MODIFIED, z0, z1
         if moved < 1e-9:
             break
-    _family_for(fam, i, 0.0, 0.0, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap, t_hold, half_eta,
-                a_up, a_dn, w_rate)
-    if not _fits(fam, cm0, cm1, cb, lo, hi):
+    retarget(fam, 0.0, 0.0 / half_eta, t_hold, half_eta, a_up, a_dn, w_rate, c0, s0)
+    if not _fits(fam, cm0, cm1, cb, adv1, lo, hi):
         return BRAKING, 0.0, 0.0
     good, bad = 0.0, 1.0  # fraction of the way to (z0, z1): good is safe
     for _ in range(BISECT_STEPS):
         mid = 0.5 * (good + bad)
-        _family_for(fam, i, mid * z0, mid * z1, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap,
-                    t_hold, half_eta, a_up, a_dn, w_rate)
-        if _fits(fam, cm0, cm1, cb, lo, hi):
+        retarget(fam, mid * z0, mid * z1 / half_eta, t_hold, half_eta, a_up, a_dn, w_rate, c0, s0)
+        if _fits(fam, cm0, cm1, cb, adv1, lo, hi):
             good = mid
         else:
             bad = mid
@@ -333,17 +341,21 @@ def solve_vehicle(i, h0, h1, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap, t_hold, h
 def _arcs(fam_law, fam_brk, fam_bl, theta, i):
     c0, s0 = math.cos(theta[i]), math.sin(theta[i])
     family_arcs(fam_law[i], c0, s0)
-    family_arcs(fam_brk[i], c0, s0)
+    fam_brk[i, F_A1:F_A1 + 7] = fam_law[i, F_A1:F_A1 + 7]  # the same phase 1 as the law's
+    bc_arc(fam_brk[i], c0, s0)
     family_arcs(fam_bl[i], c0, s0)
 
 
 @njit(cache=True, nogil=True)
 def _pair_rows(fam_law, fam_brk, fam_bl, i, j, mx, my, gap, ri, rj, cb, cc, cl):
-    """The shares of pair (i, j) (m from i toward j) into rows ri, rj (-1: not wanted)."""
-    law_i = advance(fam_law[i], mx, my)
-    law_j = advance(fam_law[j], -mx, -my)
-    brk_i = advance(fam_brk[i], mx, my)
-    brk_j = advance(fam_brk[j], -mx, -my)
+    """The shares of pair (i, j) (m from i toward j) into rows ri, rj (-1: not wanted). The law's
+    and braking's families share phase 1: its advance is worked out once."""
+    p_i = phase1_advance(fam_law[i], mx, my)
+    p_j = phase1_advance(fam_law[j], -mx, -my)
+    law_i = p_i + bc_advance(fam_law[i], mx, my)
+    law_j = p_j + bc_advance(fam_law[j], -mx, -my)
+    brk_i = p_i + bc_advance(fam_brk[i], mx, my)
+    brk_j = p_j + bc_advance(fam_brk[j], -mx, -my)
     bl_i = advance(fam_bl[i], mx, my)
     bl_j = advance(fam_bl[j], -mx, -my)
     b_i, b_j = pair_budgets(gap, law_i, brk_i, bl_i, law_j, brk_j, bl_j)
@@ -446,6 +458,7 @@ def filter_commands(xy, theta, valid, v_law, w_law, held, v_lo, v_hi, w_lo, w_hi
     cc = np.full(rows, math.inf)  # the advance certified against the partner going on blind
     cl = np.empty(rows)  # the law's advance
     cpair = np.full(rows, -1, dtype=np.int64)  # the pair of a lazy row (-1: worked out)
+    prow = np.empty((npairs, 2), dtype=np.int64)  # each pair's rows: i's, j's
     fill = count[:n].copy()
     bad = np.zeros(n, dtype=np.bool_)
     for k in range(npairs):
@@ -456,6 +469,7 @@ def filter_commands(xy, theta, valid, v_law, w_law, held, v_lo, v_hi, w_lo, w_hi
         else:
             mx, my = 1.0, 0.0
         ri, rj = fill[i], fill[j]
+        prow[k, 0], prow[k, 1] = ri, rj
         fill[i] += 1
         fill[j] += 1
         cm0[ri], cm1[ri], cm0[rj], cm1[rj] = mx, my, -mx, -my
@@ -488,7 +502,8 @@ def filter_commands(xy, theta, valid, v_law, w_law, held, v_lo, v_hi, w_lo, w_hi
             fill[i] += 1
             if cl[r] > b + TOL:
                 bad[i] = True
-    # The slack rows of every vehicle that needs a new command, worked out now.
+    # The slack rows of every vehicle that needs a new command, worked out now (both rows of a
+    # pair at once when both vehicles need one).
     for i in range(n):
         if not bad[i] or held[i] or not valid[i]:
             continue
@@ -502,15 +517,26 @@ def filter_commands(xy, theta, valid, v_law, w_law, held, v_lo, v_hi, w_lo, w_hi
                     _arcs(fam_law, fam_brk, fam_bl, theta, x)
                     arcs[x] = True
             mx, my = (cm0[r], cm1[r]) if a == i else (-cm0[r], -cm1[r])
-            ra, rb = (r, -1) if a == i else (-1, r)
+            other = b if a == i else a
+            both = bad[other] and not held[other]
+            ra = prow[k, 0] if a == i or both else -1
+            rb = prow[k, 1] if b == i or both else -1
             _pair_rows(fam_law, fam_brk, fam_bl, a, b, mx, my, pd[k] - sep, ra, rb, cb, cc, cl)
-            cpair[r] = -1
+            if ra >= 0:
+                cpair[ra] = -1
+            if rb >= 0:
+                cpair[rb] = -1
+    most = 0
+    for i in range(n):
+        most = max(most, count[i + 1] - count[i])
+    fam_s = np.empty(NF)
+    scratch = np.empty((4, most + 4))
     for i in range(n):
         if not bad[i] or held[i] or not valid[i]:
             continue
-        st, z0, z1 = solve_vehicle(i, v_law[i], half_eta * w_law[i], theta, v_lo, v_hi, w_lo,
-                                   w_hi, tau1, cap, t_hold, half_eta, a_up, a_dn, w_rate, v_max,
-                                   l_max, cm0, cm1, cb, count[i], count[i + 1])
+        st, z0, z1 = _solve(i, v_law[i], half_eta * w_law[i], theta, v_lo, v_hi, w_lo, w_hi, tau1,
+                            cap, t_hold, half_eta, a_up, a_dn, w_rate, v_max, l_max, cm0, cm1, cb,
+                            count[i], count[i + 1], fam_s, scratch)
         status[i] = st
         v_out[i] = min(max(z0, -v_max), v_max)
         w_out[i] = min(max(z1 / half_eta, -w_max), w_max)
