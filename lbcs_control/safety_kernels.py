@@ -277,7 +277,8 @@ def solve_vehicle(i, h0, h1, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap, t_hold, h
 @njit(cache=True, nogil=True)
 def _solve(i, h0, h1, theta, v_lo, v_hi, w_lo, w_hi, tau1, cap, t_hold, half_eta, a_up, a_dn,
            w_rate, v_max, l_max, cm0, cm1, cb, lo, hi, fam, scratch):
-    """:func:`solve_vehicle` with its scratch given (fam: NF, scratch: 4 x rows + 4). What does
+    """:func:`solve_vehicle` with its scratch given (fam: NF, scratch: 4 x rows + 4); on return
+    ``fam`` holds the vehicle's phase 1 and ``scratch[3]`` each row's phase-1 advance. What does
     not depend on the command is worked out once: phase 1 of the family and its advance along
     every row; each candidate command then rewrites phase BC only (:func:`retarget`), and a row
     whose bound with every heading factor at 1 is slack is not evaluated. The same decisions and
@@ -540,18 +541,19 @@ def filter_commands(xy, theta, valid, v_law, w_law, held, v_lo, v_hi, w_lo, w_hi
         status[i] = st
         v_out[i] = min(max(z0, -v_max), v_max)
         w_out[i] = min(max(z1 / half_eta, -w_max), w_max)
-    fam = np.empty(NF)
-    for i in range(n):
-        if not valid[i]:
-            continue
-        if status[i] == MODIFIED or status[i] == BRAKING:
-            family(fam, theta[i], v_lo[i], v_hi[i], w_lo[i], w_hi[i], v_out[i], w_out[i], tau1[i],
-                   cap[i], t_hold, half_eta, a_up, a_dn, w_rate)
+        # Exposure of the command sent: the solver's phase 1 (family and per-row advance) reused.
+        retarget(fam_s, v_out[i], w_out[i], t_hold, half_eta, a_up, a_dn, w_rate,
+                 math.cos(theta[i]), math.sin(theta[i]))
         for r in range(count[i], count[i + 1]):
             if cc[r] == math.inf:
                 continue
-            adv = cl[r] if status[i] == INACTIVE or status[i] == HELD else advance(fam, cm0[r], cm1[r])
-            if adv > cc[r] + TOL:
+            if scratch[3, r - count[i]] + bc_advance(fam_s, cm0[r], cm1[r]) > cc[r] + TOL:
+                exposed[i] += 1
+    for i in range(n):  # a command passed unchanged: the law's advance against the blind partner
+        if not valid[i] or status[i] == MODIFIED or status[i] == BRAKING:
+            continue
+        for r in range(count[i], count[i + 1]):
+            if cc[r] != math.inf and cl[r] > cc[r] + TOL:
                 exposed[i] += 1
 
 
