@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .safety_bound import RATE_CAP
-from .safety_kernels import BRAKING, HELD, INACTIVE, MODIFIED, filter_tick
+from .safety_kernels import BRAKING, HELD, INACTIVE, MODIFIED, filter_tick, remember
 
 STATUS_NAMES = {INACTIVE: "inactive", MODIFIED: "modified", BRAKING: "braking", HELD: "held"}
 
@@ -163,6 +163,21 @@ class SafetyFilter:
         self.braking_ticks = np.zeros(self.n, dtype=np.int64)  # of which: no safe command
         self.ticks = 0
 
+    @property
+    def limits(self) -> SafetyLimits:
+        return self._limits
+
+    @limits.setter
+    def limits(self, limits: SafetyLimits) -> None:
+        """Replaced whole (a longer blind time learnt live); the kernel's arguments follow."""
+        self._limits = limits
+        lim = limits
+        self._kernel_limits = (
+            lim.obstacles, float(lim.separation_m), float(lim.obstacle_clearance_m), float(lim.lag_s),
+            float(lim.blind_s), float(lim.eta), float(lim.v_max), float(lim.w_max),
+            float(min(lim.accel_m_s2, RATE_CAP)), float(min(lim.decel_m_s2, RATE_CAP)),
+            float(min(lim.turn_accel_rad_s2, RATE_CAP)))
+
     def reset_memory(self) -> None:
         """Forget what was sent (commands may have been lost or replaced): assume the worst."""
         self._count = 0
@@ -177,15 +192,9 @@ class SafetyFilter:
         the law holds, ``v_applied``/``w_applied`` what each pose says is being applied,
         ``pose_age_s`` each pose's age at ``t_s``."""
         res = self.check(t_s, xy, theta, v, w, hold, v_applied, w_applied, pose_age_s)
-        k = self._count % self._hist_t.shape[0]
-        self._hist_t[k] = t_s
-        self._hist_v[k] = res.v
-        self._hist_w[k] = res.w
+        remember(self._hist_t, self._hist_v, self._hist_w, self._count, float(t_s), res.v, res.w,
+                 res.status, self.last_moving_s, self.interventions, self.braking_ticks)
         self._count += 1
-        moving = (res.v != 0.0) | (res.w != 0.0)
-        self.last_moving_s[moving] = t_s
-        self.interventions += res.intervened
-        self.braking_ticks += res.braking
         self.ticks += 1
         return res
 
@@ -193,21 +202,25 @@ class SafetyFilter:
               hold: np.ndarray, v_applied: np.ndarray, w_applied: np.ndarray,
               pose_age_s: np.ndarray) -> SafetyResult:
         """:meth:`apply` without remembering anything (what the layer would do)."""
-        lim, n = self.limits, self.n
+        n = self.n
         v_out, w_out = np.empty(n), np.empty(n)
         status = np.empty(n, dtype=np.int8)
         exposed = np.empty(n, dtype=np.int64)
-        f64 = np.float64
         filter_tick(float(t_s), _vec(xy, (n, 2)), _vec(theta, (n,)), _vec(v, (n,)), _vec(w, (n,)),
-                    np.ascontiguousarray(hold, dtype=np.bool_).reshape(n), _vec(v_applied, (n,)),
-                    _vec(w_applied, (n,)), _vec(pose_age_s, (n,)), self._hist_t, self._hist_v,
-                    self._hist_w, self._count, self.last_moving_s, lim.obstacles,
-                    f64(lim.separation_m), f64(lim.obstacle_clearance_m), f64(lim.lag_s),
-                    f64(lim.blind_s), f64(lim.eta), f64(lim.v_max), f64(lim.w_max),
-                    f64(min(lim.accel_m_s2, RATE_CAP)), f64(min(lim.decel_m_s2, RATE_CAP)),
-                    f64(min(lim.turn_accel_rad_s2, RATE_CAP)), v_out, w_out, status, exposed)
+                    _flags(hold, n), _vec(v_applied, (n,)), _vec(w_applied, (n,)),
+                    _vec(pose_age_s, (n,)), self._hist_t, self._hist_v, self._hist_w, self._count,
+                    self.last_moving_s, *self._kernel_limits, v_out, w_out, status, exposed)
         return SafetyResult(v_out, w_out, status, exposed)
 
 
 def _vec(values: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    if (type(values) is np.ndarray and values.dtype == np.float64 and values.shape == shape
+            and values.flags.c_contiguous):
+        return values  # as the kernel takes it (the usual case: no copy, no view)
     return np.ascontiguousarray(values, dtype=np.float64).reshape(shape)
+
+
+def _flags(values: np.ndarray, n: int) -> np.ndarray:
+    if type(values) is np.ndarray and values.dtype == np.bool_ and values.shape == (n,):
+        return values if values.flags.c_contiguous else np.ascontiguousarray(values)
+    return np.ascontiguousarray(values, dtype=np.bool_).reshape(n)

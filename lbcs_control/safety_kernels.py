@@ -625,3 +625,22 @@ def filter_tick(t_s, xy, theta, v, w, hold, v_applied, w_applied, pose_age_s, hi
     filter_commands(xy, theta, valid, v, w, hold, v_lo, v_hi, w_lo, w_hi, tau1, cap, obstacles,
                     sep, obs_extra, blind, eta, v_max, w_max, a_up, a_dn, w_rate, v_out, w_out,
                     status, exposed)
+
+
+@njit(cache=True, nogil=True)
+def remember(hist_t, hist_v, hist_w, count, t_s, v, w, status, last_moving_s, interventions,
+             braking_ticks):
+    """What :meth:`lbcs_control.safety.SafetyFilter.apply` keeps of a tick: the commands sent
+    (ring row ``count`` mod its length), when each vehicle was last sent one that moves, and
+    the counts of interventions (modified or braking) and of braking."""
+    k = count % hist_t.shape[0]
+    hist_t[k] = t_s
+    for i in range(v.shape[0]):
+        hist_v[k, i] = v[i]
+        hist_w[k, i] = w[i]
+        if v[i] != 0.0 or w[i] != 0.0:
+            last_moving_s[i] = t_s
+        if status[i] == MODIFIED or status[i] == BRAKING:
+            interventions[i] += 1
+        if status[i] == BRAKING:
+            braking_ticks[i] += 1
