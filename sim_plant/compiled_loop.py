@@ -29,7 +29,8 @@ numba's on-disk cache keys this module's compiled loop on this file alone: after
 it calls in another module (``lbcs_control.kernels``, ``lbcs_control.safety_bound``,
 ``lbcs_control.safety_kernels``, ``sim_plant.kinematics``), clear ``__pycache__`` (or touch this
 file), or the loop runs the old kernel (``tests/unit/control/test_safety_closed_loop.py`` then
-sees the engines disagree).
+sees the engines disagree, unless the edit kept every result, as the safety kernels' speed-up of
+issue 19 did: then the loop is only slower until recompiled).
 
 The kernel is pure (no I/O, no clock): Python keeps the generator and the progress callback and
 calls it once per chunk (chunks are aligned so that every ``k % 1000 == 0`` starts one).
