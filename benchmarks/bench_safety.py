@@ -1,6 +1,6 @@
 """Benchmark: the safety layer per tick, against the control law it filters.
 
-    .venv/bin/python benchmarks/bench_safety.py [--reps N] [--sizes 10,100,1000]
+    .venv/bin/python benchmarks/bench_safety.py [--reps N] [--sizes 10,100,1000] [--against REF]
 
 Prints a Markdown table, wall time and (in brackets) this thread's CPU time. Goals (issue 19): the layer within 50 us per tick at n = 10 and 3 ms
 at n = 1000 (neighbours only, no n x n). Columns: ``law`` is one ``evaluate`` (the law for every
@@ -14,14 +14,23 @@ of interleaved batches, so a busy machine slows each alike. States, each with li
 - ``dense``: the same law 3.5 m apart (1 m beyond 2 r_V): every vehicle has neighbours in reach;
 - ``pushed``: every vehicle driven at full speed toward the centroid, 3.5 m apart: the layer
   changes most commands (its worst case).
+
+``--against REF`` (a git revision) times the compiled filter of REF beside this tree's, in the
+same process, in interleaved batches (this thread's CPU time), after checking that both give the
+same commands, statuses and exposures to the bit: a before/after that a busy machine slows alike.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import math
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -102,12 +111,73 @@ def bench(n: int, kind: str, reps: int) -> dict:
     return dict(n=n, kind=kind, changed=int(res.intervened.sum()), braking=int(res.braking.sum()), **t)
 
 
+def load_revision(rev: str, into: Path):
+    """The safety kernels of git revision ``rev`` as a package of their own (lbcs_ref)."""
+    root = Path(__file__).resolve().parent.parent
+    pkg = into / "lbcs_ref"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    for name in ("safety_bound.py", "safety_kernels.py"):
+        text = subprocess.run(["git", "show", f"{rev}:lbcs_control/{name}"], cwd=root, check=True,
+                              capture_output=True, text=True).stdout
+        (pkg / name).write_text(text)
+    sys.path.insert(0, str(into))
+    return importlib.import_module("lbcs_ref.safety_kernels")
+
+
+def kernel_call(mod, n: int, kind: str):
+    """``mod.filter_commands`` on bench()'s state, and its output arrays."""
+    spacing = 6.0 * math.sqrt(n) / math.ceil(math.sqrt(n)) + 20.0 / math.ceil(math.sqrt(n)) \
+        if kind == "spread" else 2 * R_V + 1.0
+    xy, theta, params = state(n, spacing)
+    out = evaluate(xy, theta, 1, params)
+    v, w = (out.v, out.w) if kind != "pushed" else pushed(xy, theta)
+    lim = SafetyLimits(r_v=params.r_v, eta=params.eta, v_max=params.v_max,
+                       w_max=2.0 * params.v_max / params.eta, obstacles=params.obstacles)
+    hold, age, valid = np.zeros(n, dtype=bool), np.full(n, 0.01), np.ones(n, dtype=bool)
+    res = (np.empty(n), np.empty(n), np.empty(n, dtype=np.int8), np.empty(n, dtype=np.int64))
+    tau1, cap = age + lim.lag_s, age + lim.lag_s + lim.blind_s - 0.05
+
+    def call():
+        mod.filter_commands(xy, theta, valid, v, w, hold, v, v, w, w, tau1, cap, lim.obstacles,
+                            lim.separation_m, lim.obstacle_clearance_m, lim.blind_s, lim.eta,
+                            lim.v_max, lim.w_max, lim.accel_m_s2, lim.decel_m_s2,
+                            lim.turn_accel_rad_s2, *res)
+    return call, res
+
+
+def against(rev: str, sizes: list[int], reps: int) -> None:
+    from lbcs_control import safety_kernels
+    with tempfile.TemporaryDirectory() as tmp:
+        ref = load_revision(rev, Path(tmp))
+        print(f"| n | state | changed | kernel at {rev} (CPU) | kernel here (CPU) | speed-up | same to the bit |")
+        print("|---:|---|---:|---:|---:|---:|---|")
+        for n in sizes:
+            for kind in ("spread", "dense", "pushed"):
+                (old, r_old), (new, r_new) = kernel_call(ref, n, kind), kernel_call(safety_kernels, n, kind)
+                old()
+                new()
+                same = all(a.tobytes() == b.tobytes() for a, b in zip(r_old, r_new))
+                t = median_times({"old": old, "new": new}, reps if n <= 100 else max(reps // 20, 20))
+                fmt = (lambda s: f"{s * 1e6:.1f} us") if n <= 100 else (lambda s: f"{s * 1e3:.2f} ms")
+                changed = int(((r_new[2] == 1) | (r_new[2] == 2)).sum())
+                print(f"| {n} | {kind} | {changed} of {n} | {fmt(t['old_cpu'])} | {fmt(t['new_cpu'])} | "
+                      f"{t['old_cpu'] / t['new_cpu']:.2f}x | {'yes' if same else 'NO'} |", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reps", type=int, default=2000)
     ap.add_argument("--sizes", default="10,100,1000")
+    ap.add_argument("--against", metavar="REV", help="time the compiled filter of git revision REV "
+                    "beside this tree's (interleaved, same process) and check they agree")
     args = ap.parse_args()
     sizes = [int(x) for x in args.sizes.split(",")]
+    if args.against:
+        against(args.against, sizes, args.reps)
+        import os
+        print(f"\nload average {os.getloadavg()[0]:.1f}")
+        return
     print("| n | state | changed | law | layer (CPU) | kernel (CPU) | layer / law | goal |")
     print("|---:|---|---:|---:|---:|---:|---:|---|")
     for n in sizes:
