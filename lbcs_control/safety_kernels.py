@@ -627,7 +627,7 @@ def filter_tick(t_s, xy, theta, v, w, hold, v_applied, w_applied, pose_age_s, hi
                     status, exposed)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)  # microseconds: keeps the GIL (releasing it could cost the tick a switch interval)
 def remember(hist_t, hist_v, hist_w, count, t_s, v, w, status, last_moving_s, interventions,
              braking_ticks):
     """What :meth:`lbcs_control.safety.SafetyFilter.apply` keeps of a tick: the commands sent
