@@ -22,7 +22,9 @@ from interfaces.messages import Command, CommandBatch, Pose
 # the mission has seen the plant's poses up to the one the command names (they come over another
 # link, which a busy machine can delay): a pose still in flight is not one never published.
 COMMAND_CHECK_DELAY_S = 0.3
-# A command naming a pose later than any the plant published, this long (wall s): never published.
+# A command naming a pose later than any the plant published while the plant's poses kept coming
+# in for this long (wall s) after it: never published. (Counted from what arrived, not from the
+# clock: a mission that was itself stalled has seen no poses since, and cannot tell yet.)
 COMMAND_CHECK_MAX_WAIT_S = 5.0
 # Poses of the plant kept per vehicle for that check (mission clock s).
 POSE_MEMORY_S = 10.0
@@ -113,15 +115,18 @@ class ViewCheck:
         self.last_bad: dict[str, tuple[int, int]] = {}
         self.index = {vid: i for i, vid in enumerate(ids)}
         self._lock = threading.Lock()
+        self.last_pose_rx = -1e18  # monotonic s of the latest plant pose taken in
 
     def on_pose(self, pose: Pose) -> None:
         with self._lock:
+            self.last_pose_rx = time.monotonic()
             self.memory[pose.vehicle_id].add(pose.stamp_ns, pose.seq, round(POSE_MEMORY_S * 1e9))
 
     def on_pose_batch(self, stamps: np.ndarray, idx: np.ndarray, seqs: np.ndarray) -> None:
         """Entries (mission indices ``idx``) of a plant PoseBatch."""
         keep_ns = round(POSE_MEMORY_S * 1e9)
         with self._lock:
+            self.last_pose_rx = time.monotonic()
             if stamps.size and stamps.min() == stamps.max():  # a plant's batch: one instant
                 self.batches.add(int(stamps[0]), idx, seqs, keep_ns)
                 return
@@ -178,6 +183,11 @@ class ViewCheck:
                 verdict[sel[verdict[sel] == -1]] = 0 if s > self.batches.latest_ns else -1
         return verdict
 
+    def _may_be_in_flight(self, rx: float) -> bool:
+        """Whether a pose later than all seen, named by a command that arrived at ``rx``, may
+        still come: unless the plant's poses went on arriving for the whole wait after it."""
+        return self.last_pose_rx - rx < COMMAND_CHECK_MAX_WAIT_S
+
     def _record(self, i: int, verdict: int, stamp_ns: int, seq: int, now_ns: int) -> None:
         vid = self.ids[i]
         if verdict == 1:
@@ -193,7 +203,7 @@ class ViewCheck:
         later = []
         while self.pending_batches and self.pending_batches[0][0] <= ready:
             rx, idx, stamps, seqs = item = self.pending_batches.popleft()
-            verdict = self._judge_batch(idx, stamps, seqs, wait=now - rx < COMMAND_CHECK_MAX_WAIT_S)
+            verdict = self._judge_batch(idx, stamps, seqs, wait=self._may_be_in_flight(rx))
             if verdict is None:
                 later.append(item)
                 continue
@@ -217,7 +227,7 @@ class ViewCheck:
                 verdict = self._judge_one(i, cmd.pose_stamp_ns, cmd.pose_seq)
                 if verdict is None and cmd.pose_stamp_ns > max(memory.latest_ns, self.batches.latest_ns) \
                         and (memory.order or self.batches.order):
-                    if now - rx < COMMAND_CHECK_MAX_WAIT_S:
+                    if self._may_be_in_flight(rx):
                         later.append((rx, cmd))
                         continue
                     verdict = False  # a pose from the future the plant never reached

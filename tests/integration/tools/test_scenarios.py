@@ -159,7 +159,7 @@ def test_cli_rejects_missing_file_and_bad_toml(tmp_path):
 def test_cli_override_is_validated(tmp_path):
     """--xi outside [0, 1] and --switching distance on a misordered route are rejected too."""
     proc = lbcs("sim", ROOT / "scenarios" / "short_mission.toml", "--xi", "2", "--quiet")
-    assert proc.returncode == 2 and "error: scenario field 'noise.xi' = 2.0" in proc.stderr
+    assert proc.returncode == 2 and "lbcs sim: error: --xi: must be >= 0 and <= 1, got 2" in proc.stderr
     data = copy.deepcopy(BASE)  # arrival rule, target nearer than the landmark: fine ...
     data["target"] = {"x": 10.0, "y": 0.0, "r": 3.0}
     path = tmp_path / "misordered.toml"
@@ -168,7 +168,7 @@ def test_cli_override_is_validated(tmp_path):
     proc = lbcs("sim", path, "--switching", "distance", "--quiet")  # ... but not with (18)
     assert proc.returncode == 2 and "violates ordering (11)" in proc.stderr
     proc = lbcs("sim", ROOT / "scenarios" / "short_mission.toml", "--t-end", "-1", "--quiet")
-    assert proc.returncode == 2 and "simulation.t_end" in proc.stderr
+    assert proc.returncode == 2 and "--t-end: must be > 0, got -1" in proc.stderr
 
 
 def test_check_prints_what_the_scenario_defines():

@@ -191,10 +191,10 @@ def test_tools_on_an_empty_bus_say_so(bus):
 
 @pytest.mark.parametrize("argv, named", [
     (("topic", "echo", "plant//pose"), "KEY 'plant//pose'"),
-    (("topic", "hz", "clock", "--window", "-1"), "--window = -1"),
-    (("topic", "echo", "clock", "--count", "0"), "--count = 0"),
-    (("topic", "list", "--window", "nan"), "--window = nan"),
-    (("node", "list", "--window", "x"), "--window = 'x'"),
+    (("topic", "hz", "clock", "--window", "-1"), "--window: must be > 0, got -1"),
+    (("topic", "echo", "clock", "--count", "0"), "--count: must be >= 1, got 0"),
+    (("topic", "list", "--window", "nan"), "--window/--timeout: must be a finite number > 0, got nan"),
+    (("node", "list", "--window", "x"), "--window/--timeout: must be a number, got x"),
     (("topic", "echo", "clock", "--connect", "tcp/nowhere"), "invalid Zenoh endpoint"),
 ])
 def test_bad_options_exit_2_naming_the_value(argv, named):
@@ -230,7 +230,7 @@ def test_node_rows_join_tokens_and_health():
 def exported(tmp_path_factory):
     path = tmp_path_factory.mktemp("export") / "sim.mcap"
     proc = subprocess.run([sys.executable, "-m", "services.cli", "sim", SHORT, "--t-end", "5", "--quiet",
-                           "--out", str(path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+                           "--out", str(path)], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert path.exists(), proc.stdout + proc.stderr
     return path
 

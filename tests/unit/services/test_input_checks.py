@@ -127,19 +127,48 @@ def test_view_check_names_a_vehicle_commanded_from_poses_the_plant_never_publish
     monkeypatch.setattr(mission, "COMMAND_CHECK_DELAY_S", 0.0)
     monkeypatch.setattr(mission, "COMMAND_CHECK_MAX_WAIT_S", 0.0)
     view = ViewCheck(("a", "b"))
-    for k in range(10):
-        view.on_pose(Pose(vehicle_id="a", seq=k, stamp_ns=k * S // 10, x_m=0, y_m=0, theta_rad=0, v_m_s=0, w_rad_s=0))
-        view.on_pose(Pose(vehicle_id="b", seq=k, stamp_ns=k * S // 10, x_m=0, y_m=0, theta_rad=0, v_m_s=0, w_rad_s=0))
+
+    def poses(k):
+        for vid in ("a", "b"):
+            view.on_pose(Pose(vehicle_id=vid, seq=k, stamp_ns=k * S // 10, x_m=0, y_m=0, theta_rad=0, v_m_s=0,
+                              w_rad_s=0))
 
     def cmd(vid, seq, stamp):
         return Command(vehicle_id=vid, seq=0, stamp_ns=stamp, v_m_s=0, w_rad_s=0, vx_m_s=0, vy_m_s=0,
                        pose_seq=seq, pose_stamp_ns=stamp, tick=0, hold=False)
 
+    got = None
     for k in range(10):
-        view.on_command(cmd("a", k, k * S // 10))  # a: every pose the plant published
-        view.on_command(cmd("b", 7, 1000 * S))  # b: a pose from 1000 s in the future
-        got = view.update(k * S // 5)
+        poses(k)
+        if k:  # the plant's poses keep coming in after each command
+            view.on_command(cmd("a", k - 1, (k - 1) * S // 10))  # a: every pose the plant published
+            view.on_command(cmd("b", 7, 1000 * S))  # b: a pose from 1000 s in the future
+        got = view.update(k * S // 5) or got
     assert got is not None and got[0] == "b" and "b disagrees with the plant" in got[1]
+
+
+def test_view_check_judges_nothing_while_the_mission_itself_takes_in_no_poses(monkeypatch):
+    """A mission stalled (busy, or its pose link slow) sees no poses after the commands: a
+    command naming a later pose is kept until poses have come in for the whole wait after it."""
+    import services.nodes.view_check as mission
+
+    monkeypatch.setattr(mission, "COMMAND_CHECK_DELAY_S", 0.0)
+    clock = [100.0]
+    monkeypatch.setattr(mission.time, "monotonic", lambda: clock[0])
+    view = ViewCheck(("a",))
+    view.on_pose(Pose(vehicle_id="a", seq=0, stamp_ns=0, x_m=0, y_m=0, theta_rad=0, v_m_s=0, w_rad_s=0))
+    for k in range(1, 30):
+        view.on_command(Command(vehicle_id="a", seq=k, stamp_ns=k * S, v_m_s=0, w_rad_s=0, vx_m_s=0, vy_m_s=0,
+                                pose_seq=k, pose_stamp_ns=k * S, tick=k, hold=False))
+    for _ in range(20):  # 20 s of wall time with no pose taken in
+        clock[0] += 1.0
+        assert view.update(round(clock[0] * 1e9)) is None and not view.bad_since
+    for k in range(1, 3):  # poses again, not reaching the commands' stamps, for longer than the wait
+        clock[0] += mission.COMMAND_CHECK_MAX_WAIT_S / 2 + 0.1
+        view.on_pose(Pose(vehicle_id="a", seq=100 + k, stamp_ns=k * S // 100, x_m=0, y_m=0, theta_rad=0,
+                          v_m_s=0, w_rad_s=0))
+        view.update(round(clock[0] * 1e9))
+    assert "a" in view.bad_since
 
 
 def test_view_check_waits_for_poses_still_in_flight(monkeypatch):
