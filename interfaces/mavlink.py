@@ -226,6 +226,29 @@ def local_ned_to_body_ned(v_n: Any, v_e: Any, yaw: Any) -> tuple[Any, Any]:
     return v_n * c + v_e * s, -v_n * s + v_e * c
 
 
+def forward_speed(v_n: Any, v_e: Any, yaw: Any) -> Any:
+    """Forward speed (m/s, negative in reverse) from a NED ground velocity at yaw, as Rover's
+    speed controller measures it (``AR_AttitudeControl::get_forward_speed``: the EKF velocity
+    projected on the heading). The centre's lateral velocity ((eta / 2) w) is left out."""
+    return v_n * np.cos(yaw) + v_e * np.sin(yaw)
+
+
+def measured_motion(v_n: float, v_e: float, yaw: float, yawspeed: float) -> tuple[float, float] | None:
+    """(v, w) a rover is executing, from its telemetry: v = the ground velocity of
+    LOCAL_POSITION_NED / GLOBAL_POSITION_INT (NED, m/s) projected on the ATTITUDE yaw, w = the
+    ATTITUDE yawspeed in ENU (CCW positive). None when a value is not finite (not a measurement)."""
+    if not all(math.isfinite(x) for x in (v_n, v_e, yaw, yawspeed)):
+        return None
+    return float(forward_speed(v_n, v_e, yaw)), float(yaw_rate_to_w(yawspeed))
+
+
+def boot_ms_after(later_ms: int, earlier_ms: int) -> int:
+    """``later_ms - earlier_ms`` for two time_boot_ms values (uint32, wrapping every 49.7 days),
+    signed: negative when ``later_ms`` is in fact the earlier one."""
+    d = (int(later_ms) - int(earlier_ms)) & 0xFFFFFFFF
+    return d - (1 << 32) if d >= 1 << 31 else d
+
+
 def lateral_to_w(vy_left: Any, eta: float) -> Any:
     """Turn rate that gives the vehicle centre the lateral (left) body velocity vy_left in (3)."""
     return 2.0 * vy_left / eta

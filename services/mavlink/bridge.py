@@ -33,7 +33,11 @@ SITL serving UDP, ``tcp:HOST:PORT``, a serial device...). The bridge
   ``time_boot_ms`` mapped to the system clock by TIMESYNC (:mod:`interfaces.mavlink_time`;
   requests every 0.2 s until synchronised, then every 1 s), so a pose's age includes the link's
   delay; at receipt while there is no mapping (``LinkHealth.pose_time`` says which);
-  v_m_s / w_rad_s are the command being sent. ``--position local`` (default) takes
+  v_m_s / w_rad_s are what the rover measures, not what it is told: the message's ground
+  velocity (vx, vy, NED) projected on the ATTITUDE heading (Rover's own forward speed,
+  negative in reverse) and -ATTITUDE.yawspeed. A position without an ATTITUDE within 2
+  telemetry periods (>= 0.5 s) of it in ``time_boot_ms`` is not published (counted: a Pose has
+  no 'unknown' speed; the controller then sees the pose age grow). ``--position local`` (default) takes
   LOCAL_POSITION_NED as is: every rover must share one EKF origin (SITL/mavsim do; real rovers
   after SET_GPS_GLOBAL_ORIGIN). ``--position global`` converts GLOBAL_POSITION_INT around
   ``--origin LAT,LON``, which puts rovers with different EKF origins into one frame;
@@ -289,9 +293,10 @@ class MavlinkBackend:
         for link in self.links:
             link._close(publish=False)  # the bridge going away is not a vehicle's link loss
             c = link.timesync.counts
-            self.svc.log.info("%s: %s; %d positions rejected; TIMESYNC %d samples taken, %d rejected "
+            self.svc.log.info("%s: %s; %d positions rejected, %d without a fresh ATTITUDE; TIMESYNC %d samples taken, %d rejected "
                               "(%d outliers, %d not ours, %d bad round trips), %d clock jumps, %d reboots",
-                              link.vid, link.send_stats.summary(), link.st.rejected_positions, c.accepted,
+                              link.vid, link.send_stats.summary(), link.st.rejected_positions,
+                              link.st.stale_attitude, c.accepted,
                               c.rejected(), c.outliers, c.not_ours, c.bad_rtt, c.resyncs, link.st.reboots)
 
 

@@ -50,6 +50,17 @@ STATUSTEXT_WINDOW_S = 10.0       # ...the rest are counted and summarised
 TIMESYNC_SYNCED_S = 1.0          # TIMESYNC request period once synchronised (MAVROS: 10 Hz max)
 TIMESYNC_UNSYNCED_S = 0.2        # ... and while not (at link-up, after a reboot or a jump)
 SIM_CLOCK_TOLERANCE_S = 0.025    # --sim-time: the Clock advances in plant steps (10-20 ms)
+ATTITUDE_SKEW_MIN_S = 0.5        # a pose combines a position and the ATTITUDE at most this far
+ATTITUDE_SKEW_PERIODS = 2.0      # ... (or this many telemetry periods) from it in time_boot_ms
+
+
+def attitude_skew_max_ms(telemetry_hz: float) -> int:
+    """How far (ms of the autopilot's clock) the ATTITUDE whose heading and turn rate go into a
+    pose may be from the position's time: two telemetry periods, at least 0.5 s (1 s when the
+    bridge does not set the rates)."""
+    if telemetry_hz <= 0:
+        return 1000
+    return int(1000 * max(ATTITUDE_SKEW_MIN_S, ATTITUDE_SKEW_PERIODS / telemetry_hz))
 
 
 @dataclass
@@ -61,19 +72,19 @@ class _State:
     mode: int = -1
     armed: bool = False
     connected: bool = False            # heartbeats within --link-timeout on an open connection
-    att_yaw: float | None = None
+    att_yaw: float | None = None       # the latest ATTITUDE: yaw (NED), yawspeed, its time_boot_ms
     att_rate: float = 0.0
+    att_boot_ms: int | None = None
     cmd_v: float = 0.0
     cmd_w: float = 0.0
     cmd_applied: float | None = None   # monotonic time the plant loop last applied a command
     cmd_why: str = "no command"        # why the port says not to drive ('' = drive)
-    sent_v: float = 0.0
-    sent_w: float = 0.0
     holding: str = ""                  # why zero targets are sent ("" = the controller's command)
     poses: int = 0
     pose: tuple[int, float, float, float, float, float] | None = None  # stamp_ns, x, y, theta, v, w
     pose_new: bool = False
     rejected_positions: int = 0
+    stale_attitude: int = 0            # positions not published: no ATTITUDE near their time
     acks: dict[int, int] = field(default_factory=dict)
     params: dict[str, float] = field(default_factory=dict)
     guid_timeout_ok: bool | None = None   # the value asked for is confirmed (None: not yet asked)
@@ -147,6 +158,7 @@ class VehicleLink:
         self.timesync = TimeSync(tolerance_s=SIM_CLOCK_TOLERANCE_S if opts.get("sim_time") else 0.002)
         self._last_timesync_req = -math.inf
         self._pose_time = "receipt"
+        self._att_skew_max_ms = attitude_skew_max_ms(float(opts["telemetry_hz"]))
         self._last_telemetry_rx = -math.inf   # monotonic receipt of the last telemetry message
         self._reboot_pending: tuple[int, int] | None = None  # (before, after) ms, until a heartbeat
         self.setup = VehicleSetup(self)
@@ -311,9 +323,6 @@ class VehicleLink:
                 self._on_link_up()
             elif old != (st.mode, st.armed):
                 drivable = st.mode == mv.GUIDED and st.armed
-                if not drivable:  # the autopilot ignores guided targets now: poses say v = w = 0 at once
-                    with self.lock:
-                        st.sent_v = st.sent_w = 0.0
                 self.svc.log.log(logging.INFO if drivable else logging.WARNING, "%s: vehicle now %s, %s",
                                  self.vid, mv.mode_name(st.mode), "armed" if st.armed else "disarmed")
                 self.publish_link(force=True)
@@ -324,16 +333,16 @@ class VehicleLink:
         if boot_ms is not None and mtype in ("ATTITUDE", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT"):
             self._note_boot_ms(int(boot_ms))
         if mtype == "ATTITUDE":
-            if not math.isfinite(msg.yaw):
-                self._reject(f"ATTITUDE yaw {msg.yaw}")
+            if not (math.isfinite(msg.yaw) and math.isfinite(msg.yawspeed)):
+                self._reject(f"ATTITUDE yaw {msg.yaw}, yawspeed {msg.yawspeed}")
                 return
             with self.lock:
-                st.att_yaw, st.att_rate = msg.yaw, msg.yawspeed
+                st.att_yaw, st.att_rate, st.att_boot_ms = msg.yaw, msg.yawspeed, int(msg.time_boot_ms)
         elif mtype == "LOCAL_POSITION_NED" and self.opts["position"] == "local":
             if not position_ok(msg.x, msg.y):
                 self._reject(f"LOCAL_POSITION_NED ({msg.x}, {msg.y})")
                 return
-            self._publish_pose(msg.x, msg.y, msg.time_boot_ms, rx_ns)
+            self._publish_pose(msg.x, msg.y, msg.vx, msg.vy, msg.time_boot_ms, rx_ns)
         elif mtype == "GLOBAL_POSITION_INT" and self.opts["position"] == "global":
             lat, lon = msg.lat * 1e-7, msg.lon * 1e-7
             if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
@@ -344,10 +353,7 @@ class VehicleLink:
             if not position_ok(x_n, y_e):
                 self._reject(f"GLOBAL_POSITION_INT {x_n:.0f} m N, {y_e:.0f} m E of the origin")
                 return
-            if st.att_yaw is None and msg.hdg != 65535:
-                with self.lock:
-                    st.att_yaw = mv.wrap_pi(math.radians(msg.hdg * 0.01))
-            self._publish_pose(x_n, y_e, msg.time_boot_ms, rx_ns)
+            self._publish_pose(x_n, y_e, msg.vx * 0.01, msg.vy * 0.01, msg.time_boot_ms, rx_ns)
         elif mtype == "TIMESYNC":
             self._on_timesync(int(msg.tc1), int(msg.ts1), rx_ns)
         elif mtype == "COMMAND_ACK":
@@ -417,7 +423,6 @@ class VehicleLink:
             if not rebooted:
                 return
             self.st.armed = False
-            self.st.sent_v = self.st.sent_w = 0.0
             if not heard_since:
                 self._reboot_pending = (before or 0, boot_ms)
                 return
@@ -436,7 +441,6 @@ class VehicleLink:
                              "re-entering GUIDED and re-arming (--rearm-after-reboot)" if rearm
                              else "not re-armed (only with --rearm-after-reboot)")
         with self.lock:
-            st.sent_v = st.sent_w = 0.0
             st.guid_timeout_ok = None if self.setup.guid_wanted() is not None else st.guid_timeout_ok
         self._last_timesync_req = -math.inf
         self._request_telemetry()
@@ -444,9 +448,14 @@ class VehicleLink:
         threading.Thread(target=self.setup.run, args=(rearm,), name=f"bridge-{self.vid}-reboot",
                          daemon=True).start()
 
-    def _publish_pose(self, x_n: float, y_e: float, boot_ms: int, rx_ns: int) -> None:
+    def _publish_pose(self, x_n: float, y_e: float, v_n: float, v_e: float, boot_ms: int,
+                      rx_ns: int) -> None:
         """Keep the position (ENU) for the next sample, stamped when the autopilot sent it (its
-        time_boot_ms mapped by TIMESYNC), or at receipt while the mapping is not there."""
+        time_boot_ms mapped by TIMESYNC), or at receipt while the mapping is not there, with
+        the heading and the (v, w) the rover measures: the message's ground velocity (NED)
+        on the ATTITUDE heading, and ATTITUDE.yawspeed. Without an ATTITUDE within
+        :func:`attitude_skew_max_ms` of the position there is no pose (counted): a Pose has
+        no 'unknown' speed, and a stale heading or turn rate is not the vehicle's."""
         with self.lock:
             mapped = self.timesync.stamp_ns(boot_ms, rx_ns)
         stamp_ns = rx_ns if mapped is None else mapped
@@ -459,15 +468,31 @@ class VehicleLink:
             self.publish_link(force=True)
         x_e, y_n, _ = mv.ned_to_enu(x_n, y_e, 0.0)
         with self.lock:
-            yaw = self.st.att_yaw
-            if yaw is None:  # no heading yet
-                return
+            yaw, yawspeed, att_ms = self.st.att_yaw, self.st.att_rate, self.st.att_boot_ms
+        if yaw is None or att_ms is None:  # no heading yet
+            return
+        skew_ms = mv.boot_ms_after(int(boot_ms), att_ms)
+        if abs(skew_ms) > self._att_skew_max_ms:
+            self._stale_attitude(skew_ms)
+            return
+        motion = mv.measured_motion(float(v_n), float(v_e), float(yaw), float(yawspeed))
+        if motion is None:
+            self._reject(f"velocity ({v_n}, {v_e}) m/s N, E")
+            return
+        with self.lock:
             self.st.poses += 1
-            self.st.pose = (stamp_ns, float(x_e), float(y_n), float(mv.yaw_to_theta(yaw)),
-                            self.st.sent_v, self.st.sent_w)
+            self.st.pose = (stamp_ns, float(x_e), float(y_n), float(mv.yaw_to_theta(yaw))) + motion
             self.st.pose_new = True
         if self.on_pose is not None:
             self.on_pose.set()
+
+    def _stale_attitude(self, skew_ms: int) -> None:
+        with self.lock:
+            self.st.stale_attitude += 1
+        self.svc.rejects.add("MAVLink: position without a fresh ATTITUDE, no pose",
+                             f"{self.vid}: the latest ATTITUDE is {abs(skew_ms)} ms "
+                             f"{'older' if skew_ms > 0 else 'newer'} than the position "
+                             f"(at most {self._att_skew_max_ms} ms)")
 
     def take_pose(self) -> tuple[int, float, float, float, float, float] | None:
         """The position received since the last call (None if none)."""
@@ -553,7 +578,6 @@ class VehicleLink:
                 elif st.holding:
                     self.svc.log.info("%s: sending the controller's targets again", self.vid)
             st.holding = why
-            st.sent_v, st.sent_w = v, w
             return st.sysid, v, w
 
     def _tx_loop(self) -> None:
@@ -617,6 +641,7 @@ class VehicleLink:
         link = "up" if st.connected else "down"
         extra = f",hold={st.holding.replace(' ', '_')}" if st.holding else ""
         bad = f",rejected={st.rejected_positions}" if st.rejected_positions else ""
+        bad += f",stale_attitude={st.stale_attitude}" if st.stale_attitude else ""
         c = self.timesync.counts
         sync = "" if self._pose_time == "timesync" else ",t=receipt"
         sync += f",timesync_rejected={c.rejected()}" if c.rejected() else ""

@@ -43,7 +43,10 @@ from interfaces.scenario import Scenario
 from interfaces.session import Publisher
 from lbcs_control.loop import SwitchedController, TickResult
 from lbcs_control.safety import SafetyFilter, SafetyResult
-from sim_plant.from_scenario import make_controller, safety_limits
+from sim_plant.from_scenario import make_controller
+from sim_plant.live_tick import (  # noqa: F401 (sanitise: this module's name for it, kept)
+    layer_ages_s, live_safety_filter, pose_ages_ns, sanitise, with_layer_commands,
+)
 
 from services.core.live_params import LiveParams, ParamDesk, Prepared, SwarmNow, law_problem
 from services.core.mission_client import fetch_mission
@@ -152,10 +155,12 @@ class PoseTable:
         with self._lock:
             return self.xy.copy(), self.theta.copy(), self.stamp_ns.copy(), self.seq.copy()
 
-    def applied(self) -> tuple[np.ndarray, np.ndarray]:
-        """(v, w) each latest pose says is being applied (0 before the first pose)."""
+    def tick_snapshot(self) -> tuple[np.ndarray, ...]:
+        """:meth:`snapshot` and :meth:`applied` of the same poses (one lock): xy, theta, stamp,
+        seq, v, w. The layer takes the (v, w) of the pose the law used, as lbcs rerun does."""
         with self._lock:
-            return self.v_m_s.copy(), self.w_rad_s.copy()
+            return (self.xy.copy(), self.theta.copy(), self.stamp_ns.copy(), self.seq.copy(),
+                    self.v_m_s.copy(), self.w_rad_s.copy())
 
     def wait_fresh(self, mask: np.ndarray, t_ns: int, timeout_s: float) -> bool:
         """Wait until every vehicle in ``mask`` has a pose stamped at or after ``t_ns``."""
@@ -268,18 +273,6 @@ def run(args: argparse.Namespace) -> int:
     return EXIT_FAILED
 
 
-def sanitise(res: TickResult, v_max: float, w_max: float) -> tuple[TickResult, np.ndarray]:
-    """Hold every vehicle whose command is not finite or beyond the limits (|v| <= v_max,
-    |w| <= w_max): such a command is never sent. Returns the result and the (n,) mask held."""
-    slack = 1.0 + 1e-9
-    bad = ~(np.isfinite(res.v) & np.isfinite(res.w) & np.all(np.isfinite(res.velocity), axis=1)
-            & (np.abs(res.v) <= v_max * slack) & (np.abs(res.w) <= w_max * slack))
-    if not bad.any():
-        return res, bad
-    return replace(res, v=np.where(bad, 0.0, res.v), w=np.where(bad, 0.0, res.w),
-                   velocity=np.where(bad[:, None], 0.0, res.velocity), hold=res.hold | bad), bad
-
-
 class ControllerNode:
     def __init__(self, svc: Service, mission: Mission, scenario: Scenario, args: argparse.Namespace) -> None:
         self.svc, self.mission, self.scenario = svc, mission, scenario
@@ -333,12 +326,10 @@ class ControllerNode:
 
     def _make_safety(self, scenario: Scenario, args: argparse.Namespace) -> SafetyFilter:
         # a vehicle stops on whichever timeout comes later: the plant's or bridge's own
-        # (live.command_timeout_s, the controller silent) or the vehicle's (GUID_TIMEOUT: a radio cut)
-        blind = max(args.command_timeout or 0.0, scenario.live.command_timeout_s)
-        limits = safety_limits(scenario, blind_s=blind)
-        # the ring of commands sent must reach back over the lag and the oldest pose still used
-        history = math.ceil((limits.lag_s + self.pose_timeout_ns * 1e-9) * self.rate_hz) + 4
-        return SafetyFilter(limits, len(scenario.vehicle_ids), history=min(max(history, 8), 4096))
+        # (live.command_timeout_s, the controller silent) or the vehicle's (GUID_TIMEOUT: a radio
+        # cut, raised when a bridge reports it); lbcs rerun builds the same layer
+        return live_safety_filter(scenario, rate_hz=self.rate_hz, pose_timeout_s=self.pose_timeout_ns * 1e-9,
+                                  command_timeout_s=args.command_timeout)
 
     # -- inputs (subscriber threads) -----------------------------------------------------------
     def _on_plant_pose(self, pose: Pose, key: str, rx_ns: int) -> None:
@@ -561,10 +552,9 @@ class ControllerNode:
     def _do_tick(self, tick, missed: int) -> None:
         t_start = time.perf_counter_ns()
         now_ns = tick.scheduled_ns
-        xy, theta, stamp, seq = self.poses.snapshot()
+        xy, theta, stamp, seq, v_app, w_app = self.poses.tick_snapshot()
         self._per_vehicle = self.poses.per_vehicle()
-        # A pose stamped after the tick (the plant ran ahead) counts as age 0.
-        age = np.where(stamp >= 0, np.maximum(now_ns - stamp, 0), -1)
+        age = pose_ages_ns(stamp, now_ns)
         fresh = (stamp >= 0) & (age <= self.pose_timeout_ns)
         self._was_fresh = fresh.copy()
         if self.links.current(now_ns):
@@ -574,36 +564,25 @@ class ControllerNode:
             self._apply_params(tick)
             res = self.ctrl.tick(t_s, xy, theta, fresh)
         res = self._sanitised(res)
-        safe = self._filtered(self.safety, res, now_ns, xy, theta, age) if self.safety else None
+        safe = (self._filtered(self.safety, res, now_ns, xy, theta, age, v_app, w_app)
+                if self.safety else None)
         if safe is not None:
-            res = self._with_commands(res, safe, theta)
+            res = with_layer_commands(res, safe, theta, self.ctrl.params.eta)
         compute_ns = time.perf_counter_ns() - t_start
         self._publish(tick, res, stamp, seq, age, compute_ns, missed, safe)
         self._tick += 1
 
     def _filtered(self, layer: SafetyFilter, res: TickResult, now_ns: int, xy: np.ndarray,
-                  theta: np.ndarray, age_ns: np.ndarray) -> SafetyResult:
-        v_app, w_app = self.poses.applied()
-        age_s = np.where(age_ns >= 0, age_ns * 1e-9, 0.0)
+                  theta: np.ndarray, age_ns: np.ndarray, v_app: np.ndarray,
+                  w_app: np.ndarray) -> SafetyResult:
         with self._lock:
             out = layer.apply(now_ns * 1e-9, xy, theta, res.v, res.w, res.hold, v_app, w_app,
-                                    age_s)
+                              layer_ages_s(age_ns))
         if out.braking.any():
             self.svc.rejects.add("safety: no safe command, braking",
                                  f"{int(out.braking.sum())} vehicle(s), first "
                                  f"{self.ids[int(np.argmax(out.braking))]}")
         return out
-
-    def _with_commands(self, res: TickResult, safe: SafetyResult, theta: np.ndarray) -> TickResult:
-        """The tick's result with the layer's commands (and the centre velocity they give)."""
-        changed = safe.intervened
-        if not changed.any():
-            return res
-        half = 0.5 * self.ctrl.params.eta * safe.w
-        c, s = np.cos(theta), np.sin(theta)
-        vel = np.where(changed[:, None], np.column_stack([safe.v * c - half * s, safe.v * s + half * c]),
-                       res.velocity)
-        return replace(res, v=safe.v, w=safe.w, velocity=np.where(np.isfinite(vel), vel, 0.0))
 
     def _sanitised(self, res: TickResult) -> TickResult:
         res, bad = sanitise(res, self.v_max, self.w_max)

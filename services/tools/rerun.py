@@ -14,6 +14,14 @@ first tick whose commands were received after the Impairment. Parameter changes 
 (``lbcs param set``; the ParamChange records on ``{prefix}/controller/param``) are applied before
 the tick they name (``from_tick``), as the controller applied them.
 
+The safety layer: when the recorded controller ran it (``ControllerStatus.safety_filter``), so
+does the re-run, the controller's own steps (:mod:`sim_plant.live_tick`: the check of the law's
+output, the layer with the scenario's ``[safety]`` limits and the blind time the controller had,
+the layer's commands), and the interventions recorded and re-run are reported side by side;
+``--safety-filter on|off`` chooses otherwise (off: the pure law). Every report says which
+(:mod:`services.tools.rerun_safety`). The layer is fed each vehicle's pose the command names:
+its position, heading, the (v, w) it says is applied, and its age at the tick's instant.
+
 Limits: the recording must cover the controller from its first tick (the switching state and
 the noise generator start from scratch); the stop-time hold commands the controller publishes
 when it shuts down (pose_seq -1, hold, out-of-order tick) are recognised and skipped.
@@ -59,6 +67,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also write the comparison to this JSON file (default: none)")
     parser.epilog = ("examples:  lbcs rerun session.mcap   |   lbcs rerun session.mcap --set controller.beta=12 "
                      "--json diff.json")
+    parser.add_argument("--safety-filter", dest="safety_filter", choices=["recorded", "on", "off"],
+                        default="recorded",
+                        help="re-run through the safety layer: as the recorded controller did (default, "
+                             "from its ControllerStatus), on, or off (the pure law)")
+    parser.add_argument("--command-timeout", dest="command_timeout_s", type=float, default=None, metavar="S",
+                        help="the live controller's --command-timeout, if it was given one (the layer's "
+                             "blind time; default: the scenario's live.command_timeout_s)")
     parser.add_argument("--tolerance", type=float, default=TOLERANCE,
                         help=f"largest |difference| counted as identical (default {TOLERANCE:g})")
 
@@ -102,15 +117,19 @@ def is_offline_export(meta: dict[str, dict[str, str]]) -> bool:
     return rec.get("source") == "lbcs sim" or "sim_summary" in rec or "lbcs.sim" in meta
 
 
-def load_inputs(path: str | Path, prefix: str | None, stats=None, params: list | None = None):
+def load_inputs(path: str | Path, prefix: str | None, stats=None, params: list | None = None,
+                statuses: list | None = None, links: list | None = None):
     """(mission, impairments [(log_ns, Impairment)], poses {(vid, seq): [Pose]}, commands [(log_ns, Command)],
     rejected); ``stats``: a :class:`interfaces.recording.reader.ReadStats` filled with what the read lost;
-    ``params``: a list that receives the recorded ParamChange messages (run-time parameter changes)."""
+    ``params``: a list that receives the recorded ParamChange messages (run-time parameter changes);
+    ``statuses``: the ControllerStatus messages; ``links``: [(log_ns, LinkHealth)]."""
     from interfaces.codec import try_decode
     from interfaces.keys import DEFAULT_PREFIX, Keys
     from interfaces.recording import read_messages, read_metadata
     from interfaces.batches import commands_of, poses_of
-    from interfaces.messages import Command, CommandBatch, Impairment, Mission, ParamChange, Pose, PoseBatch
+    from interfaces.messages import (
+        Command, CommandBatch, ControllerStatus, Impairment, LinkHealth, Mission, ParamChange, Pose, PoseBatch,
+    )
 
     meta = read_metadata(path)
     if is_offline_export(meta):
@@ -121,6 +140,8 @@ def load_inputs(path: str | Path, prefix: str | None, stats=None, params: list |
     keys = Keys(prefix)
     exprs = [keys.mission, keys.impairment, keys.pose_all, keys.plant_pose_all, keys.command_all,
              keys.poses, keys.plant_poses, keys.commands, keys.param]
+    exprs += [keys.controller_status] if statuses is not None else []
+    exprs += [keys.link_all] if links is not None else []
     mission = None
     impairments: list[Any] = []
     commands: list[Any] = []
@@ -156,6 +177,10 @@ def load_inputs(path: str | Path, prefix: str | None, stats=None, params: list |
                 params.append(msg)
             elif cls is CommandBatch:
                 batch_commands.extend((m.log_time_ns, c) for c in commands_of(msg))
+            elif cls is ControllerStatus and statuses is not None:
+                statuses.append(msg)
+            elif cls is LinkHealth and links is not None:
+                links.append((m.log_time_ns, msg))
     for w in caught[-1:]:
         print(f"warning: {w.message}", file=sys.stderr)
     # A vehicle on per-vehicle keys gets its tick's command in both forms: one is a duplicate.
@@ -197,15 +222,21 @@ def group_ticks(commands, ids: tuple[str, ...]):
 def compare(mission, impairments, poses, commands, *, form: str | None, sets: list[str],
             tolerance: float = TOLERANCE, partial_ok: bool = False,
             lost_from_ns: int | None = None, param_changes: list | None = None,
-            skip_leading: bool = False) -> dict[str, Any]:
+            skip_leading: bool = False, statuses: list | None = None, links: list | None = None,
+            safety: str = "recorded", command_timeout_s: float | None = None) -> dict[str, Any]:
     """Re-run every tick and compare. ``partial_ok`` (a cut or damaged file): stop at the first
     tick whose inputs are missing, or that was recorded after ``lost_from_ns`` (the start of a
     damaged part: whole ticks may be gone), and report the ticks before it, instead of raising.
-    ``param_changes``: the recorded ParamChange messages, applied before the tick each names."""
+    ``param_changes``: the recorded ParamChange messages, applied before the tick each names.
+    ``statuses`` (ControllerStatus), ``links`` ([(log_ns, LinkHealth)]), ``safety`` and
+    ``command_timeout_s``: the safety layer (:mod:`services.tools.rerun_safety`)."""
     import numpy as np
 
     from interfaces.scenario import ScenarioError, scenario_from_dict
     from sim_plant.from_scenario import make_controller
+    from sim_plant.live_tick import sanitise
+
+    from services.tools.rerun_safety import LayerRerun, choose, recorded_only, recorded_safety, tick_rate_hz
 
     from services.core.live_params import LiveParams, ParamError, decode_value
 
@@ -221,6 +252,17 @@ def compare(mission, impairments, poses, commands, *, form: str | None, sets: li
     stopped: dict[str, Any] | None = None
     compared = 0
     ctrl = make_controller(scenario, form=form)
+    rec_safety = recorded_safety(statuses or [], mission.mission_id)
+    try:
+        layer_on, layer_why = choose(rec_safety, safety)
+        layer = None
+        if layer_on:
+            layer = LayerRerun(scenario, rec_safety, rate_hz=tick_rate_hz(ticks, scenario.live.controller_rate_hz),
+                               command_timeout_s=command_timeout_s, links=links or [], why=layer_why)
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+    g = scenario.geometry
+    compared_ticks: set[int] = set()
     changes = _param_schedule(param_changes or [], mission.mission_id)
     live, k_param, applied = LiveParams(scenario, form), 0, []
     n = len(ids)
@@ -259,6 +301,8 @@ def compare(mission, impairments, poses, commands, *, form: str | None, sets: li
             break
         xy = np.full((n, 2), math.nan)
         theta = np.full(n, math.nan)
+        v_app, w_app = np.zeros(n), np.zeros(n)
+        pose_stamp = np.full(n, -1, dtype=np.int64)
         fresh = np.zeros(n, dtype=bool)
         stamp = next(iter(group.values())).stamp_ns
         absent = None
@@ -277,6 +321,8 @@ def compare(mission, impairments, poses, commands, *, form: str | None, sets: li
                     break
                 xy[i] = (pose.x_m, pose.y_m)
                 theta[i] = pose.theta_rad
+                v_app[i], w_app[i] = pose.v_m_s, pose.w_rad_s
+                pose_stamp[i] = c.pose_stamp_ns
         if absent is not None:
             if skip_leading and compared == 0:  # a recording begun mid-mission: from its first whole tick
                 skipped_leading += 1
@@ -286,7 +332,12 @@ def compare(mission, impairments, poses, commands, *, form: str | None, sets: li
             stopped = {"tick": tick, "reason": absent}
             break
         t_s = max(stamp - mission.stamp_ns, 0) * 1e-9
-        res = ctrl.tick(t_s, xy, theta, fresh)
+        if layer is not None:
+            layer.before_tick(log_ns, tick)
+        res, _ = sanitise(ctrl.tick(t_s, xy, theta, fresh), g.v_max, g.w_max)
+        if layer is not None:
+            res = layer.apply(tick, stamp, res, xy, theta, pose_stamp, v_app, w_app)
+        compared_ticks.add(tick)
         bad = False
         for vid, c in group.items():
             i = index[vid]
@@ -321,6 +372,10 @@ def compare(mission, impairments, poses, commands, *, form: str | None, sets: li
         "overrides": sets,
         "param_changes": applied,
         "form": live.form or live.scenario.controller.form,
+        "safety_filter": "on" if layer is not None else "off",
+        "safety_filter_source": layer_why,
+        "safety_filter_recorded": rec_safety.state,
+        "safety": layer.report() if layer is not None else recorded_only(rec_safety, ids, compared_ticks),
     }
 
 
@@ -342,12 +397,17 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_BAD
     stats = ReadStats()
     params: list = []
+    statuses: list = []
+    links: list = []
     try:
-        mission, imps, poses, cmds, rejected = load_inputs(args.file, args.prefix, stats, params)
+        mission, imps, poses, cmds, rejected = load_inputs(args.file, args.prefix, stats, params,
+                                                           statuses, links)
         partial = _warn_if_partial(mission, poses)
         report = compare(mission, imps, poses, cmds, form=args.form, sets=args.overrides,
                          tolerance=args.tolerance, partial_ok=not stats.intact,
-                         lost_from_ns=stats.lost_from_ns, param_changes=params, skip_leading=partial)
+                         lost_from_ns=stats.lost_from_ns, param_changes=params, skip_leading=partial,
+                         statuses=statuses, links=links, safety=args.safety_filter,
+                         command_timeout_s=args.command_timeout_s)
     except (RecordingError, InputError, ValueError) as exc:
         print(f"lbcs rerun: error: {exc}", file=sys.stderr)
         return EXIT_BAD
@@ -381,8 +441,12 @@ def _warn_if_partial(mission, poses) -> bool:
 
 
 def format_report(r: dict[str, Any]) -> str:
+    from services.tools.rerun_safety import format_safety
+
     head = (f"mission {r['mission_id']}: {r['ticks']} ticks x {r['vehicles']} vehicles re-run"
             + (f" with {', '.join(r['overrides'])}" if r["overrides"] else "") + f" (form {r['form']})")
+    if "safety" in r:
+        head += "\n" + format_safety(r)
     diff = f"max |dv| = {r['max_abs_diff_v']:.3g} m/s, max |dw| = {r['max_abs_diff_w']:.3g} rad/s"
     if r.get("param_changes"):
         head += f"\n  run-time parameter changes applied (name=value@tick): {', '.join(r['param_changes'])}"

@@ -94,9 +94,14 @@ def test_bridge_poses_commands_silence_link_loss(bus, transport):
         wait_for(lambda: poses.last(k0).theta_rad > math.pi / 2 + 0.3, 10, "ugv0 to turn left")
         assert poses.last(k0).x_m < 0.0   # a left turn from north heads west
 
+        # reverse: the pose's speed is the rover's measured one (velocity on the heading), negative
+        stream.v, stream.w = -0.5, 0.0
+        wait_for(lambda: poses.last(k0).v_m_s < -0.45, 5, "ugv0 measured reversing")
+        assert poses.last(k0).v_m_s == pytest.approx(-0.5, abs=1e-3)
+
         # silence: the bridge stops the rover after its 0.5 s command timeout (not GUID_TIMEOUT 3 s)
         last = stream.stop()
-        wait_for(lambda: poses.last(k0).v_m_s == 0.0, 3, "the bridge to send zero velocity")
+        wait_for(lambda: poses.last(k0).v_m_s == 0.0, 3, "the rover measured at rest (zero targets)")
         # the rover decelerates (ATC_ACCEL_MAX, 1 m/s/s) and then stays put
         wait_for(lambda: standstill(poses, k0), 8, "ugv0 to come to a standstill")
 

@@ -238,7 +238,8 @@ def test_bridge_killed_and_restarted_the_rovers_stop_then_finish(bus, outage_s):
 def test_manual_mid_mission_is_in_link_health_and_the_bridge_holds(bus):
     """A pilot (a second MAVLink client on the rover's link, as an RC mode switch would) sets
     MANUAL on one rover mid-mission: its LinkHealth says MANUAL within a heartbeat, the bridge
-    sends only zero targets to it (poses carry v = 0), and the rover stays put. Back in GUIDED,
+    sends only zero targets to it (its poses, which carry what it measures, come to v = w = 0),
+    and the rover stays put. Back in GUIDED,
     the bridge forwards the controller's commands again. (The mission-level hold is the
     mission's and controller's part.)"""
     scenario = load_scenario(MAV_SHORT)
@@ -255,10 +256,9 @@ def test_manual_mid_mission_is_in_link_health_and_the_bridge_holds(bus):
             assert ack_for(pilot, mavlink.MAV_CMD_DO_SET_MODE).result == mavlink.MAV_RESULT_ACCEPTED
             wait_for(lambda: links.last(lk).mode == "MANUAL" and links.last(lk).connected
                      and links.last(lk).armed, 5, "LinkHealth: MANUAL")
-            n = len(poses.snapshot())
-            wait_for(lambda: sum(m.vehicle_id == vid for _, m, _ in poses.snapshot()[n:]) >= 10, 5, "poses")
-            mine = [m for _, m, _ in poses.snapshot()[n:] if m.vehicle_id == vid]
-            assert all(m.v_m_s == 0.0 and m.w_rad_s == 0.0 for m in mine), "the bridge drove a MANUAL rover"
+            # the poses carry what the rover measures: it slows down (ATC_DECEL_MAX) to a stop
+            wait_for(lambda: poses.last(pk).v_m_s == 0.0 and poses.last(pk).w_rad_s == 0.0, 5,
+                     f"{vid} measured at rest in MANUAL")
             # MANUAL without RC input: the rover comes to rest and stays there
             wait_for(lambda: standstill(poses, pk), 8, f"{vid} at rest in MANUAL")
             assert "sending zero targets (mode MANUAL)" in bus.log("bridge")
