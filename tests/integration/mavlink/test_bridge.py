@@ -96,7 +96,8 @@ def test_bridge_poses_commands_silence_link_loss(bus, transport):
 
         # reverse: the pose's speed is the rover's measured one (velocity on the heading), negative
         stream.v, stream.w = -0.5, 0.0
-        wait_for(lambda: poses.last(k0).v_m_s < -0.45, 5, "ugv0 measured reversing")
+        # (it ramps through zero at ATC_ACCEL_MAX, 1 m/s/s, to the -0.5 m/s asked, never beyond)
+        wait_for(lambda: poses.last(k0).v_m_s < -0.499, 5, "ugv0 measured reversing at 0.5 m/s")
         assert poses.last(k0).v_m_s == pytest.approx(-0.5, abs=1e-3)
 
         # silence: the bridge stops the rover after its 0.5 s command timeout (not GUID_TIMEOUT 3 s)
