@@ -160,8 +160,10 @@ class Pose(Message):
     y_m: float = spec("Position north of the world origin, m.", lo=-POSITION_LIMIT_M, hi=POSITION_LIMIT_M)
     theta_rad: float = spec("Heading, rad, counter-clockwise from +x (east); wrap on use.",
                             lo=-HEADING_LIMIT_RAD, hi=HEADING_LIMIT_RAD)
-    v_m_s: float = spec("Forward speed command being applied by the plant, m/s.")
-    w_rad_s: float = spec("Turn-rate command being applied by the plant, rad/s (CCW positive).")
+    v_m_s: float = spec("Forward speed the vehicle has at the pose's time (negative in reverse): what "
+                        "the plant applies or measures, not the command sent, m/s.")
+    w_rad_s: float = spec("Turn rate the vehicle has at the pose's time, rad/s (CCW positive): applied "
+                          "or measured, not the command sent.")
 
 
 @message("Command", version=1)
@@ -484,8 +486,8 @@ class PoseBatch(Message):
                                  lo=-POSITION_LIMIT_M, hi=POSITION_LIMIT_M)
     theta_rad: np.ndarray = array_spec("Heading, rad, counter-clockwise from +x, float64.", "float64",
                                        lo=-HEADING_LIMIT_RAD, hi=HEADING_LIMIT_RAD)
-    v_m_s: np.ndarray = array_spec("Forward speed command being applied, m/s, float64.", "float64")
-    w_rad_s: np.ndarray = array_spec("Turn-rate command being applied, rad/s, float64.", "float64")
+    v_m_s: np.ndarray = array_spec("Forward speed at the pose's time (as Pose.v_m_s), m/s, float64.", "float64")
+    w_rad_s: np.ndarray = array_spec("Turn rate at the pose's time (as Pose.w_rad_s), rad/s, float64.", "float64")
 
     def check(self) -> str | None:
         problem = _lengths_problem(self, self.ARRAYS)

@@ -400,7 +400,7 @@ def _applied_speeds(log, scenario, extras: dict[str, Any], speed_eps: float) -> 
     if frac[worst] == 0.0:
         worst = None  # no vehicle was held: none is "most held"
     return {
-        "source": "Pose.v_m_s / w_rad_s of the plant poses (the command each vehicle executed)",
+        "source": "Pose.v_m_s / w_rad_s of the plant poses (what each vehicle applied or measured)",
         "mean_abs_v_applied": float(np.abs(av).mean()), "mean_abs_v_commanded": float(np.abs(log.v).mean()),
         "max_abs_v_applied": float(np.abs(av).max()),
         "held_fraction": frac, "most_held_vehicle": worst, "most_held_fraction": frac[worst] if worst else 0.0,
