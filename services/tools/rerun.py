@@ -47,7 +47,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from services.core.exit_codes import EXIT_FAILED as EXIT_DIVERGED, EXIT_OK as EXIT_SAME, EXIT_USAGE as EXIT_BAD
+from services.core.args import non_negative
+from services.core.exit_codes import EXIT_FAILED, EXIT_OK, EXIT_USAGE
 TOLERANCE = 1e-12
 
 
@@ -74,7 +75,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--command-timeout", dest="command_timeout_s", type=float, default=None, metavar="S",
                         help="the live controller's --command-timeout, if it was given one (the layer's "
                              "blind time; default: the scenario's live.command_timeout_s)")
-    parser.add_argument("--tolerance", type=float, default=TOLERANCE,
+    parser.add_argument("--tolerance", type=non_negative, default=TOLERANCE,
                         help=f"largest |difference| counted as identical (default {TOLERANCE:g})")
 
 
@@ -118,10 +119,12 @@ def is_offline_export(meta: dict[str, dict[str, str]]) -> bool:
 
 
 def load_inputs(path: str | Path, prefix: str | None, stats=None, params: list | None = None,
-                statuses: list | None = None, links: list | None = None):
+                safety: dict[int, set[str]] | None = None, statuses: list | None = None,
+                links: list | None = None):
     """(mission, impairments [(log_ns, Impairment)], poses {(vid, seq): [Pose]}, commands [(log_ns, Command)],
     rejected); ``stats``: a :class:`interfaces.recording.reader.ReadStats` filled with what the read lost;
     ``params``: a list that receives the recorded ParamChange messages (run-time parameter changes);
+    ``safety``: a dict that receives, per tick, the vehicles whose command the safety layer changed;
     ``statuses``: the ControllerStatus messages; ``links``: [(log_ns, LinkHealth)]."""
     from interfaces.codec import try_decode
     from interfaces.keys import DEFAULT_PREFIX, Keys
@@ -140,7 +143,7 @@ def load_inputs(path: str | Path, prefix: str | None, stats=None, params: list |
     keys = Keys(prefix)
     exprs = [keys.mission, keys.impairment, keys.pose_all, keys.plant_pose_all, keys.command_all,
              keys.poses, keys.plant_poses, keys.commands, keys.param]
-    exprs += [keys.controller_status] if statuses is not None else []
+    exprs += [keys.controller_status] if statuses is not None or safety is not None else []
     exprs += [keys.link_all] if links is not None else []
     mission = None
     impairments: list[Any] = []
@@ -177,8 +180,11 @@ def load_inputs(path: str | Path, prefix: str | None, stats=None, params: list |
                 params.append(msg)
             elif cls is CommandBatch:
                 batch_commands.extend((m.log_time_ns, c) for c in commands_of(msg))
-            elif cls is ControllerStatus and statuses is not None:
-                statuses.append(msg)
+            elif cls is ControllerStatus:
+                if statuses is not None:
+                    statuses.append(msg)
+                if safety is not None and (msg.safety_modified or msg.safety_braking):
+                    safety.setdefault(msg.tick, set()).update(msg.safety_modified, msg.safety_braking)
             elif cls is LinkHealth and links is not None:
                 links.append((m.log_time_ns, msg))
     for w in caught[-1:]:
@@ -223,13 +229,16 @@ def compare(mission, impairments, poses, commands, *, form: str | None, sets: li
             tolerance: float = TOLERANCE, partial_ok: bool = False,
             lost_from_ns: int | None = None, param_changes: list | None = None,
             skip_leading: bool = False, statuses: list | None = None, links: list | None = None,
-            safety: str = "recorded", command_timeout_s: float | None = None) -> dict[str, Any]:
+            safety: str = "recorded", command_timeout_s: float | None = None,
+            safety_changed: dict[int, set[str]] | None = None) -> dict[str, Any]:
     """Re-run every tick and compare. ``partial_ok`` (a cut or damaged file): stop at the first
     tick whose inputs are missing, or that was recorded after ``lost_from_ns`` (the start of a
     damaged part: whole ticks may be gone), and report the ticks before it, instead of raising.
     ``param_changes``: the recorded ParamChange messages, applied before the tick each names.
     ``statuses`` (ControllerStatus), ``links`` ([(log_ns, LinkHealth)]), ``safety`` and
-    ``command_timeout_s``: the safety layer (:mod:`services.tools.rerun_safety`)."""
+    ``command_timeout_s``: the safety layer (:mod:`services.tools.rerun_safety`). Without it (the
+    pure law), a recorded command the layer changed at its tick (``safety_changed``: per tick, the
+    vehicles; default from ``statuses``) is not the law's: counted, not compared."""
     import numpy as np
 
     from interfaces.scenario import ScenarioError, scenario_from_dict
@@ -263,6 +272,9 @@ def compare(mission, impairments, poses, commands, *, form: str | None, sets: li
         raise InputError(str(exc)) from None
     g = scenario.geometry
     compared_ticks: set[int] = set()
+    if safety_changed is None:
+        safety_changed = {t: set(m | b) for t, (m, b) in rec_safety.changed.items()}
+    by_layer = 0
     changes = _param_schedule(param_changes or [], mission.mission_id)
     live, k_param, applied = LiveParams(scenario, form), 0, []
     n = len(ids)
@@ -339,8 +351,12 @@ def compare(mission, impairments, poses, commands, *, form: str | None, sets: li
             res = layer.apply(tick, stamp, res, xy, theta, pose_stamp, v_app, w_app)
         compared_ticks.add(tick)
         bad = False
+        not_law = safety_changed.get(tick, ()) if layer is None else ()
         for vid, c in group.items():
             i = index[vid]
+            if vid in not_law:  # the safety layer's command, not the law's: the layer is not re-run
+                by_layer += 1
+                continue
             dv, dw = abs(float(res.v[i]) - c.v_m_s), abs(float(res.w[i]) - c.w_rad_s)
             if not (math.isfinite(dv) and math.isfinite(dw)):
                 dv = dw = math.inf
@@ -360,7 +376,8 @@ def compare(mission, impairments, poses, commands, *, form: str | None, sets: li
         "stopped_early": stopped,
         "skipped_leading_ticks": skipped_leading,
         "vehicles": n,
-        "commands_compared": compared * n,
+        "commands_compared": compared * n - by_layer,
+        "safety_changed_commands": by_layer,
         "identical": first is None,
         "tolerance": tolerance,
         "max_abs_diff_v": max_dv,
@@ -394,7 +411,7 @@ def run(args: argparse.Namespace) -> int:
     from services.core.out_paths import check_outputs
 
     if not check_outputs("rerun", (args.json, "--json", False)):
-        return EXIT_BAD
+        return EXIT_USAGE
     stats = ReadStats()
     params: list = []
     statuses: list = []
@@ -410,7 +427,7 @@ def run(args: argparse.Namespace) -> int:
                          command_timeout_s=args.command_timeout_s)
     except (RecordingError, InputError, ValueError) as exc:
         print(f"lbcs rerun: error: {exc}", file=sys.stderr)
-        return EXIT_BAD
+        return EXIT_USAGE
     report["rejected_payloads"] = rejected
     report["partial"] = partial
     report["recording_damage"] = None if stats.intact else stats.describe(args.file)
@@ -418,7 +435,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=2, default=str) + "\n", encoding="utf-8")
-    return EXIT_SAME if report["identical"] else EXIT_DIVERGED
+    return EXIT_OK if report["identical"] else EXIT_FAILED
 
 
 def _warn_if_partial(mission, poses) -> bool:
@@ -448,6 +465,9 @@ def format_report(r: dict[str, Any]) -> str:
     if "safety" in r:
         head += "\n" + format_safety(r)
     diff = f"max |dv| = {r['max_abs_diff_v']:.3g} m/s, max |dw| = {r['max_abs_diff_w']:.3g} rad/s"
+    if r.get("safety_changed_commands"):
+        head += (f"\n  {r['safety_changed_commands']} commands changed by the safety layer at their tick: "
+                 "not compared (the law is re-run, not the layer)")
     if r.get("param_changes"):
         head += f"\n  run-time parameter changes applied (name=value@tick): {', '.join(r['param_changes'])}"
     stop = r.get("stopped_early")

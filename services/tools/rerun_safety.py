@@ -4,7 +4,8 @@ interventions side by side.
 
 Which layer: the recorded ``ControllerStatus.safety_filter`` (v2; a v1 status was written
 before the layer existed: off), unless ``--safety-filter on|off`` says otherwise. No status
-recorded: the live default, on, with a warning. A controller restarted with the other setting
+recorded: the pure law, with a warning. Without the layer, a recorded command the layer changed
+is not the law's: counted, not compared (``services.tools.rerun``). A controller restarted with the other setting
 (``mixed``) is re-run with its first setting, with a warning (the re-run covers one controller
 from its first tick anyway).
 
@@ -70,9 +71,9 @@ def choose(recorded: RecordedSafety, asked: str) -> tuple[bool, str]:
         print("warning: the recorded controller ran with and without the safety layer (a restart); "
               f"re-running with its first setting ({'on' if recorded.first else 'off'})", file=sys.stderr)
         return bool(recorded.first), "as the first recorded ControllerStatus (mixed: a restart)"
-    print("warning: no ControllerStatus in the recording: re-running with the safety layer on (the "
-          "live default); --safety-filter off re-runs the pure law", file=sys.stderr)
-    return True, "assumed: no ControllerStatus recorded (the live default)"
+    print("warning: no ControllerStatus in the recording: whether the controller ran the safety "
+          "layer is not known; re-running the pure law (--safety-filter on re-runs the layer)", file=sys.stderr)
+    return False, "no ControllerStatus recorded: the pure law"
 
 
 def tick_rate_hz(ticks: list[tuple[int, int, dict[str, Any]]], default: float) -> float:
