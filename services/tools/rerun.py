@@ -418,7 +418,7 @@ def run(args: argparse.Namespace) -> int:
     links: list = []
     try:
         mission, imps, poses, cmds, rejected = load_inputs(args.file, args.prefix, stats, params,
-                                                           statuses, links)
+                                                           statuses=statuses, links=links)
         partial = _warn_if_partial(mission, poses)
         report = compare(mission, imps, poses, cmds, form=args.form, sets=args.overrides,
                          tolerance=args.tolerance, partial_ok=not stats.intact,
