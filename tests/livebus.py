@@ -32,8 +32,9 @@ ROOT = Path(__file__).resolve().parents[1]
 def subscribe_vehicles(session: zenoh.Session, keys: Keys, key: str, cls: type, handler,
                        counter: RejectCounter) -> list:
     """Subscribe to ``key``; for the per-vehicle pose and command wildcards also to their
-    swarm-wide form, each entry handed on as the per-vehicle message on its per-vehicle key
-    (a vehicle already seen on its own key is not handed on twice)."""
+    swarm-wide form, each entry handed on as the per-vehicle message on its per-vehicle key.
+    An instant (vehicle, stamp) already handed on in the other form is not handed on twice (a
+    publisher may send both forms, and a restarted one only one of them)."""
     subs = [subscribe_typed(session, key, cls, handler, counter)]
     batch = {(keys.plant_pose_all, Pose): (keys.plant_poses, PoseBatch, poses_of, keys.plant_pose),
              (keys.pose_all, Pose): (keys.poses, PoseBatch, poses_of, keys.pose),
@@ -41,15 +42,22 @@ def subscribe_vehicles(session: zenoh.Session, keys: Keys, key: str, cls: type, 
     if batch is None:
         return subs
     bkey, bcls, expand, vkey = batch
-    direct: set[str] = set()
+    seen: dict[str, set[tuple[str, int]]] = {"direct": set(), "batch": set()}
+    lock = threading.Lock()
+
+    def first_in(form: str, other: str, m) -> bool:
+        instant = (m.vehicle_id, m.stamp_ns)
+        with lock:
+            seen[form].add(instant)
+            return instant not in seen[other]
 
     def on_direct(msg, k, rx_ns):
-        direct.add(msg.vehicle_id)
-        handler(msg, k, rx_ns)
+        if first_in("direct", "batch", msg):
+            handler(msg, k, rx_ns)
 
     def on_batch(msg, k, rx_ns):
         for m in expand(msg):
-            if m.vehicle_id not in direct:
+            if first_in("batch", "direct", m):
                 handler(m, vkey(m.vehicle_id), rx_ns)
 
     subs[0].undeclare()

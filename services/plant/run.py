@@ -42,6 +42,9 @@ CONTROLLER_ACTIVE_S = 2.0
 MAX_PACE_DEBT_S = 0.05
 # A backend in its own time: the longest wait for its poses before the commands are applied again.
 REAL_TIME_WAIT_S = 0.005
+# A restarted plant's simulated clock resumes this long after the mission's last pose: the mission
+# may have been a few poses behind the plant that died, and no receiver's time may go back.
+RESUME_AHEAD_S = 0.25
 
 
 @dataclass(frozen=True)
@@ -144,7 +147,7 @@ class Driver:
             np.arange(len(rows), dtype=np.int64), np.array([p.stamp_ns for p in rows], dtype=np.int64),
             *(np.array([getattr(p, f) for p in rows]) for f in ("x_m", "y_m", "theta_rad", "v_m_s", "w_rad_s"))))
         if self.sim_time:
-            last = max(p.stamp_ns for p in rows)
+            last = max(p.stamp_ns for p in rows) + round(RESUME_AHEAD_S * 1e9)
             self.start_ns = self.sim_ns = -(-last // self.pose_ns) * self.pose_ns
             self.start_paused = False
         self.svc.log.info("resuming from the mission's last poses (t = %.2f s)", self.start_ns * 1e-9)
