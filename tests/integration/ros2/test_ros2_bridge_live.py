@@ -142,8 +142,11 @@ def run(tmp_path_factory) -> Run:
         graph_nodes, graph_topics = reader.node_list(), reader.topic_list()
 
         def direct_has_data() -> bool:
+            # every vehicle's odom and cmd_vel, and the clock (the commands come once the
+            # controller ticks: on a loaded machine well after the first poses)
             return all(len(direct.received(e.topic_keyexpr)) >= 5 for e in direct.entities()
-                       if e.kind == "MP" and e.topic and e.topic.endswith("/odom")) and len(direct.entities()) >= 11
+                       if e.kind == "MP" and e.topic and (e.topic.endswith(("/odom", "/cmd_vel")) or e.topic == "/clock")
+                       ) and len(direct.entities()) >= 11
 
         wait_for(lambda: direct_has_data() or standalone.poll() is not None, 90, "samples from lbcs ros2 --ros-listen")
         assert standalone.poll() is None, (tmp / "standalone.log").read_text()
@@ -194,7 +197,7 @@ def test_every_sample_keyed_typed_and_attached_as_rmw_zenoh_does(run):
         for key, entity in pubs.items():
             samples = reader.received(key)
             if entity.topic == "/clock" or entity.topic.endswith("/odom") or entity.topic.endswith("/cmd_vel"):
-                assert samples, f"nothing on {entity.topic}"
+                assert samples, f"nothing on {entity.topic} (domain {entity.domain_id})"
             assert entity.type_hash == HASHES[entity.ros_type]
             assert key == f"{entity.domain_id}/{entity.topic[1:]}/{entity.type_name}/{entity.type_hash}"
             digest = xxhash.xxh3_128_digest(entity.keyexpr.encode())
