@@ -47,7 +47,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from services.core.args import non_negative
+from services.core.args import finite, non_negative
 from services.core.exit_codes import EXIT_FAILED, EXIT_OK, EXIT_USAGE
 TOLERANCE = 1e-12
 
@@ -72,7 +72,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         default="recorded",
                         help="re-run through the safety layer: as the recorded controller did (default, "
                              "from its ControllerStatus), on, or off (the pure law)")
-    parser.add_argument("--command-timeout", dest="command_timeout_s", type=float, default=None, metavar="S",
+    parser.add_argument("--command-timeout", dest="command_timeout_s", type=finite(0.0, 3600.0, lo_open=True),
+                        default=None, metavar="S",
                         help="the live controller's --command-timeout, if it was given one (the layer's "
                              "blind time; default: the scenario's live.command_timeout_s)")
     parser.add_argument("--tolerance", type=non_negative, default=TOLERANCE,

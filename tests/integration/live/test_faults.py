@@ -57,12 +57,12 @@ def kill9(bus, name):
     bus.procs[name].wait(10)
 
 
-def assert_no_motion_on_stale_commands(poses, cmds):
+def assert_no_motion_on_stale_commands(poses, cmds, context: str = ""):
     """Every pose whose vehicle moved had a command for it no older than the timeout."""
     cmd_stamps: dict[str, list[int]] = {}
+    holds: dict[str, list[int]] = {}
     for _, c, _ in cmds.snapshot():
-        if not c.hold:
-            cmd_stamps.setdefault(c.vehicle_id, []).append(c.stamp_ns)
+        (holds if c.hold else cmd_stamps).setdefault(c.vehicle_id, []).append(c.stamp_ns)
     for vid in cmd_stamps:
         cmd_stamps[vid].sort()
     import bisect
@@ -72,7 +72,9 @@ def assert_no_motion_on_stale_commands(poses, cmds):
         stamps = cmd_stamps.get(p.vehicle_id, [])
         k = bisect.bisect_right(stamps, p.stamp_ns)
         assert k > 0 and p.stamp_ns - stamps[k - 1] <= TIMEOUT_NS + 10_000_000, \
-            f"{p.vehicle_id} moving at t = {p.stamp_ns * 1e-9:.2f} s on a stale command"
+            (f"{p.vehicle_id} moving at t = {p.stamp_ns * 1e-9:.2f} s on a stale command ({len(stamps)} "
+             f"commands seen, the last at {stamps[-1] * 1e-9 if stamps else 0:.2f} s; "
+             f"{len(holds.get(p.vehicle_id, []))} holds; {context})")
 
 
 def start(bus, recorder_path=None, client_of=None, speedup="5", alive=None):

@@ -81,7 +81,9 @@ def test_forged_clocks_are_rejected_counted_and_time_goes_on(system):
     time.sleep(0.5)
     for k in range(5):
         pub.put(Clock(seq=1 + k, stamp_ns=ahead + k * 10**9, speedup=2.0, paused=False, instance=plant))
-    pub.put(Clock(seq=9, stamp_ns=system.now_ns() + 10**7, speedup=2.0, paused=False, instance="ghost-1"))
+    for k in range(3):  # (a put is not acknowledged: a few, so that one arrives on a loaded machine)
+        pub.put(Clock(seq=9 + k, stamp_ns=system.now_ns() + 10**7, speedup=2.0, paused=False, instance="ghost-1"))
+        time.sleep(0.2)
     pub.close()
     for service in ("controller", "mission"):
         system.wait_reason(service, "Clock: jump ahead")

@@ -643,11 +643,12 @@ class SecureSystem:
         self.procs: dict[str, subprocess.Popen] = {}
         self.obs = session(self.prof.config_for("observer"))
         self.poses, self.cmds, self.status = Latest(), Latest(), Latest()
+        self.cmd_rejects = RejectCounter()  # what the observer could not take (in a failure's message)
         self.up: dict[str, int] = {}
         self._subs = [
             self.obs.liveliness().declare_subscriber(self.keys.alive_all, self._on_alive, history=True),
             *subscribe_vehicles(self.obs, self.keys, self.keys.plant_pose_all, Pose, self.poses, RejectCounter()),
-            *subscribe_vehicles(self.obs, self.keys, self.keys.command_all, Command, self.cmds, RejectCounter()),
+            *subscribe_vehicles(self.obs, self.keys, self.keys.command_all, Command, self.cmds, self.cmd_rejects),
             subscribe_typed(self.obs, self.keys.mission_status, MissionStatus, self.status, RejectCounter()),
         ]
 
@@ -748,7 +749,7 @@ def test_kill9_and_restart_under_the_secure_profile(system, fault):
     outcome = s.outcome()
     assert outcome.state == "succeeded", outcome.reason
     assert outcome.collisions == 0
-    assert_no_motion_on_stale_commands(s.poses, s.cmds)
+    assert_no_motion_on_stale_commands(s.poses, s.cmds, f"observer rejected {s.cmd_rejects.snapshot()}")
 
 
 @pytest.mark.timeout(200)
