@@ -153,9 +153,12 @@ def test_a_replay_onto_a_live_run_changes_nothing_and_report_agrees(run_a, tmp_p
                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         assert replay.wait(120) == 0
         up.wait_elapsed(10.0)
-        param = subprocess.run([*CLI, "param", "set", "controller.beta", "12", "--prefix", up.prefix,
-                                "--connect", up.endpoint], cwd=ROOT, capture_output=True, text=True, timeout=60)
-        assert param.returncode == 0, param.stdout + param.stderr
+        for _ in range(3):  # a controller the watchdog is replacing (a loaded machine) has no queryable yet
+            param = subprocess.run([*CLI, "param", "set", "controller.beta", "12", "--prefix", up.prefix,
+                                    "--connect", up.endpoint], cwd=ROOT, capture_output=True, text=True, timeout=60)
+            if param.returncode == 0 or "no controller is running" not in param.stderr:
+                break
+        assert param.returncode == 0, param.stdout + param.stderr + up.stderr()
         up.wait_elapsed(up.elapsed() + 3.0)
         # A recorder begun mid-mission. Its start takes seconds of wall time on a loaded machine
         # (tens of mission seconds at x5): the run may end meanwhile, and that is fine here.

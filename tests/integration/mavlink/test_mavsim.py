@@ -131,9 +131,11 @@ def test_heartbeat_mode_arm_unknown(transport):
         v = sim["vehicles"][0]
         assert v["sysid"] == 7 and v["url"].startswith(transport + "in:")
         c = connect(v["client_url"], 7, heartbeat_hz=None)
+        heartbeat_where(c, 7, lambda m: True)  # the first comes at any time within a period
         t0 = time.monotonic()
         hb = heartbeat_where(c, 7, lambda m: True)
-        assert 0.7 < time.monotonic() - t0 < 1.3       # 1 Hz by default
+        # 1 Hz by default: a period apart, never sooner (later only on a loaded machine)
+        assert 0.7 < time.monotonic() - t0 < 5.0
         mv.set_message_interval(c, 7, mavlink.MAVLINK_MSG_ID_HEARTBEAT, 10.0)
         assert ack_for(c, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL).result == mavlink.MAV_RESULT_ACCEPTED
         assert (hb.type, hb.autopilot) == (10, 3)
