@@ -187,6 +187,45 @@ class Latest:
             return self.by_key.get(key)
 
 
+def assert_no_motion_on_stale_commands(poses: Latest, cmds: Latest, context: str = "", timeout_ns: int | None = None):
+    """Every pose whose vehicle moved had a command for it no older than the timeout (by default
+    the short mission's ``live.command_timeout_s``)."""
+    if timeout_ns is None:
+        from interfaces.scenario import load_scenario
+        timeout_ns = round(load_scenario(SHORT).live.command_timeout_s * 1e9)
+    cmd_stamps: dict[str, list[int]] = {}
+    holds: dict[str, list[int]] = {}
+    all_cmds = cmds.snapshot()
+    for _, c, _ in all_cmds:
+        (holds if c.hold else cmd_stamps).setdefault(c.vehicle_id, []).append(c.stamp_ns)
+    for vid in cmd_stamps:
+        cmd_stamps[vid].sort()
+    import bisect
+    all_poses = poses.snapshot()
+    for _, p, rx in all_poses:
+        if p.v_m_s == 0.0 and p.w_rad_s == 0.0:
+            continue
+        stamps = cmd_stamps.get(p.vehicle_id, [])
+        k = bisect.bisect_right(stamps, p.stamp_ns)
+        if not (k > 0 and p.stamp_ns - stamps[k - 1] <= timeout_ns + 10_000_000):
+            raise AssertionError(
+                f"{p.vehicle_id} moving at t = {p.stamp_ns * 1e-9:.2f} s on a stale command ({len(stamps)} "
+                f"commands seen, the last at {stamps[-1] * 1e-9 if stamps else 0:.2f} s; "
+                f"{len(holds.get(p.vehicle_id, []))} holds; {context})\n"
+                + _around(p, rx, all_poses, all_cmds))
+
+
+def _around(p, rx_ns: int, all_poses, all_cmds) -> str:
+    """What the observer saw of that vehicle around the instant (stamps and receipt times)."""
+    near = 400_000_000
+    lines = [f"the pose: seq {p.seq}, v {p.v_m_s:.3f} m/s; rx: received, wall ms from the pose's receipt"]
+    lines += [f"  pose  t = {m.stamp_ns * 1e-9:8.3f}  v = {m.v_m_s:6.3f}  rx = {(r - rx_ns) * 1e-6:+9.1f}"
+              for _, m, r in all_poses if m.vehicle_id == p.vehicle_id and abs(r - rx_ns) < near][:80]
+    lines += [f"  cmd   t = {m.stamp_ns * 1e-9:8.3f}  v = {m.v_m_s:6.3f}  hold = {m.hold}  rx = {(r - rx_ns) * 1e-6:+9.1f}"
+              for _, m, r in all_cmds if m.vehicle_id == p.vehicle_id and abs(r - rx_ns) < near][:80]
+    return "\n".join(lines)
+
+
 def vehicles_scenario(directory: Path, ids: list[str]) -> str:
     """The default scenario with the vehicles ``ids`` (5 m apart on a line): a mission for a
     bridge or plant started by hand, path as text."""

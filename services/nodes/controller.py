@@ -301,6 +301,11 @@ class ControllerNode:
         self.poses = PoseTable(self.ids)
         self.inputs = svc.vehicle_input(self.ids)
         self.invalid_outputs = 0
+        # A tick's commands reach the plant too old to be taken once the clock has gone on by more
+        # than the command timeout while it was computed (a first tick that compiles for seconds
+        # after a restart, a stalled process): they are not sent (see _late).
+        self.late_ns = round(1e9 * (options.command_timeout_s or live.command_timeout_s))
+        self.late_ticks = 0
         self._tick = 0
         self._t0_ns = mission.stamp_ns
         self._xi_seed: tuple[float, int] | None = None
@@ -579,8 +584,21 @@ class ControllerNode:
         if safe is not None:
             res = with_layer_commands(res, safe, theta, self.ctrl.params.eta)
         compute_ns = time.perf_counter_ns() - t_start
-        self._publish(tick, res, stamp, seq, age, compute_ns, missed, safe)
+        if not self._late(tick):
+            self._publish(tick, res, stamp, seq, age, compute_ns, missed, safe)
         self._tick += 1
+
+    def _late(self, tick) -> bool:
+        """Whether the tick's result is already older than the command timeout (not sent: it was
+        computed for where the vehicles were then; the plant holds them meanwhile)."""
+        late_ns = self.svc.clock.now_ns() - tick.scheduled_ns
+        if late_ns <= self.late_ns:
+            return False
+        self.late_ticks += 1
+        self.svc.rejects.add("tick: computed too late, not sent",
+                             f"tick {tick.index} of t = {tick.scheduled_ns * 1e-9:.3f} s done {late_ns * 1e-9:.3f} s "
+                             f"later (more than the command timeout, {self.late_ns * 1e-9:.3f} s)")
+        return True
 
     def _filtered(self, layer: SafetyFilter, res: TickResult, now_ns: int, xy: np.ndarray,
                   theta: np.ndarray, age_ns: np.ndarray, v_app: np.ndarray,

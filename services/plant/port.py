@@ -17,6 +17,11 @@ vehicles; :class:`PlantPort` does everything else:
   a command lapses ``command_timeout_s`` after it was *received*, on the plant's clock (the
   simulated time it publishes under ``--sim-time``, wall time otherwise), as ArduPilot's
   GUID_TIMEOUT counts. A lapsed, missing or holding command reaches the backend as zero velocity.
+  A command that is already older than the timeout when it arrives (a controller whose tick took
+  seconds, a link that held it back) is never taken: it was computed for where the vehicles were
+  then (counted as ``too old``; a hold is still believed). Its age is judged on the plant's clock
+  against ``stamp_ns``: exactly where the plant's clock is the one the stamps are in (the
+  simulated time it publishes), else with the stamp tolerance for the clocks' offset.
 """
 
 from __future__ import annotations
@@ -66,7 +71,10 @@ class PlantPort:
     def __init__(self, svc: Service, mission_ids: tuple[str, ...], ids: tuple[str, ...], *,
                  now_ns: Callable[[], int], command_timeout_s: float, v_max_m_s: float, w_max_rad_s: float,
                  pose_form: str = "batch", latency: LatencyLog | None = None,
-                 clock_rate: Callable[[], float] = lambda: 1.0, stamp_tolerance_s: float | None = None) -> None:
+                 clock_rate: Callable[[], float] = lambda: 1.0, stamp_tolerance_s: float | None = None,
+                 own_clock: bool = False) -> None:
+        """``own_clock``: the commands are stamped in ``now_ns``'s clock itself (the simulated
+        time this plant publishes), so their age at arrival needs no allowance for clock offset."""
         if pose_form not in POSE_FORMS:
             raise ValueError(f"pose form {pose_form!r}: one of {', '.join(POSE_FORMS)}")
         self.svc, self.ids = svc, tuple(ids)
@@ -76,6 +84,7 @@ class PlantPort:
         self.hold = CommandHold(n, v_max_m_s=v_max_m_s, w_max_rad_s=w_max_rad_s,
                                 timeout_ns=round(command_timeout_s * 1e9))
         self.latency = latency
+        self.own_clock = own_clock
         self.last_rx_monotonic = -np.inf  # any command: is a controller sending?
         self.cond = threading.Condition()
         tolerance = {} if stamp_tolerance_s is None else {"future_tolerance_s": stamp_tolerance_s}
@@ -92,7 +101,7 @@ class PlantPort:
     def for_mission(cls, svc: Service, scenario: Any, ids: tuple[str, ...], *, now_ns: Callable[[], int],
                     pose_form: str = "batch", command_timeout_s: float | None = None,
                     latency: LatencyLog | None = None, clock_rate: Callable[[], float] = lambda: 1.0,
-                    stamp_tolerance_s: float | None = None) -> PlantPort:
+                    stamp_tolerance_s: float | None = None, own_clock: bool = False) -> PlantPort:
         """The port of vehicles ``ids`` of ``scenario``'s mission: its vehicles and limits, its
         ``live.command_timeout_s`` unless ``command_timeout_s`` is given, the service's
         ``--stamp-tolerance`` (None: the default)."""
@@ -100,7 +109,7 @@ class PlantPort:
         timeout = scenario.live.command_timeout_s if command_timeout_s is None else command_timeout_s
         return cls(svc, scenario.vehicle_ids, ids, now_ns=now_ns, command_timeout_s=timeout, v_max_m_s=g.v_max,
                    w_max_rad_s=g.w_max, pose_form=pose_form, latency=latency, clock_rate=clock_rate,
-                   stamp_tolerance_s=stamp_tolerance_s)
+                   stamp_tolerance_s=stamp_tolerance_s, own_clock=own_clock)
 
     @property
     def clamped(self) -> int:
@@ -113,6 +122,17 @@ class PlantPort:
         return self.hold.stamp_ns
 
     # -- commands in ---------------------------------------------------------------------------
+    def max_age_ns(self) -> int:
+        """The oldest a command may be on arrival (now - stamp_ns) and still be taken."""
+        if self.own_clock:
+            return self.hold.timeout_ns
+        slack_s = self.inputs.tolerance_s * max(self.inputs.clock_rate(), 1.0)
+        return self.hold.timeout_ns + round(slack_s * 1e9)
+
+    def _too_old(self, kind: str, rx_ns: int, stamp_ns: int, detail: str) -> None:
+        self.svc.rejects.add(f"{kind}: too old", f"{detail}: stamp_ns {stamp_ns} is {(rx_ns - stamp_ns) * 1e-9:.3f} s "
+                             f"old on arrival (more than {self.max_age_ns() * 1e-9:.3f} s)")
+
     def _hold_batch(self, j: np.ndarray, v: np.ndarray, w: np.ndarray, hold: np.ndarray, stamp_ns: int,
                     seq: int = -1) -> None:
         """The commands of our vehicles ``j`` from one CommandBatch into the hold (a stale,
@@ -120,15 +140,20 @@ class PlantPort:
         rx = self.now_ns()
         h = self.hold
         vc, wc = h.clamp(v, w)
+        too_old = rx - stamp_ns > self.max_age_ns()
         with self.cond:
             codes = order_codes(h.stamp_ns[j], (h.v[j], h.w[j], h.hold[j]), h.seq[j], h.form[j],
                                 np.full(j.shape, stamp_ns, dtype=np.int64), (vc, wc, hold), seq, 1)
             codes[(codes == CONFLICT) & hold] = NEWER  # stopping is always believed
-            clamped = h.take(j, v, w, hold, stamp_ns, rx, seq=seq, form=1, mask=taken(codes))
+            mask = taken(codes) & (hold | (not too_old))
+            clamped = h.take(j, v, w, hold, stamp_ns, rx, seq=seq, form=1, mask=mask)
             self.last_rx_monotonic = time.monotonic()
             self.cond.notify_all()
         if not taken(codes).all():
             count_order(self.svc.rejects, "CommandBatch", codes, f"stamp_ns {stamp_ns}", self.ids, j)
+        refused = taken(codes) & ~mask
+        if refused.any():
+            self._too_old("CommandBatch", rx, stamp_ns, f"{int(np.count_nonzero(refused))} entries")
         k = int(np.count_nonzero(clamped))
         if k:
             i = int(np.argmax(clamped))
@@ -146,11 +171,14 @@ class PlantPort:
                               int(h.form[j]), cmd.stamp_ns, (v, w, cmd.hold), cmd.seq, 0)
             if code == CONFLICT and cmd.hold:
                 code = NEWER  # stopping is always believed
+            too_old = not cmd.hold and rx - cmd.stamp_ns > self.max_age_ns()
             clamped = h.take_one(j, cmd.v_m_s, cmd.w_rad_s, cmd.hold, cmd.stamp_ns, rx, seq=cmd.seq, form=0,
-                                 accept=code in (NEWER, SAME_AGAIN))
+                                 accept=code in (NEWER, SAME_AGAIN) and not too_old)
             if clamped is None:
                 if code in ORDER_REASONS:
                     self.svc.rejects.add(f"Command: {ORDER_REASONS[code]}", f"{self.ids[j]}: stamp_ns {cmd.stamp_ns}")
+                elif too_old:
+                    self._too_old("Command", rx, cmd.stamp_ns, self.ids[j])
                 return
             self.last_rx_monotonic = time.monotonic()
             self.cond.notify_all()

@@ -132,7 +132,8 @@ class Driver:
         self.port = PlantPort.for_mission(svc, scenario, tuple(backend.ids), now_ns=self.now_ns,
                                           pose_form=pose_form, command_timeout_s=command_timeout_s,
                                           latency=latency, clock_rate=self.clock_rate,
-                                          stamp_tolerance_s=options.stamp_tolerance_s)
+                                          stamp_tolerance_s=options.stamp_tolerance_s,
+                                          own_clock=self.sim_time and not options.follow_clock)
 
     # -- set-up --------------------------------------------------------------------------------
     def resume(self, poses: list[Pose]) -> None:

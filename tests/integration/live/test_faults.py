@@ -16,12 +16,12 @@ from interfaces.recording import read_messages
 from interfaces.messages import Command, MissionStatus, Pose
 from interfaces.scenario import load_scenario
 from livebus import ROOT, Latest, free_port, subscribe_vehicles, wait_for
+from livebus import assert_no_motion_on_stale_commands  # noqa: F401 (used here and by test_security)
 
 pytestmark = pytest.mark.integration
 
 SHORT = str(ROOT / "scenarios" / "short_mission.toml")
 SCN = load_scenario(SHORT)
-TIMEOUT_NS = round(SCN.live.command_timeout_s * 1e9)
 
 
 def observe(bus):
@@ -55,26 +55,6 @@ def wait_outcome(bus, status, timeout_s=120) -> MissionStatus:
 def kill9(bus, name):
     bus.procs[name].send_signal(signal.SIGKILL)
     bus.procs[name].wait(10)
-
-
-def assert_no_motion_on_stale_commands(poses, cmds, context: str = ""):
-    """Every pose whose vehicle moved had a command for it no older than the timeout."""
-    cmd_stamps: dict[str, list[int]] = {}
-    holds: dict[str, list[int]] = {}
-    for _, c, _ in cmds.snapshot():
-        (holds if c.hold else cmd_stamps).setdefault(c.vehicle_id, []).append(c.stamp_ns)
-    for vid in cmd_stamps:
-        cmd_stamps[vid].sort()
-    import bisect
-    for _, p, _ in poses.snapshot():
-        if p.v_m_s == 0.0 and p.w_rad_s == 0.0:
-            continue
-        stamps = cmd_stamps.get(p.vehicle_id, [])
-        k = bisect.bisect_right(stamps, p.stamp_ns)
-        assert k > 0 and p.stamp_ns - stamps[k - 1] <= TIMEOUT_NS + 10_000_000, \
-            (f"{p.vehicle_id} moving at t = {p.stamp_ns * 1e-9:.2f} s on a stale command ({len(stamps)} "
-             f"commands seen, the last at {stamps[-1] * 1e-9 if stamps else 0:.2f} s; "
-             f"{len(holds.get(p.vehicle_id, []))} holds; {context})")
 
 
 def start(bus, recorder_path=None, client_of=None, speedup="5", alive=None):

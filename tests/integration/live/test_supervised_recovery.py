@@ -143,25 +143,29 @@ def test_a_hung_controller_is_replaced_and_a_restarted_mission_forgets_nothing(r
 
 
 def test_a_replay_onto_a_live_run_changes_nothing_and_report_agrees(run_a, tmp_path):
-    up = Up(tmp_path, "lbcs/liveB", "--speedup", "5", "--record", str(tmp_path / "b.mcap"))
+    # x3: the run must outlast the tools started on it (each takes seconds of wall time to start on
+    # a loaded machine); the parameter is set first, the replay after it.
+    up = Up(tmp_path, "lbcs/liveB", "--speedup", "3", "--record", str(tmp_path / "b.mcap"))
     replay = None
     try:
         up.wait_elapsed(3.0)
-        # The recording of run A, with its own (same-scenario) mission, onto this run's keys.
-        replay = subprocess.Popen([*CLI, "replay", str(run_a["mcap"]), "--prefix", up.prefix, "--connect",
-                                   up.endpoint, "--start", "10", "--end", "18", "--sync-timeout", "0"], cwd=ROOT,
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        assert replay.wait(120) == 0
-        up.wait_elapsed(10.0)
         for _ in range(3):  # a controller the watchdog is replacing (a loaded machine) has no queryable yet
             param = subprocess.run([*CLI, "param", "set", "controller.beta", "12", "--prefix", up.prefix,
                                     "--connect", up.endpoint], cwd=ROOT, capture_output=True, text=True, timeout=60)
             if param.returncode == 0 or "no controller is running" not in param.stderr:
                 break
-        assert param.returncode == 0, param.stdout + param.stderr + up.stderr()
+        state = "ended" if up.proc.poll() is not None else "runs"
+        assert param.returncode == 0, (f"{param.stdout}{param.stderr}lbcs up {state} at mission time "
+                                       f"{up.elapsed():.1f} s\n{up.stderr()}")
+        # The recording of run A, with its own (same-scenario) mission, onto this run's keys.
+        replay = subprocess.Popen([*CLI, "replay", str(run_a["mcap"]), "--prefix", up.prefix, "--connect",
+                                   up.endpoint, "--start", "10", "--end", "18", "--sync-timeout", "0"], cwd=ROOT,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        assert replay.wait(120) == 0
+        assert up.proc.poll() is None, f"the run ended before the replay did\n{up.stderr()}"
         up.wait_elapsed(up.elapsed() + 3.0)
         # A recorder begun mid-mission. Its start takes seconds of wall time on a loaded machine
-        # (tens of mission seconds at x5): the run may end meanwhile, and that is fine here.
+        # (tens of mission seconds at x3): the run may end meanwhile, and that is fine here.
         rec = subprocess.Popen([*CLI, "record", "--out", str(tmp_path / "c.mcap"), "--prefix", up.prefix,
                                 "--connect", up.endpoint], cwd=ROOT, stdout=subprocess.DEVNULL,
                                stderr=subprocess.DEVNULL)

@@ -33,6 +33,7 @@ import zenoh
 from interfaces.codec import RejectCounter
 from interfaces.keys import Keys
 from interfaces.messages import Command, MissionStatus, Pose
+from interfaces.scenario import load_scenario
 from interfaces.session import SessionConfig, build_zenoh_config, config_value, open_session, subscribe_typed
 from livebus import ROOT, free_port, wait_for
 from services.launch import secure_profile as sp
@@ -41,6 +42,7 @@ pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 SECURE = ROOT / "deploy" / "secure"
 ROLES = ("controller", "plant", "mission", "bridge", "recorder", "observer", "operator")
 SHORT = str(ROOT / "scenarios" / "short_mission.toml")
+SHORT_SCN = load_scenario(SHORT)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -634,11 +636,10 @@ class SecureSystem:
     started each with its own role's config."""
 
     def __init__(self, log_dir: Path, prefix: str, vehicles: Sequence[str] | None = None) -> None:
-        from test_faults import SCN
         from livebus import Latest, subscribe_vehicles
 
         self.log_dir, self.keys = log_dir, Keys(prefix)
-        self.prof = sp.create_secure_profile(vehicles or SCN.vehicle_ids, port=free_port())
+        self.prof = sp.create_secure_profile(vehicles or SHORT_SCN.vehicle_ids, port=free_port())
         self.router = start_router(log_dir, self.prof.router_config)
         self.procs: dict[str, subprocess.Popen] = {}
         self.obs = session(self.prof.config_for("observer"))
@@ -712,7 +713,8 @@ def test_kill9_and_restart_under_the_secure_profile(system, fault):
     succeeds. The plant case is the one that deadlocked: the restarted plant must resume from the
     mission's last poses (query on mission/poses), not from the start poses."""
     import math
-    from test_faults import SCN, assert_no_motion_on_stale_commands
+    from livebus import assert_no_motion_on_stale_commands
+    SCN = SHORT_SCN
 
     s = system
     s.spawn("mission", "mission", "mission", SHORT)

@@ -14,10 +14,10 @@ from services.plant.port import (
 MISSION_IDS = ("a", "b", "c", "d")
 
 
-def make_port(ids=("b", "c"), pose_form="both", now=None):
+def make_port(ids=("b", "c"), pose_form="both", now=None, own_clock=False):
     svc, clock = FakeService(), now if now is not None else [0]
     port = PlantPort(svc, MISSION_IDS, ids, now_ns=lambda: clock[0], command_timeout_s=0.5, v_max_m_s=1.0,
-                     w_max_rad_s=2.0, pose_form=pose_form)
+                     w_max_rad_s=2.0, pose_form=pose_form, own_clock=own_clock)
     return svc, port, clock
 
 
@@ -30,13 +30,39 @@ def test_command_timeout_counts_from_receipt_on_the_plant_clock():
     svc, port, clock = make_port()
     assert port.commands().state.tolist() == [NO_COMMAND, NO_COMMAND]
     clock[0] = 10_000_000_000
-    # stamped long ago by another clock: receipt, not the stamp, starts the timeout
-    port._on_command(command("b", stamp_ns=1), svc.keys.command("b"), 0)
+    # stamped 1.2 s before by another machine's clock (within the timeout and the clocks' tolerance
+    # of 1 s): receipt, not the stamp, starts the timeout
+    port._on_command(command("b", stamp_ns=clock[0] - 1_200_000_000), svc.keys.command("b"), 0)
     c = port.commands(clock[0] + 499_000_000)
     assert c.state.tolist() == [DRIVING, NO_COMMAND] and c.v_m_s.tolist() == [0.5, 0.0]
     c = port.commands(clock[0] + 501_000_000)
     assert c.state.tolist() == [TIMED_OUT, NO_COMMAND] and c.v_m_s.tolist() == [0.0, 0.0]
     assert c.reason(0) == "command timeout" and c.reason(1) == "no command"
+
+
+@pytest.mark.parametrize("own_clock, max_age_s", [(False, 1.5), (True, 0.5)])
+def test_a_command_older_than_the_timeout_on_arrival_is_not_taken(own_clock, max_age_s):
+    """Computed for where the vehicles were long ago (a tick that took seconds, a link that held it
+    back): driving on it for another timeout would be driving blind. On the plant's own clock (the
+    simulated time it publishes) the age is exact; on another machine's, the stamp tolerance is
+    allowed for the clocks' offset. A hold that old is still believed."""
+    svc, port, clock = make_port(own_clock=own_clock)
+    clock[0] = 20_000_000_000
+    old = clock[0] - round((max_age_s + 0.01) * 1e9)
+    port._on_command(command("b", stamp_ns=old), svc.keys.command("b"), 0)
+    ids = MISSION_IDS
+    n = len(ids)
+    batch = CommandBatch(seq=0, stamp_ns=old, tick=3, vehicle_ids=ids, v_m_s=np.full(n, 0.5), w_rad_s=np.zeros(n),
+                         vx_m_s=np.zeros(n), vy_m_s=np.zeros(n), pose_seq=np.full(n, -1),
+                         pose_stamp_ns=np.full(n, -1), hold=np.array([False, False, True, False]))
+    port._on_command_batch(batch, svc.keys.commands, 0)
+    c = port.commands()
+    assert c.state.tolist() == [NO_COMMAND, HOLDING]  # b: too old (both forms); c: the hold believed
+    counts = svc.rejects.snapshot()
+    assert counts.get("Command: too old") == 1 and counts.get("CommandBatch: too old") == 1, counts
+    fresh = clock[0] - round((max_age_s - 0.01) * 1e9)
+    port._on_command(command("b", stamp_ns=fresh), svc.keys.command("b"), 0)
+    assert port.commands().state.tolist() == [DRIVING, HOLDING]
 
 
 def test_clamp_hold_late_duplicates_and_vehicles_served_elsewhere():
