@@ -134,5 +134,11 @@ if needs_install || [ ! -x "$venv/bin/python" ]; then
   fi
   touch "$stamp"
   rm -f "$marker"
+  # numba compiles on first use and caches in __pycache__: once here, not in every process that
+  # starts first (a test suite's workers, the first run's services) at the same time.
+  say "compiling the control kernels once (about a minute the first time)"
+  if ! "$venv/bin/python" -m sim_plant.warm "$root/scenarios/short_mission.toml" >>"$log" 2>&1; then
+    say "warning: compiling ahead failed (each program compiles what it needs on first use); see $log"
+  fi
   say "done: $venv is ready"
 fi
