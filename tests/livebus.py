@@ -243,6 +243,12 @@ def vehicles_scenario(directory: Path, ids: list[str]) -> str:
 
 # -- scenarios and docs --------------------------------------------------------------------------
 SHORT = ROOT / "scenarios" / "short_mission.toml"
+MAV_SHORT = ROOT / "scenarios" / "mavlink_short.toml"
+
+
+def poses_arg(scenario) -> str:
+    """``--poses=...`` for mavsim: the scenario's start poses."""
+    return "--poses=" + ";".join(f"{x!r},{y!r},{t!r}" for x, y, t in scenario.poses.tolist())
 
 
 def near_mission(directory: Path) -> str:

@@ -100,14 +100,29 @@ def busy_loops(n: int = 3):
             h.wait()
 
 
-@pytest.mark.parametrize("scenario", [SHORT, None], ids=["short_mission", "run_sh_default"])
-def test_a_loaded_machine_slows_the_mission_down_and_never_fails_it(tmp_path, scenario):
-    """What `./run.sh` runs (`lbcs up --speedup 5`), with three busy loops on the two cores."""
-    prefix = f"lbcs/load{0 if scenario else 1}"
+LOADED_RUNS = {"short_mission": SHORT, "run_sh_default": None}
+
+
+@pytest.fixture(scope="module")
+def loaded_runs(tmp_path_factory) -> dict[str, tuple[int, str, str, dict]]:
+    """What `./run.sh` runs (`lbcs up --speedup 5`), on its default scenario and on the short
+    mission, both at once beside three busy loops on the two cores (one set of busy loops for
+    both: each is also the other's load)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    tmps = {name: tmp_path_factory.mktemp(f"loaded-{name}") for name in LOADED_RUNS}
     with busy_loops(3):
-        proc = up(tmp_path, prefix, *([scenario] if scenario else []), "--speedup", "5")
-        rc, out, err = finish(proc, 600)
-    summary = json.loads((tmp_path / "summary.json").read_text())
+        procs = {name: up(tmps[name], f"lbcs/load{k}", *([scn] if scn else []), "--speedup", "5")
+                 for k, (name, scn) in enumerate(LOADED_RUNS.items())}
+        with ThreadPoolExecutor(len(procs)) as pool:
+            done = {name: pool.submit(finish, proc, 600) for name, proc in procs.items()}
+            results = {name: f.result() for name, f in done.items()}
+    return {name: (*results[name], json.loads((tmps[name] / "summary.json").read_text())) for name in LOADED_RUNS}
+
+
+@pytest.mark.parametrize("name", list(LOADED_RUNS))
+def test_a_loaded_machine_slows_the_mission_down_and_never_fails_it(loaded_runs, name):
+    rc, out, err, summary = loaded_runs[name]
     assert rc == 0 and summary["state"] == "succeeded", (out, err, summary)
     assert "achieved" in out and 0 < summary["speedup_achieved"] <= 5.0 * 1.05, summary
     assert summary["restarts"] == []

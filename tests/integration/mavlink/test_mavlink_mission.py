@@ -19,7 +19,7 @@ from interfaces.codec import try_decode
 from interfaces.keys import Keys
 from interfaces.recording import read_messages
 from interfaces.messages import Command, ControllerStatus, LinkHealth, MissionStatus, Pose
-from interfaces.scenario import Scenario, load_scenario
+from interfaces.scenario import load_scenario
 from livebus import ROOT, Latest, free_port, wait_for
 from sim_plant.analysis.metrics import min_separation_from_poses, path_deviation, paths_from_poses
 from sim_plant.sampled import simulate_sampled
@@ -28,18 +28,14 @@ from interfaces.mavlink import mavlink
 from test_bridge import standstill
 from test_mavsim import ack_for, connect, mavsim_process
 
-pytestmark = pytest.mark.integration
+from livebus import MAV_SHORT, poses_arg  # noqa: F401 (poses_arg: also imported from here)
 
-MAV_SHORT = ROOT / "scenarios" / "mavlink_short.toml"
+pytestmark = pytest.mark.integration
 
 
 # ---------------------------------------------------------------------------------------------
 # helpers
 # ---------------------------------------------------------------------------------------------
-def poses_arg(scenario: Scenario) -> str:
-    return "--poses=" + ";".join(f"{x!r},{y!r},{t!r}" for x, y, t in scenario.poses.tolist())
-
-
 def steering_share(cmds: list[Command], eta: float, phi_max: float, moving: float = 1e-3) -> tuple[float, float]:
     """(share of moving commands, share of ticks with any command) needing atan(eta|w|/|v|) > phi_max."""
     above, total, ticks = 0, 0, {}

@@ -762,7 +762,7 @@ def test_bridge_killed_and_restarted_under_the_secure_profile(tmp_path):
     from interfaces.messages import LinkHealth
     from interfaces.scenario import load_scenario
     from livebus import Latest
-    from test_mavlink_mission import MAV_SHORT, poses_arg
+    from livebus import MAV_SHORT, poses_arg
     from test_mavsim import mavsim_process
 
     scenario = load_scenario(MAV_SHORT)
