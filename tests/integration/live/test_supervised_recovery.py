@@ -143,10 +143,11 @@ def test_a_hung_controller_is_replaced_and_a_restarted_mission_forgets_nothing(r
 
 
 def test_a_replay_onto_a_live_run_changes_nothing_and_report_agrees(run_a, tmp_path):
-    # x3: the run must outlast the tools started on it (each takes seconds of wall time to start on
-    # a loaded machine); the parameter is set first, the replay after it.
+    # x3, and each tool started on the run waited for before the next (each takes seconds of wall
+    # time to start on a loaded machine, tens of mission seconds): the parameter set, a recorder
+    # begun mid-mission, then the replay, all while the run goes on.
     up = Up(tmp_path, "lbcs/liveB", "--speedup", "3", "--record", str(tmp_path / "b.mcap"))
-    replay = None
+    replay = rec = None
     try:
         up.wait_elapsed(3.0)
         for _ in range(3):  # a controller the watchdog is replacing (a loaded machine) has no queryable yet
@@ -157,27 +158,27 @@ def test_a_replay_onto_a_live_run_changes_nothing_and_report_agrees(run_a, tmp_p
         state = "ended" if up.proc.poll() is not None else "runs"
         assert param.returncode == 0, (f"{param.stdout}{param.stderr}lbcs up {state} at mission time "
                                        f"{up.elapsed():.1f} s\n{up.stderr()}")
+        rec = subprocess.Popen([*CLI, "record", "--out", str(tmp_path / "c.mcap"), "--prefix", up.prefix,
+                                "--connect", up.endpoint], cwd=ROOT, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)
+        wait_for(lambda: (tmp_path / "c.mcap").exists() or rec.poll() is not None, 60, "the late recorder")
+        assert rec.poll() is None and up.proc.poll() is None, \
+            f"the run ended before the late recorder began\n{up.stderr()}"
         # The recording of run A, with its own (same-scenario) mission, onto this run's keys.
         replay = subprocess.Popen([*CLI, "replay", str(run_a["mcap"]), "--prefix", up.prefix, "--connect",
                                    up.endpoint, "--start", "10", "--end", "18", "--sync-timeout", "0"], cwd=ROOT,
                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         assert replay.wait(120) == 0
         assert up.proc.poll() is None, f"the run ended before the replay did\n{up.stderr()}"
-        up.wait_elapsed(up.elapsed() + 3.0)
-        # A recorder begun mid-mission. Its start takes seconds of wall time on a loaded machine
-        # (tens of mission seconds at x3): the run may end meanwhile, and that is fine here.
-        rec = subprocess.Popen([*CLI, "record", "--out", str(tmp_path / "c.mcap"), "--prefix", up.prefix,
-                                "--connect", up.endpoint], cwd=ROOT, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.DEVNULL)
-        wait_for(lambda: (tmp_path / "c.mcap").exists() or rec.poll() is not None, 60, "the late recorder")
-        up.wait_elapsed(up.elapsed() + 5.0, still_running=False)
+        up.wait_elapsed(up.elapsed() + 3.0, still_running=False)
         rec.send_signal(signal.SIGINT)
         rec.wait(30)
         summary = up.finish()
     finally:
         up.kill()
-        if replay is not None and replay.poll() is None:
-            replay.kill()
+        for p in (replay, rec):
+            if p is not None and p.poll() is None:
+                p.kill()
     err = up.stderr()
     assert summary["state"] == "succeeded", (summary, err)
     assert summary["foreign_missions"], summary  # run A's statuses came in, and were not taken
