@@ -9,7 +9,7 @@ compile the same kernels at once. The setup (scripts/ensure-venv.sh) runs it aft
 It runs a second of each path that has its own kernels, for both forms of the law: the offline
 compiled loop with and without the safety layer, and the sampled simulator, which runs the
 live controller's tick, its safety layer and the plant's physics and command rules; then a
-few ticks of a swarm past ``LARGE_MIN_N`` (the multi-threaded pair kernels) and the compiled
+few ticks of a swarm past ``LARGE_MIN_N`` (the large-swarm kernels) and the compiled
 plant step of ``lbcs plant``.
 Prints one JSON line: what ran and how long it took.
 """

@@ -157,7 +157,7 @@ class VehicleInput:
                                                         f"vehicles not in the mission, e.g. {unknown}")
         now = self.now_ns()
         if check_stamp and now >= 0:
-            tolerance_s = self.tolerance_s * max(self.clock_rate(), 1.0)
+            tolerance_s = self.clock_tolerance_s()
             ahead = np.asarray(stamps_ns, dtype=np.int64) - now > round(tolerance_s * 1e9)
             if ahead.any():
                 ahead = np.broadcast_to(ahead, keep.shape)
@@ -170,6 +170,10 @@ class VehicleInput:
                 keep = keep & ~ahead
         entries = np.nonzero(keep)[0]
         return entries, idx[entries]
+
+    def clock_tolerance_s(self) -> float:
+        """The stamp tolerance now, in the receiver's clock (the wall tolerance times its rate)."""
+        return self.tolerance_s * max(self.clock_rate(), 1.0)
 
     def accept(self, msg: VehicleMessage, key: str, *, check_stamp: bool = True) -> int | None:
         """The vehicle's index in the mission if ``msg`` on ``key`` is acceptable, else None.
@@ -190,7 +194,7 @@ class VehicleInput:
         now = self.now_ns()
         ahead_ns = msg.stamp_ns - now
         if check_stamp and now >= 0 and ahead_ns > 0:  # now < 0: no clock yet to compare with
-            tolerance_s = self.tolerance_s * max(self.clock_rate(), 1.0)
+            tolerance_s = self.clock_tolerance_s()
             if ahead_ns * 1e-9 > tolerance_s:
                 self.rejects.add(f"{kind}: stamp from the future",
                                  f"{key}: stamp_ns {msg.stamp_ns} is {ahead_ns * 1e-9:.3f} s ahead of the "

@@ -305,7 +305,6 @@ class ControllerNode:
         # than the command timeout while it was computed (a first tick that compiles for seconds
         # after a restart, a stalled process): they are not sent (see _late).
         self.late_ns = round(1e9 * (options.command_timeout_s or live.command_timeout_s))
-        self.late_ticks = 0
         self._tick = 0
         self._t0_ns = mission.stamp_ns
         self._xi_seed: tuple[float, int] | None = None
@@ -594,7 +593,6 @@ class ControllerNode:
         late_ns = self.svc.clock.now_ns() - tick.scheduled_ns
         if late_ns <= self.late_ns:
             return False
-        self.late_ticks += 1
         self.svc.rejects.add("tick: computed too late, not sent",
                              f"tick {tick.index} of t = {tick.scheduled_ns * 1e-9:.3f} s done {late_ns * 1e-9:.3f} s "
                              f"later (more than the command timeout, {self.late_ns * 1e-9:.3f} s)")

@@ -126,8 +126,7 @@ class PlantPort:
         """The oldest a command may be on arrival (now - stamp_ns) and still be taken."""
         if self.own_clock:
             return self.hold.timeout_ns
-        slack_s = self.inputs.tolerance_s * max(self.inputs.clock_rate(), 1.0)
-        return self.hold.timeout_ns + round(slack_s * 1e9)
+        return self.hold.timeout_ns + round(self.inputs.clock_tolerance_s() * 1e9)
 
     def _too_old(self, kind: str, rx_ns: int, stamp_ns: int, detail: str) -> None:
         self.svc.rejects.add(f"{kind}: too old", f"{detail}: stamp_ns {stamp_ns} is {(rx_ns - stamp_ns) * 1e-9:.3f} s "
