@@ -143,10 +143,10 @@ def test_a_hung_controller_is_replaced_and_a_restarted_mission_forgets_nothing(r
 
 
 def test_a_replay_onto_a_live_run_changes_nothing_and_report_agrees(run_a, tmp_path):
-    # x3, and each tool started on the run waited for before the next (each takes seconds of wall
+    # x2, and each tool started on the run waited for before the next (each takes seconds of wall
     # time to start on a loaded machine, tens of mission seconds): the parameter set, a recorder
     # begun mid-mission, then the replay, all while the run goes on.
-    up = Up(tmp_path, "lbcs/liveB", "--speedup", "3", "--record", str(tmp_path / "b.mcap"))
+    up = Up(tmp_path, "lbcs/liveB", "--speedup", "2", "--record", str(tmp_path / "b.mcap"))
     replay = rec = None
     try:
         up.wait_elapsed(3.0)
