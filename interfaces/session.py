@@ -188,6 +188,24 @@ def open_session(cfg: SessionConfig | None = None) -> zenoh.Session:
         raise SessionOpenError(explain_connect_error(exc, cfg)) from None
 
 
+def close_within(session: zenoh.Session, timeout_s: float) -> bool:
+    """Close ``session``, waiting at most ``timeout_s``; False if the close had not finished.
+
+    Zenoh's close waits on its links; on a starved machine with clients still attached it has
+    been seen to outlast a supervisor's stop deadline. A process that holds no data to flush
+    (a router) may then exit without it rather than be killed."""
+    done = threading.Event()
+
+    def close() -> None:
+        try:
+            session.close()  # type: ignore[no-untyped-call]
+        finally:
+            done.set()
+
+    threading.Thread(target=close, name="zenoh-close", daemon=True).start()
+    return done.wait(timeout_s)
+
+
 # ----------------------------------------------------------------------------------------------
 # Command line
 

@@ -11,6 +11,12 @@ A service is watched only once it has reported progress twice (start-up, a first
 compilation, may take long), and only the instance the launcher started (``--instance``):
 Health of another run on the same prefix (a replay) is not this run's. A SIGSTOPped process
 publishes no Health at all; that stops its counter too. Pure logic, the clock injected.
+
+A stall is counted only while the launcher hears the bus: up to ``DEAF_AFTER_S`` after the last
+Health from any watched service. A launcher starved of CPU (a busy machine) or whose Health
+arrives late, all at once, has heard nothing, which is no evidence that any one service is hung;
+without this rule it woke to find every counter 5 s old and killed a healthy service. A service
+stopped alone is still caught: the others' Health goes on arriving.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from dataclasses import dataclass
 
 DEFAULT_WATCHDOG_S = 5.0  # below Zenoh's lease (10 s), above the slowest loop's beat (1 s) + Health's period
 MIN_WATCHDOG_S = 2.0
+DEAF_AFTER_S = 2.0  # every service publishes Health once a second: silence from all of them is ours
 
 
 @dataclass
@@ -32,8 +39,10 @@ class Watchdog:
     def __init__(self, timeout_s: float) -> None:
         self.timeout_s = timeout_s
         self._seen: dict[str, _Seen] = {}  # instance -> its progress
+        self._heard_s = -float("inf")  # the last Health from any watched instance
 
     def on_health(self, instance: str, progress: int, now_s: float) -> None:
+        self._heard_s = max(self._heard_s, now_s)
         seen = self._seen.get(instance)
         if seen is None:
             self._seen[instance] = _Seen(progress, now_s)
@@ -44,11 +53,12 @@ class Watchdog:
         self._seen.pop(instance, None)
 
     def stalled_s(self, instance: str, now_s: float) -> float:
-        """Wall seconds without progress of a watched instance (0 while not watched)."""
+        """Wall seconds without progress of a watched instance while the bus was heard (0 while
+        not watched)."""
         seen = self._seen.get(instance)
         if seen is None or seen.moves < 2 or seen.progress <= 0:
             return 0.0
-        return max(now_s - seen.changed_s, 0.0)
+        return max(min(now_s, self._heard_s + DEAF_AFTER_S) - seen.changed_s, 0.0)
 
     def hung(self, instance: str, now_s: float) -> bool:
         return self.timeout_s > 0 and self.stalled_s(instance, now_s) > self.timeout_s

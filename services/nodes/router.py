@@ -9,15 +9,17 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import threading
 
 import zenoh
 
 from interfaces import discovery
-from interfaces.session import SessionConfig, config_value, open_session, validate_endpoint
+from interfaces.session import SessionConfig, close_within, config_value, open_session, validate_endpoint
 
 ROUTER_DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+CLOSE_TIMEOUT_S = 5.0  # within the launchers' and tests' stop deadlines (10-15 s)
 
 LOG = logging.getLogger("lbcs.router")
 
@@ -51,7 +53,8 @@ def run(args: argparse.Namespace) -> int:
         signal.signal(sig, lambda *_: stop.set())
     cfg = SessionConfig(mode="router", connect=tuple(args.connect), listen=tuple(args.listen),
                         config_file=args.zenoh_config)
-    with open_session(cfg) as session:
+    session = open_session(cfg)
+    try:
         LOG.info("router %s up (listen: %s)", session.info.zid(),
                  ", ".join(args.listen) or f"from the config file, else {ROUTER_DEFAULT_LISTEN}")
         registration = register(args)
@@ -60,6 +63,14 @@ def run(args: argparse.Namespace) -> int:
         finally:
             if registration is not None:
                 registration.close()
+    finally:
+        LOG.info("router stopping: closing its Zenoh session")
+        closed = close_within(session, CLOSE_TIMEOUT_S)
+    if not closed:
+        # A router holds nothing to flush: exit now rather than be killed at the stop deadline.
+        LOG.warning("router stopped: its Zenoh session did not close within %.0f s", CLOSE_TIMEOUT_S)
+        logging.shutdown()
+        os._exit(0)
     LOG.info("router stopped")
     return 0
 

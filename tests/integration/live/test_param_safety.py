@@ -51,30 +51,34 @@ def test_beta_0_mid_run_costs_progress_never_a_collision(bus):
     bus.subscribe(bus.keys.mission_status, MissionStatus, mstatus)
     common = [*bus.args(), "--sim-time"]
     bus.spawn("mission", "mission", str(SHORT), *common)
-    bus.spawn("plant", "plant", *common, "--speedup", "6")
+    bus.spawn("plant", "plant", *common, "--speedup", "4")
     bus.spawn("controller", "controller", *common)
     wait_for(lambda: len(status.snapshot()) > 10, 90, "the controller ticking")
     assert status.snapshot()[-1][1].safety_filter
 
+    # beta = 0 first, while the swarm is surely on its way (each tool takes seconds to start on a
+    # loaded machine); then the refusals
+    off = lbcs("param", "set", "controller.beta", "0", *bus.args())
+    assert off.returncode == 0 and "acknowledged" in off.stdout, off.stdout + off.stderr
     refused = lbcs("param", "set", "controller.gamma", "1e308", *bus.args())
     assert refused.returncode == 2 and "non-finite commands" in refused.stderr, refused.stdout + refused.stderr
     layer = lbcs("param", "set", "safety.margin_m", "0", *bus.args())
     assert layer.returncode == 2 and "fixed at start" in layer.stderr, layer.stdout + layer.stderr
-    off = lbcs("param", "set", "controller.beta", "0", *bus.args())
-    assert off.returncode == 0 and "acknowledged" in off.stdout, off.stdout + off.stderr
     assert "Traceback" not in refused.stderr + layer.stderr + off.stderr
 
     def last_mission():
         got = mstatus.last(bus.keys.mission_status)
         return got if got is not None else MissionStatus(0, 0, "", "running", "", 1, 1, 0.0, -1.0, 0, False, 0.0)
 
-    # the vehicles, no longer repelled by the law, close in until the layer holds them apart
+    # the vehicles, no longer repelled by the law, close in until the layer holds them apart; the
+    # layer may let them through in the end (the mission then succeeds late), never into a collision
     wait_for(lambda: sum(status.snapshot()[-1][1].interventions) > 50, 90, "the layer intervening")
     t_first = last_mission().elapsed_s
-    wait_for(lambda: last_mission().elapsed_s > t_first + 15.0, 60, "15 s of mission time held apart")
+    wait_for(lambda: last_mission().elapsed_s > t_first + 15.0 or last_mission().state != "running", 60,
+             "15 s of mission time held apart")
     final = last_mission()
     r_v = load_scenario(SHORT).geometry.r_v
-    assert final.state == "running" and final.collisions == 0, final
+    assert final.state in ("running", "succeeded") and final.collisions == 0, final
     assert final.min_separation_m >= 2.0 * r_v, final
     last = status.snapshot()[-1][1]
     assert last.safety_filter and sum(last.interventions) > 50 and not last.safety_braking

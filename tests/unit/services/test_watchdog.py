@@ -24,3 +24,19 @@ def test_timeout_zero_is_off():
     for k, t in enumerate((0.0, 1.0, 2.0)):
         wd.on_health("p", k + 1, t)
     assert not wd.hung("p", 1e6)
+
+
+def test_a_deaf_launcher_counts_no_stall_and_a_service_stopped_alone_is_still_caught():
+    wd = Watchdog(3.0)
+    for inst in ("c-1", "p-1"):
+        for k, t in enumerate((0.0, 0.5, 1.0)):
+            wd.on_health(inst, k + 1, t)
+    # nothing heard from anyone for 9 s (the launcher starved, or its Health delivered late)
+    assert wd.stalled_s("c-1", 10.0) == 2.0 and not wd.hung("c-1", 10.0) and not wd.hung("p-1", 10.0)
+    wd.on_health("c-1", 40, 10.1)  # the queued Health arrives: progress
+    assert abs(wd.stalled_s("c-1", 10.2) - 0.1) < 1e-9
+    # p-1 alone stopped (SIGSTOP): c-1's Health goes on, p-1's counter stays at 3
+    for k, t in enumerate((11.0, 12.0, 13.0, 14.0)):
+        wd.on_health("c-1", 41 + k, t)
+    assert wd.hung("p-1", 14.0) and wd.stalled_s("p-1", 14.0) == 13.0
+    assert not wd.hung("c-1", 14.0)
