@@ -21,13 +21,25 @@ from .kernels import mirror_upper
 FORMS = ("paper", "exact")
 
 
-def _broadcast(value: float | np.ndarray, shape: tuple[int, ...], name: str) -> np.ndarray:
+def _broadcast(value: float | np.ndarray, shape: tuple[int, ...], name: str, view: bool = False) -> np.ndarray:
+    """``value`` (a scalar or an array of ``shape``) as a read-only C-contiguous float64 array,
+    or, with ``view``, a scalar as a broadcast view (strides 0: how the large-n kernels know a
+    scalar beta, and no n x n copy).
+
+    One memory layout whatever the scenario gives: numba compiles a kernel once per layout, and
+    a scalar's broadcast view (layout 'A') beside an array (layout 'C'), or an empty (n, 0)
+    view beside an (n, q) one, cost a compilation each (~14 s of CPU for the offline loop with
+    obstacles) in every fresh checkout, and mid-run when a parameter change altered one."""
     arr = np.asarray(value, dtype=np.float64)
     if arr.ndim == 0:
-        return np.broadcast_to(arr, shape)
-    if arr.shape != shape:
+        if view:
+            return np.broadcast_to(arr, shape)
+        arr = np.full(shape, float(arr))
+    elif arr.shape != shape:
         raise ValueError(f"{name} must be a scalar or have shape {shape}, got {arr.shape}")
-    return np.ascontiguousarray(arr)
+    out = np.array(arr, dtype=np.float64, order="C")
+    out.setflags(write=False)
+    return out
 
 
 @dataclass(frozen=True)
@@ -93,7 +105,7 @@ class ControlParams:
             alpha=float(alpha),
             delta=_broadcast(delta, (m1,), "delta"),
             gamma=_broadcast(gamma, (n,), "gamma"),
-            beta=_broadcast(beta, (n, n), "beta"),
+            beta=_broadcast(beta, (n, n), "beta", view=True),
             lam=_broadcast(lam, (n, q), "lambda"),
             zeta=float(zeta),
             waypoints=wp,
@@ -174,7 +186,8 @@ class Noise:
     @staticmethod
     def none(n: int, q: int) -> "Noise":
         zero = np.zeros(1)
-        return _trusted(0.0, np.broadcast_to(zero[0], (n, n)), np.broadcast_to(zero[0], (n, q)))
+        # rho not a view: the type of a drawn rho, whatever q (see _broadcast); n x q is small
+        return _trusted(0.0, np.broadcast_to(zero[0], (n, n)), np.zeros((n, q)))
 
 
 def _draw_upper_uniforms(rng: np.random.Generator, out: np.ndarray) -> None:

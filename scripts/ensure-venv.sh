@@ -140,5 +140,9 @@ if needs_install || [ ! -x "$venv/bin/python" ]; then
   if ! "$venv/bin/python" -m sim_plant.warm "$root/scenarios/short_mission.toml" >>"$log" 2>&1; then
     say "warning: compiling ahead failed (each program compiles what it needs on first use); see $log"
   fi
+  # Bytecode of our own modules, written once: where PYTHONDONTWRITEBYTECODE is set (as on these
+  # machines) every process would otherwise compile them again (~0.15 s of CPU at each start).
+  "$venv/bin/python" -m compileall -q "$root/services" "$root/interfaces" "$root/lbcs_control" \
+    "$root/sim_plant" >>"$log" 2>&1 || say "warning: compiling the bytecode failed; see $log"
   say "done: $venv is ready"
 fi

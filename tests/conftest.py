@@ -22,6 +22,11 @@ SERIAL_GROUPS: dict[str, tuple[str, ...]] = {
         "integration/live/test_live_system.py::test_up_completes_the_short_mission",
     ),
     "netns": ("integration/security/test_netns.py::",),
+    # Tests that need the same numba kernels that the setup's warm-up (sim_plant/warm.py) does
+    # not compile: on one worker the first compiles them (~8 s of CPU) and the rest load them;
+    # spread over the workers at once, each compiled them (4 x 9 s at the start of a fresh run).
+    "kernels_large_n": ("unit/control/test_large_n.py::",),
+    "kernels_reference_loop": ("unit/control/test_compiled_loop.py::",),
 }
 
 

@@ -186,7 +186,8 @@ class Driver:
                 if stepper is not None:
                     sample = self._step(stepper)
                     wall0 = self._pace(wall0, self.sim_ns)
-                    self._publish_clock(paused=False)
+                    if self._on_a_grid(self.sim_ns):
+                        self._publish_clock(paused=False)
                 else:
                     self.backend.apply(port.commands())
                     sample = self.backend.sample(REAL_TIME_WAIT_S)
@@ -210,6 +211,10 @@ class Driver:
         stepper.advance_to(self.stamp(sim_ns + self.dt_ns))
         self.sim_ns = sim_ns + self.dt_ns
         return self._sample_or_none() if self.sim_ns % self.pose_ns == 0 else None
+
+    def _on_a_grid(self, sim_ns: int) -> bool:
+        """A pose or a controller tick is due at ``sim_ns``: a Clock then (not at every step)."""
+        return sim_ns % self.pose_ns == 0 or sim_ns % self.tick_ns < self.dt_ns
 
     def _sample_or_none(self) -> PoseSample | None:
         return self.backend.sample(0.0)

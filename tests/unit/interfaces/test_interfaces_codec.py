@@ -23,6 +23,7 @@ from interfaces.messages import (
     MissionOutcome, MissionStatus, ParamChange, ParamValues, Pose, PoseBatch,
 )
 from interfaces.scenario import scenario_from_dict, scenario_to_dict
+from livebus import fuzz_examples
 
 
 def scenario_dict() -> dict[str, Any]:
@@ -244,21 +245,21 @@ json_values = st.recursive(
 )
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=fuzz_examples(1500), deadline=None)
 @given(payload=st.binary(max_size=300), cls=st.sampled_from(MESSAGE_TYPES))
 def test_fuzz_random_bytes(payload: bytes, cls: type) -> None:
     result = try_decode(cls, payload)
     assert result.ok or result.reason
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=fuzz_examples(1500), deadline=None)
 @given(data=st.dictionaries(st.text(max_size=12), json_values, max_size=12), cls=st.sampled_from(MESSAGE_TYPES))
 def test_fuzz_random_maps(data: dict[str, Any], cls: type) -> None:
     result = try_decode(cls, pack(data))
     assert result.ok or result.reason
 
 
-@settings(max_examples=500, deadline=None)
+@settings(max_examples=fuzz_examples(2500), deadline=None)
 @given(cls=st.sampled_from(MESSAGE_TYPES), st_data=st.data())
 def test_fuzz_mutated_valid_maps(cls: type, st_data: st.DataObject) -> None:
     data = wire_map(samples()[cls])

@@ -111,7 +111,8 @@ def _drive(driver: Driver, svc: FakeService, until) -> None:
 
 def test_the_driver_owns_the_clock_of_a_stepping_backend():
     """Simulated time flat out (no controller sending: no tick waits), poses on the pose grid,
-    a Clock every step, a silenced vehicle's poses withheld from its time on."""
+    a Clock at every pose and every controller tick (not at each physics step), a silenced
+    vehicle's poses withheld from its time on."""
     scenario = load_scenario(SHORT)
     svc = FakeService()
     backend = SwarmBackend(scenario, scenario.vehicle_ids)
@@ -119,7 +120,10 @@ def test_the_driver_owns_the_clock_of_a_stepping_backend():
     clocks = lambda: [m for _, m in svc.sent if isinstance(m, Clock)]  # noqa: E731
     _drive(driver, svc, lambda: driver.sim_ns >= 1_000_000_000)
     stamps = [c.stamp_ns for c in clocks()]
-    assert stamps[:3] == [0, 10_000_000, 20_000_000] and stamps == sorted(stamps)
+    pose_ns, tick_ns = 20_000_000, 50_000_000  # the scenario's 50 Hz poses, 20 Hz controller
+    assert stamps[:4] == [0, 20_000_000, 40_000_000, 50_000_000] and stamps == sorted(stamps)
+    assert all(t % pose_ns == 0 or t % tick_ns == 0 for t in stamps)
+    assert {t for t in range(0, 1_000_000_000, 10_000_000) if t % pose_ns == 0 or t % tick_ns == 0} <= set(stamps)
     batches = [m for _, m in svc.sent if isinstance(m, PoseBatch)]
     assert all(b.stamp_ns % 20_000_000 == 0 for b in batches) and len(batches) >= 50
     assert all(scenario.vehicle_ids[0] in b.vehicle_ids for b in batches if b.stamp_ns < 500_000_000)
