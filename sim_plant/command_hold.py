@@ -1,11 +1,13 @@
-"""The plant's command rules, written once: newer-than, the clamp to the limits, the timeout.
+"""The plant's command rules, written once: newer-than, too old, the clamp, the timeout.
 
 Every plant applies them the same way, the live ones (``services.plant.port.PlantPort``, for
 every backend) and the offline sampled simulator: a command older than the one held is a late
-duplicate and ignored; a command beyond ``|v| <= v_max``, ``|w| <= w_max`` is clamped (and
-counted), as a motor controller would; a command lapses ``timeout_ns`` after it was *received*,
-on the plant's clock, as ArduPilot's GUID_TIMEOUT counts. Pure: times are passed in (ns), no
-lock (the port holds its own).
+duplicate and ignored; a command already older on arrival (``rx_ns - stamp_ns``) than
+``max_age_ns`` (by default the timeout) is not taken, since it was computed for where the
+vehicles were then, though a hold always is; a command beyond ``|v| <= v_max``, ``|w| <= w_max``
+is clamped (and counted), as a motor controller would; a command lapses ``timeout_ns`` after it
+was *received*, on the plant's clock, as ArduPilot's GUID_TIMEOUT counts. Pure: times are passed
+in (ns), no lock (the port holds its own).
 """
 
 from __future__ import annotations
@@ -21,11 +23,17 @@ _NEVER = np.iinfo(np.int64).min // 2
 class CommandHold:
     """The latest command of each of ``n`` vehicles, checked, clamped and timed out."""
 
-    def __init__(self, n: int, *, v_max_m_s: float, w_max_rad_s: float, timeout_ns: int) -> None:
-        if not (v_max_m_s > 0 and w_max_rad_s > 0 and timeout_ns > 0):
-            raise ValueError(f"v_max_m_s = {v_max_m_s}, w_max_rad_s = {w_max_rad_s}, timeout_ns = {timeout_ns}: "
-                             "each must be > 0")
+    def __init__(self, n: int, *, v_max_m_s: float, w_max_rad_s: float, timeout_ns: int,
+                 max_age_ns: int | None = None) -> None:
+        """``max_age_ns``: the oldest a command may be on arrival and still be taken (None: the
+        timeout; a plant whose commands are stamped in another machine's clock adds the stamp
+        tolerance for the clocks' offset)."""
+        max_age_ns = timeout_ns if max_age_ns is None else max_age_ns
+        if not (v_max_m_s > 0 and w_max_rad_s > 0 and timeout_ns > 0 and max_age_ns >= timeout_ns):
+            raise ValueError(f"v_max_m_s = {v_max_m_s}, w_max_rad_s = {w_max_rad_s}, timeout_ns = {timeout_ns}, "
+                             f"max_age_ns = {max_age_ns}: each must be > 0, max_age_ns >= timeout_ns")
         self.v_max, self.w_max, self.timeout_ns = float(v_max_m_s), float(w_max_rad_s), int(timeout_ns)
+        self.max_age_ns = int(max_age_ns)
         self.v = np.zeros(n)
         self.w = np.zeros(n)
         self.hold = np.zeros(n, dtype=bool)
@@ -43,12 +51,20 @@ class CommandHold:
         """The velocities within the limits."""
         return np.clip(v, -self.v_max, self.v_max), np.clip(w, -self.w_max, self.w_max)
 
+    def too_old(self, stamp_ns: int, rx_ns: int) -> bool:
+        """Whether a command stamped ``stamp_ns`` is too old to take when received at ``rx_ns``
+        (unless it holds)."""
+        return rx_ns - stamp_ns > self.max_age_ns
+
     def take(self, j: np.ndarray, v: np.ndarray, w: np.ndarray, hold: np.ndarray, stamp_ns: int,
              rx_ns: int, *, seq: int = -1, form: int = 1, mask: np.ndarray | None = None) -> np.ndarray:
         """Hold the commands of vehicles ``j`` (distinct) stamped ``stamp_ns``, received at
         ``rx_ns``: those of ``mask`` (a receiver's order rules), by default those not older than
-        the one held. The mask of those clamped (among ``j``)."""
+        the one held; of these, only the holds if the batch is too old. The mask of those clamped
+        (among ``j``)."""
         newer = stamp_ns >= self.stamp_ns[j] if mask is None else mask
+        if self.too_old(stamp_ns, rx_ns):
+            newer = newer & hold
         vc, wc = self.clamp(v, w)
         clamped = newer & ((vc != v) | (wc != w))
         j = j[newer]
@@ -62,8 +78,11 @@ class CommandHold:
     def take_one(self, j: int, v: float, w: float, hold: bool, stamp_ns: int, rx_ns: int, *, seq: int = -1,
                  form: int = 0, accept: bool | None = None) -> bool | None:
         """:meth:`take` for one vehicle, in scalars (n messages a tick): None if not taken (by
-        ``accept``, by default: a newer command is held), else whether this one was clamped."""
+        ``accept``, by default: a newer command is held; or too old), else whether this one was
+        clamped."""
         if not (stamp_ns >= self.stamp_ns[j] if accept is None else accept):
+            return None
+        if not hold and self.too_old(stamp_ns, rx_ns):
             return None
         vc = min(max(v, -self.v_max), self.v_max)
         wc = min(max(w, -self.w_max), self.w_max)

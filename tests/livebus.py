@@ -7,7 +7,9 @@ file that a failing test prints. Everything is stopped and the session closed at
 
 from __future__ import annotations
 
+import json
 import os
+import select
 import signal
 import socket
 import subprocess
@@ -16,7 +18,7 @@ import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 import zenoh
 
@@ -382,3 +384,38 @@ def fuzz_examples(n: int) -> int:
     ``LBCS_FUZZ=deep`` (the soak: ``LBCS_FUZZ=deep ./test.sh tests/unit/interfaces``, ~8 min of
     CPU, run before a release and after any change to the codec or the scenario loader)."""
     return max(100, n // FUZZ_SHARE.get(os.environ.get("LBCS_FUZZ", ""), 5))
+
+
+# -- mavsim in its own process (the MAVLink tests, and the mixed swarms of the live ones) ---------
+@contextmanager
+def mavsim_process(*args: str, timeout: float = 40.0) -> Iterator[dict]:
+    """Start ``python -m services.mavlink.mavsim --base-port 0 ARGS``; yield its ready info (with
+    'proc'); always stop it (SIGTERM, then SIGKILL) and check it exited 0."""
+    cmd = [sys.executable, "-m", "services.mavlink.mavsim", "--base-port", "0", *args]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    clean_exit = None
+    try:
+        deadline = time.monotonic() + timeout
+        line = ""
+        while not line:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0 or proc.poll() is not None:
+                raise RuntimeError(f"mavsim did not start: rc={proc.poll()} {proc.stderr.read() if proc.poll() is not None else ''}")
+            ready, _, _ = select.select([proc.stdout], [], [], remaining)
+            if ready:
+                line = proc.stdout.readline()
+        info = json.loads(line)
+        info["proc"] = proc
+        yield info
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            clean_exit = proc.wait(timeout=5)
+            info["stderr"] = proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=5)
+        for f in (proc.stdout, proc.stderr):
+            f.close()
+    if clean_exit is not None:
+        assert clean_exit == 0

@@ -81,8 +81,6 @@ class PlantPort:
         self._ours = served_indices(tuple(mission_ids), self.ids)
         n = len(self.ids)
         self.now_ns = now_ns
-        self.hold = CommandHold(n, v_max_m_s=v_max_m_s, w_max_rad_s=w_max_rad_s,
-                                timeout_ns=round(command_timeout_s * 1e9))
         self.latency = latency
         self.own_clock = own_clock
         self.last_rx_monotonic = -np.inf  # any command: is a controller sending?
@@ -90,6 +88,11 @@ class PlantPort:
         tolerance = {} if stamp_tolerance_s is None else {"future_tolerance_s": stamp_tolerance_s}
         self.inputs = VehicleInput(tuple(mission_ids), svc.keys, svc.rejects, now_ns, clock_rate=clock_rate,
                                    **tolerance)
+        timeout_ns = round(command_timeout_s * 1e9)
+        # On its own clock a command's age is exact; otherwise allow the clocks' offset.
+        slack_ns = 0 if own_clock else round(self.inputs.clock_tolerance_s() * 1e9)
+        self.hold = CommandHold(n, v_max_m_s=v_max_m_s, w_max_rad_s=w_max_rad_s, timeout_ns=timeout_ns,
+                                max_age_ns=timeout_ns + slack_ns)
         self._pose_pubs = ([svc.publisher(svc.keys.plant_pose(v), Pose) for v in self.ids]
                            if pose_form in ("vehicle", "both") else [])
         self._batch_pub = svc.publisher(svc.keys.plant_poses, PoseBatch) if pose_form in ("batch", "both") else None
@@ -124,9 +127,7 @@ class PlantPort:
     # -- commands in ---------------------------------------------------------------------------
     def max_age_ns(self) -> int:
         """The oldest a command may be on arrival (now - stamp_ns) and still be taken."""
-        if self.own_clock:
-            return self.hold.timeout_ns
-        return self.hold.timeout_ns + round(self.inputs.clock_tolerance_s() * 1e9)
+        return self.hold.max_age_ns
 
     def _too_old(self, kind: str, rx_ns: int, stamp_ns: int, detail: str) -> None:
         self.svc.rejects.add(f"{kind}: too old", f"{detail}: stamp_ns {stamp_ns} is {(rx_ns - stamp_ns) * 1e-9:.3f} s "
@@ -139,18 +140,16 @@ class PlantPort:
         rx = self.now_ns()
         h = self.hold
         vc, wc = h.clamp(v, w)
-        too_old = rx - stamp_ns > self.max_age_ns()
         with self.cond:
             codes = order_codes(h.stamp_ns[j], (h.v[j], h.w[j], h.hold[j]), h.seq[j], h.form[j],
                                 np.full(j.shape, stamp_ns, dtype=np.int64), (vc, wc, hold), seq, 1)
             codes[(codes == CONFLICT) & hold] = NEWER  # stopping is always believed
-            mask = taken(codes) & (hold | (not too_old))
-            clamped = h.take(j, v, w, hold, stamp_ns, rx, seq=seq, form=1, mask=mask)
+            clamped = h.take(j, v, w, hold, stamp_ns, rx, seq=seq, form=1, mask=taken(codes))
             self.last_rx_monotonic = time.monotonic()
             self.cond.notify_all()
         if not taken(codes).all():
             count_order(self.svc.rejects, "CommandBatch", codes, f"stamp_ns {stamp_ns}", self.ids, j)
-        refused = taken(codes) & ~mask
+        refused = taken(codes) & ~hold if h.too_old(stamp_ns, rx) else np.zeros(j.shape, dtype=bool)
         if refused.any():
             self._too_old("CommandBatch", rx, stamp_ns, f"{int(np.count_nonzero(refused))} entries")
         k = int(np.count_nonzero(clamped))
@@ -170,13 +169,12 @@ class PlantPort:
                               int(h.form[j]), cmd.stamp_ns, (v, w, cmd.hold), cmd.seq, 0)
             if code == CONFLICT and cmd.hold:
                 code = NEWER  # stopping is always believed
-            too_old = not cmd.hold and rx - cmd.stamp_ns > self.max_age_ns()
             clamped = h.take_one(j, cmd.v_m_s, cmd.w_rad_s, cmd.hold, cmd.stamp_ns, rx, seq=cmd.seq, form=0,
-                                 accept=code in (NEWER, SAME_AGAIN) and not too_old)
+                                 accept=code in (NEWER, SAME_AGAIN))
             if clamped is None:
                 if code in ORDER_REASONS:
                     self.svc.rejects.add(f"Command: {ORDER_REASONS[code]}", f"{self.ids[j]}: stamp_ns {cmd.stamp_ns}")
-                elif too_old:
+                else:
                     self._too_old("Command", rx, cmd.stamp_ns, self.ids[j])
                 return
             self.last_rx_monotonic = time.monotonic()

@@ -14,7 +14,7 @@ import tomli_w
 
 from interfaces.messages import LinkHealth, MissionStatus, Pose, PoseBatch
 from interfaces.scenario import load_scenario
-from livebus import ROOT, Latest, wait_for
+from livebus import ROOT, Latest, mavsim_process, wait_for
 
 
 # -- live --------------------------------------------------------------------------------------
@@ -75,8 +75,6 @@ def test_example_backend_drives_one_vehicle_of_a_mixed_swarm(bus, tmp_path, monk
 def test_mixed_swarm_of_simulated_vehicles_and_a_mavlink_rover(bus, tmp_path):
     """The issue's mixed swarm in small: the simulated plant serves three vehicles of the mission,
     the bridge (taking its vehicle from the mission) one mavsim rover; the mission succeeds."""
-    from test_mavsim import mavsim_process
-
     scenario_path = near_mission(tmp_path)
     scenario = load_scenario(scenario_path)
     ids, rover = scenario.vehicle_ids, scenario.vehicle_ids[-1]

@@ -4,20 +4,18 @@ and TCP)."""
 
 from __future__ import annotations
 
-import contextlib
-import json
-import select
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable
 
 import pytest
 
 from interfaces import mavlink as mv
 from interfaces.mavlink import mavlink
+from livebus import mavsim_process  # noqa: F401 (re-exported: the other MAVLink tests import it from here)
 
 ROOT = Path(__file__).resolve().parents[3]
 KEY = "00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff"
@@ -25,42 +23,9 @@ WRONG_KEY = "ff" * 32
 
 
 # ---------------------------------------------------------------------------------------------
-# helpers (also used by tests/integration/mavlink/test_bridge.py)
+# helpers (also used by tests/integration/mavlink/test_bridge.py); mavsim_process is in
+# tests/livebus.py (tests in other folders start mavsim too)
 # ---------------------------------------------------------------------------------------------
-@contextlib.contextmanager
-def mavsim_process(*args: str, timeout: float = 40.0) -> Iterator[dict[str, Any]]:
-    """Start ``python -m services.mavlink.mavsim --base-port 0 ARGS``; yield its ready info (with
-    'proc'); always stop it (SIGTERM, then SIGKILL) and check it exited 0."""
-    cmd = [sys.executable, "-m", "services.mavlink.mavsim", "--base-port", "0", *args]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    clean_exit = None
-    try:
-        deadline = time.monotonic() + timeout
-        line = ""
-        while not line:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0 or proc.poll() is not None:
-                raise RuntimeError(f"mavsim did not start: rc={proc.poll()} {proc.stderr.read() if proc.poll() is not None else ''}")
-            ready, _, _ = select.select([proc.stdout], [], [], remaining)
-            if ready:
-                line = proc.stdout.readline()
-        info = json.loads(line)
-        info["proc"] = proc
-        yield info
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            clean_exit = proc.wait(timeout=5)
-            info["stderr"] = proc.stderr.read()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(timeout=5)
-        for f in (proc.stdout, proc.stderr):
-            f.close()
-    if clean_exit is not None:
-        assert clean_exit == 0
-
-
 def wait_msg(conn: Any, types: str | list[str], timeout: float,
              pred: Callable[[Any], bool] = lambda m: True, keepalive: Callable[[], None] | None = None) -> Any:
     """First message of the given type(s) satisfying pred within timeout s, else None."""

@@ -32,7 +32,8 @@ def test_the_api_imports_nothing_from_zenoh_nor_the_services_core():
 
 
 def test_command_hold_newer_than_clamp_timeout_and_hold():
-    hold = CommandHold(3, v_max_m_s=1.0, w_max_rad_s=2.0, timeout_ns=500)
+    # max_age_ns: these stamps are in another clock than the receipts (see the too-old test)
+    hold = CommandHold(3, v_max_m_s=1.0, w_max_rad_s=2.0, timeout_ns=500, max_age_ns=10**9)
     assert hold.in_force(0)[2].tolist() == [NO_COMMAND] * 3
     clamped = hold.take(np.array([0, 2]), np.array([5.0, 0.5]), np.array([0.0, -9.0]), np.array([False, True]), 10, 100)
     assert clamped.tolist() == [True, True] and hold.clamped == 2
@@ -46,6 +47,18 @@ def test_command_hold_newer_than_clamp_timeout_and_hold():
     assert late.tolist() == [False, False] and hold.stamp_ns.tolist() == [10, 5, 10]
     with pytest.raises(ValueError, match="timeout_ns"):
         CommandHold(1, v_max_m_s=1.0, w_max_rad_s=1.0, timeout_ns=0)
+    with pytest.raises(ValueError, match="max_age_ns"):
+        CommandHold(1, v_max_m_s=1.0, w_max_rad_s=1.0, timeout_ns=500, max_age_ns=400)
+
+
+def test_a_command_older_than_max_age_on_arrival_is_not_taken_but_a_hold_is():
+    hold = CommandHold(2, v_max_m_s=1.0, w_max_rad_s=2.0, timeout_ns=500)  # max age: the timeout
+    assert not hold.too_old(1000, 1500) and hold.too_old(1000, 1501)
+    assert hold.take_one(0, 0.5, 0.0, False, 1000, 1501) is None and hold.stamp_ns[0] == -1
+    assert hold.take_one(0, 0.5, 0.0, False, 1000, 1500) is False and hold.in_force(1500)[0][0] == 0.5
+    # a batch 2 s old: the moving command is not taken, the hold is (stopping is always believed)
+    hold.take(np.array([0, 1]), np.array([0.9, 0.0]), np.zeros(2), np.array([False, True]), 2000, 4000)
+    assert hold.stamp_ns.tolist() == [1000, 2000] and hold.in_force(4000)[2].tolist() == [TIMED_OUT, HOLDING]
 
 
 def test_scalar_and_array_paths_agree():
