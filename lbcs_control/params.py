@@ -34,10 +34,11 @@ def _broadcast(value: float | np.ndarray, shape: tuple[int, ...], name: str, vie
     if arr.ndim == 0:
         if view:
             return np.broadcast_to(arr, shape)
-        arr = np.full(shape, float(arr))
+        out = np.full(shape, float(arr))
     elif arr.shape != shape:
         raise ValueError(f"{name} must be a scalar or have shape {shape}, got {arr.shape}")
-    out = np.array(arr, dtype=np.float64, order="C")
+    else:
+        out = np.array(arr, dtype=np.float64, order="C")  # a copy: the caller's array may change
     out.setflags(write=False)
     return out
 

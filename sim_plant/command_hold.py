@@ -56,6 +56,11 @@ class CommandHold:
         (unless it holds)."""
         return rx_ns - stamp_ns > self.max_age_ns
 
+    def refused_as_too_old(self, stamp_ns: int, rx_ns: int, hold: np.ndarray) -> np.ndarray:
+        """Which entries of a batch stamped ``stamp_ns``, received at ``rx_ns``, the too-old rule
+        refuses: the moving ones of a batch too old (a hold is always taken)."""
+        return ~hold if self.too_old(stamp_ns, rx_ns) else np.zeros(hold.shape, dtype=bool)
+
     def take(self, j: np.ndarray, v: np.ndarray, w: np.ndarray, hold: np.ndarray, stamp_ns: int,
              rx_ns: int, *, seq: int = -1, form: int = 1, mask: np.ndarray | None = None) -> np.ndarray:
         """Hold the commands of vehicles ``j`` (distinct) stamped ``stamp_ns``, received at
@@ -63,8 +68,7 @@ class CommandHold:
         the one held; of these, only the holds if the batch is too old. The mask of those clamped
         (among ``j``)."""
         newer = stamp_ns >= self.stamp_ns[j] if mask is None else mask
-        if self.too_old(stamp_ns, rx_ns):
-            newer = newer & hold
+        newer = newer & ~self.refused_as_too_old(stamp_ns, rx_ns, hold)
         vc, wc = self.clamp(v, w)
         clamped = newer & ((vc != v) | (wc != w))
         j = j[newer]

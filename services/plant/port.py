@@ -82,7 +82,6 @@ class PlantPort:
         n = len(self.ids)
         self.now_ns = now_ns
         self.latency = latency
-        self.own_clock = own_clock
         self.last_rx_monotonic = -np.inf  # any command: is a controller sending?
         self.cond = threading.Condition()
         tolerance = {} if stamp_tolerance_s is None else {"future_tolerance_s": stamp_tolerance_s}
@@ -125,13 +124,9 @@ class PlantPort:
         return self.hold.stamp_ns
 
     # -- commands in ---------------------------------------------------------------------------
-    def max_age_ns(self) -> int:
-        """The oldest a command may be on arrival (now - stamp_ns) and still be taken."""
-        return self.hold.max_age_ns
-
     def _too_old(self, kind: str, rx_ns: int, stamp_ns: int, detail: str) -> None:
         self.svc.rejects.add(f"{kind}: too old", f"{detail}: stamp_ns {stamp_ns} is {(rx_ns - stamp_ns) * 1e-9:.3f} s "
-                             f"old on arrival (more than {self.max_age_ns() * 1e-9:.3f} s)")
+                             f"old on arrival (more than {self.hold.max_age_ns * 1e-9:.3f} s)")
 
     def _hold_batch(self, j: np.ndarray, v: np.ndarray, w: np.ndarray, hold: np.ndarray, stamp_ns: int,
                     seq: int = -1) -> None:
@@ -149,7 +144,7 @@ class PlantPort:
             self.cond.notify_all()
         if not taken(codes).all():
             count_order(self.svc.rejects, "CommandBatch", codes, f"stamp_ns {stamp_ns}", self.ids, j)
-        refused = taken(codes) & ~hold if h.too_old(stamp_ns, rx) else np.zeros(j.shape, dtype=bool)
+        refused = taken(codes) & h.refused_as_too_old(stamp_ns, rx, hold)
         if refused.any():
             self._too_old("CommandBatch", rx, stamp_ns, f"{int(np.count_nonzero(refused))} entries")
         k = int(np.count_nonzero(clamped))

@@ -205,16 +205,23 @@ class Driver:
         """One physics step: the tick's commands (simulated time), apply, advance; the poses if
         the new time is on the pose grid."""
         sim_ns = self.sim_ns
-        if self.sim_time and sim_ns % self.tick_ns < self.dt_ns:
+        if self.sim_time and self._tick_due(sim_ns):
             self._wait_commands(self.stamp(sim_ns) - self.stamp(sim_ns) % self.tick_ns)
         self.backend.apply(self.port.commands(self.now_ns()))
         stepper.advance_to(self.stamp(sim_ns + self.dt_ns))
         self.sim_ns = sim_ns + self.dt_ns
-        return self._sample_or_none() if self.sim_ns % self.pose_ns == 0 else None
+        return self._sample_or_none() if self._pose_due(self.sim_ns) else None
+
+    def _pose_due(self, sim_ns: int) -> bool:
+        return sim_ns % self.pose_ns == 0
+
+    def _tick_due(self, sim_ns: int) -> bool:
+        """A controller tick falls within the physics step starting at ``sim_ns``."""
+        return sim_ns % self.tick_ns < self.dt_ns
 
     def _on_a_grid(self, sim_ns: int) -> bool:
         """A pose or a controller tick is due at ``sim_ns``: a Clock then (not at every step)."""
-        return sim_ns % self.pose_ns == 0 or sim_ns % self.tick_ns < self.dt_ns
+        return self._pose_due(sim_ns) or self._tick_due(sim_ns)
 
     def _sample_or_none(self) -> PoseSample | None:
         return self.backend.sample(0.0)
