@@ -10,6 +10,8 @@ The same structure travels on the wire inside the mission message (:func:`scenar
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -703,6 +705,13 @@ def _check_waypoints(s: Scenario) -> None:
 
 # ----------------------------------------------------------------------------------------------
 # Round trip (mission message payload)
+
+
+def mission_id_for(scenario: Scenario) -> str:
+    """The mission id `lbcs mission` gives a scenario by default: its name and a hash of its
+    content (the launcher derives the same id without starting a mission)."""
+    digest = hashlib.sha256(json.dumps(scenario_to_dict(scenario), sort_keys=True).encode()).hexdigest()
+    return f"{scenario.name}-{digest[:8]}"
 
 
 def scenario_to_dict(s: Scenario) -> dict[str, Any]:

@@ -675,7 +675,7 @@ def _safety_summary(out, cs, ids: tuple[str, ...]) -> dict:
 
 def _scenario_mission_id(path: Path) -> str:
     """The mission id `lbcs mission` derives from the scenario (its name and content hash)."""
-    from services.nodes.mission import mission_id_for
+    from interfaces.scenario import mission_id_for
 
     return mission_id_for(load_scenario(path))
 

@@ -22,8 +22,6 @@
 from __future__ import annotations
 
 import argparse
-import hashlib
-import json
 import math
 import threading
 import time
@@ -36,7 +34,7 @@ from interfaces.messages import (
     Command, CommandBatch, ControllerStatus, Impairment, LinkHealth, Mission, MissionOutcome, MissionStatus,
     ParamChange, ParamValues, Pose, PoseBatch,
 )
-from interfaces.scenario import Scenario, ScenarioError, load_scenario, scenario_to_dict
+from interfaces.scenario import Scenario, ScenarioError, load_scenario, mission_id_for, scenario_to_dict
 from sim_plant.analysis.arrival import judge_arrival, scenario_arrival_radius_m
 from sim_plant.analysis.metrics import min_pair_distance
 
@@ -133,11 +131,6 @@ def run(args: argparse.Namespace) -> int:
     with Service("mission", ServiceOptions.from_args(args)) as svc:
         return MissionNode(svc, scenario, impairment, options).run()
     return EXIT_FAILED
-
-
-def mission_id_for(scenario: Scenario) -> str:
-    digest = hashlib.sha256(json.dumps(scenario_to_dict(scenario), sort_keys=True).encode()).hexdigest()
-    return f"{scenario.name}-{digest[:8]}"
 
 
 @dataclass

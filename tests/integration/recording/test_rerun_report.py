@@ -16,7 +16,9 @@ import pytest
 
 from test_recorder import PREFIX, ROOT, T0, free_port, lbcs
 
-pytestmark = pytest.mark.timeout(120)
+# No file-wide 120 s bound: a test here builds a simulated and a synthetic live recording and then
+# runs two or three lbcs processes; beside 3 busy loops that came to 120 s once (38 s is typical).
+# The suite's 300 s applies.
 
 
 # ----------------------------------------------------------------------------------------------
