@@ -93,6 +93,7 @@ def _range_text(lo: float | None, hi: float | None, lo_open: bool) -> str:
 
 
 _ARRAY_DTYPES: dict[str, np.dtype[Any]] = {"float64": np.dtype("<f8"), "int64": np.dtype("<i8"), "bool": np.dtype("u1")}
+_MIN, _MAX = np.minimum.reduce, np.maximum.reduce  # an array's extremes, without ndarray.min's Python layer
 
 
 class _Field:
@@ -256,8 +257,38 @@ class _Field:
             hi = None if hi is not None and hi >= INT64_MAX else hi
         rng = _range_text(lo, hi, lo_open) if lo is not None or hi is not None else ""
 
+        native = dt.newbyteorder("=")
+        reorder = native != dt  # little-endian on the wire: a copy only on a big-endian host
+        finite_only = kind == "float64"
+        bounded = lo is not None or hi is not None
+
+        def within(a: np.ndarray) -> bool:
+            """Every item finite and in range, from the two extremes (NaN propagates into both):
+            two reductions where the item-wise checks below take six operations."""
+            mn, mx = _MIN(a), _MAX(a)
+            if finite_only and not (math.isfinite(mn) and math.isfinite(mx)):
+                return False
+            return ((lo is None or (mn > lo if lo_open else mn >= lo))
+                    and (hi is None or mx <= hi))
+
         def first(bad: np.ndarray) -> int:
             return int(np.argmax(bad))
+
+        def reject_item(a: np.ndarray) -> None:
+            """Raise the rejection that names the first bad item (``a`` has one)."""
+            if finite_only:
+                finite = np.isfinite(a)
+                if not finite.all():
+                    i = first(~finite)
+                    raise reject(f"{name}[{i}]", "not finite", f"{'NaN' if a[i] != a[i] else repr(float(a[i]))} not allowed")
+            bad = np.zeros(a.shape, dtype=bool)
+            if lo is not None:
+                bad |= (a <= lo) if lo_open else (a < lo)
+            if hi is not None:
+                bad |= a > hi
+            if bad.any():
+                i = first(bad)
+                raise reject(f"{name}[{i}]", "out of range", f"{a[i].item()!r} {rng}")
 
         def check(v: Any) -> np.ndarray:
             if type(v) is not bytes:
@@ -273,21 +304,9 @@ class _Field:
                     i = first(a > 1)
                     raise reject(f"{name}[{i}]", "wrong type", f"byte {int(a[i])} is not a boolean (0 or 1)")
                 return a.view(np.bool_)
-            if kind == "float64":
-                finite = np.isfinite(a)
-                if not finite.all():
-                    i = first(~finite)
-                    raise reject(f"{name}[{i}]", "not finite", f"{'NaN' if a[i] != a[i] else repr(float(a[i]))} not allowed")
-            if lo is not None or hi is not None:
-                bad = np.zeros(a.shape, dtype=bool)
-                if lo is not None:
-                    bad |= (a <= lo) if lo_open else (a < lo)
-                if hi is not None:
-                    bad |= a > hi
-                if bad.any():
-                    i = first(bad)
-                    raise reject(f"{name}[{i}]", "out of range", f"{a[i].item()!r} {rng}")
-            return a.astype(dt.newbyteorder("="), copy=False)
+            if a.size and (finite_only or bounded) and not within(a):
+                reject_item(a)
+            return a.astype(native) if reorder else a
 
         return check
 
