@@ -190,8 +190,11 @@ class Latest:
 
 
 def assert_no_motion_on_stale_commands(poses: Latest, cmds: Latest, context: str = "", timeout_ns: int | None = None):
-    """Every pose whose vehicle moved had a command for it no older than the timeout (by default
-    the short mission's ``live.command_timeout_s``)."""
+    """Every pose whose vehicle moved had a command for it stamped at most twice the timeout (by
+    default the short mission's ``live.command_timeout_s``) before it, as docs/interfaces.md
+    bounds it: a command is taken only if no older than the timeout on arrival, and lapses the
+    timeout after its receipt. (Received at once, it would lapse one timeout after its stamp;
+    but at x5 the 10 ms of a loaded bus are 50 ms of the plant's clock.) Plus one physics step."""
     if timeout_ns is None:
         from interfaces.scenario import load_scenario
         timeout_ns = round(load_scenario(SHORT).live.command_timeout_s * 1e9)
@@ -209,7 +212,7 @@ def assert_no_motion_on_stale_commands(poses: Latest, cmds: Latest, context: str
             continue
         stamps = cmd_stamps.get(p.vehicle_id, [])
         k = bisect.bisect_right(stamps, p.stamp_ns)
-        if not (k > 0 and p.stamp_ns - stamps[k - 1] <= timeout_ns + 10_000_000):
+        if not (k > 0 and p.stamp_ns - stamps[k - 1] <= 2 * timeout_ns + 10_000_000):
             raise AssertionError(
                 f"{p.vehicle_id} moving at t = {p.stamp_ns * 1e-9:.2f} s on a stale command ({len(stamps)} "
                 f"commands seen, the last at {stamps[-1] * 1e-9 if stamps else 0:.2f} s; "
@@ -220,8 +223,9 @@ def assert_no_motion_on_stale_commands(poses: Latest, cmds: Latest, context: str
 def _around(p, rx_ns: int, all_poses, all_cmds) -> str:
     """What the observer saw of that vehicle around the instant (stamps and receipt times)."""
     near = 400_000_000
-    lines = [f"the pose: seq {p.seq}, v {p.v_m_s:.3f} m/s; rx: received, wall ms from the pose's receipt"]
-    lines += [f"  pose  t = {m.stamp_ns * 1e-9:8.3f}  v = {m.v_m_s:6.3f}  rx = {(r - rx_ns) * 1e-6:+9.1f}"
+    lines = [f"the pose: seq {p.seq}, v {p.v_m_s:.3g} m/s, w {p.w_rad_s:.3g} rad/s; rx: received, wall ms from "
+             "the pose's receipt"]
+    lines += [f"  pose  t = {m.stamp_ns * 1e-9:8.3f}  v = {m.v_m_s:9.2e}  w = {m.w_rad_s:9.2e}  rx = {(r - rx_ns) * 1e-6:+9.1f}"
               for _, m, r in all_poses if m.vehicle_id == p.vehicle_id and abs(r - rx_ns) < near][:80]
     lines += [f"  cmd   t = {m.stamp_ns * 1e-9:8.3f}  v = {m.v_m_s:6.3f}  hold = {m.hold}  rx = {(r - rx_ns) * 1e-6:+9.1f}"
               for _, m, r in all_cmds if m.vehicle_id == p.vehicle_id and abs(r - rx_ns) < near][:80]
