@@ -29,6 +29,7 @@ from interfaces.messages import MissionStatus
 from interfaces.scenario import load_scenario
 from interfaces.session import SessionConfig, open_session, subscribe_typed
 from livebus import ROOT, free_port, wait_for
+from services.tools.analysis import MOVED_M
 from sim_plant.analysis.arrival import scenario_arrival_radius_m
 
 pytestmark = pytest.mark.integration
@@ -50,6 +51,7 @@ class Up:
              "--log-dir", str(tmp / "logs"), "--json", str(tmp / "summary.json")],
             cwd=ROOT, stdout=self.out, stderr=self.err, text=True)
         self.status: MissionStatus | None = None
+        self.start_distance_m: float | None = None  # the centroid's distance to the target, first heard
         wait_for(lambda: self._log("controller").count("mission ") >= 1 or self.proc.poll() is not None, 120,
                  "the controller running")
         self.session = open_session(SessionConfig(mode="client", connect=(self.endpoint,)))
@@ -60,6 +62,8 @@ class Up:
         if self.status is None or msg.mission_id == self.status.mission_id or msg.mission_id.endswith(
                 self.prefix_run()):
             self.status = msg
+            if self.start_distance_m is None:
+                self.start_distance_m = msg.distance_to_target_m
 
     def prefix_run(self) -> str:
         return ""  # the first mission id seen is this run's (a replay starts later)
@@ -76,6 +80,15 @@ class Up:
         wait_for(lambda: self.elapsed() >= t_s or self.proc.poll() is not None, timeout_s, f"mission time {t_s} s")
         if still_running:
             assert self.proc.poll() is None, self.stderr()
+
+    def wait_moved(self, distance_m: float, timeout_s: float = 180.0) -> None:
+        """Until the centroid's distance to the target has changed by ``distance_m`` since first
+        heard (so the centroid, and some vehicle, moved at least that far)."""
+        def moved() -> bool:
+            s, d0 = self.status, self.start_distance_m
+            return s is not None and d0 is not None and abs(d0 - s.distance_to_target_m) >= distance_m
+        wait_for(lambda: moved() or self.proc.poll() is not None, timeout_s, f"the swarm to move {distance_m} m")
+        assert self.proc.poll() is None, self.stderr()
 
     def pid(self, service: str) -> int | None:
         out = subprocess.run(["pgrep", "-f", f"services.cli {service} .*--prefix {self.prefix}( |$)"],
@@ -158,6 +171,9 @@ def test_a_replay_onto_a_live_run_changes_nothing_and_report_agrees(run_a, tmp_p
         state = "ended" if up.proc.poll() is not None else "runs"
         assert param.returncode == 0, (f"{param.stdout}{param.stderr}lbcs up {state} at mission time "
                                        f"{up.elapsed():.1f} s\n{up.stderr()}")
+        # The late recording must begin mid-mission to be partial: after the vehicles moved (a loaded
+        # machine may hold them at the start while the watchdog replaces a controller).
+        up.wait_moved(2 * MOVED_M)
         rec = subprocess.Popen([*CLI, "record", "--out", str(tmp_path / "c.mcap"), "--prefix", up.prefix,
                                 "--connect", up.endpoint], cwd=ROOT, stdout=subprocess.DEVNULL,
                                stderr=subprocess.DEVNULL)

@@ -210,7 +210,7 @@ def test_ctrl_c_says_how_far_the_mission_got_and_listen_p_again_gets_p(up, tmp_p
         echo = subprocess.Popen([sys.executable, "-m", "services.cli", "topic", "echo", "mission/status"], cwd=ROOT,
                                 env=up.env, stdout=sink, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
     try:
-        wait_for(lambda: seen.stat().st_size > 0, 30, "the echo to receive")
+        wait_for(lambda: seen.stat().st_size > 0, 90, "the echo to receive")  # 30 s ran out beside 3 busy loops
         rc = up.stop(signal.SIGINT)
     finally:
         echo.send_signal(signal.SIGINT)
