@@ -70,7 +70,9 @@ def lbcs(env: dict[str, str], *argv: str, timeout_s: float = 60.0) -> subprocess
 @pytest.fixture(scope="module")
 def up(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("up")
-    system = Up(tmp / "runtime", tmp, free_port())
+    # At x0.4 the default mission lasts 6 minutes: it must outlast this module's tests, which
+    # beside 3 busy loops outlasted its 145 s at x1 (the system had ended and gone from discovery).
+    system = Up(tmp / "runtime", tmp, free_port(), "--speedup", "0.4")
     try:
         system.wait_running()
         wait_for(lambda: any(ln.startswith("t=") for ln in system.out), 120, "the first progress line")
