@@ -7,6 +7,7 @@ as it would have (succeeded, collision-free, the scenario's arrival radius, few 
 from __future__ import annotations
 
 import json
+import signal
 import threading
 import time
 from dataclasses import replace
@@ -133,36 +134,61 @@ def test_plain_puts_of_control_inputs_change_nothing(system):
 
 
 def test_replayed_duplicated_and_conflicting_poses_are_counted(system):
-    """Every plant batch re-put byte for byte at once (duplicate), a copy 3 m off at the same
-    stamps (conflict), and batches 2 s old (stale)."""
+    """Every plant batch re-put byte for byte at once, with a copy 3 m off at the same stamps; then,
+    with the plant frozen (SIGSTOP), its last batch again (duplicate), a copy of it 3 m off
+    (conflict) and batches 2 s old (stale).
+
+    An echo is a duplicate only if it arrives before the plant's next batch (10 ms at x2), which a
+    busy machine's scheduler often decides otherwise (CI: 40 of 40 echoes arrived later, all
+    counted stale). With the plant frozen nothing newer can come first; simulated time stands
+    still meanwhile, and the plant forgives the stall, as after any pause of a busy machine."""
     bus, keys = system.bus, system.bus.keys
     old: list[bytes] = []
+    last = {"payload": b"", "at": time.monotonic()}
     sent = [0]
     stop = threading.Event()
 
     def on_batch(sample) -> None:
-        if stop.is_set() or sent[0] >= 40:
+        if stop.is_set():
             return
         payload = sample.payload.to_bytes()
+        last["payload"], last["at"] = payload, time.monotonic()
+        if sent[0] >= 40:
+            return
         bus.session.put(keys.plant_poses, payload)
         batch = try_decode(PoseBatch, payload).msg
         bus.session.put(keys.plant_poses, encode(replace(batch, x_m=np.asarray(batch.x_m) + 3.0)))
         old.append(payload)
         sent[0] += 1
 
+    def counted(reason: str) -> bool:
+        return all(system.reasons(s).get(reason, 0) > 0 for s in ("controller", "mission"))
+
     sub = bus.session.declare_subscriber(keys.plant_poses, on_batch)
+    plant = bus.procs["plant"]
     try:
         wait_for(lambda: sent[0] >= 40, 30, "40 plant batches echoed")
-        stop.set()
         time.sleep(2.0)
+        plant.send_signal(signal.SIGSTOP)
+        wait_for(lambda: time.monotonic() - last["at"] > 0.3, 10, "the frozen plant's last batch")
+        stop.set()  # from here on, our own puts come back to this subscriber
+        batch = try_decode(PoseBatch, last["payload"]).msg
+        bus.session.put(keys.plant_poses, last["payload"])
+        bus.session.put(keys.plant_poses, encode(replace(batch, x_m=np.asarray(batch.x_m) + 3.0)))
         for payload in old[:5]:
             bus.session.put(keys.plant_poses, payload)
-        for service in ("controller", "mission"):
-            for reason in ("PoseBatch: duplicate", "PoseBatch: conflict", "PoseBatch: stale"):
-                system.wait_reason(service, reason)
+        # Keep it frozen until the puts have surely arrived: health reports may lag (bounded).
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline and not (counted("PoseBatch: duplicate") and counted("PoseBatch: conflict")):
+            time.sleep(0.02)
     finally:
+        plant.send_signal(signal.SIGCONT)
         sub.undeclare()
-    assert not system.ctrl.last(keys.controller_status).stale
+    for service in ("controller", "mission"):
+        for reason in ("PoseBatch: duplicate", "PoseBatch: conflict", "PoseBatch: stale"):
+            system.wait_reason(service, reason)
+    wait_for(lambda: not system.ctrl.last(keys.controller_status).stale, 30,
+             "the vehicles free again after the plant was frozen")
 
 
 def test_the_outcome_is_the_one_an_untouched_run_has(system):
