@@ -554,15 +554,18 @@ class RejectCounter:
         self._interval_s = interval_s
         self._max_keys = max_keys
 
-    def add(self, key: str, detail: str | None = None) -> None:
+    def add(self, key: str, detail: str | None = None, *, warn: bool = True) -> None:
+        """Count one rejection under ``key``. ``warn=False``: an expected one (a start-up race,
+        nothing wrong with the sender): counted as any other, left out of the warning summary."""
         with self._lock:
             if key not in self._counts and len(self._counts) >= self._max_keys:
                 key = "other"
             self._counts[key] = self._counts.get(key, 0) + 1
             self._total += 1
-            self._since_log += 1
-            self._last_detail = detail or key
-        if self._logger is not None:
+            if warn:
+                self._since_log += 1
+                self._last_detail = detail or key
+        if self._logger is not None and warn:
             self.maybe_log(self._logger)
 
     def count(self, result: Result[Any]) -> bool:

@@ -79,7 +79,9 @@ class SimClock:
         with self._cond:
             verdict = self.gate.offer(msg.instance, msg.stamp_ns, msg.speedup, self._wall_s())
             if not verdict.accepted:
-                self.rejects.add(verdict.reason, f"{key}: {verdict.detail}")
+                self.rejects.add(verdict.reason, f"{key}: {verdict.detail}", warn=not verdict.expected)
+                if verdict.expected:
+                    LOG.debug("clock: set aside, %s", verdict.detail)
                 return
             if verdict.restarted:
                 LOG.warning("the plant restarted: following the clock of %s from %.3f s (was %.3f s)",

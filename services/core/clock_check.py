@@ -42,6 +42,9 @@ JUMP_AHEAD = "Clock: jump ahead"
 WENT_BACK = "Clock: went back"
 NOT_OWNER = "Clock: not the clock's owner"
 NO_LIVE_PLANT = "Clock: not from a live plant"
+# No clock followed yet and the sender's token not seen yet: the usual start-up race (a plant's
+# first Clocks can overtake its liveliness token). Rejected and counted, but not warned about.
+BEFORE_TOKEN = "Clock: before any plant's token"
 SPEEDUP_CHANGED = "Clock: speed-up changed"
 
 
@@ -51,6 +54,7 @@ class ClockVerdict:
     reason: str = ""  # the counting key when rejected
     detail: str = ""  # what was wrong, for the log
     restarted: bool = False  # accepted as the first Clock of a new owner after the old one left
+    expected: bool = False  # rejected as a start-up race (BEFORE_TOKEN): nothing to warn about
 
 
 class ClockGate:
@@ -91,6 +95,9 @@ class ClockGate:
     def offer(self, instance: str, stamp_ns: int, speedup: float, rx_s: float) -> ClockVerdict:
         """Judge one Clock from ``instance`` received at wall ``rx_s`` (monotonic seconds)."""
         if instance not in self.alive:
+            if self.owner is None:
+                return ClockVerdict(False, BEFORE_TOKEN, f"instance {instance!r}: no clock followed yet and "
+                                    f"its token alive/{CLOCK_OWNER_SERVICE}/<instance> not seen yet", expected=True)
             return ClockVerdict(False, NO_LIVE_PLANT, f"instance {instance!r} has no live token "
                                                       f"alive/{CLOCK_OWNER_SERVICE}/<instance>")
         if self.owner is None or self._owner_left or (instance != self.owner and self.owner not in self.alive):

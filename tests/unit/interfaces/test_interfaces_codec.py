@@ -224,7 +224,10 @@ def test_reject_counter_counts_and_logs_throttled(caplog: pytest.LogCaptureFixtu
         assert not counter.maybe_log(logger, now=100.5)
         assert counter.maybe_log(logger, now=101.1)
         assert not counter.maybe_log(logger, now=105.0)  # nothing new
+        counter.add("expected", warn=False)  # counted, not in the warning summary
+        assert not counter.maybe_log(logger, now=110.0)
     assert len(caplog.records) == 2
+    assert counter.snapshot()["expected"] == 1 and counter.total == 403
 
 
 def test_reject_counter_bounds_distinct_keys() -> None:

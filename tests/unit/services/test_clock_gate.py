@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from services.core.clock_check import (
-    JUMP_AHEAD, NO_LIVE_PLANT, NOT_OWNER, SPEEDUP_CHANGED, WENT_BACK, ClockGate,
+    BEFORE_TOKEN, JUMP_AHEAD, NO_LIVE_PLANT, NOT_OWNER, SPEEDUP_CHANGED, WENT_BACK, ClockGate,
 )
 
 DT = 10_000_000  # physics step, ns
@@ -39,6 +39,39 @@ def test_a_burst_of_forgeries_moves_time_at_most_the_jitter_allowance():
             accepted_to = t
     ahead_s = (accepted_to - 9 * DT) * 1e-9
     assert ahead_s <= 5.0 * gate.jitter_s + gate.min_step_ns * 1e-9 + 1e-9, ahead_s
+
+
+def test_a_clock_that_overtakes_its_plants_token_at_start_up_is_set_aside_quietly(caplog):
+    """A plant's first Clocks often arrive before its liveliness token: rejected and counted under
+    their own key, not warned about; once a clock is followed, a Clock from no live plant is the
+    warned-about NO_LIVE_PLANT."""
+    import logging
+
+    from interfaces.codec import RejectCounter
+    from interfaces.messages import Clock
+    from services.core.clock import SimClock
+
+    gate = ClockGate()
+    early = gate.offer("p", 0, 5.0, 0.0)
+    assert not early.accepted and early.reason == BEFORE_TOKEN and early.expected
+    gate.on_token("p", True)
+    assert all(v.accepted for v in stream(gate, "p", DT, 0.002, 10))
+    late = gate.offer("ghost", 11 * DT, 5.0, 0.03)
+    assert late.reason == NO_LIVE_PLANT and not late.expected
+
+    wall = [0.0]
+    clock = SimClock(RejectCounter(logging.getLogger("lbcs")), wall_s=lambda: wall[0])
+    with caplog.at_level(logging.DEBUG, logger="lbcs"):
+        clock.on_clock(Clock(seq=0, stamp_ns=DT, speedup=5.0, paused=False, instance="p"))
+        assert clock.rejects.snapshot() == {BEFORE_TOKEN: 1} and clock.now_ns() == 0
+        assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
+        clock.on_token("p", True)
+        clock.on_clock(Clock(seq=1, stamp_ns=2 * DT, speedup=5.0, paused=False, instance="p"))
+        assert clock.now_ns() == 2 * DT
+        wall[0] = 5.0
+        clock.on_clock(Clock(seq=9, stamp_ns=3 * DT, speedup=5.0, paused=False, instance="ghost"))
+    assert clock.rejects.snapshot() == {BEFORE_TOKEN: 1, NO_LIVE_PLANT: 1}
+    assert [r for r in caplog.records if r.levelno >= logging.WARNING], "a real rejection is warned about"
 
 
 def test_back_steps_other_instances_dead_publishers_and_speedup_changes_are_rejected():

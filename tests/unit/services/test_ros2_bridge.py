@@ -125,7 +125,7 @@ def test_clock_put_is_the_gated_sim_clock_once_per_new_time():
 
     assert due(0) is None  # no Clock yet
     clock.on_clock(Clock(seq=0, stamp_ns=3_000, speedup=1.0, paused=False, instance="p1"))
-    assert due(1) is None and clock.rejects.snapshot() == {"Clock: not from a live plant": 1}
+    assert due(1) is None and clock.rejects.snapshot() == {"Clock: before any plant's token": 1}
     clock.on_token("p1", True)
     clock.on_clock(Clock(seq=1, stamp_ns=3_000, speedup=1.0, paused=False, instance="p1"))
     assert due(2) == 3_000
