@@ -60,8 +60,9 @@ def test_a_clock_that_overtakes_its_plants_token_at_start_up_is_set_aside_quietl
     assert late.reason == NO_LIVE_PLANT and not late.expected
 
     wall = [0.0]
-    clock = SimClock(RejectCounter(logging.getLogger("lbcs")), wall_s=lambda: wall[0])
-    with caplog.at_level(logging.DEBUG, logger="lbcs"):
+    logger = logging.getLogger("test.clock_gate")  # its own: another test may configure "lbcs"
+    clock = SimClock(RejectCounter(logger), wall_s=lambda: wall[0])
+    with caplog.at_level(logging.DEBUG, logger="test.clock_gate"):
         clock.on_clock(Clock(seq=0, stamp_ns=DT, speedup=5.0, paused=False, instance="p"))
         assert clock.rejects.snapshot() == {BEFORE_TOKEN: 1} and clock.now_ns() == 0
         assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
