@@ -46,7 +46,9 @@ def main(url: str) -> int:
     step("link dropped")
     time.sleep(4.0)                       # guided timeout (1 s) and the deceleration
     m.add_any_connection(url)
-    deadline = time.monotonic() + 10.0
+    # A busy machine can hold MAVSDK's server back by seconds (CI: an arm acknowledged about 12 s
+    # late, then no reconnection within 10 s): wait on the state, with room.
+    deadline = time.monotonic() + 40.0
     while not system.is_connected() and time.monotonic() < deadline:
         time.sleep(0.1)
     step("reconnected", connected=bool(system.is_connected()))

@@ -18,7 +18,7 @@ import pytest
 from interfaces import mavlink as mv
 from test_mavsim import connect, heartbeat_where, mavsim_process
 
-pytestmark = [pytest.mark.integration, pytest.mark.timeout(120),
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(240),
               pytest.mark.skipif(importlib.util.find_spec("mavsdk") is None,
                                  reason="mavsdk not installed (pip install -e .[test])")]
 
@@ -33,7 +33,7 @@ def test_mavsdk_drives_mavsim():
                                 stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
         events: list[tuple[str, object]] = []          # what the observer saw, in order
         try:
-            deadline = time.monotonic() + 90
+            deadline = time.monotonic() + 180  # the driver's own waits: 20 s to connect, 40 to reconnect
             while proc.poll() is None and time.monotonic() < deadline:
                 m = observer.recv_match(type=["HEARTBEAT", "LOCAL_POSITION_NED", "STATUSTEXT"],
                                         blocking=True, timeout=0.1)
