@@ -413,7 +413,9 @@ def mavsim_process(*args: str, timeout: float = 40.0) -> Iterator[dict]:
         yield info
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
-            clean_exit = proc.wait(timeout=5)
+            # Beside busy loops a clean exit took more than 5 s (the test's mission had passed): a
+            # slow stop is waited for; one that never comes still fails here.
+            clean_exit = proc.wait(timeout=30)
             info["stderr"] = proc.stderr.read()
     finally:
         if proc.poll() is None:
