@@ -151,7 +151,10 @@ def test_a_hung_controller_is_replaced_and_a_restarted_mission_forgets_nothing(r
         os.kill(run_a["stopped"], 0)  # the stopped one is gone, not left behind
     # The summary's min separation is the smallest the mission ever saw (before the kill too).
     assert s["min_separation_m"] <= run_a["before"] + 1e-9, (s["min_separation_m"], run_a["before"])
-    assert s["mission_restarts"] == 1 and "min_separation_m" in s["carried_over"], s
+    # Each restart of the mission the launcher made, the mission counts (carried over). Beside other
+    # work the 3 s watchdog may also replace a mission that was slow, not hung (CI: 2 restarts).
+    mission_restarts = sum(svc == "mission" for svc, _ in reasons)
+    assert s["mission_restarts"] == mission_restarts >= 1 and "min_separation_m" in s["carried_over"], (s, reasons)
     assert "missed_ticks" in s["carried_over"]
 
 
