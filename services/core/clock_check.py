@@ -7,7 +7,9 @@ accepted only as a plausible continuation of the one before from the plant that 
 - **Owner**: the clock belongs to one plant instance, named in ``Clock.instance`` and present on
   the bus by its liveliness token ``alive/plant/<instance>``. The first live plant whose Clock
   arrives owns it; a Clock from any other instance (or from no live plant: a replayed recording,
-  a stray tool) is rejected. When the owner's token goes (the plant died or was killed by the
+  a stray tool) is rejected. A Clock before any plant's token (the first ones can overtake it) or
+  from the owner after its token went (the last ones in flight as it exits) is rejected as an
+  expected race: counted, not warned about. When the owner's token goes (the plant died or was killed by the
   launcher's watchdog) and a plant with a live token publishes, that is a plant restart: its
   clock is followed from where it starts (a restarted plant resumes near the mission's last
   poses, so its time may be a little behind or ahead).
@@ -45,6 +47,11 @@ NO_LIVE_PLANT = "Clock: not from a live plant"
 # No clock followed yet and the sender's token not seen yet: the usual start-up race (a plant's
 # first Clocks can overtake its liveliness token). Rejected and counted, but not warned about.
 BEFORE_TOKEN = "Clock: before any plant's token"
+# From the owner after its token went: a plant's last Clocks still in flight when it exits (the end
+# of every run, a restart). Rejected and counted, but not warned about.
+AFTER_TOKEN = "Clock: after its plant's token went"
+# The races every run has: counted in Health, never warned about (by the service or the launcher).
+EXPECTED_REJECTIONS = frozenset({BEFORE_TOKEN, AFTER_TOKEN})
 SPEEDUP_CHANGED = "Clock: speed-up changed"
 
 
@@ -54,7 +61,7 @@ class ClockVerdict:
     reason: str = ""  # the counting key when rejected
     detail: str = ""  # what was wrong, for the log
     restarted: bool = False  # accepted as the first Clock of a new owner after the old one left
-    expected: bool = False  # rejected as a start-up race (BEFORE_TOKEN): nothing to warn about
+    expected: bool = False  # rejected as a race of every run (EXPECTED_REJECTIONS): nothing to warn about
 
 
 class ClockGate:
@@ -98,6 +105,9 @@ class ClockGate:
             if self.owner is None:
                 return ClockVerdict(False, BEFORE_TOKEN, f"instance {instance!r}: no clock followed yet and "
                                     f"its token alive/{CLOCK_OWNER_SERVICE}/<instance> not seen yet", expected=True)
+            if instance == self.owner and self._owner_left:
+                return ClockVerdict(False, AFTER_TOKEN, f"instance {instance!r}: the clock's owner, whose "
+                                    f"token alive/{CLOCK_OWNER_SERVICE}/<instance> went", expected=True)
             return ClockVerdict(False, NO_LIVE_PLANT, f"instance {instance!r} has no live token "
                                                       f"alive/{CLOCK_OWNER_SERVICE}/<instance>")
         if self.owner is None or self._owner_left or (instance != self.owner and self.owner not in self.alive):

@@ -28,6 +28,7 @@ from interfaces.session import SessionConfig, SessionConfigError, SessionOpenErr
 from interfaces.codec import RejectCounter
 from interfaces.keys import Keys
 
+from services.core.clock_check import EXPECTED_REJECTIONS
 from services.core.ports import free_port, port_is_free  # noqa: F401 (port_is_free: re-exported)
 from services.core.service import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
 from services.launch.progress import RunTimeChanges, TimeLeft, outcome_line
@@ -248,7 +249,8 @@ class Launcher:
             return  # not a service of this run (a replayed Health, another run's)
         self.watchdog.on_health(msg.instance, msg.progress, time.monotonic())
         for reason, n in msg.rejected_by_reason.items():
-            if (msg.service, reason) not in self._warned and not reason.startswith("handler_error"):
+            if (msg.service, reason) not in self._warned and not reason.startswith("handler_error") \
+                    and reason not in EXPECTED_REJECTIONS:
                 self._warned.add((msg.service, reason))
                 print(f"lbcs up: warning: {msg.service} rejected input: {reason!r} ({n} so far; see its "
                       f"health or log)", file=sys.stderr, flush=True)
@@ -417,9 +419,11 @@ class Launcher:
             if child.instance and not child.killed_why and child.proc.poll() is None \
                     and self.watchdog.hung(child.instance, now):
                 stalled = self.watchdog.stalled_s(child.instance, now)
+                limit_s = self.watchdog.limit_s(child.instance)
                 child.killed_why = f"watchdog: no progress for {stalled:.1f} s"
                 print(f"lbcs up: {child.name} made no progress for {stalled:.1f} s (hung: stopped, "
-                      f"deadlocked or blocked); killing it (--watchdog {self.watchdog.timeout_s:g})",
+                      f"deadlocked or blocked); killing it (--watchdog {self.watchdog.timeout_s:g}"
+                      f"{'' if limit_s == self.watchdog.timeout_s else f', {limit_s:g} s while starting'})",
                       file=sys.stderr, flush=True)
                 try:
                     os.killpg(child.proc.pid, signal.SIGKILL)  # a stopped process takes no SIGTERM

@@ -45,6 +45,9 @@ def test_up_completes_the_short_mission(tmp_path):
     summary = json.loads(summary_path.read_text(encoding="utf-8"))  # read, not parsed from print
     assert summary["state"] == "succeeded" and summary["collisions"] == 0, summary
     assert summary["mission_time_s"] > 0 and summary["restarts"] == []
+    # A clean run warns about nothing (the Clocks that overtake a plant's token at start-up, or
+    # are in flight as it exits, are counted in Health, not warned about).
+    assert "warning" not in proc.stderr, proc.stderr
 
 
 def test_lockstep_run_reproduces_the_offline_sampled_simulation(bus):

@@ -25,7 +25,7 @@ import pytest
 
 from interfaces.codec import RejectCounter
 from interfaces.keys import Keys
-from interfaces.messages import MissionStatus
+from interfaces.messages import Health, MissionStatus
 from interfaces.scenario import load_scenario
 from interfaces.session import SessionConfig, open_session, subscribe_typed
 from livebus import ROOT, free_port, wait_for
@@ -57,6 +57,22 @@ class Up:
         self.session = open_session(SessionConfig(mode="client", connect=(self.endpoint,)))
         self.sub = subscribe_typed(self.session, Keys(prefix).mission_status, MissionStatus, self._on_status,
                                    RejectCounter())
+        self.progress_moves: dict[str, int] = {}  # service -> how often its Health's progress moved
+        self._progress: dict[str, int] = {}
+        self.health_sub = subscribe_typed(self.session, Keys(prefix).health_all, Health, self._on_health,
+                                          RejectCounter())
+
+    def _on_health(self, msg: Health, key: str, rx_ns: int) -> None:
+        if msg.progress > 0 and self._progress.get(msg.instance, msg.progress) != msg.progress:
+            self.progress_moves[msg.service] = self.progress_moves.get(msg.service, 0) + 1
+        self._progress[msg.instance] = msg.progress
+
+    def wait_watched(self, service: str, timeout_s: float = 120.0) -> None:
+        """Until the launcher's watchdog holds ``service`` to --watchdog: its Health's progress has
+        moved twice (before, a stopped service is caught only after the start-up allowance)."""
+        wait_for(lambda: self.progress_moves.get(service, 0) >= 2 or self.proc.poll() is not None, timeout_s,
+                 f"{service}'s progress moving twice")
+        assert self.proc.poll() is None, self.stderr()
 
     def _on_status(self, msg: MissionStatus, key: str, rx_ns: int) -> None:
         if self.status is None or msg.mission_id == self.status.mission_id or msg.mission_id.endswith(
@@ -108,6 +124,7 @@ class Up:
             raise AssertionError(f"lbcs up did not finish in {timeout_s} s:\n{self.stderr()}")
         finally:
             self.sub.undeclare()
+            self.health_sub.undeclare()
             self.session.close()
         return json.loads((self.tmp / "summary.json").read_text())
 
@@ -126,6 +143,7 @@ def run_a(tmp_path_factory):
     up = Up(tmp, "lbcs/recA", "--speedup", "2", "--watchdog", "3", "--record", str(tmp / "a.mcap"))
     try:
         up.wait_elapsed(5.0)
+        up.wait_watched("controller")
         stopped = up.pid("controller")
         os.kill(stopped, signal.SIGSTOP)
         wait_for(lambda: up._log("controller").count("vehicles at") >= 2 or up.proc.poll() is not None, 120,

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from services.core.clock_check import (
-    BEFORE_TOKEN, JUMP_AHEAD, NO_LIVE_PLANT, NOT_OWNER, SPEEDUP_CHANGED, WENT_BACK, ClockGate,
+    AFTER_TOKEN, BEFORE_TOKEN, EXPECTED_REJECTIONS, JUMP_AHEAD, NO_LIVE_PLANT, NOT_OWNER, SPEEDUP_CHANGED, WENT_BACK, ClockGate,
 )
 
 DT = 10_000_000  # physics step, ns
@@ -93,6 +93,8 @@ def test_a_plant_restart_is_followed_once_the_old_token_has_gone():
     gate.on_token("new", True)
     assert gate.offer("new", 3 * DT, 5.0, 1.0).reason == NOT_OWNER  # the old one still owns it
     gate.on_token("old", False)
+    last = gate.offer("old", 100 * DT, 5.0, 1.05)  # its last Clock, in flight as it exited
+    assert not last.accepted and last.reason == AFTER_TOKEN and last.expected
     v = gate.offer("new", 3 * DT, 5.0, 1.1)  # it resumes a little behind: followed, as a restart
     assert v.accepted and v.restarted
     assert gate.offer("old", 200 * DT, 5.0, 1.2).reason == NO_LIVE_PLANT
@@ -108,3 +110,9 @@ def test_a_receiver_that_stalled_takes_the_backlog_that_follows():
     assert all(v.accepted for v in backlog)
     # And the stream goes on in real time after it.
     assert all(v.accepted for v in stream(gate, "p", 1010 * DT, rx + 0.02, 50))
+
+
+def test_the_races_of_every_run_are_the_expected_rejections_and_no_others():
+    """The launcher leaves exactly these out of its warnings (a forged or replayed Clock is not)."""
+    assert EXPECTED_REJECTIONS == {BEFORE_TOKEN, AFTER_TOKEN}
+    assert NO_LIVE_PLANT not in EXPECTED_REJECTIONS

@@ -40,3 +40,20 @@ def test_a_deaf_launcher_counts_no_stall_and_a_service_stopped_alone_is_still_ca
         wd.on_health("c-1", 41 + k, t)
     assert wd.hung("p-1", 14.0) and wd.stalled_s("p-1", 14.0) == 13.0
     assert not wd.hung("c-1", 14.0)
+
+
+def test_a_service_stopped_while_starting_is_caught_after_the_start_up_allowance():
+    """Stopped after its loop ran but before its Health showed progress twice (SIGSTOP in its
+    first seconds, as on CI): held to START_TIMEOUT_S, not left alone for ever."""
+    from services.launch.watchdog import START_TIMEOUT_S
+    wd = Watchdog(3.0)
+    wd.on_health("c-1", 7, 0.0)
+    wd.on_health("c-1", 12, 1.0)  # one move: still starting
+    for t in range(2, int(START_TIMEOUT_S) + 3):
+        wd.on_health("p-1", t, float(t))  # the bus is heard meanwhile
+    assert wd.limit_s("c-1") == START_TIMEOUT_S
+    assert not wd.hung("c-1", 1.0 + START_TIMEOUT_S - 0.5)
+    assert wd.hung("c-1", 1.0 + START_TIMEOUT_S + 0.5)
+    wd.on_health("c-1", 13, 40.0)
+    wd.on_health("c-1", 14, 41.0)  # two moves: started, held to the timeout
+    assert wd.limit_s("c-1") == 3.0
