@@ -132,8 +132,12 @@ def test_mixed_swarm_per_vehicle_and_batched_vehicles_at_once(bus):
     robot = Robot(bus, robot_vid, SCN.poses[-1], SCN.geometry.eta)
     common = [*bus.args(), "--sim-time"]
     bus.spawn("mission", "mission", SHORT, *common)
-    bus.spawn("plant", "plant", *common, "--speedup", "4", "--start-paused", "--silence", f"{robot_vid}@0")
-    bus.spawn("controller", "controller", *common)
+    # In lockstep: the controller waits for every pose of a tick, the robot's too, so simulated
+    # time never runs ahead of a robot starved in this busy test process (free-running at 4x, a
+    # 1.25 s stall of this process was ugv3 "silent for 5 s" to the mission).
+    bus.spawn("plant", "plant", *common, "--speedup", "4", "--lockstep", "--start-paused",
+              "--silence", f"{robot_vid}@0")
+    bus.spawn("controller", "controller", *common, "--lockstep")
     outcome = wait_outcome(bus, status)
     assert outcome.state == "succeeded", outcome.reason
     assert all(robot_vid not in m.vehicle_ids and len(m.vehicle_ids) == SCN.n - 1
