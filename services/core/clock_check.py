@@ -7,10 +7,11 @@ accepted only as a plausible continuation of the one before from the plant that 
 - **Owner**: the clock belongs to one plant instance, named in ``Clock.instance`` and present on
   the bus by its liveliness token ``alive/plant/<instance>``. The first live plant whose Clock
   arrives owns it; a Clock from any other instance (or from no live plant: a replayed recording,
-  a stray tool) is rejected. A Clock before any plant's token (the first ones can overtake it) or
-  from the owner after its token went (the last ones in flight as it exits) is rejected as an
-  expected race: counted, not warned about. When the owner's token goes (the plant died or was killed by the
-  launcher's watchdog) and a plant with a live token publishes, that is a plant restart: its
+  a stray tool) is rejected. A Clock before any plant's token (the first ones can overtake it)
+  or from the owner after its token went (the last ones in flight as it exits) is rejected as
+  an expected race: counted, not warned about. When the owner's token goes (the plant died or
+  was killed by the launcher's watchdog) and a plant with a live token publishes, that is a
+  plant restart: its
   clock is followed from where it starts (a restarted plant resumes near the mission's last
   poses, so its time may be a little behind or ahead).
 - **Continuation**: from the owner, time never goes back, the speed-up never changes, and it
@@ -61,7 +62,11 @@ class ClockVerdict:
     reason: str = ""  # the counting key when rejected
     detail: str = ""  # what was wrong, for the log
     restarted: bool = False  # accepted as the first Clock of a new owner after the old one left
-    expected: bool = False  # rejected as a race of every run (EXPECTED_REJECTIONS): nothing to warn about
+
+    @property
+    def expected(self) -> bool:
+        """Rejected as a race of every run (EXPECTED_REJECTIONS): nothing to warn about."""
+        return self.reason in EXPECTED_REJECTIONS
 
 
 class ClockGate:
@@ -104,10 +109,10 @@ class ClockGate:
         if instance not in self.alive:
             if self.owner is None:
                 return ClockVerdict(False, BEFORE_TOKEN, f"instance {instance!r}: no clock followed yet and "
-                                    f"its token alive/{CLOCK_OWNER_SERVICE}/<instance> not seen yet", expected=True)
+                                    f"its token alive/{CLOCK_OWNER_SERVICE}/<instance> not seen yet")
             if instance == self.owner and self._owner_left:
                 return ClockVerdict(False, AFTER_TOKEN, f"instance {instance!r}: the clock's owner, whose "
-                                    f"token alive/{CLOCK_OWNER_SERVICE}/<instance> went", expected=True)
+                                    f"token alive/{CLOCK_OWNER_SERVICE}/<instance> went")
             return ClockVerdict(False, NO_LIVE_PLANT, f"instance {instance!r} has no live token "
                                                       f"alive/{CLOCK_OWNER_SERVICE}/<instance>")
         if self.owner is None or self._owner_left or (instance != self.owner and self.owner not in self.alive):

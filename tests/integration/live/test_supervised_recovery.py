@@ -29,6 +29,7 @@ from interfaces.messages import Health, MissionStatus
 from interfaces.scenario import load_scenario
 from interfaces.session import SessionConfig, open_session, subscribe_typed
 from livebus import ROOT, free_port, wait_for
+from services.launch.watchdog import DEFAULT_WATCHDOG_S, Watchdog
 from services.tools.analysis import MOVED_M
 from sim_plant.analysis.arrival import scenario_arrival_radius_m
 
@@ -57,21 +58,22 @@ class Up:
         self.session = open_session(SessionConfig(mode="client", connect=(self.endpoint,)))
         self.sub = subscribe_typed(self.session, Keys(prefix).mission_status, MissionStatus, self._on_status,
                                    RejectCounter())
-        self.progress_moves: dict[str, int] = {}  # service -> how often its Health's progress moved
-        self._progress: dict[str, int] = {}
+        # The launcher's watchdog rules, fed the same Health: whom it holds to --watchdog yet
+        self.watchdog, self.instances = Watchdog(DEFAULT_WATCHDOG_S), {}
         self.health_sub = subscribe_typed(self.session, Keys(prefix).health_all, Health, self._on_health,
                                           RejectCounter())
 
     def _on_health(self, msg: Health, key: str, rx_ns: int) -> None:
-        if msg.progress > 0 and self._progress.get(msg.instance, msg.progress) != msg.progress:
-            self.progress_moves[msg.service] = self.progress_moves.get(msg.service, 0) + 1
-        self._progress[msg.instance] = msg.progress
+        self.instances[msg.service] = msg.instance
+        self.watchdog.on_health(msg.instance, msg.progress, time.monotonic())
 
     def wait_watched(self, service: str, timeout_s: float = 120.0) -> None:
-        """Until the launcher's watchdog holds ``service`` to --watchdog: its Health's progress has
-        moved twice (before, a stopped service is caught only after the start-up allowance)."""
-        wait_for(lambda: self.progress_moves.get(service, 0) >= 2 or self.proc.poll() is not None, timeout_s,
-                 f"{service}'s progress moving twice")
+        """Until the launcher's watchdog holds ``service`` to --watchdog, not to its start-up
+        allowance (before, a stopped service is caught only after that allowance)."""
+        def watched() -> bool:
+            inst = self.instances.get(service)
+            return inst is not None and self.watchdog.limit_s(inst) == self.watchdog.timeout_s
+        wait_for(lambda: watched() or self.proc.poll() is not None, timeout_s, f"{service} watched")
         assert self.proc.poll() is None, self.stderr()
 
     def _on_status(self, msg: MissionStatus, key: str, rx_ns: int) -> None:

@@ -77,13 +77,14 @@ def test_a_cut_link_leaves_each_rover_blind_for_command_timeout_only(bus):
                 # 'before' is the last pose heard before the cut: it was measured age_s before it, and
                 # the rover drove on, not blind, meanwhile (a busy machine delivers it late)
                 age_s = max(0.0, (t_cut_ns - b.stamp_ns) * 1e-9)
-                bound = (math.hypot(speed, half_eta * turn) * (age_s + timeout_s + 0.1) + speed ** 2 / 2.0
+                centre_m_s = math.hypot(speed, half_eta * turn)
+                bound = (centre_m_s * (age_s + timeout_s + 0.1) + speed ** 2 / 2.0
                          + half_eta * turn ** 2 / (2 * alpha) + 0.05)
                 report.append(f"{v}: {moved:.2f} m at {speed:.2f} m/s, {turn:.2f} rad/s, last pose {age_s * 1e3:.0f} ms "
                               f"before the cut (bound {bound:.2f} m)")
                 assert moved < bound, report[-1]
                 # Rover's default 3 s: 2.4-2.6 m in the runs
-                assert moved - math.hypot(speed, half_eta * turn) * age_s < 1.2, report[-1]
+                assert moved - centre_m_s * age_s < 1.2, report[-1]
             print(f"\n{CUT_S:.0f} s link cut at {time.monotonic() - t_cut:.1f} s ago; GUID_TIMEOUT "
                   f"{timeout_s:g} s by default; driven blind: " + "; ".join(report))
             assert bus.stop("controller") == 0

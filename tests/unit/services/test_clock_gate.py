@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 from services.core.clock_check import (
-    AFTER_TOKEN, BEFORE_TOKEN, EXPECTED_REJECTIONS, JUMP_AHEAD, NO_LIVE_PLANT, NOT_OWNER, SPEEDUP_CHANGED, WENT_BACK, ClockGate,
+    AFTER_TOKEN, BEFORE_TOKEN, EXPECTED_REJECTIONS, JUMP_AHEAD, NO_LIVE_PLANT, NOT_OWNER, SPEEDUP_CHANGED,
+    WENT_BACK, ClockGate,
 )
 
 DT = 10_000_000  # physics step, ns
