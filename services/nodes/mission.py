@@ -26,6 +26,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass, fields, replace
+from pathlib import Path
 
 import numpy as np
 
@@ -42,7 +43,7 @@ from services.core.args import UsageError, non_negative, positive_duration_s, pr
 from services.core.live_params import LiveParams, ParamError, decode_value
 from services.mavlink.reboot_watch import RebootWatch
 from services.core.roles import PLANT_SERVICES
-from services.nodes.mission_state import MissionState, load_state, save_state
+from services.nodes.mission_state import MissionState, StateKeeper, load_state
 from services.nodes.relay import ImpairmentRelay
 from services.core.service import EXIT_FAILED, EXIT_OK, Service, ServiceOptions, add_common_args
 from services.core.link_watch import (
@@ -259,6 +260,8 @@ class MissionNode:
         self.restarts = 0
         self.carried_over: list[str] = []
         if options.state_file:
+            self._keeper = StateKeeper(options.state_file, self._on_state_error)
+            svc.on_close(self._close_keeper)
             self._resume_state(options.state_file)
 
     # -- what a restart carries over ------------------------------------------------------------
@@ -301,10 +304,10 @@ class MissionNode:
             outcome = {f.name: getattr(self.outcome, f.name) for f in fields(MissionOutcome)}
         state = MissionState(self.mission.mission_id, p.min_separation_m, p.collisions, p.landmark_index,
                              self.restarts, outcome, list(self.carried_over))
-        try:
-            save_state(path, state)
-        except OSError as exc:
-            self.svc.rejects.add("state file: not written", f"{path}: {exc}")
+        self._keeper.keep(state)
+
+    def _on_state_error(self, path: Path, exc: OSError) -> None:
+        self.svc.rejects.add("state file: not written", f"{path}: {exc}")
 
     # -- inputs --------------------------------------------------------------------------------
     def _on_query(self, query) -> None:
@@ -620,6 +623,10 @@ class MissionNode:
         self._checkpoint()
         self._outcome_pub.publish(self.outcome)
         self.svc.log.info("mission %s %s: %s", self.mission.mission_id, state, reason)
+
+    def _close_keeper(self) -> None:
+        if not self._keeper.close():
+            self.svc.log.warning("%s: the last mission state was not written in 10 s", self._keeper.path)
 
     def _on_stop(self) -> None:
         """Stopped while running: the mission was aborted, and says so before the session closes."""

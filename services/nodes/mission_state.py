@@ -7,7 +7,9 @@ came within 5 m and reports the 6.4 m it saw afterwards. The service writes them
 once a second and when the outcome is reached, atomically (a temporary file in the same
 directory, fsync, then ``os.replace``: a kill at any instant leaves the old or the new file,
 never half of one), and a service started with the same file and the same mission id resumes
-from it. ``lbcs up`` gives its mission ``--state-file LOG_DIR/mission-state.json``; the summary
+from it. The writing is :class:`StateKeeper`'s, on a thread of its own: an fsync on a busy disk
+can take seconds, and the judge loop that asks for it must not wait (it would stop proving
+progress, and ``lbcs up``'s watchdog would replace a healthy mission). ``lbcs up`` gives its mission ``--state-file LOG_DIR/mission-state.json``; the summary
 names the statistics carried over (``carried_over``) and the outcome's ``restarts`` counts the
 mission restarts that resumed from the file.
 """
@@ -18,9 +20,10 @@ import json
 import math
 import os
 import tempfile
+import threading
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 STATE_VERSION = 1
 # The statistics a restarted mission carries over (the names of the outcome's fields).
@@ -71,6 +74,64 @@ def save_state(path: str | Path, state: MissionState) -> None:
         except OSError:
             pass
         raise
+
+
+class StateKeeper:
+    """Writes the latest :class:`MissionState` given to :meth:`keep` to ``path``, on its own thread.
+
+    :meth:`keep` never waits for the disk. A state given while an earlier one is still being
+    written replaces any not yet started (only the latest matters: each holds everything seen
+    so far). ``on_error(path, exc)`` hears a failed write (from the writer thread). :meth:`close`
+    writes what is still pending, then stops the thread.
+    """
+
+    def __init__(self, path: str | Path, on_error: Callable[[Path, OSError], None],
+                 save: Callable[[Path, MissionState], None] = save_state) -> None:
+        self.path = Path(path)
+        self._on_error, self._save = on_error, save
+        self._cond = threading.Condition()
+        self._pending: MissionState | None = None
+        self._busy = False  # a write in progress
+        self._closing = False
+        self.written = 0
+        self._thread = threading.Thread(target=self._run, name="state-keeper", daemon=True)
+        self._thread.start()
+
+    def keep(self, state: MissionState) -> None:
+        with self._cond:
+            self._pending = state
+            self._cond.notify()
+
+    def flush(self, timeout_s: float) -> bool:
+        """Wait until every state given so far is written (False if ``timeout_s`` passed first)."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self._pending is None and not self._busy, timeout_s)
+
+    def close(self, timeout_s: float = 10.0) -> bool:
+        """Write what is pending and stop; False if the disk did not finish within ``timeout_s``."""
+        with self._cond:
+            self._closing = True
+            self._cond.notify_all()
+        self._thread.join(timeout_s)
+        return not self._thread.is_alive()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                self._cond.wait_for(lambda: self._pending is not None or self._closing)
+                state, self._pending = self._pending, None
+                if state is None:
+                    return  # closing, nothing left
+                self._busy = True
+            try:
+                self._save(self.path, state)
+                self.written += 1
+            except OSError as exc:
+                self._on_error(self.path, exc)
+            finally:
+                with self._cond:
+                    self._busy = False
+                    self._cond.notify_all()
 
 
 def load_state(path: str | Path, mission_id: str) -> tuple[MissionState | None, str]:
