@@ -19,6 +19,7 @@ from interfaces import discovery
 from interfaces.session import SessionConfig, close_within, config_value, open_session, validate_endpoint
 
 ROUTER_DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+SIGNAL_POLL_S = 0.2  # how soon a stop is seen (see run)
 CLOSE_TIMEOUT_S = 5.0  # within the launchers' and tests' stop deadlines (10-15 s)
 
 LOG = logging.getLogger("lbcs.router")
@@ -59,7 +60,11 @@ def run(args: argparse.Namespace) -> int:
                  ", ".join(args.listen) or f"from the config file, else {ROUTER_DEFAULT_LISTEN}")
         registration = register(args)
         try:
-            stop.wait()
+            # Timed, as every service's loop: Python runs a signal's handler only when the main
+            # thread wakes, and a signal the kernel gives one of Zenoh's threads does not wake an
+            # untimed wait (a router once sat out a test's 15 s stop deadline after SIGTERM).
+            while not stop.wait(SIGNAL_POLL_S):
+                pass
         finally:
             if registration is not None:
                 registration.close()
