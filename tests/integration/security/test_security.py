@@ -761,9 +761,7 @@ def test_bridge_killed_and_restarted_under_the_secure_profile(tmp_path):
     a restarted bridge reconnects and the mission completes (wall time)."""
     from interfaces.messages import LinkHealth
     from interfaces.scenario import load_scenario
-    from livebus import Latest
-    from livebus import MAV_SHORT, poses_arg
-    from test_mavsim import mavsim_process
+    from livebus import MAV_SHORT, Latest, mavsim_process, poses_arg
 
     scenario = load_scenario(MAV_SHORT)
     ids = scenario.vehicle_ids
