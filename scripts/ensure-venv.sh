@@ -18,6 +18,7 @@ log="$venv/pip-install.log"
 lock="$root/.venv.lock"
 start=$(date +%s)
 pid=""
+compile_pid=""
 locked=""
 
 say() {
@@ -31,12 +32,13 @@ release() {
 # Stop pip (and what it started) and say what is left behind.
 on_signal() {
   trap - INT TERM HUP
-  if [ -n "$pid" ]; then
-    pkill -TERM -P "$pid" 2>/dev/null || true
-    kill -TERM "$pid" 2>/dev/null || true
-    wait "$pid" 2>/dev/null || true
-    pid=""
-  fi
+  for p in $pid $compile_pid; do
+    pkill -TERM -P "$p" 2>/dev/null || true
+    kill -TERM "$p" 2>/dev/null || true
+    wait "$p" 2>/dev/null || true
+  done
+  pid=""
+  compile_pid=""
   say "interrupted: pip stopped; $venv is not ready (the next run builds it afresh)"
   release
   exit 130
@@ -125,8 +127,10 @@ if needs_install || [ ! -x "$venv/bin/python" ]; then
   : >"$log"
   say "installing lbcs-swarm and its dependencies into $venv (about 3 minutes the first time; pip's log: $log)"
   pip_step "upgrading pip" install --upgrade pip
+  # --no-compile: the bytecode is written below, on every core and beside the kernels' compile
+  # (pip writes it one file at a time: 70 s of a 2-core machine's install instead of 27 + 33).
   pip_step "installing the project (numpy, numba, eclipse-zenoh, mcap, matplotlib, pytest ...)" \
-    install -e "$root[test]"
+    install --no-compile -e "$root[test]"
   if ! "$venv/bin/python" -c 'import numpy, numba, zenoh, mcap, matplotlib, services.cli' >>"$log" 2>&1; then
     say "installed, but the project does not import; the end of $log:"
     tail -n 20 "$log" >&2
@@ -134,15 +138,23 @@ if needs_install || [ ! -x "$venv/bin/python" ]; then
   fi
   touch "$stamp"
   rm -f "$marker"
+  # Bytecode of the dependencies and of our own modules, written once: where
+  # PYTHONDONTWRITEBYTECODE is set (as on these machines) every process would otherwise compile
+  # what it imports again at each start (numpy, numba, Zenoh: seconds of CPU). In the background,
+  # on every core, while the kernels compile on one.
+  say "compiling the bytecode and the control kernels once (about a minute the first time)"
+  site=$("$venv/bin/python" -c 'import sysconfig; print(sysconfig.get_path("purelib"))')
+  "$venv/bin/python" -m compileall -q -j 0 "$site" "$root/services" "$root/interfaces" \
+    "$root/lbcs_control" "$root/sim_plant" >"$venv/compileall.log" 2>&1 &
+  compile_pid=$!
   # numba compiles on first use and caches in __pycache__: once here, not in every process that
   # starts first (a test suite's workers, the first run's services) at the same time.
-  say "compiling the control kernels once (about a minute the first time)"
   if ! "$venv/bin/python" -m sim_plant.warm "$root/scenarios/short_mission.toml" >>"$log" 2>&1; then
     say "warning: compiling ahead failed (each program compiles what it needs on first use); see $log"
   fi
-  # Bytecode of our own modules, written once: where PYTHONDONTWRITEBYTECODE is set (as on these
-  # machines) every process would otherwise compile them again (~0.15 s of CPU at each start).
-  "$venv/bin/python" -m compileall -q "$root/services" "$root/interfaces" "$root/lbcs_control" \
-    "$root/sim_plant" >>"$log" 2>&1 || say "warning: compiling the bytecode failed; see $log"
+  # compileall exits 1 when a file does not compile: some packages ship sources for other Python
+  # versions (test data, templates); what imports is compiled all the same.
+  wait "$compile_pid" || say "note: some files did not compile to bytecode (see $venv/compileall.log)"
+  compile_pid=""
   say "done: $venv is ready"
 fi
