@@ -128,7 +128,7 @@ if needs_install || [ ! -x "$venv/bin/python" ]; then
   say "installing lbcs-swarm and its dependencies into $venv (about 3 minutes the first time; pip's log: $log)"
   pip_step "upgrading pip" install --upgrade pip
   # --no-compile: the bytecode is written below, on every core and beside the kernels' compile
-  # (pip writes it one file at a time: 70 s of a 2-core machine's install instead of 27 + 33).
+  # (pip writes it one file at a time; figures in benchmarks/RESULTS.md, "The test suite").
   pip_step "installing the project (numpy, numba, eclipse-zenoh, mcap, matplotlib, pytest ...)" \
     install --no-compile -e "$root[test]"
   if ! "$venv/bin/python" -c 'import numpy, numba, zenoh, mcap, matplotlib, services.cli' >>"$log" 2>&1; then

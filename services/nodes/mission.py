@@ -56,6 +56,7 @@ from services.nodes.view_check import ViewCheck
 
 
 VEHICLE_LOST_S = 5.0
+STATE_CLOSE_S = 5.0  # at exit, the longest wait for the last state write (within the 10-15 s stop deadlines)
 
 
 
@@ -227,6 +228,10 @@ class MissionNode:
         self.xy = np.full((len(self.ids), 2), math.nan)
         self.speed = np.full(len(self.ids), math.inf)
         self._lock = threading.Lock()
+        # With --state-file: what writes it (before any callback can reach an outcome).
+        self._keeper = StateKeeper(options.state_file, self._on_state_error) if options.state_file else None
+        if self._keeper is not None:
+            svc.on_close(self._close_keeper)
         self._mission_pub = svc.publisher(svc.keys.mission, Mission)
         self._imp_pub = svc.publisher(svc.keys.impairment, Impairment)
         self._status_pub = svc.publisher(svc.keys.mission_status, MissionStatus)
@@ -260,8 +265,6 @@ class MissionNode:
         self.restarts = 0
         self.carried_over: list[str] = []
         if options.state_file:
-            self._keeper = StateKeeper(options.state_file, self._on_state_error)
-            svc.on_close(self._close_keeper)
             self._resume_state(options.state_file)
 
     # -- what a restart carries over ------------------------------------------------------------
@@ -295,8 +298,7 @@ class MissionNode:
         self._checkpoint()
 
     def _checkpoint(self) -> None:
-        path = self.options.state_file
-        if not path:
+        if self._keeper is None:
             return
         p = self.progress
         outcome = None
@@ -306,7 +308,7 @@ class MissionNode:
                              self.restarts, outcome, list(self.carried_over))
         self._keeper.keep(state)
 
-    def _on_state_error(self, path: Path, exc: OSError) -> None:
+    def _on_state_error(self, path: Path, exc: Exception) -> None:
         self.svc.rejects.add("state file: not written", f"{path}: {exc}")
 
     # -- inputs --------------------------------------------------------------------------------
@@ -625,8 +627,9 @@ class MissionNode:
         self.svc.log.info("mission %s %s: %s", self.mission.mission_id, state, reason)
 
     def _close_keeper(self) -> None:
-        if not self._keeper.close():
-            self.svc.log.warning("%s: the last mission state was not written in 10 s", self._keeper.path)
+        if self._keeper is not None and not self._keeper.close(STATE_CLOSE_S):
+            self.svc.log.warning("%s: the last mission state was not written in %.0f s", self._keeper.path,
+                                 STATE_CLOSE_S)
 
     def _on_stop(self) -> None:
         """Stopped while running: the mission was aborted, and says so before the session closes."""

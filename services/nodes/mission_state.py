@@ -9,9 +9,10 @@ directory, fsync, then ``os.replace``: a kill at any instant leaves the old or t
 never half of one), and a service started with the same file and the same mission id resumes
 from it. The writing is :class:`StateKeeper`'s, on a thread of its own: an fsync on a busy disk
 can take seconds, and the judge loop that asks for it must not wait (it would stop proving
-progress, and ``lbcs up``'s watchdog would replace a healthy mission). ``lbcs up`` gives its mission ``--state-file LOG_DIR/mission-state.json``; the summary
-names the statistics carried over (``carried_over``) and the outcome's ``restarts`` counts the
-mission restarts that resumed from the file.
+progress, and ``lbcs up``'s watchdog would replace a healthy mission). ``lbcs up`` gives its
+mission ``--state-file LOG_DIR/mission-state.json``; the summary names the statistics carried
+over (``carried_over``) and the outcome's ``restarts`` counts the mission restarts that resumed
+from the file.
 """
 
 from __future__ import annotations
@@ -81,11 +82,11 @@ class StateKeeper:
 
     :meth:`keep` never waits for the disk. A state given while an earlier one is still being
     written replaces any not yet started (only the latest matters: each holds everything seen
-    so far). ``on_error(path, exc)`` hears a failed write (from the writer thread). :meth:`close`
+    so far). ``on_error(path, exc)`` hears a failed write (from the writer thread, which goes on). :meth:`close`
     writes what is still pending, then stops the thread.
     """
 
-    def __init__(self, path: str | Path, on_error: Callable[[Path, OSError], None],
+    def __init__(self, path: str | Path, on_error: Callable[[Path, Exception], None],
                  save: Callable[[Path, MissionState], None] = save_state) -> None:
         self.path = Path(path)
         self._on_error, self._save = on_error, save
@@ -93,7 +94,6 @@ class StateKeeper:
         self._pending: MissionState | None = None
         self._busy = False  # a write in progress
         self._closing = False
-        self.written = 0
         self._thread = threading.Thread(target=self._run, name="state-keeper", daemon=True)
         self._thread.start()
 
@@ -125,8 +125,7 @@ class StateKeeper:
                 self._busy = True
             try:
                 self._save(self.path, state)
-                self.written += 1
-            except OSError as exc:
+            except Exception as exc:  # reported, and the next state is still written
                 self._on_error(self.path, exc)
             finally:
                 with self._cond:
