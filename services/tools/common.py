@@ -17,6 +17,7 @@ import os
 import queue
 import re
 import sys
+import threading
 import time
 from dataclasses import dataclass, fields
 from typing import Any, Callable, Iterable
@@ -278,15 +279,28 @@ class VehicleView:
 
         self._keys, self._expr, self._inbox = keys, zenoh.KeyExpr(expr), inbox
         self._match: dict[str, bool] = {}
+        # The two subscriptions call back on different threads, and a key's first samples on its
+        # own key may come after newer entries of it in a batch: the switch from batch to own key
+        # must neither repeat nor reverse a message, so both paths decide under one lock, and a
+        # key's own samples are shown only once newer than the last entry handed on from a batch.
+        self._lock = threading.Lock()
         self._direct: set[str] = set()
+        self._batch_stamp_ns: dict[str, int] = {}
         self._subs = [session.declare_subscriber(expr, self._on_direct)]
         self.sources = batch_sources(expr, keys.prefix)
         for batch, template in self.sources:
             self._subs.append(session.declare_subscriber(batch, self._batch_handler(batch, template)))
 
     def _on_direct(self, sample: Any) -> None:
-        self._direct.add(str(sample.key_expr))
-        self._inbox(sample)
+        key = str(sample.key_expr)
+        with self._lock:
+            self._direct.add(key)
+            last_ns = self._batch_stamp_ns.get(key)
+            if last_ns is not None:
+                if _stamp_ns(self._keys, key, sample) <= last_ns:
+                    return  # handed on already, from a batch
+                del self._batch_stamp_ns[key]
+            self._inbox(sample)
 
     def _matches(self, key: str) -> bool:
         hit = self._match.get(key)
@@ -312,13 +326,25 @@ class VehicleView:
             result = try_decode(cls, sample.payload.to_bytes())
             if result.msg is None:  # shown on the batch key by those who ask for it
                 return
-            for i, vid in enumerate(result.msg.vehicle_ids):
-                key = template.format(vid)
-                if self._matches(key) and key not in self._direct:
-                    self._inbox.put(Received(key, b"", rx_ns, t, entry(result.msg, i), batch_key))
+            with self._lock:
+                for i, vid in enumerate(result.msg.vehicle_ids):
+                    key = template.format(vid)
+                    if self._matches(key) and key not in self._direct:
+                        msg = entry(result.msg, i)
+                        self._batch_stamp_ns[key] = max(msg.stamp_ns, self._batch_stamp_ns.get(key, msg.stamp_ns))
+                        self._inbox.put(Received(key, b"", rx_ns, t, msg, batch_key))
 
         return on_batch
 
     def close(self) -> None:
         for sub in self._subs:
             sub.undeclare()
+
+
+def _stamp_ns(keys: Any, key: str, sample: Any) -> int:
+    """The stamp of a per-vehicle sample; one that does not decode sorts after every stamp, so
+    that it is shown (as rejected) rather than dropped."""
+    from interfaces.codec import try_decode
+
+    result = try_decode(keys.message_type_for_key(key), sample.payload.to_bytes())
+    return sys.maxsize if result.msg is None else int(result.msg.stamp_ns)

@@ -225,6 +225,7 @@ def test_bridge_killed_and_restarted_the_rovers_stop_then_finish(bus, outage_s):
                              for v in ids), 20, "every vehicle driving")
         bus.procs["bridge"].send_signal(signal.SIGKILL)
         bus.procs["bridge"].wait(5)
+        killed_ns = time.time_ns()
         before = {v: poses.last(bus.keys.plant_pose(v)) for v in ids}
         n_before = len(poses.snapshot())
         time.sleep(outage_s)  # the outage itself: nobody bridges the rovers
@@ -237,10 +238,13 @@ def test_bridge_killed_and_restarted_the_rovers_stop_then_finish(bus, outage_s):
             first_after.setdefault(m.vehicle_id, m)
         for v in ids:
             moved = math.hypot(first_after[v].x_m - before[v].x_m, first_after[v].y_m - before[v].y_m)
-            # at most v_max over GUID_TIMEOUT and the pose period, plus the stop from v_max at
-            # ATC_ACCEL_MAX (1 m/s/s: v^2 / 2a); never the whole outage
+            # at most v_max from the last pose seen to the kill (the last target may be newer than
+            # that pose: a busy machine delays poses, not the rover) and over GUID_TIMEOUT, plus
+            # the stop from v_max at ATC_ACCEL_MAX (1 m/s/s: v^2 / 2a); never the whole outage
             v_max = scenario.geometry.v_max
-            assert moved < v_max * (0.5 + 0.2) + v_max ** 2 / 2.0, f"{v} moved {moved:.2f} m without a bridge"
+            unseen_s = max(0.2, (killed_ns - before[v].stamp_ns) / 1e9)
+            assert moved < v_max * (unseen_s + 0.5) + v_max ** 2 / 2.0, \
+                f"{v} moved {moved:.2f} m without a bridge (its last pose seen {unseen_s:.2f} s before the kill)"
         outcome = wait_outcome(bus, status, 120)
         assert outcome.state == "succeeded", outcome.reason
 

@@ -55,3 +55,67 @@ def test_every_option_has_a_help_line_with_its_default_and_the_help_has_examples
     _, parser = build_parser(command)
     assert _help_problems(parser, command) == []
     assert "example" in (parser.epilog or ""), f"lbcs {command} --help shows no example"
+
+
+# ---------------------------------------------------------------------------------------------
+# VehicleView: one stream per vehicle key, whether its messages come on the key or in a batch
+
+
+class _FakeSession:
+    def __init__(self):
+        self.callbacks = {}
+
+    def declare_subscriber(self, expr, callback):
+        self.callbacks[expr] = callback
+        return self
+
+    def undeclare(self):
+        pass
+
+
+class _FakeSample:
+    def __init__(self, key, payload):
+        import zenoh
+
+        self.key_expr, self.kind, self._payload = key, zenoh.SampleKind.PUT, payload
+
+    @property
+    def payload(self):
+        return self
+
+    def to_bytes(self):
+        return self._payload
+
+
+def _pose(seq):
+    from interfaces.messages import Pose
+
+    return Pose(vehicle_id="v0", seq=seq, stamp_ns=1_000_000 * seq, x_m=0.0, y_m=0.0, theta_rad=0.0,
+                v_m_s=0.0, w_rad_s=0.0)
+
+
+def test_a_vehicle_view_neither_repeats_nor_reverses_at_the_switch_from_batch_to_own_key():
+    """What CI once showed: a batch's entry of seq 356, then the key's own 355 and 356."""
+    from interfaces.batches import pose_batch
+    from interfaces.codec import encode
+    from interfaces.keys import Keys
+    from services.tools.common import Inbox, VehicleView
+
+    keys, session, inbox = Keys("lbcs/t"), _FakeSession(), Inbox()
+    view = VehicleView(session, keys, keys.plant_pose("v0"), inbox)
+    own, batch = session.callbacks[keys.plant_pose("v0")], session.callbacks["lbcs/t/plant/poses"]
+    batch(_FakeSample("lbcs/t/plant/poses", encode(pose_batch([_pose(355)], seq=355))))
+    batch(_FakeSample("lbcs/t/plant/poses", encode(pose_batch([_pose(356)], seq=356))))
+    for seq in (355, 356, 357, 358):
+        own(_FakeSample(keys.plant_pose("v0"), encode(_pose(seq))))
+    batch(_FakeSample("lbcs/t/plant/poses", encode(pose_batch([_pose(359)], seq=359))))  # own key now
+    own(_FakeSample(keys.plant_pose("v0"), b"\x00 not a pose"))  # shown, as rejected, never dropped
+    view.close()
+    got = list(inbox.drain())
+    assert [r.via for r in got] == ["lbcs/t/plant/poses"] * 2 + [None] * 3
+    assert [r.msg.seq for r in got[:2]] == [355, 356]
+    from interfaces.codec import try_decode
+    from interfaces.messages import Pose
+
+    assert [try_decode(Pose, r.payload).msg.seq for r in got[2:4]] == [357, 358]
+    assert try_decode(Pose, got[4].payload).msg is None
