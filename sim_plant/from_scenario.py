@@ -47,7 +47,7 @@ def make_controller(scenario: Scenario, xi: float | None = None, seed: int | Non
 
 
 def make_plant(scenario: Scenario, steering_limit: bool = False, rows: list[int] | None = None,
-               compiled: bool = False) -> SwarmPlant:
+               compiled: bool = True) -> SwarmPlant:
     """The scenario's vehicles (or those at ``rows``) as simulated physics (``compiled``: see
     :class:`SwarmPlant`)."""
     g = scenario.geometry

@@ -18,10 +18,12 @@ from .kinematics import _derivative_into, vehicle_step
 
 class SwarmPlant:
     def __init__(self, poses: np.ndarray, eta: float, phi_max: float | None = None,
-                 v_turn_min: float = 0.05, compiled: bool = False) -> None:
+                 v_turn_min: float = 0.05, compiled: bool = True) -> None:
         """``poses`` (n, 3) as x, y, theta; ``phi_max`` set: a front-steered car's limits apply
-        (no turning in place). ``compiled``: without ``phi_max``, step with the compiled RK4
-        (equal to rounding, several times faster at small n; the live plant keeps numpy)."""
+        (no turning in place). ``compiled`` (the default, the live plant's and the sampled
+        simulator's): without ``phi_max``, step with the compiled RK4, equal to numpy's
+        :func:`vehicle_step` to rounding and about 20x faster at n = 6 (benchmarks/RESULTS.md);
+        ``compiled=False`` is the numpy reference."""
         self.compiled = compiled and phi_max is None
         self.state = np.asarray(poses, dtype=np.float64).copy()
         n = self.state.shape[0]

@@ -98,8 +98,8 @@ def run_sampled(scenario: Scenario, timing: Timing | None = None, t_end_s: float
     link = link or LinkModel()
     if actuators is None and not link.ideal:
         actuators = ActuatorLimits(timeout_s=live.command_timeout_s)
-    # without actuators the live plant's own numpy step (a lockstep live run equals this one)
-    ctrl, plant = make_controller(scenario), make_plant(scenario, steering_limit, compiled=actuators is not None)
+    # the live plant's own step (a lockstep live run equals this one to the bit)
+    ctrl, plant = make_controller(scenario), make_plant(scenario, steering_limit)
     n = plant.n
     hold, every = make_command_hold(scenario), np.arange(n)
     no_hold = np.zeros(n, dtype=bool)

@@ -1,6 +1,6 @@
 """``lbcs sweep SPEC``: parameter sweeps over scenarios, offline (process pool) or live (``lbcs up``).
 
-    lbcs sweep SPEC [--out DIR] [--workers N] [--engine local|dask|ray] [--scheduler ADDR]
+    lbcs sweep SPEC [--out DIR] [--workers N] [--engine local|dask|ray] [--scheduler ADDR] [--scheduler-timeout S]
                     [--seeds N] [--quiet]
 
 SPEC is a TOML file (format in ``docs/sweeps.md``)::
@@ -57,13 +57,13 @@ import time
 from pathlib import Path
 
 from .build import RunTask, load_spec, make_tasks
-from .engines import ENGINES, Engine, EngineError, check_engine
+from .engines import DASK_CONNECT_TIMEOUT_S, ENGINES, Engine, EngineError, check_engine
 from .plots import write_axis_panels, write_plots
 from .report import aggregate, limits_text, write_tables
 from .runs import run_live, run_offline
 from .spec import SpecError, SweepSpec
 
-from services.core.args import positive_int
+from services.core.args import positive_duration_s, positive_int
 from services.core.exit_codes import EXIT_FAILED as EXIT_RUN_ERRORS, EXIT_OK, EXIT_USAGE as EXIT_BAD_INPUT
 
 
@@ -77,6 +77,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="offline executor: local process pool, dask.distributed or ray")
     parser.add_argument("--scheduler", default=None, metavar="ADDR",
                         help="dask scheduler (tcp://host:8786) or ray address; default a local cluster")
+    parser.add_argument("--scheduler-timeout", type=positive_duration_s, default=DASK_CONNECT_TIMEOUT_S,
+                        metavar="S", help="how long to try to reach the dask scheduler before failing, s "
+                                          f"(default {DASK_CONNECT_TIMEOUT_S:g})")
     parser.add_argument("--seeds", type=positive_int, default=None, metavar="N",
                         help="override the spec's seeds with 0..N-1 (quick look)")
     parser.add_argument("--runs-dir", type=Path, default=None, metavar="DIR",
@@ -105,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
     shutil.copyfile(spec.path, out / "spec.toml")
     try:
         records = execute(spec, tasks, out, workers=args.workers, engine=args.engine, scheduler=args.scheduler,
-                          quiet=args.quiet, runs_dir=args.runs_dir)
+                          quiet=args.quiet, runs_dir=args.runs_dir, scheduler_timeout_s=args.scheduler_timeout)
     except EngineError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -129,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
 
 def execute(spec: SweepSpec, tasks: list[RunTask], out: Path, *, workers: int | None = None,
             engine: str = "local", scheduler: str | None = None, quiet: bool = True,
-            runs_dir: Path | None = None) -> list[dict]:
+            runs_dir: Path | None = None, scheduler_timeout_s: float = DASK_CONNECT_TIMEOUT_S) -> list[dict]:
     """Run every task, appending each record to ``out/runs.jsonl`` as it finishes."""
     from tqdm import tqdm
 
@@ -151,7 +154,7 @@ def execute(spec: SweepSpec, tasks: list[RunTask], out: Path, *, workers: int | 
 
         if spec.mode == "offline":
             n_workers = workers or os.cpu_count() or 1
-            for rec in Engine(engine, n_workers, scheduler).map(run_offline, tasks):
+            for rec in Engine(engine, n_workers, scheduler, scheduler_timeout_s).map(run_offline, tasks):
                 emit(rec)
         else:
             stem = f"sweep{os.getpid()}-{int(time.time()) % 100000}"

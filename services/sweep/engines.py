@@ -19,8 +19,10 @@ class EngineError(RuntimeError):
 class Engine:
     """Runs offline tasks; yields records as they finish."""
 
-    def __init__(self, kind: str, workers: int, scheduler: str | None) -> None:
+    def __init__(self, kind: str, workers: int, scheduler: str | None,
+                 scheduler_timeout_s: float = DASK_CONNECT_TIMEOUT_S) -> None:
         self.kind, self.workers, self.scheduler = kind, workers, scheduler
+        self.scheduler_timeout_s = scheduler_timeout_s
 
     def map(self, fn: Callable[[RunTask], dict], tasks: list[RunTask]) -> Iterable[dict]:
         if self.kind == "dask":
@@ -52,7 +54,7 @@ class Engine:
             logger.setLevel(max(logger.getEffectiveLevel(), logging.WARNING))
         if self.scheduler:
             try:
-                client = Client(self.scheduler, timeout=DASK_CONNECT_TIMEOUT_S)
+                client = Client(self.scheduler, timeout=self.scheduler_timeout_s)
             except (OSError, TimeoutError, ValueError) as exc:
                 raise EngineError(f"--scheduler {self.scheduler}: cannot reach the dask scheduler "
                                   f"({type(exc).__name__}: {exc})") from None

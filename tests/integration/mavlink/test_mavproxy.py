@@ -76,8 +76,9 @@ class MavProxy:
 
     def close(self) -> int:
         if self.proc.poll() is None:
-            try:
+            try:  # "exit", then the end of its input: its input loop blocks reading the next line
                 self.send("exit")
+                self.proc.stdin.close()
             except (BrokenPipeError, OSError):
                 pass
             try:

@@ -6,6 +6,7 @@ import csv
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -183,11 +184,15 @@ def test_unreachable_dask_scheduler_is_one_line(tmp_path):
 
     spec = str(write_spec(tmp_path, "[grid]\nnoise.xi = [0.0]\n"))
     address = f"tcp://127.0.0.1:{free_port()}"
-    r = lbcs("sweep", spec, "--engine", "dask", "--scheduler", address, "--out", str(tmp_path / "out"),
-             "--quiet", timeout=120)
+    started = time.monotonic()
+    r = lbcs("sweep", spec, "--engine", "dask", "--scheduler", address, "--scheduler-timeout", "2",
+             "--out", str(tmp_path / "out"), "--quiet", timeout=120)
     assert r.returncode == 2, r.stderr
     assert f"error: --scheduler {address}: cannot reach the dask scheduler" in r.stderr
     assert "Traceback" not in r.stderr
+    assert time.monotonic() - started < 20.0, "--scheduler-timeout 2 was not what bounded the wait"
+    r = lbcs("sweep", spec, "--engine", "dask", "--scheduler", address, "--scheduler-timeout", "0", timeout=60)
+    assert r.returncode == 2 and "--scheduler-timeout: must be > 0, got 0" in r.stderr, r.stderr
 
 
 @pytest.mark.integration

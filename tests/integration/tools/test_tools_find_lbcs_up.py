@@ -148,11 +148,22 @@ def doc_commands() -> list[tuple[str, int]]:
 
 @pytest.mark.integration
 def test_the_docs_commands_run_as_written(up):
+    from concurrent.futures import ThreadPoolExecutor
+
     commands = doc_commands()
     assert len(commands) >= 12 and commands[0][0] == "lbcs topic echo plant/v0/pose --count 1"
-    for command, expected in commands:
+    # The readers at once, as from several terminals (each waits on its own windows and counts);
+    # `param set` then `param get` in the docs' order, as they change and read one value.
+    def run(command: str) -> subprocess.CompletedProcess:
+        return lbcs(up.env, *shlex.split(command)[1:])
+
+    readers = [c for c in commands if not c[0].startswith("lbcs param")]
+    params = [c for c in commands if c not in readers]
+    with ThreadPoolExecutor(4) as pool:
+        results = list(pool.map(run, [command for command, _ in readers]))
+    results += [run(command) for command, _ in params]
+    for (command, expected), r in zip(readers + params, results):
         argv = shlex.split(command)[1:]
-        r = lbcs(up.env, *argv)
         assert r.returncode == expected, f"{command}: exit {r.returncode}\n{r.stdout}\n{r.stderr}"
         assert "Traceback" not in r.stderr, f"{command}:\n{r.stderr}"
         if expected == 0:

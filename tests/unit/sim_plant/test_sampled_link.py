@@ -129,13 +129,13 @@ def test_the_summary_is_the_truth_at_every_physics_step_not_the_poses_seen():
     assert safe.interventions.sum() > 0 and safe.summary.safety_interventions["a"] > 0
 
 
-def test_the_compiled_plant_step_equals_the_live_plants_numpy_step_to_rounding():
+def test_the_compiled_plant_step_equals_the_numpy_reference_to_rounding():
     from sim_plant.plant import SwarmPlant
 
     rng = np.random.default_rng(5)
     poses = np.column_stack([rng.uniform(-5, 5, (6, 2)), rng.uniform(-3, 3, 6)])
-    ref, fast = SwarmPlant(poses, 2.0), SwarmPlant(poses, 2.0, compiled=True)
-    assert not SwarmPlant(poses, 2.0, phi_max=1.1, compiled=True).compiled  # steering limit: numpy
+    ref, fast = SwarmPlant(poses, 2.0, compiled=False), SwarmPlant(poses, 2.0)
+    assert fast.compiled and not SwarmPlant(poses, 2.0, phi_max=1.1).compiled  # steering limit: numpy
     for _ in range(300):
         v, w = rng.uniform(-1, 1, 6), rng.uniform(-1, 1, 6)
         for plant in (ref, fast):
