@@ -59,26 +59,30 @@ class PoseMemory:
 
 
 class BatchMemory:
-    """The pose seqs of each PoseBatch stamp the plant published, one row over all vehicles
-    (-2 where a vehicle was not in it), for a bounded time: a command batch is judged with
-    array lookups, not per vehicle."""
+    """The pose seqs of each PoseBatch stamp the plant published, over all vehicles, for a
+    bounded time: a command batch is judged with array lookups, not per vehicle.
 
-    MAX_ROWS_PER_STAMP = 64  # a paused plant repeats one stamp
+    Per stamp, each vehicle's lowest and highest seq. A plant numbers each vehicle's poses one
+    by one, so the seqs it publishes at one stamp are a run: a paused plant re-sends its stamp
+    for as long as the controller takes to start (hundreds of times on a busy machine), and every
+    one of those poses stays known, in two rows whatever their number."""
+
+    _NONE = np.iinfo(np.int64).max  # lo of a vehicle not in any batch of a stamp (hi: -2)
 
     def __init__(self, n: int) -> None:
         self.n = n
-        self.rows: dict[int, list[np.ndarray]] = {}
+        self.rows: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.order: deque[int] = deque()
 
     def add(self, stamp_ns: int, idx: np.ndarray, seqs: np.ndarray, keep_ns: int) -> None:
-        row = np.full(self.n, -2, dtype=np.int64)
-        row[idx] = seqs
-        rows = self.rows.get(stamp_ns)
-        if rows is None:
-            rows = self.rows[stamp_ns] = []
+        got = self.rows.get(stamp_ns)
+        if got is None:
+            got = self.rows[stamp_ns] = (np.full(self.n, self._NONE, dtype=np.int64),
+                                         np.full(self.n, -2, dtype=np.int64))
             self.order.append(stamp_ns)
-        rows.append(row)
-        del rows[:-self.MAX_ROWS_PER_STAMP]
+        lo, hi = got
+        lo[idx] = np.minimum(lo[idx], seqs)
+        hi[idx] = np.maximum(hi[idx], seqs)
         while self.order and self.order[0] < stamp_ns - keep_ns:
             self.rows.pop(self.order.popleft(), None)
 
@@ -91,13 +95,11 @@ class BatchMemory:
 
     def matches(self, stamp_ns: int, idx: np.ndarray, seqs: np.ndarray) -> np.ndarray | None:
         """Per entry: published with this stamp and seq; None when no batch had this stamp."""
-        rows = self.rows.get(stamp_ns)
-        if rows is None:
+        got = self.rows.get(stamp_ns)
+        if got is None:
             return None
-        match = rows[0][idx] == seqs
-        for row in rows[1:]:
-            match |= row[idx] == seqs
-        return match
+        lo, hi = got
+        return (lo[idx] <= seqs) & (seqs <= hi[idx])
 
 
 class ViewCheck:

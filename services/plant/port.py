@@ -38,7 +38,8 @@ from sim_plant.command_hold import CommandHold
 from services.core.roles import PLANT_SERVICES  # noqa: F401 (re-exported)
 from services.core.service import Service
 from services.core.vehicle_input import (
-    CONFLICT, NEWER, ORDER_REASONS, SAME_AGAIN, VehicleInput, count_order, order_code, order_codes, taken,
+    CONFLICT, LATE_COPY, NEWER, ORDER_REASONS, SAME_AGAIN, VehicleInput, count_order, order_code, order_codes,
+    taken,
 )
 from services.plant.latency import LatencyLog  # noqa: F401 (re-exported)
 from services.plant.api import (  # noqa: F401 (re-exported: backends written before api.py import them here)
@@ -169,7 +170,7 @@ class PlantPort:
             if clamped is None:
                 if code in ORDER_REASONS:
                     self.svc.rejects.add(f"Command: {ORDER_REASONS[code]}", f"{self.ids[j]}: stamp_ns {cmd.stamp_ns}")
-                else:
+                elif code != LATE_COPY:  # the batch's copy came first: neither taken nor counted
                     self._too_old("Command", rx, cmd.stamp_ns, self.ids[j])
                 return
             self.last_rx_monotonic = time.monotonic()

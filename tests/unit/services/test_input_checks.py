@@ -289,3 +289,35 @@ def test_vehicle_input_checks_batch_entries_and_keeps_the_rest():
     again = pose_batch([pose("b", 10 * S), pose("a", 10 * S)], seq=1)
     entries, idx = inputs.accept_batch(again, KEYS.plant_poses, np.int64(10 * S), check_stamp=False)
     assert idx.tolist() == [1, 0] and rejects.total == 2
+
+
+def test_a_plant_paused_for_long_keeps_every_pose_it_re_sent_known(monkeypatch):
+    """A paused plant re-sends its t = 0 poses (new seqs) until the controller starts: on a busy
+    machine hundreds of times (a loaded run saw the mission fail 'poses the plant never
+    published' when only the last 64 were kept). Every one stays known; one never sent does not."""
+    import numpy as np
+
+    import services.nodes.view_check as view_check
+    from interfaces.messages import CommandBatch
+
+    monkeypatch.setattr(view_check, "COMMAND_CHECK_DELAY_S", 0.0)
+    view = ViewCheck(("a", "b"))
+    both = np.arange(2)
+    for k in range(300):  # 30 s paused at 10 Hz
+        view.on_pose_batch(np.zeros(2, dtype=np.int64), both, np.array([k, k]))
+
+    def commands(k: int, seqs: list[int]) -> CommandBatch:
+        z = np.zeros(2)
+        return CommandBatch(seq=k, stamp_ns=k * S // 10, tick=k, vehicle_ids=("a", "b"), v_m_s=z, w_rad_s=z,
+                            vx_m_s=z, vy_m_s=z, pose_seq=np.array(seqs), pose_stamp_ns=np.zeros(2, dtype=np.int64),
+                            hold=np.zeros(2, dtype=bool))
+
+    got = None
+    for k in range(1, 30):
+        view.on_command_batch(commands(k, [75, 299]), both, both)  # the 76th and the last re-send
+        got = view.update(k * S // 10) or got
+    assert got is None and not view.bad_since
+    for k in range(30, 60):
+        view.on_command_batch(commands(k, [75, 10**6]), both, both)  # b: a seq never sent at t = 0
+        got = view.update(k * S // 10) or got
+    assert got is not None and got[0] == "b" and set(view.bad_since) == {"b"}

@@ -118,3 +118,24 @@ def test_served_vehicles_must_be_distinct_mission_vehicles():
         served_indices(MISSION_IDS, ("q",))
     with pytest.raises(ValueError, match="'a' is given twice"):
         served_indices(MISSION_IDS, ("a", "a"))
+
+
+def test_a_per_vehicle_copy_behind_the_batch_is_neither_taken_nor_counted():
+    """The controller publishes each tick as a batch and per vehicle: the copy of an older tick
+    in the other form is dropped without a word (it was once counted as 'too old' while 0.09 s
+    old, against a limit of 1.5 s: a false rejection in every report)."""
+    svc, port, clock = make_port()
+    clock[0] = 10_000_000_000
+    ids, n = MISSION_IDS, len(MISSION_IDS)
+    batch = CommandBatch(seq=0, stamp_ns=clock[0], tick=3, vehicle_ids=ids, v_m_s=np.full(n, 0.5),
+                         w_rad_s=np.zeros(n), vx_m_s=np.zeros(n), vy_m_s=np.zeros(n), pose_seq=np.full(n, -1),
+                         pose_stamp_ns=np.full(n, -1), hold=np.zeros(n, dtype=bool))
+    port._on_command_batch(batch, svc.keys.commands, 0)
+    port._on_command(command("b", stamp_ns=clock[0] - 50_000_000, v=0.1), svc.keys.command("b"), 0)
+    assert port.commands().v_m_s.tolist() == [0.5, 0.5]
+    assert svc.rejects.total == 0, svc.rejects.snapshot()
+    port._on_command(command("b", stamp_ns=clock[0] - 2_000_000_000), svc.keys.command("b"), 0)
+    assert svc.rejects.total == 0, "a late copy is not 'too old' either: it is the batch's, already taken"
+    port._on_command(command("b", stamp_ns=clock[0] + 1, v=0.2), svc.keys.command("b"), 0)
+    port._on_command(command("b", stamp_ns=clock[0], v=0.3), svc.keys.command("b"), 0)  # same form, older
+    assert svc.rejects.snapshot() == {"Command: stale": 1}
