@@ -38,8 +38,7 @@ from sim_plant.command_hold import CommandHold
 from services.core.roles import PLANT_SERVICES  # noqa: F401 (re-exported)
 from services.core.service import Service
 from services.core.vehicle_input import (
-    CONFLICT, LATE_COPY, NEWER, ORDER_REASONS, SAME_AGAIN, VehicleInput, count_order, order_code, order_codes,
-    taken,
+    CONFLICT, NEWER, ORDER_REASONS, SAME_AGAIN, VehicleInput, count_order, order_code, order_codes, taken,
 )
 from services.plant.latency import LatencyLog  # noqa: F401 (re-exported)
 from services.plant.api import (  # noqa: F401 (re-exported: backends written before api.py import them here)
@@ -165,12 +164,13 @@ class PlantPort:
                               int(h.form[j]), cmd.stamp_ns, (v, w, cmd.hold), cmd.seq, 0)
             if code == CONFLICT and cmd.hold:
                 code = NEWER  # stopping is always believed
+            accepted = code in (NEWER, SAME_AGAIN)  # by the order rules (a late copy is neither)
             clamped = h.take_one(j, cmd.v_m_s, cmd.w_rad_s, cmd.hold, cmd.stamp_ns, rx, seq=cmd.seq, form=0,
-                                 accept=code in (NEWER, SAME_AGAIN))
+                                 accept=accepted)
             if clamped is None:
                 if code in ORDER_REASONS:
                     self.svc.rejects.add(f"Command: {ORDER_REASONS[code]}", f"{self.ids[j]}: stamp_ns {cmd.stamp_ns}")
-                elif code != LATE_COPY:  # the batch's copy came first: neither taken nor counted
+                elif accepted:  # so refused as too old
                     self._too_old("Command", rx, cmd.stamp_ns, self.ids[j])
                 return
             self.last_rx_monotonic = time.monotonic()
