@@ -2,12 +2,16 @@
 
 Every plant applies them the same way, the live ones (``services.plant.port.PlantPort``, for
 every backend) and the offline sampled simulator: a command older than the one held is a late
-duplicate and ignored; a command already older on arrival (``rx_ns - stamp_ns``) than
-``max_age_ns`` (by default the timeout) is not taken, since it was computed for where the
-vehicles were then, though a hold always is; a command beyond ``|v| <= v_max``, ``|w| <= w_max``
-is clamped (and counted), as a motor controller would; a command lapses ``timeout_ns`` after it
-was *received*, on the plant's clock, as ArduPilot's GUID_TIMEOUT counts. Pure: times are passed
-in (ns), no lock (the port holds its own).
+duplicate and ignored; a moving command already older on arrival (``rx_ns - stamp_ns``) than
+``max_age_ns`` is not taken, though a hold always is. Live, ``max_age_ns`` is the safety
+layer's lag (``safety.lag_s``: the layer certifies each command to act within that of its
+stamp, from where the vehicles were then; a command that comes later starts from a state the
+layer never checked). A command beyond ``|v| <= v_max``, ``|w| <= w_max`` is clamped (and
+counted), as a motor controller would; a command lapses ``timeout_ns`` after it was *received*,
+on the plant's clock, as ArduPilot's GUID_TIMEOUT counts; it is *fresh* while it is within
+``max_age_ns`` of its stamp (a backend whose vehicles keep a target on their own sends it only
+while fresh, see :meth:`CommandHold.fresh`). Pure: times are passed in (ns), no lock (the port
+holds its own).
 """
 
 from __future__ import annotations
@@ -25,13 +29,13 @@ class CommandHold:
 
     def __init__(self, n: int, *, v_max_m_s: float, w_max_rad_s: float, timeout_ns: int,
                  max_age_ns: int | None = None) -> None:
-        """``max_age_ns``: the oldest a command may be on arrival and still be taken (None: the
-        timeout; a plant whose commands are stamped in another machine's clock adds the stamp
-        tolerance for the clocks' offset)."""
+        """``max_age_ns``: the oldest a moving command may be on arrival and still be taken (None:
+        the timeout). Live it is the safety layer's lag, plus the bound on the clocks' offset
+        where the stamps are another machine's clock."""
         max_age_ns = timeout_ns if max_age_ns is None else max_age_ns
-        if not (v_max_m_s > 0 and w_max_rad_s > 0 and timeout_ns > 0 and max_age_ns >= timeout_ns):
+        if not (v_max_m_s > 0 and w_max_rad_s > 0 and timeout_ns > 0 and max_age_ns >= 0):
             raise ValueError(f"v_max_m_s = {v_max_m_s}, w_max_rad_s = {w_max_rad_s}, timeout_ns = {timeout_ns}, "
-                             f"max_age_ns = {max_age_ns}: each must be > 0, max_age_ns >= timeout_ns")
+                             f"max_age_ns = {max_age_ns}: the first three must be > 0, max_age_ns >= 0")
         self.v_max, self.w_max, self.timeout_ns = float(v_max_m_s), float(w_max_rad_s), int(timeout_ns)
         self.max_age_ns = int(max_age_ns)
         self.v = np.zeros(n)
@@ -106,3 +110,10 @@ class CommandHold:
                                   np.where(self.hold, HOLDING, DRIVING))).astype(np.int8)
         driving = state == DRIVING
         return np.where(driving, self.v, 0.0), np.where(driving, self.w, 0.0), state
+
+    def fresh(self, now_ns: int) -> np.ndarray:
+        """(n,) bool: the command held is still within ``max_age_ns`` of its stamp at ``now_ns``,
+        so it may still be (re)sent to a vehicle that keeps a target on its own (a rover drives
+        on a target for its GUID_TIMEOUT after it received it: re-sent later, it would drive on
+        past what the safety layer assumed). A hold is always fresh: stopping is always safe."""
+        return (self.stamp_ns >= 0) & (self.hold | (now_ns - self.stamp_ns <= self.max_age_ns))

@@ -38,10 +38,12 @@ def live_safety_filter(scenario: Scenario, *, rate_hz: float, pose_timeout_s: fl
     """The layer the live controller runs: the scenario's ``[safety]`` limits; the blind time the
     later of the plant's or bridge's command timeout (``live.command_timeout_s``) and the
     controller's own ``--command-timeout``; a memory of the commands sent that reaches back over
-    the lag and the oldest pose still used."""
+    the lag (as raised live for a link's delay) and the oldest pose still used."""
     blind = max(command_timeout_s or 0.0, scenario.live.command_timeout_s)
     limits = safety_limits(scenario, blind_s=blind)
-    history = math.ceil((limits.lag_s + pose_timeout_s) * rate_hz) + 4
+    # room for a lag raised live by a rover link's delay (at most the pose timeout: a link slower
+    # than that holds the swarm anyway)
+    history = math.ceil((limits.lag_s + 2.0 * pose_timeout_s) * rate_hz) + 4
     return SafetyFilter(limits, len(scenario.vehicle_ids), history=min(max(history, 8), 4096))
 
 

@@ -21,13 +21,16 @@ SITL serving UDP, ``tcp:HOST:PORT``, a serial device...). The bridge
   ``--telemetry-hz`` with MAV_CMD_SET_MESSAGE_INTERVAL;
 * sets GUIDED (``--guided``) and also arms (``--arm``) only when told, once, at the first
   heartbeat; it never re-arms by itself after a link loss;
-* at ``--rate-hz``, sends
+* at ``--rate-hz`` (and a new command at once), sends
   SET_POSITION_TARGET_LOCAL_NED, frame BODY_OFFSET_NED, type_mask 0x05E7 (velocity + yaw rate):
   vx = v, vy = 0, yaw_rate = -w. vy stays 0 because ArduPilot Rover adds a lateral velocity to
   the speed magnitude (speed = sign(vx) |(vx, vy)|) instead of turning; the turn is carried by
   the yaw rate alone. No command for ``--command-timeout`` s (or ``hold``) -> zero velocity and
   zero yaw rate are sent instead (the rover stops and stays in GUIDED); so they are if the
-  bridge's own loop stops applying commands for that long;
+  bridge's own loop stops applying commands for that long. A driving command is sent only while
+  it is within the mission's ``safety.lag_s`` of its stamp (the port's ``fresh``): every target
+  restarts the rover's GUID_TIMEOUT, so re-sent later it would keep the rover driving past what
+  the safety layer certified; the rover's own timeout runs instead (docs/mavlink.md);
 * publishes each position message as a pose in the ENU world frame (x = east = NED y,
   y = north = NED x, theta = pi/2 - yaw), stamped when the autopilot sent it: its
   ``time_boot_ms`` mapped to the system clock by TIMESYNC (:mod:`interfaces.mavlink_time`;
@@ -254,7 +257,8 @@ class MavlinkBackend:
 
     def apply(self, commands: CommandSet) -> None:
         for i, link in enumerate(self.links):
-            link.set_command(float(commands.v_m_s[i]), float(commands.w_rad_s[i]), commands.reason(i))
+            link.set_command(float(commands.v_m_s[i]), float(commands.w_rad_s[i]), commands.reason(i),
+                             commands.is_fresh(i))
 
     def sample(self, timeout_s: float) -> PoseSample | None:
         self._housekeeping()
@@ -294,9 +298,10 @@ class MavlinkBackend:
         for link in self.links:
             link.close(publish=False)  # the bridge going away is not a vehicle's link loss
             c = link.timesync.counts
-            self.svc.log.info("%s: %s; %d positions rejected, %d without a fresh ATTITUDE; TIMESYNC %d samples taken, %d rejected "
+            self.svc.log.info("%s: %s, %d not re-sent (the command past safety.lag_s); %d positions rejected, "
+                              "%d without a fresh ATTITUDE; TIMESYNC %d samples taken, %d rejected "
                               "(%d outliers, %d not ours, %d bad round trips), %d clock jumps, %d reboots",
-                              link.vid, link.send_stats.summary(), link.st.rejected_positions,
+                              link.vid, link.send_stats.summary(), link.st.not_resent, link.st.rejected_positions,
                               link.st.stale_attitude, c.accepted,
                               c.rejected(), c.outliers, c.not_ours, c.bad_rtt, c.resyncs, link.st.reboots)
 

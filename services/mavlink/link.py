@@ -51,6 +51,9 @@ TIMESYNC_SYNCED_S = 1.0          # TIMESYNC request period once synchronised (MA
 TIMESYNC_UNSYNCED_S = 0.2        # ... and while not (at link-up, after a reboot or a jump)
 SIM_CLOCK_TOLERANCE_S = 0.025    # --sim-time: the Clock advances in plant steps (10-20 ms)
 ATTITUDE_SKEW_MIN_S = 0.5        # a pose combines a position and the ATTITUDE at most this far
+# A command counts as fresh only while the plant loop applied it this recently (wall s): the loop
+# applies every few ms, and a stalled loop must not keep re-sending a command that went stale.
+FRESH_APPLIED_S = 0.05
 ATTITUDE_SKEW_PERIODS = 2.0      # ... (or this many telemetry periods) from it in time_boot_ms
 
 
@@ -79,6 +82,8 @@ class _State:
     cmd_w: float = 0.0
     cmd_applied: float | None = None   # monotonic time the plant loop last applied a command
     cmd_why: str = "no command"        # why the port says not to drive ('' = drive)
+    cmd_fresh: bool = False            # the command is within the safety layer's lag of its stamp
+    not_resent: int = 0                # sends skipped: a driving command past that (GUID_TIMEOUT runs)
     holding: str = ""                  # why zero targets are sent ("" = the controller's command)
     poses: int = 0
     pose: tuple[int, float, float, float, float, float] | None = None  # stamp_ns, x, y, theta, v, w
@@ -150,6 +155,7 @@ class VehicleLink:
         self._backoff = RECONNECT_MIN_S
         self._open_failures = 0
         self._reopen = threading.Event()   # set by tick on a TCP link timeout; the rx thread acts
+        self._wake = threading.Event()     # set by a new command: the sender sends it at once
         self._last_reject_log = -math.inf
         self._text_window = (-math.inf, 0, 0)  # (window start, logged, suppressed)
         self.send_stats = _SendStats()
@@ -545,12 +551,17 @@ class VehicleLink:
             self._send(mv.set_message_interval, sysid, mid, hz)
 
     # ---- commands ----------------------------------------------------------------------------
-    def set_command(self, v_m_s: float, w_rad_s: float, why: str) -> None:
+    def set_command(self, v_m_s: float, w_rad_s: float, why: str, fresh: bool = True) -> None:
         """What the plant port says this vehicle should drive at now (``why`` non-empty: not at
-        all, and why: no command, command timeout, hold)."""
+        all, and why: no command, command timeout, hold); ``fresh``: the command is still within
+        the safety layer's lag of its stamp, so it may be sent. A new command is sent at once."""
+        st = self.st
         with self.lock:
-            self.st.cmd_v, self.st.cmd_w, self.st.cmd_why = v_m_s, w_rad_s, why
-            self.st.cmd_applied = time.monotonic()
+            new = (v_m_s, w_rad_s, why, fresh) != (st.cmd_v, st.cmd_w, st.cmd_why, st.cmd_fresh)
+            st.cmd_v, st.cmd_w, st.cmd_why, st.cmd_fresh = v_m_s, w_rad_s, why, fresh
+            st.cmd_applied = time.monotonic()
+        if new:
+            self._wake.set()
 
     def target(self, now: float) -> tuple[int | None, float, float]:
         """(sysid, v, w) to send now: the command the port applied, or zero while the port says
@@ -571,6 +582,11 @@ class VehicleLink:
                 why = "bridge loop stalled"
             else:
                 why = st.cmd_why
+            if not why and not (st.cmd_fresh and now - st.cmd_applied <= FRESH_APPLIED_S):
+                # Re-sent now, the target would keep the rover driving for another GUID_TIMEOUT,
+                # past what the safety layer certified: let the rover's own timeout run instead.
+                st.not_resent += 1
+                return None, 0.0, 0.0
             v, w = (st.cmd_v, st.cmd_w) if not why else (0.0, 0.0)
             quiet = ("no command", "hold", "no link", "GUID_TIMEOUT not confirmed")  # logged elsewhere
             if why != st.holding and why not in quiet:
@@ -597,7 +613,9 @@ class VehicleLink:
             next_t += period
             if next_t < now:  # overrun: skip, never burst
                 next_t = now + period
-            stop.wait(max(next_t - time.monotonic(), 0.0))
+            if self._wake.wait(max(next_t - time.monotonic(), 0.0)):  # a new command: send it now
+                self._wake.clear()
+                next_t = time.monotonic()
 
     def tick(self, now: float) -> None:
         """Service loop: GCS heartbeat, link timeout, telemetry re-requests, link health."""

@@ -26,6 +26,7 @@ changed is counted per vehicle and published in every ControllerStatus.
 from __future__ import annotations
 
 import argparse
+import copy
 import math
 import sys
 import threading
@@ -61,6 +62,9 @@ from services.core.vehicle_input import (
     CONFLICT, NEWER, ORDER_REASONS, SAME_AGAIN, count_order, order_code, order_codes, taken,
 )
 
+# The layer's lag is raised for a rover link's delay only by more than this (s): the round trip
+# moves by a few ms between TIMESYNC exchanges, and each raise is logged.
+LAG_STEP_S = 0.005
 # How long a starting controller waits for the mission's status to learn the subsystem reached.
 RESUME_WAIT_S = 2.0
 # Simulated time: how long (wall s) a tick waits for a vehicle whose pose was fresh at the last
@@ -298,13 +302,14 @@ class ControllerNode:
         self.ctrl: SwitchedController = make_controller(scenario, form=options.form)
         self.v_max, self.w_max = scenario.geometry.v_max, scenario.geometry.w_max
         self.safety = self._make_safety(scenario, options) if options.safety_filter else None
+        self.scenario_lag_s = scenario.safety.lag_s  # the layer's lag before any link delay is learnt
         self.poses = PoseTable(self.ids)
         self.inputs = svc.vehicle_input(self.ids)
         self.invalid_outputs = 0
         # A tick's commands reach the plant too old to be taken once the clock has gone on by more
-        # than the command timeout while it was computed (a first tick that compiles for seconds
-        # after a restart, a stalled process): they are not sent (see _late).
-        self.late_ns = round(1e9 * (options.command_timeout_s or live.command_timeout_s))
+        # than the safety layer's lag while it was computed (the plants' deadline: a stalled or
+        # starved process): they are not sent (see _late).
+        self.late_ns = round(1e9 * min(options.command_timeout_s or live.command_timeout_s, scenario.safety.lag_s))
         self._tick = 0
         self._t0_ns = mission.stamp_ns
         self._xi_seed: tuple[float, int] | None = None
@@ -426,6 +431,22 @@ class ControllerNode:
                 self.svc.log.info("%s under control again", msg.vehicle_id)
         if self.safety is not None and msg.guid_timeout_s > self.safety.limits.blind_s:
             self._longer_blind_time(self.safety, msg.vehicle_id, msg.guid_timeout_s)
+        if self.safety is not None and msg.timesync_rtt_s > 0.0:
+            self._link_lag(self.safety, msg.vehicle_id, 0.5 * msg.timesync_rtt_s)
+
+    def _link_lag(self, layer: SafetyFilter, vehicle_id: str, one_way_s: float) -> None:
+        """A rover's link delays its targets by about half the TIMESYNC round trip (the bridge
+        sends a command only within ``safety.lag_s`` of its stamp; the rover gets it that much
+        later): from the next tick the layer's lag is the scenario's plus the longest such delay."""
+        wanted = self.scenario_lag_s + min(one_way_s, self.pose_timeout_ns * 1e-9)
+        with self._lock:
+            limits = layer.limits
+            if wanted <= limits.lag_s + LAG_STEP_S:
+                return
+            layer.limits = replace(limits, lag_s=wanted)
+        self.svc.log.warning("safety layer: %s's link delays its targets about %.3f s (half its TIMESYNC "
+                             "round trip); the layer now assumes a lag of %.3f s (was %.3f s)", vehicle_id,
+                             one_way_s, wanted, limits.lag_s)
 
     def _longer_blind_time(self, layer: SafetyFilter, vehicle_id: str, seconds: float) -> None:
         """A vehicle keeps its last target longer than the layer assumed (its GUID_TIMEOUT, as
@@ -497,6 +518,7 @@ class ControllerNode:
             why = raise_thread_priority(self.options.rt_priority)
             if why is not None:
                 svc.log.warning("%s: the tick thread keeps the normal priority", why)
+        self._warm_up()
         svc.running()
         svc.log.info("mission %s: %d vehicles at %.1f Hz%s", self.mission.mission_id, len(self.ids),
                      self.rate_hz, " (lockstep)" if self.lockstep else "")
@@ -518,6 +540,20 @@ class ControllerNode:
             collector.stop()
             sys.setswitchinterval(switch_interval)
         return EXIT_OK
+
+    def _warm_up(self) -> None:
+        """One tick of a copy of the law and the layer on the scenario's start, its result thrown
+        away: the first call of each compiled kernel loads it (0.1-0.3 s), which would make the
+        first real tick later than the plants' deadline (safety.lag_s)."""
+        t0 = time.perf_counter()
+        n, start = len(self.ids), self.scenario.poses
+        with self._lock:
+            law = copy.deepcopy(self.ctrl)  # its switching state and noise stream stay untouched
+        res = law.tick(0.0, start[:, :2].copy(), start[:, 2].copy(), np.ones(n, dtype=bool))
+        if self.safety is not None:
+            zero = np.zeros(n)
+            self.safety.check(0.0, start[:, :2].copy(), start[:, 2].copy(), res.v, res.w, res.hold, zero, zero, zero)
+        self.svc.log.info("kernels loaded in %.3f s, before the first tick", time.perf_counter() - t0)
 
     def _tick_loop(self, timer: TickTimer, collector: SlackCollector, adaptive: bool) -> None:
         svc = self.svc
@@ -595,7 +631,7 @@ class ControllerNode:
             return False
         self.svc.rejects.add("tick: computed too late, not sent",
                              f"tick {tick.index} of t = {tick.scheduled_ns * 1e-9:.3f} s done {late_ns * 1e-9:.3f} s "
-                             f"later (more than the command timeout, {self.late_ns * 1e-9:.3f} s)")
+                             f"later (more than the plants take: safety.lag_s, {self.late_ns * 1e-9:.3f} s)")
         return True
 
     def _filtered(self, layer: SafetyFilter, res: TickResult, now_ns: int, xy: np.ndarray,

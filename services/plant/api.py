@@ -74,11 +74,16 @@ class PoseSample:
 class CommandSet:
     """What each of a backend's vehicles should drive at now, in the order of its ``ids``:
     ``v_m_s``, ``w_rad_s`` (already zero where the vehicle is not driving, and within the
-    mission's limits) and ``state`` (DRIVING, NO_COMMAND, TIMED_OUT or HOLDING; int8)."""
+    mission's limits), ``state`` (DRIVING, NO_COMMAND, TIMED_OUT or HOLDING; int8) and ``fresh``
+    (bool; None: every one): the command is still within the safety layer's lag of its stamp.
+    A backend whose vehicles keep driving on a target by themselves (ArduPilot's GUID_TIMEOUT)
+    sends a driving command only while it is fresh and then lets the vehicle's own timeout run,
+    so the vehicle stops when the layer assumed; a backend that is told every step ignores it."""
 
     v_m_s: np.ndarray
     w_rad_s: np.ndarray
     state: np.ndarray
+    fresh: np.ndarray | None = None
 
     @classmethod
     def stop(cls, n: int) -> "CommandSet":
@@ -88,6 +93,10 @@ class CommandSet:
     def reason(self, i: int) -> str:
         """Why vehicle ``i`` is not driving ('' when it is)."""
         return STATE_NAMES[int(self.state[i])]
+
+    def is_fresh(self, i: int) -> bool:
+        """Whether vehicle ``i``'s command may still be sent (see the class docstring)."""
+        return self.fresh is None or bool(self.fresh[i])
 
 
 class PlantBackend(Protocol):

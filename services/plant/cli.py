@@ -83,6 +83,7 @@ class PlantOptions:
     start_paused: bool = False
     steering_limit: bool = False
     stamp_tolerance_s: float | None = None
+    clock_offset_s: float = 0.0          # --clock-offset-max
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> "PlantOptions":
@@ -92,7 +93,7 @@ class PlantOptions:
                    resume=not args.no_resume, sim_time=bool(args.sim_time or args.lockstep), speedup=args.speedup,
                    lockstep=args.lockstep, lockstep_timeout_s=args.lockstep_timeout, tick_wait_s=args.tick_wait,
                    start_paused=args.start_paused, steering_limit=args.steering_limit,
-                   stamp_tolerance_s=args.stamp_tolerance)
+                   stamp_tolerance_s=args.stamp_tolerance, clock_offset_s=args.clock_offset_max)
 
 
 # Verbs that are this one with a backend chosen (services/cli.py maps them to this module).
@@ -114,6 +115,11 @@ def add_arguments(parser: argparse.ArgumentParser, name: str = "plant") -> None:
     parser.add_argument("--command-timeout", dest="command_timeout_s", type=finite(lo=0.0, lo_open=True),
                         default=None, metavar="S",
                         help="no command for S seconds -> zero velocity (default: the mission's live.command_timeout_s)")
+    parser.add_argument("--clock-offset-max", type=finite(lo=0.0, hi=10.0), default=0.0, metavar="S",
+                        help="how far the controller's clock (the commands' stamps) may be from this "
+                             "plant's: a moving command older on arrival than the mission's "
+                             "safety.lag_s plus this is not taken (default 0: one machine, or the "
+                             "simulated clock; across machines, what your clock sync guarantees)")
     parser.add_argument("--latency-out", default=None, metavar="FILE",
                         help="on exit, write pose-to-command latencies (wall time only) as JSON")
     if backend is not None:
@@ -259,7 +265,8 @@ def serve(svc: Service, scenario: Scenario, factory: Callable[..., Any], options
     driver_options = DriverOptions(sim_time=sim_time, speedup=options.speedup, lockstep=options.lockstep,
                                    lockstep_timeout_s=options.lockstep_timeout_s, tick_wait_s=options.tick_wait_s,
                                    start_paused=options.start_paused, silence=silence, follow_clock=follow,
-                                   stamp_tolerance_s=options.stamp_tolerance_s)
+                                   stamp_tolerance_s=options.stamp_tolerance_s,
+                                   clock_offset_s=options.clock_offset_s)
     try:
         driver = Driver(svc, scenario, backend, driver_options, latency=latency,
                         pose_form=options.pose_form or getattr(backend, "pose_form", "batch"),

@@ -17,11 +17,13 @@ vehicles; :class:`PlantPort` does everything else:
   a command lapses ``command_timeout_s`` after it was *received*, on the plant's clock (the
   simulated time it publishes under ``--sim-time``, wall time otherwise), as ArduPilot's
   GUID_TIMEOUT counts. A lapsed, missing or holding command reaches the backend as zero velocity.
-  A command that is already older than the timeout when it arrives (a controller whose tick took
-  seconds, a link that held it back) is never taken: it was computed for where the vehicles were
-  then (counted as ``too old``; a hold is still believed). Its age is judged on the plant's clock
+  A moving command that arrives later than the safety layer's lag after its stamp
+  (``safety.lag_s`` of the mission: a controller whose tick was late, a link that held it back)
+  is never taken (counted as ``too old``; a hold is still believed): the layer certified it to
+  act within that lag, from where the vehicles were then. Its age is judged on the plant's clock
   against ``stamp_ns``: exactly where the plant's clock is the one the stamps are in (the
-  simulated time it publishes), else with the stamp tolerance for the clocks' offset.
+  simulated time it publishes, or the wall clock of one machine), else plus
+  ``--clock-offset-max``, the bound on the clocks' offset across machines.
 """
 
 from __future__ import annotations
@@ -72,9 +74,13 @@ class PlantPort:
                  now_ns: Callable[[], int], command_timeout_s: float, v_max_m_s: float, w_max_rad_s: float,
                  pose_form: str = "batch", latency: LatencyLog | None = None,
                  clock_rate: Callable[[], float] = lambda: 1.0, stamp_tolerance_s: float | None = None,
-                 own_clock: bool = False) -> None:
-        """``own_clock``: the commands are stamped in ``now_ns``'s clock itself (the simulated
-        time this plant publishes), so their age at arrival needs no allowance for clock offset."""
+                 own_clock: bool = False, deadline_s: float | None = None, clock_offset_s: float = 0.0) -> None:
+        """``deadline_s``: the oldest a moving command may be on arrival (the safety layer's lag;
+        None: the timeout). ``clock_offset_s``: how far the commands' clock may be from
+        ``now_ns``'s (0 on one machine), added to it unless ``own_clock``: the commands are
+        stamped in ``now_ns``'s clock itself (the simulated time this plant publishes)."""
+        if not (clock_offset_s >= 0.0 and (deadline_s is None or deadline_s >= 0.0)):
+            raise ValueError(f"deadline_s = {deadline_s}, clock_offset_s = {clock_offset_s}: each must be >= 0")
         if pose_form not in POSE_FORMS:
             raise ValueError(f"pose form {pose_form!r}: one of {', '.join(POSE_FORMS)}")
         self.svc, self.ids = svc, tuple(ids)
@@ -89,9 +95,10 @@ class PlantPort:
                                    **tolerance)
         timeout_ns = round(command_timeout_s * 1e9)
         # On its own clock a command's age is exact; otherwise allow the clocks' offset.
-        slack_ns = 0 if own_clock else round(self.inputs.clock_tolerance_s() * 1e9)
+        self.clock_offset_s = 0.0 if own_clock else float(clock_offset_s)
+        self.deadline_s = command_timeout_s if deadline_s is None else float(deadline_s)
         self.hold = CommandHold(n, v_max_m_s=v_max_m_s, w_max_rad_s=w_max_rad_s, timeout_ns=timeout_ns,
-                                max_age_ns=timeout_ns + slack_ns)
+                                max_age_ns=round((self.deadline_s + self.clock_offset_s) * 1e9))
         self._pose_pubs = ([svc.publisher(svc.keys.plant_pose(v), Pose) for v in self.ids]
                            if pose_form in ("vehicle", "both") else [])
         self._batch_pub = svc.publisher(svc.keys.plant_poses, PoseBatch) if pose_form in ("batch", "both") else None
@@ -103,15 +110,17 @@ class PlantPort:
     def for_mission(cls, svc: Service, scenario: Any, ids: tuple[str, ...], *, now_ns: Callable[[], int],
                     pose_form: str = "batch", command_timeout_s: float | None = None,
                     latency: LatencyLog | None = None, clock_rate: Callable[[], float] = lambda: 1.0,
-                    stamp_tolerance_s: float | None = None, own_clock: bool = False) -> PlantPort:
+                    stamp_tolerance_s: float | None = None, own_clock: bool = False,
+                    clock_offset_s: float = 0.0) -> PlantPort:
         """The port of vehicles ``ids`` of ``scenario``'s mission: its vehicles and limits, its
-        ``live.command_timeout_s`` unless ``command_timeout_s`` is given, the service's
-        ``--stamp-tolerance`` (None: the default)."""
+        ``live.command_timeout_s`` unless ``command_timeout_s`` is given, its ``safety.lag_s`` as
+        the commands' deadline, the service's ``--stamp-tolerance`` (None: the default)."""
         g = scenario.geometry
         timeout = scenario.live.command_timeout_s if command_timeout_s is None else command_timeout_s
         return cls(svc, scenario.vehicle_ids, ids, now_ns=now_ns, command_timeout_s=timeout, v_max_m_s=g.v_max,
                    w_max_rad_s=g.w_max, pose_form=pose_form, latency=latency, clock_rate=clock_rate,
-                   stamp_tolerance_s=stamp_tolerance_s, own_clock=own_clock)
+                   stamp_tolerance_s=stamp_tolerance_s, own_clock=own_clock, deadline_s=scenario.safety.lag_s,
+                   clock_offset_s=clock_offset_s)
 
     @property
     def clamped(self) -> int:
@@ -126,7 +135,8 @@ class PlantPort:
     # -- commands in ---------------------------------------------------------------------------
     def _too_old(self, kind: str, rx_ns: int, stamp_ns: int, detail: str) -> None:
         self.svc.rejects.add(f"{kind}: too old", f"{detail}: stamp_ns {stamp_ns} is {(rx_ns - stamp_ns) * 1e-9:.3f} s "
-                             f"old on arrival (more than {self.hold.max_age_ns * 1e-9:.3f} s)")
+                             f"old on arrival (more than {self.hold.max_age_ns * 1e-9:.3f} s: the safety layer's "
+                             f"lag {self.deadline_s:.3f} s + the clocks' offset bound {self.clock_offset_s:.3f} s)")
 
     def _hold_batch(self, j: np.ndarray, v: np.ndarray, w: np.ndarray, hold: np.ndarray, stamp_ns: int,
                     seq: int = -1) -> None:
@@ -207,7 +217,7 @@ class PlantPort:
         """The commands in force at ``now_ns`` (default: the plant clock now)."""
         now = self.now_ns() if now_ns is None else now_ns
         with self.cond:
-            return CommandSet(*self.hold.in_force(now))
+            return CommandSet(*self.hold.in_force(now), fresh=self.hold.fresh(now))
 
     def wait_commands(self, tick_ns: int, timeout_s: float, stop: threading.Event) -> bool:
         """Wait (at most ``timeout_s`` wall s) until every vehicle holds a command stamped at

@@ -61,6 +61,7 @@ class DriverOptions:
     follow_clock: bool = False    # a backend in its own time under simulated time another plant
     #                               owns (the MAVLink bridge with --sim-time): the port's clock is it
     stamp_tolerance_s: float | None = None  # --stamp-tolerance (None: the port's default)
+    clock_offset_s: float = 0.0   # --clock-offset-max: the commands' clock to this one's, across machines
 
 
 class _OwnSimTime:
@@ -133,7 +134,8 @@ class Driver:
                                           pose_form=pose_form, command_timeout_s=command_timeout_s,
                                           latency=latency, clock_rate=self.clock_rate,
                                           stamp_tolerance_s=options.stamp_tolerance_s,
-                                          own_clock=self.sim_time and not options.follow_clock)
+                                          own_clock=self.sim_time and not options.follow_clock,
+                                          clock_offset_s=options.clock_offset_s)
 
     # -- set-up --------------------------------------------------------------------------------
     def resume(self, poses: list[Pose]) -> None:

@@ -200,15 +200,18 @@ def test_a_replay_onto_a_live_run_changes_nothing_and_report_agrees(run_a, tmp_p
         rec = subprocess.Popen([*CLI, "record", "--out", str(tmp_path / "c.mcap"), "--prefix", up.prefix,
                                 "--connect", up.endpoint], cwd=ROOT, stdout=subprocess.DEVNULL,
                                stderr=subprocess.DEVNULL)
+        # The recording of run A, with its own (same-scenario) mission, onto this run's keys; begun
+        # beside the late recorder, not after it: both start for seconds on a loaded machine, and
+        # the run must outlast them (CI once saw it end first).
+        replay = subprocess.Popen([*CLI, "replay", str(run_a["mcap"]), "--prefix", up.prefix, "--connect",
+                                   up.endpoint, "--start", "10", "--end", "15", "--sync-timeout", "0"], cwd=ROOT,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         wait_for(lambda: (tmp_path / "c.mcap").exists() or rec.poll() is not None, 60, "the late recorder")
         assert rec.poll() is None and up.proc.poll() is None, \
             f"the run ended before the late recorder began\n{up.stderr()}"
-        # The recording of run A, with its own (same-scenario) mission, onto this run's keys.
-        replay = subprocess.Popen([*CLI, "replay", str(run_a["mcap"]), "--prefix", up.prefix, "--connect",
-                                   up.endpoint, "--start", "10", "--end", "18", "--sync-timeout", "0"], cwd=ROOT,
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         assert replay.wait(120) == 0
-        assert up.proc.poll() is None, f"the run ended before the replay did\n{up.stderr()}"
+        assert up.proc.poll() is None, \
+            f"the run ended before the replay did (mission time {up.elapsed():.1f} s)\n{up.stderr()}"
         up.wait_elapsed(up.elapsed() + 3.0, still_running=False)
         rec.send_signal(signal.SIGINT)
         rec.wait(30)

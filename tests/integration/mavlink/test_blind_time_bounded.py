@@ -90,7 +90,7 @@ def test_a_cut_link_leaves_each_rover_blind_for_command_timeout_only(bus):
             assert bus.stop("controller") == 0
             # an orderly stop: zero targets, GUID_TIMEOUT back to what the rovers had, close
             assert bus.stop("bridge") == 0
-            log = bus.log("bridge")
+            log = (bus.log_dir / "bridge.log").read_text(errors="replace")  # whole: the summaries are long
             assert log.count("GUID_TIMEOUT restored to 3 s (confirmed 3 s)") == len(ids), log[-3000:]
         finally:
             for r in radios:

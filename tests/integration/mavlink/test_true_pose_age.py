@@ -56,3 +56,9 @@ def test_pose_age_is_the_link_delay_and_a_slow_link_holds_the_swarm(bus, delay_m
         else:
             assert not last.stale
             assert any(not m.hold and abs(m.v_m_s) > 0.05 for m in late)
+            # the rovers get their targets the link's delay later: the layer's lag includes it
+            lags = [float(line.rsplit("assumes a lag of ", 1)[1].split()[0])
+                    for line in (bus.log_dir / "controller.log").read_text().splitlines()
+                    if "assumes a lag of" in line]
+            wanted = scenario.safety.lag_s + delay_ms * 1e-3
+            assert lags and wanted - 0.01 <= max(lags) <= wanted + 0.15, f"the layer's lag: {lags}"

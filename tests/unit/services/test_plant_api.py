@@ -48,7 +48,7 @@ def test_command_hold_newer_than_clamp_timeout_and_hold():
     with pytest.raises(ValueError, match="timeout_ns"):
         CommandHold(1, v_max_m_s=1.0, w_max_rad_s=1.0, timeout_ns=0)
     with pytest.raises(ValueError, match="max_age_ns"):
-        CommandHold(1, v_max_m_s=1.0, w_max_rad_s=1.0, timeout_ns=500, max_age_ns=400)
+        CommandHold(1, v_max_m_s=1.0, w_max_rad_s=1.0, timeout_ns=500, max_age_ns=-1)
 
 
 def test_a_command_older_than_max_age_on_arrival_is_not_taken_but_a_hold_is():
@@ -59,6 +59,21 @@ def test_a_command_older_than_max_age_on_arrival_is_not_taken_but_a_hold_is():
     # a batch 2 s old: the moving command is not taken, the hold is (stopping is always believed)
     hold.take(np.array([0, 1]), np.array([0.9, 0.0]), np.zeros(2), np.array([False, True]), 2000, 4000)
     assert hold.stamp_ns.tolist() == [1000, 2000] and hold.in_force(4000)[2].tolist() == [TIMED_OUT, HOLDING]
+
+
+def test_a_command_is_fresh_only_within_max_age_of_its_stamp_a_hold_always():
+    """The safety layer's deadline (max_age_ns, its lag) shorter than the timeout: a command past
+    it is not taken, one taken is in force until the timeout but fresh (may be re-sent to a rover
+    that keeps a target on its own) only until its stamp + max age."""
+    hold = CommandHold(2, v_max_m_s=1.0, w_max_rad_s=2.0, timeout_ns=500, max_age_ns=100)
+    assert hold.take_one(0, 0.5, 0.0, False, 1000, 1101) is None  # 101 old: past the deadline
+    assert hold.take_one(0, 0.5, 0.0, False, 1000, 1040) is False
+    assert hold.take_one(1, 0.0, 0.0, True, 1000, 1900) is False  # a hold: always believed
+    assert hold.fresh(1100).tolist() == [True, True] and hold.fresh(1101).tolist() == [False, True]
+    v, _, state = hold.in_force(1540)
+    assert state.tolist() == [DRIVING, HOLDING] and v[0] == 0.5  # in force until rx + timeout
+    assert hold.in_force(1541)[2][0] == TIMED_OUT
+    assert not CommandHold(1, v_max_m_s=1.0, w_max_rad_s=1.0, timeout_ns=500).fresh(0)[0]  # none yet
 
 
 def test_scalar_and_array_paths_agree():

@@ -14,10 +14,11 @@ from services.plant.port import (
 MISSION_IDS = ("a", "b", "c", "d")
 
 
-def make_port(ids=("b", "c"), pose_form="both", now=None, own_clock=False):
+def make_port(ids=("b", "c"), pose_form="both", now=None, own_clock=False, deadline_s=None, clock_offset_s=0.0):
     svc, clock = FakeService(), now if now is not None else [0]
     port = PlantPort(svc, MISSION_IDS, ids, now_ns=lambda: clock[0], command_timeout_s=0.5, v_max_m_s=1.0,
-                     w_max_rad_s=2.0, pose_form=pose_form, own_clock=own_clock)
+                     w_max_rad_s=2.0, pose_form=pose_form, own_clock=own_clock, deadline_s=deadline_s,
+                     clock_offset_s=clock_offset_s)
     return svc, port, clock
 
 
@@ -27,11 +28,11 @@ def command(vid: str, stamp_ns: int, v: float = 0.5, w: float = 0.1, hold: bool 
 
 
 def test_command_timeout_counts_from_receipt_on_the_plant_clock():
-    svc, port, clock = make_port()
+    svc, port, clock = make_port(deadline_s=0.1, clock_offset_s=1.2)
     assert port.commands().state.tolist() == [NO_COMMAND, NO_COMMAND]
     clock[0] = 10_000_000_000
-    # stamped 1.2 s before by another machine's clock (within the timeout and the clocks' tolerance
-    # of 1 s): receipt, not the stamp, starts the timeout
+    # stamped 1.2 s before by another machine's clock (within the layer's lag and the clocks'
+    # offset bound of 1.2 s): receipt, not the stamp, starts the timeout
     port._on_command(command("b", stamp_ns=clock[0] - 1_200_000_000), svc.keys.command("b"), 0)
     c = port.commands(clock[0] + 499_000_000)
     assert c.state.tolist() == [DRIVING, NO_COMMAND] and c.v_m_s.tolist() == [0.5, 0.0]
@@ -40,13 +41,15 @@ def test_command_timeout_counts_from_receipt_on_the_plant_clock():
     assert c.reason(0) == "command timeout" and c.reason(1) == "no command"
 
 
-@pytest.mark.parametrize("own_clock, max_age_s", [(False, 1.5), (True, 0.5)])
-def test_a_command_older_than_the_timeout_on_arrival_is_not_taken(own_clock, max_age_s):
-    """Computed for where the vehicles were long ago (a tick that took seconds, a link that held it
-    back): driving on it for another timeout would be driving blind. On the plant's own clock (the
-    simulated time it publishes) the age is exact; on another machine's, the stamp tolerance is
-    allowed for the clocks' offset. A hold that old is still believed."""
-    svc, port, clock = make_port(own_clock=own_clock)
+@pytest.mark.parametrize("own_clock, clock_offset_s, max_age_s", [(False, 0.0, 0.1), (False, 0.3, 0.4),
+                                                                    (True, 0.3, 0.1)])
+def test_a_command_later_than_the_safety_layers_lag_is_not_taken(own_clock, clock_offset_s, max_age_s):
+    """The layer certified the command to act within its lag (0.1 s) of the stamp, from where the
+    vehicles were then (a tick that was late, a link that held it back): taken later, it would
+    start from a state the layer never checked. On the plant's own clock (the simulated time it
+    publishes) the age is exact; on another machine's, the bound on the clocks' offset is
+    allowed. A hold that old is still believed."""
+    svc, port, clock = make_port(own_clock=own_clock, deadline_s=0.1, clock_offset_s=clock_offset_s)
     clock[0] = 20_000_000_000
     old = clock[0] - round((max_age_s + 0.01) * 1e9)
     port._on_command(command("b", stamp_ns=old), svc.keys.command("b"), 0)
@@ -63,6 +66,11 @@ def test_a_command_older_than_the_timeout_on_arrival_is_not_taken(own_clock, max
     fresh = clock[0] - round((max_age_s - 0.01) * 1e9)
     port._on_command(command("b", stamp_ns=fresh), svc.keys.command("b"), 0)
     assert port.commands().state.tolist() == [DRIVING, HOLDING]
+    assert port.commands().fresh.tolist() == [True, True]
+    assert "the safety layer's lag 0.100 s" in svc.rejects._last_detail
+    # in force until the timeout from receipt, but fresh only until stamp + lag (+ offset bound)
+    later = port.commands(clock[0] + 20_000_000)
+    assert later.state.tolist() == [DRIVING, HOLDING] and later.fresh.tolist() == [False, True]
 
 
 def test_clamp_hold_late_duplicates_and_vehicles_served_elsewhere():
