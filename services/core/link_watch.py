@@ -80,3 +80,36 @@ class LinkWatch:
             if not self._bad:
                 return []
             return sorted((vid, why) for vid, (t, why) in self._bad.items() if now_ns - t <= self.max_age_ns)
+
+
+class LinkDelay:
+    """How late each rover's poses arrive now: the largest arrival lag (receipt minus stamp, ns)
+    of its poses over the last one to two ``window_ns`` (two buckets, so an old spike ages out).
+
+    A bridge stamps a pose with the autopilot's own time (TIMESYNC), so the lag is the rover ->
+    bridge delay plus the hop to us: an upper bound on how late the rover gets the targets the
+    bridge sends it, if the link is symmetric, as TIMESYNC itself assumes. Unlike the TIMESYNC
+    round trip the mapping rests on (the best one seen), it follows a link that slows down."""
+
+    def __init__(self, n: int, window_ns: int = 1_000_000_000) -> None:
+        self.window_ns = int(window_ns)
+        self._bucket = [-1] * n          # index of each vehicle's current bucket (time // window)
+        self._now_max = [0] * n          # the largest lag in it
+        self._before_max = [0] * n       # ... and in the bucket before it
+        self._lock = threading.Lock()
+
+    def add(self, i: int, lag_ns: int, now_ns: int) -> None:
+        b = now_ns // self.window_ns
+        with self._lock:
+            if b != self._bucket[i]:
+                self._before_max[i] = self._now_max[i] if b == self._bucket[i] + 1 else 0
+                self._bucket[i], self._now_max[i] = b, 0
+            self._now_max[i] = max(self._now_max[i], lag_ns)
+
+    def recent_s(self, i: int, now_ns: int) -> float:
+        """The largest lag of vehicle ``i``'s poses in its current and previous window (s; 0: none)."""
+        b = now_ns // self.window_ns
+        with self._lock:
+            if b == self._bucket[i]:
+                return max(self._now_max[i], self._before_max[i]) / 1e9
+            return self._now_max[i] / 1e9 if b == self._bucket[i] + 1 else 0.0

@@ -56,7 +56,7 @@ from services.core.roles import PLANT_SERVICES
 from services.core.service import EXIT_FAILED, EXIT_OK, Service, ServiceOptions, SimClock, TickTimer, add_common_args
 from services.core.timing import SlackCollector, raise_thread_priority
 from services.core.link_watch import (
-    LINK_OWNER_SERVICE, LINK_REPORT_MAX_AGE_S, LinkOwners, LinkWatch, not_controlled_reason,
+    LINK_OWNER_SERVICE, LINK_REPORT_MAX_AGE_S, LinkDelay, LinkOwners, LinkWatch, not_controlled_reason,
 )
 from services.core.vehicle_input import (
     CONFLICT, NEWER, ORDER_REASONS, SAME_AGAIN, count_order, order_code, order_codes, taken,
@@ -65,6 +65,7 @@ from services.core.vehicle_input import (
 # The layer's lag is raised for a rover link's delay only by more than this (s): the round trip
 # moves by a few ms between TIMESYNC exchanges, and each raise is logged.
 LAG_STEP_S = 0.005
+LAG_LOWER_S = 0.05  # ... and lowered only by more than this (a link that got faster again)
 # How long a starting controller waits for the mission's status to learn the subsystem reached.
 RESUME_WAIT_S = 2.0
 # Simulated time: how long (wall s) a tick waits for a vehicle whose pose was fresh at the last
@@ -303,6 +304,8 @@ class ControllerNode:
         self.v_max, self.w_max = scenario.geometry.v_max, scenario.geometry.w_max
         self.safety = self._make_safety(scenario, options) if options.safety_filter else None
         self.scenario_lag_s = scenario.safety.lag_s  # the layer's lag before any link delay is learnt
+        self._one_way_s: dict[str, float] = {}  # each rover link's delay to the rover, as last estimated
+        self.link_delay = LinkDelay(len(scenario.vehicle_ids))
         self.poses = PoseTable(self.ids)
         self.inputs = svc.vehicle_input(self.ids)
         self.invalid_outputs = 0
@@ -365,6 +368,9 @@ class ControllerNode:
             code = self.poses.update(pose)
             if code in (NEWER, SAME_AGAIN):
                 self.lag.add(rx_ns - pose.stamp_ns)
+                if not relayed:  # a relayed pose's lag is the mission's injected delay, not a link's
+                    now = self.svc.clock.now_ns()  # the stamps' clock (rx_ns is wall time)
+                    self.link_delay.add(self.poses.index[pose.vehicle_id], now - pose.stamp_ns, now)
             elif code in ORDER_REASONS:
                 self.svc.rejects.add(f"Pose: {ORDER_REASONS[code]}", f"{key}: stamp_ns {pose.stamp_ns}, seq {pose.seq}")
 
@@ -431,22 +437,26 @@ class ControllerNode:
                 self.svc.log.info("%s under control again", msg.vehicle_id)
         if self.safety is not None and msg.guid_timeout_s > self.safety.limits.blind_s:
             self._longer_blind_time(self.safety, msg.vehicle_id, msg.guid_timeout_s)
-        if self.safety is not None and msg.timesync_rtt_s > 0.0:
-            self._link_lag(self.safety, msg.vehicle_id, 0.5 * msg.timesync_rtt_s)
+        if self.safety is not None and msg.pose_time == "timesync":
+            recent = self.link_delay.recent_s(self.poses.index[msg.vehicle_id], self.svc.clock.now_ns())
+            self._link_lag(self.safety, msg.vehicle_id, max(0.5 * msg.timesync_rtt_s, recent))
 
     def _link_lag(self, layer: SafetyFilter, vehicle_id: str, one_way_s: float) -> None:
-        """A rover's link delays its targets by about half the TIMESYNC round trip (the bridge
-        sends a command only within ``safety.lag_s`` of its stamp; the rover gets it that much
-        later): from the next tick the layer's lag is the scenario's plus the longest such delay."""
-        wanted = self.scenario_lag_s + min(one_way_s, self.pose_timeout_ns * 1e-9)
+        """A rover's link delays the targets the bridge sends it (the bridge sends a command only
+        within ``safety.lag_s`` of its stamp; the rover gets it that much later): by about half
+        the TIMESYNC round trip, or as late as its poses now arrive if that is more (a link that
+        slowed down). From the next tick the layer's lag is the scenario's plus the longest such
+        delay of any rover; raised at once, lowered only once it is clearly less."""
+        self._one_way_s[vehicle_id] = one_way_s
+        wanted = self.scenario_lag_s + min(max(self._one_way_s.values()), self.pose_timeout_ns * 1e-9)
         with self._lock:
             limits = layer.limits
-            if wanted <= limits.lag_s + LAG_STEP_S:
+            if limits.lag_s - LAG_LOWER_S <= wanted <= limits.lag_s + LAG_STEP_S:
                 return
             layer.limits = replace(limits, lag_s=wanted)
-        self.svc.log.warning("safety layer: %s's link delays its targets about %.3f s (half its TIMESYNC "
-                             "round trip); the layer now assumes a lag of %.3f s (was %.3f s)", vehicle_id,
-                             one_way_s, wanted, limits.lag_s)
+        self.svc.log.warning("safety layer: %s's link delays its targets about %.3f s (the TIMESYNC round "
+                             "trip, its poses' arrival); the layer now assumes a lag of %.3f s (was %.3f s)",
+                             vehicle_id, one_way_s, wanted, limits.lag_s)
 
     def _longer_blind_time(self, layer: SafetyFilter, vehicle_id: str, seconds: float) -> None:
         """A vehicle keeps its last target longer than the layer assumed (its GUID_TIMEOUT, as
