@@ -582,7 +582,8 @@ class VehicleLink:
                 why = "bridge loop stalled"
             else:
                 why = st.cmd_why
-            if not why and not (st.cmd_fresh and now - st.cmd_applied <= FRESH_APPLIED_S):
+            applied = st.cmd_applied if st.cmd_applied is not None else -math.inf
+            if not why and not (st.cmd_fresh and now - applied <= FRESH_APPLIED_S):
                 # Re-sent now, the target would keep the rover driving for another GUID_TIMEOUT,
                 # past what the safety layer certified: let the rover's own timeout run instead.
                 st.not_resent += 1
