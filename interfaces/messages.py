@@ -192,13 +192,17 @@ class Command(Message):
 
 
 # Per-vehicle tuples for up to MAX_VEHICLES vehicles (about 10 bytes per vehicle each).
-# Version 2: the safety layer's fields.
-@message("ControllerStatus", version=2, max_payload=BATCH_MAX_PAYLOAD)
+# Version 2: the safety layer's fields. Version 3: the lag it assumed (raised live for rover links).
+@message("ControllerStatus", version=3, max_payload=BATCH_MAX_PAYLOAD)
 class ControllerStatus(Message):
     """Per-tick summary published by the controller."""
 
-    UPGRADES: ClassVar[dict[int, Any]] = {1: lambda m: m.update(  # recorded before the layer
-        safety_filter=False, safety_modified=[], safety_braking=[], safety_exposed=[], interventions=[])}
+    UPGRADES: ClassVar[dict[int, Any]] = {
+        1: lambda m: m.update(  # recorded before the layer
+            safety_filter=False, safety_modified=[], safety_braking=[], safety_exposed=[], interventions=[],
+            safety_lag_s=-1.0),
+        2: lambda m: m.update(safety_lag_s=-1.0),  # recorded before the layer's lag was reported
+    }
 
     seq: int = _seq()
     stamp_ns: int = _stamp()
@@ -238,6 +242,10 @@ class ControllerStatus(Message):
         "Ticks at which the safety layer changed each vehicle's command so far (modified or "
         "braking), in mission order; empty without the layer.", lo=0, hi=UINT64_MAX,
         max_items=MAX_VEHICLES, default=())
+    safety_lag_s: float = spec(
+        "The lag the safety layer assumed at this tick, s: the scenario's safety.lag_s plus the "
+        "slowest rover link's delay as learnt live; -1 without the layer (or recorded before "
+        "version 3).", lo=-1.0, hi=20.0, default=-1.0)
 
     def check(self) -> str | None:
         if self.subsystem > self.n_subsystems:

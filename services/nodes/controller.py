@@ -306,6 +306,7 @@ class ControllerNode:
         self.scenario_lag_s = scenario.safety.lag_s  # the layer's lag before any link delay is learnt
         self._one_way_s: dict[str, float] = {}  # each rover link's delay to the rover, as last estimated
         self.link_delay = LinkDelay(len(scenario.vehicle_ids))
+        self._tick_lag_s = scenario.safety.lag_s  # the lag the last tick's layer assumed
         self.poses = PoseTable(self.ids)
         self.inputs = svc.vehicle_input(self.ids)
         self.invalid_outputs = 0
@@ -648,6 +649,7 @@ class ControllerNode:
                   theta: np.ndarray, age_ns: np.ndarray, v_app: np.ndarray,
                   w_app: np.ndarray) -> SafetyResult:
         with self._lock:
+            self._tick_lag_s = layer.limits.lag_s  # what this tick assumed (a link raises it live)
             out = layer.apply(now_ns * 1e-9, xy, theta, res.v, res.w, res.hold, v_app, w_app,
                               layer_ages_s(age_ns))
         if out.braking.any():
@@ -722,9 +724,9 @@ class ControllerNode:
     def _safety_fields(self, safe: SafetyResult | None) -> dict:
         if safe is None or self.safety is None:
             return dict(safety_filter=False, safety_modified=(), safety_braking=(), safety_exposed=(),
-                        interventions=())
+                        interventions=(), safety_lag_s=-1.0)
         ids = self.ids
-        return dict(safety_filter=True,
+        return dict(safety_filter=True, safety_lag_s=float(self._tick_lag_s),
                     safety_modified=tuple(ids[i] for i in np.nonzero(safe.modified)[0]),
                     safety_braking=tuple(ids[i] for i in np.nonzero(safe.braking)[0]),
                     safety_exposed=tuple(ids[i] for i in np.nonzero(safe.exposed > 0)[0]),

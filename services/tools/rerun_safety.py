@@ -10,7 +10,9 @@ is not the law's: counted, not compared (``services.tools.rerun``). A controller
 from its first tick anyway).
 
 Its limits: the recorded scenario's ``[safety]`` section (``--set safety.lag_s=...`` changes
-them); the blind time ``live.command_timeout_s`` or ``--command-timeout S`` (what the live
+them), with the link delay each recorded tick says its layer added to the lag
+(``ControllerStatus.safety_lag_s``, v3, above the least recorded one: the controller starts at
+its scenario's); the blind time ``live.command_timeout_s`` or ``--command-timeout S`` (what the live
 controller was given, if anything: a recording does not hold command-line options), raised, as
 the controller raises it, by every recorded LinkHealth whose ``guid_timeout_s`` is longer, before
 the first tick recorded after it; the controller rate of the recorded ticks (their instants).
@@ -41,6 +43,9 @@ class RecordedSafety:
     first: bool | None = None               # the first status's setting
     # tick -> (modified ids, braking ids), for the ticks at which the layer changed a command
     changed: dict[int, tuple[frozenset[str], frozenset[str]]] = field(default_factory=dict)
+    # tick -> the lag the layer assumed (v3 statuses: raised live for a rover link's delay)
+    lag_s: dict[int, float] = field(default_factory=dict)
+    base_lag_s: float = 0.0  # the least of them: the scenario's, before any link was learnt
 
 
 def recorded_safety(statuses: list[Any], mission_id: str) -> RecordedSafety:
@@ -56,6 +61,9 @@ def recorded_safety(statuses: list[Any], mission_id: str) -> RecordedSafety:
     for s in mine:
         if s.safety_modified or s.safety_braking:
             out.changed[int(s.tick)] = (frozenset(s.safety_modified), frozenset(s.safety_braking))
+        if s.safety_lag_s >= 0.0:
+            out.lag_s[int(s.tick)] = float(s.safety_lag_s)
+    out.base_lag_s = min(out.lag_s.values(), default=0.0)
     return out
 
 
@@ -104,18 +112,30 @@ class LayerRerun:
         self._links = sorted(((t, m) for t, m in links if m.vehicle_id in set(self.ids)), key=lambda x: x[0])
         self._k_link = 0
         self.blind_changes: list[str] = []
+        self.lag_changes: list[str] = []
         self.rec_counts = np.zeros(len(self.ids), dtype=np.int64)
         self.differ_ticks = 0
         self.first_difference: dict[str, Any] | None = None
 
     def before_tick(self, log_ns: int, tick: int) -> None:
-        """LinkHealth reports recorded before this tick: a longer GUID_TIMEOUT raises the blind time."""
+        """LinkHealth reports recorded before this tick: a longer GUID_TIMEOUT raises the blind time;
+        the lag the recorded tick says its layer assumed (a rover link's delay, learnt live from
+        receipt times a recording does not hold) is taken as it is."""
         while self._k_link < len(self._links) and self._links[self._k_link][0] < log_ns:
             msg = self._links[self._k_link][1]
             self._k_link += 1
             if msg.guid_timeout_s > self.layer.limits.blind_s:
                 self.layer.limits = replace(self.layer.limits, blind_s=float(msg.guid_timeout_s))
                 self.blind_changes.append(f"{msg.guid_timeout_s:g} s ({msg.vehicle_id})@{tick}")
+        recorded = self.recorded.lag_s.get(tick)
+        if recorded is None:
+            return
+        # the link's part on top of this re-run's own lag (a --set safety.lag_s=... still counts);
+        # the controller starts at its scenario's lag, the least one recorded
+        lag = self.initial.lag_s + recorded - self.recorded.base_lag_s
+        if abs(lag - self.layer.limits.lag_s) > 1e-12:
+            self.layer.limits = replace(self.layer.limits, lag_s=lag)
+            self.lag_changes.append(f"{lag:g} s@{tick}")
 
     def apply(self, tick: int, now_ns: int, res: TickResult, xy: np.ndarray, theta: np.ndarray,
               stamp_ns: np.ndarray, v_app: np.ndarray, w_app: np.ndarray) -> TickResult:
@@ -150,6 +170,7 @@ class LayerRerun:
                        "turn_accel_rad_s2": lim.turn_accel_rad_s2, "lag_s": lim.lag_s,
                        "blind_s": lim.blind_s},
             "blind_time_raised": self.blind_changes,
+            "lag_as_recorded": self.lag_changes[:50],
             "interventions": {vid: {"recorded": int(self.rec_counts[i]), "rerun": int(rerun[i])}
                               for i, vid in enumerate(self.ids)},
             "interventions_recorded": int(self.rec_counts.sum()),

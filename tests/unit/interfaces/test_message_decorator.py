@@ -21,8 +21,8 @@ def test_every_declared_message_is_listed_once_in_declaration_order() -> None:
     assert list(MESSAGE_TYPES) == declared and len(MESSAGE_TYPES) == 14
     assert set(MESSAGE_TYPES_BY_NAME) == {cls.TYPE_NAME for cls in MESSAGE_TYPES}
     # fields added later: issue 19 (LinkHealth; the safety layer's in ControllerStatus and
-    # MissionOutcome), issue 20 (a sender's instance, a mission id, progress)
-    versions = {"Clock": 2, "Health": 2, "Impairment": 2, "LinkHealth": 3, "ControllerStatus": 2,
+    # MissionOutcome; the lag it assumed, in ControllerStatus), issue 20 (a sender's instance, a mission id, progress)
+    versions = {"Clock": 2, "Health": 2, "Impairment": 2, "LinkHealth": 3, "ControllerStatus": 3,
                 "MissionOutcome": 2}
     assert all(cls.TYPE_NAME == cls.__name__ and cls.SCHEMA_VERSION == versions.get(cls.__name__, 1)
                for cls in MESSAGE_TYPES)

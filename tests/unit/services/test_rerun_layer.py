@@ -40,7 +40,8 @@ def _scenario():
     return scenario_from_dict(data)
 
 
-def write_recording(path: Path, *, layer_on: bool, guid_timeout_s: float | None = None) -> dict:
+def write_recording(path: Path, *, layer_on: bool, guid_timeout_s: float | None = None,
+                    link_lag_s: float | None = None, report_lag: bool = True) -> dict:
     """A live run as the controller computes it, recorded; returns what the 'live' layer did."""
     scenario = _scenario()
     ids, g = scenario.vehicle_ids, scenario.geometry
@@ -76,6 +77,9 @@ def write_recording(path: Path, *, layer_on: bool, guid_timeout_s: float | None 
                                   rearm_after_reboot=False)
                 with_rec.write(keys.link("ugv1"), encode(link), now_ns - 2_000_000)
                 layer.limits = replace(layer.limits, blind_s=guid_timeout_s)
+            if link_lag_s is not None and j == 40:  # as the controller learns a rover link's delay
+                layer.limits = replace(layer.limits, lag_s=scenario.safety.lag_s + link_lag_s)
+            tick_lag_s = layer.limits.lag_s if layer is not None and report_lag else -1.0
             xy, theta = state[:, :2].copy(), state[:, 2].copy()
             res, _ = sanitise(ctrl.tick((now_ns - T0_NS) * 1e-9, xy, theta, np.ones(len(ids), bool)),
                               g.v_max, g.w_max)
@@ -99,7 +103,7 @@ def write_recording(path: Path, *, layer_on: bool, guid_timeout_s: float | None 
                 safety_filter=layer_on,
                 safety_modified=tuple(ids[i] for i in np.flatnonzero(safe.modified)) if safe else (),
                 safety_braking=tuple(ids[i] for i in np.flatnonzero(safe.braking)) if safe else (),
-                interventions=tuple(layer.interventions.tolist()) if layer else ())
+                interventions=tuple(layer.interventions.tolist()) if layer else (), safety_lag_s=tick_lag_s)
             with_rec.write(keys.controller_status, encode(status), now_ns + 600_000)
             # the plant: the command acts at once (ideal actuators) until the next tick
             for _ in range(5):
@@ -180,3 +184,20 @@ def test_a_longer_guid_timeout_reported_by_a_bridge_raises_the_blind_time_as_liv
     assert code == rerun.EXIT_OK, capsys.readouterr().out
     assert rep["safety"]["blind_time_raised"] and rep["safety"]["blind_time_raised"][0].startswith("2 s (ugv1)@")
     assert rep["safety"]["limits"]["blind_s"] == pytest.approx(0.5)   # what it started with
+
+
+def test_the_lag_a_recorded_tick_assumed_is_the_lag_its_rerun_assumes(tmp_path, capsys):
+    """Live, the controller adds a rover link's delay to the layer's lag from receipt times a
+    recording does not hold; ControllerStatus.safety_lag_s (v3) carries it, and the re-run
+    follows it. Without it (a v2 status: -1) the same run's re-run would not agree."""
+    path = tmp_path / "lag.mcap"
+    live = write_recording(path, layer_on=True, link_lag_s=0.4)
+    code, rep = _rerun(path)
+    assert code == rerun.EXIT_OK, capsys.readouterr().out
+    assert rep["safety"]["ticks_interventions_differ"] == 0
+    assert rep["safety"]["interventions_rerun"] == live["changed"]
+    assert rep["safety"]["lag_as_recorded"][0].startswith("0.5 s@")
+    unreported = tmp_path / "lag_v2.mcap"
+    write_recording(unreported, layer_on=True, link_lag_s=0.4, report_lag=False)
+    _, rep = _rerun(unreported)
+    assert rep["safety"]["ticks_interventions_differ"] > 0 and not rep["safety"]["lag_as_recorded"]
