@@ -292,6 +292,8 @@ class MavlinkBackend:
         for link in self.links:
             link.thread.join(timeout=1.0)
             link.sender.join(timeout=1.0)
+            if link.setup_thread is not None:  # a link-up's PARAM_SET must not cross the restore's
+                link.setup_thread.join(timeout=1.0)
         for link in self.links:
             link.stop_vehicle()
         self._restore_guid_timeouts()

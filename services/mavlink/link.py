@@ -95,6 +95,7 @@ class _State:
     guid_timeout_ok: bool | None = None   # the value asked for is confirmed (None: not yet asked)
     guid_timeout_s: float = -1.0          # what the vehicle confirmed it has (-1: unknown)
     guid_original_s: float | None = None  # what it had before this bridge changed it
+    guid_set_sent: bool = False           # this bridge sent the vehicle a PARAM_SET of it (restore on exit)
     boot_ms: int | None = None            # the latest telemetry time_boot_ms
     reboots: int = 0
 
@@ -170,6 +171,7 @@ class VehicleLink:
         self.setup = VehicleSetup(self)
         self.thread = threading.Thread(target=self._rx_loop, name=f"bridge-{self.vid}-rx", daemon=True)
         self.sender = threading.Thread(target=self._tx_loop, name=f"bridge-{self.vid}-tx", daemon=True)
+        self.setup_thread: threading.Thread | None = None  # the latest link-up's (it waits for answers)
 
     def start(self) -> None:
         self.thread.start()
@@ -523,8 +525,9 @@ class VehicleLink:
         first = not self.setup_done
         self.setup_done = True
         # off the receive thread: these wait for answers that this thread delivers
-        threading.Thread(target=self.setup.run, args=(first,), name=f"bridge-{self.vid}-setup",
-                         daemon=True).start()
+        self.setup_thread = threading.Thread(target=self.setup.run, args=(first,), name=f"bridge-{self.vid}-setup",
+                                             daemon=True)
+        self.setup_thread.start()
 
     def _read_once(self, conn: Any, timeout_s: float) -> None:
         """Read and handle what the link has within timeout_s (only with the receive thread stopped)."""

@@ -108,7 +108,11 @@ class VehicleSetup:
             with self.lock:
                 self.st.guid_original_s = original
         sysid = self.st.sysid
+        with self.lock:
+            self.st.guid_set_sent = True  # from now on the vehicle may hold our value: restore it
         got = self._param_exchange(lambda: self.link._send(mv.param_set, sysid, GUID_TIMEOUT, value))
+        if self.stop.is_set() and got is None:
+            return False  # stopping: no answer is no news (the restore asks again)
         ok = got is not None and abs(got - value) < 1e-3
         with self.lock:
             self.st.guid_timeout_ok = ok
@@ -133,7 +137,9 @@ class VehicleSetup:
         it; True when an answer is awaited (:meth:`finish_restore`)."""
         st = self.st
         original, wanted = st.guid_original_s, self.guid_wanted()
-        if original is None or wanted is None or not st.guid_timeout_ok or abs(original - wanted) < 1e-6:
+        # Whether it was confirmed last does not matter: a bridge stopped while it re-sets the
+        # value at a link-up has still changed it (CI once saw it skip the restore, silently).
+        if original is None or wanted is None or not st.guid_set_sent or abs(original - wanted) < 1e-6:
             return False
         if self.link.conn is None or st.sysid is None:
             self.log.warning("%s: GUID_TIMEOUT left at %g s (was %g s): no link to restore it",

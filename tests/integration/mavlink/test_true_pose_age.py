@@ -63,4 +63,8 @@ def test_pose_age_is_the_link_delay_and_a_slow_link_holds_the_swarm(bus, delay_m
             wanted = scenario.safety.lag_s + delay_ms * 1e-3
             print(f"the layer's lag, as raised: {lags} s")
             # its poses' arrival carries the hop to the controller and a loaded machine's delays too
-            assert lags and wanted - 0.01 <= max(lags) <= wanted + 0.25, f"the layer's lag: {lags}"
+            # (a loaded run saw a spike to the cap, lowered again within 2 s): once near the delay,
+            # never beyond the pose timeout's worth
+            cap = scenario.safety.lag_s + scenario.live.pose_timeout_s
+            assert any(wanted - 0.01 <= lag <= wanted + 0.25 for lag in lags), f"the layer's lag: {lags}"
+            assert all(wanted - 0.01 <= lag <= cap + 1e-9 for lag in lags), f"the layer's lag: {lags}"
