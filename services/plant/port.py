@@ -48,6 +48,10 @@ from services.plant.api import (  # noqa: F401 (re-exported: backends written be
 )
 
 
+# Below this deadline (s) on a wall clock, the transit from the controller alone misses it.
+MIN_WALL_DEADLINE_S = 0.005
+
+
 def served_indices(mission_ids: tuple[str, ...], ids: tuple[str, ...]) -> np.ndarray:
     """For each mission vehicle, its index in ``ids`` (-1: served elsewhere). ``ids`` must be
     distinct mission vehicles (ValueError naming the first that is not)."""
@@ -99,6 +103,11 @@ class PlantPort:
         self.deadline_s = command_timeout_s if deadline_s is None else float(deadline_s)
         self.hold = CommandHold(n, v_max_m_s=v_max_m_s, w_max_rad_s=w_max_rad_s, timeout_ns=timeout_ns,
                                 max_age_ns=round((self.deadline_s + self.clock_offset_s) * 1e9))
+        if not own_clock and self.deadline_s + self.clock_offset_s < MIN_WALL_DEADLINE_S:
+            svc.log.warning("a moving command is taken only %.3f s after its stamp (safety.lag_s + "
+                            "--clock-offset-max): on a wall clock hardly any arrives that soon, so the "
+                            "vehicles will not move; set safety.lag_s to the real tick-to-actuator lag",
+                            self.deadline_s + self.clock_offset_s)
         self._pose_pubs = ([svc.publisher(svc.keys.plant_pose(v), Pose) for v in self.ids]
                            if pose_form in ("vehicle", "both") else [])
         self._batch_pub = svc.publisher(svc.keys.plant_poses, PoseBatch) if pose_form in ("batch", "both") else None

@@ -147,3 +147,15 @@ def test_a_per_vehicle_copy_behind_the_batch_is_neither_taken_nor_counted():
     port._on_command(command("b", stamp_ns=clock[0] + 1, v=0.2), svc.keys.command("b"), 0)
     port._on_command(command("b", stamp_ns=clock[0], v=0.3), svc.keys.command("b"), 0)  # same form, older
     assert svc.rejects.snapshot() == {"Command: stale": 1}
+
+
+def test_a_deadline_no_wall_clock_command_can_meet_is_said_at_start(caplog):
+    """safety.lag_s = 0 on a wall clock: every moving command would be refused as too old."""
+    with caplog.at_level("WARNING", logger="test"):
+        make_port(deadline_s=0.0)
+    assert "the vehicles will not move" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="test"):
+        make_port(deadline_s=0.0, own_clock=True)  # the simulated clock it publishes: exact
+        make_port(deadline_s=0.1)
+    assert "will not move" not in caplog.text
