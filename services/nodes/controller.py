@@ -448,9 +448,9 @@ class ControllerNode:
         the TIMESYNC round trip, or as late as its poses now arrive if that is more (a link that
         slowed down). From the next tick the layer's lag is the scenario's plus the longest such
         delay of any rover; raised at once, lowered only once it is clearly less."""
-        self._one_way_s[vehicle_id] = one_way_s
-        wanted = self.scenario_lag_s + min(max(self._one_way_s.values()), self.pose_timeout_ns * 1e-9)
-        with self._lock:
+        with self._lock:  # LinkHealth callbacks may run on several Zenoh threads
+            self._one_way_s[vehicle_id] = one_way_s
+            wanted = self.scenario_lag_s + min(max(self._one_way_s.values()), self.pose_timeout_ns * 1e-9)
             limits = layer.limits
             if limits.lag_s - LAG_LOWER_S <= wanted <= limits.lag_s + LAG_STEP_S:
                 return

@@ -222,11 +222,13 @@ class PlantPort:
             if used.size:  # the oldest pose of the tick: one figure per batch
                 self.latency.add(rx_ns - int(used.min()), rx_ns - batch.stamp_ns, batch=True)
 
-    def commands(self, now_ns: int | None = None) -> CommandSet:
-        """The commands in force at ``now_ns`` (default: the plant clock now)."""
+    def commands(self, now_ns: int | None = None, *, fresh: bool = True) -> CommandSet:
+        """The commands in force at ``now_ns`` (default: the plant clock now); ``fresh``: with
+        which may still be sent (a backend stepped by the driver is told every step: it needs
+        none, and this runs every physics step)."""
         now = self.now_ns() if now_ns is None else now_ns
         with self.cond:
-            return CommandSet(*self.hold.in_force(now), fresh=self.hold.fresh(now))
+            return CommandSet(*self.hold.in_force(now), fresh=self.hold.fresh(now) if fresh else None)
 
     def wait_commands(self, tick_ns: int, timeout_s: float, stop: threading.Event) -> bool:
         """Wait (at most ``timeout_s`` wall s) until every vehicle holds a command stamped at

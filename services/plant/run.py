@@ -209,7 +209,7 @@ class Driver:
         sim_ns = self.sim_ns
         if self.sim_time and self._tick_due(sim_ns):
             self._wait_commands(self.stamp(sim_ns) - self.stamp(sim_ns) % self.tick_ns)
-        self.backend.apply(self.port.commands(self.now_ns()))
+        self.backend.apply(self.port.commands(self.now_ns(), fresh=False))
         stepper.advance_to(self.stamp(sim_ns + self.dt_ns))
         self.sim_ns = sim_ns + self.dt_ns
         return self._sample_or_none() if self._pose_due(self.sim_ns) else None
